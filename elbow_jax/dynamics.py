@@ -1,0 +1,127 @@
+"""The elbow as a differentiable 1-DOF model: I θ̈ + b θ̇ + m g l sin θ = τ.
+
+State ``x = [theta (rad), theta_dot (rad/s)]`` with any leading batch shape;
+torque ``tau`` in N·m broadcasts against the batch shape. Every function is
+pure, jittable, vmappable and differentiable in ``x``, ``tau`` and every field
+of :class:`ElbowParams`, in float32 and float64. Nothing here knows about RL.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+INTEGRATORS = ("euler", "semi_implicit_euler", "rk4")
+
+
+@struct.dataclass
+class ElbowParams:
+    """Physical parameters of the forearm-hand segment (the paper's Table 5.1).
+
+    Attributes:
+      inertia: moment of inertia I about the elbow, kg·m².
+      damping: viscous damping b, N·m·s/rad.
+      mass: forearm-hand mass m, kg.
+      length: distance l from the elbow to the centre of mass, m.
+      gravity: gravitational acceleration g, m/s².
+    """
+
+    inertia: float = 1.0
+    damping: float = 2.0
+    mass: float = 1.0
+    length: float = 0.20
+    gravity: float = 9.81
+
+    def validate(self) -> "ElbowParams":
+        """Raise ``ValueError`` naming the first field that is not positive and finite."""
+        for name in ("inertia", "damping", "mass", "length", "gravity"):
+            _check_positive(f"ElbowParams.{name}", getattr(self, name))
+        return self
+
+
+def _check_positive(name: str, value) -> None:
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a number, got {value!r}") from err
+    except jax.errors.TracerArrayConversionError:
+        return  # traced values cannot be checked; validate before jit
+    if not np.all(np.isfinite(arr)) or not np.all(arr > 0):
+        raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+
+def gravity_torque(theta, params: ElbowParams = ElbowParams()):
+    """Gravity load m·g·l·sin θ in N·m (θ in rad, measured from hanging down)."""
+    return params.mass * params.gravity * params.length * jnp.sin(theta)
+
+
+def inverse_dynamics(theta, theta_dot, theta_ddot, params: ElbowParams = ElbowParams()):
+    """Torque (N·m) that produces acceleration ``theta_ddot`` (rad/s²) at the given state."""
+    return (
+        params.inertia * theta_ddot
+        + params.damping * theta_dot
+        + gravity_torque(theta, params)
+    )
+
+
+def derivative(x, tau, params: ElbowParams = ElbowParams()):
+    """Time derivative ``[θ̇, θ̈]`` of the state ``x = [θ, θ̇]`` under torque ``tau``."""
+    theta, theta_dot = x[..., 0], x[..., 1]
+    theta_ddot = (tau - params.damping * theta_dot - gravity_torque(theta, params)) / params.inertia
+    return jnp.stack([theta_dot, theta_ddot], axis=-1)
+
+
+def step(x, tau, params: ElbowParams = ElbowParams(), dt=0.02, integrator: str = "rk4"):
+    """Advance ``x`` by ``dt`` seconds holding ``tau`` constant (zero-order hold).
+
+    ``integrator`` is static: ``"euler"`` (order 1), ``"semi_implicit_euler"``
+    (symplectic Euler: velocity first, then position with the new velocity;
+    order 1) or ``"rk4"`` (classical Runge-Kutta, order 4, the default).
+    """
+    if integrator == "rk4":
+        k1 = derivative(x, tau, params)
+        k2 = derivative(x + 0.5 * dt * k1, tau, params)
+        k3 = derivative(x + 0.5 * dt * k2, tau, params)
+        k4 = derivative(x + dt * k3, tau, params)
+        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    if integrator == "euler":
+        return x + dt * derivative(x, tau, params)
+    if integrator == "semi_implicit_euler":
+        theta_dot = x[..., 1] + dt * derivative(x, tau, params)[..., 1]
+        theta = x[..., 0] + dt * theta_dot
+        return jnp.stack([theta, theta_dot], axis=-1)
+    raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+
+
+def rollout(x0, taus, params: ElbowParams = ElbowParams(), dt=0.02, integrator: str = "rk4"):
+    """Simulate a torque sequence ``taus`` (shape ``(T, *batch)``) from ``x0``.
+
+    Returns the whole trajectory, shape ``(T + 1, *batch, 2)``: ``x0`` first,
+    then the state after each torque.
+    """
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+
+    def body(x, tau):
+        x_next = step(x, tau, params, dt, integrator)
+        return x_next, x_next
+
+    x0 = jnp.asarray(x0)
+    _, xs = jax.lax.scan(body, x0, jnp.asarray(taus))
+    return jnp.concatenate([x0[None], xs], axis=0)
+
+
+def mechanical_energy(x, params: ElbowParams = ElbowParams()):
+    """Kinetic plus potential energy in J, zero at rest hanging down (θ = 0)."""
+    theta, theta_dot = x[..., 0], x[..., 1]
+    potential = params.mass * params.gravity * params.length * (1.0 - jnp.cos(theta))
+    return 0.5 * params.inertia * theta_dot**2 + potential
+
+
+def natural_frequency(params: ElbowParams = ElbowParams()) -> float:
+    """Small-angle natural frequency sqrt(m g l / I) in rad/s (for docs and tests)."""
+    return math.sqrt(params.mass * params.gravity * params.length / params.inertia)

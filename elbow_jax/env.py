@@ -1,0 +1,249 @@
+"""The elbow tracking MDP with the gymnax 1.x ``Environment`` interface.
+
+State ``s = [θ, θ̇, e]`` with ``e = θ - θ_d(t)``; discrete torque levels evenly
+spaced over ``[-torque_max, torque_max]``; reward ``-α e² - β τ²``. Written
+without importing gymnax, but with the same methods and return values, so
+gymnax wrappers and PureJaxRL-style agents run on it unchanged.
+
+Timing convention: a step applies τ for ``dt`` seconds from time ``t = time·dt``;
+the observation, the error ``e`` and the reward are those of the state reached
+*after* the step, at time ``(time + 1)·dt``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from elbow_jax import dynamics
+from elbow_jax.dynamics import ElbowParams
+from elbow_jax.references import Constant
+
+
+@struct.dataclass
+class EnvState:
+    """``x = [θ (rad), θ̇ (rad/s)]`` and the step counter ``time`` within the episode."""
+
+    x: jax.Array
+    time: jax.Array
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything that defines one elbow MDP; every leaf may differ per env under vmap.
+
+    Attributes:
+      physics: the patient, :class:`~elbow_jax.dynamics.ElbowParams`.
+      dt: control period in s (torque held constant over it).
+      torque_max: torque bound in N·m; the levels span ``[-torque_max, torque_max]``.
+      n_actions: number of torque levels in use (traced; 2 <= n_actions <= max_actions).
+      alpha, beta: reward weights on e² (1/rad²) and τ² (1/(N·m)²).
+      max_steps_in_episode: horizon in steps; reaching it truncates (never terminates).
+      reference: desired trajectory θ_d(t), a pytree from :mod:`elbow_jax.references`.
+      theta0_low, theta0_high, theta_dot0_low, theta_dot0_high: uniform initial-state
+        ranges in rad and rad/s (all zero: start at rest at θ = 0).
+      use_joint_limits: clamp θ to [theta_min, theta_max] (rad) as an inelastic stop:
+        at a limit the angle is held and any velocity into the limit is set to zero.
+        The episode goes on; no terminal state.
+      max_actions: static width of the action set (the Q-network's outputs).
+      integrator: static integrator name for :func:`elbow_jax.dynamics.step`.
+    """
+
+    physics: ElbowParams = ElbowParams()
+    dt: float = 0.02
+    torque_max: float = 5.0
+    n_actions: int = 11
+    alpha: float = 1.0
+    beta: float = 0.001
+    max_steps_in_episode: int = 300
+    reference: Any = Constant()
+    theta0_low: float = 0.0
+    theta0_high: float = 0.0
+    theta_dot0_low: float = 0.0
+    theta_dot0_high: float = 0.0
+    use_joint_limits: bool = False
+    theta_min: float = 0.0
+    theta_max: float = 2.6
+    max_actions: int = struct.field(pytree_node=False, default=11)
+    integrator: str = struct.field(pytree_node=False, default="rk4")
+
+    def validate(self) -> "EnvParams":
+        """Raise ``ValueError`` naming the first invalid field; return self."""
+        self.physics.validate()
+        for name in ("dt", "torque_max", "max_steps_in_episode"):
+            dynamics._check_positive(f"EnvParams.{name}", getattr(self, name))
+        for name in ("alpha", "beta", "theta0_low", "theta0_high", "theta_dot0_low",
+                     "theta_dot0_high", "theta_min", "theta_max"):
+            _check_finite(f"EnvParams.{name}", getattr(self, name))
+        for name in ("alpha", "beta"):
+            if np.any(np.asarray(getattr(self, name)) < 0):
+                raise ValueError(f"EnvParams.{name} must be >= 0, got {getattr(self, name)!r}")
+        n = np.asarray(self.n_actions)
+        if not isinstance(self.max_actions, int) or self.max_actions < 2:
+            raise ValueError(f"EnvParams.max_actions must be an int >= 2, got {self.max_actions!r}")
+        if np.any(n != np.round(n)) or np.any(n < 2) or np.any(n > self.max_actions):
+            raise ValueError(
+                f"EnvParams.n_actions must be an integer in [2, max_actions={self.max_actions}], "
+                f"got {self.n_actions!r}"
+            )
+        if self.integrator not in dynamics.INTEGRATORS:
+            raise ValueError(f"EnvParams.integrator must be one of {dynamics.INTEGRATORS}")
+        return self
+
+
+def _check_finite(name: str, value) -> None:
+    arr = np.asarray(value, dtype=np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+def action_to_torque(action, params: EnvParams):
+    """Torque in N·m of action index ``action``; indices are clipped to the valid levels."""
+    n = jnp.asarray(params.n_actions)
+    a = jnp.clip(action, 0, n - 1)
+    return params.torque_max * (2.0 * a / (n - 1) - 1.0)
+
+
+def valid_action_mask(params: EnvParams):
+    """Boolean mask of shape ``(max_actions,)``: True for indices below ``n_actions``."""
+    return jnp.arange(params.max_actions) < params.n_actions
+
+
+def torque_levels(params: EnvParams):
+    """All ``max_actions`` torque levels in N·m (entries at invalid indices repeat the top level)."""
+    return action_to_torque(jnp.arange(params.max_actions), params)
+
+
+def tracking_error(x, time, params: EnvParams):
+    """``e = θ - θ_d(time·dt)`` in rad."""
+    theta_d, _ = params.reference(time * params.dt)
+    return x[..., 0] - theta_d
+
+
+def observation(x, time, params: EnvParams):
+    """``[θ, θ̇, e]`` as a float array of shape ``(3,)``."""
+    return jnp.stack([x[0], x[1], tracking_error(x, time, params)])
+
+
+def apply_joint_limits(x, params: EnvParams):
+    """Inelastic stop at [theta_min, theta_max] when ``use_joint_limits`` is set."""
+    theta, theta_dot = x[0], x[1]
+    clipped = jnp.clip(theta, params.theta_min, params.theta_max)
+    into_limit = ((theta <= params.theta_min) & (theta_dot < 0)) | (
+        (theta >= params.theta_max) & (theta_dot > 0)
+    )
+    limited = jnp.stack([clipped, jnp.where(into_limit, 0.0, theta_dot)])
+    return jnp.where(params.use_joint_limits, limited, x)
+
+
+class ElbowEnv:
+    """gymnax-style elbow tracking environment (discrete torque levels)."""
+
+    def __init__(self, max_actions: int = 11):
+        self.max_actions = max_actions
+        self.obs_shape = (3,)
+
+    @property
+    def name(self) -> str:
+        return "ElbowTracking-v0"
+
+    @property
+    def default_params(self) -> EnvParams:
+        return EnvParams(max_actions=self.max_actions, n_actions=self.max_actions)
+
+    @property
+    def num_actions(self) -> int:
+        return self.max_actions
+
+    def step_torque(self, key, state: EnvState, tau, params: EnvParams):
+        """One transition under a continuous torque ``tau`` (N·m, clipped to ±torque_max).
+
+        Returns ``(obs, state, reward, terminated, info)`` without auto-reset;
+        controllers and the discrete step share it.
+        """
+        del key
+        tau = jnp.clip(tau, -params.torque_max, params.torque_max)
+        x = dynamics.step(state.x, tau, params.physics, params.dt, params.integrator)
+        x = apply_joint_limits(x, params)
+        time = state.time + 1
+        e = tracking_error(x, time, params)
+        reward = -params.alpha * e**2 - params.beta * tau**2
+        obs = jnp.stack([x[0], x[1], e])
+        info = {"torque": tau, "error": e}
+        return obs, EnvState(x=x, time=time), reward, jnp.array(False), info
+
+    def step_env(self, key, state: EnvState, action, params: EnvParams):
+        """One transition under action index ``action`` (no auto-reset)."""
+        return self.step_torque(key, state, action_to_torque(action, params), params)
+
+    def reset_env(self, key, params: EnvParams):
+        """Sample the initial state uniformly from the ranges in ``params``."""
+        u = jax.random.uniform(key, (2,))
+        low = jnp.stack([params.theta0_low, params.theta_dot0_low])
+        high = jnp.stack([params.theta0_high, params.theta_dot0_high])
+        x = low + u * (high - low)
+        time = jnp.zeros((), jnp.int32)
+        state = EnvState(x=x, time=time)
+        return observation(x, time, params), state
+
+    def is_truncated(self, state: EnvState, params: EnvParams):
+        return state.time >= params.max_steps_in_episode
+
+    def step(self, key, state: EnvState, action, params: EnvParams | None = None):
+        """gymnax 1.x step with auto-reset.
+
+        Returns ``(obs, state, reward, terminated, truncated, info)``; when the
+        episode ends, ``obs`` and ``state`` are of the new episode and
+        ``info["final_observation"]`` holds the last observation of the old one.
+        """
+        params = self.default_params if params is None else params
+        key_step, key_reset = jax.random.split(key)
+        obs_st, state_st, reward, terminated, info = self.step_env(key_step, state, action, params)
+        truncated = self.is_truncated(state_st, params)
+        done = terminated | truncated
+        obs_re, state_re = self.reset_env(key_reset, params)
+        state = jax.tree.map(lambda r, s: jax.lax.select(done, r, s), state_re, state_st)
+        obs = jax.lax.select(done, obs_re, obs_st)
+        info = {**info, "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
+        return obs, state, reward, terminated, truncated, info
+
+    def reset(self, key, params: EnvParams | None = None):
+        """gymnax 1.x reset: ``(obs, state)``."""
+        params = self.default_params if params is None else params
+        return self.reset_env(key, params)
+
+    def action_space(self, params: EnvParams | None = None) -> "Discrete":
+        return Discrete(self.max_actions)
+
+    def observation_space(self, params: EnvParams | None = None) -> "Box":
+        return Box(-jnp.inf, jnp.inf, (3,), jnp.float32)
+
+
+class Discrete:
+    """``n`` integer actions, gymnax-compatible (``sample``, ``contains``, ``n``)."""
+
+    def __init__(self, n: int):
+        self.n, self.shape, self.dtype = n, (), jnp.int32
+
+    def sample(self, key):
+        return jax.random.randint(key, (), 0, self.n)
+
+    def contains(self, x):
+        return (x >= 0) & (x < self.n)
+
+
+class Box:
+    """Real vectors in ``[low, high]``, gymnax-compatible."""
+
+    def __init__(self, low, high, shape, dtype=jnp.float32):
+        self.low, self.high, self.shape, self.dtype = low, high, shape, dtype
+
+    def sample(self, key):
+        return jax.random.uniform(key, self.shape, minval=self.low, maxval=self.high)
+
+    def contains(self, x):
+        return jnp.all((x >= self.low) & (x <= self.high))

@@ -1,0 +1,114 @@
+"""Greedy rollouts of any policy and the tracking metrics.
+
+A policy is a :class:`Policy`: ``init(params) -> carry`` and
+``act(carry, obs, state, params) -> (tau_Nm, carry)``. A controller returns a
+torque; a discrete agent returns ``env.action_to_torque(a, params)``. The
+rollout applies it through :meth:`ElbowEnv.step_torque` (clipped to
+±torque_max) for ``max_steps_in_episode`` steps, without auto-reset.
+
+Metric definitions (``e_k`` is the error of state k; state 0 is the initial one,
+states 1..T are those reached after each of the T steps):
+
+- ``mste``: mean of e_k² over k = 1..T (rad²), the figure quoted in the issues.
+- ``mste_with_initial``: mean of e_k² over k = 0..T (rad²).
+- ``settling_time``: t_k (s) of the first state k from which |e| stays within
+  ``band`` (rad) until the end; NaN if the last state is outside the band.
+- ``steady_state_mse``: mean of e_k² over the settled states k >= that index (rad²); NaN if it never settles.
+- ``overshoot``: the largest excursion past θ_d in the direction of the move,
+  max_k (θ_k - θ_d,k)·sign(θ_d,T - θ_0), floored at 0 (rad).
+- ``sum_abs_tau``: Σ|τ| over the T steps (N·m), the paper's control effort.
+- ``episode_return`` and ``discounted_return`` (with ``gamma``) of the MDP reward.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from elbow_jax.env import ElbowEnv, EnvParams, EnvState
+
+DEFAULT_BAND_RAD = 0.02
+
+
+class Policy(NamedTuple):
+    """A pure, jittable controller: ``init(params) -> carry``, ``act(carry, obs, state, params) -> (tau, carry)``."""
+
+    init: Callable[[EnvParams], Any]
+    act: Callable[[Any, jax.Array, EnvState, EnvParams], tuple[jax.Array, Any]]
+
+
+def stateless(fn: Callable[[jax.Array, EnvState, EnvParams], jax.Array]) -> Policy:
+    """Wrap ``fn(obs, state, params) -> tau`` as a :class:`Policy` without internal state."""
+    return Policy(init=lambda params: (), act=lambda carry, obs, state, params: (fn(obs, state, params), carry))
+
+
+def rollout(policy: Policy, params: EnvParams, key: jax.Array, n_steps: int | None = None,
+            disturbance: Callable[[jax.Array], jax.Array] | None = None) -> dict:
+    """Run ``policy`` for ``n_steps`` (static; default the horizon) from a reset state.
+
+    ``disturbance(t_s)`` optionally adds an external torque (N·m) that the
+    policy does not see, applied after clipping. Returns arrays: ``time`` (T+1,) s,
+    ``theta``, ``theta_dot``, ``theta_d``, ``error`` (T+1,), and ``torque``,
+    ``reward`` (T,).
+    """
+    env = ElbowEnv(params.max_actions)
+    n_steps = int(params.max_steps_in_episode) if n_steps is None else n_steps
+    obs0, state0 = env.reset(key, params)
+
+    def body(carry, _):
+        obs, state, pcarry = carry
+        tau, pcarry = policy.act(pcarry, obs, state, params)
+        tau = jnp.clip(tau, -params.torque_max, params.torque_max)
+        applied = tau if disturbance is None else tau + disturbance(state.time * params.dt)
+        obs, state, reward, _, info = env.step_torque(None, state, applied, params)
+        reward = reward + params.beta * (applied**2 - tau**2)  # the policy pays for its own torque only
+        return (obs, state, pcarry), (obs, tau, reward)
+
+    _, (obs, tau, reward) = jax.lax.scan(body, (obs0, state0, policy.init(params)), None, length=n_steps)
+    obs = jnp.concatenate([obs0[None], obs], axis=0)
+    time = jnp.arange(n_steps + 1) * params.dt
+    return {
+        "time": time,
+        "theta": obs[:, 0],
+        "theta_dot": obs[:, 1],
+        "error": obs[:, 2],
+        "theta_d": obs[:, 0] - obs[:, 2],
+        "torque": tau,
+        "reward": reward,
+    }
+
+
+def metrics(traj: dict, gamma: float = 0.99, band: float = DEFAULT_BAND_RAD) -> dict:
+    """The metrics of the module docstring from a :func:`rollout` trajectory (jittable)."""
+    e = traj["error"]
+    n_states = e.shape[0]
+    outside = jnp.abs(e) > band
+    idx = jnp.arange(n_states)
+    settle_idx = jnp.max(jnp.where(outside, idx + 1, 0))
+    settled = settle_idx < n_states
+    after = idx >= settle_idx
+    ss_mse = jnp.sum(jnp.where(after, e**2, 0.0)) / jnp.maximum(jnp.sum(after), 1)
+    direction = jnp.sign(traj["theta_d"][-1] - traj["theta"][0])
+    overshoot = jnp.maximum(jnp.max((traj["theta"] - traj["theta_d"]) * direction), 0.0)
+    discounts = gamma ** jnp.arange(traj["reward"].shape[0])
+    nan = jnp.asarray(jnp.nan, e.dtype)
+    return {
+        "mste": jnp.mean(e[1:] ** 2),
+        "mste_with_initial": jnp.mean(e**2),
+        "steady_state_mse": jnp.where(settled, ss_mse, nan),
+        "settling_time": jnp.where(settled, traj["time"][jnp.minimum(settle_idx, n_states - 1)], nan),
+        "overshoot": overshoot,
+        "sum_abs_tau": jnp.sum(jnp.abs(traj["torque"])),
+        "episode_return": jnp.sum(traj["reward"]),
+        "discounted_return": jnp.sum(discounts * traj["reward"]),
+    }
+
+
+def evaluate(policy: Policy, params: EnvParams, key: jax.Array | None = None, gamma: float = 0.99,
+             band: float = DEFAULT_BAND_RAD) -> tuple[dict, dict]:
+    """Roll out ``policy`` once and return ``(trajectory, metrics)``."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    traj = rollout(policy, params, key)
+    return traj, metrics(traj, gamma, band)
