@@ -1,0 +1,334 @@
+"""A pure-functional DQN for the elbow MDP, in the PureJaxRL style.
+
+``make_train(config)`` returns ``train(key, hparams)``: the whole run (env
+steps, ε-greedy, replay buffer, Adam updates, target updates) is one jittable
+function built from ``lax.scan``s, vmappable over keys and hyperparameters
+together. Static shape settings live in :class:`DQNConfig`; everything that can
+vary across a vmapped batch (learning rate, γ, ε schedule, α, β, the number of
+torque levels, even the patient) lives in :class:`HParams`.
+
+Loop structure: an outer scan over episodes, an inner scan over the
+``steps_per_episode`` steps of ``n_envs`` synchronous envs. Each step adds
+``n_envs`` transitions to a circular buffer and, once ``learning_starts``
+transitions are stored, takes ``updates_per_step`` gradient steps on uniform
+minibatches of the stored transitions. The global step counter comes from the
+scan's ``xs``, never from the carry, so under vmap it stays unbatched and the
+``lax.cond``s it gates are real branches, not selects over both sides.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from elbow_jax import evaluate
+from elbow_jax.env import ElbowEnv, EnvParams, EnvState, action_to_torque, valid_action_mask
+from elbow_jax.references import Constant
+
+# Replay row layout: obs (3) | action | reward | next_obs (3) | terminated.
+_OBS, _ACT, _REW, _NEXT, _TERM = slice(0, 3), 3, 4, slice(5, 8), 8
+_ROW = 9
+
+
+@dataclasses.dataclass(frozen=True)
+class DQNConfig:
+    """Static settings: shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      hidden: hidden layer widths of the ReLU MLP.
+      max_actions: Q-network outputs; ``HParams.env.n_actions`` may be any value in [2, max_actions].
+      buffer_size: replay capacity in transitions.
+      batch_size: minibatch size.
+      n_envs: envs stepped together; each step adds ``n_envs`` transitions.
+      n_episodes: training episodes (ε decays once per episode).
+      steps_per_episode: env steps per episode (the env horizon).
+      learning_starts: transitions stored before the first gradient step.
+      updates_per_step: gradient steps per (vectorized) env step.
+      target_update_period: env steps between hard target copies (ignored with ``polyak``).
+      polyak: soft target update ``θ⁻ ← τ θ + (1 - τ) θ⁻`` after every gradient step instead.
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    max_actions: int = 11
+    buffer_size: int = 10_000
+    batch_size: int = 64
+    n_envs: int = 1
+    n_episodes: int = 300
+    steps_per_episode: int = 300
+    learning_starts: int = 1_000
+    updates_per_step: int = 1
+    target_update_period: int = 500
+    polyak: bool = False
+
+    def validate(self) -> "DQNConfig":
+        """Raise ``ValueError`` naming the first invalid field; return self."""
+        for name in ("max_actions", "buffer_size", "batch_size", "n_envs", "n_episodes",
+                     "steps_per_episode", "updates_per_step", "target_update_period"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"DQNConfig.{name} must be a positive integer, got {value!r}")
+        if self.max_actions < 2:
+            raise ValueError(f"DQNConfig.max_actions must be >= 2, got {self.max_actions}")
+        if self.learning_starts < self.batch_size:
+            raise ValueError(f"DQNConfig.learning_starts must be >= batch_size ({self.batch_size}), "
+                             f"got {self.learning_starts}")
+        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ValueError(f"DQNConfig.hidden must be positive integers, got {self.hidden!r}")
+        return self
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+
+    Attributes:
+      env: the MDP, :class:`~elbow_jax.env.EnvParams` (α, β, n_actions, patient, ...).
+      lr: Adam learning rate.
+      gamma: discount factor.
+      eps_start, eps_decay, eps_min: ε of episode k is ``max(eps_min, eps_start·eps_decay**k)``.
+      double_dqn: Double-DQN target (online argmax, target value) when true.
+      huber: Huber loss (δ = 1) when true, else mean squared error (the paper's).
+      target_tau: Polyak rate, used only with ``DQNConfig.polyak``.
+    """
+
+    env: EnvParams = EnvParams()
+    lr: float = 1e-3
+    gamma: float = 0.99
+    eps_start: float = 1.0
+    eps_decay: float = 0.995
+    eps_min: float = 0.05
+    double_dqn: bool = False
+    huber: bool = False
+    target_tau: float = 0.005
+
+
+_AGENT_FIELDS = ("lr", "gamma", "eps_start", "eps_decay", "eps_min", "double_dqn", "huber", "target_tau")
+
+
+def make_hparams(config: DQNConfig = DQNConfig(), **flat: Any) -> HParams:
+    """Build validated :class:`HParams` from flat names.
+
+    Agent names are :class:`HParams` fields; ``theta_desired`` (rad) sets a
+    constant reference; every other name must be an :class:`EnvParams` field
+    (``alpha``, ``beta``, ``n_actions``, ``torque_max``, ``dt``, ``physics``, ...).
+    ``max_actions`` and the horizon come from ``config``.
+    """
+    agent = {k: flat.pop(k) for k in list(flat) if k in _AGENT_FIELDS}
+    if "theta_desired" in flat:
+        flat["reference"] = Constant(flat.pop("theta_desired"))
+    env_fields = {f.name for f in dataclasses.fields(EnvParams)}
+    unknown = sorted(set(flat) - env_fields)
+    if unknown:
+        raise ValueError(f"unknown hyperparameter(s): {', '.join(unknown)}")
+    flat.setdefault("n_actions", config.max_actions)
+    env = EnvParams(**flat, max_actions=config.max_actions,
+                    max_steps_in_episode=config.steps_per_episode).validate()
+    hp = HParams(env=env, **agent)
+    _validate_agent(hp)
+    return hp
+
+
+def _validate_agent(hp: HParams) -> None:
+    import numpy as np
+
+    checks = {"lr": lambda v: v > 0, "gamma": lambda v: (v >= 0) & (v <= 1),
+              "eps_start": lambda v: (v >= 0) & (v <= 1), "eps_decay": lambda v: (v > 0) & (v <= 1),
+              "eps_min": lambda v: (v >= 0) & (v <= 1), "target_tau": lambda v: (v > 0) & (v <= 1)}
+    for name, ok in checks.items():
+        v = np.asarray(getattr(hp, name), dtype=np.float64)
+        if not np.all(np.isfinite(v)) or not np.all(ok(v)):
+            raise ValueError(f"HParams.{name} is out of range: {getattr(hp, name)!r}")
+
+
+class QNetwork(nn.Module):
+    """ReLU MLP from the observation ``[θ, θ̇, e]`` to ``n_outputs`` Q-values."""
+
+    hidden: Sequence[int]
+    n_outputs: int
+
+    @nn.compact
+    def __call__(self, obs):
+        x = obs
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width)(x))
+        return nn.Dense(self.n_outputs)(x)
+
+
+def masked_q(q, n_actions):
+    """Q-values with indices ``>= n_actions`` set to -inf (last axis)."""
+    valid = jnp.arange(q.shape[-1]) < n_actions
+    return jnp.where(valid, q, -jnp.inf)
+
+
+def epsilon(hp: HParams, episode):
+    """ε of (0-based) ``episode``: ``max(eps_min, eps_start · eps_decay**episode)``."""
+    return jnp.maximum(hp.eps_min, hp.eps_start * hp.eps_decay ** episode)
+
+
+def td_target(reward, terminated, gamma, q_next_target, q_next_online, n_actions, double_dqn):
+    """Bellman target ``r + γ (1 - terminated) Q⁻(s', a*)`` over valid actions only.
+
+    ``a*`` is argmax of the target net (DQN) or of the online net (Double DQN).
+    Truncation at the horizon is not ``terminated``: it bootstraps.
+    """
+    q_t = masked_q(q_next_target, n_actions)
+    a_star = jnp.where(double_dqn, jnp.argmax(masked_q(q_next_online, n_actions), -1), jnp.argmax(q_t, -1))
+    q_next = jnp.take_along_axis(q_next_target, a_star[..., None], -1)[..., 0]
+    return reward + gamma * (1.0 - terminated) * q_next
+
+
+def buffer_add(buffer, rows, write_index):
+    """Write ``rows`` (n, 9) at circular positions starting at ``write_index``."""
+    idx = (write_index + jnp.arange(rows.shape[0])) % buffer.shape[0]
+    return buffer.at[idx].set(rows)
+
+
+def buffer_sample(key, buffer, n_valid, batch_size):
+    """Uniform minibatch over the first ``n_valid`` rows (the stored transitions)."""
+    idx = jax.random.randint(key, (batch_size,), 0, n_valid)
+    return buffer[idx]
+
+
+@struct.dataclass
+class TrainState:
+    """Everything the training scan carries: networks, optimizer, replay buffer, envs, key."""
+
+    q_params: Any
+    target_params: Any
+    opt_state: Any
+    buffer: jax.Array
+    obs: jax.Array
+    env_state: EnvState
+    key: jax.Array
+
+
+def make_network(config: DQNConfig) -> QNetwork:
+    return QNetwork(hidden=tuple(config.hidden), n_outputs=config.max_actions)
+
+
+def make_optimizer():
+    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
+
+
+def make_train(config: DQNConfig = DQNConfig()):
+    """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
+
+    - ``init(key, hparams) -> TrainState``
+    - ``run(state, hparams, first_episode, n_episodes) -> (state, history)``:
+      ``n_episodes`` is static; ``first_episode`` (int, unbatched under vmap)
+      sets ε and the step counter so chunked runs equal one long run.
+    - ``train(key, hparams) -> (state, history)``: ``init`` then all
+      ``config.n_episodes`` episodes.
+
+    ``history`` holds per-episode arrays: ``episode_return`` (mean over envs),
+    ``loss`` (mean over the episode's gradient steps, NaN before learning
+    starts), ``epsilon``, and ``mste`` (mean e² over the states reached, rad²).
+    """
+    config.validate()
+    env = ElbowEnv(config.max_actions)
+    net = make_network(config)
+    tx = make_optimizer()
+    n_envs, steps = config.n_envs, config.steps_per_episode
+
+    def init(key, hp: HParams) -> TrainState:
+        key, k_net, k_env = jax.random.split(key, 3)
+        q_params = net.init(k_net, jnp.zeros((3,)))
+        opt_state = tx.init(q_params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        buffer = jnp.zeros((config.buffer_size, _ROW), jnp.float32)
+        return TrainState(q_params, q_params, opt_state, buffer, obs, env_state, key)
+
+    def loss_fn(q_params, target_params, batch, hp: HParams):
+        obs, next_obs = batch[:, _OBS], batch[:, _NEXT]
+        action = batch[:, _ACT].astype(jnp.int32)
+        q = jnp.take_along_axis(net.apply(q_params, obs), action[:, None], -1)[:, 0]
+        y = td_target(batch[:, _REW], batch[:, _TERM], hp.gamma, net.apply(target_params, next_obs),
+                      net.apply(q_params, next_obs), hp.env.n_actions, hp.double_dqn)
+        y = jax.lax.stop_gradient(y)
+        loss = jnp.where(hp.huber, optax.huber_loss(q, y, delta=1.0), (q - y) ** 2)
+        return jnp.mean(loss)
+
+    def update(ts: TrainState, hp: HParams, n_valid, key):
+        def one(carry, k):
+            q_params, target_params, opt_state = carry
+            batch = buffer_sample(k, ts.buffer, n_valid, config.batch_size)
+            loss, grads = jax.value_and_grad(loss_fn)(q_params, target_params, batch, hp)
+            updates, opt_state = tx.update(grads, opt_state, q_params)
+            q_params = optax.apply_updates(q_params, updates)
+            if config.polyak:
+                target_params = optax.incremental_update(q_params, target_params, hp.target_tau)
+            return (q_params, target_params, opt_state), loss
+
+        carry = (ts.q_params, ts.target_params, ts.opt_state)
+        carry, losses = jax.lax.scan(one, carry, jax.random.split(key, config.updates_per_step))
+        return ts.replace(q_params=carry[0], target_params=carry[1], opt_state=carry[2]), jnp.mean(losses)
+
+    def env_step(ts: TrainState, hp: HParams, eps, global_step):
+        key, k_act, k_rand, k_step, k_upd = jax.random.split(ts.key, 5)
+        q = masked_q(net.apply(ts.q_params, ts.obs), hp.env.n_actions)
+        greedy = jnp.argmax(q, -1)
+        random = jax.random.randint(k_rand, (n_envs,), 0, hp.env.n_actions)
+        explore = jax.random.uniform(k_act, (n_envs,)) < eps
+        action = jnp.where(explore, random, greedy)
+        obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            jax.random.split(k_step, n_envs), ts.env_state, action, hp.env)
+        rows = jnp.concatenate([ts.obs, action[:, None].astype(jnp.float32), reward[:, None],
+                                info["final_observation"], terminated[:, None].astype(jnp.float32)], -1)
+        buffer = buffer_add(ts.buffer, rows, global_step * n_envs)
+        ts = ts.replace(buffer=buffer, obs=obs, env_state=env_state, key=key)
+
+        n_stored = (global_step + 1) * n_envs
+        n_valid = jnp.minimum(n_stored, config.buffer_size)
+        learn = n_stored >= config.learning_starts
+        ts, loss = jax.lax.cond(learn, lambda t: update(t, hp, n_valid, k_upd),
+                                lambda t: (t, jnp.float32(jnp.nan)), ts)
+        if not config.polyak:
+            sync = learn & (global_step % config.target_update_period == 0)
+            ts = jax.lax.cond(sync, lambda t: t.replace(target_params=t.q_params), lambda t: t, ts)
+        return ts, (jnp.mean(reward), loss, jnp.mean(info["error"] ** 2))
+
+    def episode(ts: TrainState, hp: HParams, ep):
+        eps = epsilon(hp, ep)
+        ts, (reward, loss, err2) = jax.lax.scan(
+            lambda t, s: env_step(t, hp, eps, ep * steps + s), ts, jnp.arange(steps))
+        n_loss = jnp.sum(~jnp.isnan(loss))
+        mean_loss = jnp.where(n_loss > 0, jnp.nansum(loss) / jnp.maximum(n_loss, 1), jnp.nan)
+        return ts, {"episode_return": jnp.sum(reward), "loss": mean_loss, "epsilon": eps,
+                    "mste": jnp.mean(err2)}
+
+    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
+        eps_idx = first_episode + jnp.arange(n_episodes)
+        return jax.lax.scan(lambda t, ep: episode(t, hp, ep), ts, eps_idx)
+
+    def train(key, hp: HParams):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
+def q_values(q_params, obs, config: DQNConfig):
+    """Q-values, shape ``(*batch, max_actions)``, of observations ``obs`` (``(*batch, 3)``)."""
+    return make_network(config).apply(q_params, obs)
+
+
+def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
+    """The greedy (masked argmax) policy of ``q_params`` as a torque controller."""
+    net = make_network(config)
+
+    def act(obs, state, params: EnvParams):
+        a = jnp.argmax(masked_q(net.apply(q_params, obs), params.n_actions), -1)
+        return action_to_torque(a, params)
+
+    return evaluate.stateless(act)
+
+
+__all__ = ["DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy", "q_values",
+           "QNetwork", "TrainState", "epsilon", "td_target", "masked_q", "buffer_add", "buffer_sample",
+           "valid_action_mask"]
