@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from elbow_jax import evaluate
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState, action_to_torque, valid_action_mask
@@ -197,7 +198,11 @@ def buffer_sample(key, buffer, n_valid, batch_size):
 
 @struct.dataclass
 class TrainState:
-    """Everything the training scan carries: networks, optimizer, replay buffer, envs, key."""
+    """Everything the training scan carries: networks, optimizer, replay buffer, envs, key.
+
+    ``q_params`` and ``target_params`` are flat float32 vectors (one array each
+    keeps the carry small for XLA:CPU); :func:`params_tree` gives the flax pytree.
+    """
 
     q_params: Any
     target_params: Any
@@ -210,6 +215,18 @@ class TrainState:
 
 def make_network(config: DQNConfig) -> QNetwork:
     return QNetwork(hidden=tuple(config.hidden), n_outputs=config.max_actions)
+
+
+def _unraveler(config: DQNConfig):
+    """``flat -> flax params`` for the network of ``config`` (shapes only, no compute)."""
+    shapes = jax.eval_shape(make_network(config).init, jax.random.PRNGKey(0), jnp.zeros((3,)))
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
+    return ravel_pytree(zeros)[1]
+
+
+def params_tree(flat_params, config: DQNConfig):
+    """The flax parameter pytree of a flat ``TrainState.q_params`` vector."""
+    return _unraveler(config)(flat_params)
 
 
 def make_optimizer():
@@ -234,11 +251,15 @@ def make_train(config: DQNConfig = DQNConfig()):
     env = ElbowEnv(config.max_actions)
     net = make_network(config)
     tx = make_optimizer()
-    n_envs, steps = config.n_envs, config.steps_per_episode
+    unravel = _unraveler(config)
+    n_envs, steps, n_upd, batch_size = config.n_envs, config.steps_per_episode, config.updates_per_step, config.batch_size
+
+    def q_apply(flat, obs):
+        return net.apply(unravel(flat), obs)
 
     def init(key, hp: HParams) -> TrainState:
         key, k_net, k_env = jax.random.split(key, 3)
-        q_params = net.init(k_net, jnp.zeros((3,)))
+        q_params = ravel_pytree(net.init(k_net, jnp.zeros((3,))))[0]
         opt_state = tx.init(q_params)
         opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
@@ -248,17 +269,22 @@ def make_train(config: DQNConfig = DQNConfig()):
     def loss_fn(q_params, target_params, batch, hp: HParams):
         obs, next_obs = batch[:, _OBS], batch[:, _NEXT]
         action = batch[:, _ACT].astype(jnp.int32)
-        q = jnp.take_along_axis(net.apply(q_params, obs), action[:, None], -1)[:, 0]
-        y = td_target(batch[:, _REW], batch[:, _TERM], hp.gamma, net.apply(target_params, next_obs),
-                      net.apply(q_params, next_obs), hp.env.n_actions, hp.double_dqn)
+        q = jnp.take_along_axis(q_apply(q_params, obs), action[:, None], -1)[:, 0]
+        q_next_target = q_apply(target_params, next_obs)
+        # The online pass over s' is only needed (and only paid for) with Double DQN.
+        q_next_online = jax.lax.cond(hp.double_dqn, lambda: q_apply(q_params, next_obs),
+                                     lambda: q_next_target)
+        y = td_target(batch[:, _REW], batch[:, _TERM], hp.gamma, q_next_target,
+                      jax.lax.stop_gradient(q_next_online), hp.env.n_actions, hp.double_dqn)
         y = jax.lax.stop_gradient(y)
         loss = jnp.where(hp.huber, optax.huber_loss(q, y, delta=1.0), (q - y) ** 2)
         return jnp.mean(loss)
 
-    def update(ts: TrainState, hp: HParams, n_valid, key):
-        def one(carry, k):
+    def update(nets, batches, hp: HParams):
+        """``updates_per_step`` gradient steps on the pre-sampled ``batches``."""
+
+        def one(carry, batch):
             q_params, target_params, opt_state = carry
-            batch = buffer_sample(k, ts.buffer, n_valid, config.batch_size)
             loss, grads = jax.value_and_grad(loss_fn)(q_params, target_params, batch, hp)
             updates, opt_state = tx.update(grads, opt_state, q_params)
             q_params = optax.apply_updates(q_params, updates)
@@ -266,38 +292,49 @@ def make_train(config: DQNConfig = DQNConfig()):
                 target_params = optax.incremental_update(q_params, target_params, hp.target_tau)
             return (q_params, target_params, opt_state), loss
 
-        carry = (ts.q_params, ts.target_params, ts.opt_state)
-        carry, losses = jax.lax.scan(one, carry, jax.random.split(key, config.updates_per_step))
-        return ts.replace(q_params=carry[0], target_params=carry[1], opt_state=carry[2]), jnp.mean(losses)
+        nets, losses = jax.lax.scan(one, nets, batches)
+        return nets, jnp.mean(losses)
 
-    def env_step(ts: TrainState, hp: HParams, eps, global_step):
-        key, k_act, k_rand, k_step, k_upd = jax.random.split(ts.key, 5)
-        q = masked_q(net.apply(ts.q_params, ts.obs), hp.env.n_actions)
+    def env_step(ts: TrainState, hp: HParams, eps, global_step, noise):
+        u_explore, u_action, step_keys, u_batch = noise
+        q = masked_q(q_apply(ts.q_params, ts.obs), hp.env.n_actions)
         greedy = jnp.argmax(q, -1)
-        random = jax.random.randint(k_rand, (n_envs,), 0, hp.env.n_actions)
-        explore = jax.random.uniform(k_act, (n_envs,)) < eps
-        action = jnp.where(explore, random, greedy)
+        random = jnp.minimum((u_action * hp.env.n_actions).astype(jnp.int32), hp.env.n_actions - 1)
+        action = jnp.where(u_explore < eps, random, greedy)
         obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-            jax.random.split(k_step, n_envs), ts.env_state, action, hp.env)
+            step_keys, ts.env_state, action, hp.env)
         rows = jnp.concatenate([ts.obs, action[:, None].astype(jnp.float32), reward[:, None],
                                 info["final_observation"], terminated[:, None].astype(jnp.float32)], -1)
         buffer = buffer_add(ts.buffer, rows, global_step * n_envs)
-        ts = ts.replace(buffer=buffer, obs=obs, env_state=env_state, key=key)
 
         n_stored = (global_step + 1) * n_envs
         n_valid = jnp.minimum(n_stored, config.buffer_size)
         learn = n_stored >= config.learning_starts
-        ts, loss = jax.lax.cond(learn, lambda t: update(t, hp, n_valid, k_upd),
-                                lambda t: (t, jnp.float32(jnp.nan)), ts)
+        # Sample outside the cond: the buffer never enters a branch, so it is never copied.
+        batches = buffer[jnp.minimum((u_batch * n_valid).astype(jnp.int32), n_valid - 1)]
+        nets = (ts.q_params, ts.target_params, ts.opt_state)
+        nets, loss = jax.lax.cond(learn, lambda n: update(n, batches, hp),
+                                  lambda n: (n, jnp.float32(jnp.nan)), nets)
+        q_params, target_params, opt_state = nets
         if not config.polyak:
             sync = learn & (global_step % config.target_update_period == 0)
-            ts = jax.lax.cond(sync, lambda t: t.replace(target_params=t.q_params), lambda t: t, ts)
+            target_params = jax.lax.cond(sync, lambda: q_params, lambda: target_params)
+        ts = TrainState(q_params, target_params, opt_state, buffer, obs, env_state, ts.key)
         return ts, (jnp.mean(reward), loss, jnp.mean(info["error"] ** 2))
+
+    def episode_noise(key):
+        """All of an episode's random numbers, drawn at once (cheaper than per-step draws)."""
+        k1, k2, k3, k4 = jax.random.split(key, 4)
+        return (jax.random.uniform(k1, (steps, n_envs)), jax.random.uniform(k2, (steps, n_envs)),
+                jax.random.split(k3, (steps, n_envs)), jax.random.uniform(k4, (steps, n_upd, batch_size)))
 
     def episode(ts: TrainState, hp: HParams, ep):
         eps = epsilon(hp, ep)
+        key, k_ep = jax.random.split(ts.key)
+        ts = ts.replace(key=key)
         ts, (reward, loss, err2) = jax.lax.scan(
-            lambda t, s: env_step(t, hp, eps, ep * steps + s), ts, jnp.arange(steps))
+            lambda t, xs: env_step(t, hp, eps, ep * steps + xs[0], xs[1]), ts,
+            (jnp.arange(steps), episode_noise(k_ep)))
         n_loss = jnp.sum(~jnp.isnan(loss))
         mean_loss = jnp.where(n_loss > 0, jnp.nansum(loss) / jnp.maximum(n_loss, 1), jnp.nan)
         return ts, {"episode_return": jnp.sum(reward), "loss": mean_loss, "epsilon": eps,
@@ -314,13 +351,20 @@ def make_train(config: DQNConfig = DQNConfig()):
 
 
 def q_values(q_params, obs, config: DQNConfig):
-    """Q-values, shape ``(*batch, max_actions)``, of observations ``obs`` (``(*batch, 3)``)."""
+    """Q-values, shape ``(*batch, max_actions)``, of observations ``obs`` (``(*batch, 3)``).
+
+    ``q_params`` is a flat ``TrainState.q_params`` vector or the flax pytree.
+    """
+    if getattr(q_params, "ndim", None) == 1:
+        q_params = params_tree(q_params, config)
     return make_network(config).apply(q_params, obs)
 
 
 def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
     """The greedy (masked argmax) policy of ``q_params`` as a torque controller."""
     net = make_network(config)
+    if getattr(q_params, "ndim", None) == 1:
+        q_params = params_tree(q_params, config)
 
     def act(obs, state, params: EnvParams):
         a = jnp.argmax(masked_q(net.apply(q_params, obs), params.n_actions), -1)
@@ -330,5 +374,5 @@ def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
 
 
 __all__ = ["DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy", "q_values",
-           "QNetwork", "TrainState", "epsilon", "td_target", "masked_q", "buffer_add", "buffer_sample",
+           "QNetwork", "TrainState", "params_tree", "epsilon", "td_target", "masked_q", "buffer_add", "buffer_sample",
            "valid_action_mask"]
