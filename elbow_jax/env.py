@@ -12,6 +12,7 @@ the observation, the error ``e`` and the reward are those of the state reached
 
 from __future__ import annotations
 
+import sys
 from typing import Any
 
 import jax
@@ -140,6 +141,31 @@ def apply_joint_limits(x, params: EnvParams):
     return jnp.where(params.use_joint_limits, limited, x)
 
 
+def _fmix32(h):
+    """murmur3's 32-bit finaliser: a bijection of uint32 with full avalanche."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def uniform_from_key(key, shape, dtype=float):
+    """Floats in [0, 1) of ``shape`` (static, small), with 24-bit resolution, from ``key``.
+
+    Hashes the key's words (``jax.random.key_data``; any key implementation,
+    typed or legacy ``uint32[2]``) with a counter per element. A few integer
+    ops that fuse into the caller's kernel; one key gives one draw, so split
+    keys as usual.
+    """
+    words = jnp.asarray(jax.random.key_data(key), jnp.uint32)
+    h = (jnp.arange(int(np.prod(shape)), dtype=jnp.uint32) + jnp.uint32(1)) * jnp.uint32(0x9E3779B9)
+    for i in range(words.shape[-1]):
+        h = _fmix32(h ^ words[..., i, None])
+    u = (h >> 8).astype(jnp.result_type(dtype)) * (2.0**-24)
+    return u.reshape(words.shape[:-1] + tuple(shape))
+
+
 class ElbowEnv:
     """gymnax-style elbow tracking environment (discrete torque levels)."""
 
@@ -181,11 +207,16 @@ class ElbowEnv:
         return self.step_torque(key, state, action_to_torque(action, params), params)
 
     def reset_env(self, key, params: EnvParams):
-        """Sample the initial state uniformly from the ranges in ``params``."""
-        u = jax.random.uniform(key, (2,))
+        """Sample the initial state uniformly from the ranges in ``params``.
+
+        The uniform draw is :func:`uniform_from_key` (a hash of the key's bits),
+        not ``jax.random.uniform``: it fuses into the step's kernel, where
+        threefry (a rolled loop on CPU) cost more than the whole RK4 step.
+        """
         low = jnp.stack([params.theta0_low, params.theta_dot0_low])
         high = jnp.stack([params.theta0_high, params.theta_dot0_high])
-        x = low + u * (high - low)
+        low, high = (jnp.asarray(v, jnp.result_type(float)) for v in jnp.broadcast_arrays(low, high))
+        x = low + uniform_from_key(key, low.shape, low.dtype) * (high - low)
         time = jnp.zeros((), jnp.int32)
         state = EnvState(x=x, time=time)
         return observation(x, time, params), state
@@ -199,13 +230,15 @@ class ElbowEnv:
         Returns ``(obs, state, reward, terminated, truncated, info)``; when the
         episode ends, ``obs`` and ``state`` are of the new episode and
         ``info["final_observation"]`` holds the last observation of the old one.
+        ``step_env`` is deterministic, so ``key`` goes whole to the reset draw
+        (gymnax splits it first; the distribution is the same, one hash cheaper).
+        The reset is computed every step and selected where the episode ended.
         """
         params = self.default_params if params is None else params
-        key_step, key_reset = jax.random.split(key)
-        obs_st, state_st, reward, terminated, info = self.step_env(key_step, state, action, params)
+        obs_st, state_st, reward, terminated, info = self.step_env(key, state, action, params)
         truncated = self.is_truncated(state_st, params)
         done = terminated | truncated
-        obs_re, state_re = self.reset_env(key_reset, params)
+        obs_re, state_re = self.reset_env(key, params)
         state = jax.tree.map(lambda r, s: jax.lax.select(done, r, s), state_re, state_st)
         obs = jax.lax.select(done, obs_re, obs_st)
         info = {**info, "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
@@ -217,10 +250,24 @@ class ElbowEnv:
         return self.reset_env(key, params)
 
     def action_space(self, params: EnvParams | None = None) -> "Discrete":
-        return Discrete(self.max_actions)
+        """``max_actions`` indices; those at or above ``n_actions`` are masked, see
+        :func:`valid_action_mask`. gymnax's own class when gymnax is imported."""
+        return _spaces_module().Discrete(self.max_actions)
 
     def observation_space(self, params: EnvParams | None = None) -> "Box":
-        return Box(-jnp.inf, jnp.inf, (3,), jnp.float32)
+        """Unbounded ``[θ, θ̇, e]``; gymnax's own ``Box`` when gymnax is imported."""
+        return _spaces_module().Box(-jnp.inf, jnp.inf, (3,), jnp.float32)
+
+
+def _spaces_module():
+    """gymnax's spaces if the caller has imported gymnax, else this module.
+
+    gymnax wrappers check ``isinstance(space, gymnax.environments.spaces.Box)``;
+    returning gymnax's classes when gymnax is already loaded satisfies them
+    without making gymnax a dependency (or paying its import time).
+    """
+    spaces = sys.modules.get("gymnax.environments.spaces")
+    return spaces if spaces is not None else sys.modules[__name__]
 
 
 class Discrete:
