@@ -83,6 +83,13 @@ class EnvParams:
         for name in ("alpha", "beta"):
             if np.any(np.asarray(getattr(self, name)) < 0):
                 raise ValueError(f"EnvParams.{name} must be >= 0, got {getattr(self, name)!r}")
+        for low, high in (("theta0_low", "theta0_high"), ("theta_dot0_low", "theta_dot0_high"),
+                          ("theta_min", "theta_max")):
+            if np.any(np.asarray(getattr(self, low)) > np.asarray(getattr(self, high))):
+                raise ValueError(f"EnvParams.{low} must be <= EnvParams.{high}, got "
+                                 f"{getattr(self, low)!r} > {getattr(self, high)!r}")
+        if hasattr(self.reference, "validate"):
+            self.reference.validate()
         n = np.asarray(self.n_actions)
         if not isinstance(self.max_actions, int) or self.max_actions < 2:
             raise ValueError(f"EnvParams.max_actions must be an int >= 2, got {self.max_actions!r}")
@@ -97,7 +104,12 @@ class EnvParams:
 
 
 def _check_finite(name: str, value) -> None:
-    arr = np.asarray(value, dtype=np.float64)
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a number, got {value!r}") from err
+    except jax.errors.TracerArrayConversionError:
+        return  # traced values cannot be checked; validate before jit
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {value!r}")
 

@@ -9,7 +9,18 @@ is one pytree and vmaps over its parameters.
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
+
+
+def _check(name: str, value, positive: bool = False) -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``value`` is finite (and > 0)."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{name} must be a number, got {value!r}") from err
+    if not np.all(np.isfinite(arr)) or (positive and not np.all(arr > 0)):
+        raise ValueError(f"{name} must be {'positive and ' if positive else ''}finite, got {value!r}")
 
 
 @struct.dataclass
@@ -17,6 +28,11 @@ class Constant:
     """Hold ``theta`` (rad); the paper's task with the default π/4."""
 
     theta: float = jnp.pi / 4
+
+    def validate(self) -> "Constant":
+        """Raise ``ValueError`` naming a non-finite field; return self."""
+        _check("Constant.theta", self.theta)
+        return self
 
     def __call__(self, t):
         zero = jnp.zeros_like(jnp.asarray(t, dtype=float))
@@ -33,6 +49,13 @@ class Sinusoid:
     offset: float = 1.0
     amplitude: float = 0.6
     period: float = 4.0
+
+    def validate(self) -> "Sinusoid":
+        """Raise ``ValueError`` naming the bad field (period must be > 0); return self."""
+        _check("Sinusoid.offset", self.offset)
+        _check("Sinusoid.amplitude", self.amplitude)
+        _check("Sinusoid.period", self.period, positive=True)
+        return self
 
     def _omega(self):
         return 2.0 * jnp.pi / self.period
@@ -56,6 +79,13 @@ class MinimumJerk:
     start: float = 0.0
     goal: float = jnp.pi / 4
     duration: float = 2.0
+
+    def validate(self) -> "MinimumJerk":
+        """Raise ``ValueError`` naming the bad field (duration must be > 0); return self."""
+        _check("MinimumJerk.start", self.start)
+        _check("MinimumJerk.goal", self.goal)
+        _check("MinimumJerk.duration", self.duration, positive=True)
+        return self
 
     def _s(self, t):
         return jnp.clip(t / self.duration, 0.0, 1.0)
