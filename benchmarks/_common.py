@@ -1,0 +1,140 @@
+"""Shared helpers of the training benchmarks: machine info, peer settings, greedy MSTE, atomic writes.
+
+Nothing here imports jax, torch or Stable-Baselines3 at module level, so each
+benchmark worker process chooses its own threading settings before those load.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import platform
+import sys
+import tempfile
+from importlib import metadata
+from pathlib import Path
+
+RESULTS_DIR = Path(__file__).resolve().parent / "results"
+
+
+@dataclasses.dataclass(frozen=True)
+class PeerSettings:
+    """The DQN settings a peer (PyTorch, SB3) must share with ``elbow_jax.dqn``.
+
+    Built by :func:`peer_settings` from ``DQNConfig`` and ``HParams`` defaults,
+    so the peers follow our defaults when they change.
+    """
+
+    n_episodes: int
+    steps_per_episode: int
+    hidden: tuple[int, ...]
+    lr: float
+    gamma: float
+    batch_size: int
+    buffer_size: int
+    learning_starts: int
+    target_update_period: int
+    eps_start: float
+    eps_decay: float
+    eps_min: float
+
+    @property
+    def total_steps(self) -> int:
+        return self.n_episodes * self.steps_per_episode
+
+    def epsilon(self, episode: int) -> float:
+        """ε of 0-based ``episode``: ``max(eps_min, eps_start · eps_decay**episode)``."""
+        return max(self.eps_min, self.eps_start * self.eps_decay**episode)
+
+
+def peer_settings(n_episodes: int | None = None, steps_per_episode: int | None = None) -> PeerSettings:
+    """Our DQN defaults (``elbow_jax.dqn.DQNConfig`` and ``HParams``), optionally resized."""
+    from elbow_jax.dqn import DQNConfig, HParams
+
+    cfg, hp = DQNConfig(), HParams()
+    return PeerSettings(
+        n_episodes=cfg.n_episodes if n_episodes is None else n_episodes,
+        steps_per_episode=cfg.steps_per_episode if steps_per_episode is None else steps_per_episode,
+        hidden=tuple(cfg.hidden), lr=float(hp.lr), gamma=float(hp.gamma), batch_size=cfg.batch_size,
+        buffer_size=cfg.buffer_size, learning_starts=cfg.learning_starts,
+        target_update_period=cfg.target_update_period, eps_start=float(hp.eps_start),
+        eps_decay=float(hp.eps_decay), eps_min=float(hp.eps_min),
+    )
+
+
+def gym_env_params(settings: PeerSettings):
+    """Our default ``EnvParams`` with the horizon of ``settings`` (the MDP every contender trains on)."""
+    from elbow_jax.env import EnvParams
+
+    return EnvParams(max_steps_in_episode=settings.steps_per_episode)
+
+
+def greedy_mste_gym(act, env, seed: int = 0) -> float:
+    """MSTE (rad²) of one greedy episode: mean e² over the states after each step.
+
+    ``act(obs) -> action index``; ``env`` is an :class:`elbow_jax.gym.ElbowGymEnv`.
+    Same definition as ``elbow_jax.evaluate.metrics(...)["mste"]``.
+    """
+    obs, _ = env.reset(seed=seed)
+    total, n, done = 0.0, 0, False
+    while not done:
+        obs, _, terminated, truncated, info = env.step(act(obs))
+        total += info["error"] ** 2
+        n += 1
+        done = terminated or truncated
+    return total / n
+
+
+def package_versions(names=("jax", "jaxlib", "flax", "optax", "numpy", "torch", "stable-baselines3",
+                            "gymnasium")) -> dict:
+    out = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def machine_info() -> dict:
+    """CPU model, core counts, load average, OS and Python: what a timing depends on."""
+    model = platform.processor() or "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    try:
+        load = [round(v, 2) for v in os.getloadavg()]
+    except OSError:
+        load = None
+    return {
+        "cpu": model,
+        "cpu_count": os.cpu_count(),
+        "usable_cores": len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count(),
+        "load_avg_1_5_15": load,
+        "os": platform.platform(),
+        "python": sys.version.split()[0],
+    }
+
+
+def write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder and rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def emit_json(result: dict) -> None:
+    """Print ``result`` as one JSON line prefixed ``RESULT `` (what the orchestrator parses)."""
+    print("RESULT " + json.dumps(result), flush=True)
