@@ -60,7 +60,8 @@ class FitResult:
       covariance: ``(4, 4)`` covariance of ``(I, b, m·l, bias)``.
       sigma: residual standard deviation of the angle, rad.
       nodes: ``(n_windows, 2)`` fitted initial state of each window.
-      loss_history: mean squared angle residual (rad²) before each L-BFGS step.
+      loss_history: the loss before each L-BFGS step, all stages in order: mean squared angle
+        residual plus the weighted continuity gaps, rad².
     """
 
     params: ElbowParams
