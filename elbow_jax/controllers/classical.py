@@ -11,6 +11,7 @@ make the limit and the DQN's discrete levels explicit.
 
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import jax
@@ -80,7 +81,7 @@ class PIDGains(NamedTuple):
     kd: float
 
 
-def pid_gains(pole: float = 5.0, theta_d: float = jnp.pi / 4, model: ElbowParams = ElbowParams()) -> PIDGains:
+def pid_gains(pole: float = 5.0, theta_d: float = math.pi / 4, model: ElbowParams = ElbowParams()) -> PIDGains:
     """Pole placement: all three closed-loop poles at ``-pole`` rad/s.
 
     With gravity feed-forward at ``θ_d`` the error obeys, to first order,
@@ -89,10 +90,9 @@ def pid_gains(pole: float = 5.0, theta_d: float = jnp.pi / 4, model: ElbowParams
     ``kp = 3 p² I - k`` and ``ki = p³ I``. The default tuning :data:`PID_POLE` = 5 rad/s
     gives kp ≈ 73.6, ki = 125, kd = 13 on the nominal arm at π/4.
     """
-    inertia = model.inertia
-    stiffness = model.mass * model.gravity * model.length * jnp.cos(theta_d)
-    return PIDGains(kp=float(3 * pole**2 * inertia - stiffness), ki=float(pole**3 * inertia),
-                    kd=float(3 * pole * inertia - model.damping))
+    inertia, damping = float(model.inertia), float(model.damping)
+    stiffness = float(model.mass) * float(model.gravity) * float(model.length) * math.cos(float(theta_d))
+    return PIDGains(kp=3 * pole**2 * inertia - stiffness, ki=pole**3 * inertia, kd=3 * pole * inertia - damping)
 
 
 PID_POLE = 5.0  # rad/s: default triple pole (best discounted return of 2..14 rad/s on the paper task, 11 levels)
@@ -117,7 +117,7 @@ def pid(gains: PIDGains | None = None, model: ElbowParams = ElbowParams(), gravi
     """
     if anti_windup not in ANTI_WINDUP:
         raise ValueError(f"anti_windup must be one of {ANTI_WINDUP}, got {anti_windup!r}")
-    gains = pid_gains(PID_POLE, jnp.pi / 4, model) if gains is None else gains
+    gains = pid_gains(PID_POLE, math.pi / 4, model) if gains is None else gains
     kp, ki, kd = gains
     t_track = (kd / ki) ** 0.5 if tracking_time is None and ki > 0 and kd > 0 else (tracking_time or 1.0)
 

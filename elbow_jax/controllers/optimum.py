@@ -213,37 +213,80 @@ def optimum_policy(solution: Solution, model: ElbowParams | None = None) -> Poli
     return Policy(init=lambda p: (), act=lambda carry, obs, state, p: (act(obs, state, p), carry))
 
 
+def _floor_loss(taus, x0, theta_d, physics, dt, integrator):
+    xs = dynamics.rollout(x0, taus, physics, dt, integrator)
+    return jnp.mean((xs[1:, 0] - theta_d) ** 2)
+
+
+_floor_value_and_grad = jax.jit(jax.value_and_grad(_floor_loss), static_argnames=("integrator",))
+
+
+@functools.partial(jax.jit, static_argnames=("n_switch", "integrator"))
+def _bang_bang(x0, theta_d, physics, dt, limit, n_switch, integrator):
+    n_steps = theta_d.shape[0]
+    k = jnp.arange(n_steps)
+    hold = jnp.clip(dynamics.gravity_torque(theta_d, physics), -limit, limit)
+    sign = jnp.where(theta_d[0] >= x0[0], 1.0, -1.0)
+    k1, k2 = jnp.meshgrid(jnp.arange(n_switch), jnp.arange(n_switch), indexing="ij")
+    k1, k2 = k1.reshape(-1), (k1 + k2).reshape(-1)
+
+    def cost(a, b):
+        taus = jnp.where(k < a, sign * limit, jnp.where(k < b, -sign * limit, hold))
+        return _floor_loss(taus, x0, theta_d, physics, dt, integrator), taus
+
+    costs, _ = jax.vmap(cost)(k1, k2)
+    best = jnp.argmin(costs)
+    return cost(k1[best], k2[best])
+
+
+def bang_bang_search(params: EnvParams, n_steps: int | None = None, x0=None, n_switch: int = 60):
+    """Best open-loop ``+τmax`` for k1 steps, ``-τmax`` for k2 - k1, then the gravity torque of θ_d.
+
+    A brute-force search over ``k1, k2 - k1 < n_switch`` (vmapped); an upper
+    bound on :func:`mste_floor` and its starting point. Returns ``(mste, taus)``.
+    """
+    n_steps = int(params.max_steps_in_episode) if n_steps is None else int(n_steps)
+    with jax.enable_x64(True):
+        x0, theta_d, physics, dt = _floor_inputs(params, n_steps, x0)
+        value, taus = _bang_bang(x0, theta_d, physics, dt, jnp.asarray(params.torque_max, jnp.float64),
+                                 min(n_switch, n_steps), params.integrator)
+        return float(value), np.asarray(taus)
+
+
+def _floor_inputs(params, n_steps, x0):
+    x0 = jnp.asarray([params.theta0_low, params.theta_dot0_low] if x0 is None else x0, jnp.float64)
+    t = jnp.arange(1, n_steps + 1) * params.dt
+    theta_d = jnp.broadcast_to(params.reference(t)[0], t.shape).astype(jnp.float64)
+    physics = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params.physics)
+    return x0, theta_d, physics, jnp.asarray(params.dt, jnp.float64)
+
+
 def mste_floor(params: EnvParams, n_steps: int | None = None, x0=None, tau0=None,
-               max_iter: int = 2000) -> tuple[float, np.ndarray]:
+               max_iter: int = 1000) -> tuple[float, np.ndarray]:
     """Smallest MSTE (rad², mean e_k² over k = 1..T) of any torque sequence within ±torque_max.
 
-    ``x0`` defaults to ``[theta0_low, theta_dot0_low]`` (rest at 0 by
-    default); any reference works. Solved in float64 by scipy's L-BFGS-B with
-    the box bounds, from ``tau0`` (default: the bang-bang guess). A local
-    method: it returns an upper bound on the true floor that is tight in
-    practice (the problem is near-convex here). Returns ``(mste, taus)``.
+    ``x0`` (rad, rad/s) defaults to ``[theta0_low, theta_dot0_low]`` (rest at 0
+    by default); any reference works. Solved in float64 by scipy's L-BFGS-B
+    with the box bounds (relative tolerance 1e-12), from ``tau0`` (default:
+    :func:`bang_bang_search`'s sequence). A local method, so strictly an upper
+    bound on the true floor, but never above the bang-bang search.
+    Returns ``(mste, taus)``.
     """
     from scipy.optimize import minimize
 
     n_steps = int(params.max_steps_in_episode) if n_steps is None else int(n_steps)
+    limit = float(params.torque_max)
+    if tau0 is None:
+        tau0 = bang_bang_search(params, n_steps, x0)[1]
     with jax.enable_x64(True):
-        x0 = jnp.asarray([params.theta0_low, params.theta_dot0_low] if x0 is None else x0, jnp.float64)
-        t = jnp.arange(1, n_steps + 1) * params.dt
-        theta_d = jnp.broadcast_to(params.reference(t)[0], t.shape).astype(jnp.float64)
-        limit = float(params.torque_max)
-        p64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), params.physics)
+        x0, theta_d, physics, dt = _floor_inputs(params, n_steps, x0)
 
-        @jax.jit
-        def loss(taus):
-            xs = dynamics.rollout(x0, taus, p64, params.dt, params.integrator)
-            return jnp.mean((xs[1:, 0] - theta_d) ** 2)
+        def fun(z):
+            value, grad = _floor_value_and_grad(jnp.asarray(z), x0, theta_d, physics, dt,
+                                                integrator=params.integrator)
+            return float(value), np.asarray(grad, np.float64)
 
-        grad = jax.jit(jax.value_and_grad(loss))
-        if tau0 is None:
-            tau0 = np.clip(np.array(dynamics.gravity_torque(theta_d, p64)), -limit, limit)
-            tau0[: max(1, n_steps // 30)] = limit * np.sign(float(theta_d[0] - x0[0]) or 1.0)
-        fun = lambda z: tuple(np.asarray(v, np.float64) for v in grad(jnp.asarray(z)))
         res = minimize(fun, np.asarray(tau0, np.float64), jac=True, method="L-BFGS-B",
                        bounds=[(-limit, limit)] * n_steps,
-                       options={"maxiter": max_iter, "ftol": 1e-15, "gtol": 1e-12})
+                       options={"maxiter": max_iter, "ftol": 1e-12, "gtol": 1e-10})
         return float(res.fun), res.x

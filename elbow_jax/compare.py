@@ -1,0 +1,514 @@
+"""How good is the DQN really? It against classical control and the exact optimum of its MDP.
+
+Library (``train.py`` calls :func:`compare` and :func:`format_table`)::
+
+    from elbow_jax import compare
+    rows = compare.compare({"dqn": policy, **compare.reference_policies(params)}, params)
+    print(compare.format_table(rows))
+
+Command line::
+
+    python -m elbow_jax.compare [--run DIR] [--out DIR]      # table, tracking plot, robustness
+    python -m elbow_jax.compare --grid-study                  # value-iteration grid refinement
+    python -m elbow_jax.compare --paper-context               # the paper's 0.0021 rad² in context
+
+Without ``--run`` the paper-config DQN (``DQNConfig()``, ``make_hparams``) is
+trained first. With ``--run DIR`` the policy and MDP of a ``train.py`` run
+folder are loaded with :func:`elbow_jax.evaluate.load_policy`. Files written to
+``--out`` (default ``runs/compare``): ``comparison.csv``/``.md``,
+``tracking.png``, ``robustness.csv``/``.md``, ``robustness.png`` (or
+``grid_study.*``, ``paper_context.*``).
+
+Fairness: every controller acts on the same MDP (dt, ``±torque_max``, reward,
+γ) and, unless ``--continuous``, on the DQN's discrete levels (classical
+controllers through :func:`elbow_jax.controllers.quantized`). Model-based
+controllers (optimum, LQR, computed torque, PID's feed-forward) use the
+nominal arm; in the robustness study the patient differs from it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import math
+import os
+import sys
+import time
+from typing import Callable, Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from elbow_jax import controllers as ctl
+from elbow_jax import evaluate
+from elbow_jax.dynamics import ElbowParams
+from elbow_jax.env import EnvParams
+from elbow_jax.evaluate import DEFAULT_BAND_RAD, Policy
+from elbow_jax.references import Constant, MinimumJerk
+
+CONTROLLERS = ("dqn", "optimum", "lqr", "pid", "computed_torque")
+PAPER_MSTE = 0.0021  # rad², the paper's reported figure
+
+TABLE_COLUMNS = (
+    ("mste", "MSTE (rad²)"),
+    ("steady_state_mse", "steady-state MSE (rad²)"),
+    ("settling_time", "settling time (s)"),
+    ("overshoot", "overshoot (rad)"),
+    ("sum_abs_tau", "Σ\\|τ\\| (N·m)"),
+    ("discounted_return", "discounted return"),
+)
+ROBUST_COLUMNS = (
+    ("scenario", "scenario"),
+    ("mste_median", "MSTE median (rad²)"),
+    ("mste_p95", "MSTE p95 (rad²)"),
+    ("tail_mse_median", "MSE after t_d, median (rad²)"),
+    ("tail_mse_p95", "MSE after t_d, p95 (rad²)"),
+)
+
+
+# --------------------------------------------------------------------------- the policies
+
+def target_angle(params: EnvParams) -> float:
+    """θ_d (rad) at the end of the episode: the target of a constant or reaching reference."""
+    return float(params.reference(params.max_steps_in_episode * params.dt)[0])
+
+
+def reference_policies(params: EnvParams, gamma: float = 0.99, grid: ctl.Grid = ctl.Grid(),
+                       model: ElbowParams | None = None, quantize: bool = True) -> dict[str, Policy]:
+    """``optimum``, ``lqr``, ``pid``, ``computed_torque`` for the MDP ``params``.
+
+    Each uses ``model`` (default ``params.physics``) as its arm. The optimum is
+    the greedy policy of :func:`~elbow_jax.controllers.value_iteration` on
+    ``grid`` with discount ``gamma`` (already on the DQN's levels); it needs a
+    :class:`~elbow_jax.references.Constant` reference and is left out
+    otherwise. With ``quantize`` the other three are rounded to the nearest of
+    the ``n_actions`` levels; they are always limited to ``±torque_max``.
+    """
+    model = params.physics if model is None else model
+    wrap = ctl.quantized if quantize else ctl.saturated
+    out: dict[str, Policy] = {}
+    if isinstance(params.reference, Constant):
+        out["optimum"] = ctl.optimum_policy(ctl.value_iteration(params, grid, gamma, model=model))
+    out["lqr"] = wrap(ctl.lqr(params, gamma, model))
+    out["pid"] = wrap(ctl.pid(ctl.pid_gains(ctl.PID_POLE, target_angle(params), model), model))
+    out["computed_torque"] = wrap(ctl.computed_torque(model=model))
+    return out
+
+
+# --------------------------------------------------------------------------- the comparison table
+
+def evaluate_policies(policies: Mapping[str, Policy], params: EnvParams, key=None, gamma: float = 0.99,
+                      band: float = DEFAULT_BAND_RAD) -> dict[str, tuple[dict, dict]]:
+    """``{name: (trajectory, metrics)}`` of one jitted rollout per policy (numpy arrays and floats)."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    out = {}
+    for name, policy in policies.items():
+        traj, m = jax.jit(lambda k, p=policy: evaluate.evaluate(p, params, k, gamma, band))(key)
+        out[name] = ({k: np.asarray(v) for k, v in traj.items()}, {k: float(v) for k, v in m.items()})
+    return out
+
+
+def compare(policies: Mapping[str, Policy], params: EnvParams, key=None, gamma: float = 0.99,
+            band: float = DEFAULT_BAND_RAD) -> list[dict]:
+    """One row per policy on the MDP ``params``: the :func:`elbow_jax.evaluate.metrics` of a greedy episode.
+
+    Args:
+      policies: ``{name: Policy}`` in table order, e.g. ``{"dqn": ..., **reference_policies(params)}``.
+      params: the scenario (the paper's: ``EnvParams()``); every policy runs on it unchanged.
+      key: PRNG key of the reset (matters only with random initial-state ranges).
+      gamma: discount of ``discounted_return`` (the DQN's γ).
+      band: settling band in rad.
+
+    Returns:
+      ``[{"controller": name, "mste": ..., "steady_state_mse": ..., "settling_time": ...,
+      "overshoot": ..., "sum_abs_tau": ..., "discounted_return": ..., ...}, ...]``, plain floats
+      (NaN where an episode never settles); print with :func:`format_table`.
+    """
+    results = evaluate_policies(policies, params, key, gamma, band)
+    return [{"controller": name, **m} for name, (_, m) in results.items()]
+
+
+def _fmt(value) -> str:
+    if isinstance(value, str):
+        return value
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "n/a"
+    if isinstance(value, (int, np.integer)):
+        return str(value)
+    a = abs(value)
+    if a != 0 and (a < 1e-3 or a >= 1e5):
+        return f"{value:.3e}"
+    return f"{value:.5g}"
+
+
+def format_table(rows: Sequence[Mapping], columns=TABLE_COLUMNS, first: str = "controller") -> str:
+    """A markdown table of ``rows`` with ``first`` then ``columns`` (``(key, header)`` pairs)."""
+    cols = [(first, first)] + [c for c in columns if c[0] != first]
+    lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "|".join("---" for _ in cols) + "|"]
+    lines += ["| " + " | ".join(_fmt(r.get(k)) for k, _ in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def write_csv(rows: Sequence[Mapping], path: str) -> str:
+    """Write ``rows`` (dicts) as CSV atomically (temporary name, then rename)."""
+    keys: list[str] = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    tmp = f"{path}.tmp"
+    with open(tmp, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+    os.replace(tmp, path)
+    return path
+
+
+def write_text(text: str, path: str) -> str:
+    tmp = f"{path}.tmp"
+    with open(tmp, "w") as fh:
+        fh.write(text if text.endswith("\n") else text + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+# --------------------------------------------------------------------------- robustness
+
+@dataclasses.dataclass(frozen=True)
+class Disturbance:
+    """External torque the controller does not see: ``kind`` "step" (``amplitude`` N·m from
+    ``t_on`` s on) or "sine" (``amplitude·sin(2π (t - t_on)/period)`` from ``t_on`` on)."""
+
+    amplitude: float = 1.0
+    t_on: float = 3.0
+    kind: str = "step"
+    period: float = 1.0
+
+    def __call__(self, t, amplitude=None):
+        amp = self.amplitude if amplitude is None else amplitude
+        on = (t >= self.t_on).astype(jnp.result_type(float))
+        if self.kind == "sine":
+            return amp * on * jnp.sin(2.0 * jnp.pi * (t - self.t_on) / self.period)
+        return amp * on
+
+
+def sample_patients(key, nominal: ElbowParams = ElbowParams(), n: int = 1000, spread: float = 0.3) -> ElbowParams:
+    """``n`` patients: inertia, damping, mass and length each ``nominal·U(1 - spread, 1 + spread)``, same g."""
+    u = jax.random.uniform(key, (4, n), minval=1.0 - spread, maxval=1.0 + spread)
+    return ElbowParams(inertia=nominal.inertia * u[0], damping=nominal.damping * u[1], mass=nominal.mass * u[2],
+                       length=nominal.length * u[3], gravity=jnp.full((n,), nominal.gravity))
+
+
+def _population_metrics(policy: Policy, params: EnvParams, physics: ElbowParams, amplitudes, disturbance,
+                        key, gamma, band):
+    """Per-patient MSTE and mean e² over t >= t_on, vmapped over (patient, disturbance amplitude)."""
+
+    def one(phys, amp):
+        p = params.replace(physics=phys)
+        traj = evaluate.rollout(policy, p, key, disturbance=lambda t: disturbance(t, amp))
+        m = evaluate.metrics(traj, gamma, band)
+        late = (traj["time"] >= disturbance.t_on) & (jnp.arange(traj["time"].shape[0]) > 0)
+        tail = jnp.sum(jnp.where(late, traj["error"] ** 2, 0.0)) / jnp.maximum(jnp.sum(late), 1)
+        return m["mste"], tail
+
+    return jax.jit(jax.vmap(one))(physics, amplitudes)
+
+
+def robustness(policies: Mapping[str, Policy], params: EnvParams, key=None, n_patients: int = 1000,
+               spread: float = 0.3, disturbance: Disturbance = Disturbance(), gamma: float = 0.99,
+               band: float = DEFAULT_BAND_RAD) -> tuple[list[dict], dict]:
+    """Median and 95th percentile of MSTE over patients and under an unseen torque disturbance.
+
+    Scenarios: ``nominal + disturbance`` (the nominal arm, ``disturbance``),
+    ``patients`` (``n_patients`` from :func:`sample_patients` around
+    ``params.physics``), ``patients + disturbance``. Each policy keeps its own
+    (nominal) model. ``tail_mse`` is the mean e² over the states at
+    ``t >= disturbance.t_on``. Returns ``(rows, samples)`` with
+    ``samples[scenario][controller]`` a dict of per-patient ``mste`` and ``tail_mse`` arrays.
+    """
+    key = jax.random.PRNGKey(0) if key is None else key
+    k_pat, k_reset = jax.random.split(key)
+    patients = sample_patients(k_pat, params.physics, n_patients, spread)
+    nominal = jax.tree.map(lambda a: jnp.asarray(a)[None], params.physics)
+    physics = jax.tree.map(lambda a, b: jnp.concatenate([a, b, b]), nominal, patients)
+    amp = float(disturbance.amplitude)
+    amplitudes = jnp.concatenate([jnp.full((1,), amp), jnp.zeros(n_patients), jnp.full((n_patients,), amp)])
+    slices = {"nominal + disturbance": slice(0, 1), "patients": slice(1, 1 + n_patients),
+              "patients + disturbance": slice(1 + n_patients, 1 + 2 * n_patients)}
+    rows, samples = [], {s: {} for s in slices}
+    for name, policy in policies.items():
+        mste, tail = (np.asarray(a) for a in _population_metrics(policy, params, physics, amplitudes,
+                                                               disturbance, k_reset, gamma, band))
+        for scen, sl in slices.items():
+            samples[scen][name] = {"mste": mste[sl], "tail_mse": tail[sl]}
+            rows.append({"controller": name, "scenario": scen,
+                         "mste_median": float(np.median(mste[sl])), "mste_p95": float(np.percentile(mste[sl], 95)),
+                         "tail_mse_median": float(np.median(tail[sl])),
+                         "tail_mse_p95": float(np.percentile(tail[sl], 95))})
+    return rows, samples
+
+
+# --------------------------------------------------------------------------- grid study and paper context
+
+def grid_study(params: EnvParams = EnvParams(), sizes: Sequence[int] = (51, 101, 201, 401), gamma: float = 0.99,
+               grid: ctl.Grid = ctl.Grid(), key=None) -> list[dict]:
+    """Value iteration at ``sizes`` points per axis: its iterations, residual, V(x0) and the greedy episode.
+
+    ``v_x0`` is the interpolated V at the initial state (infinite-horizon
+    discounted value); the rollout columns are of the 300-step episode.
+    """
+    rows = []
+    x0 = jnp.asarray([params.theta0_low, params.theta_dot0_low])
+    for n in sizes:
+        t0 = time.perf_counter()
+        sol = ctl.value_iteration(params, dataclasses.replace(grid, n_theta=n, n_theta_dot=n), gamma)
+        sol.v.block_until_ready()
+        seconds = time.perf_counter() - t0
+        v0 = float(ctl.optimum._interp(sol.v.reshape(-1), x0, jnp.asarray(params.reference.theta), sol.grid))
+        (_, m), = evaluate_policies({"optimum": ctl.optimum_policy(sol)}, params, key, gamma).values()
+        rows.append({"points_per_axis": n, "sweeps": int(sol.n_iter), "residual": float(sol.residual),
+                     "v_x0": v0, "mste": m["mste"], "steady_state_mse": m["steady_state_mse"],
+                     "settling_time": m["settling_time"], "discounted_return": m["discounted_return"],
+                     "solve_s": seconds})
+    return rows
+
+
+def _crossing(xs, ys, level=PAPER_MSTE) -> float:
+    """First ``x`` where the (log-log interpolated) decreasing ``ys`` reaches ``level``; NaN if never."""
+    for i in range(1, len(xs)):
+        if ys[i - 1] > level >= ys[i]:
+            lx0, lx1, ly0, ly1 = np.log([xs[i - 1], xs[i], ys[i - 1], ys[i]])
+            return float(np.exp(lx0 + (np.log(level) - ly0) * (lx1 - lx0) / (ly1 - ly0)))
+    return float("nan")
+
+
+def paper_context(params: EnvParams = EnvParams(), gamma: float = 0.99, grid: ctl.Grid = ctl.Grid(),
+                  quick: bool = False, log: Callable[[str], None] = lambda s: None) -> list[dict]:
+    """Where the paper's MSTE of 0.0021 rad² is reachable: rows ``condition, setting, value_rad2, note``.
+
+    ``floor`` values are :func:`~elbow_jax.controllers.mste_floor` (any
+    controller, continuous torque, open loop from the initial state);
+    ``optimum`` values are the value-iteration policy on the DQN's levels.
+    Thresholds are log-log interpolations between the swept settings.
+    """
+    rows: list[dict] = []
+
+    def add(condition, setting, value, note=""):
+        rows.append({"condition": condition, "setting": setting, "value_rad2": float(value), "note": note})
+        log(f"{condition:<38} {setting:<32} {value:.6g}  {note}")
+
+    n = int(params.max_steps_in_episode)
+    floor, _ = ctl.mste_floor(params)
+    add("defaults, from rest", f"dt={params.dt}, ±{params.torque_max} N·m, T={n}", floor,
+        "floor: no controller can go lower")
+    sol = ctl.value_iteration(params, grid, gamma)
+    res = evaluate_policies({"optimum": ctl.optimum_policy(sol)}, params, None, gamma)
+    traj, m = res["optimum"]
+    add("defaults, from rest", "exact optimum (VI), 11 levels", m["mste"], "what the optimum reaches")
+    add("defaults, from rest", "exact optimum, mean incl. e_0", m["mste_with_initial"], "k = 0..T")
+    add("excluding the transient", "optimum, after settling (±0.02 rad)", m["steady_state_mse"],
+        f"settles at {m['settling_time']:.2f} s")
+    late = traj["time"] >= 2.0
+    add("excluding the transient", "optimum, t >= 2 s", float(np.mean(traj["error"][late] ** 2)), "")
+
+    total = floor * n  # Σ e² of the optimal transient; continuous torque then holds θ_d exactly
+    add("horizon (dt fixed)", f"T* = {total / PAPER_MSTE:.0f} steps = {total / PAPER_MSTE * params.dt:.0f} s",
+        PAPER_MSTE, f"floor(T) = {total:.4g}/T for T >= {n}")
+    if not quick:
+        add("horizon (dt fixed)", "T = 1000 steps (solved)", ctl.mste_floor(params, n_steps=1000)[0],
+            f"formula: {total / 1000:.4g}")
+
+    torques = (5.0, 50.0) if quick else (5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0)
+    floors = [floor] + [ctl.mste_floor(params.replace(torque_max=t))[0] for t in torques[1:]]
+    for t, f in zip(torques[1:], floors[1:]):
+        add("torque range", f"±{t:g} N·m", f, "floor")
+    add("torque range", f"threshold ±{_crossing(torques, floors):.0f} N·m", PAPER_MSTE, "interpolated")
+
+    dts = (0.02, 0.3) if quick else (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
+    floors = [floor] + [ctl.mste_floor(params.replace(dt=d))[0] for d in dts[1:]]
+    for d, f in zip(dts[1:], floors[1:]):
+        add(f"time step ({n} steps)", f"dt = {d:g} s", f, f"floor, {n * d:g} s horizon")
+    add(f"time step ({n} steps)", f"threshold dt = {_crossing(dts, floors):.3g} s", PAPER_MSTE, "interpolated")
+
+    at_target = params.replace(theta0_low=params.reference.theta, theta0_high=params.reference.theta)
+    res = evaluate_policies({"optimum": ctl.optimum_policy(sol)}, at_target, None, gamma)
+    add("initial state at the target", "exact optimum, 11 levels", res["optimum"][1]["mste"],
+        "continuous-torque floor is 0")
+
+    mj = params.replace(reference=MinimumJerk(params.theta0_low, params.reference.theta, 2.0))
+    add("smooth reference", "minimum-jerk 0 → θ_d in 2 s, floor", ctl.mste_floor(mj)[0], "")
+    res = evaluate_policies({"ct": ctl.quantized(ctl.computed_torque())}, mj, None, gamma)
+    add("smooth reference", "computed torque, 11 levels", res["ct"][1]["mste"], "")
+
+    e0 = params.reference.theta - params.theta0_low
+    add("averaging convention", f"e_0²/{n} = (π/4)²/{n}", e0**2 / n,
+        "a 300-sample mean in which only the initial error is nonzero")
+    add("averaging convention", f"e_0²/{n + 1}", e0**2 / (n + 1), "the same over 301 samples")
+    return rows
+
+
+# --------------------------------------------------------------------------- DQN
+
+def train_dqn(episodes: int = 300, seed: int = 0, gamma: float = 0.99, log=print):
+    """Train the paper-config DQN (``DQNConfig(n_episodes=episodes)``, ``make_hparams``); ``(Policy, EnvParams)``."""
+    from elbow_jax import dqn
+
+    config = dqn.DQNConfig(n_episodes=episodes)
+    hp = dqn.make_hparams(config, gamma=gamma)
+    _, init, run = dqn.make_train(config)
+    run = jax.jit(run, static_argnums=3)
+    state = jax.jit(init)(jax.random.PRNGKey(seed), hp)
+    done, chunk = 0, max(1, min(50, episodes))
+    t0 = time.perf_counter()
+    while done < episodes:
+        k = min(chunk, episodes - done)
+        state, hist = run(state, hp, done, k)
+        done += k
+        log(f"dqn: episode {done}/{episodes}  return {float(hist['episode_return'][-1]):.3f}  "
+            f"mste {float(hist['mste'][-1]):.4f}  ({time.perf_counter() - t0:.0f} s)")
+    return dqn.greedy_policy(state.q_params, config), hp.env
+
+
+# --------------------------------------------------------------------------- CLI
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise _Usage(message)
+
+
+class _Usage(Exception):
+    pass
+
+
+def _positive_int(s):
+    v = int(s)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {s}")
+    return v
+
+
+def _sizes(s):
+    try:
+        out = tuple(int(x) for x in s.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {s!r}") from None
+    if not out or min(out) < 3:
+        raise argparse.ArgumentTypeError(f"grid sizes must be >= 3, got {s!r}")
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="python -m elbow_jax.compare", description=__doc__.split("\n")[0])
+    p.add_argument("--run", help="train.py run folder whose policy is the `dqn` row (default: train one)")
+    p.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of DQN training and the patient draw")
+    p.add_argument("--episodes", type=_positive_int, default=300, help="DQN training episodes without --run")
+    p.add_argument("--gamma", type=float, default=0.99, help="discount of the MDP (the DQN's γ)")
+    p.add_argument("--grid", type=_positive_int, default=201, help="value-iteration points per axis")
+    p.add_argument("--patients", type=_positive_int, default=1000, help="patients in the robustness study")
+    p.add_argument("--spread", type=float, default=0.3, help="relative half-width of I, b, m, l (0.3 = ±30%%)")
+    p.add_argument("--disturbance", type=float, default=1.0, help="disturbance amplitude, N·m")
+    p.add_argument("--disturbance-time", type=float, default=3.0, help="disturbance onset, s")
+    p.add_argument("--disturbance-kind", choices=("step", "sine"), default="step")
+    p.add_argument("--continuous", action="store_true", help="classical controllers not quantized to the levels")
+    p.add_argument("--no-dqn", action="store_true", help="reference controllers only (no dqn row)")
+    p.add_argument("--quick", action="store_true", help="tiny sizes for a smoke test")
+    p.add_argument("--grid-study", nargs="?", const=(51, 101, 201, 401), type=_sizes, metavar="SIZES",
+                   help="run the value-iteration grid refinement study instead")
+    p.add_argument("--paper-context", action="store_true", help="run the paper-context analysis instead")
+    return p
+
+
+def _check(args):
+    if not 0 < args.gamma < 1:
+        raise _Usage(f"--gamma must be in (0, 1), got {args.gamma}")
+    if args.grid < 3:
+        raise _Usage(f"--grid must be >= 3, got {args.grid}")
+    if not 0 <= args.spread < 1:
+        raise _Usage(f"--spread must be in [0, 1), got {args.spread}")
+    if not (math.isfinite(args.disturbance) and math.isfinite(args.disturbance_time)):
+        raise _Usage("--disturbance and --disturbance-time must be finite")
+    if args.run is not None and not os.path.isdir(args.run):
+        raise _Usage(f"--run {args.run!r} is not a directory")
+    if args.run is not None and args.no_dqn:
+        raise _Usage("--run and --no-dqn contradict each other")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise _Usage(f"--out {args.out!r} exists and is not a directory")
+
+
+def _load_dqn(args, log):
+    if args.no_dqn:
+        return None, EnvParams()
+    if args.run is not None:
+        load = getattr(evaluate, "load_policy", None)
+        if load is None:
+            raise _Usage("elbow_jax.evaluate.load_policy is not available in this version")
+        try:
+            return load(args.run)
+        except (OSError, ValueError, KeyError) as err:
+            raise _Usage(f"cannot load a policy from {args.run!r}: {err}") from None
+    return train_dqn(2 if args.quick and args.episodes == 300 else args.episodes, args.seed, args.gamma, log)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    log = lambda s: print(s, flush=True)
+    try:
+        args = build_parser().parse_args(argv)
+        _check(args)
+        grid = ctl.Grid(n_theta=31 if args.quick else args.grid, n_theta_dot=31 if args.quick else args.grid)
+        if args.grid_study is not None or args.paper_context:
+            os.makedirs(args.out, exist_ok=True)
+            params = EnvParams()
+            if args.grid_study is not None:
+                sizes = (21, 41) if args.quick else args.grid_study
+                rows = grid_study(params, sizes, args.gamma)
+                _emit(rows, args.out, "grid_study", None, "points_per_axis", log)
+            if args.paper_context:
+                rows = paper_context(params, args.gamma, grid, args.quick, log)
+                _emit(rows, args.out, "paper_context", (("setting", "setting"), ("value_rad2", "MSTE (rad²)"),
+                                                       ("note", "note")), "condition", log)
+            return 0
+        dqn_policy, params = _load_dqn(args, log)
+        if not isinstance(params.reference, Constant):
+            log("note: the reference is not constant, so the exact optimum (value iteration) is left out")
+        os.makedirs(args.out, exist_ok=True)
+        policies = ({} if dqn_policy is None else {"dqn": dqn_policy})
+        policies.update(reference_policies(params, args.gamma, grid, quantize=not args.continuous))
+        results = evaluate_policies(policies, params, jax.random.PRNGKey(args.seed), args.gamma)
+        rows = [{"controller": k, **m} for k, (_, m) in results.items()]
+        _emit(rows, args.out, "comparison", TABLE_COLUMNS, "controller", log)
+        if "dqn" in results and "optimum" in results:
+            d, o = results["dqn"][1], results["optimum"][1]
+            log(f"DQN gap to the exact optimum: MSTE {d['mste'] - o['mste']:+.3e} rad² "
+                f"({100 * (d['mste'] / o['mste'] - 1):+.1f}%), discounted return "
+                f"{d['discounted_return'] - o['discounted_return']:+.4f}")
+        from elbow_jax.plots import comparison as plots
+
+        plots.tracking({k: t for k, (t, _) in results.items()}, os.path.join(args.out, "tracking.png"))
+        dist = Disturbance(args.disturbance, args.disturbance_time, args.disturbance_kind)
+        n_pat = min(args.patients, 32) if args.quick else args.patients
+        rrows, samples = robustness(policies, params, jax.random.PRNGKey(args.seed + 1), n_pat, args.spread,
+                                    dist, args.gamma)
+        _emit(rrows, args.out, "robustness", ROBUST_COLUMNS, "controller", log)
+        plots.robustness_box({k: v for k, v in samples.items() if k != "nominal + disturbance"},
+                             os.path.join(args.out, "robustness.png"),
+                             f"{n_pat} patients (I, b, m, l ±{100 * args.spread:.0f}%); "
+                             f"disturbance {args.disturbance:g} N·m {args.disturbance_kind} at {args.disturbance_time:g} s")
+        log(f"wrote {args.out}/comparison.csv, robustness.csv, tracking.png, robustness.png")
+        return 0
+    except _Usage as err:
+        print(f"compare: error: {err}", file=sys.stderr)
+        return 2
+
+
+def _emit(rows, out, stem, columns, first, log):
+    columns = columns or tuple((k, k) for k in rows[0] if k != first)
+    table = format_table(rows, columns, first)
+    write_csv(rows, os.path.join(out, f"{stem}.csv"))
+    write_text(table, os.path.join(out, f"{stem}.md"))
+    log(table)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
