@@ -112,3 +112,26 @@ def evaluate(policy: Policy, params: EnvParams, key: jax.Array | None = None, ga
     key = jax.random.PRNGKey(0) if key is None else key
     traj = rollout(policy, params, key)
     return traj, metrics(traj, gamma, band)
+
+
+def load_policy(run_dir) -> tuple[Policy, EnvParams]:
+    """The greedy (jittable) policy of a trained run folder and the MDP it was trained on.
+
+    Rebuilds ``DQNConfig`` and ``HParams`` from ``config.json`` and the network
+    from ``params.msgpack`` (see :mod:`elbow_jax.io`). ``ValueError`` if the
+    folder is missing, not a run folder, or not finished (no parameters yet).
+    """
+    from pathlib import Path
+
+    from elbow_jax import dqn, io
+
+    record = io.read_config(run_dir)
+    config, hparams = io.config_objects(record)
+    params_path = Path(run_dir) / io.PARAMS_FILE
+    if not params_path.is_file():
+        raise ValueError(f"run folder {str(run_dir)!r} has no {io.PARAMS_FILE} (unfinished run? resume it)")
+    try:
+        params = io.load_params(params_path)
+    except Exception as exc:  # msgpack raises several types on corrupt input
+        raise ValueError(f"{str(params_path)!r} is unreadable: {exc}") from None
+    return dqn.greedy_policy(params, config), hparams.env

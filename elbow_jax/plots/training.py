@@ -1,0 +1,165 @@
+"""The paper's five training figures: learning curve, angle tracking, torque signal, tracking error, loss.
+
+Each function takes the per-episode ``history`` of :func:`elbow_jax.dqn.make_train`
+or a greedy ``traj`` of :func:`elbow_jax.evaluate.rollout` and writes one PNG
+(atomically: temporary name, then rename). :func:`write_all` writes all five.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+FIGURES = {
+    "learning_curve": "learning_curve.png",
+    "angle_tracking": "angle_tracking.png",
+    "torque_signal": "torque_signal.png",
+    "tracking_error": "tracking_error.png",
+    "training_loss": "training_loss.png",
+}
+
+
+def _save(fig, path, dpi: int) -> Path:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
+    os.close(fd)
+    os.chmod(tmp, 0o644)
+    try:
+        fig.savefig(tmp, dpi=dpi, format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    finally:
+        plt.close(fig)
+    return path
+
+
+def _moving_average(x, window: int):
+    x = np.asarray(x, dtype=np.float64)
+    window = max(1, min(window, len(x)))
+    c = np.cumsum(np.insert(x, 0, 0.0))
+    out = np.full_like(x, np.nan)
+    out[window - 1:] = (c[window:] - c[:-window]) / window
+    return out
+
+
+def learning_curve(history: dict, path, window: int = 10, dpi: int = 100) -> Path:
+    """Episode return (sum of -αe² - βτ² over the episode) against episode, with a moving mean."""
+    ret = np.asarray(history["episode_return"], dtype=np.float64)
+    ep = np.arange(1, len(ret) + 1)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(ep, ret, color="tab:blue", alpha=0.45, lw=1, label="episode return")
+    if len(ret) >= 2:
+        w = max(1, min(window, len(ret)))
+        ax.plot(ep, _moving_average(ret, w), color="tab:blue", lw=2, label=f"{w}-episode mean")
+    if "epsilon" in history:
+        ax2 = ax.twinx()
+        ax2.plot(ep, np.asarray(history["epsilon"]), color="tab:gray", ls="--", lw=1, label="ε")
+        ax2.set_ylabel("exploration rate ε (–)")
+        ax2.set_ylim(0, 1.05)
+        ax2.legend(loc="lower right")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("return (–)")
+    ax.set_title("Learning curve: training episode return")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    return _save(fig, path, dpi)
+
+
+def angle_tracking(traj: dict, path, dpi: int = 100) -> Path:
+    """Joint angle θ(t) of the greedy policy against the desired θ_d(t), in rad."""
+    t = np.asarray(traj["time"])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(t, np.asarray(traj["theta_d"]), color="k", ls="--", lw=1.5, label="desired θ_d")
+    ax.plot(t, np.asarray(traj["theta"]), color="tab:blue", lw=2, label="actual θ (greedy DQN)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("joint angle (rad)")
+    ax.set_title("Angle tracking: greedy policy after training")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    return _save(fig, path, dpi)
+
+
+def torque_signal(traj: dict, path, torque_max: float | None = None, dpi: int = 100) -> Path:
+    """Applied torque τ(t) in N·m, held over each control period (a step plot)."""
+    tau = np.asarray(traj["torque"])
+    t = np.asarray(traj["time"])[: len(tau)]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.step(t, tau, where="post", color="tab:red", lw=1.2, label="τ")
+    if torque_max is not None:
+        for s in (-1, 1):
+            ax.axhline(s * torque_max, color="gray", ls=":", lw=1)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("torque τ (N·m)")
+    ax.set_title("Torque signal: greedy policy after training")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return _save(fig, path, dpi)
+
+
+def tracking_error(traj: dict, path, dpi: int = 100) -> Path:
+    """Tracking error e(t) = θ - θ_d in rad, with the MSTE (mean e² after each step) in the legend."""
+    t = np.asarray(traj["time"])
+    e = np.asarray(traj["error"])
+    mste = float(np.mean(e[1:] ** 2)) if len(e) > 1 else float("nan")
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(t, e, color="tab:purple", lw=2, label=f"e = θ − θ_d (MSTE {mste:.4f} rad²)")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("tracking error e (rad)")
+    ax.set_title("Tracking error: greedy policy after training")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    return _save(fig, path, dpi)
+
+
+def training_loss(history: dict, path, window: int = 10, dpi: int = 100) -> Path:
+    """Mean TD loss per episode (log scale); episodes before learning starts have none."""
+    loss = np.asarray(history["loss"], dtype=np.float64)
+    ep = np.arange(1, len(loss) + 1)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ok = np.isfinite(loss) & (loss > 0)
+    if ok.any():
+        ax.plot(ep[ok], loss[ok], color="tab:green", alpha=0.45, lw=1, label="mean loss per episode")
+        if ok.sum() >= 2:
+            w = max(1, min(window, int(ok.sum())))
+            ax.plot(ep[ok], _moving_average(loss[ok], w), color="tab:green", lw=2, label=f"{w}-episode mean")
+        ax.set_yscale("log")
+        ax.legend(loc="upper right")
+    else:
+        ax.text(0.5, 0.5, "no gradient steps yet", ha="center", va="center", transform=ax.transAxes)
+    ax.set_xlim(0.5, max(len(loss), 1) + 0.5)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("TD loss (return units²)")
+    ax.set_title("Training loss: mean TD loss per episode")
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    return _save(fig, path, dpi)
+
+
+def write_all(history: dict, traj: dict, out_dir, torque_max: float | None = None, dpi: int = 100) -> dict:
+    """Write the five figures into ``out_dir``; return ``{name: path}``."""
+    out_dir = Path(out_dir)
+    return {
+        "learning_curve": learning_curve(history, out_dir / FIGURES["learning_curve"], dpi=dpi),
+        "angle_tracking": angle_tracking(traj, out_dir / FIGURES["angle_tracking"], dpi=dpi),
+        "torque_signal": torque_signal(traj, out_dir / FIGURES["torque_signal"], torque_max, dpi=dpi),
+        "tracking_error": tracking_error(traj, out_dir / FIGURES["tracking_error"], dpi=dpi),
+        "training_loss": training_loss(history, out_dir / FIGURES["training_loss"], dpi=dpi),
+    }
+
+
+__all__ = ["FIGURES", "learning_curve", "angle_tracking", "torque_signal", "tracking_error", "training_loss",
+           "write_all"]
