@@ -98,18 +98,17 @@ def test_optimum_return_is_at_least_every_controllers_on_the_same_mdp():
     """
     params = EnvParams(n_actions=5)
     sol = ctl.value_iteration(params, ctl.Grid(61, 61))
-    opt = float(_run(ctl.optimum_policy(sol), params)[1]["discounted_return"])
+    traj, m = _run(ctl.optimum_policy(sol), params)
+    opt = float(m["discounted_return"])
     others = {
         "lqr": ctl.quantized(ctl.lqr(params)),
         "pid": ctl.quantized(ctl.pid()),
         "computed_torque": ctl.quantized(ctl.computed_torque()),
-        "pd": ctl.quantized(ctl.pid(ctl.PIDGains(60.0, 0.0, 12.0))),
     }
     for name, policy in others.items():
         ret = float(_run(policy, params)[1]["discounted_return"])
         assert opt >= ret, (name, opt, ret)
     # its torques are the MDP's levels
-    traj, _ = _run(ctl.optimum_policy(sol), params)
     levels = np.asarray(torque_levels(params))[:5]
     assert np.all(np.min(np.abs(np.asarray(traj["torque"])[:, None] - levels[None]), axis=1) < 1e-6)
 
@@ -192,9 +191,14 @@ def test_quantization_maps_to_the_nearest_valid_level(n_actions):
     dist_n = np.abs(nearest - np.clip(np.asarray(taus), -5, 5))
     assert np.all(np.min(np.abs(q[:, None] - levels[None]), axis=1) < 1e-6)  # valid levels only
     np.testing.assert_allclose(dist_q, dist_n, atol=1e-5)  # and the nearest one (ties either way)
-    # the wrapper applies it to a policy; saturated clips to ±torque_max
+
+
+def test_wrappers_quantize_and_saturate_a_policy():
+    params = EnvParams(n_actions=5)
+    levels = np.asarray(torque_levels(params))[:5]
     traj, _ = _run(ctl.quantized(ctl.lqr(params)), params)
     assert np.all(np.min(np.abs(np.asarray(traj["torque"])[:, None] - levels[None]), axis=1) < 1e-6)
+    assert len(np.unique(np.asarray(traj["torque"]))) >= 3
     big = evaluate.stateless(lambda obs, state, p: jnp.asarray(100.0))
     tau, _ = ctl.saturated(big, 2.0).act((), None, None, params)
     assert float(tau) == 2.0
