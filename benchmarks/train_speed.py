@@ -11,9 +11,13 @@ threading settings, set before jax or torch is imported):
 3. the threading study: the paper config under XLA's default threading and
    each candidate setting (core pinning outside and inside the process, NPROC,
    XLA flags);
-4. the fast mode: ``n_envs`` = 4, 8, 16 trained in chunks of episodes, the
-   greedy MSTE measured after each chunk, with the paper's ε decay per episode
-   and with the decay per transition kept equal to the paper's (0.995^n_envs).
+4. the fast mode: ``n_envs`` = 4, 8, 16 (one gradient step per vectorized
+   step, so n_envs transitions per update), trained in 8 chunks of about a
+   quarter of the paper config's transitions each (up to twice its
+   transitions), the greedy MSTE measured after each chunk; with the paper's
+   ε decay per episode and with ε per transition kept equal to the paper's
+   (decay 0.995^n_envs per episode). It reports the first checkpoint whose
+   mean MSTE is within ``--tolerance`` (5%) of the paper-config run's.
 
 Wall time, env steps/s and the greedy MSTE (mean e² over the 300 states after
 each step, rad²) per contender over ``--seeds`` seeds; a markdown table goes
@@ -43,6 +47,8 @@ from _common import RESULTS_DIR, emit_json, machine_info, package_versions, writ
 
 PAPER_EPISODES, PAPER_STEPS = 300, 300
 FAST_N_ENVS = (4, 8, 16)
+FAST_CHUNKS = 8  # checkpoints at ~25%, 50%, ..., 200% of the paper config's transitions
+PAPER_EPS_DECAY = 0.995
 
 # Threading candidates for the single run: (label, extra env vars, command prefix, worker --cpu mode).
 THREAD_VARIANTS = [
@@ -127,7 +133,8 @@ def jax_worker(args) -> dict:
                 wall += time.perf_counter() - t0
                 rows.append(((c + 1) * args.chunk, wall, float(greedy_mste(state.q_params))))
             checkpoints.append(rows)
-        out.update(chunk=args.chunk, checkpoints=checkpoints)
+        out.update(chunk=args.chunk, checkpoints=checkpoints, learning_starts=cfg.learning_starts,
+                   updates_per_step=cfg.updates_per_step)
     out["threads_after_import"] = len(os.listdir("/proc/self/task"))
     return out
 
@@ -203,14 +210,16 @@ def orchestrate(args) -> dict:
     if not args.skip_fast:
         res["fast"] = []
         n_envs_list = FAST_N_ENVS[:1] if args.quick else FAST_N_ENVS
-        paper_decay = 0.995
+        n_chunks = 2 if args.quick else FAST_CHUNKS
         for n in n_envs_list:
-            budget = max(1, round(episodes / n))  # same transitions as the paper config
-            chunk = max(1, round(budget / 5))
-            budget = chunk * math.ceil(budget / chunk)
-            for label, decay in (("0.995/episode", None), (f"0.995^{n}/episode", paper_decay**n)):
-                _log(f"fast mode: n_envs={n}, eps decay {label}, {budget} episodes in chunks of {chunk}")
-                r = _run_worker(_jax_cmd(budget, steps, seeds, n_envs=n, chunk=chunk, eps_decay=decay))
+            # a chunk is ~1/4 of the paper config's transitions; n_chunks of them
+            chunk = max(1, round(episodes / n / 4))
+            decays = [(f"0.995^{n} per episode", PAPER_EPS_DECAY**n)]
+            if not args.quick:
+                decays.insert(0, ("0.995 per episode", None))
+            for label, decay in decays:
+                _log(f"fast mode: n_envs={n}, eps decay {label}, {n_chunks} chunks of {chunk} episodes")
+                r = _run_worker(_jax_cmd(chunk * n_chunks, steps, seeds, n_envs=n, chunk=chunk, eps_decay=decay))
                 res["fast"].append({"decay_label": label, **r})
     res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
     return res
@@ -267,25 +276,52 @@ def render(res: dict, tolerance: float) -> str:
         lines += ["", "CPU time counts every thread of the process; on a loaded machine it is the steadier measure.", ""]
 
     if res.get("fast"):
-        target = _mean_std(j["mste"])[0] * (1 + tolerance)
-        paper_wall = _mean_std(j["wall_s"])[0]
-        lines += [f"## Fast mode (`n_envs` > 1; greedy MSTE after each chunk; target = paper-config MSTE x "
-                  f"{1 + tolerance:.2f} = {target:.4f} rad²)", "",
-                  "| n_envs | ε decay | episodes | transitions | gradient steps | train wall (s) | sooner than paper run | greedy MSTE (rad²) | reaches target |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        for f in res["fast"]:
-            n_ck = len(f["checkpoints"][0])
-            for c in range(n_ck):
-                eps_done = f["checkpoints"][0][c][0]
-                walls = [seed[c][1] for seed in f["checkpoints"]]
-                mstes = [seed[c][2] for seed in f["checkpoints"]]
-                w, mm = _mean_std(walls)[0], _mean_std(mstes)[0]
-                transitions = eps_done * f["steps"] * f["n_envs"]
-                lines.append(f"| {f['n_envs']} | {f['decay_label']} | {eps_done} | {transitions:,} | "
-                             f"{eps_done * f['steps']:,} | {_pm(walls)} | {paper_wall / w:.1f}x | "
-                             f"{_pm(mstes, '{:.4f}')} | {'yes' if mm <= target else 'no'} |")
-        lines.append("")
+        lines += _render_fast(res, tolerance)
     return "\n".join(lines)
+
+
+def _render_fast(res: dict, tolerance: float) -> list[str]:
+    j = res["jax"]
+    paper_mste, paper_wall = _mean_std(j["mste"])[0], _mean_std(j["wall_s"])[0]
+    paper_transitions = j["env_steps"]
+    target = paper_mste * (1 + tolerance)
+    lines = [f"## Fast mode: `n_envs` envs per update, greedy MSTE after each chunk of episodes", "",
+             f"Target: the paper-config MSTE above x {1 + tolerance:.2f} = {target:.4f} rad² (mean over seeds). "
+             f"'Sooner' compares training wall time with the paper-config run ({paper_wall:.2f} s). "
+             "ε decay 0.995^n_envs per episode keeps ε per transition equal to the paper's.", "",
+             "| n_envs | ε decay | first checkpoint at target: episodes | transitions | updates | train wall (s) "
+             "| sooner than paper run | MSTE there (rad²) | MSTE at the paper's transitions |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    curves = []
+    for f in res["fast"]:
+        n, steps, ls = f["n_envs"], f["steps"], f["learning_starts"]
+        cps = []
+        for c in range(len(f["checkpoints"][0])):
+            eps_done = f["checkpoints"][0][c][0]
+            walls = [seed[c][1] for seed in f["checkpoints"]]
+            mstes = [seed[c][2] for seed in f["checkpoints"]]
+            vec_steps = eps_done * steps
+            updates = max(0, vec_steps - math.ceil(ls / n) + 1) * f["updates_per_step"]
+            cps.append((eps_done, eps_done * steps * n, updates, walls, mstes))
+        hit = next((cp for cp in cps if _mean_std(cp[4])[0] <= target), None)
+        at_paper = min(cps, key=lambda cp: abs(cp[1] - paper_transitions))
+        paper_cell = f"{_pm(at_paper[4], '{:.4f}')} ({at_paper[1]:,} transitions)"
+        if hit is None:
+            lines.append(f"| {n} | {f['decay_label']} | not reached in {cps[-1][0]} | {cps[-1][1]:,} | - | - | - | "
+                         f"best {min(_mean_std(cp[4])[0] for cp in cps):.4f} | {paper_cell} |")
+        else:
+            w = _mean_std(hit[3])[0]
+            lines.append(f"| {n} | {f['decay_label']} | {hit[0]} | {hit[1]:,} | {hit[2]:,} | {_pm(hit[3])} | "
+                         f"{paper_wall / w:.1f}x | {_pm(hit[4], '{:.4f}')} | {paper_cell} |")
+        curves.append((n, f["decay_label"], cps))
+    lines += ["", "Greedy MSTE (rad², mean over seeds) and cumulative training wall time at each checkpoint:", "",
+              "| n_envs | ε decay | " + " | ".join(f"chunk {k + 1}" for k in range(len(curves[0][2]))) + " |",
+              "|---|---|" + "---|" * len(curves[0][2])]
+    for n, label, cps in curves:
+        cells = [f"{_mean_std(cp[4])[0]:.4f} @ {cp[1] / 1000:.0f}k, {_mean_std(cp[3])[0]:.2f} s" for cp in cps]
+        lines.append(f"| {n} | {label} | " + " | ".join(cells) + " |")
+    lines.append("")
+    return lines
 
 
 def main(argv=None) -> int:

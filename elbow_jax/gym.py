@@ -28,6 +28,11 @@ from gymnasium import spaces
 
 from elbow_jax.env import EnvParams
 
+try:  # jax >= 0.7
+    from jax import enable_x64 as _enable_x64
+except ImportError:  # older jax
+    from jax.experimental import enable_x64 as _enable_x64
+
 ENV_ID = "ElbowTracking-v0"
 
 
@@ -119,7 +124,7 @@ class ElbowGymEnv(gymnasium.Env):
 
     def _reference_f64(self, steps: np.ndarray) -> np.ndarray:
         """θ_d (rad) at ``steps · dt`` evaluated in float64 (x64 enabled only inside this call)."""
-        with jax.enable_x64(True):
+        with _enable_x64(True):
             theta_d, _ = self.params.reference(jnp.asarray(steps, jnp.float64) * self._dt)
             return np.asarray(jax.device_get(theta_d), dtype=np.float64)
 

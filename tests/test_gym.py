@@ -13,7 +13,7 @@ gymnasium = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState  # noqa: E402
-from elbow_jax.gym import ElbowGymEnv, register  # noqa: E402
+from elbow_jax.gym import ElbowGymEnv, _enable_x64, register  # noqa: E402
 from elbow_jax.references import Constant, Sinusoid  # noqa: E402
 
 # check_env's warnings that are expected: the observation is unbounded (θ can
@@ -86,7 +86,7 @@ def test_transitions_equal_elbow_env_in_float64(name):
     n_steps = int(params.max_steps_in_episode)
     actions = rng.integers(0, int(params.n_actions), n_steps)
     x0 = [0.2, -0.5]
-    with jax.enable_x64(True):
+    with _enable_x64(True):
         j_obs, j_rew, j_term, j_trunc = _jax_trajectory(params, np.array(x0, np.float64), actions)
     obs0, g_obs, g_rew, g_term, g_trunc = _gym_trajectory(params, x0, actions)
     assert j_obs.dtype == np.float64
