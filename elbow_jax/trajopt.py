@@ -39,7 +39,7 @@ class TrajOptResult:
       cost: discounted cost ``J`` (the negative discounted return).
       mste: mean e² over the T states after each step, rad² (evaluate's convention).
       metrics: every :func:`elbow_jax.evaluate.metrics` value of the trajectory.
-      cost_history: ``J`` before each L-BFGS step.
+      cost_history: ``J`` before each L-BFGS step (over the planned horizon, tail included).
     """
 
     torque: jax.Array
@@ -82,27 +82,33 @@ def _optimize(u0, params: EnvParams, gamma, key, n_iter: int):
 
 
 def optimize(params: EnvParams, gamma: float = 0.99, key=None, n_steps: int | None = None,
-             init_torque=None, n_iter: int = 300) -> TrajOptResult:
+             init_torque=None, n_iter: int = 300, tail_steps: int = 0) -> TrajOptResult:
     """Minimise :func:`cost` over ``n_steps`` torques (default the horizon) with ``n_iter`` L-BFGS steps.
 
-    ``init_torque`` (N·m, strictly inside the bound) is the starting sequence
-    (default: zero torque). ``key`` fixes the initial state (the env's reset).
+    ``init_torque`` (N·m, strictly inside the bound, length ``n_steps + tail_steps``)
+    is the starting sequence (default: zero torque). ``key`` fixes the initial
+    state (the env's reset). The exact optimum of an episode relaxes in its last
+    steps (holding costs β τ², errors after the end cost nothing); with
+    ``tail_steps > 0`` the plan runs that many steps further and is cut back to
+    ``n_steps``, approximating the infinite-horizon MDP the DQN bootstraps towards.
+    The reported cost, trajectory and metrics are those of the first ``n_steps``.
     """
     params.validate()
     n_steps = int(params.max_steps_in_episode) if n_steps is None else int(n_steps)
-    if n_steps < 1:
-        raise ValueError(f"n_steps must be >= 1, got {n_steps}")
+    if n_steps < 1 or tail_steps < 0:
+        raise ValueError(f"n_steps must be >= 1 and tail_steps >= 0, got {n_steps} and {tail_steps}")
+    n_plan = n_steps + int(tail_steps)
     key = jax.random.PRNGKey(0) if key is None else key
     dtype = jnp.result_type(float)
     if init_torque is None:
-        u0 = jnp.zeros((n_steps,), dtype)
+        u0 = jnp.zeros((n_plan,), dtype)
     else:
         frac = jnp.asarray(init_torque, dtype) / params.torque_max
-        if frac.shape != (n_steps,) or not bool(jnp.all(jnp.abs(frac) < 1)):
-            raise ValueError(f"init_torque must have shape ({n_steps},) and lie strictly inside ±torque_max")
+        if frac.shape != (n_plan,) or not bool(jnp.all(jnp.abs(frac) < 1)):
+            raise ValueError(f"init_torque must have shape ({n_plan},) and lie strictly inside ±torque_max")
         u0 = jnp.arctanh(frac)
     torque, history = _optimize(u0, params, jnp.asarray(gamma, dtype), key, n_iter)
-    return summarize(torque, params, gamma, key, history)
+    return summarize(torque[:n_steps], params, gamma, key, history)
 
 
 def summarize(torque, params: EnvParams, gamma: float = 0.99, key=None, cost_history=None) -> TrajOptResult:

@@ -94,5 +94,18 @@ def test_paper_task_beats_every_controller_and_the_discrete_optimum():
 def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="init_torque"):
         trajopt.optimize(EnvParams(max_steps_in_episode=10), init_torque=jnp.full(10, 5.0))
+    with pytest.raises(ValueError, match="tail_steps"):
+        trajopt.optimize(EnvParams(max_steps_in_episode=10), tail_steps=-1)
     with pytest.raises(ValueError, match="dt"):
         trajopt.optimize(EnvParams(dt=-0.1))
+
+
+def test_a_planning_tail_removes_the_end_of_episode_relaxation():
+    params = EnvParams(max_steps_in_episode=100)
+    exact = trajopt.optimize(params, GAMMA, n_iter=200)
+    planned = trajopt.optimize(params, GAMMA, n_iter=200, tail_steps=50)
+    assert exact.torque.shape == planned.torque.shape == (100,)
+    # the episode optimum lets the arm sag once holding it no longer pays; the tail plan holds on
+    assert abs(float(exact.trajectory["error"][-1])) > 0.02
+    assert abs(float(planned.trajectory["error"][-1])) < 0.01  # ~ the static α-β trade-off, -0.002 rad
+    assert float(exact.cost) <= float(planned.cost) < 1.002 * float(exact.cost)
