@@ -442,7 +442,7 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     io.write_json_atomic(out / io.CONFIG_FILE, record)
     print(summary(out, metrics))
     if spec["compare"]:
-        _print_comparison(out)
+        _print_comparison(out, dqn.greedy_policy(state.q_params, config), hp.env, float(hp.gamma))
     return 0
 
 
@@ -466,21 +466,27 @@ def summary(out: Path, m: dict) -> str:
     ])
 
 
-def _print_comparison(out: Path) -> None:
+def _print_comparison(out: Path, policy, env_params, gamma: float) -> None:
+    """The DQN against the reference controllers (``elbow_jax.compare``, when installed) on the training MDP."""
     try:
         from elbow_jax import compare as compare_mod
     except ImportError:
         return
-    fn = getattr(compare_mod, "compare", None)
-    if fn is None:
+    if not hasattr(compare_mod, "compare"):
         return
+    from elbow_jax import io
+
     try:
-        table = fn(out)
-    except Exception as exc:  # optional extra: never fail a finished run over it
+        t0 = time.perf_counter()
+        policies = {"dqn": policy, **compare_mod.reference_policies(env_params, gamma)}
+        rows = compare_mod.compare(policies, env_params, gamma=gamma)
+        table = compare_mod.format_table(rows)
+    except Exception as exc:  # an optional extra: never fail a finished run over it
         print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
         return
-    if table is not None:
-        print(table if isinstance(table, str) else getattr(table, "markdown", table))
+    io.write_text_atomic(out / "comparison.md", table + "\n")
+    print(f"\ncomparison on the training MDP ({time.perf_counter() - t0:.1f} s; also in {out / 'comparison.md'}):")
+    print(table)
 
 
 def main(argv: list[str] | None = None) -> int:
