@@ -4,6 +4,8 @@ State ``x = [theta (rad), theta_dot (rad/s)]`` with any leading batch shape;
 torque ``tau`` in N·m broadcasts against the batch shape. Every function is
 pure, jittable, vmappable and differentiable in ``x``, ``tau`` and every field
 of :class:`ElbowParams`, in float32 and float64. Nothing here knows about RL.
+In float32 the sine is a polynomial (:func:`sin`, within 1 ulp of 1), because
+XLA:CPU's own float32 sine is a scalar call that dominated the RK4 step.
 """
 
 from __future__ import annotations
@@ -54,9 +56,51 @@ def _check_positive(name: str, value) -> None:
         raise ValueError(f"{name} must be positive and finite, got {value!r}")
 
 
+# Cody-Waite split of π/2 (the first part has 8 significant bits, so k·part is
+# exact for |k| < 2**16) and Cephes' sinf/cosf minimax coefficients on [-π/4, π/4].
+_PIO2 = tuple(np.float32(v) for v in (1.5703125, 4.837512969970703125e-4, 7.54978995489188216e-8))
+_SIN = tuple(np.float32(v) for v in (-1.9515295891e-4, 8.3321608736e-3, -1.6666654611e-1))
+_COS = tuple(np.float32(v) for v in (2.443315711809948e-5, -1.388731625493765e-3, 4.166664568298827e-2))
+
+
+def _sincos_f32(x):
+    """(sin x, cos x) in float32 from elementwise arithmetic only (vectorizes, fuses)."""
+    k = jnp.round(x * np.float32(2.0 / np.pi))
+    r = ((x - k * _PIO2[0]) - k * _PIO2[1]) - k * _PIO2[2]
+    z = r * r
+    s = r + r * z * ((_SIN[0] * z + _SIN[1]) * z + _SIN[2])
+    c = (z * z * ((_COS[0] * z + _COS[1]) * z + _COS[2]) - 0.5 * z) + 1.0
+    q = k.astype(jnp.int32) & 3  # quadrant: x = k·π/2 + r
+    sin = jnp.where((q & 1) == 0, s, c)
+    cos = jnp.where((q & 1) == 0, c, s)
+    return jnp.where(q >= 2, -sin, sin), jnp.where((q == 1) | (q == 2), -cos, cos)
+
+
+@jax.custom_jvp
+def _sin_f32(x):
+    return _sincos_f32(x)[0]
+
+
+@_sin_f32.defjvp
+def _sin_f32_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    sin, cos = _sincos_f32(x)
+    return sin, cos * dx
+
+
+def sin(theta):
+    """sin θ; in float32 a polynomial (error ≤ 1.2e-7 for |θ| ≤ 1e4 rad), else ``jnp.sin``.
+
+    XLA:CPU's float32 sine does not vectorize: it cost ~3x this polynomial and
+    dominated the RK4 step (4 sines). Derivative: cos θ from the same polynomials.
+    """
+    theta = jnp.asarray(theta)
+    return _sin_f32(theta) if theta.dtype == jnp.float32 else jnp.sin(theta)
+
+
 def gravity_torque(theta, params: ElbowParams = ElbowParams()):
     """Gravity load m·g·l·sin θ in N·m (θ in rad, measured from hanging down)."""
-    return params.mass * params.gravity * params.length * jnp.sin(theta)
+    return params.mass * params.gravity * params.length * sin(theta)
 
 
 def inverse_dynamics(theta, theta_dot, theta_ddot, params: ElbowParams = ElbowParams()):

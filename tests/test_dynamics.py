@@ -227,3 +227,21 @@ def test_unknown_integrator_raises():
         dynamics.step(jnp.zeros(2), 0.0, integrator="rk45")
     with pytest.raises(ValueError, match="integrator"):
         dynamics.rollout(jnp.zeros(2), jnp.zeros(3), integrator="midpoint")
+
+
+def test_float32_sine_polynomial_is_accurate():
+    # dynamics.sin replaces XLA:CPU's scalar float32 sine (see its docstring).
+    x = np.concatenate([np.linspace(-7, 7, 200_001), np.linspace(-1e4, 1e4, 200_001)]).astype(np.float32)
+    x64 = x.astype(np.float64)
+    sin = np.asarray(jax.jit(dynamics.sin)(x))
+    cos = np.asarray(jax.jit(jax.vmap(jax.grad(dynamics.sin)))(x))
+    assert sin.dtype == np.float32
+    ulp = np.spacing(np.float32(1.0))  # 1.19e-7
+    assert np.abs(sin - np.sin(x64)).max() <= 1.0 * ulp  # observed 0.65 ulp of 1
+    assert np.abs(cos - np.cos(x64)).max() <= 1.0 * ulp
+    tiny = np.float32([1e-30, -3e-8, 0.0])  # relative accuracy near zero
+    np.testing.assert_allclose(np.asarray(dynamics.sin(tiny)), tiny, rtol=1e-7)
+    assert np.isnan(np.asarray(dynamics.sin(np.float32([np.nan, np.inf])))).all()
+    with jax.enable_x64(True):  # float64 keeps jnp.sin
+        x = jnp.linspace(-10.0, 10.0, 101)
+        np.testing.assert_array_equal(dynamics.sin(x), jnp.sin(x))
