@@ -171,7 +171,8 @@ plt.show()
 #
 # Patients differ. Draw $I, b, m, l$ log-normally (15 % spread) around the nominal arm, push every one
 # with the same 1 N·m and simulate the whole population as one jitted, vmapped call (the fields of
-# `ElbowParams` carry the batch axis). Each settles at its own $\arcsin(\tau / m_i g l_i)$.
+# `ElbowParams` carry the batch axis). Each settles at its own $\arcsin(\tau / m_i g l_i)$, unless its
+# $m_i g l_i$ is below 1 N·m (a rare light, short forearm), and then it goes over the top.
 
 # %%
 n_patients = 64 if FAST else 4096
@@ -179,21 +180,24 @@ scale = jnp.exp(0.15 * jax.random.normal(jax.random.PRNGKey(0), (4, n_patients))
 patients = ElbowParams(inertia=arm.inertia * scale[0], damping=arm.damping * scale[1],
                        mass=arm.mass * scale[2], length=arm.length * scale[3],
                        gravity=jnp.full(n_patients, arm.gravity))
-simulate = jax.jit(jax.vmap(lambda p: dynamics.rollout(jnp.zeros(2), jnp.full(800, 1.0), p, 0.01)[:, 0]))
+simulate = jax.jit(jax.vmap(lambda p: dynamics.rollout(jnp.zeros(2), jnp.full(1500, 1.0), p, 0.01)[:, 0]))
 thetas = np.asarray(simulate(patients))  # (n_patients, T + 1)
-equilibrium = np.arcsin(1.0 / np.asarray(patients.mass * patients.gravity * patients.length))
+patient_mgl = np.asarray(patients.mass * patients.gravity * patients.length)
+holds = patient_mgl > 1.0  # below 1 N·m gravity cannot balance the 1 N·m push
+equilibrium = np.arcsin(1.0 / patient_mgl[holds])
 
-t = np.arange(801) * 0.01
+t = np.arange(1501) * 0.01
 fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4))
 lo, mid, hi = np.percentile(thetas, [5, 50, 95], axis=0)
 ax1.fill_between(t, lo, hi, alpha=0.3, label="5-95 %")
 ax1.plot(t, mid, label="median")
 ax1.plot(t, thetas[:20].T, color="0.5", lw=0.4)
-ax1.set(xlabel="t (s)", ylabel="θ (rad)", title=f"{n_patients} patients, τ = 1 N·m")
+ax1.set(xlabel="t (s)", ylabel="θ (rad)", ylim=(-0.05, 1.6), title=f"{n_patients} patients, τ = 1 N·m")
 ax1.legend()
-ax2.plot(equilibrium, thetas[:, -1], ".", ms=3)
+ax2.plot(equilibrium, thetas[holds, -1], ".", ms=3)
 ax2.plot([equilibrium.min(), equilibrium.max()], [equilibrium.min(), equilibrium.max()], "k--", lw=0.8)
-ax2.set(xlabel="arcsin(τ / m g l) (rad)", ylabel="θ(8 s) (rad)", title="Each patient settles at its own equilibrium")
+ax2.set(xlabel="arcsin(τ / m g l) (rad)", ylabel="θ(15 s) (rad)", title="Each patient settles at its own equilibrium")
 plt.show()
-gap = np.abs(thetas[:, -1] - equilibrium)
-print(f"|θ(8 s) - arcsin(τ/mgl)|: median {np.median(gap):.1e} rad, max {gap.max():.1e} rad (the slowest: weak gravity)")
+gap = np.abs(thetas[holds, -1] - equilibrium)
+print(f"|θ(15 s) - arcsin(τ/mgl)|: median {np.median(gap):.1e} rad, max {gap.max():.1e} rad (the slowest: weak gravity); "
+      f"{np.sum(~holds)} of {n_patients} patients have m g l < 1 N·m and go over the top")
