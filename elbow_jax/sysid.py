@@ -4,16 +4,20 @@ The model is the one of :mod:`elbow_jax.dynamics`, ``I θ̈ + b θ̇ + m g l sin
 ``m`` and ``l`` enter only as the product ``m·l`` (``g`` is known), so the fit
 returns ``m·l`` and reports it as ``mass = m·l / l_init`` with ``init.length`` kept.
 
-Method (multiple shooting without continuity, i.e. a short-horizon output-error
-loss): the recording is cut into windows of ``window`` samples; each window is
-simulated with :func:`dynamics.rollout` from its own free initial state (a
-shooting node, started at the measured angle and a smoothed finite-difference
-velocity) and compared with the measured angles. Parameters are optimised in
-log space (so they stay positive) jointly with the nodes by optax L-BFGS, all
-inside one ``jax.jit``. Short windows keep the loss nearly quadratic, so the
-fit converges from guesses that are 50 % off. Standard errors come from the
-Gauss-Newton approximation of the Hessian, ``cov = σ̂² (JᵀJ)⁻¹`` over all free
-variables, with ``σ̂² = RSS / (N - P)`` and the delta method for the log map.
+Method (multiple shooting): the recording is cut into windows of ``window``
+samples; each window is simulated with :func:`dynamics.rollout` from its own
+free initial state (a shooting node, started at the measured angle and a
+smoothed finite-difference velocity) and compared with the measured angles.
+Parameters are optimised in log space (so they stay positive) jointly with the
+nodes by optax L-BFGS (one jitted call per stage), minimising the squared angle
+residuals plus ``continuity[i]`` times the squared gaps between each window's
+end and the next node. Stage 1 (weight 0) fits short windows independently: a
+nearly quadratic loss, so it converges from guesses 50 % off. The later stages
+(1e2, 1e4) join the windows into one trajectory, which carries the information
+of the whole record (free 20-sample windows alone leave ~20x larger standard
+errors). Standard errors come from the Gauss-Newton approximation of the
+Hessian of the joined problem, i.e. one rollout over the record from the first node:
+``cov = σ̂² (JᵀJ)⁻¹`` over (I, b, m·l, [bias], θ0, θ̇0), ``σ̂² = RSS / (N - P)``.
 
 Sample convention: ``theta[k]`` is measured at ``t_k = k·dt`` (shape ``(T + 1,)``);
 ``tau[k]`` (N·m) is held over ``[t_k, t_{k+1})`` (shape ``(T,)``), as in the env.
