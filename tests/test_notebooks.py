@@ -51,7 +51,7 @@ def test_notebook_runs_top_to_bottom(path, jupyter_path, monkeypatch):
     monkeypatch.setenv("JUPYTER_PATH", str(jupyter_path))
     monkeypatch.setenv("ELBOW_NB_FAST", "1")
     nb = nbformat.read(path, as_version=4)
-    client = nbclient.NotebookClient(nb, kernel_name=KERNEL_NAME, timeout=600,
+    client = nbclient.NotebookClient(nb, kernel_name=KERNEL_NAME, timeout=600, startup_timeout=300,
                                      resources={"metadata": {"path": str(NOTEBOOK_DIR)}})
     client.execute()  # raises CellExecutionError, naming the cell, on the first error
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]

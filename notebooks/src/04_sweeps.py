@@ -49,7 +49,7 @@ out = Path(tempfile.mkdtemp(prefix="elbow_sweep_"))
 result = sweep.run_sweep(spec, out=out, progress=False, log=print)
 outputs = sweep.write_outputs(out, result)
 print("compile", f"{result.timings.get('compile_s', float('nan')):.1f} s,",
-      "train", f"{sum(result.timings['train_s']):.1f} s;", "folder:", sorted(p.name for p in out.iterdir()))
+      "train", f"{sum(result.timings['train_s']):.1f} s;", f"folder {out}:", sorted(p.name for p in out.iterdir()))
 
 # %% [markdown]
 # ## Read the results table
