@@ -8,7 +8,8 @@ A run folder written by ``train.py`` holds:
 - ``checkpoint.msgpack``: the ``TrainState``, the number of episodes done and the history so far
   (flax msgpack), rewritten after every chunk of episodes;
 - ``params.msgpack``: the trained Q-network's flax parameter pytree (flax msgpack);
-- ``history.csv`` (one row per episode), ``metrics.json`` and the figures.
+- ``history.csv`` (one row per episode), ``metrics.json`` (strict JSON: ``null`` where a metric is
+  undefined, such as the settling time of an episode that never settles) and the figures.
 
 Every file is written to a temporary name in the same folder and renamed, so an
 interrupted write leaves the previous version (or nothing), never half a file.
@@ -65,7 +66,18 @@ def write_text_atomic(path, text: str) -> Path:
 
 
 def write_json_atomic(path, obj) -> Path:
-    return write_text_atomic(path, json.dumps(to_jsonable(obj), indent=2, allow_nan=True) + "\n")
+    """Strict JSON (NaN and infinities become ``null``), written atomically."""
+    return write_text_atomic(path, json.dumps(_finite_or_none(to_jsonable(obj)), indent=2, allow_nan=False) + "\n")
+
+
+def _finite_or_none(obj):
+    if isinstance(obj, dict):
+        return {k: _finite_or_none(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_finite_or_none(v) for v in obj]
+    if isinstance(obj, float) and not np.isfinite(obj):
+        return None
+    return obj
 
 
 def to_jsonable(obj):

@@ -61,17 +61,18 @@ def learning_curve(history: dict, path, window: int = 10, dpi: int = 100) -> Pat
     if len(ret) >= 2:
         w = max(1, min(window, len(ret)))
         ax.plot(ep, _moving_average(ret, w), color="tab:blue", lw=2, label=f"{w}-episode mean")
+    handles = ax.get_legend_handles_labels()[0]
     if "epsilon" in history:
         ax2 = ax.twinx()
-        ax2.plot(ep, np.asarray(history["epsilon"]), color="tab:gray", ls="--", lw=1, label="ε")
+        handles += ax2.plot(ep, np.asarray(history["epsilon"]), color="tab:gray", ls="--", lw=1,
+                            label="exploration rate ε (right axis)")
         ax2.set_ylabel("exploration rate ε (–)")
         ax2.set_ylim(0, 1.05)
-        ax2.legend(loc="lower right")
     ax.set_xlabel("episode")
-    ax.set_ylabel("return (–)")
-    ax.set_title("Learning curve: training episode return")
+    ax.set_ylabel("return Σ(−αe² − βτ²) (–)")
+    ax.set_title("Learning curve: training episode return (ε-greedy)")
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left")
+    ax.legend(handles=handles, loc="lower center")
     fig.tight_layout()
     return _save(fig, path, dpi)
 
@@ -142,7 +143,7 @@ def training_loss(history: dict, path, window: int = 10, dpi: int = 100) -> Path
         ax.text(0.5, 0.5, "no gradient steps yet", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlim(0.5, max(len(loss), 1) + 0.5)
     ax.set_xlabel("episode")
-    ax.set_ylabel("TD loss (return units²)")
+    ax.set_ylabel("TD loss, mean over the episode (–)")
     ax.set_title("Training loss: mean TD loss per episode")
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
