@@ -75,8 +75,12 @@ def _usable_cores() -> int:
     return os.cpu_count() or 1
 
 
-def configure_host_devices(n_devices: int | None = None) -> str | None:
-    """Ask XLA for ``n_devices`` CPU devices (default: one per usable core); call before importing JAX.
+def _configure_host_devices(n_devices: int | None = None) -> str | None:
+    """Ask XLA for ``n_devices`` CPU devices (default: one per usable core); runs before JAX is imported.
+
+    Used by ``python -m elbow_jax.sweep`` / ``python sweep.py`` only (importing
+    this module imports JAX, too late for the flag); a library user sets
+    ``XLA_FLAGS`` before importing JAX instead.
 
     Appends ``--xla_force_host_platform_device_count`` to ``XLA_FLAGS`` unless
     that flag is already there or JAX is already imported (then nothing
@@ -107,7 +111,7 @@ def _devices_from_argv(argv) -> int | None:
 
 
 if __name__ == "__main__":  # `python -m elbow_jax.sweep`: host devices must be set before JAX loads
-    configure_host_devices(_devices_from_argv(sys.argv[1:]))
+    _configure_host_devices(_devices_from_argv(sys.argv[1:]))
 
 import argparse  # noqa: E402
 import csv  # noqa: E402
@@ -1038,7 +1042,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
-__all__ = ["SETTINGS", "METRICS", "SweepSpec", "SweepResult", "CompileCounter", "configure_host_devices",
+__all__ = ["SETTINGS", "METRICS", "SweepSpec", "SweepResult", "CompileCounter",
            "default_settings", "full_grid", "grid_points", "expand_grid", "varied_settings", "stack_hparams",
            "memory_per_run", "memory_budget", "plan_batches", "run_sweep", "enable_compilation_cache", "summarize", "best_point",
            "format_table", "write_outputs", "read_csv", "main"]

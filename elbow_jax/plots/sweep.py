@@ -166,7 +166,8 @@ def learning_curves(path, rows: Sequence[Mapping], summary: Sequence[Mapping], h
             ax.plot(ep, mean, color=cmap(i % cmap.N), lw=1.5, label=_label(s, varied))
             ax.fill_between(ep, lo, hi, color=cmap(i % cmap.N), alpha=0.2, linewidth=0)
     axes[0].set_ylabel("training episode return (–)")
-    axes[0].set_title(f"Return per episode (mean ± std over seeds, {window}-episode mean)", fontsize=10)
+    smoothing = f", {window}-episode moving mean" if window > 1 else ""
+    axes[0].set_title(f"Training return per episode (mean ± std over seeds{smoothing})", fontsize=10)
     axes[1].set_yscale("log")
     axes[1].set_ylabel("training MSTE (rad²)")
     axes[1].set_title("Mean e² over each training episode (ε-greedy)", fontsize=10)
