@@ -65,9 +65,11 @@ def mste_heatmap(path, rows: Sequence[Mapping], varied: Sequence[str], dpi: int 
     xs = sorted({r[x_name] for r in rows})
     ys = sorted({r[y_name] for r in rows})
     grid = np.full((len(ys), len(xs)), np.nan)
+    per_cell = 0
     for i, yv in enumerate(ys):
         for j, xv in enumerate(xs):
             vals = [r["mste"] for r in rows if r[x_name] == xv and r[y_name] == yv and not math.isnan(r["mste"])]
+            per_cell = max(per_cell, len(vals))
             if vals:
                 grid[i, j] = np.mean(vals)
     fig, ax = plt.subplots(figsize=(1.4 + 1.25 * len(xs) + 1.5, 1.6 + 0.8 * len(ys)))
@@ -90,8 +92,11 @@ def mste_heatmap(path, rows: Sequence[Mapping], varied: Sequence[str], dpi: int 
     ax.set_xlabel(_SYMBOL.get(x_name, x_name))
     if y_name:
         ax.set_ylabel(_SYMBOL.get(y_name, y_name))
-    ax.set_title("Greedy MSTE (rad²) per run" if "seed" in (x_name, y_name)
-                 else "Greedy MSTE (rad²), mean over seeds and other settings", fontsize=10)
+    if "seed" in (x_name, y_name):
+        title = "Greedy MSTE (rad²) per run" if per_cell == 1 else "Greedy MSTE (rad²) per seed, mean over the rest"
+    else:
+        title = f"Greedy MSTE (rad²), mean over {'seeds and the other settings' if len(varied) > 2 else 'seeds'}"
+    ax.set_title(title, fontsize=10)
     fig.colorbar(im, ax=ax, label="MSTE (rad²)")
     fig.tight_layout()
     return _save(fig, path, dpi)
