@@ -105,8 +105,8 @@ def _polyak(text):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description="Train a DQN torque controller for the 1-DOF elbow (paper defaults).",
-                formatter_class=argparse.ArgumentDefaultsHelpFormatter, allow_abbrev=False)
+    p = _Parser(prog=PROG, description="Train a DQN torque controller for the 1-DOF elbow (paper defaults; "
+                "[brackets] give each default).", allow_abbrev=False)
     # Every default is None: resolved later (from the library defaults, or from the resumed run).
     g = p.add_argument_group("MDP (env)")
     g.add_argument("--alpha", type=_nonneg_float, help="reward weight on e² (1/rad²) [1.0]")
@@ -119,7 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("DQN")
     g.add_argument("--episodes", type=_pos_int, help="training episodes [300]")
     g.add_argument("--steps", type=_pos_int, help="steps per episode (the horizon) [300]")
-    g.add_argument("--n-envs", type=_pos_int, help="envs stepped together (fast mode when > 1) [1]")
+    g.add_argument("--n-envs", type=_pos_int, help="envs stepped together, N transitions per update (fast mode "
+                   "when > 1: pair it with fewer --episodes and --eps-decay 0.995**N) [1]")
     g.add_argument("--lr", type=_pos_float, help="Adam learning rate [1e-3]")
     g.add_argument("--gamma", type=_unit_float, help="discount factor [0.99]")
     g.add_argument("--eps-start", type=_unit_float, help="initial ε [1.0]")

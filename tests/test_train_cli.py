@@ -224,3 +224,30 @@ def test_the_real_command_exits_2_without_a_traceback(tmp_path, cli_env):
         assert proc.returncode == 2 and proc.stdout == ""
         assert len(proc.stderr.strip().splitlines()) == 1 and "Traceback" not in proc.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_help_states_the_library_defaults():
+    """The [bracketed] defaults in --help are those train.py actually uses."""
+    import re
+
+    defaults = train_cli.library_defaults()
+    special = {"[π/4]": np.pi / 4, "[off]": False, "[n_actions]": None, "[64,64]": [64, 64]}
+    checked = 0
+    for action in train_cli.build_parser()._actions:
+        if action.dest not in defaults or action.dest in ("polyak", "seed"):
+            continue
+        text = re.findall(r"\[[^\]]*\]$", action.help)[0]
+        expected = defaults[action.dest]
+        value = special.get(text, text[1:-1])
+        if isinstance(expected, tuple):
+            expected = list(expected)
+        if isinstance(expected, float):
+            assert float(value) == pytest.approx(expected, rel=1e-12), action.dest
+        elif isinstance(expected, bool) or expected is None or isinstance(expected, list):
+            assert value == expected, action.dest
+        elif isinstance(expected, int):
+            assert int(value) == expected, action.dest
+        else:
+            assert value == expected, action.dest
+        checked += 1
+    assert checked == len(train_cli.RESULT_FLAGS) - 2
