@@ -1,4 +1,4 @@
-"""How good is the DQN really? It against classical control and the exact optimum of its MDP.
+"""The DQN against classical control and the exact optimum of its MDP: tables, plots, robustness.
 
 Library (``train.py`` calls :func:`compare` and :func:`format_table`)::
 
@@ -140,7 +140,7 @@ def _fmt(value) -> str:
     a = abs(value)
     if a != 0 and (a < 1e-3 or a >= 1e5):
         return f"{value:.3e}"
-    return f"{value:.5g}"
+    return f"{value:.5g}" if a < 1 else f"{value:.6g}"
 
 
 def format_table(rows: Sequence[Mapping], columns=TABLE_COLUMNS, first: str = "controller") -> str:
@@ -265,7 +265,7 @@ def grid_study(params: EnvParams = EnvParams(), sizes: Sequence[int] = (51, 101,
         sol = ctl.value_iteration(params, dataclasses.replace(grid, n_theta=n, n_theta_dot=n), gamma)
         sol.v.block_until_ready()
         seconds = time.perf_counter() - t0
-        v0 = float(ctl.optimum._interp(sol.v.reshape(-1), x0, jnp.asarray(params.reference.theta), sol.grid))
+        v0 = float(ctl.value_at(sol, x0))
         (_, m), = evaluate_policies({"optimum": ctl.optimum_policy(sol)}, params, key, gamma).values()
         rows.append({"points_per_axis": n, "sweeps": int(sol.n_iter), "residual": float(sol.residual),
                      "v_x0": v0, "mste": m["mste"], "steady_state_mse": m["steady_state_mse"],
@@ -319,7 +319,7 @@ def paper_context(params: EnvParams = EnvParams(), gamma: float = 0.99, grid: ct
         add("horizon (dt fixed)", "T = 1000 steps (solved)", ctl.mste_floor(params, n_steps=1000)[0],
             f"formula: {total / 1000:.4g}")
 
-    torques = (5.0, 50.0) if quick else (5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0)
+    torques = (5.0, 50.0) if quick else (5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0)
     floors = [floor] + [ctl.mste_floor(params.replace(torque_max=t))[0] for t in torques[1:]]
     for t, f in zip(torques[1:], floors[1:]):
         add("torque range", f"±{t:g} N·m", f, "floor")
@@ -404,7 +404,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of DQN training and the patient draw")
     p.add_argument("--episodes", type=_positive_int, default=300, help="DQN training episodes without --run")
-    p.add_argument("--gamma", type=float, default=0.99, help="discount of the MDP (the DQN's γ)")
+    p.add_argument("--gamma", type=float, default=None,
+                   help="discount of the MDP (default: the run's γ with --run, else 0.99)")
     p.add_argument("--grid", type=_positive_int, default=201, help="value-iteration points per axis")
     p.add_argument("--patients", type=_positive_int, default=1000, help="patients in the robustness study")
     p.add_argument("--spread", type=float, default=0.3, help="relative half-width of I, b, m, l (0.3 = ±30%%)")
@@ -421,7 +422,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check(args):
-    if not 0 < args.gamma < 1:
+    if args.gamma is not None and not 0 < args.gamma < 1:
         raise _Usage(f"--gamma must be in (0, 1), got {args.gamma}")
     if args.grid < 3:
         raise _Usage(f"--grid must be >= 3, got {args.grid}")
@@ -445,7 +446,12 @@ def _load_dqn(args, log):
         if load is None:
             raise _Usage("elbow_jax.evaluate.load_policy is not available in this version")
         try:
-            return load(args.run)
+            policy, params = load(args.run)
+            if args.gamma is None:
+                from elbow_jax import io
+
+                args.gamma = float(io.config_objects(io.read_config(args.run))[1].gamma)
+            return policy, params
         except (OSError, ValueError, KeyError) as err:
             raise _Usage(f"cannot load a policy from {args.run!r}: {err}") from None
     return train_dqn(2 if args.quick and args.episodes == 300 else args.episodes, args.seed, args.gamma, log)
@@ -456,6 +462,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
         _check(args)
+        if args.run is None and args.gamma is None:
+            args.gamma = 0.99
         grid = ctl.Grid(n_theta=31 if args.quick else args.grid, n_theta_dot=31 if args.quick else args.grid)
         if args.grid_study is not None or args.paper_context:
             os.makedirs(args.out, exist_ok=True)
@@ -465,6 +473,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 rows = grid_study(params, sizes, args.gamma)
                 _emit(rows, args.out, "grid_study", None, "points_per_axis", log)
             if args.paper_context:
+                try:
+                    import scipy.optimize  # noqa: F401  (mste_floor's L-BFGS-B)
+                except ImportError:
+                    raise _Usage("--paper-context needs scipy (pip install scipy)") from None
                 rows = paper_context(params, args.gamma, grid, args.quick, log)
                 _emit(rows, args.out, "paper_context", (("setting", "setting"), ("value_rad2", "MSTE (rad²)"),
                                                        ("note", "note")), "condition", log)
@@ -477,12 +489,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         policies.update(reference_policies(params, args.gamma, grid, quantize=not args.continuous))
         results = evaluate_policies(policies, params, jax.random.PRNGKey(args.seed), args.gamma)
         rows = [{"controller": k, **m} for k, (_, m) in results.items()]
-        _emit(rows, args.out, "comparison", TABLE_COLUMNS, "controller", log)
-        if "dqn" in results and "optimum" in results:
-            d, o = results["dqn"][1], results["optimum"][1]
-            log(f"DQN gap to the exact optimum: MSTE {d['mste'] - o['mste']:+.3e} rad² "
-                f"({100 * (d['mste'] / o['mste'] - 1):+.1f}%), discounted return "
-                f"{d['discounted_return'] - o['discounted_return']:+.4f}")
+        gap = dqn_gap(results)
+        _emit(rows, args.out, "comparison", TABLE_COLUMNS, "controller", log, footer=gap)
         from elbow_jax.plots import comparison as plots
 
         plots.tracking({k: t for k, (t, _) in results.items()}, os.path.join(args.out, "tracking.png"))
@@ -497,14 +505,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                              f"disturbance {args.disturbance:g} N·m {args.disturbance_kind} at {args.disturbance_time:g} s")
         log(f"wrote {args.out}/comparison.csv, robustness.csv, tracking.png, robustness.png")
         return 0
-    except _Usage as err:
+    except (_Usage, ValueError) as err:  # ValueError: an invalid MDP, e.g. from a run folder
         print(f"compare: error: {err}", file=sys.stderr)
         return 2
 
 
-def _emit(rows, out, stem, columns, first, log):
+def dqn_gap(results: Mapping[str, tuple[dict, dict]]) -> str:
+    """One line: the ``dqn`` row's MSTE and discounted return against the ``optimum`` row's ("" if absent)."""
+    if "dqn" not in results or "optimum" not in results:
+        return ""
+    d, o = results["dqn"][1], results["optimum"][1]
+    return (f"DQN gap to the exact optimum: MSTE {d['mste'] - o['mste']:+.3e} rad² "
+            f"({100 * (d['mste'] / o['mste'] - 1):+.1f}%), discounted return "
+            f"{d['discounted_return'] - o['discounted_return']:+.4f}")
+
+
+def _emit(rows, out, stem, columns, first, log, footer=""):
     columns = columns or tuple((k, k) for k in rows[0] if k != first)
-    table = format_table(rows, columns, first)
+    table = format_table(rows, columns, first) + (f"\n\n{footer}" if footer else "")
     write_csv(rows, os.path.join(out, f"{stem}.csv"))
     write_text(table, os.path.join(out, f"{stem}.md"))
     log(table)

@@ -93,9 +93,9 @@ def test_cli_uses_the_run_folder_policy(tmp_path, monkeypatch):
     seen = []
     monkeypatch.setattr(evaluate, "load_policy", lambda d: seen.append(d) or (stub, run_params), raising=False)
     monkeypatch.setattr(compare, "train_dqn", lambda *a, **k: pytest.fail("must not train with --run"))
-    args = compare.build_parser().parse_args(["--run", str(tmp_path)])
+    args = compare.build_parser().parse_args(["--run", str(tmp_path), "--gamma", "0.9"])
     assert compare._load_dqn(args, print) == (stub, run_params)
-    assert seen == [str(tmp_path)]
+    assert seen == [str(tmp_path)] and args.gamma == 0.9
 
 
 @pytest.mark.parametrize("argv", [

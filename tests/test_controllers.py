@@ -81,7 +81,7 @@ def test_value_iteration_approaches_lqr_cost_on_a_near_linear_case(x64):
     for n in (41, 81):
         sol = ctl.value_iteration(params, ctl.Grid(n, n, 0.5, 1.5, warp=0.0), gamma, tol=1e-9, dtype=jnp.float64)
         assert float(sol.residual) <= 1e-9
-        v_vi = np.asarray(optimum._interp(sol.v.reshape(-1), jnp.asarray(states), 0.0, sol.grid))
+        v_vi = np.asarray(ctl.value_at(sol, states))
         assert np.all(v_vi <= v_lqr + 1e-9)  # discrete levels and concave interpolation can only lose
         errors.append(np.max(np.abs(v_vi / v_lqr - 1)))
     assert errors[1] < errors[0]

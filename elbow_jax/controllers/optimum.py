@@ -115,6 +115,12 @@ def _interp(v_flat, x, theta_d, grid: Grid):
             + wi * ((1 - wj) * v_flat[base + m] + wj * v_flat[base + m + 1]))
 
 
+def value_at(solution: Solution, x):
+    """Bilinearly interpolated ``V`` of ``solution`` at states ``x = [θ, θ̇]`` (any leading shape)."""
+    v_flat = solution.v.reshape(-1)
+    return _interp(v_flat, jnp.asarray(x, v_flat.dtype), _theta_d(solution.params), solution.grid)
+
+
 def _transition(x, params: EnvParams, model: ElbowParams):
     """Next states ``(..., A, 2)`` and rewards ``(..., A)`` for every torque level from ``x`` (..., 2)."""
     taus = torque_levels(params)
