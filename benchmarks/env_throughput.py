@@ -1,14 +1,15 @@
 """Env throughput: elbow env steps/s against the number of vmapped envs, with its peers.
 
-Every JAX contender runs the same harness, one jitted ``lax.scan`` over steps.
-Each step splits the carried key in three, draws one random action per env,
-derives one fresh key per env and calls the vmapped ``env.step`` (gymnax
-interface, auto-reset) or ``env.step_env`` (no reset). The per-env keys and
-actions are hashed from the step's key (:func:`per_env_keys`), because the stock
-PureJaxRL recipe (``jax.random.split(key, n_envs)`` and ``randint``, threefry
-as a rolled loop on CPU) costs more than the elbow step itself; the breakdown
-reports the stock harness too. Compile time (``lower().compile()``) is timed
-apart; throughput is the best of ``--repeats`` timed calls after a warm-up.
+Every JAX contender runs the same harness, one jitted ``lax.scan`` over steps
+calling the vmapped ``env.step`` (gymnax interface, auto-reset) or
+``env.step_env`` (no reset) with one fresh key and one random action per env per
+step. The step keys and actions are drawn before the scan and the per-env keys
+are derived from the step key by :func:`per_env_keys` (no hashing), because the
+stock PureJaxRL recipe (split the carried key each step, ``jax.random.split(key,
+n_envs)``, ``randint``; threefry runs as a rolled loop of small kernels on CPU)
+costs more than the elbow step itself; the breakdown reports that stock harness
+too. Compile time (``lower().compile()``) is timed apart; throughput is the best
+of ``--repeats`` timed calls after a warm-up.
 Side by side, in the same run:
 
 - ``NumPy``: the same MDP step written with NumPy arrays (RK4, reward,
@@ -67,7 +68,8 @@ def per_env_keys(key, n: int):
     import jax.numpy as jnp
 
     data = jax.random.key_data(key)
-    offsets = jnp.zeros((n, data.shape[-1]), data.dtype).at[:, -1].set(jnp.arange(n, dtype=data.dtype))
+    zeros = [jnp.zeros(n, data.dtype)] * (data.shape[-1] - 1)
+    offsets = jnp.stack(zeros + [jnp.arange(n, dtype=data.dtype)], axis=-1)  # no scatter: slow on CPU
     return jax.random.wrap_key_data(data ^ offsets)
 
 
@@ -100,20 +102,27 @@ def jax_runner(step_fn, reset_fn, params, n_envs: int, n_steps: int, n_actions: 
         key = jax.random.key(seed)
         k_reset, k_act, key = jax.random.split(key, 3)
         _, states = jax.vmap(reset_fn, (0, p_axis))(jax.random.split(k_reset, n_envs), params)
-        # Hashed actions are drawn up front: inside the step, XLA would fuse
-        # (recompute) the hash into every RK4 stage that reads the torque.
-        all_actions = hashed_actions(k_act, (n_steps, n_envs), n_actions) if harness == "hashed" else None
+        # The hashed harness draws its step keys and actions up front: a threefry
+        # split inside the step is a rolled loop of tiny kernels (~4 us per step
+        # on CPU), and a hash inside it would be fused (recomputed) into every RK4
+        # stage that reads the torque.
+        xs = None
+        if harness == "hashed":
+            xs = (jax.random.split(k_act, n_steps),
+                  hashed_actions(jax.random.fold_in(k_act, 1), (n_steps, n_envs), n_actions))
 
-        def body(carry, actions):
+        def body(carry, x):
             states, key, acc = carry
-            key, k_act, k_env = jax.random.split(key, 3)
             if harness == "stock":
+                key, k_act, k_env = jax.random.split(key, 3)
                 actions = jax.random.randint(k_act, (n_envs,), 0, n_actions)
+            else:
+                k_env, actions = x
             out = jax.vmap(step_fn, (0, 0, 0, p_axis))(env_keys(k_env), states, actions, params)
             obs, states, reward = out[0], out[1], out[2]
             return (states, key, acc + jnp.sum(reward) + jnp.sum(obs)), None
 
-        (_, _, acc), _ = jax.lax.scan(body, (states, key, jnp.zeros(())), all_actions, length=n_steps)
+        (_, _, acc), _ = jax.lax.scan(body, (states, key, jnp.zeros(())), xs, length=n_steps)
         return acc
 
     t0 = time.perf_counter()

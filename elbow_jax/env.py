@@ -149,8 +149,9 @@ def apply_joint_limits(x, params: EnvParams):
     into_limit = ((theta <= params.theta_min) & (theta_dot < 0)) | (
         (theta >= params.theta_max) & (theta_dot > 0)
     )
-    limited = jnp.stack([clipped, jnp.where(into_limit, 0.0, theta_dot)])
-    return jnp.where(params.use_joint_limits, limited, x)
+    on = params.use_joint_limits
+    # Per component, then stacked: a select of the stacked state fuses badly under vmap.
+    return jnp.stack([jnp.where(on, clipped, theta), jnp.where(on & into_limit, 0.0, theta_dot)])
 
 
 def _fmix32(h):
@@ -251,8 +252,8 @@ class ElbowEnv:
         truncated = self.is_truncated(state_st, params)
         done = terminated | truncated
         obs_re, state_re = self.reset_env(key, params)
-        state = jax.tree.map(lambda r, s: jax.lax.select(done, r, s), state_re, state_st)
-        obs = jax.lax.select(done, obs_re, obs_st)
+        state = jax.tree.map(lambda r, s: _select(done, r, s), state_re, state_st)
+        obs = _select(done, obs_re, obs_st)
         info = {**info, "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
         return obs, state, reward, terminated, truncated, info
 
@@ -269,6 +270,18 @@ class ElbowEnv:
     def observation_space(self, params: EnvParams | None = None) -> "Box":
         """Unbounded ``[θ, θ̇, e]``; gymnax's own ``Box`` when gymnax is imported."""
         return _spaces_module().Box(-jnp.inf, jnp.inf, (3,), jnp.float32)
+
+
+def _select(pred, on_true, on_false):
+    """``lax.select`` with a scalar ``pred``, done per entry of a 1-D array and restacked.
+
+    Same values; under vmap XLA fuses the per-entry selects into the RK4
+    stages, while one select of the stacked (n_envs, k) arrays cost about 2x
+    the whole step (measured in ``benchmarks/env_throughput.py``).
+    """
+    if jnp.ndim(on_false) != 1:
+        return jax.lax.select(pred, on_true, on_false)
+    return jnp.stack([jax.lax.select(pred, on_true[i], on_false[i]) for i in range(on_false.shape[0])])
 
 
 def _spaces_module():
