@@ -24,6 +24,7 @@ from typing import Any, Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
@@ -136,8 +137,6 @@ def make_hparams(config: DQNConfig = DQNConfig(), **flat: Any) -> HParams:
 
 
 def _validate_agent(hp: HParams) -> None:
-    import numpy as np
-
     checks = {"lr": lambda v: v > 0, "gamma": lambda v: (v >= 0) & (v <= 1),
               "eps_start": lambda v: (v >= 0) & (v <= 1), "eps_decay": lambda v: (v > 0) & (v <= 1),
               "eps_min": lambda v: (v >= 0) & (v <= 1), "target_tau": lambda v: (v > 0) & (v <= 1)}
@@ -190,10 +189,17 @@ def buffer_add(buffer, rows, write_index):
     return buffer.at[idx].set(rows)
 
 
+def buffer_gather(buffer, u, n_valid):
+    """Rows ``floor(u · n_valid)`` for uniforms ``u`` in [0, 1): a uniform draw over the stored rows.
+
+    The training loop draws ``u`` for a whole episode at once and gathers here.
+    """
+    return buffer[jnp.minimum((u * n_valid).astype(jnp.int32), n_valid - 1)]
+
+
 def buffer_sample(key, buffer, n_valid, batch_size):
     """Uniform minibatch over the first ``n_valid`` rows (the stored transitions)."""
-    idx = jax.random.randint(key, (batch_size,), 0, n_valid)
-    return buffer[idx]
+    return buffer_gather(buffer, jax.random.uniform(key, (batch_size,)), n_valid)
 
 
 @struct.dataclass
@@ -311,7 +317,7 @@ def make_train(config: DQNConfig = DQNConfig()):
         n_valid = jnp.minimum(n_stored, config.buffer_size)
         learn = n_stored >= config.learning_starts
         # Sample outside the cond: the buffer never enters a branch, so it is never copied.
-        batches = buffer[jnp.minimum((u_batch * n_valid).astype(jnp.int32), n_valid - 1)]
+        batches = buffer_gather(buffer, u_batch, n_valid)
         nets = (ts.q_params, ts.target_params, ts.opt_state)
         nets, loss = jax.lax.cond(learn, lambda n: update(n, batches, hp),
                                   lambda n: (n, jnp.float32(jnp.nan)), nets)
@@ -374,5 +380,6 @@ def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
 
 
 __all__ = ["DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy", "q_values",
-           "QNetwork", "TrainState", "params_tree", "epsilon", "td_target", "masked_q", "buffer_add", "buffer_sample",
+           "QNetwork", "TrainState", "params_tree", "epsilon", "td_target", "masked_q", "buffer_add",
+           "buffer_sample", "buffer_gather",
            "valid_action_mask"]
