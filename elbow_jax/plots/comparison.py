@@ -22,9 +22,6 @@ def tracking(trajectories: Mapping[str, dict], path: str, title: str = "Tracking
     ``trajectories`` maps a controller name to an :func:`elbow_jax.evaluate.rollout` dict.
     The torque panel shows the first ``zoom_s`` seconds.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 8.5), constrained_layout=True)
@@ -56,9 +53,6 @@ def robustness_box(samples: Mapping[str, Mapping[str, Mapping[str, np.ndarray]]]
 
     ``samples[scenario][controller][metric]`` is a 1-D array over patients.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     scenarios = list(samples)

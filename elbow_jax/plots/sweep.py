@@ -14,13 +14,10 @@ import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from elbow_jax.stats import pareto_front  # noqa: E402
+from elbow_jax.stats import pareto_front
 
 FIGURES = {"heatmap": "mste_heatmap.png", "tradeoff": "tradeoff.png", "learning_curves": "learning_curves.png"}
 _SYMBOL = {"alpha": "α", "beta": "β", "n_actions": "n_actions", "lr": "lr", "gamma": "γ",
