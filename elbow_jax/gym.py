@@ -7,9 +7,10 @@ levels (:func:`elbow_jax.env.action_to_torque`), reference, joint limits, reward
 (``terminated`` is always False). Only the action space differs in width: it is
 ``Discrete(n_actions)``, the levels in use, instead of ``max_actions``.
 
-The step runs on the host in plain Python float64 arithmetic (about 2 µs per RK4
-step, against about 15-30 µs for a jitted JAX call per step); ``θ_d`` is
-precomputed for every step of the episode at construction. Observations are
+The step runs on the host in plain Python float64 arithmetic: about 5 µs per
+step with its RK4, against about 120 µs for a call of the jitted
+``ElbowEnv.step_env`` per step (measured on the 2-core development machine);
+``θ_d`` is precomputed for every step of the episode at construction. Observations are
 ``[θ (rad), θ̇ (rad/s), e (rad)]`` as float32; the internal state stays float64.
 
 Needs the optional extra ``gym`` (``pip install elbow-jax[gym]``); importing
