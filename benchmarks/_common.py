@@ -6,6 +6,7 @@ benchmark worker process chooses its own threading settings before those load.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -138,3 +139,10 @@ def write_atomic(path: Path, text: str) -> None:
 def emit_json(result: dict) -> None:
     """Print ``result`` as one JSON line prefixed ``RESULT `` (what the orchestrator parses)."""
     print("RESULT " + json.dumps(result), flush=True)
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """``ArgumentParser`` whose errors are one line on stderr and exit status 2 (no usage dump)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")

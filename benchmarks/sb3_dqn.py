@@ -21,11 +21,10 @@ number of random actions, equals ours (0.519): the fraction is
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 
-from _common import PeerSettings, emit_json, greedy_mste_gym, gym_env_params, peer_settings
+from _common import OneLineParser, PeerSettings, emit_json, greedy_mste_gym, gym_env_params, peer_settings
 
 
 def exploration_schedule(settings: PeerSettings) -> dict:
@@ -72,7 +71,7 @@ def train(seed: int, settings: PeerSettings, n_threads: int = 1) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = OneLineParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=None, help="default: DQNConfig.n_episodes")
     parser.add_argument("--steps", type=int, default=None, help="default: DQNConfig.steps_per_episode")

@@ -43,7 +43,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _common import RESULTS_DIR, emit_json, machine_info, package_versions, write_atomic  # noqa: E402
+from _common import RESULTS_DIR, OneLineParser, emit_json, machine_info, package_versions, write_atomic  # noqa: E402
 
 PAPER_EPISODES, PAPER_STEPS = 300, 300
 FAST_N_ENVS = (4, 8, 16)
@@ -325,7 +325,7 @@ def _render_fast(res: dict, tolerance: float) -> list[str]:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = OneLineParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=None, help="seeds per contender (default 3; 1 with --quick)")
     parser.add_argument("--quick", action="store_true", help="tiny config (8 x 200 steps) to check the script")
     parser.add_argument("--skip-sb3", action="store_true")
