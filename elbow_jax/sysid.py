@@ -32,7 +32,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
-from jax.flatten_util import ravel_pytree
 
 from elbow_jax import dynamics
 from elbow_jax.dynamics import ElbowParams

@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import os
 from typing import Mapping, Sequence
 
 import numpy as np
 
+from elbow_jax.plots import save_png
+
 
 def _save(fig, path: str) -> str:
-    tmp = f"{path}.tmp.png"
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    os.replace(tmp, path)
-    return path
+    return str(save_png(fig, path, 110, bbox_inches="tight"))
 
 
 def tracking(trajectories: Mapping[str, dict], path: str, title: str = "Tracking on the paper scenario",

@@ -9,13 +9,14 @@ name, then rename). :func:`all_figures` writes the three.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import matplotlib.pyplot as plt
+from matplotlib.colors import LogNorm
 import numpy as np
+
+from elbow_jax.plots import save_png
 
 from elbow_jax.stats import pareto_front
 
@@ -26,20 +27,7 @@ _SYMBOL = {"alpha": "α", "beta": "β", "n_actions": "n_actions", "lr": "lr", "g
 
 
 def _save(fig, path, dpi: int) -> Path:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    finally:
-        plt.close(fig)
-    return path
+    return save_png(fig, path, dpi)
 
 
 def _value(v) -> str:
@@ -73,7 +61,7 @@ def mste_heatmap(path, rows: Sequence[Mapping], varied: Sequence[str], dpi: int 
     finite = grid[np.isfinite(grid) & (grid > 0)]
     norm = None
     if finite.size and finite.max() > finite.min():
-        norm = matplotlib.colors.LogNorm(vmin=finite.min(), vmax=finite.max())
+        norm = LogNorm(vmin=finite.min(), vmax=finite.max())
     im = ax.imshow(grid, cmap="viridis_r", norm=norm, aspect="auto", origin="lower")
     best = np.unravel_index(np.nanargmin(grid), grid.shape) if np.isfinite(grid).any() else None
     for i in range(len(ys)):

@@ -7,12 +7,12 @@ or a greedy ``traj`` of :func:`elbow_jax.evaluate.rollout` and writes one PNG
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
+
+from elbow_jax.plots import save_png
 
 FIGURES = {
     "learning_curve": "learning_curve.png",
@@ -24,20 +24,7 @@ FIGURES = {
 
 
 def _save(fig, path, dpi: int) -> Path:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(fd)
-    os.chmod(tmp, 0o644)
-    try:
-        fig.savefig(tmp, dpi=dpi, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    finally:
-        plt.close(fig)
-    return path
+    return save_png(fig, path, dpi)
 
 
 def _moving_average(x, window: int):
