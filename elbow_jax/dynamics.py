@@ -45,15 +45,26 @@ class ElbowParams:
         return self
 
 
-def _check_positive(name: str, value) -> None:
+def _as_checkable(name: str, value):
+    """``value`` as a float64 array, ``None`` if traced (validate before jit), ValueError if no number."""
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        return np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{name} must be a number, got {value!r}") from err
     except jax.errors.TracerArrayConversionError:
-        return  # traced values cannot be checked; validate before jit
-    if not np.all(np.isfinite(arr)) or not np.all(arr > 0):
+        return None
+
+
+def _check_positive(name: str, value) -> None:
+    arr = _as_checkable(name, value)
+    if arr is not None and (not np.all(np.isfinite(arr)) or not np.all(arr > 0)):
         raise ValueError(f"{name} must be positive and finite, got {value!r}")
+
+
+def _check_finite(name: str, value) -> None:
+    arr = _as_checkable(name, value)
+    if arr is not None and not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {value!r}")
 
 
 # Cody-Waite split of π/2 (the first part has 8 significant bits, so k·part is

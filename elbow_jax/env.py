@@ -103,15 +103,7 @@ class EnvParams:
         return self
 
 
-def _check_finite(name: str, value) -> None:
-    try:
-        arr = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{name} must be a number, got {value!r}") from err
-    except jax.errors.TracerArrayConversionError:
-        return  # traced values cannot be checked; validate before jit
-    if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} must be finite, got {value!r}")
+_check_finite = dynamics._check_finite
 
 
 def action_to_torque(action, params: EnvParams):
