@@ -146,3 +146,23 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def peer_main(train, description: str, argv=None) -> int:
+    """The command line of a peer script: ``--seed --episodes --steps --threads``; prints train's JSON.
+
+    ``train(seed, settings, threads) -> dict``. Bad values: one line on stderr, exit 2.
+    """
+    parser = OneLineParser(description=description)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--episodes", type=int, default=None, help="default: DQNConfig.n_episodes")
+    parser.add_argument("--steps", type=int, default=None, help="default: DQNConfig.steps_per_episode")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest here)")
+    args = parser.parse_args(argv)
+    for name in ("episodes", "steps", "threads"):
+        v = getattr(args, name)
+        if v is not None and v < 1:
+            print(f"error: --{name} must be a positive integer, got {v}", file=sys.stderr)
+            return 2
+    emit_json(train(args.seed, peer_settings(args.episodes, args.steps), args.threads))
+    return 0

@@ -21,7 +21,7 @@ import time
 
 import numpy as np
 
-from _common import OneLineParser, PeerSettings, emit_json, greedy_mste_gym, gym_env_params, peer_settings
+from _common import PeerSettings, greedy_mste_gym, gym_env_params, peer_main
 
 
 class ReplayBuffer:
@@ -125,19 +125,7 @@ def train(seed: int, settings: PeerSettings, n_threads: int = 1) -> dict:
 
 
 def main(argv=None) -> int:
-    parser = OneLineParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--episodes", type=int, default=None, help="default: DQNConfig.n_episodes")
-    parser.add_argument("--steps", type=int, default=None, help="default: DQNConfig.steps_per_episode")
-    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1 is fastest here)")
-    args = parser.parse_args(argv)
-    for name in ("episodes", "steps", "threads"):
-        v = getattr(args, name)
-        if v is not None and v < 1:
-            print(f"error: --{name} must be a positive integer, got {v}", file=sys.stderr)
-            return 2
-    emit_json(train(args.seed, peer_settings(args.episodes, args.steps), args.threads))
-    return 0
+    return peer_main(train, __doc__.split("\n")[0], argv)
 
 
 if __name__ == "__main__":
