@@ -238,11 +238,10 @@ def save_checkpoint(path, state, episodes_done: int, history: dict, fingerprint_
     return write_bytes_atomic(path, serialization.msgpack_serialize(payload))
 
 
-def checkpoint_header(path, fingerprint_: str | None = None) -> dict:
-    """``{"episodes_done", "train_time_s"}`` of a checkpoint, checked; ``ValueError`` if foreign or corrupt."""
+def _read_checkpoint(path: Path, fingerprint_: str | None) -> dict:
+    """The decoded checkpoint payload, checked; ``ValueError`` if corrupt, foreign or from another config."""
     from flax import serialization
 
-    path = Path(path)
     try:
         payload = serialization.msgpack_restore(path.read_bytes())
     except Exception as exc:  # msgpack raises several types on corrupt input
@@ -251,6 +250,12 @@ def checkpoint_header(path, fingerprint_: str | None = None) -> dict:
         raise ValueError(f"{str(path)!r} is not an elbow_jax checkpoint")
     if fingerprint_ is not None and payload.get("fingerprint") != fingerprint_:
         raise ValueError(f"checkpoint {str(path)!r} was written by another config")
+    return payload
+
+
+def checkpoint_header(path, fingerprint_: str | None = None) -> dict:
+    """``{"episodes_done", "train_time_s"}`` of a checkpoint, checked; ``ValueError`` if foreign or corrupt."""
+    payload = _read_checkpoint(Path(path), fingerprint_)
     return {"episodes_done": int(payload["episodes_done"]), "train_time_s": float(payload.get("train_time_s", 0.0))}
 
 
@@ -265,14 +270,7 @@ def load_checkpoint(path, template, fingerprint_: str | None = None):
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"no checkpoint {str(path)!r}")
-    try:
-        payload = serialization.msgpack_restore(path.read_bytes())
-    except Exception as exc:  # msgpack raises several types on corrupt input
-        raise ValueError(f"checkpoint {str(path)!r} is unreadable: {exc}") from None
-    if not isinstance(payload, dict) or payload.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{str(path)!r} is not an elbow_jax checkpoint")
-    if fingerprint_ is not None and payload.get("fingerprint") != fingerprint_:
-        raise ValueError(f"checkpoint {str(path)!r} was written by another config")
+    payload = _read_checkpoint(path, fingerprint_)
     try:
         state = serialization.from_state_dict(template, payload["state"])
     except (KeyError, ValueError, TypeError) as exc:
