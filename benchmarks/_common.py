@@ -166,3 +166,28 @@ def peer_main(train, description: str, argv=None) -> int:
             return 2
     emit_json(train(args.seed, peer_settings(args.episodes, args.steps), args.threads))
     return 0
+
+
+def log(msg: str) -> None:
+    """A time-stamped progress line on stderr."""
+    import time
+
+    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def finish(orchestrate, render, args) -> int:
+    """Run ``orchestrate(args)``, print ``render(result)`` and write it to ``args.out`` (+ ``.json``).
+
+    A ``RuntimeError`` from a worker is one line on stderr and exit status 1.
+    """
+    try:
+        res = orchestrate(args)
+    except RuntimeError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    report = render(res)
+    print(report)
+    write_atomic(args.out, report + "\n")
+    write_atomic(args.out.with_suffix(".json"), json.dumps(res, indent=1) + "\n")
+    log(f"wrote {args.out} and {args.out.with_suffix('.json')}")
+    return 0

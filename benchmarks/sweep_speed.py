@@ -48,7 +48,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _common import RESULTS_DIR, emit_json, machine_info, package_versions, write_atomic  # noqa: E402
+from _common import RESULTS_DIR, finish, log, emit_json, machine_info, package_versions  # noqa: E402
 
 PAPER_EPISODES, PAPER_STEPS = 300, 300
 README_GRID = {"alpha": [1.0, 10.0], "n_actions": [11, 21]}
@@ -224,8 +224,6 @@ def step_flops(hidden, max_actions, batch_size, n_envs=1, updates_per_step=1, do
 # Orchestrator.
 # ----------------------------------------------------------------------------------------------
 
-def _log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
 def _run_worker(args_list: list[str], env_extra: dict | None = None) -> dict:
@@ -284,34 +282,34 @@ def orchestrate(args) -> dict:
            "quick": quick, "started": time.strftime("%Y-%m-%d %H:%M:%S"), "batch_episodes": batch_episodes}
     load = res["machine"]["load_avg_1_5_15"]
     if load and load[0] > 0.5:
-        _log(f"warning: load average {load}: timings will be noisy")
+        log(f"warning: load average {load}: timings will be noisy")
 
-    _log(f"one paper-config run ({episodes} x {steps})")
+    log(f"one paper-config run ({episodes} x {steps})")
     res["single"] = _run_worker(["--worker", "single", "--grid", "{}", "--seeds", "1", "--runs", "1", *size])
-    _log("README sweep: 2 alpha x 2 n_actions x 4 seeds = 16 runs, one call")
+    log("README sweep: 2 alpha x 2 n_actions x 4 seeds = 16 runs, one call")
     res["sweep16"] = _run_worker(["--worker", "sweep", "--grid", grid, "--seeds", str(README_SEEDS), *size],
                                  _sweep_env())
     if not args.skip_variants:
-        _log("README sweep with PJRT_NPROC=1")
+        log("README sweep with PJRT_NPROC=1")
         res["sweep16_nproc1"] = _run_worker(["--worker", "sweep", "--grid", grid, "--seeds", str(README_SEEDS),
                                              *size], _sweep_env({"PJRT_NPROC": "1"}))
     k = min(16, args.sequential_runs or (2 if quick else 4))
-    _log(f"the same 16 runs one after another: {k} measured" + (", extrapolated to 16" if k < 16 else ""))
+    log(f"the same 16 runs one after another: {k} measured" + (", extrapolated to 16" if k < 16 else ""))
     res["sequential"] = _run_worker(["--worker", "single", "--grid", grid, "--seeds", str(README_SEEDS),
                                      "--runs", str(k), *size])
     res["batches"] = []
     bsize = _size_args(batch_episodes, steps, learning_starts)
     for n in BATCHES:
-        _log(f"batch of {n} run(s) ({batch_episodes} x {steps})")
+        log(f"batch of {n} run(s) ({batch_episodes} x {steps})")
         res["batches"].append(_run_worker(["--worker", "sweep", "--grid", "{}", "--seeds", str(n), *bsize],
                                           _sweep_env()))
     if not args.skip_fast:
         fast_eps = max(1, round(episodes / FAST_N_ENVS))
-        _log(f"fast mode: README sweep, {FAST_N_ENVS} envs per run, {fast_eps} episodes, ε decay 0.995^{FAST_N_ENVS}")
+        log(f"fast mode: README sweep, {FAST_N_ENVS} envs per run, {fast_eps} episodes, ε decay 0.995^{FAST_N_ENVS}")
         res["fast"] = _run_worker(["--worker", "sweep", "--grid", grid, "--seeds", str(README_SEEDS),
                                    *_size_args(fast_eps, steps, learning_starts), "--n-envs", str(FAST_N_ENVS),
                                    "--eps-decay", repr(0.995**FAST_N_ENVS)], _sweep_env())
-    _log("matrix-multiply rate and the FLOPs of one update")
+    log("matrix-multiply rate and the FLOPs of one update")
     res["machine_rates"] = _run_worker(["--worker", "machine", "--max-actions", "21"])
     res["sb3_per_run_s"], res["sb3_source"] = _sb3_per_run(args, episodes, steps)
     res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -455,17 +453,7 @@ def main(argv=None) -> int:
     if args.worker:
         emit_json({"single": worker_single, "sweep": worker_sweep, "machine": worker_machine}[args.worker](args))
         return 0
-    try:
-        res = orchestrate(args)
-    except RuntimeError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    report = render(res)
-    print(report)
-    write_atomic(args.out, report + "\n")
-    write_atomic(args.out.with_suffix(".json"), json.dumps(res, indent=1) + "\n")
-    _log(f"wrote {args.out} and {args.out.with_suffix('.json')}")
-    return 0
+    return finish(orchestrate, render, args)
 
 
 if __name__ == "__main__":

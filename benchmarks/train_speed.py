@@ -43,7 +43,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _common import RESULTS_DIR, OneLineParser, emit_json, machine_info, package_versions, write_atomic  # noqa: E402
+from _common import RESULTS_DIR, finish, log, OneLineParser, emit_json, machine_info, package_versions  # noqa: E402
 
 PAPER_EPISODES, PAPER_STEPS = 300, 300
 FAST_N_ENVS = (4, 8, 16)
@@ -178,8 +178,6 @@ def _pm(xs, fmt="{:.2f}") -> str:
     return fmt.format(m) + (" ± " + fmt.format(s) if len(xs) > 1 else "")
 
 
-def _log(msg: str) -> None:
-    print(f"[{time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
 
 
 def orchestrate(args) -> dict:
@@ -188,23 +186,23 @@ def orchestrate(args) -> dict:
     res = {"machine": machine_info(), "versions": package_versions(), "episodes": episodes,
            "steps": steps, "seeds": seeds, "quick": args.quick, "started": time.strftime("%Y-%m-%d %H:%M:%S")}
     if res["machine"]["load_avg_1_5_15"] and res["machine"]["load_avg_1_5_15"][0] > 0.5:
-        _log(f"warning: load average {res['machine']['load_avg_1_5_15']}: timings will be noisy")
+        log(f"warning: load average {res['machine']['load_avg_1_5_15']}: timings will be noisy")
 
-    _log(f"elbow-jax paper config ({episodes} x {steps}, {seeds} seed(s), configure_cpu)")
+    log(f"elbow-jax paper config ({episodes} x {steps}, {seeds} seed(s), configure_cpu)")
     res["jax"] = _run_worker(_jax_cmd(episodes, steps, seeds))
     for name, script, skip in (("torch", "torch_dqn.py", args.skip_torch), ("sb3", "sb3_dqn.py", args.skip_sb3)):
         if skip:
             continue
         res[name] = []
         for s in range(seeds):
-            _log(f"{name} seed {s}")
+            log(f"{name} seed {s}")
             res[name].append(_run_worker([str(HERE / script), "--seed", str(s), "--episodes", str(episodes),
                                           "--steps", str(steps)]))
     if not args.skip_threads:
         res["threads"] = []
         variants = THREAD_VARIANTS[:1] if args.quick else THREAD_VARIANTS
         for label, env_extra, prefix, mode in variants:
-            _log(f"threading: {label}")
+            log(f"threading: {label}")
             r = _run_worker(_jax_cmd(episodes, steps, 1 if args.quick else 2, cpu=mode), env_extra, prefix)
             res["threads"].append({"label": label, **r})
     if not args.skip_fast:
@@ -218,7 +216,7 @@ def orchestrate(args) -> dict:
             if not args.quick:
                 decays.insert(0, ("0.995 per episode", None))
             for label, decay in decays:
-                _log(f"fast mode: n_envs={n}, eps decay {label}, {n_chunks} chunks of {chunk} episodes")
+                log(f"fast mode: n_envs={n}, eps decay {label}, {n_chunks} chunks of {chunk} episodes")
                 r = _run_worker(_jax_cmd(chunk * n_chunks, steps, seeds, n_envs=n, chunk=chunk, eps_decay=decay))
                 res["fast"].append({"decay_label": label, **r})
     res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
@@ -285,7 +283,7 @@ def _render_fast(res: dict, tolerance: float) -> list[str]:
     paper_mste, paper_wall = _mean_std(j["mste"])[0], _mean_std(j["wall_s"])[0]
     paper_transitions = j["env_steps"]
     target = paper_mste * (1 + tolerance)
-    lines = [f"## Fast mode: `n_envs` envs per update, greedy MSTE after each chunk of episodes", "",
+    lines = ["## Fast mode: `n_envs` envs per update, greedy MSTE after each chunk of episodes", "",
              f"Target: the paper-config MSTE above x {1 + tolerance:.2f} = {target:.4f} rad² (mean over seeds). "
              f"'Sooner' compares training wall time with the paper-config run ({paper_wall:.2f} s). "
              "ε decay 0.995^n_envs per episode keeps ε per transition equal to the paper's.", "",
@@ -356,17 +354,7 @@ def main(argv=None) -> int:
         args.seeds = args.seeds or 1
         emit_json(jax_worker(args))
         return 0
-    try:
-        res = orchestrate(args)
-    except RuntimeError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 1
-    report = render(res, args.tolerance)
-    print(report)
-    write_atomic(args.out, report + "\n")
-    write_atomic(args.out.with_suffix(".json"), json.dumps(res, indent=1) + "\n")
-    _log(f"wrote {args.out} and {args.out.with_suffix('.json')}")
-    return 0
+    return finish(orchestrate, lambda r: render(r, args.tolerance), args)
 
 
 if __name__ == "__main__":
