@@ -79,7 +79,7 @@ class EnvParams:
             dynamics._check_positive(f"EnvParams.{name}", getattr(self, name))
         for name in ("alpha", "beta", "theta0_low", "theta0_high", "theta_dot0_low",
                      "theta_dot0_high", "theta_min", "theta_max"):
-            _check_finite(f"EnvParams.{name}", getattr(self, name))
+            dynamics._check_finite(f"EnvParams.{name}", getattr(self, name))
         for name in ("alpha", "beta"):
             if np.any(np.asarray(getattr(self, name)) < 0):
                 raise ValueError(f"EnvParams.{name} must be >= 0, got {getattr(self, name)!r}")
@@ -101,9 +101,6 @@ class EnvParams:
         if self.integrator not in dynamics.INTEGRATORS:
             raise ValueError(f"EnvParams.integrator must be one of {dynamics.INTEGRATORS}")
         return self
-
-
-_check_finite = dynamics._check_finite
 
 
 def action_to_torque(action, params: EnvParams):
