@@ -1,7 +1,9 @@
 """The elbow tracking MDP with the gymnax 1.x ``Environment`` interface.
 
-State ``s = [θ, θ̇, e]`` with ``e = θ - θ_d(t)``; discrete torque levels evenly
-spaced over ``[-torque_max, torque_max]``; reward ``-α e² - β τ²``. Written
+State ``s = [θ, θ̇, e]`` with ``e = θ - θ_d(t)``; torque either as discrete
+levels evenly spaced over ``[-torque_max, torque_max]`` (the paper's) or, with
+``ElbowEnv(continuous=True)``, as a real number in that range; reward
+``-α e² - β τ²``. Written
 without importing gymnax, but with the same methods and return values, so
 gymnax wrappers and PureJaxRL-style agents run on it unchanged.
 
@@ -168,12 +170,49 @@ def uniform_from_key(key, shape, dtype=float):
     return u.reshape(words.shape[:-1] + tuple(shape))
 
 
-class ElbowEnv:
-    """gymnax-style elbow tracking environment (discrete torque levels)."""
+def continuous_torque(action, params: EnvParams):
+    """Torque in N·m of a continuous action (shape ``()`` or ``(1,)``, N·m).
 
-    def __init__(self, max_actions: int = 11):
+    Out-of-range values are clipped to ±torque_max; NaN maps to 0 N·m (a safe
+    zero, never a NaN state).
+    """
+    a = jnp.reshape(jnp.asarray(action, jnp.result_type(float)), ())
+    return jnp.where(jnp.isnan(a), 0.0, jnp.clip(a, -params.torque_max, params.torque_max))
+
+
+class ElbowEnv:
+    """gymnax-style elbow tracking environment.
+
+    ``continuous=False`` (default): ``max_actions`` torque-level indices, the
+    ones at or above ``params.n_actions`` masked. ``continuous=True``: the
+    action is the torque itself, a ``Box`` of shape ``(1,)`` over
+    ``[-torque_max, torque_max]`` N·m (see :func:`continuous_torque`).
+
+    Learners use only: ``continuous``, ``action_dim``, ``obs_shape``,
+    ``num_actions``, :meth:`valid_action_mask`, :meth:`action_to_torque`,
+    :meth:`torque_bounds` and the gymnax methods.
+    """
+
+    def __init__(self, max_actions: int = 11, continuous: bool = False):
         self.max_actions = max_actions
+        self.continuous = bool(continuous)
         self.obs_shape = (3,)
+        self.action_dim = 1
+
+    def valid_action_mask(self, params: EnvParams):
+        """``(num_actions,)`` booleans: True for the levels in use (discrete mode)."""
+        return valid_action_mask(params)
+
+    def action_to_torque(self, action, params: EnvParams):
+        """Applied torque (N·m, scalar) of ``action`` in this env's action mode."""
+        if self.continuous:
+            return continuous_torque(action, params)
+        return action_to_torque(action, params)
+
+    def torque_bounds(self, params: EnvParams):
+        """``(low, high)`` torque bounds in N·m, each of shape ``(action_dim,)``."""
+        high = jnp.reshape(jnp.asarray(params.torque_max, jnp.result_type(float)), (1,))
+        return -high, high
 
     @property
     def name(self) -> str:
@@ -205,8 +244,8 @@ class ElbowEnv:
         return obs, EnvState(x=x, time=time), reward, jnp.array(False), info
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
-        """One transition under action index ``action`` (no auto-reset)."""
-        return self.step_torque(key, state, action_to_torque(action, params), params)
+        """One transition under ``action`` (an index, or a torque when continuous; no auto-reset)."""
+        return self.step_torque(key, state, self.action_to_torque(action, params), params)
 
     def reset_env(self, key, params: EnvParams):
         """Sample the initial state uniformly from the ranges in ``params``.
@@ -251,9 +290,13 @@ class ElbowEnv:
         params = self.default_params if params is None else params
         return self.reset_env(key, params)
 
-    def action_space(self, params: EnvParams | None = None) -> "Discrete":
-        """``max_actions`` indices; those at or above ``n_actions`` are masked, see
-        :func:`valid_action_mask`. gymnax's own class when gymnax is imported."""
+    def action_space(self, params: EnvParams | None = None):
+        """Discrete: ``max_actions`` indices; those at or above ``n_actions`` are masked, see
+        :func:`valid_action_mask`. Continuous: ``Box(-torque_max, torque_max, (1,))`` N·m.
+        gymnax's own classes when gymnax is imported."""
+        if self.continuous:
+            tmax = float(np.max((params or self.default_params).torque_max))
+            return _spaces_module().Box(-tmax, tmax, (1,), jnp.float32)
         return _spaces_module().Discrete(self.max_actions)
 
     def observation_space(self, params: EnvParams | None = None) -> "Box":

@@ -271,3 +271,30 @@ def test_gymnax_wrappers_accept_the_env():
     np.testing.assert_allclose(returned[5], reward[:6].sum(0), rtol=1e-5)  # first episode's return
     np.testing.assert_allclose(returned[11], reward[6:12].sum(0), rtol=1e-5)
     np.testing.assert_array_equal(state.returned_episode_lengths, 6)
+
+
+# --------------------------------------------------------------------------- continuous torque
+
+def test_continuous_mode_clips_and_zeroes_nan():
+    env = ElbowEnv(continuous=True)
+    params = env.default_params
+    _, state = env.reset(jax.random.PRNGKey(0), params)
+    for action, expected in (([2.5], 2.5), ([9.0], 5.0), ([-7.0], -5.0), ([np.nan], 0.0)):
+        out = env.step(jax.random.PRNGKey(1), state, jnp.asarray(action), params)
+        assert float(out[5]["torque"]) == pytest.approx(expected)
+        assert np.all(np.isfinite(np.asarray(out[0])))
+    ref = env.step_torque(None, state, 2.5, params)
+    got = env.step_env(None, state, jnp.asarray([2.5]), params)
+    np.testing.assert_array_equal(np.asarray(got[0]), np.asarray(ref[0]))
+    space = env.action_space(params)
+    assert space.shape == (1,) and space.low == -5.0 and space.high == 5.0
+    low, high = env.torque_bounds(params)
+    assert float(low[0]) == -5.0 and float(high[0]) == 5.0
+
+
+def test_discrete_mode_unchanged_by_action_to_torque_method():
+    env = ElbowEnv(11)
+    params = env.default_params
+    np.testing.assert_allclose(np.asarray(env.action_to_torque(jnp.arange(11), params)),
+                               np.linspace(-5, 5, 11), atol=1e-6)
+    assert not env.continuous and env.action_dim == 1
