@@ -1,0 +1,331 @@
+"""Export a controller spec (:mod:`elbow_jax.deploy`) to NumPy, ONNX or C, and verify it against JAX.
+
+- :func:`jax_policy_from_spec`: the reference, a pure ``jnp`` function ``obs (..., obs_dim) -> torque (..., action_dim)``
+  (N·m) with the guard rails of the spec (fault -> 0 N·m, clamp).
+- :func:`to_numpy`, :func:`to_onnx`, :func:`to_c`: write ``<out_dir>/<name>.npz | .onnx | .c + .h`` (atomically).
+- :func:`verify`: each artefact against the reference on random observations over ``[obs_low, obs_high]``.
+
+Command line (reads a run folder through ``elbow_jax.io.load_run`` and the learner's ``deploy_spec``)::
+
+    python -m elbow_jax.export RUN_DIR --format numpy|onnx|c [--which best|final] --out DIR [--verify N]
+
+Bad input is one line on stderr and exit status 2; a failed verification is exit status 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from elbow_jax import deploy, io
+from elbow_jax.export_c import c_sources, compile_c, find_c_compiler
+
+FORMATS = ("numpy", "onnx", "c")
+CONTINUOUS_TOL_NM = 1e-5
+TIE_REL = 1e-6
+
+
+# --------------------------------------------------------------------------- the JAX reference
+
+def jax_outputs_from_spec(spec: dict):
+    """The network of ``spec`` as a ``jnp`` function ``obs (..., obs_dim) -> y (..., n_outputs)`` (no guards)."""
+    s = deploy.validate_spec(spec)
+    mean, std = (None, None) if s["obs_mean"] is None else (jnp.asarray(s["obs_mean"]), jnp.asarray(s["obs_std"]))
+    layers = [(jnp.asarray(la["W"]), jnp.asarray(la["b"]), la["layernorm"], la["activation"]) for la in s["layers"]]
+
+    def outputs(obs):
+        x = jnp.asarray(obs, jnp.float32)
+        if mean is not None:
+            x = (x - mean) / std
+        for W, b, ln, act in layers:
+            x = x @ W + b
+            if ln is not None:  # flax nn.LayerNorm (use_fast_variance)
+                m = jnp.mean(x, axis=-1, keepdims=True)
+                var = jnp.maximum(0.0, jnp.mean(lax.square(x), axis=-1, keepdims=True) - lax.square(m))
+                x = (x - m) * (lax.rsqrt(var + ln["eps"]) * jnp.asarray(ln["scale"])) + jnp.asarray(ln["bias"])
+            if act == "relu":
+                x = jnp.maximum(x, 0.0)
+            elif act == "tanh":
+                x = jnp.tanh(x)
+        return x
+
+    return outputs
+
+
+def jax_policy_from_spec(spec: dict):
+    """The controller of ``spec`` as a pure ``jnp`` function ``obs (..., obs_dim) -> torque (..., action_dim)`` (N·m).
+
+    A row whose observation or network output is not finite gives 0 N·m; the torque is clamped
+    to ``[torque_low_Nm, torque_high_Nm]``. Jittable, vmappable, and what :func:`to_onnx` converts.
+    """
+    s = deploy.validate_spec(spec)
+    outputs, head = jax_outputs_from_spec(s), s["head"]
+    tlo, thi = jnp.asarray(s["torque_low_Nm"]), jnp.asarray(s["torque_high_Nm"])
+    if head["kind"] == "argmax":
+        levels, n_valid = jnp.asarray(head["levels_Nm"]), head["n_valid"]
+    else:
+        lo, hi = jnp.asarray(head["low_Nm"]), jnp.asarray(head["high_Nm"])
+
+    def policy(obs):
+        obs = jnp.asarray(obs, jnp.float32)
+        ok = jnp.all(jnp.isfinite(obs), axis=-1, keepdims=True)
+        y = outputs(jnp.where(ok, obs, 0.0))
+        ok = ok & jnp.all(jnp.isfinite(y), axis=-1, keepdims=True)
+        if head["kind"] == "argmax":
+            t = jnp.take(levels, jnp.argmax(y[..., :n_valid], axis=-1), axis=0)
+        elif head["kind"] == "tanh":
+            t = lo + (jnp.tanh(y) + 1.0) / 2.0 * (hi - lo)
+        else:
+            t = jnp.minimum(jnp.maximum(y, lo), hi)
+        return jnp.where(ok, jnp.minimum(jnp.maximum(t, tlo), thi), 0.0)
+
+    return policy
+
+
+# --------------------------------------------------------------------------- writers
+
+def _out(out_dir) -> Path:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    return out_dir
+
+
+def to_numpy(spec: dict, out_dir, name: str = "elbow_policy") -> Path:
+    """``<out_dir>/<name>.npz`` for :meth:`elbow_jax.deploy.Controller.load`."""
+    return deploy.spec_to_npz(spec, _out(out_dir) / f"{name}.npz")
+
+
+def _summary(s: dict) -> dict:
+    """The spec without its weights (what an ONNX file carries as metadata)."""
+    keys = ("format", "learner", "env", "obs_dim", "action_dim", "obs_names", "torque_low_Nm", "torque_high_Nm",
+            "obs_low", "obs_high", "metadata")
+    return io.to_jsonable({k: s[k] for k in keys} | {"head": s["head"]["kind"]})
+
+
+def to_onnx(spec: dict, out_dir, name: str = "elbow_policy") -> Path:
+    """``<out_dir>/<name>.onnx``: input ``obs`` float32 ``(batch, obs_dim)``, output ``tau_Nm`` ``(batch, action_dim)``.
+
+    Converts :func:`jax_policy_from_spec` with ``jax2onnx`` (head, guards and clamp inside the graph);
+    the spec without weights is in the model's ``metadata_props["elbow_jax.controller"]`` (JSON).
+    """
+    try:
+        import jax2onnx
+    except ImportError:
+        raise RuntimeError("ONNX export needs jax2onnx: pip install -e '.[deploy]'") from None
+    s = deploy.validate_spec(spec)
+    model = jax2onnx.to_onnx(jax_policy_from_spec(s), inputs=[("B", s["obs_dim"])], model_name=name,
+                             input_names=["obs"], output_names=["tau_Nm"])
+    prop = model.metadata_props.add()
+    prop.key, prop.value = "elbow_jax.controller", json.dumps(_summary(s))
+    return io.write_bytes_atomic(_out(out_dir) / f"{name}.onnx", model.SerializeToString())
+
+
+def to_c(spec: dict, out_dir, name: str = "elbow_policy") -> tuple[Path, Path]:
+    """``(<out_dir>/<name>.c, <out_dir>/<name>.h)``, see :mod:`elbow_jax.export_c`."""
+    c_text, h_text = c_sources(spec, name)
+    out_dir = _out(out_dir)
+    return io.write_text_atomic(out_dir / f"{name}.c", c_text), io.write_text_atomic(out_dir / f"{name}.h", h_text)
+
+
+def export(spec: dict, fmt: str, out_dir, name: str = "elbow_policy") -> list[Path]:
+    """Write ``spec`` in format ``fmt`` (one of :data:`FORMATS`); the files written."""
+    if fmt not in FORMATS:
+        raise ValueError(f"unknown format {fmt!r}, expected one of {FORMATS}")
+    out = {"numpy": to_numpy, "onnx": to_onnx, "c": to_c}[fmt](spec, out_dir, name)
+    return list(out) if isinstance(out, tuple) else [out]
+
+
+# --------------------------------------------------------------------------- runners and verification
+
+def onnx_session(path):
+    """An ``onnxruntime.InferenceSession`` on one thread (intra- and inter-op), sequential execution."""
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    return ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
+
+
+class CPolicy:
+    """A generated ``<name>.c`` compiled to a shared library, called through ``ctypes``."""
+
+    def __init__(self, c_path, obs_dim: int, action_dim: int):
+        c_path = Path(c_path)
+        self._tmp = tempfile.TemporaryDirectory(prefix="elbow_policy_")
+        self.lib = ctypes.CDLL(str(compile_c([c_path], Path(self._tmp.name) / f"lib{c_path.stem}.so")))
+        self.obs_dim, self.action_dim, name = obs_dim, action_dim, c_path.stem
+        fp, n = ctypes.POINTER(ctypes.c_float), ctypes.c_long
+        self.batch = getattr(self.lib, f"{name}_batch")
+        self.batch.argtypes, self.batch.restype = [fp, n, fp], None
+        self.checked = getattr(self.lib, f"{name}_checked")
+        self.checked.argtypes, self.checked.restype = [fp, fp], ctypes.c_int
+        self.in_distribution = getattr(self.lib, f"{name}_in_distribution")
+        self.in_distribution.argtypes, self.in_distribution.restype = [fp], ctypes.c_int
+        if action_dim == 1:
+            self.scalar = getattr(self.lib, name)
+            self.scalar.argtypes, self.scalar.restype = [fp], ctypes.c_float
+
+    def __call__(self, obs) -> np.ndarray:
+        """``(n, obs_dim)`` observations to ``(n, action_dim)`` torques (N·m)."""
+        obs = np.ascontiguousarray(obs, np.float32).reshape(-1, self.obs_dim)
+        out = np.empty((obs.shape[0], self.action_dim), np.float32)
+        fp = ctypes.POINTER(ctypes.c_float)
+        self.batch(obs.ctypes.data_as(fp), obs.shape[0], out.ctypes.data_as(fp))
+        return out
+
+
+def runner(path, spec: dict):
+    """``(format, fn)`` for an exported file: ``fn((n, obs_dim) float32) -> (n, action_dim)`` torques (N·m)."""
+    path = Path(path)
+    if path.suffix == ".npz":
+        return "numpy", deploy.Controller.load(path)
+    if path.suffix == ".onnx":
+        sess = onnx_session(path)
+        return "onnx", lambda obs: sess.run(None, {"obs": np.ascontiguousarray(obs, np.float32)})[0]
+    if path.suffix == ".c":
+        return "c", CPolicy(path, spec["obs_dim"], spec["action_dim"])
+    raise ValueError(f"{str(path)!r} is not an exported controller (.npz, .onnx or .c)")
+
+
+def _guard_obs(s: dict) -> np.ndarray:
+    """Observations that must give 0 N·m (non-finite) or a clamped torque (far outside the range)."""
+    d, span = s["obs_dim"], np.maximum(s["obs_high"] - s["obs_low"], 1.0)
+    rows = [np.full(d, np.nan), np.full(d, np.inf), np.full(d, -np.inf), np.r_[np.nan, np.zeros(d - 1)],
+            s["obs_high"] + 100 * span, s["obs_low"] - 100 * span]
+    return np.asarray(rows, np.float32)
+
+
+def verify(spec: dict, files, n: int = 100_000, seed: int = 0) -> list[dict]:
+    """Compare each exported file in ``files`` (``.npz``, ``.onnx``, ``.c``; others ignored) with the JAX reference.
+
+    Observations: ``n`` uniform over ``[obs_low, obs_high]`` (float32, ``seed``) plus guard rows (NaN, ±inf, far
+    outside the range). Continuous heads pass if ``max |Δτ| <= 1e-5`` N·m; argmax heads if the torque is the reference
+    level, or, at a tie (an output within ``1e-6 · max|y|`` of the best), the level of one of the tied outputs.
+    One dict per file: ``format, path, n, max_abs_diff_Nm, ties, mismatches, first_mismatch`` (``{"obs", "expected_Nm",
+    "got_Nm"}`` or ``None``), ``guards_ok``, ``ok``.
+    """
+    s = deploy.validate_spec(spec)
+    rng = np.random.default_rng(seed)
+    obs = rng.uniform(s["obs_low"], s["obs_high"], size=(n, s["obs_dim"])).astype(np.float32)
+    ref = np.asarray(jax.jit(jax_policy_from_spec(s))(obs))
+    guard_obs = _guard_obs(s)
+    guard_ref = np.asarray(jax.jit(jax_policy_from_spec(s))(guard_obs))
+    allowed = None
+    if s["head"]["kind"] == "argmax":
+        y = np.asarray(jax.jit(jax_outputs_from_spec(s))(obs))[:, : s["head"]["n_valid"]]
+        top = y.max(axis=1, keepdims=True)
+        near = top - y <= TIE_REL * np.abs(y).max(axis=1, keepdims=True)  # (n, n_valid): the tied outputs
+        levels = np.clip(s["head"]["levels_Nm"][: y.shape[1]], s["torque_low_Nm"], s["torque_high_Nm"])
+        allowed, n_ties = near, int((near.sum(axis=1) > 1).sum())
+    results = []
+    for path in files:
+        if Path(path).suffix not in (".npz", ".onnx", ".c"):
+            continue
+        fmt, fn = runner(path, s)
+        got = np.asarray(fn(obs), np.float32).reshape(n, s["action_dim"])
+        diff = np.abs(got.astype(np.float64) - ref).max(axis=1)
+        if allowed is None:
+            bad, ties = ~(diff <= CONTINUOUS_TOL_NM), 0
+        else:
+            match = (got[:, None, :] == levels[None, :, :]).all(axis=2) & allowed
+            bad, ties = ~match.any(axis=1), n_ties
+        g = np.asarray(fn(guard_obs), np.float32).reshape(guard_ref.shape)
+        i = int(np.argmax(bad)) if bad.any() else None
+        results.append({
+            "format": fmt, "path": str(path), "n": n, "max_abs_diff_Nm": float(diff.max()), "ties": ties,
+            "mismatches": int(bad.sum()), "guards_ok": bool(np.array_equal(g, guard_ref)),
+            "first_mismatch": None if i is None else {"obs": obs[i].tolist(), "expected_Nm": ref[i].tolist(),
+                                                       "got_Nm": got[i].tolist()},
+        })
+        results[-1]["ok"] = results[-1]["mismatches"] == 0 and results[-1]["guards_ok"]
+    return results
+
+
+def describe(r: dict) -> str:
+    """One line for a :func:`verify` result."""
+    line = (f"{r['format']}: {'ok' if r['ok'] else 'FAILED'} on {r['n']:,} observations, max |Δτ| "
+            f"{r['max_abs_diff_Nm']:.3g} N·m, {r['ties']} ties, {r['mismatches']} mismatches, guards "
+            f"{'ok' if r['guards_ok'] else 'FAILED'}")
+    m = r["first_mismatch"]
+    return line if m is None else f"{line}; first at obs {m['obs']}: expected {m['expected_Nm']}, got {m['got_Nm']}"
+
+
+# --------------------------------------------------------------------------- command line
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _fail(msg: str) -> int:
+    print(f"error: {msg}", file=sys.stderr)
+    return 2
+
+
+def run_spec(run_dir, which: str = "best") -> dict:
+    """The validated spec of a run folder (``elbow_jax.io.load_run`` and the learner's ``deploy_spec``); ``ValueError``."""
+    load_run = getattr(io, "load_run", None)
+    if load_run is None:
+        raise ValueError("this elbow_jax has no io.load_run, so it cannot read run folders yet")
+    try:
+        run = load_run(run_dir, which=which)
+    except (OSError, KeyError, TypeError) as exc:
+        raise ValueError(f"cannot load the run in {str(run_dir)!r}: {exc}") from None
+    if getattr(run, "params", None) is None:
+        raise ValueError(f"the run in {str(run_dir)!r} has no {which} params")
+    make = getattr(run.agent, "deploy_spec", None)
+    if make is None:
+        raise ValueError(f"learner {getattr(run.agent, '__name__', run.agent)!r} has no deploy_spec")
+    spec = dict(make(run.params, run.config, run.hparams))
+    meta = dict(spec.get("metadata") or {})
+    meta.setdefault("fingerprint", getattr(run, "fingerprint", None))
+    meta.setdefault("which", which)
+    meta.setdefault("run_dir", str(Path(run_dir).resolve()))
+    meta.setdefault("exported_with", io.package_versions())
+    spec["metadata"] = meta
+    return deploy.validate_spec(spec)
+
+
+def main(argv=None) -> int:
+    p = _Parser(prog="python -m elbow_jax.export", description="Export a trained policy: numpy (.npz), onnx, or C99.")
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run folder (train.py, sweep.py)")
+    p.add_argument("--format", required=True, choices=FORMATS, help="numpy: .npz for elbow_jax.deploy; onnx; c: .c + .h")
+    p.add_argument("--which", default="best", choices=("best", "final"), help="which params of the run [best]")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    p.add_argument("--name", default="elbow_policy", help="file stem and C symbol prefix [elbow_policy]")
+    p.add_argument("--verify", type=int, default=100_000, metavar="N",
+                   help="compare with the JAX policy on N random observations, 0 to skip [100000]")
+    args = p.parse_args(argv)
+    if args.verify < 0:
+        return _fail(f"--verify must be >= 0, got {args.verify}")
+    if not Path(args.run_dir).is_dir():
+        return _fail(f"run folder {args.run_dir!r} does not exist")
+    try:
+        spec = run_spec(args.run_dir, args.which)
+        files = export(spec, args.format, args.out, args.name)
+    except (ValueError, RuntimeError) as exc:
+        return _fail(str(exc))
+    print("wrote " + ", ".join(map(str, files)))
+    if args.verify == 0:
+        return 0
+    if args.format == "c" and find_c_compiler() is None:
+        print("not verified: no C compiler found (set CC)")
+        return 0
+    results = verify(spec, files, n=args.verify)
+    for r in results:
+        print(describe(r))
+    return 0 if all(r["ok"] for r in results) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
