@@ -40,7 +40,7 @@ def _array(name: str, values) -> str:
     return f"static const float {name}[{len(flat)}] = {{\n    " + ",\n    ".join(rows) + "\n};\n"
 
 
-_HELPERS = """\
+_DENSE = """\
 /* y = x @ W + b; W row-major (n_in, n_out). */
 static void dense(const float *x, int n_in, const float *W, const float *b, int n_out, float *y)
 {
@@ -53,7 +53,9 @@ static void dense(const float *x, int n_in, const float *W, const float *b, int 
     }
     for (j = 0; j < n_out; ++j) y[j] += b[j];
 }
+"""
 
+_LAYERNORM = """\
 /* flax nn.LayerNorm over the n features: (y - m) * (scale / sqrt(max(0, mean(y^2) - m^2) + eps)) + bias. */
 static void layernorm(float *y, int n, const float *scale, const float *bias, float eps)
 {
@@ -67,13 +69,17 @@ static void layernorm(float *y, int n, const float *scale, const float *bias, fl
     r = 1.0f / sqrtf(var + eps);
     for (j = 0; j < n; ++j) y[j] = (y[j] - m) * (scale[j] * r) + bias[j];
 }
+"""
 
+_RELU = """\
 static void relu(float *y, int n)  /* keeps NaN, like max(y, 0) in NumPy and XLA */
 {
     int j;
     for (j = 0; j < n; ++j) if (y[j] < 0.0f) y[j] = 0.0f;
 }
+"""
 
+_TANH = """\
 static void tanh_(float *y, int n)
 {
     int j;
@@ -97,7 +103,7 @@ def c_sources(spec: dict, name: str = "elbow_policy") -> tuple[str, str]:
  * Run fingerprint: {meta.get('fingerprint', 'n/a')}; params: {meta.get('which', 'n/a')}.
  * Observation ({od} floats):
 {desc}
- * Torque ({ad} floats, N·m), clamped to {tr}.
+ * Torque ({ad} float{'s' if ad > 1 else ''}, N·m), clamped to {tr}.
  * A non-finite observation or network output gives 0 N·m (a fault).
  */
 #ifndef {up}_H
@@ -138,10 +144,16 @@ int {name}_in_distribution(const float *obs);
     if head["kind"] == "argmax":
         parts.append(_array("LEVELS", head["levels_Nm"]))
     else:
-        half = ((head["high_Nm"] - head["low_Nm"]) * np.float32(0.5)).astype(np.float32)
-        parts += [_array("HEAD_LO", head["low_Nm"]), _array("HEAD_HI", head["high_Nm"]), _array("HEAD_HALF", half)]
+        parts.append(_array("HEAD_LO", head["low_Nm"]))
+        if head["kind"] == "tanh":
+            half = ((head["high_Nm"] - head["low_Nm"]) * np.float32(0.5)).astype(np.float32)
+            parts.append(_array("HEAD_HALF", half))
+        else:
+            parts.append(_array("HEAD_HI", head["high_Nm"]))
     parts += [_array("T_LO", s["torque_low_Nm"]), _array("T_HI", s["torque_high_Nm"]),
-              _array("OBS_LO", s["obs_low"]), _array("OBS_HI", s["obs_high"]), "\n", _HELPERS, "\n"]
+              _array("OBS_LO", s["obs_low"]), _array("OBS_HI", s["obs_high"]), "\n", _DENSE]
+    used = {la["activation"] for la in s["layers"]} | {"ln" if la["layernorm"] else None for la in s["layers"]}
+    parts += [text for key, text in (("ln", _LAYERNORM), ("relu", _RELU), ("tanh", _TANH)) if key in used] + ["\n"]
     body = [f"int {name}_checked(const float *obs, float *tau_Nm)", "{",
             "    float a[MAXW], b[MAXW];", "    float *x = a, *y = b, *t;", "    int i, j, ok = 1;",
             f"    for (i = 0; i < {od}; ++i) if (!isfinite(obs[i])) ok = 0;", "    if (ok) {",
