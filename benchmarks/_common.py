@@ -21,7 +21,7 @@ RESULTS_DIR = Path(__file__).resolve().parent / "results"
 
 @dataclasses.dataclass(frozen=True)
 class PeerSettings:
-    """The DQN settings a peer (PyTorch, SB3) must share with ``elbow_jax.dqn``.
+    """The DQN settings a peer (PyTorch, SB3) must share with ``elbow_jax.agents.dqn``.
 
     Built by :func:`peer_settings` from ``DQNConfig`` and ``HParams`` defaults,
     so the peers follow our defaults when they change.
@@ -50,8 +50,8 @@ class PeerSettings:
 
 
 def peer_settings(n_episodes: int | None = None, steps_per_episode: int | None = None) -> PeerSettings:
-    """Our DQN defaults (``elbow_jax.dqn.DQNConfig`` and ``HParams``), optionally resized."""
-    from elbow_jax.dqn import DQNConfig, HParams
+    """Our DQN defaults (``elbow_jax.agents.dqn.DQNConfig`` and ``HParams``), optionally resized."""
+    from elbow_jax.agents.dqn import DQNConfig, HParams
 
     cfg, hp = DQNConfig(), HParams()
     return PeerSettings(

@@ -1,6 +1,6 @@
 """Stable-Baselines3 DQN on :class:`elbow_jax.gym.ElbowGymEnv` with our DQN's settings.
 
-Shared with ``elbow_jax.dqn`` (from :func:`_common.peer_settings`): net_arch
+Shared with ``elbow_jax.agents.dqn`` (from :func:`_common.peer_settings`): net_arch
 [64, 64] ReLU, Adam lr 1e-3, buffer 10,000, batch 64, γ 0.99, one gradient step
 per env step (train_freq 1, gradient_steps 1), hard target copy (tau 1) every
 ``target_update_period`` env steps, ``learning_starts``, 300 × 300 = 90,000 env

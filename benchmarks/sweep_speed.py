@@ -68,7 +68,7 @@ def _rss_mb() -> float:
 
 
 def _config(args, n_envs: int = 1):
-    from elbow_jax.dqn import DQNConfig
+    from elbow_jax.agents.dqn import DQNConfig
 
     kw = {} if args.learning_starts is None else {"learning_starts": args.learning_starts}
     return DQNConfig(n_episodes=args.episodes, steps_per_episode=args.steps, n_envs=n_envs, **kw)
@@ -86,7 +86,7 @@ def worker_single(args) -> dict:
 
     jax.config.update("jax_enable_compilation_cache", False)  # compile times must be real
     from elbow_jax import evaluate, sweep
-    from elbow_jax.dqn import greedy_policy, make_hparams, make_train
+    from elbow_jax.agents.dqn import greedy_policy, make_hparams, make_train
 
     grid = json.loads(args.grid)
     spec = sweep.SweepSpec(grid, args.seeds, _config(args)).resolved()
@@ -160,7 +160,7 @@ def worker_machine(args) -> dict:
     import jax.numpy as jnp
     import optax
 
-    from elbow_jax import dqn
+    from elbow_jax.agents import dqn
 
     out = {"kind": "machine", "device": str(jax.devices()[0]), "matmul": {}}
     for n in (64, 512):
@@ -323,7 +323,7 @@ def _mean(xs):
 
 def _gflops(res: dict, w: dict, max_actions: int, n_envs: int = 1) -> float:
     """Achieved GFLOP/s of the training steps of sweep worker ``w``."""
-    from elbow_jax.dqn import DQNConfig
+    from elbow_jax.agents.dqn import DQNConfig
 
     cfg = DQNConfig()
     fl = step_flops(cfg.hidden, max_actions, cfg.batch_size, n_envs)

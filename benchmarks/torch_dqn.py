@@ -1,4 +1,4 @@
-"""A plain PyTorch DQN in the paper's style: the hand-written peer of ``elbow_jax.dqn``.
+"""A plain PyTorch DQN in the paper's style: the hand-written peer of ``elbow_jax.agents.dqn``.
 
 A Python loop over episodes and steps on :class:`elbow_jax.gym.ElbowGymEnv`, a
 NumPy circular replay buffer, the same network (3 -> 64 -> 64 -> n_actions,

@@ -3,7 +3,7 @@
 One command measures, each contender in its own process (so each gets its own
 threading settings, set before jax or torch is imported):
 
-1. the paper config (300 episodes x 300 steps, 1 env) with ``elbow_jax.dqn``:
+1. the paper config (300 episodes x 300 steps, 1 env) with ``elbow_jax.agents.dqn``:
    ``jax.jit(train).lower(...).compile()`` timed apart from the run, under
    ``elbow_jax._cpu.configure_cpu(single_run=True)`` (what ``train.py`` uses);
 2. the plain PyTorch DQN (``torch_dqn.py``) and SB3's DQN (``sb3_dqn.py``) on
@@ -86,7 +86,7 @@ def jax_worker(args) -> dict:
 
     jax.config.update("jax_enable_compilation_cache", False)  # compile times must be real
     from elbow_jax import evaluate
-    from elbow_jax.dqn import DQNConfig, greedy_policy, make_hparams, make_train
+    from elbow_jax.agents.dqn import DQNConfig, greedy_policy, make_hparams, make_train
 
     cfg = DQNConfig(n_envs=args.n_envs, n_episodes=args.episodes, steps_per_episode=args.steps)
     hp = make_hparams(cfg, **({} if args.eps_decay is None else {"eps_decay": args.eps_decay}))

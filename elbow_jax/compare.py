@@ -56,7 +56,10 @@ TABLE_COLUMNS = (
     ("steady_state_mse", "steady-state MSE (rad²)"),
     ("settling_time", "settling time (s)"),
     ("overshoot", "overshoot (rad)"),
+    ("steady_state_rms", "steady-state RMS (rad)"),
     ("sum_abs_tau", "Σ\\|τ\\| (N·m)"),
+    ("total_variation", "Σ\\|Δτ\\| (N·m)"),
+    ("n_switches", "switches > 0.1 N·m"),
     ("discounted_return", "discounted return"),
 )
 ROBUST_COLUMNS = (
@@ -352,7 +355,7 @@ def paper_context(params: EnvParams = EnvParams(), gamma: float = 0.99, grid: ct
 
 def train_dqn(episodes: int = 300, seed: int = 0, gamma: float = 0.99, log=print):
     """Train the paper-config DQN (``DQNConfig(n_episodes=episodes)``, ``make_hparams``); ``(Policy, EnvParams)``."""
-    from elbow_jax import dqn
+    from elbow_jax.agents import dqn
 
     config = dqn.DQNConfig(n_episodes=episodes)
     hp = dqn.make_hparams(config, gamma=gamma)

@@ -17,6 +17,9 @@ states 1..T are those reached after each of the T steps):
 - ``overshoot``: the largest excursion past θ_d in the direction of the move,
   max_k (θ_k - θ_d,k)·sign(θ_d,T - θ_0), floored at 0 (rad).
 - ``sum_abs_tau``: Σ|τ| over the T steps (N·m), the paper's control effort.
+- ``total_variation``: Σ|τ_k - τ_{k-1}| over the T - 1 changes (N·m), the torque's smoothness.
+- ``n_switches``: the number of those changes larger than ``SWITCH_NM`` (0.1 N·m).
+- ``steady_state_rms``: √``steady_state_mse`` (rad); NaN if it never settles.
 - ``episode_return`` and ``discounted_return`` (with ``gamma``) of the MDP reward.
 """
 
@@ -30,6 +33,7 @@ import jax.numpy as jnp
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState
 
 DEFAULT_BAND_RAD = 0.02
+SWITCH_NM = 0.1
 
 
 class Policy(NamedTuple):
@@ -93,6 +97,7 @@ def metrics(traj: dict, gamma: float = 0.99, band: float = DEFAULT_BAND_RAD) -> 
     direction = jnp.sign(traj["theta_d"][-1] - traj["theta"][0])
     overshoot = jnp.maximum(jnp.max((traj["theta"] - traj["theta_d"]) * direction), 0.0)
     discounts = gamma ** jnp.arange(traj["reward"].shape[0])
+    dtau = jnp.diff(traj["torque"], axis=0)
     nan = jnp.asarray(jnp.nan, e.dtype)
     return {
         "mste": jnp.mean(e[1:] ** 2),
@@ -101,6 +106,9 @@ def metrics(traj: dict, gamma: float = 0.99, band: float = DEFAULT_BAND_RAD) -> 
         "settling_time": jnp.where(settled, traj["time"][jnp.minimum(settle_idx, n_states - 1)], nan),
         "overshoot": overshoot,
         "sum_abs_tau": jnp.sum(jnp.abs(traj["torque"])),
+        "total_variation": jnp.sum(jnp.abs(dtau)),
+        "n_switches": jnp.sum(jnp.abs(dtau) > SWITCH_NM).astype(e.dtype),
+        "steady_state_rms": jnp.where(settled, jnp.sqrt(ss_mse), nan),
         "episode_return": jnp.sum(traj["reward"]),
         "discounted_return": jnp.sum(discounts * traj["reward"]),
     }
@@ -112,26 +120,3 @@ def evaluate(policy: Policy, params: EnvParams, key: jax.Array | None = None, ga
     key = jax.random.PRNGKey(0) if key is None else key
     traj = rollout(policy, params, key)
     return traj, metrics(traj, gamma, band)
-
-
-def load_policy(run_dir) -> tuple[Policy, EnvParams]:
-    """The greedy (jittable) policy of a trained run folder and the MDP it was trained on.
-
-    Rebuilds ``DQNConfig`` and ``HParams`` from ``config.json`` and the network
-    from ``params.msgpack`` (see :mod:`elbow_jax.io`). ``ValueError`` if the
-    folder is missing, not a run folder, or not finished (no parameters yet).
-    """
-    from pathlib import Path
-
-    from elbow_jax import dqn, io
-
-    record = io.read_config(run_dir)
-    config, hparams = io.config_objects(record)
-    params_path = Path(run_dir) / io.PARAMS_FILE
-    if not params_path.is_file():
-        raise ValueError(f"run folder {str(run_dir)!r} has no {io.PARAMS_FILE} (unfinished run? resume it)")
-    try:
-        params = io.load_params(params_path)
-    except Exception as exc:  # msgpack raises several types on corrupt input
-        raise ValueError(f"{str(params_path)!r} is unreadable: {exc}") from None
-    return dqn.greedy_policy(params, config), hparams.env

@@ -3,11 +3,14 @@
 A run folder written by ``train.py`` holds:
 
 - ``config.json``: ``{"format": RUN_FORMAT, "status": "running"|"complete", "args": the resolved
-  flags, "dqn_config": DQNConfig fields, "hparams": HParams flattened to dotted keys, "seed",
-  "versions", "command", "timings"}``;
+  flags, "learner": its registry name, "learner_config": its Config fields, "hparams": HParams
+  flattened to dotted keys, "seed", "versions", "command", "timings"}``. Folders from before the
+  learner registry have ``"dqn_config"`` instead of the two learner keys and load as ``dqn``;
 - ``checkpoint.msgpack``: the ``TrainState``, the number of episodes done and the history so far
   (flax msgpack), rewritten after every chunk of episodes;
-- ``params.msgpack``: the trained Q-network's flax parameter pytree (flax msgpack);
+- ``params.msgpack`` and ``params_best.msgpack``: the final and the best-evaluated policy
+  parameters (the learner's ``params_to_save`` pytree, flax msgpack); :func:`load_run` and
+  :func:`load_policy` read them through the registry (``which="best"`` by default);
 - ``history.csv`` (one row per episode), ``metrics.json`` (strict JSON: ``null`` where a metric is
   undefined, such as the settling time of an episode that never settles) and the figures.
 
@@ -29,14 +32,15 @@ import os
 import tempfile
 from importlib import metadata
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
 RUN_FORMAT = "elbow_jax.run/1"
 CHECKPOINT_FORMAT = "elbow_jax.checkpoint/1"
 CONFIG_FILE, METRICS_FILE, HISTORY_FILE = "config.json", "metrics.json", "history.csv"
-PARAMS_FILE, CHECKPOINT_FILE = "params.msgpack", "checkpoint.msgpack"
-HISTORY_KEYS = ("episode_return", "loss", "epsilon", "mste")
+PARAMS_FILE, BEST_PARAMS_FILE, CHECKPOINT_FILE = "params.msgpack", "params_best.msgpack", "checkpoint.msgpack"
+HISTORY_KEYS = ("episode_return", "loss", "epsilon", "mste", "eval_mste", "eval_return")  # first CSV columns
 _TYPE = "_type"
 
 
@@ -126,23 +130,44 @@ def unflatten_dataclass(flat: dict, prefix: str = ""):
     return cls(**kwargs)
 
 
-def dqn_config_to_dict(config) -> dict:
+def config_to_dict(config) -> dict:
+    """A learner's frozen ``Config`` as JSON-able fields."""
     return {f.name: to_jsonable(getattr(config, f.name)) for f in dataclasses.fields(config)}
 
 
-def dqn_config_from_dict(d: dict):
-    from elbow_jax.dqn import DQNConfig
+def config_from_dict(d: dict, learner: str = "dqn"):
+    """The ``Config`` of ``learner`` from :func:`config_to_dict` fields (tuples restored, unknown keys dropped)."""
+    from elbow_jax import agents
 
-    names = {f.name for f in dataclasses.fields(DQNConfig)}
-    kwargs = {k: v for k, v in d.items() if k in names}
-    if "hidden" in kwargs:
-        kwargs["hidden"] = tuple(int(h) for h in kwargs["hidden"])
-    return DQNConfig(**kwargs)
+    cls = agents.get(learner).Config
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name in d:
+            v = d[f.name]
+            kwargs[f.name] = tuple(int(h) for h in v) if isinstance(v, list) else v
+    return cls(**kwargs)
+
+
+dqn_config_to_dict = config_to_dict  # the names before the learner registry
+
+
+def dqn_config_from_dict(d: dict):
+    return config_from_dict(d, "dqn")
+
+
+def learner_of(record: dict) -> str:
+    """The registry name of the learner of a ``config.json`` record (``dqn`` for old folders)."""
+    return str(record.get("learner", "dqn"))
+
+
+def _learner_config(record: dict) -> dict:
+    return record["learner_config"] if "learner_config" in record else record["dqn_config"]
 
 
 def fingerprint(record: dict) -> str:
-    """SHA-256 (16 hex digits) of what fixes a run's result: DQN config, hparams, seed."""
-    key = {k: record.get(k) for k in ("dqn_config", "hparams", "seed")}
+    """SHA-256 (16 hex digits) of what fixes a run's result: learner, its config, hparams, seed."""
+    names = ("learner", "learner_config", "hparams", "seed") if "learner" in record else ("dqn_config", "hparams", "seed")
+    key = {k: record.get(k) for k in names}
     return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -163,10 +188,10 @@ def package_versions() -> dict:
 
 # --------------------------------------------------------------------------- config.json
 
-def config_record(config, hparams, seed: int, args: dict | None = None, **extra) -> dict:
+def config_record(config, hparams, seed: int, args: dict | None = None, learner: str = "dqn", **extra) -> dict:
     """The ``config.json`` content of a run (everything that defines it, resolved)."""
-    record = {"format": RUN_FORMAT, "args": dict(args or {}), "dqn_config": dqn_config_to_dict(config),
-              "hparams": flatten_dataclass(hparams), "seed": int(seed)}
+    record = {"format": RUN_FORMAT, "args": dict(args or {}), "learner": learner,
+              "learner_config": config_to_dict(config), "hparams": flatten_dataclass(hparams), "seed": int(seed)}
     record["fingerprint"] = fingerprint(record)
     record.update(extra)
     return record
@@ -186,25 +211,38 @@ def read_config(run_dir) -> dict:
         raise ValueError(f"{str(path)!r} is not valid JSON: {exc}") from None
     if not isinstance(record, dict) or record.get("format") != RUN_FORMAT:
         raise ValueError(f"{str(path)!r} is not an elbow_jax run config (format != {RUN_FORMAT!r})")
-    for key in ("dqn_config", "hparams", "seed"):
+    for key in ("hparams", "seed"):
         if key not in record:
             raise ValueError(f"{str(path)!r} lacks {key!r}")
+    if "learner_config" not in record and "dqn_config" not in record:
+        raise ValueError(f"{str(path)!r} lacks 'learner_config'")
     return record
 
 
 def config_objects(record: dict):
-    """``(DQNConfig, HParams)`` rebuilt from a ``config.json`` record."""
+    """``(Config, HParams)`` of the record's learner, rebuilt from a ``config.json`` record."""
+    from elbow_jax import agents
+
+    learner = learner_of(record)
     try:
-        config = dqn_config_from_dict(record["dqn_config"]).validate()
-        hparams = unflatten_dataclass(record["hparams"])
+        agent = agents.get(learner)
+    except ValueError as exc:
+        raise ValueError(f"the run's learner: {exc}") from None
+    try:
+        config = config_from_dict(_learner_config(record), learner).validate()
+        hparams = unflatten_dataclass(_upgrade_hparams(record["hparams"]))
     except (KeyError, TypeError, ImportError, AttributeError) as exc:
         raise ValueError(f"cannot rebuild the run's config: {exc}") from None
-    from elbow_jax.dqn import HParams
-
-    if not isinstance(hparams, HParams):
-        raise ValueError(f"hparams of the run are a {type(hparams).__name__}, not HParams")
+    if not isinstance(hparams, agent.HParams):
+        raise ValueError(f"hparams of the run are a {type(hparams).__name__}, not {learner}'s HParams")
     hparams.env.validate()
     return config, hparams
+
+
+def _upgrade_hparams(flat: dict) -> dict:
+    """Class paths of folders written before the registry (``elbow_jax.dqn`` moved to ``elbow_jax.agents.dqn``)."""
+    return {k: (v.replace("elbow_jax.dqn.", "elbow_jax.agents.dqn.") if k.endswith(_TYPE) and isinstance(v, str)
+                else v) for k, v in flat.items()}
 
 
 # --------------------------------------------------------------------------- params, checkpoints
@@ -221,6 +259,52 @@ def load_params(path):
     from flax import serialization
 
     return serialization.msgpack_restore(Path(path).read_bytes())
+
+
+class Run(NamedTuple):
+    """A loaded run folder: ``agent`` (registry entry), ``config``, ``hparams``, policy ``params`` (pytree),
+    ``which`` params were loaded (``"best"`` or ``"final"``), the ``record`` (config.json) and its ``fingerprint``."""
+
+    agent: object
+    config: object
+    hparams: object
+    params: object
+    which: str
+    record: dict
+    fingerprint: str
+
+
+def load_run(run_dir, which: str = "best") -> Run:
+    """The run folder's learner, config and saved policy parameters, through the registry.
+
+    ``which="best"`` reads ``params_best.msgpack``; a folder written before best
+    tracking has none and gives its final parameters (``Run.which == "final"``).
+    ``ValueError`` (one line) if the folder is missing, foreign or unfinished.
+    """
+    from elbow_jax import agents
+
+    if which not in ("best", "final"):
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    run_dir = Path(run_dir)
+    record = read_config(run_dir)
+    config, hparams = config_objects(record)
+    path, loaded = run_dir / (BEST_PARAMS_FILE if which == "best" else PARAMS_FILE), which
+    if which == "best" and not path.is_file() and (run_dir / PARAMS_FILE).is_file() and "learner" not in record:
+        path, loaded = run_dir / PARAMS_FILE, "final"
+    if not path.is_file():
+        raise ValueError(f"run folder {str(run_dir)!r} has no {path.name} (unfinished run? resume it)")
+    try:
+        params = load_params(path)
+    except Exception as exc:  # msgpack raises several types on corrupt input
+        raise ValueError(f"{str(path)!r} is unreadable: {exc}") from None
+    return Run(agents.get(learner_of(record)), config, hparams, params, loaded, record,
+               record.get("fingerprint") or fingerprint(record))
+
+
+def load_policy(run_dir, which: str = "best"):
+    """``(policy, env_params)``: the greedy (jittable) policy of a run folder and the MDP it was trained on."""
+    run = load_run(run_dir, which)
+    return run.agent.policy_from_saved(run.params, run.config), run.hparams.env
 
 
 def save_checkpoint(path, state, episodes_done: int, history: dict, fingerprint_: str,
@@ -312,7 +396,8 @@ def read_history_csv(path) -> dict:
 __all__ = [
     "RUN_FORMAT", "CONFIG_FILE", "METRICS_FILE", "HISTORY_FILE", "PARAMS_FILE", "CHECKPOINT_FILE",
     "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "to_jsonable", "flatten_dataclass",
-    "unflatten_dataclass", "dqn_config_to_dict", "dqn_config_from_dict", "fingerprint", "package_versions",
+    "unflatten_dataclass", "config_to_dict", "config_from_dict", "dqn_config_to_dict", "dqn_config_from_dict",
+    "learner_of", "fingerprint", "package_versions", "BEST_PARAMS_FILE", "Run", "load_run", "load_policy",
     "config_record", "read_config", "config_objects", "save_params", "load_params", "save_checkpoint",
     "checkpoint_header", "load_checkpoint", "write_history_csv", "read_history_csv",
 ]

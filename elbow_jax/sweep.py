@@ -5,11 +5,11 @@
     python sweep.py --resume runs/lr-ddqn          # complete an interrupted sweep
 
 The Cartesian grid of the list flags times ``--seeds`` seeds is a list of
-runs. Every run shares one static :class:`~elbow_jax.dqn.DQNConfig` (the
+runs. Every run shares one static :class:`~elbow_jax.agents.dqn.DQNConfig` (the
 network has ``max(n_actions)`` outputs; a run's own ``n_actions`` masks the
 rest), so the runs differ only in traced values: their ``HParams`` and PRNG key
 are stacked on a leading "run" axis and the chunked ``run`` of
-:func:`elbow_jax.dqn.make_train` is ``jax.vmap``-ed over (state, hparams),
+:func:`elbow_jax.agents.dqn.make_train` is ``jax.vmap``-ed over (state, hparams),
 with the episode counter unbatched (so the ``lax.cond``s it gates stay real
 branches), and ``jax.jit``-ed once. The run axis is sharded over the devices
 with a ``NamedSharding`` on a 1-D mesh axis ``"runs"`` (padded to a multiple of
@@ -44,7 +44,7 @@ The run folder: ``config.json`` (grid, seeds, DQN config, batch plan,
 status), ``results.csv`` (a row per run), ``summary.csv`` (per setting over
 seeds: mean, std, 95% CI, interquartile mean), ``histories.npz`` (per-episode
 training curves, runs x episodes), ``params.npz`` (flat trained Q-network
-parameters, runs x n_params; :func:`elbow_jax.dqn.params_tree` gives the flax
+parameters, runs x n_params; :func:`elbow_jax.agents.dqn.params_tree` gives the flax
 tree), and the figures ``mste_heatmap.png``, ``tradeoff.png`` and
 ``learning_curves.png``. A table of the best settings is printed at the end.
 
@@ -133,7 +133,7 @@ import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
 from elbow_jax import evaluate, stats  # noqa: E402
-from elbow_jax.dqn import DQNConfig, HParams, greedy_policy, make_hparams, make_train  # noqa: E402
+from elbow_jax.agents.dqn import DQNConfig, HParams, greedy_policy, make_hparams, make_train  # noqa: E402
 from elbow_jax.env import EnvParams  # noqa: E402
 from elbow_jax.io import (dqn_config_from_dict, dqn_config_to_dict, package_versions,  # noqa: E402
                           write_bytes_atomic, write_json_atomic, write_text_atomic)

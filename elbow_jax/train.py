@@ -161,7 +161,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def library_defaults() -> dict:
     """The default of every result flag, from ``DQNConfig``, ``HParams`` and ``EnvParams``."""
-    from elbow_jax.dqn import DQNConfig, HParams
+    from elbow_jax.agents.dqn import DQNConfig, HParams
 
     cfg, hp = DQNConfig(), HParams()
     out = {flag: getattr(cfg, field) for flag, field in CONFIG_FLAGS.items()}
@@ -186,7 +186,7 @@ def _explicit(args: argparse.Namespace) -> dict:
 
 def build_objects(resolved: dict):
     """``(DQNConfig, HParams)`` of resolved flags; ``ValueError`` on an inconsistent combination."""
-    from elbow_jax.dqn import DQNConfig, make_hparams
+    from elbow_jax.agents.dqn import DQNConfig, make_hparams
 
     n_actions = int(resolved["n_actions"])
     max_actions = n_actions if resolved["max_actions"] is None else int(resolved["max_actions"])
@@ -340,7 +340,8 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     import numpy as np
     from tqdm import tqdm
 
-    from elbow_jax import dqn, evaluate, io
+    from elbow_jax import evaluate, io
+    from elbow_jax.agents import dqn
 
     out: Path = spec["out"]
     config, hp, record = spec["config"], spec["hparams"], dict(spec["record"])

@@ -8,7 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import dqn, evaluate
+from elbow_jax import evaluate
+from elbow_jax.agents import dqn
 from elbow_jax.env import ElbowEnv, EnvState, action_to_torque, torque_levels
 
 # Config A: 4 episodes x 20 steps = 80 transitions into a 64-row buffer (wraps), 3 of 11 actions valid.

@@ -16,7 +16,7 @@ import pytest
 from scipy import stats as sps
 
 from elbow_jax import evaluate, stats, sweep
-from elbow_jax.dqn import DQNConfig, greedy_policy, make_hparams, make_train
+from elbow_jax.agents.dqn import DQNConfig, greedy_policy, make_hparams, make_train
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,6 +1,6 @@
 """The paper's five training figures: learning curve, angle tracking, torque signal, tracking error, loss.
 
-Each function takes the per-episode ``history`` of :func:`elbow_jax.dqn.make_train`
+Each function takes the per-episode ``history`` of :func:`elbow_jax.agents.dqn.make_train`
 or a greedy ``traj`` of :func:`elbow_jax.evaluate.rollout` and writes one PNG
 (atomically: temporary name, then rename). :func:`write_all` writes all five.
 """

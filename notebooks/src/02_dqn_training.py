@@ -3,7 +3,7 @@
 #
 # The paper's agent: a Q-network over the state $[\theta, \dot\theta, e]$ with one output per torque
 # level, trained by DQN (replay, target network, ε-greedy) to maximise $\sum_k \gamma^k r_k$ with
-# $r = -\alpha e^2 - \beta\tau^2$. `elbow_jax.dqn.make_train` builds the whole run as one jittable
+# $r = -\alpha e^2 - \beta\tau^2$. `elbow_jax.agents.dqn.make_train` builds the whole run as one jittable
 # function; here it runs in chunks for a progress line. We then look inside the trained network (its
 # value and greedy policy over $(\theta, \dot\theta)$), and put it next to the exact optimum of the same
 # MDP (value iteration, `elbow_jax.controllers`) and the continuous-torque optimum
@@ -21,7 +21,8 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from elbow_jax import controllers, dqn, evaluate, trajopt
+from elbow_jax import controllers, evaluate, trajopt
+from elbow_jax.agents import dqn
 from elbow_jax.env import EnvState, action_to_torque
 
 if FAST:

@@ -25,7 +25,7 @@ import numpy as np
 from IPython.display import Image, display
 
 from elbow_jax import sweep
-from elbow_jax.dqn import DQNConfig
+from elbow_jax.agents.dqn import DQNConfig
 
 print("devices:", jax.devices())
 

@@ -13,7 +13,9 @@ Loop structure: an outer scan over episodes, an inner scan over the
 transitions are stored, takes ``updates_per_step`` gradient steps on uniform
 minibatches of the stored transitions. The global step counter comes from the
 scan's ``xs``, never from the carry, so under vmap it stays unbatched and the
-``lax.cond``s it gates are real branches, not selects over both sides.
+``lax.cond``s it gates are real branches, not selects over both sides. Every
+``eval_every`` episodes one greedy episode runs inside the scan and the best
+greedy parameters are kept (:mod:`elbow_jax.agents.evaluation`).
 """
 
 from __future__ import annotations
@@ -30,12 +32,12 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from elbow_jax import evaluate
-from elbow_jax.env import ElbowEnv, EnvParams, EnvState, action_to_torque, valid_action_mask
-from elbow_jax.references import Constant
+from elbow_jax.agents import common, evaluation, replay, schedules
+from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.replay import buffer_add, buffer_gather, buffer_sample
+from elbow_jax.env import EnvParams, EnvState
 
-# Replay row layout: obs (3) | action | reward | next_obs (3) | terminated.
-_OBS, _ACT, _REW, _NEXT, _TERM = slice(0, 3), 3, 4, slice(5, 8), 8
-_ROW = 9
+NAME, DISCRETE = "dqn", True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +56,8 @@ class DQNConfig:
       updates_per_step: gradient steps per (vectorized) env step.
       target_update_period: env steps between hard target copies (ignored with ``polyak``).
       polyak: soft target update ``θ⁻ ← τ θ + (1 - τ) θ⁻`` after every gradient step instead.
+      eval_every: episodes between greedy evaluations inside the scan (and the last episode).
+      env: ``"elbow"`` or ``"arm"``.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -67,22 +71,26 @@ class DQNConfig:
     updates_per_step: int = 1
     target_update_period: int = 500
     polyak: bool = False
+    eval_every: int = 10
+    env: str = "elbow"
 
     def validate(self) -> "DQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
-        for name in ("max_actions", "buffer_size", "batch_size", "n_envs", "n_episodes",
-                     "steps_per_episode", "updates_per_step", "target_update_period"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"DQNConfig.{name} must be a positive integer, got {value!r}")
+        common.check_positive_ints(self, ("max_actions", "buffer_size", "batch_size", "n_envs", "n_episodes",
+                                          "steps_per_episode", "updates_per_step", "target_update_period",
+                                          "eval_every"), "DQNConfig")
+        if self.env not in common.ENVS:
+            raise ValueError(f"DQNConfig.env must be one of {common.ENVS}, got {self.env!r}")
         if self.max_actions < 2:
             raise ValueError(f"DQNConfig.max_actions must be >= 2, got {self.max_actions}")
         if self.learning_starts < self.batch_size:
             raise ValueError(f"DQNConfig.learning_starts must be >= batch_size ({self.batch_size}), "
                              f"got {self.learning_starts}")
-        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
-            raise ValueError(f"DQNConfig.hidden must be positive integers, got {self.hidden!r}")
+        common.check_hidden(self.hidden, "DQNConfig")
         return self
+
+
+Config = DQNConfig
 
 
 @struct.dataclass
@@ -121,29 +129,14 @@ def make_hparams(config: DQNConfig = DQNConfig(), **flat: Any) -> HParams:
     (``alpha``, ``beta``, ``n_actions``, ``torque_max``, ``dt``, ``physics``, ...).
     ``max_actions`` and the horizon come from ``config``.
     """
-    agent = {k: flat.pop(k) for k in list(flat) if k in _AGENT_FIELDS}
-    if "theta_desired" in flat:
-        flat["reference"] = Constant(flat.pop("theta_desired"))
-    env_fields = {f.name for f in dataclasses.fields(EnvParams)}
-    unknown = sorted(set(flat) - env_fields)
-    if unknown:
-        raise ValueError(f"unknown hyperparameter(s): {', '.join(unknown)}")
-    flat.setdefault("n_actions", config.max_actions)
-    env = EnvParams(**flat, max_actions=config.max_actions,
-                    max_steps_in_episode=config.steps_per_episode).validate()
+    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    env = common.env_params(config.env, config.max_actions, config.steps_per_episode, rest)
     hp = HParams(env=env, **agent)
-    _validate_agent(hp)
+    common.check_ranges(hp, {
+        "lr": lambda v: v > 0, "gamma": lambda v: (v >= 0) & (v <= 1),
+        "eps_start": lambda v: (v >= 0) & (v <= 1), "eps_decay": lambda v: (v > 0) & (v <= 1),
+        "eps_min": lambda v: (v >= 0) & (v <= 1), "target_tau": lambda v: (v > 0) & (v <= 1)}, "HParams")
     return hp
-
-
-def _validate_agent(hp: HParams) -> None:
-    checks = {"lr": lambda v: v > 0, "gamma": lambda v: (v >= 0) & (v <= 1),
-              "eps_start": lambda v: (v >= 0) & (v <= 1), "eps_decay": lambda v: (v > 0) & (v <= 1),
-              "eps_min": lambda v: (v >= 0) & (v <= 1), "target_tau": lambda v: (v > 0) & (v <= 1)}
-    for name, ok in checks.items():
-        v = np.asarray(getattr(hp, name), dtype=np.float64)
-        if not np.all(np.isfinite(v)) or not np.all(ok(v)):
-            raise ValueError(f"HParams.{name} is out of range: {getattr(hp, name)!r}")
 
 
 class QNetwork(nn.Module):
@@ -168,7 +161,7 @@ def masked_q(q, n_actions):
 
 def epsilon(hp: HParams, episode):
     """ε of (0-based) ``episode``: ``max(eps_min, eps_start · eps_decay**episode)``."""
-    return jnp.maximum(hp.eps_min, hp.eps_start * hp.eps_decay ** episode)
+    return schedules.exponential(hp.eps_start, hp.eps_decay, hp.eps_min, episode)
 
 
 def td_target(reward, terminated, gamma, q_next_target, q_next_online, n_actions, double_dqn):
@@ -183,31 +176,13 @@ def td_target(reward, terminated, gamma, q_next_target, q_next_online, n_actions
     return reward + gamma * (1.0 - terminated) * q_next
 
 
-def buffer_add(buffer, rows, write_index):
-    """Write ``rows`` (n, 9) at circular positions starting at ``write_index``."""
-    idx = (write_index + jnp.arange(rows.shape[0])) % buffer.shape[0]
-    return buffer.at[idx].set(rows)
-
-
-def buffer_gather(buffer, u, n_valid):
-    """Rows ``floor(u · n_valid)`` for uniforms ``u`` in [0, 1): a uniform draw over the stored rows.
-
-    The training loop draws ``u`` for a whole episode at once and gathers here.
-    """
-    return buffer[jnp.minimum((u * n_valid).astype(jnp.int32), n_valid - 1)]
-
-
-def buffer_sample(key, buffer, n_valid, batch_size):
-    """Uniform minibatch over the first ``n_valid`` rows (the stored transitions)."""
-    return buffer_gather(buffer, jax.random.uniform(key, (batch_size,)), n_valid)
-
-
 @struct.dataclass
 class TrainState:
     """Everything the training scan carries: networks, optimizer, replay buffer, envs, key.
 
     ``q_params`` and ``target_params`` are flat float32 vectors (one array each
     keeps the carry small for XLA:CPU); :func:`params_tree` gives the flax pytree.
+    ``best`` holds the best greedy ``q_params`` evaluated so far.
     """
 
     q_params: Any
@@ -217,15 +192,21 @@ class TrainState:
     obs: jax.Array
     env_state: EnvState
     key: jax.Array
+    best: Best
 
 
 def make_network(config: DQNConfig) -> QNetwork:
     return QNetwork(hidden=tuple(config.hidden), n_outputs=config.max_actions)
 
 
+def make_env(config: DQNConfig):
+    return common.make_env(config.env, False, config.max_actions)
+
+
 def _unraveler(config: DQNConfig):
     """``flat -> flax params`` for the network of ``config`` (shapes only, no compute)."""
-    shapes = jax.eval_shape(make_network(config).init, jax.random.PRNGKey(0), jnp.zeros((3,)))
+    obs_dim = make_env(config).obs_shape[0]
+    shapes = jax.eval_shape(make_network(config).init, jax.random.PRNGKey(0), jnp.zeros((obs_dim,)))
     zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
     return ravel_pytree(zeros)[1]
 
@@ -251,13 +232,17 @@ def make_train(config: DQNConfig = DQNConfig()):
 
     ``history`` holds per-episode arrays: ``episode_return`` (mean over envs),
     ``loss`` (mean over the episode's gradient steps, NaN before learning
-    starts), ``epsilon``, and ``mste`` (mean e² over the states reached, rad²).
+    starts), ``epsilon``, ``mste`` (mean e² over the states reached, rad²),
+    and ``eval_mste``, ``eval_return`` of the greedy evaluation (NaN on
+    episodes without one).
     """
     config.validate()
-    env = ElbowEnv(config.max_actions)
+    env = make_env(config)
+    obs_dim = env.obs_shape[0]
     net = make_network(config)
     tx = make_optimizer()
     unravel = _unraveler(config)
+    lay = replay.layout(obs_dim, 1)
     n_envs, steps, n_upd, batch_size = config.n_envs, config.steps_per_episode, config.updates_per_step, config.batch_size
 
     def q_apply(flat, obs):
@@ -265,22 +250,22 @@ def make_train(config: DQNConfig = DQNConfig()):
 
     def init(key, hp: HParams) -> TrainState:
         key, k_net, k_env = jax.random.split(key, 3)
-        q_params = ravel_pytree(net.init(k_net, jnp.zeros((3,))))[0]
+        q_params = ravel_pytree(net.init(k_net, jnp.zeros((obs_dim,))))[0]
         opt_state = tx.init(q_params)
         opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
-        buffer = jnp.zeros((config.buffer_size, _ROW), jnp.float32)
-        return TrainState(q_params, q_params, opt_state, buffer, obs, env_state, key)
+        buffer = jnp.zeros((config.buffer_size, lay.width), jnp.float32)
+        return TrainState(q_params, q_params, opt_state, buffer, obs, env_state, key, evaluation.init_best(q_params))
 
     def loss_fn(q_params, target_params, batch, hp: HParams):
-        obs, next_obs = batch[:, _OBS], batch[:, _NEXT]
-        action = batch[:, _ACT].astype(jnp.int32)
+        obs, action, reward, next_obs, terminated = replay.unpack(lay, batch)
+        action = action[:, 0].astype(jnp.int32)
         q = jnp.take_along_axis(q_apply(q_params, obs), action[:, None], -1)[:, 0]
         q_next_target = q_apply(target_params, next_obs)
         # The online pass over s' is only needed (and only paid for) with Double DQN.
         q_next_online = jax.lax.cond(hp.double_dqn, lambda: q_apply(q_params, next_obs),
                                      lambda: q_next_target)
-        y = td_target(batch[:, _REW], batch[:, _TERM], hp.gamma, q_next_target,
+        y = td_target(reward, terminated, hp.gamma, q_next_target,
                       jax.lax.stop_gradient(q_next_online), hp.env.n_actions, hp.double_dqn)
         y = jax.lax.stop_gradient(y)
         loss = jnp.where(hp.huber, optax.huber_loss(q, y, delta=1.0), (q - y) ** 2)
@@ -303,14 +288,14 @@ def make_train(config: DQNConfig = DQNConfig()):
 
     def env_step(ts: TrainState, hp: HParams, eps, global_step, noise):
         u_explore, u_action, step_keys, u_batch = noise
-        q = masked_q(q_apply(ts.q_params, ts.obs), hp.env.n_actions)
+        q = masked_q(q_apply(ts.q_params, ts.obs), n_valid_actions(hp.env))
         greedy = jnp.argmax(q, -1)
-        random = jnp.minimum((u_action * hp.env.n_actions).astype(jnp.int32), hp.env.n_actions - 1)
+        n_act = n_valid_actions(hp.env)
+        random = jnp.minimum((u_action * n_act).astype(jnp.int32), n_act - 1)
         action = jnp.where(u_explore < eps, random, greedy)
         obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             step_keys, ts.env_state, action, hp.env)
-        rows = jnp.concatenate([ts.obs, action[:, None].astype(jnp.float32), reward[:, None],
-                                info["final_observation"], terminated[:, None].astype(jnp.float32)], -1)
+        rows = replay.rows(lay, ts.obs, action, reward, info["final_observation"], terminated)
         buffer = buffer_add(ts.buffer, rows, global_step * n_envs)
 
         n_stored = (global_step + 1) * n_envs
@@ -325,8 +310,8 @@ def make_train(config: DQNConfig = DQNConfig()):
         if not config.polyak:
             sync = learn & (global_step % config.target_update_period == 0)
             target_params = jax.lax.cond(sync, lambda: q_params, lambda: target_params)
-        ts = TrainState(q_params, target_params, opt_state, buffer, obs, env_state, ts.key)
-        return ts, (jnp.mean(reward), loss, jnp.mean(info["error"] ** 2))
+        ts = TrainState(q_params, target_params, opt_state, buffer, obs, env_state, ts.key, ts.best)
+        return ts, (jnp.mean(reward), loss, jnp.mean(jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1)))
 
     def episode_noise(key):
         """All of an episode's random numbers, drawn at once (cheaper than per-step draws)."""
@@ -343,8 +328,15 @@ def make_train(config: DQNConfig = DQNConfig()):
             (jnp.arange(steps), episode_noise(k_ep)))
         n_loss = jnp.sum(~jnp.isnan(loss))
         mean_loss = jnp.where(n_loss > 0, jnp.nansum(loss) / jnp.maximum(n_loss, 1), jnp.nan)
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(
+            ts.best, ts.q_params, ep, config.eval_every, config.n_episodes, lambda q: evaluate_greedy(q, hp))
+        ts = ts.replace(best=best)
         return ts, {"episode_return": jnp.sum(reward), "loss": mean_loss, "epsilon": eps,
-                    "mste": jnp.mean(err2)}
+                    "mste": jnp.mean(err2), "eval_mste": eval_mste, "eval_return": eval_return}
+
+    def evaluate_greedy(q_params, hp: HParams):
+        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), n_valid_actions(hp.env)), -1)
+        return evaluation.greedy_episode(env, act, hp.env, steps)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
         eps_idx = first_episode + jnp.arange(n_episodes)
@@ -357,7 +349,7 @@ def make_train(config: DQNConfig = DQNConfig()):
 
 
 def q_values(q_params, obs, config: DQNConfig):
-    """Q-values, shape ``(*batch, max_actions)``, of observations ``obs`` (``(*batch, 3)``).
+    """Q-values, shape ``(*batch, max_actions)``, of observations ``obs`` (``(*batch, obs_dim)``).
 
     ``q_params`` is a flat ``TrainState.q_params`` vector or the flax pytree.
     """
@@ -366,20 +358,49 @@ def q_values(q_params, obs, config: DQNConfig):
     return make_network(config).apply(q_params, obs)
 
 
+def n_valid_actions(env_params):
+    """Number of action indices in use (``n_actions``; the arm's is its product of per-joint levels)."""
+    return env_params.n_actions
+
+
 def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
     """The greedy (masked argmax) policy of ``q_params`` as a torque controller."""
     net = make_network(config)
+    env = make_env(config)
     if getattr(q_params, "ndim", None) == 1:
         q_params = params_tree(q_params, config)
 
-    def act(obs, state, params: EnvParams):
-        a = jnp.argmax(masked_q(net.apply(q_params, obs), params.n_actions), -1)
-        return action_to_torque(a, params)
+    def act(obs, state, params):
+        a = jnp.argmax(masked_q(net.apply(q_params, obs), n_valid_actions(params)), -1)
+        return env.action_to_torque(a, params)
 
     return evaluate.stateless(act)
 
 
-__all__ = ["DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy", "q_values",
-           "QNetwork", "TrainState", "params_tree", "epsilon", "td_target", "masked_q", "buffer_add",
-           "buffer_sample", "buffer_gather",
-           "valid_action_mask"]
+def policy(ts: TrainState, config: DQNConfig, which: str = "best") -> evaluate.Policy:
+    """The greedy policy of the ``"best"`` evaluated or the ``"final"`` parameters of ``ts``."""
+    return greedy_policy(select_params(ts, which), config)
+
+
+def select_params(ts: TrainState, which: str = "best"):
+    """``ts.best.params`` (``"best"``; the final ones if never evaluated) or ``ts.q_params`` (``"final"``)."""
+    if which not in ("best", "final"):
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    if which == "final":
+        return ts.q_params
+    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.q_params)
+
+
+def params_to_save(params, config: DQNConfig):
+    """The flax pytree written to a run folder (``params.msgpack``)."""
+    return params_tree(params, config)
+
+
+def policy_from_saved(tree, config: DQNConfig) -> evaluate.Policy:
+    """The greedy policy of a saved flax pytree."""
+    return greedy_policy(tree, config)
+
+
+__all__ = ["NAME", "DISCRETE", "Config", "DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy",
+           "policy", "select_params", "q_values", "QNetwork", "TrainState", "params_tree", "epsilon", "td_target",
+           "masked_q", "buffer_add", "buffer_sample", "buffer_gather"]
