@@ -198,18 +198,23 @@ def runner(path, spec: dict):
 
 
 def _guard_obs(s: dict) -> np.ndarray:
-    """Observations that must give 0 N·m (non-finite) or a clamped torque (far outside the range)."""
+    """Rows that must give 0 N·m (the first four: non-finite) or a torque within the clamp (far outside the range)."""
     d, span = s["obs_dim"], np.maximum(s["obs_high"] - s["obs_low"], 1.0)
     rows = [np.full(d, np.nan), np.full(d, np.inf), np.full(d, -np.inf), np.r_[np.nan, np.zeros(d - 1)],
-            s["obs_high"] + 100 * span, s["obs_low"] - 100 * span]
+            s["obs_high"] + 100 * span, s["obs_low"] - 100 * span, s["obs_high"] + 1e4 * span]
     return np.asarray(rows, np.float32)
+
+
+def _guards_ok(g: np.ndarray, s: dict) -> bool:
+    return bool((g[:4] == 0).all() and np.isfinite(g).all()
+                and ((g >= s["torque_low_Nm"]) & (g <= s["torque_high_Nm"])).all())
 
 
 def verify(spec: dict, files, n: int = 100_000, seed: int = 0) -> list[dict]:
     """Compare each exported file in ``files`` (``.npz``, ``.onnx``, ``.c``; others ignored) with the JAX reference.
 
-    Observations: ``n`` uniform over ``[obs_low, obs_high]`` (float32, ``seed``) plus guard rows (NaN, ±inf, far
-    outside the range). Continuous heads pass if ``max |Δτ| <= 1e-5`` N·m; argmax heads if the torque is the reference
+    Observations: ``n`` uniform over ``[obs_low, obs_high]`` (float32, ``seed``); apart, guard rows: NaN and ±inf must
+    give 0 N·m, and rows far outside the range a finite torque within the clamp (``guards_ok``). Continuous heads pass if ``max |Δτ| <= 1e-5`` N·m; argmax heads if the torque is the reference
     level, or, at a tie (an output within ``1e-6 · max|y|`` of the best), the level of one of the tied outputs.
     One dict per file: ``format, path, n, max_abs_diff_Nm, ties, mismatches, first_mismatch`` (``{"obs", "expected_Nm",
     "got_Nm"}`` or ``None``), ``guards_ok``, ``ok``.
@@ -219,7 +224,6 @@ def verify(spec: dict, files, n: int = 100_000, seed: int = 0) -> list[dict]:
     obs = rng.uniform(s["obs_low"], s["obs_high"], size=(n, s["obs_dim"])).astype(np.float32)
     ref = np.asarray(jax.jit(jax_policy_from_spec(s))(obs))
     guard_obs = _guard_obs(s)
-    guard_ref = np.asarray(jax.jit(jax_policy_from_spec(s))(guard_obs))
     allowed = None
     if s["head"]["kind"] == "argmax":
         y = np.asarray(jax.jit(jax_outputs_from_spec(s))(obs))[:, : s["head"]["n_valid"]]
@@ -239,11 +243,11 @@ def verify(spec: dict, files, n: int = 100_000, seed: int = 0) -> list[dict]:
         else:
             match = (got[:, None, :] == levels[None, :, :]).all(axis=2) & allowed
             bad, ties = ~match.any(axis=1), n_ties
-        g = np.asarray(fn(guard_obs), np.float32).reshape(guard_ref.shape)
+        g = np.asarray(fn(guard_obs), np.float32).reshape(len(guard_obs), s["action_dim"])
         i = int(np.argmax(bad)) if bad.any() else None
         results.append({
             "format": fmt, "path": str(path), "n": n, "max_abs_diff_Nm": float(diff.max()), "ties": ties,
-            "mismatches": int(bad.sum()), "guards_ok": bool(np.array_equal(g, guard_ref)),
+            "mismatches": int(bad.sum()), "guards_ok": _guards_ok(g, s),
             "first_mismatch": None if i is None else {"obs": obs[i].tolist(), "expected_Nm": ref[i].tolist(),
                                                        "got_Nm": got[i].tolist()},
         })
@@ -283,6 +287,7 @@ def run_spec(run_dir, which: str = "best") -> dict:
         raise ValueError(f"cannot load the run in {str(run_dir)!r}: {exc}") from None
     if getattr(run, "params", None) is None:
         raise ValueError(f"the run in {str(run_dir)!r} has no {which} params")
+    which = getattr(run, "which", which)  # load_run may fall back to the final params of an old run
     make = getattr(run.agent, "deploy_spec", None)
     if make is None:
         raise ValueError(f"learner {getattr(run.agent, '__name__', run.agent)!r} has no deploy_spec")

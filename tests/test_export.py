@@ -1,0 +1,186 @@
+"""elbow_jax.export: the JAX reference against flax, ONNX and C artefacts verified on 100k observations, the CLI."""
+
+import ctypes
+import json
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import _deploy_specs as synth
+from elbow_jax import deploy, export, io
+from elbow_jax.export_c import C_FLAGS, compile_c, find_c_compiler
+
+N = 100_000
+ROOT = Path(__file__).resolve().parents[1]
+needs_cc = pytest.mark.skipif(find_c_compiler() is None, reason="no C compiler (cc, gcc, clang or $CC) on this machine")
+
+
+@pytest.mark.parametrize("kw", [dict(layernorm=True), dict(activation="tanh", normalize=False)])
+def test_reference_is_the_flax_network(kw):
+    spec, module, params = synth.make(kind="argmax", **kw)
+    obs = synth.uniform_obs(4_096)
+    x = obs if spec["obs_mean"] is None else (obs - spec["obs_mean"]) / spec["obs_std"]
+    want = np.asarray(module.apply(params, x))
+    got = np.asarray(jax.jit(export.jax_outputs_from_spec(spec))(obs))
+    assert np.abs(want).max() > 0.5
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    tau = np.asarray(export.jax_policy_from_spec(spec)(obs))[:, 0]
+    levels = np.clip(spec["head"]["levels_Nm"][:, 0], -4, 4)
+    np.testing.assert_array_equal(tau, levels[want[:, :9].argmax(1)])
+
+
+def _check(results, kind):
+    assert len(results) == 1
+    r = results[0]
+    assert r["ok"], export.describe(r)
+    assert r["n"] == N and r["mismatches"] == 0 and r["guards_ok"] and r["first_mismatch"] is None
+    if kind == "argmax":
+        assert r["ties"] <= 10 and (r["max_abs_diff_Nm"] == 0 or r["ties"] > 0)
+    else:
+        assert r["max_abs_diff_Nm"] <= export.CONTINUOUS_TOL_NM
+
+
+ONNX_CASES = {"argmax_layernorm": dict(kind="argmax", layernorm=True),
+              "tanh_2d": dict(kind="tanh", action_dim=2, seed=2),
+              "clip_1d": dict(kind="clip", seed=4, out_scale=6.0, normalize=False)}
+
+
+@pytest.mark.parametrize("case", sorted(ONNX_CASES))
+def test_onnx_matches_reference(case, tmp_path):
+    pytest.importorskip("jax2onnx")
+    pytest.importorskip("onnxruntime")
+    import onnx
+
+    spec, _, _ = synth.make(**ONNX_CASES[case])
+    path = export.to_onnx(spec, tmp_path)
+    assert path.name == "elbow_policy.onnx" and sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+    meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    summary = json.loads(meta["elbow_jax.controller"])
+    assert summary["obs_names"][2] == "error_rad" and summary["torque_high_Nm"] == [4.0 * spec["action_dim"]] * spec["action_dim"]
+    _check(export.verify(spec, [path], n=N, seed=3), spec["head"]["kind"])
+
+
+C_CASES = {"argmax_layernorm": dict(kind="argmax", layernorm=True),
+           "argmax_2d": dict(kind="argmax", action_dim=2, seed=3, normalize=False),
+           "tanh_1d_256": dict(kind="tanh", hidden=(256, 256), seed=1),
+           "clip_2d_layernorm": dict(kind="clip", action_dim=2, layernorm=True, seed=5, out_scale=6.0)}
+
+
+@needs_cc
+@pytest.mark.parametrize("case", sorted(C_CASES))
+def test_c_matches_reference(case, tmp_path):
+    spec, _, _ = synth.make(**C_CASES[case])
+    c_path, h_path = export.to_c(spec, tmp_path)
+    compile_c([c_path], tmp_path / "strict.o", shared=False, flags=(*C_FLAGS, "-Werror", "-c"))  # no warnings
+    assert "static const float L0_W[" in c_path.read_text()
+    assert (f"float elbow_policy(const float *obs);" in h_path.read_text()) == (spec["action_dim"] == 1)
+    _check(export.verify(spec, [c_path, h_path], n=N, seed=3), spec["head"]["kind"])
+
+
+@needs_cc
+def test_c_entry_points(tmp_path):
+    spec, _, _ = synth.make(kind="tanh", seed=6)
+    c_path, _ = export.to_c(spec, tmp_path)
+    pol = export.CPolicy(c_path, 3, 1)
+    ctrl = deploy.Controller(spec)
+    fp = ctypes.POINTER(ctypes.c_float)
+    obs = synth.uniform_obs(200)
+    obs[::7] *= 3  # some out of the trained range
+    tau = np.zeros(1, np.float32)
+    for o in obs:
+        o = np.ascontiguousarray(o)
+        assert pol.checked(o.ctypes.data_as(fp), tau.ctypes.data_as(fp)) == 0
+        assert abs(pol.scalar(o.ctypes.data_as(fp)) - tau[0]) == 0.0
+        assert abs(tau[0] - ctrl(o)[0]) <= 1e-5
+        assert bool(pol.in_distribution(o.ctypes.data_as(fp))) == ctrl.in_distribution(o)
+    assert sum(ctrl.in_distribution(o) for o in obs) not in (0, len(obs))
+    nan = np.array([0.0, np.nan, 0.0], np.float32)
+    tau[0] = 1.0
+    assert pol.checked(nan.ctypes.data_as(fp), tau.ctypes.data_as(fp)) == 1 and tau[0] == 0.0
+    assert pol.scalar(nan.ctypes.data_as(fp)) == 0.0 and pol.in_distribution(nan.ctypes.data_as(fp)) == 0
+
+
+def test_verify_reports_a_mismatch(tmp_path):
+    spec, _, _ = synth.make(kind="tanh")
+    wrong = deploy.validate_spec(spec)
+    wrong["layers"][2]["b"] = wrong["layers"][2]["b"] + np.float32(1e-3)  # a 1e-3 shift before the tanh
+    path = export.to_numpy(wrong, tmp_path)
+    (r,) = export.verify(spec, [path], n=2_000)
+    assert not r["ok"] and r["guards_ok"] and 0 < r["mismatches"] <= 2_000 and r["max_abs_diff_Nm"] > 1e-5
+    m = r["first_mismatch"]
+    ref = np.asarray(export.jax_policy_from_spec(spec)(np.array(m["obs"], np.float32)))
+    assert abs(float(ref[0]) - m["expected_Nm"][0]) <= 1e-6
+    assert abs(deploy.Controller(wrong)(np.array(m["obs"], np.float32))[0] - m["got_Nm"][0]) <= 1e-6
+    assert "FAILED" in export.describe(r) and "first at obs" in export.describe(r)
+
+
+# --------------------------------------------------------------------------- command line
+
+def _fake_run(spec, params=True):
+    agent = types.SimpleNamespace(__name__="fake", deploy_spec=lambda p, c, h: dict(spec, metadata={"lr": h}))
+    return types.SimpleNamespace(agent=agent, config=None, hparams=1e-3, params={} if params else None,
+                                 record={}, fingerprint="abc123")
+
+
+def test_cli_with_a_stand_in_load_run(tmp_path, monkeypatch, capsys):
+    spec, _, _ = synth.make(kind="argmax", layernorm=True)
+    calls = []
+    monkeypatch.setattr(io, "load_run", lambda d, which: calls.append(which) or _fake_run(spec), raising=False)
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    out = tmp_path / "out"
+    assert export.main([str(run_dir), "--format", "numpy", "--which", "final", "--out", str(out), "--verify", "3000"]) == 0
+    text = capsys.readouterr().out
+    assert calls == ["final"] and "numpy: ok on 3,000 observations" in text
+    ctrl = deploy.Controller.load(out / "elbow_policy.npz")
+    assert ctrl.metadata["fingerprint"] == "abc123" and ctrl.metadata["which"] == "final" and ctrl.metadata["lr"] == 1e-3
+    monkeypatch.setattr(io, "load_run", lambda d, which: _fake_run(spec, params=False), raising=False)
+    assert export.main([str(run_dir), "--format", "c", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip() == f"error: the run in {str(run_dir)!r} has no best params"
+    monkeypatch.delattr(io, "load_run", raising=False)
+    assert export.main([str(run_dir), "--format", "c", "--out", str(out)]) == 2
+    assert "no io.load_run" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args, message", [
+    (["does/not/exist", "--format", "numpy", "--out", "x"], "error: run folder 'does/not/exist' does not exist"),
+    (["{run}", "--format", "tflite", "--out", "x"], "invalid choice: 'tflite'"),
+    (["{run}", "--format", "c", "--out", "x", "--verify", "-1"], "error: --verify must be >= 0, got -1"),
+])
+def test_cli_bad_input_is_one_line_exit_2(args, message, tmp_path):
+    args = [a.format(run=tmp_path) for a in args]
+    proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", *args], capture_output=True, text=True,
+                          cwd=tmp_path)
+    assert proc.returncode == 2
+    assert len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "x").exists()
+
+
+def _registry_ready() -> bool:
+    try:
+        from elbow_jax import agents
+
+        return hasattr(io, "load_run") and hasattr(agents.get("dqn"), "deploy_spec")
+    except (ImportError, AttributeError, KeyError, ValueError):
+        return False
+
+
+@pytest.mark.skipif(not _registry_ready(), reason="needs elbow_jax.io.load_run and the learners' deploy_spec "
+                                                  "(coordinator's registry, not there yet)")
+def test_cli_on_a_trained_run(tmp_path):
+    run = tmp_path / "run"
+    subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--no-plots",
+                    "--no-compare", "--out", str(run)], check=True, capture_output=True, cwd=ROOT)
+    formats = ["numpy", "onnx"] + (["c"] if find_c_compiler() else [])
+    for fmt in formats:
+        proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", str(run), "--format", fmt, "--out",
+                               str(tmp_path / "out"), "--verify", "5000"], capture_output=True, text=True, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr
+        assert f"{fmt}: ok on 5,000 observations" in proc.stdout
+    ctrl = deploy.Controller.load(tmp_path / "out" / "elbow_policy.npz")
+    assert ctrl.spec["learner"] == "dqn" and ctrl.obs_dim == 3 and ctrl.metadata["which"] == "best"
