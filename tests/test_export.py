@@ -119,6 +119,35 @@ def test_verify_reports_a_mismatch(tmp_path):
     assert "FAILED" in export.describe(r) and "first at obs" in export.describe(r)
 
 
+def _closed_loop_mste(act, params, key, n_steps):
+    """MSTE (rad²) of ``act(obs) -> torque (N·m)`` driving the env from ``reset(key)``, one Python step at a time
+    (the states after each step, as ``evaluate.metrics``)."""
+    from elbow_jax.env import ElbowEnv
+
+    env = ElbowEnv(params.max_actions)
+    step = jax.jit(lambda state, tau: env.step_torque(None, state, tau, params))
+    obs, state = jax.jit(env.reset)(key, params)
+    errors, torques = [], []
+    for _ in range(n_steps):
+        torques.append(np.float32(np.asarray(act(np.asarray(obs))).reshape(-1)[0]))
+        obs, state, *_ = step(state, torques[-1])
+        errors.append(float(obs[2]))
+    return float(np.mean(np.square(errors))), np.array(torques)
+
+
+def test_closed_loop_numpy_controller_gives_the_jax_mste():
+    from elbow_jax.env import EnvParams
+
+    spec, _, _ = synth.make(kind="argmax", layernorm=True, seed=8)
+    params, key = EnvParams(), jax.random.key(0)  # the paper scenario: θ_d = π/4 from rest, 300 steps
+    n = int(params.max_steps_in_episode)
+    mste_jax, tau_jax = _closed_loop_mste(jax.jit(export.jax_policy_from_spec(spec)), params, key, n)
+    mste_np, tau_np = _closed_loop_mste(deploy.Controller(spec), params, key, n)
+    assert np.ptp(tau_jax) >= 1.0 and mste_jax > 1e-3  # the policy acts, so a wrong torque changes the MSTE
+    np.testing.assert_array_equal(tau_np, tau_jax)
+    assert mste_np == mste_jax
+
+
 # --------------------------------------------------------------------------- command line
 
 def _fake_run(spec, params=True):
@@ -184,3 +213,10 @@ def test_cli_on_a_trained_run(tmp_path):
         assert f"{fmt}: ok on 5,000 observations" in proc.stdout
     ctrl = deploy.Controller.load(tmp_path / "out" / "elbow_policy.npz")
     assert ctrl.spec["learner"] == "dqn" and ctrl.obs_dim == 3 and ctrl.metadata["which"] == "best"
+    from elbow_jax import evaluate
+
+    policy, params = io.load_policy(run)  # the closed-loop check: the paper scenario, same MSTE
+    key = jax.random.key(0)
+    mste_jax = float(evaluate.metrics(jax.jit(lambda k: evaluate.rollout(policy, params, k))(key))["mste"])
+    mste_np, _ = _closed_loop_mste(ctrl, params, key, int(params.max_steps_in_episode))
+    assert mste_np == pytest.approx(mste_jax, rel=1e-6, abs=0)
