@@ -50,6 +50,7 @@ from elbow_jax.references import Constant, MinimumJerk
 
 CONTROLLERS = ("dqn", "optimum", "lqr", "pid", "computed_torque")
 PAPER_MSTE = 0.0021  # rad², the paper's reported figure
+TRAJOPT_TAIL_STEPS = 100  # planned past the horizon: no end-of-episode relaxation
 
 TABLE_COLUMNS = (
     ("mste", "MSTE (rad²)"),
@@ -79,8 +80,9 @@ def target_angle(params: EnvParams) -> float:
 
 
 def reference_policies(params: EnvParams, gamma: float = 0.99, grid: ctl.Grid = ctl.Grid(),
-                       model: ElbowParams | None = None, quantize: bool = True) -> dict[str, Policy]:
-    """``optimum``, ``lqr``, ``pid``, ``computed_torque`` for the MDP ``params``.
+                       model: ElbowParams | None = None, quantize: bool = True,
+                       trajopt: bool = False) -> dict[str, Policy]:
+    """``optimum``, ``lqr``, ``pid``, ``computed_torque`` (and ``trajopt``) for the MDP ``params``.
 
     Each uses ``model`` (default ``params.physics``) as its arm. The optimum is
     the greedy policy of :func:`~elbow_jax.controllers.value_iteration` on
@@ -88,6 +90,9 @@ def reference_policies(params: EnvParams, gamma: float = 0.99, grid: ctl.Grid = 
     :class:`~elbow_jax.references.Constant` reference and is left out
     otherwise. With ``quantize`` the other three are rounded to the nearest of
     the ``n_actions`` levels; they are always limited to ``±torque_max``.
+    ``trajopt`` adds the open-loop continuous-torque optimum of the same
+    discounted cost (:func:`elbow_jax.trajopt.optimize`, with a tail so the hold
+    is that of the infinite-horizon MDP): the yardstick of continuous learners.
     """
     model = params.physics if model is None else model
     wrap = ctl.quantized if quantize else ctl.saturated
@@ -97,6 +102,11 @@ def reference_policies(params: EnvParams, gamma: float = 0.99, grid: ctl.Grid = 
     out["lqr"] = wrap(ctl.lqr(params, gamma, model))
     out["pid"] = wrap(ctl.pid(ctl.pid_gains(ctl.PID_POLE, target_angle(params), model), model))
     out["computed_torque"] = wrap(ctl.computed_torque(model=model))
+    if trajopt:
+        from elbow_jax import trajopt as trajopt_mod
+
+        plan = trajopt_mod.optimize(params.replace(physics=model), gamma, tail_steps=TRAJOPT_TAIL_STEPS)
+        out["trajopt"] = trajopt_mod.open_loop(plan.torque)
     return out
 
 

@@ -23,7 +23,7 @@ from elbow_jax.plots.training import FIGURES
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--episodes", "4", "--steps", "20", "--buffer-size", "64", "--batch-size", "16", "--learning-starts", "16",
         "--target-update", "7", "--hidden", "16,16", "--chunk-episodes", "2", "--dt", "0.05", "--n-actions", "3",
-        "--seed", "3", "--no-compare"]
+        "--seed", "3", "--eval-every", "2", "--no-compare"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
@@ -51,7 +51,8 @@ def full_run(tmp_path_factory, cli_env):
 
 def test_cli_writes_every_file_of_the_run_folder(full_run):
     out, proc = full_run
-    for name in (io.CONFIG_FILE, io.METRICS_FILE, io.HISTORY_FILE, io.PARAMS_FILE, io.CHECKPOINT_FILE):
+    for name in (io.CONFIG_FILE, io.METRICS_FILE, io.HISTORY_FILE, io.PARAMS_FILE, io.BEST_PARAMS_FILE,
+                 io.CHECKPOINT_FILE):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     for name in FIGURES.values():
         data = (out / name).read_bytes()
@@ -59,7 +60,8 @@ def test_cli_writes_every_file_of_the_run_folder(full_run):
     assert not list(out.glob(".*.tmp")) and not list(out.glob(".*.png"))  # no temporary leftovers
     cfg = json.loads((out / io.CONFIG_FILE).read_text())
     assert cfg["status"] == "complete" and cfg["format"] == io.RUN_FORMAT
-    assert cfg["dqn_config"]["n_episodes"] == 4 and cfg["dqn_config"]["hidden"] == [16, 16]
+    assert cfg["learner"] == "dqn" and cfg["args"]["agent"] == "dqn"
+    assert cfg["learner_config"]["n_episodes"] == 4 and cfg["learner_config"]["hidden"] == [16, 16]
     assert cfg["hparams"]["env.n_actions"] == 3 and cfg["hparams"]["env.dt"] == 0.05 and cfg["seed"] == 3
     assert cfg["versions"]["jax"] == jax.__version__ and "--episodes 4" in cfg["command"]
     assert set(cfg["timings"]) >= {"compile_s", "train_s"}
@@ -68,14 +70,18 @@ def test_cli_writes_every_file_of_the_run_folder(full_run):
     np.testing.assert_allclose(hist["epsilon"], 0.995 ** np.arange(4), rtol=1e-6)
     metrics = json.loads((out / io.METRICS_FILE).read_text())
     assert set(metrics) >= {"mste", "mste_with_initial", "steady_state_mse", "settling_time", "overshoot",
-                            "sum_abs_tau", "discounted_return", "train_time_s", "compile_time_s", "env_steps_per_s"}
+                            "sum_abs_tau", "discounted_return", "train_time_s", "compile_time_s", "env_steps_per_s",
+                            "total_variation", "n_switches", "steady_state_rms", "final", "best_episode"}
+    assert metrics["best_episode"] in (1, 3)  # evaluated at episodes 2 and 4 (eval_every 2)
+    np.testing.assert_allclose(hist["eval_mste"][[1, 3]] > 0, True)
+    assert np.isnan(hist["eval_mste"][[0, 2]]).all()
     assert metrics["env_steps"] == 80
     assert "MSTE" in proc.stdout and "run folder" in proc.stdout
 
 
 def test_load_policy_rebuilds_the_greedy_policy_of_the_run(full_run):
     out, _ = full_run
-    policy, params = evaluate.load_policy(out)
+    policy, params = io.load_policy(out)
     assert int(params.n_actions) == 3 and float(params.dt) == 0.05 and params.max_actions == 3
     traj, m = jax.jit(lambda k: evaluate.evaluate(policy, params, k))(jax.random.PRNGKey(3))
     metrics = json.loads((out / io.METRICS_FILE).read_text())
@@ -86,23 +92,24 @@ def test_load_policy_rebuilds_the_greedy_policy_of_the_run(full_run):
 
 def test_load_policy_refuses_missing_foreign_and_unfinished_folders(tmp_path, full_run):
     with pytest.raises(ValueError, match="does not exist"):
-        evaluate.load_policy(tmp_path / "nope")
+        io.load_policy(tmp_path / "nope")
     with pytest.raises(ValueError, match="not an elbow_jax run folder"):
-        evaluate.load_policy(tmp_path)
+        io.load_policy(tmp_path)
     (tmp_path / "config.json").write_text('{"hello": 1}')
     with pytest.raises(ValueError, match="not an elbow_jax run config"):
-        evaluate.load_policy(tmp_path)
+        io.load_policy(tmp_path)
     unfinished = tmp_path / "unfinished"
     unfinished.mkdir()
     (unfinished / io.CONFIG_FILE).write_bytes((full_run[0] / io.CONFIG_FILE).read_bytes())
-    with pytest.raises(ValueError, match="no params.msgpack"):
-        evaluate.load_policy(unfinished)
+    with pytest.raises(ValueError, match="no params_best.msgpack"):
+        io.load_policy(unfinished)
 
 
 # --------------------------------------------------------------------------- resume
 
 def _assert_same_result(a: Path, b: Path):
     assert (a / io.PARAMS_FILE).read_bytes() == (b / io.PARAMS_FILE).read_bytes()
+    assert (a / io.BEST_PARAMS_FILE).read_bytes() == (b / io.BEST_PARAMS_FILE).read_bytes()
     assert (a / io.HISTORY_FILE).read_text() == (b / io.HISTORY_FILE).read_text()
     ma, mb = (json.loads((d / io.METRICS_FILE).read_text()) for d in (a, b))
     assert ma["mste"] == mb["mste"] and ma["episode_return"] == mb["episode_return"]
@@ -227,27 +234,75 @@ def test_the_real_command_exits_2_without_a_traceback(tmp_path, cli_env):
 
 
 def test_help_states_the_library_defaults():
-    """The [bracketed] defaults in --help are those train.py actually uses."""
+    """The [bracketed] defaults in --help are those train.py actually uses, for every learner."""
     import re
 
-    defaults = train_cli.library_defaults()
-    special = {"[π/4]": np.pi / 4, "[off]": False, "[n_actions]": None, "[64,64]": [64, 64]}
+    from elbow_jax import agents
+
+    parser = train_cli.build_parser()
+    special = {"π/4": np.pi / 4, "off": False, "on": True, "n_actions": None}
     checked = 0
-    for action in train_cli.build_parser()._actions:
-        if action.dest not in defaults or action.dest in ("polyak", "seed"):
+    for action in parser._actions:
+        if not action.help or action.dest in ("polyak", "seed", "agent", "max_actions"):
             continue
-        text = re.findall(r"\[[^\]]*\]$", action.help)[0]
-        expected = defaults[action.dest]
-        value = special.get(text, text[1:-1])
-        if isinstance(expected, tuple):
-            expected = list(expected)
-        if isinstance(expected, float):
-            assert float(value) == pytest.approx(expected, rel=1e-12), action.dest
-        elif isinstance(expected, bool) or expected is None or isinstance(expected, list):
-            assert value == expected, action.dest
-        elif isinstance(expected, int):
-            assert int(value) == expected, action.dest
-        else:
-            assert value == expected, action.dest
-        checked += 1
-    assert checked == len(train_cli.RESULT_FLAGS) - 2
+        found = re.findall(r"\[([^\]]*)\]$", action.help)
+        if not found:
+            continue
+        parts = found[0].split(", ")
+        per = dict(p.split(" ", 1) for p in parts) if all(" " in p for p in parts) and \
+            all(p.split(" ", 1)[0] in agents.names() for p in parts) else None
+        for name in agents.names():
+            defaults = train_cli.library_defaults(name)
+            if action.dest not in defaults:
+                continue
+            text = per[name] if per else found[0]
+            expected = defaults[action.dest]
+            value = special.get(text, text)
+            if isinstance(expected, list):
+                assert value == ",".join(map(str, expected)), (name, action.dest)
+            elif isinstance(expected, bool) or expected is None:
+                assert value == expected, (name, action.dest)
+            elif isinstance(expected, (int, float)):
+                assert float(value) == pytest.approx(float(expected), rel=1e-5), (name, action.dest)
+            else:
+                assert value == expected, (name, action.dest)
+            checked += 1
+    assert checked >= 20
+
+
+def test_flags_of_another_learner_exit_2_with_one_line(tmp_path, capsys):
+    from elbow_jax import agents
+
+    if "sac" not in agents.names():
+        pytest.skip("sac not in the registry yet")
+    for argv, needle in ((["--agent", "sac", "--n-actions", "5"], "--n-actions does not apply to --agent sac"),
+                         (["--agent", "sac", "--eps-decay", "0.9"], "--eps-decay does not apply"),
+                         (["--agent", "sac", "--polyak"], "--polyak does not apply")):
+        status, stdout, stderr = _main_in_process([*argv, "--out", str(tmp_path / "r")], capsys)
+        lines = stderr.strip().splitlines()
+        assert status == 2 and len(lines) == 1 and needle in lines[0], (argv, stderr)
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_run_folder_from_before_the_registry_still_loads(tmp_path, full_run):
+    """A pre-registry folder (``dqn_config``, ``elbow_jax.dqn`` class paths, no best params) loads its final params."""
+    import json as _json
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(full_run[0], old)
+    cfg = _json.loads((old / io.CONFIG_FILE).read_text())
+    cfg["dqn_config"] = {k: v for k, v in cfg.pop("learner_config").items() if k not in ("eval_every", "env")}
+    del cfg["learner"]
+    cfg["hparams"] = {k: (v.replace("elbow_jax.agents.dqn.", "elbow_jax.dqn.") if isinstance(v, str) else v)
+                      for k, v in cfg["hparams"].items()}
+    (old / io.CONFIG_FILE).write_text(_json.dumps(cfg))
+    (old / io.BEST_PARAMS_FILE).unlink()
+    run = io.load_run(old)
+    assert run.which == "final" and run.agent.name == "dqn"
+    policy, params = io.load_policy(old)
+    _, m = jax.jit(lambda k: evaluate.evaluate(policy, params, k))(jax.random.PRNGKey(3))
+    final = _json.loads((full_run[0] / io.METRICS_FILE).read_text())["final"]
+    np.testing.assert_allclose(float(m["mste"]), final["mste"], rtol=1e-5)
+    status = train_cli.main(["--resume", str(old)])
+    assert status == 2

@@ -1,7 +1,7 @@
 """The paper's five training figures: learning curve, angle tracking, torque signal, tracking error, loss.
 
-Each function takes the per-episode ``history`` of :func:`elbow_jax.agents.dqn.make_train`
-or a greedy ``traj`` of :func:`elbow_jax.evaluate.rollout` and writes one PNG
+Each function takes the per-episode ``history`` of any learner's ``make_train``
+(:mod:`elbow_jax.agents`) or a greedy ``traj`` of :func:`elbow_jax.evaluate.rollout` and writes one PNG
 (atomically: temporary name, then rename). :func:`write_all` writes all five.
 """
 
@@ -36,8 +36,8 @@ def _moving_average(x, window: int):
     return out
 
 
-def learning_curve(history: dict, path, window: int = 10, dpi: int = 100) -> Path:
-    """Episode return (sum of -αe² - βτ² over the episode) against episode, with a moving mean."""
+def learning_curve(history: dict, path, window: int = 10, dpi: int = 100, learner: str = "dqn") -> Path:
+    """Training episode return (sum of -αe² - βτ² over the episode) and the in-scan greedy evaluations."""
     ret = np.asarray(history["episode_return"], dtype=np.float64)
     ep = np.arange(1, len(ret) + 1)
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -45,6 +45,10 @@ def learning_curve(history: dict, path, window: int = 10, dpi: int = 100) -> Pat
     if len(ret) >= 2:
         w = max(1, min(window, len(ret)))
         ax.plot(ep, _moving_average(ret, w), color="tab:blue", lw=2, label=f"{w}-episode mean")
+    if "eval_return" in history:
+        ev = np.asarray(history["eval_return"], dtype=np.float64)
+        ok = np.isfinite(ev)
+        ax.plot(ep[ok], ev[ok], "o", color="tab:orange", ms=3, label="greedy evaluation")
     handles = ax.get_legend_handles_labels()[0]
     if "epsilon" in history:
         ax2 = ax.twinx()
@@ -54,19 +58,19 @@ def learning_curve(history: dict, path, window: int = 10, dpi: int = 100) -> Pat
         ax2.set_ylim(0, 1.05)
     ax.set_xlabel("episode")
     ax.set_ylabel("return Σ(−αe² − βτ²) (–)")
-    ax.set_title("Learning curve: training episode return (ε-greedy)")
+    ax.set_title(f"Learning curve ({learner}): training return and greedy evaluations")
     ax.grid(alpha=0.3)
     ax.legend(handles=handles, loc="lower center")
     fig.tight_layout()
     return _save(fig, path, dpi)
 
 
-def angle_tracking(traj: dict, path, dpi: int = 100) -> Path:
+def angle_tracking(traj: dict, path, dpi: int = 100, learner: str = "dqn") -> Path:
     """Joint angle θ(t) of the greedy policy against the desired θ_d(t), in rad."""
     t = np.asarray(traj["time"])
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(t, np.asarray(traj["theta_d"]), color="k", ls="--", lw=1.5, label="desired θ_d")
-    ax.plot(t, np.asarray(traj["theta"]), color="tab:blue", lw=2, label="actual θ (greedy DQN)")
+    ax.plot(t, np.asarray(traj["theta"]), color="tab:blue", lw=2, label=f"actual θ (greedy {learner})")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("joint angle (rad)")
     ax.set_title("Angle tracking: greedy policy after training")
@@ -111,35 +115,42 @@ def tracking_error(traj: dict, path, dpi: int = 100) -> Path:
 
 
 def training_loss(history: dict, path, window: int = 10, dpi: int = 100) -> Path:
-    """Mean TD loss per episode (log scale); episodes before learning starts have none."""
-    loss = np.asarray(history["loss"], dtype=np.float64)
-    ep = np.arange(1, len(loss) + 1)
+    """Every ``*loss`` of the history per episode (log scale of |loss|); episodes before learning have none."""
+    keys = sorted(k for k in history if k.endswith("loss"))
     fig, ax = plt.subplots(figsize=(7, 4))
-    ok = np.isfinite(loss) & (loss > 0)
-    if ok.any():
-        ax.plot(ep[ok], loss[ok], color="tab:green", alpha=0.45, lw=1, label="mean loss per episode")
-        if ok.sum() >= 2:
-            w = max(1, min(window, int(ok.sum())))
-            ax.plot(ep[ok], _moving_average(loss[ok], w), color="tab:green", lw=2, label=f"{w}-episode mean")
+    n = max((len(np.asarray(history[k])) for k in keys), default=1)
+    plotted = False
+    for k, color in zip(keys, ("tab:green", "tab:red", "tab:purple", "tab:brown")):
+        loss = np.abs(np.asarray(history[k], dtype=np.float64))
+        ep = np.arange(1, len(loss) + 1)
+        ok = np.isfinite(loss) & (loss > 0)
+        if ok.any():
+            plotted = True
+            ax.plot(ep[ok], loss[ok], color=color, alpha=0.35, lw=1, label=f"{k} per episode")
+            if ok.sum() >= 2:
+                w = max(1, min(window, int(ok.sum())))
+                ax.plot(ep[ok], _moving_average(loss[ok], w), color=color, lw=2, label=f"{k}, {w}-episode mean")
+    if plotted:
         ax.set_yscale("log")
-        ax.legend(loc="upper right")
+        ax.legend(loc="upper right", fontsize=8)
     else:
         ax.text(0.5, 0.5, "no gradient steps yet", ha="center", va="center", transform=ax.transAxes)
-    ax.set_xlim(0.5, max(len(loss), 1) + 0.5)
+    ax.set_xlim(0.5, n + 0.5)
     ax.set_xlabel("episode")
-    ax.set_ylabel("TD loss, mean over the episode (–)")
-    ax.set_title("Training loss: mean TD loss per episode")
+    ax.set_ylabel("|loss|, mean over the episode (–)")
+    ax.set_title("Training loss: mean loss per episode")
     ax.grid(alpha=0.3, which="both")
     fig.tight_layout()
     return _save(fig, path, dpi)
 
 
-def write_all(history: dict, traj: dict, out_dir, torque_max: float | None = None, dpi: int = 100) -> dict:
+def write_all(history: dict, traj: dict, out_dir, torque_max: float | None = None, learner: str = "dqn",
+              dpi: int = 100) -> dict:
     """Write the five figures into ``out_dir``; return ``{name: path}``."""
     out_dir = Path(out_dir)
     return {
-        "learning_curve": learning_curve(history, out_dir / FIGURES["learning_curve"], dpi=dpi),
-        "angle_tracking": angle_tracking(traj, out_dir / FIGURES["angle_tracking"], dpi=dpi),
+        "learning_curve": learning_curve(history, out_dir / FIGURES["learning_curve"], dpi=dpi, learner=learner),
+        "angle_tracking": angle_tracking(traj, out_dir / FIGURES["angle_tracking"], dpi=dpi, learner=learner),
         "torque_signal": torque_signal(traj, out_dir / FIGURES["torque_signal"], torque_max, dpi=dpi),
         "tracking_error": tracking_error(traj, out_dir / FIGURES["tracking_error"], dpi=dpi),
         "training_loss": training_loss(history, out_dir / FIGURES["training_loss"], dpi=dpi),
