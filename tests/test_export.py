@@ -65,6 +65,13 @@ def test_onnx_matches_reference(case, tmp_path):
     _check(export.verify(spec, [path], n=N, seed=3), spec["head"]["kind"])
 
 
+def test_onnx_without_jax2onnx_says_what_to_install(tmp_path, monkeypatch):
+    monkeypatch.setitem(sys.modules, "jax2onnx", None)  # import jax2onnx now raises ImportError
+    with pytest.raises(RuntimeError, match=r"pip install -e '\.\[deploy\]'"):
+        export.to_onnx(synth.make()[0], tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
 C_CASES = {"argmax_layernorm": dict(kind="argmax", layernorm=True),
            "argmax_2d": dict(kind="argmax", action_dim=2, seed=3, normalize=False),
            "tanh_1d_256": dict(kind="tanh", hidden=(256, 256), seed=1),
@@ -176,17 +183,25 @@ def test_cli_with_a_stand_in_load_run(tmp_path, monkeypatch, capsys):
     assert "no io.load_run" in capsys.readouterr().err
 
 
+def test_cli_missing_folder_is_one_line_exit_2(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", "does/not/exist", "--format", "numpy", "--out",
+                           "x"], capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr == "error: run folder 'does/not/exist' does not exist\n"
+    assert not (tmp_path / "x").exists()
+
+
 @pytest.mark.parametrize("args, message", [
-    (["does/not/exist", "--format", "numpy", "--out", "x"], "error: run folder 'does/not/exist' does not exist"),
-    (["{run}", "--format", "tflite", "--out", "x"], "invalid choice: 'tflite'"),
-    (["{run}", "--format", "c", "--out", "x", "--verify", "-1"], "error: --verify must be >= 0, got -1"),
+    (["--format", "tflite"], "argument --format: invalid choice: 'tflite'"),
+    (["--format", "c", "--verify", "-1"], "error: --verify must be >= 0, got -1"),
 ])
-def test_cli_bad_input_is_one_line_exit_2(args, message, tmp_path):
-    args = [a.format(run=tmp_path) for a in args]
-    proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", *args], capture_output=True, text=True,
-                          cwd=tmp_path)
-    assert proc.returncode == 2
-    assert len(proc.stderr.strip().splitlines()) == 1 and message in proc.stderr and "Traceback" not in proc.stderr
+def test_cli_bad_flags_are_one_line_exit_2(args, message, tmp_path, capsys):
+    try:
+        rc = export.main([str(tmp_path), "--out", str(tmp_path / "x"), *args])
+    except SystemExit as exc:
+        rc = exc.code
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and message in err
     assert not (tmp_path / "x").exists()
 
 
