@@ -1,5 +1,6 @@
 """Export a controller spec (:mod:`elbow_jax.deploy`) to NumPy, ONNX or C, and verify it against JAX.
 
+- :func:`mlp_layers`: the spec's ``layers`` from a flax MLP parameter tree (for the learners' ``deploy_spec``).
 - :func:`jax_policy_from_spec`: the reference, a pure ``jnp`` function ``obs (..., obs_dim) -> torque (..., action_dim)``
   (N·m) with the guard rails of the spec (fault -> 0 N·m, clamp).
 - :func:`to_numpy`, :func:`to_onnx`, :func:`to_c`: write ``<out_dir>/<name>.npz | .onnx | .c + .h`` (atomically).
@@ -32,6 +33,30 @@ from elbow_jax.export_c import c_sources, compile_c, find_c_compiler
 FORMATS = ("numpy", "onnx", "c")
 CONTINUOUS_TOL_NM = 1e-5
 TIE_REL = 1e-6
+
+
+# --------------------------------------------------------------------------- building specs
+
+def mlp_layers(tree, activation: str = "relu", eps: float = 1e-6) -> list[dict]:
+    """The spec ``layers`` of a flax MLP parameter tree (``elbow_jax.agents.networks.MLP``'s layout).
+
+    ``tree``: ``{"Dense_0", ..., "Dense_k"}`` with ``kernel`` (in, out) and ``bias``, plus ``LayerNorm_i`` (``scale``,
+    ``bias``; epsilon ``eps``, flax's default) applied after ``Dense_i``; optionally under ``"params"``.
+    ``activation`` follows every layer but the last (the head, ``"none"``).
+    """
+    tree = tree.get("params", tree)
+    n = sum(1 for k in tree if k.startswith("Dense_"))
+    if n == 0 or any(f"Dense_{i}" not in tree for i in range(n)):
+        raise ValueError(f"not an MLP parameter tree (keys {sorted(tree)})")
+    layers = []
+    for i in range(n):
+        ln = tree.get(f"LayerNorm_{i}")
+        layers.append({"W": np.asarray(tree[f"Dense_{i}"]["kernel"], np.float32),
+                       "b": np.asarray(tree[f"Dense_{i}"]["bias"], np.float32),
+                       "layernorm": None if ln is None else {"scale": np.asarray(ln["scale"], np.float32),
+                                                             "bias": np.asarray(ln["bias"], np.float32), "eps": eps},
+                       "activation": "none" if i == n - 1 else activation})
+    return layers
 
 
 # --------------------------------------------------------------------------- the JAX reference

@@ -34,6 +34,25 @@ def test_reference_is_the_flax_network(kw):
     np.testing.assert_array_equal(tau, levels[want[:, :9].argmax(1)])
 
 
+@pytest.mark.parametrize("layernorm, activation", [(True, "relu"), (False, "tanh")])
+def test_mlp_layers_of_the_learners_network(layernorm, activation):
+    from elbow_jax.agents.networks import MLP
+
+    net = MLP(hidden=(32, 16), n_outputs=5, activation=activation, layernorm=layernorm)
+    tree = jax.tree.map(lambda p: p + 0.1, net.init(jax.random.key(1), np.zeros(3, np.float32)))  # ln bias != 0
+    spec, _, _ = synth.make(kind="argmax", normalize=False)
+    spec.update(layers=export.mlp_layers(tree, activation), head={"kind": "argmax", "n_valid": 5,
+                                                                 "levels_Nm": np.linspace(-4, 4, 5)[:, None]})
+    assert [la["activation"] for la in spec["layers"]] == [activation, activation, "none"]
+    assert (spec["layers"][0]["layernorm"] is not None) == layernorm
+    obs = synth.uniform_obs(2_048)
+    np.testing.assert_allclose(np.asarray(export.jax_outputs_from_spec(spec)(obs)), np.asarray(net.apply(tree, obs)),
+                               rtol=0, atol=2e-6)
+    np.testing.assert_allclose(deploy.Controller(spec).outputs(obs), np.asarray(net.apply(tree, obs)), rtol=0, atol=1e-5)
+    with pytest.raises(ValueError, match="not an MLP"):
+        export.mlp_layers({"params": {"Conv_0": {}}})
+
+
 def _check(results, kind):
     assert len(results) == 1
     r = results[0]
