@@ -338,6 +338,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     if args.verify < 0:
         return _fail(f"--verify must be >= 0, got {args.verify}")
+    if not args.name.isidentifier():
+        return _fail(f"--name must be a C identifier (letters, digits, _), got {args.name!r}")
     if not Path(args.run_dir).is_dir():
         return _fail(f"run folder {args.run_dir!r} does not exist")
     try:

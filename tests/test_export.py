@@ -213,6 +213,7 @@ def test_cli_missing_folder_is_one_line_exit_2(tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["--format", "tflite"], "argument --format: invalid choice: 'tflite'"),
     (["--format", "c", "--verify", "-1"], "error: --verify must be >= 0, got -1"),
+    (["--format", "numpy", "--name", "../up"], "error: --name must be a C identifier"),
 ])
 def test_cli_bad_flags_are_one_line_exit_2(args, message, tmp_path, capsys):
     try:
