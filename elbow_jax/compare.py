@@ -1,4 +1,4 @@
-"""The DQN against classical control and the exact optimum of its MDP: tables, plots, robustness.
+"""A learned policy against classical control and the exact optimum of its MDP: tables, plots, robustness.
 
 Library (``train.py`` calls :func:`compare` and :func:`format_table`)::
 
@@ -13,8 +13,12 @@ Command line::
     python -m elbow_jax.compare --paper-context               # the paper's 0.0021 rad² in context
 
 Without ``--run`` the paper-config DQN (``DQNConfig()``, ``make_hparams``) is
-trained first. With ``--run DIR`` the policy and MDP of a ``train.py`` run
-folder are loaded with :func:`elbow_jax.evaluate.load_policy`. Files written to
+trained first. With ``--run DIR`` the policy (best parameters unless
+``--which final``) and MDP of a ``train.py`` run folder of any learner are
+loaded with :func:`elbow_jax.io.load_run`; a continuous learner meets the
+classical controllers unquantized and the ``trajopt`` row, the
+continuous-torque optimum. ``--suite rehab`` runs the held-out rehabilitation
+suite (:mod:`elbow_jax.rehab`) on the run instead. Files written to
 ``--out`` (default ``runs/compare``): ``comparison.csv``/``.md``,
 ``tracking.png``, ``robustness.csv``/``.md``, ``robustness.png`` (or
 ``grid_study.*``, ``paper_context.*``).
@@ -30,15 +34,13 @@ from __future__ import annotations
 
 import argparse
 import csv
-import dataclasses
 import math
 import os
 import sys
 import time
-from typing import Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from elbow_jax import controllers as ctl
@@ -46,7 +48,7 @@ from elbow_jax import evaluate
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams
 from elbow_jax.evaluate import DEFAULT_BAND_RAD, Policy
-from elbow_jax.references import Constant, MinimumJerk
+from elbow_jax.references import Constant
 
 CONTROLLERS = ("dqn", "optimum", "lqr", "pid", "computed_torque")
 PAPER_MSTE = 0.0021  # rad², the paper's reported figure
@@ -186,179 +188,16 @@ def write_text(text: str, path: str) -> str:
     return path
 
 
-# --------------------------------------------------------------------------- robustness
-
-@dataclasses.dataclass(frozen=True)
-class Disturbance:
-    """External torque the controller does not see: ``kind`` "step" (``amplitude`` N·m from
-    ``t_on`` s on) or "sine" (``amplitude·sin(2π (t - t_on)/period)`` from ``t_on`` on)."""
-
-    amplitude: float = 1.0
-    t_on: float = 3.0
-    kind: str = "step"
-    period: float = 1.0
-
-    def __call__(self, t, amplitude=None):
-        amp = self.amplitude if amplitude is None else amplitude
-        on = (t >= self.t_on).astype(jnp.result_type(float))
-        if self.kind == "sine":
-            return amp * on * jnp.sin(2.0 * jnp.pi * (t - self.t_on) / self.period)
-        return amp * on
+_STUDIES = ("Disturbance", "sample_patients", "robustness", "grid_study", "paper_context", "_crossing",
+            "_population_metrics")
 
 
-def sample_patients(key, nominal: ElbowParams = ElbowParams(), n: int = 1000, spread: float = 0.3) -> ElbowParams:
-    """``n`` patients: inertia, damping, mass and length each ``nominal·U(1 - spread, 1 + spread)``, same g."""
-    u = jax.random.uniform(key, (4, n), minval=1.0 - spread, maxval=1.0 + spread)
-    return ElbowParams(inertia=nominal.inertia * u[0], damping=nominal.damping * u[1], mass=nominal.mass * u[2],
-                       length=nominal.length * u[3], gravity=jnp.full((n,), nominal.gravity))
+def __getattr__(name):  # the studies live in elbow_jax.studies (they import this module)
+    if name in _STUDIES:
+        from elbow_jax import studies
 
-
-def _population_metrics(policy: Policy, params: EnvParams, physics: ElbowParams, amplitudes, disturbance,
-                        key, gamma, band):
-    """Per-patient MSTE and mean e² over t >= t_on, vmapped over (patient, disturbance amplitude)."""
-
-    def one(phys, amp):
-        p = params.replace(physics=phys)
-        traj = evaluate.rollout(policy, p, key, disturbance=lambda t: disturbance(t, amp))
-        m = evaluate.metrics(traj, gamma, band)
-        late = (traj["time"] >= disturbance.t_on) & (jnp.arange(traj["time"].shape[0]) > 0)
-        tail = jnp.sum(jnp.where(late, traj["error"] ** 2, 0.0)) / jnp.maximum(jnp.sum(late), 1)
-        return m["mste"], tail
-
-    return jax.jit(jax.vmap(one))(physics, amplitudes)
-
-
-def robustness(policies: Mapping[str, Policy], params: EnvParams, key=None, n_patients: int = 1000,
-               spread: float = 0.3, disturbance: Disturbance = Disturbance(), gamma: float = 0.99,
-               band: float = DEFAULT_BAND_RAD) -> tuple[list[dict], dict]:
-    """Median and 95th percentile of MSTE over patients and under an unseen torque disturbance.
-
-    Scenarios: ``nominal + disturbance`` (the nominal arm, ``disturbance``),
-    ``patients`` (``n_patients`` from :func:`sample_patients` around
-    ``params.physics``), ``patients + disturbance``. Each policy keeps its own
-    (nominal) model. ``tail_mse`` is the mean e² over the states at
-    ``t >= disturbance.t_on``. Returns ``(rows, samples)`` with
-    ``samples[scenario][controller]`` a dict of per-patient ``mste`` and ``tail_mse`` arrays.
-    """
-    key = jax.random.PRNGKey(0) if key is None else key
-    k_pat, k_reset = jax.random.split(key)
-    patients = sample_patients(k_pat, params.physics, n_patients, spread)
-    nominal = jax.tree.map(lambda a: jnp.asarray(a)[None], params.physics)
-    physics = jax.tree.map(lambda a, b: jnp.concatenate([a, b, b]), nominal, patients)
-    amp = float(disturbance.amplitude)
-    amplitudes = jnp.concatenate([jnp.full((1,), amp), jnp.zeros(n_patients), jnp.full((n_patients,), amp)])
-    slices = {"nominal + disturbance": slice(0, 1), "patients": slice(1, 1 + n_patients),
-              "patients + disturbance": slice(1 + n_patients, 1 + 2 * n_patients)}
-    rows, samples = [], {s: {} for s in slices}
-    for name, policy in policies.items():
-        mste, tail = (np.asarray(a) for a in _population_metrics(policy, params, physics, amplitudes,
-                                                               disturbance, k_reset, gamma, band))
-        for scen, sl in slices.items():
-            samples[scen][name] = {"mste": mste[sl], "tail_mse": tail[sl]}
-            rows.append({"controller": name, "scenario": scen,
-                         "mste_median": float(np.median(mste[sl])), "mste_p95": float(np.percentile(mste[sl], 95)),
-                         "tail_mse_median": float(np.median(tail[sl])),
-                         "tail_mse_p95": float(np.percentile(tail[sl], 95))})
-    return rows, samples
-
-
-# --------------------------------------------------------------------------- grid study and paper context
-
-def grid_study(params: EnvParams = EnvParams(), sizes: Sequence[int] = (51, 101, 201, 401), gamma: float = 0.99,
-               grid: ctl.Grid = ctl.Grid(), key=None) -> list[dict]:
-    """Value iteration at ``sizes`` points per axis: its iterations, residual, V(x0) and the greedy episode.
-
-    ``v_x0`` is the interpolated V at the initial state (infinite-horizon
-    discounted value); the rollout columns are of the 300-step episode.
-    """
-    rows = []
-    x0 = jnp.asarray([params.theta0_low, params.theta_dot0_low])
-    for n in sizes:
-        t0 = time.perf_counter()
-        sol = ctl.value_iteration(params, dataclasses.replace(grid, n_theta=n, n_theta_dot=n), gamma)
-        sol.v.block_until_ready()
-        seconds = time.perf_counter() - t0
-        v0 = float(ctl.value_at(sol, x0))
-        (_, m), = evaluate_policies({"optimum": ctl.optimum_policy(sol)}, params, key, gamma).values()
-        rows.append({"points_per_axis": n, "sweeps": int(sol.n_iter), "residual": float(sol.residual),
-                     "v_x0": v0, "mste": m["mste"], "steady_state_mse": m["steady_state_mse"],
-                     "settling_time": m["settling_time"], "discounted_return": m["discounted_return"],
-                     "solve_s": seconds})
-    return rows
-
-
-def _crossing(xs, ys, level=PAPER_MSTE) -> float:
-    """First ``x`` where the (log-log interpolated) decreasing ``ys`` reaches ``level``; NaN if never."""
-    for i in range(1, len(xs)):
-        if ys[i - 1] > level >= ys[i]:
-            lx0, lx1, ly0, ly1 = np.log([xs[i - 1], xs[i], ys[i - 1], ys[i]])
-            return float(np.exp(lx0 + (np.log(level) - ly0) * (lx1 - lx0) / (ly1 - ly0)))
-    return float("nan")
-
-
-def paper_context(params: EnvParams = EnvParams(), gamma: float = 0.99, grid: ctl.Grid = ctl.Grid(),
-                  quick: bool = False, log: Callable[[str], None] = lambda s: None) -> list[dict]:
-    """Where the paper's MSTE of 0.0021 rad² is reachable: rows ``condition, setting, value_rad2, note``.
-
-    ``floor`` values are :func:`~elbow_jax.controllers.mste_floor` (any
-    controller, continuous torque, open loop from the initial state);
-    ``optimum`` values are the value-iteration policy on the DQN's levels.
-    Thresholds are log-log interpolations between the swept settings.
-    """
-    rows: list[dict] = []
-
-    def add(condition, setting, value, note=""):
-        rows.append({"condition": condition, "setting": setting, "value_rad2": float(value), "note": note})
-        log(f"{condition:<38} {setting:<32} {value:.6g}  {note}")
-
-    n = int(params.max_steps_in_episode)
-    floor, _ = ctl.mste_floor(params)
-    add("defaults, from rest", f"dt={params.dt}, ±{params.torque_max} N·m, T={n}", floor,
-        "floor: no controller can go lower")
-    sol = ctl.value_iteration(params, grid, gamma)
-    res = evaluate_policies({"optimum": ctl.optimum_policy(sol)}, params, None, gamma)
-    traj, m = res["optimum"]
-    add("defaults, from rest", "exact optimum (VI), 11 levels", m["mste"], "what the optimum reaches")
-    add("defaults, from rest", "exact optimum, mean incl. e_0", m["mste_with_initial"], "k = 0..T")
-    add("excluding the transient", "optimum, after settling (±0.02 rad)", m["steady_state_mse"],
-        f"settles at {m['settling_time']:.2f} s")
-    late = traj["time"] >= 2.0
-    add("excluding the transient", "optimum, t >= 2 s", float(np.mean(traj["error"][late] ** 2)), "")
-
-    total = floor * n  # Σ e² of the optimal transient; continuous torque then holds θ_d exactly
-    add("horizon (dt fixed)", f"T* = {total / PAPER_MSTE:.0f} steps = {total / PAPER_MSTE * params.dt:.0f} s",
-        PAPER_MSTE, f"floor(T) = {total:.4g}/T for T >= {n}")
-    if not quick:
-        add("horizon (dt fixed)", "T = 1000 steps (solved)", ctl.mste_floor(params, n_steps=1000)[0],
-            f"formula: {total / 1000:.4g}")
-
-    torques = (5.0, 50.0) if quick else (5.0, 10.0, 20.0, 50.0, 100.0, 200.0, 500.0, 1000.0)
-    floors = [floor] + [ctl.mste_floor(params.replace(torque_max=t))[0] for t in torques[1:]]
-    for t, f in zip(torques[1:], floors[1:]):
-        add("torque range", f"±{t:g} N·m", f, "floor")
-    add("torque range", f"threshold ±{_crossing(torques, floors):.0f} N·m", PAPER_MSTE, "interpolated")
-
-    dts = (0.02, 0.3) if quick else (0.02, 0.05, 0.1, 0.2, 0.3, 0.5)
-    floors = [floor] + [ctl.mste_floor(params.replace(dt=d))[0] for d in dts[1:]]
-    for d, f in zip(dts[1:], floors[1:]):
-        add(f"time step ({n} steps)", f"dt = {d:g} s", f, f"floor, {n * d:g} s horizon")
-    add(f"time step ({n} steps)", f"threshold dt = {_crossing(dts, floors):.3g} s", PAPER_MSTE, "interpolated")
-
-    at_target = params.replace(theta0_low=params.reference.theta, theta0_high=params.reference.theta)
-    res = evaluate_policies({"optimum": ctl.optimum_policy(sol)}, at_target, None, gamma)
-    add("initial state at the target", "exact optimum, 11 levels", res["optimum"][1]["mste"],
-        "continuous-torque floor is 0")
-
-    mj = params.replace(reference=MinimumJerk(params.theta0_low, params.reference.theta, 2.0))
-    add("smooth reference", "minimum-jerk 0 → θ_d in 2 s, floor", ctl.mste_floor(mj)[0], "")
-    res = evaluate_policies({"ct": ctl.quantized(ctl.computed_torque())}, mj, None, gamma)
-    add("smooth reference", "computed torque, 11 levels", res["ct"][1]["mste"], "")
-
-    e0 = params.reference.theta - params.theta0_low
-    add("averaging convention", f"e_0²/{n} = (π/4)²/{n}", e0**2 / n,
-        "a 300-sample mean in which only the initial error is nonzero")
-    add("averaging convention", f"e_0²/{n + 1}", e0**2 / (n + 1), "the same over 301 samples")
-    return rows
+        return getattr(studies, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 # --------------------------------------------------------------------------- DQN
@@ -413,7 +252,12 @@ def _sizes(s):
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m elbow_jax.compare", description=__doc__.split("\n")[0])
-    p.add_argument("--run", help="train.py run folder whose policy is the `dqn` row (default: train one)")
+    p.add_argument("--run", help="train.py run folder of any learner: its policy is the row named for the "
+                   "learner (default: train the paper DQN)")
+    p.add_argument("--which", choices=("best", "final"), default="best",
+                   help="the run's best-evaluated or final parameters (default best)")
+    p.add_argument("--suite", choices=("rehab",), help="run the held-out rehabilitation suite on --run instead "
+                   "(python -m elbow_jax.rehab)")
     p.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of DQN training and the patient draw")
     p.add_argument("--episodes", type=_positive_int, default=300, help="DQN training episodes without --run")
@@ -451,23 +295,25 @@ def _check(args):
         raise _Usage(f"--out {args.out!r} exists and is not a directory")
 
 
-def _load_dqn(args, log):
+def _load_learner(args, log):
+    """``(row name, policy, env params, discrete)``: the run folder's learner, or a freshly trained DQN."""
     if args.no_dqn:
-        return None, EnvParams()
+        return None, None, EnvParams(), True
     if args.run is not None:
-        load = getattr(evaluate, "load_policy", None)
-        if load is None:
-            raise _Usage("elbow_jax.evaluate.load_policy is not available in this version")
-        try:
-            policy, params = load(args.run)
-            if args.gamma is None:
-                from elbow_jax import io
+        from elbow_jax import io
 
-                args.gamma = float(io.config_objects(io.read_config(args.run))[1].gamma)
-            return policy, params
+        try:
+            run = io.load_run(args.run, args.which)
+            policy = run.agent.policy_from_saved(run.params, run.config)
         except (OSError, ValueError, KeyError) as err:
             raise _Usage(f"cannot load a policy from {args.run!r}: {err}") from None
-    return train_dqn(2 if args.quick and args.episodes == 300 else args.episodes, args.seed, args.gamma, log)
+        if args.gamma is None:
+            args.gamma = float(run.hparams.gamma)
+        discrete = getattr(run.agent.module, "is_discrete", lambda c: run.agent.DISCRETE)(run.config)
+        log(f"{run.agent.name}: {run.which} parameters of {args.run}")
+        return run.agent.name, policy, run.hparams.env, bool(discrete)
+    policy, params = train_dqn(2 if args.quick and args.episodes == 300 else args.episodes, args.seed, args.gamma, log)
+    return "dqn", policy, params, True
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -478,7 +324,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.run is None and args.gamma is None:
             args.gamma = 0.99
         grid = ctl.Grid(n_theta=31 if args.quick else args.grid, n_theta_dot=31 if args.quick else args.grid)
+        if args.suite is not None:
+            if args.run is None:
+                raise _Usage("--suite needs --run DIR (the learned policy to test)")
+            from elbow_jax import rehab
+
+            rehab_argv = ["--run", args.run, "--out", args.out, "--patients", str(args.patients)]
+            return rehab.main(rehab_argv + (["--which", args.which] if args.which != "best" else []))
         if args.grid_study is not None or args.paper_context:
+            from elbow_jax.studies import grid_study, paper_context
+
             os.makedirs(args.out, exist_ok=True)
             params = EnvParams()
             if args.grid_study is not None:
@@ -494,19 +349,24 @@ def main(argv: Sequence[str] | None = None) -> int:
                 _emit(rows, args.out, "paper_context", (("setting", "setting"), ("value_rad2", "MSTE (rad²)"),
                                                        ("note", "note")), "condition", log)
             return 0
-        dqn_policy, params = _load_dqn(args, log)
+        name, learned, params, discrete = _load_learner(args, log)
         if not isinstance(params.reference, Constant):
             log("note: the reference is not constant, so the exact optimum (value iteration) is left out")
         os.makedirs(args.out, exist_ok=True)
-        policies = ({} if dqn_policy is None else {"dqn": dqn_policy})
-        policies.update(reference_policies(params, args.gamma, grid, quantize=not args.continuous))
+        policies = ({} if learned is None else {name: learned})
+        policies.update(reference_policies(params, args.gamma, grid, quantize=discrete and not args.continuous,
+                                           trajopt=not discrete))
+        if not discrete and learned is not None:  # the DQN beside a continuous learner, on its own levels
+            policies = {name: learned, **{k: v for k, v in policies.items() if k != name}}
         results = evaluate_policies(policies, params, jax.random.PRNGKey(args.seed), args.gamma)
         rows = [{"controller": k, **m} for k, (_, m) in results.items()]
-        gap = dqn_gap(results)
+        gap = learner_gap(results, name)
         _emit(rows, args.out, "comparison", TABLE_COLUMNS, "controller", log, footer=gap)
         from elbow_jax.plots import comparison as plots
 
         plots.tracking({k: t for k, (t, _) in results.items()}, os.path.join(args.out, "tracking.png"))
+        from elbow_jax.studies import Disturbance, robustness
+
         dist = Disturbance(args.disturbance, args.disturbance_time, args.disturbance_kind)
         n_pat = min(args.patients, 32) if args.quick else args.patients
         rrows, samples = robustness(policies, params, jax.random.PRNGKey(args.seed + 1), n_pat, args.spread,
@@ -523,12 +383,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
-def dqn_gap(results: Mapping[str, tuple[dict, dict]]) -> str:
-    """One line: the ``dqn`` row's MSTE and discounted return against the ``optimum`` row's ("" if absent)."""
-    if "dqn" not in results or "optimum" not in results:
+def learner_gap(results: Mapping[str, tuple[dict, dict]], name: str = "dqn") -> str:
+    """One line: the learner's MSTE and discounted return against its yardstick ("" if absent).
+
+    The yardstick is ``optimum`` (value iteration on the levels) when present, else ``trajopt``.
+    """
+    ref = "optimum" if "optimum" in results else "trajopt"
+    if name not in results or ref not in results:
         return ""
-    d, o = results["dqn"][1], results["optimum"][1]
-    return (f"DQN gap to the exact optimum: MSTE {d['mste'] - o['mste']:+.3e} rad² "
+    d, o = results[name][1], results[ref][1]
+    what = "the exact optimum" if ref == "optimum" else "trajopt (the continuous-torque optimum)"
+    label = "DQN" if name == "dqn" else name
+    return (f"{label} gap to {what}: MSTE {d['mste'] - o['mste']:+.3e} rad² "
             f"({100 * (d['mste'] / o['mste'] - 1):+.1f}%), discounted return "
             f"{d['discounted_return'] - o['discounted_return']:+.4f}")
 

@@ -88,14 +88,30 @@ def test_cli_writes_every_file(tmp_path, monkeypatch, capsys):
     assert "DQN gap to the exact optimum" in capsys.readouterr().out
 
 
+def _fake_run(stub, run_params, name="dqn", discrete=True):
+    from types import SimpleNamespace
+
+    from elbow_jax import io
+
+    agent = SimpleNamespace(name=name, DISCRETE=discrete, module=SimpleNamespace(),
+                            policy_from_saved=lambda params, config: stub)
+    return io.Run(agent, None, SimpleNamespace(gamma=0.95, env=run_params), {}, "best", {}, "0")
+
+
 def test_cli_uses_the_run_folder_policy(tmp_path, monkeypatch):
+    from elbow_jax import io
+
     stub, run_params = _stub_dqn(), EnvParams(n_actions=7)
     seen = []
-    monkeypatch.setattr(evaluate, "load_policy", lambda d: seen.append(d) or (stub, run_params), raising=False)
+    monkeypatch.setattr(io, "load_run", lambda d, which: seen.append((d, which)) or _fake_run(stub, run_params, "sac",
+                                                                                               False))
     monkeypatch.setattr(compare, "train_dqn", lambda *a, **k: pytest.fail("must not train with --run"))
     args = compare.build_parser().parse_args(["--run", str(tmp_path), "--gamma", "0.9"])
-    assert compare._load_dqn(args, print) == (stub, run_params)
-    assert seen == [str(tmp_path)] and args.gamma == 0.9
+    assert compare._load_learner(args, print) == ("sac", stub, run_params, False)
+    assert seen == [(str(tmp_path), "best")] and args.gamma == 0.9
+    args = compare.build_parser().parse_args(["--run", str(tmp_path), "--which", "final"])
+    compare._load_learner(args, print)
+    assert seen[-1] == (str(tmp_path), "final") and args.gamma == 0.95  # the run's γ
 
 
 @pytest.mark.parametrize("argv", [
@@ -118,10 +134,12 @@ def test_module_exit_status_is_2_on_bad_input(tmp_path):
 
 
 def test_bad_run_folder_exits_2(tmp_path, monkeypatch, capsys):
-    def load_policy(run_dir):
+    from elbow_jax import io
+
+    def load_run(run_dir, which):
         raise FileNotFoundError(f"{run_dir}/config.json not found")
 
-    monkeypatch.setattr(evaluate, "load_policy", load_policy, raising=False)
+    monkeypatch.setattr(io, "load_run", load_run)
     assert compare.main(["--run", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "config.json" in err[0]
