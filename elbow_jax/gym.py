@@ -4,8 +4,13 @@ Same MDP as :class:`elbow_jax.env.ElbowEnv` with the same :class:`EnvParams`:
 the same dynamics (:func:`elbow_jax.dynamics.step`, every integrator), torque
 levels (:func:`elbow_jax.env.action_to_torque`), reference, joint limits, reward
 ``-α e² - β τ²``, initial-state distribution, and the horizon as a truncation
-(``terminated`` is always False). Only the action space differs in width: it is
+(``terminated`` is always False). Only the discrete action space differs in width: it is
 ``Discrete(n_actions)``, the levels in use, instead of ``max_actions``.
+
+``ElbowGymEnv(params, continuous=True)`` is :class:`ElbowEnv` ``(continuous=True)``:
+the action is the torque itself, ``Box(-torque_max, torque_max, (1,), float32)`` in
+N·m; out-of-range values are clipped and NaN maps to 0 N·m (as
+:func:`elbow_jax.env.continuous_torque`). For Stable-Baselines3's TD3, SAC and PPO.
 
 The step runs on the host in plain Python float64 arithmetic: about 5 µs per
 step with its RK4, against about 120 µs for a call of the jitted
@@ -42,12 +47,13 @@ class ElbowGymEnv(gymnasium.Env):
 
     ``reset(seed=..., options={"state": [θ, θ̇]})`` optionally starts from a given
     state instead of sampling; ``info`` of a step holds ``torque`` (N·m, applied),
-    ``error`` (rad) and ``time`` (steps taken).
+    ``error`` (rad) and ``time`` (steps taken). ``continuous=True``: the action is
+    the torque in N·m (a ``Box`` of shape ``(1,)``), clipped, NaN -> 0 N·m.
     """
 
     metadata = {"render_modes": []}
 
-    def __init__(self, params: EnvParams | None = None, render_mode: str | None = None):
+    def __init__(self, params: EnvParams | None = None, render_mode: str | None = None, continuous: bool = False):
         params = EnvParams() if params is None else params
         params.validate()
         if render_mode is not None:
@@ -73,7 +79,11 @@ class ElbowGymEnv(gymnasium.Env):
         self._torques = [
             self._torque_max * (2.0 * a / (self._n_actions - 1) - 1.0) for a in range(self._n_actions)
         ]
-        self.action_space = spaces.Discrete(self._n_actions)
+        self.continuous = bool(continuous)
+        if self.continuous:
+            self.action_space = spaces.Box(-self._torque_max, self._torque_max, shape=(1,), dtype=np.float32)
+        else:
+            self.action_space = spaces.Discrete(self._n_actions)
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(3,), dtype=np.float32)
         self._theta = 0.0
         self._theta_dot = 0.0
@@ -101,11 +111,15 @@ class ElbowGymEnv(gymnasium.Env):
         return self._obs(self._theta - self._theta_d[0]), {}
 
     def step(self, action):
-        """Apply torque level ``action`` for ``dt`` s; return ``(obs, reward, terminated, truncated, info)``."""
-        a = int(action)
-        if not 0 <= a < self._n_actions:
-            raise ValueError(f"action must be in [0, {self._n_actions}), got {action!r}")
-        tau = self._torques[a]
+        """Apply torque level ``action`` (or torque ``action`` N·m, continuous) for ``dt`` s;
+        return ``(obs, reward, terminated, truncated, info)``."""
+        if self.continuous:
+            tau = self._continuous_torque(action)
+        else:
+            a = int(action)
+            if not 0 <= a < self._n_actions:
+                raise ValueError(f"action must be in [0, {self._n_actions}), got {action!r}")
+            tau = self._torques[a]
         theta, theta_dot = self._integrate(self._theta, self._theta_dot, tau)
         if self._limits:
             theta, theta_dot = self._joint_limits(theta, theta_dot)
@@ -116,6 +130,16 @@ class ElbowGymEnv(gymnasium.Env):
         truncated = self._time >= self._horizon
         info = {"torque": tau, "error": e, "time": self._time}
         return self._obs(e), reward, False, truncated, info
+
+    def _continuous_torque(self, action) -> float:
+        """The torque (N·m) of a continuous action: one number, clipped to ±torque_max, NaN -> 0."""
+        a = np.asarray(action, dtype=np.float64).reshape(-1)
+        if a.shape != (1,):
+            raise ValueError(f"a continuous action must hold one torque, got shape {np.shape(action)}")
+        tau = float(a[0])
+        if math.isnan(tau):
+            return 0.0
+        return min(max(tau, -self._torque_max), self._torque_max)
 
     def _reference(self, time: int) -> float:
         """θ_d (rad) at step ``time``; precomputed up to the horizon, computed past it."""
@@ -164,8 +188,9 @@ class ElbowGymEnv(gymnasium.Env):
 def register(env_id: str = ENV_ID) -> str:
     """Register :class:`ElbowGymEnv` with gymnasium under ``env_id`` (idempotent); return the id.
 
-    ``gymnasium.make(env_id, params=EnvParams(...))`` then builds one. No
-    ``TimeLimit`` is added: the env truncates at its own horizon.
+    ``gymnasium.make(env_id, params=EnvParams(...))`` then builds one (add
+    ``continuous=True`` for torque actions). No ``TimeLimit`` is added: the env
+    truncates at its own horizon.
     """
     if env_id not in gymnasium.registry:
         gymnasium.register(env_id, entry_point=ElbowGymEnv, disable_env_checker=True)

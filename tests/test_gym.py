@@ -147,3 +147,69 @@ def test_importing_elbow_jax_does_not_import_gymnasium():
     code = ("import sys, elbow_jax, elbow_jax.env, elbow_jax.evaluate, elbow_jax.dynamics; "
             "assert 'gymnasium' not in sys.modules, 'gymnasium imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# --------------------------------------------------------------------------- continuous torque
+
+def test_continuous_check_env_passes_with_only_expected_warnings():
+    env = ElbowGymEnv(EnvParams(torque_max=4.0), continuous=True)
+    assert env.action_space == gymnasium.spaces.Box(-4.0, 4.0, (1,), np.float32)
+    messages = _check_env_warnings(env)
+    # the Box is in N·m, not normalised to [-1, 1]: check_env recommends a normalised one
+    expected = EXPECTED_WARNINGS + ("symmetric and normalized", "normalized")
+    assert [m for m in messages if not any(s in m for s in expected)] == []
+    env_id = register()
+    made = gymnasium.make(env_id, params=EnvParams(), continuous=True)
+    assert made.action_space.shape == (1,) and made.unwrapped.continuous
+
+
+def _jax_continuous_trajectory(params, x0, torques):
+    env = ElbowEnv(params.max_actions, continuous=True)
+
+    def body(state, a):
+        obs, state, reward, _, info = env.step_env(None, state, a, params)
+        return state, (obs, reward, info["torque"])
+
+    state0 = EnvState(x=jnp.asarray(x0), time=jnp.zeros((), jnp.int32))
+    _, out = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(state0, jnp.asarray(torques))
+    return [np.asarray(v) for v in out]
+
+
+def test_continuous_transitions_equal_elbow_env_continuous_in_float64_with_clip_and_nan():
+    params = EnvParams(reference=Sinusoid(0.5, 0.6, 1.5), max_steps_in_episode=200)
+    torques = np.random.default_rng(3).uniform(-8.0, 8.0, (200, 1))  # a third of them out of range
+    torques[[5, 50, 120]] = np.nan
+    with _enable_x64(True):
+        j_obs, j_rew, j_tau = _jax_continuous_trajectory(params, np.array([0.1, 0.0]), torques)
+    env = ElbowGymEnv(params, continuous=True)
+    env.reset(seed=0, options={"state": [0.1, 0.0]})
+    g = [env.step(a.astype(np.float32) if not np.isnan(a).any() else a) for a in torques]
+    g_obs = np.array([s[0] for s in g])
+    g_tau = np.array([s[4]["torque"] for s in g])
+    assert j_obs.dtype == np.float64
+    np.testing.assert_allclose(g_tau, j_tau, atol=1e-6)  # float32 actions: rounding only
+    np.testing.assert_array_equal(g_tau[[5, 50, 120]], 0.0)
+    assert g_tau.max() == 5.0 and g_tau.min() == -5.0 and (np.abs(torques[:, 0]) > 5).sum() > 30
+    np.testing.assert_allclose(g_obs, j_obs, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose([s[1] for s in g], j_rew, rtol=1e-5, atol=1e-6)
+    assert [s[3] for s in g][-1] and not any(s[3] for s in g[:-1]) and not any(s[2] for s in g)
+    with pytest.raises(ValueError, match="one torque"):
+        env.step(np.zeros(2))
+
+
+def test_sb3_td3_sac_and_ppo_run_on_the_continuous_env():
+    sb3 = pytest.importorskip("stable_baselines3")
+    import torch
+
+    torch.set_num_threads(1)
+    params = EnvParams(dt=0.05, max_steps_in_episode=50)
+    for algo, kw in ((sb3.TD3, dict(learning_starts=100, batch_size=32)),
+                     (sb3.SAC, dict(learning_starts=100, batch_size=32)),
+                     (sb3.PPO, dict(n_steps=100, batch_size=50, n_epochs=1))):
+        env = ElbowGymEnv(params, continuous=True)
+        # a fresh policy_kwargs each: SB3 writes into the dict it is given
+        model = algo("MlpPolicy", env, policy_kwargs={"net_arch": [16, 16]}, seed=0, device="cpu", **kw)
+        model.learn(total_timesteps=200)
+        action, _ = model.predict(np.zeros(3, np.float32), deterministic=True)
+        assert action.shape == (1,) and -5.0 <= float(action[0]) <= 5.0
+        assert model.num_timesteps == 200
