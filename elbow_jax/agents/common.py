@@ -68,3 +68,44 @@ def check_positive_ints(config, names, cls_name: str) -> None:
 def check_hidden(hidden, cls_name: str, field: str = "hidden") -> None:
     if not hidden or any(not isinstance(h, int) or h < 1 for h in hidden):
         raise ValueError(f"{cls_name}.{field} must be positive integers, got {hidden!r}")
+
+
+# Observation box of the elbow (θ rad, θ̇ rad/s, e rad): what exported controllers call in-distribution
+# and what their verification samples. It covers every state the paper scenario's learners visit.
+ELBOW_OBS_LOW, ELBOW_OBS_HIGH = (-0.5, -6.0, -3.2), (3.2, 6.0, 3.2)
+EXTRA_OBS_BOUND = 10.0  # for any further observation entries (rates, previews, pending actions)
+
+
+def observation_box(env, env_params=None):
+    """``(low, high)`` float32 arrays of the env's observation width (see ``ELBOW_OBS_LOW``)."""
+    import numpy as np
+
+    box = getattr(env, "observation_box", None)
+    if box is not None:
+        return tuple(np.asarray(b, np.float32) for b in box(env_params))
+    n = env.obs_shape[0]
+    low = np.full((n,), -EXTRA_OBS_BOUND, np.float32)
+    high = np.full((n,), EXTRA_OBS_BOUND, np.float32)
+    low[:3], high[:3] = ELBOW_OBS_LOW, ELBOW_OBS_HIGH
+    return low, high
+
+
+def spec_base(name: str, config, hparams, env, layers, head: dict) -> dict:
+    """The learner-independent part of an export spec (``elbow_jax.deploy``'s format)."""
+    import numpy as np
+
+    from elbow_jax import io
+
+    low, high = env.torque_bounds(hparams.env)
+    obs_low, obs_high = observation_box(env, hparams.env)
+    names = getattr(env, "obs_names", ("theta_rad", "theta_dot_rad_s", "error_rad"))
+    n = env.obs_shape[0]
+    return {
+        "format": "elbow_jax.controller/1", "learner": name, "env": config.env,
+        "obs_dim": int(n), "action_dim": int(env.action_dim),
+        "obs_names": list(names)[:n] + [f"obs_{i}" for i in range(len(names), n)],
+        "obs_mean": None, "obs_std": None, "layers": layers, "head": head,
+        "torque_low_Nm": np.asarray(low, np.float32).reshape(-1), "torque_high_Nm": np.asarray(high, np.float32).reshape(-1),
+        "obs_low": obs_low, "obs_high": obs_high,
+        "metadata": {"learner_config": io.config_to_dict(config), "hparams": io.flatten_dataclass(hparams)},
+    }

@@ -401,5 +401,19 @@ def policy_from_saved(tree, config: DQNConfig) -> evaluate.Policy:
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy",
+           "deploy_spec", "params_to_save", "policy_from_saved",
            "policy", "select_params", "q_values", "QNetwork", "TrainState", "params_tree", "epsilon", "td_target",
            "masked_q", "buffer_add", "buffer_sample", "buffer_gather"]
+
+
+def deploy_spec(tree, config: DQNConfig, hparams: HParams) -> dict:
+    """The greedy policy of a saved Q-network as an export spec: argmax over the valid levels."""
+    import numpy as np
+
+    from elbow_jax.export import mlp_layers
+
+    env = make_env(config)
+    levels = np.asarray(jax.device_get(env.action_to_torque(jnp.arange(env.num_actions), hparams.env)), np.float32)
+    head = {"kind": "argmax", "n_valid": int(np.asarray(n_valid_actions(hparams.env))),
+            "levels_Nm": levels.reshape(env.num_actions, -1)}
+    return common.spec_base(NAME, config, hparams, env, mlp_layers(jax.device_get(tree)), head)
