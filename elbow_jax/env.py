@@ -22,17 +22,27 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics
+from elbow_jax import dynamics, patients, realism, tasks
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.references import Constant
+
+OBS_MODES = ("paper", "rates", "preview")
 
 
 @struct.dataclass
 class EnvState:
-    """``x = [θ (rad), θ̇ (rad/s)]`` and the step counter ``time`` within the episode."""
+    """``x = [θ (rad), θ̇ (rad/s)]`` and the step counter ``time`` within the episode.
+
+    With ``EnvParams.task`` / ``population`` / ``realism`` (or a delay) set, the
+    episode's drawn :class:`~elbow_jax.tasks.Task`, :class:`~elbow_jax.patients.Patient`
+    and :class:`~elbow_jax.realism.ActuatorState`; otherwise None.
+    """
 
     x: jax.Array
     time: jax.Array
+    task: Any = None
+    patient: Any = None
+    actuator: Any = None
 
 
 @struct.dataclass
@@ -52,6 +62,12 @@ class EnvParams:
       use_joint_limits: clamp θ to [theta_min, theta_max] (rad) as an inelastic stop:
         at a limit the angle is held and any velocity into the limit is set to zero.
         The episode goes on; no terminal state.
+      task: per-episode task distribution, :class:`~elbow_jax.tasks.TaskDistribution`
+        (None: every episode tracks ``reference``).
+      population: per-episode patients, :class:`~elbow_jax.patients.Population`
+        (None: every episode drives ``physics``).
+      realism: sensor noise, torque-rate limit, actuator lag, volitional torque,
+        :class:`~elbow_jax.realism.Realism` (None: ideal, the paper's MDP).
       max_actions: static width of the action set (the Q-network's outputs).
       integrator: static integrator name for :func:`elbow_jax.dynamics.step`.
     """
@@ -71,6 +87,9 @@ class EnvParams:
     use_joint_limits: bool = False
     theta_min: float = 0.0
     theta_max: float = 2.6
+    task: Any = None
+    population: Any = None
+    realism: Any = None
     max_actions: int = struct.field(pytree_node=False, default=11)
     integrator: str = struct.field(pytree_node=False, default="rk4")
 
@@ -90,8 +109,9 @@ class EnvParams:
             if np.any(np.asarray(getattr(self, low)) > np.asarray(getattr(self, high))):
                 raise ValueError(f"EnvParams.{low} must be <= EnvParams.{high}, got "
                                  f"{getattr(self, low)!r} > {getattr(self, high)!r}")
-        if hasattr(self.reference, "validate"):
-            self.reference.validate()
+        for part in (self.reference, self.task, self.population, self.realism):
+            if hasattr(part, "validate"):
+                part.validate()
         n = np.asarray(self.n_actions)
         if not isinstance(self.max_actions, int) or self.max_actions < 2:
             raise ValueError(f"EnvParams.max_actions must be an int >= 2, got {self.max_actions!r}")
@@ -126,6 +146,35 @@ def tracking_error(x, time, params: EnvParams):
     """``e = θ - θ_d(time·dt)`` in rad."""
     theta_d, _ = params.reference(time * params.dt)
     return x[..., 0] - theta_d
+
+
+def reference_of(state: EnvState, params: EnvParams):
+    """The reference the episode of ``state`` tracks: its drawn task, else ``params.reference``."""
+    if state.task is None:
+        return params.reference
+    if params.task is not None and params.task.recorded is not None:
+        return state.task.replace(recorded=params.task.recorded)
+    return state.task
+
+
+def physics_of(state: EnvState, params: EnvParams) -> ElbowParams:
+    """The arm of the episode of ``state``: its drawn patient, else ``params.physics``."""
+    return params.physics if state.patient is None else state.patient.physics
+
+
+def state_error(state: EnvState, params: EnvParams):
+    """True tracking error ``θ - θ_d`` (rad) of ``state`` against its episode's reference."""
+    if state.task is None:
+        return tracking_error(state.x, state.time, params)
+    return state.x[0] - reference_terms(reference_of(state, params), state.time * params.dt)[0]
+
+
+def reference_terms(reference, t):
+    """``(θ_d, θ̇_d, θ̈_d)`` of any reference at time ``t`` (s)."""
+    if isinstance(reference, tasks.Task):
+        return reference.evaluate(t)
+    theta_d, theta_d_dot = reference(t)
+    return theta_d, theta_d_dot, reference.acceleration(t)
 
 
 def observation(x, time, params: EnvParams):
@@ -170,6 +219,23 @@ def uniform_from_key(key, shape, dtype=float):
     return u.reshape(words.shape[:-1] + tuple(shape))
 
 
+def hash_uniforms(key, n: int, salt: int):
+    """``n`` floats in [0, 1) with 16-bit resolution from ``key`` and a ``salt`` (one stream per use).
+
+    The key's words are hashed once into a seed, then each counter once, giving
+    two floats per hash: a quarter of :func:`uniform_from_key`'s hashes for long draws.
+    """
+    words = jnp.asarray(jax.random.key_data(key), jnp.uint32)
+    h = jnp.uint32((0x85EBCA77 * (salt + 1)) & 0xFFFFFFFF)
+    for i in range(words.shape[-1]):
+        h = _fmix32(h ^ words[..., i])
+    m = (n + 1) // 2
+    c = (jnp.arange(m, dtype=jnp.uint32) + jnp.uint32(1)) * jnp.uint32(0x9E3779B9)
+    g = _fmix32(h[..., None] + c)
+    bits = jnp.concatenate([g >> 16, g & jnp.uint32(0xFFFF)], axis=-1)[..., :n]
+    return bits.astype(jnp.result_type(float)) * (2.0**-16)
+
+
 def continuous_torque(action, params: EnvParams):
     """Torque in N·m of a continuous action (shape ``()`` or ``(1,)``, N·m).
 
@@ -193,11 +259,29 @@ class ElbowEnv:
     :meth:`torque_bounds` and the gymnax methods.
     """
 
-    def __init__(self, max_actions: int = 11, continuous: bool = False):
+    def __init__(self, max_actions: int = 11, continuous: bool = False, obs: str = "paper",
+                 preview_steps: int = 5, preview_dt_s: float = 0.1, delay_steps: int = 0):
+        if obs not in OBS_MODES:
+            raise ValueError(f"ElbowEnv.obs must be one of {OBS_MODES}, got {obs!r}")
+        for name, value in (("preview_steps", preview_steps), ("delay_steps", delay_steps)):
+            if not isinstance(value, (int, np.integer)) or value < (1 if name == "preview_steps" else 0):
+                raise ValueError(f"ElbowEnv.{name} must be an int >= {1 if name == 'preview_steps' else 0}, "
+                                 f"got {value!r}")
+        if not (isinstance(preview_dt_s, (int, float)) and np.isfinite(preview_dt_s) and preview_dt_s > 0):
+            raise ValueError(f"ElbowEnv.preview_dt_s must be a positive number, got {preview_dt_s!r}")
         self.max_actions = max_actions
         self.continuous = bool(continuous)
-        self.obs_shape = (3,)
+        self.obs, self.preview_steps, self.preview_dt_s = obs, int(preview_steps), float(preview_dt_s)
+        self.delay_steps = int(delay_steps)
+        extra = {"paper": 0, "rates": 3, "preview": self.preview_steps}[obs]
+        self.obs_shape = (3 + extra + self.delay_steps,)
         self.action_dim = 1
+
+    def options(self) -> dict:
+        """The static constructor options (``ElbowEnv(**env.options())`` rebuilds this env)."""
+        return {"max_actions": self.max_actions, "continuous": self.continuous, "obs": self.obs,
+                "preview_steps": self.preview_steps, "preview_dt_s": self.preview_dt_s,
+                "delay_steps": self.delay_steps}
 
     def valid_action_mask(self, params: EnvParams):
         """``(num_actions,)`` booleans: True for the levels in use (discrete mode)."""
@@ -227,21 +311,59 @@ class ElbowEnv:
         return self.max_actions
 
     def step_torque(self, key, state: EnvState, tau, params: EnvParams):
-        """One transition under a continuous torque ``tau`` (N·m, clipped to ±torque_max).
+        """One transition under a commanded torque ``tau`` (N·m, clipped to ±torque_max).
 
         Returns ``(obs, state, reward, terminated, info)`` without auto-reset;
-        controllers and the discrete step share it.
+        controllers and the discrete step share it. ``info["torque"]`` is the
+        motor's torque (after delay, rate limit and lag), the one the reward charges;
+        ``info["error"]`` the true error. ``key`` (may be None: no sensor noise) draws the noise.
         """
-        del key
         tau = jnp.clip(tau, -params.torque_max, params.torque_max)
-        x = dynamics.step(state.x, tau, params.physics, params.dt, params.integrator)
+        actuator = state.actuator
+        if actuator is not None:
+            vol = realism.volitional_torque(actuator, state.time * params.dt, params.realism)
+            tau, actuator = realism.actuate(actuator, tau, params.realism, params.dt)
+            plant_tau = tau + vol
+        else:
+            plant_tau = tau
+        if state.patient is not None:
+            x = patients.physics_step(state.x, plant_tau, state.patient, params.dt, params.integrator)
+        else:
+            x = dynamics.step(state.x, plant_tau, params.physics, params.dt, params.integrator)
         x = apply_joint_limits(x, params)
         time = state.time + 1
-        e = tracking_error(x, time, params)
+        new_state = state.replace(x=x, time=time, actuator=actuator)
+        e = state_error(new_state, params)
         reward = -params.alpha * e**2 - params.beta * tau**2
-        obs = jnp.stack([x[0], x[1], e])
+        obs = self.observe(key, new_state, params, e)
         info = {"torque": tau, "error": e}
-        return obs, EnvState(x=x, time=time), reward, jnp.array(False), info
+        return obs, new_state, reward, jnp.array(False), info
+
+    def observe(self, key, state: EnvState, params: EnvParams, error=None):
+        """The observation of ``state`` (shape ``obs_shape``); ``error`` (rad) if already known.
+
+        ``paper``: ``[θ, θ̇, e]``; ``rates`` adds ``[ė, θ̇_d, θ̈_d]``; ``preview`` adds
+        ``θ - θ_d(t + j·preview_dt_s)`` for j = 1..preview_steps; then the pending torques.
+        """
+        x = state.x
+        noise = params.realism is not None and key is not None
+        if self.obs == "paper" and not noise and state.actuator is None:
+            e = state_error(state, params) if error is None else error
+            return jnp.stack([x[0], x[1], e])
+        t = state.time * params.dt
+        ref = reference_of(state, params)
+        theta_d, theta_d_dot, theta_d_ddot = reference_terms(ref, t)
+        u = hash_uniforms(key, 2, salt=4) if noise else None
+        theta, theta_dot = realism.noisy(x[0], x[1], u, params.realism)
+        parts = [theta, theta_dot, theta - theta_d]
+        if self.obs == "rates":
+            parts += [theta_dot - theta_d_dot, theta_d_dot, theta_d_ddot]
+        elif self.obs == "preview":
+            for j in range(1, self.preview_steps + 1):
+                parts.append(theta - reference_terms(ref, t + j * self.preview_dt_s)[0])
+        if state.actuator is not None and state.actuator.pending is not None:
+            parts += [state.actuator.pending[i] for i in range(self.delay_steps)]
+        return jnp.stack([jnp.asarray(v, x.dtype) for v in parts])
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
         """One transition under ``action`` (an index, or a torque when continuous; no auto-reset)."""
@@ -259,8 +381,21 @@ class ElbowEnv:
         low, high = (jnp.asarray(v, jnp.result_type(float)) for v in jnp.broadcast_arrays(low, high))
         x = low + uniform_from_key(key, low.shape, low.dtype) * (high - low)
         time = jnp.zeros((), jnp.int32)
-        state = EnvState(x=x, time=time)
-        return observation(x, time, params), state
+        task = patient = actuator = None
+        if params.task is not None:
+            u = hash_uniforms(key, tasks.n_uniforms(params.task), salt=1).astype(x.dtype)
+            task, _, u_start = tasks.draw(u, params.task)
+            x = tasks.start_state(task, params.task, u_start, x, params.task.recorded)
+        if params.population is not None:
+            u = hash_uniforms(key, patients.N_UNIFORMS, salt=2).astype(x.dtype)
+            patient = patients.draw(u, params.population, params.physics)
+        if params.realism is not None or self.delay_steps > 0:
+            u = hash_uniforms(key, realism.N_UNIFORMS, salt=3).astype(x.dtype)
+            actuator = realism.init(u, params.realism, self.delay_steps, x.dtype)
+        state = EnvState(x=x, time=time, task=task, patient=patient, actuator=actuator)
+        if task is None and actuator is None and self.obs == "paper":
+            return observation(x, time, params), state
+        return self.observe(key, state, params), state
 
     def is_truncated(self, state: EnvState, params: EnvParams):
         return state.time >= params.max_steps_in_episode
@@ -300,8 +435,8 @@ class ElbowEnv:
         return _spaces_module().Discrete(self.max_actions)
 
     def observation_space(self, params: EnvParams | None = None) -> "Box":
-        """Unbounded ``[θ, θ̇, e]``; gymnax's own ``Box`` when gymnax is imported."""
-        return _spaces_module().Box(-jnp.inf, jnp.inf, (3,), jnp.float32)
+        """Unbounded, of shape ``obs_shape`` (see :meth:`observe`); gymnax's own ``Box`` when gymnax is imported."""
+        return _spaces_module().Box(-jnp.inf, jnp.inf, self.obs_shape, jnp.float32)
 
 
 def _select(pred, on_true, on_false):

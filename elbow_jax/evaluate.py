@@ -49,15 +49,18 @@ def stateless(fn: Callable[[jax.Array, EnvState, EnvParams], jax.Array]) -> Poli
 
 
 def rollout(policy: Policy, params: EnvParams, key: jax.Array, n_steps: int | None = None,
-            disturbance: Callable[[jax.Array], jax.Array] | None = None) -> dict:
+            disturbance: Callable[[jax.Array], jax.Array] | None = None, env: ElbowEnv | None = None) -> dict:
     """Run ``policy`` for ``n_steps`` (static; default the horizon) from a reset state.
 
     ``disturbance(t_s)`` optionally adds an external torque (N·m) that the
-    policy does not see, applied after clipping. Returns arrays: ``time`` (T+1,) s,
-    ``theta``, ``theta_dot``, ``theta_d``, ``error`` (T+1,), and ``torque``,
-    ``reward`` (T,).
+    policy does not see, applied after clipping. ``env`` (default
+    ``ElbowEnv(params.max_actions)``) fixes the observation and delay options.
+    Returns arrays of the true state (not the observation): ``time`` (T+1,) s,
+    ``theta``, ``theta_dot``, ``theta_d``, ``error`` (T+1,), and ``torque``, ``reward`` (T,).
     """
-    env = ElbowEnv(params.max_actions)
+    from elbow_jax.env import state_error
+
+    env = ElbowEnv(params.max_actions) if env is None else env
     n_steps = int(params.max_steps_in_episode) if n_steps is None else n_steps
     obs0, state0 = env.reset(key, params)
 
@@ -68,17 +71,18 @@ def rollout(policy: Policy, params: EnvParams, key: jax.Array, n_steps: int | No
         applied = tau if disturbance is None else tau + disturbance(state.time * params.dt)
         obs, state, reward, _, info = env.step_torque(None, state, applied, params)
         reward = reward + params.beta * (applied**2 - tau**2)  # the policy pays for its own torque only
-        return (obs, state, pcarry), (obs, tau, reward)
+        return (obs, state, pcarry), (state.x, info["error"], tau, reward)
 
-    _, (obs, tau, reward) = jax.lax.scan(body, (obs0, state0, policy.init(params)), None, length=n_steps)
-    obs = jnp.concatenate([obs0[None], obs], axis=0)
+    _, (xs, err, tau, reward) = jax.lax.scan(body, (obs0, state0, policy.init(params)), None, length=n_steps)
+    xs = jnp.concatenate([state0.x[None], xs], axis=0)
+    err = jnp.concatenate([jnp.reshape(state_error(state0, params), (1,)).astype(err.dtype), err])
     time = jnp.arange(n_steps + 1) * params.dt
     return {
         "time": time,
-        "theta": obs[:, 0],
-        "theta_dot": obs[:, 1],
-        "error": obs[:, 2],
-        "theta_d": obs[:, 0] - obs[:, 2],
+        "theta": xs[:, 0],
+        "theta_dot": xs[:, 1],
+        "error": err,
+        "theta_d": xs[:, 0] - err,
         "torque": tau,
         "reward": reward,
     }

@@ -65,10 +65,13 @@ def quantized(policy: Policy) -> Policy:
 
 
 def _reference(state, params: EnvParams):
-    """``(θ_d, θ̇_d, θ̈_d)`` of the task at the state's time (rad, rad/s, rad/s²)."""
-    t = state.time * params.dt
-    theta_d, theta_d_dot = params.reference(t)
-    return theta_d, theta_d_dot, params.reference.acceleration(t)
+    """``(θ_d, θ̇_d, θ̈_d)`` of the episode's task at the state's time (rad, rad/s, rad/s²).
+
+    The task drawn into the state (``EnvParams.task``) if any, else ``params.reference``.
+    """
+    from elbow_jax.env import reference_of, reference_terms
+
+    return reference_terms(reference_of(state, params), state.time * params.dt)
 
 
 # --------------------------------------------------------------------------- PID
