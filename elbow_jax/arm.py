@@ -151,14 +151,39 @@ def inverse_dynamics(q, q_dot, q_ddot, params: ArmParams = ArmParams()):
 
 def derivative(x, tau, params: ArmParams = ArmParams()):
     """Time derivative ``[q̇1, q̇2, q̈1, q̈2]`` of ``x`` under torques ``tau`` (N·m, ``(..., 2)``)."""
-    q1, q2, qd1, qd2 = x[..., 0], x[..., 1], x[..., 2], x[..., 3]
     tau = jnp.asarray(tau)
+    out = derivative_split((x[..., 0], x[..., 1], x[..., 2], x[..., 3]), (tau[..., 0], tau[..., 1]), params)
+    return jnp.stack(out, -1)
+
+
+def derivative_split(s, tau, params: ArmParams = ArmParams()):
+    """:func:`derivative` on components: ``s = (q1, q2, q̇1, q̇2)``, ``tau = (τ1, τ2)``, tuples out."""
+    q1, q2, qd1, qd2 = s
     m11, m12, m22, n1, n2 = _bias(q1, q2, qd1, qd2, params)
-    r1, r2 = tau[..., 0] - n1, tau[..., 1] - n2
+    r1, r2 = tau[0] - n1, tau[1] - n2
     det = m11 * m22 - m12 * m12  # > 0: M is positive definite
-    qdd1 = (m22 * r1 - m12 * r2) / det
-    qdd2 = (m11 * r2 - m12 * r1) / det
-    return jnp.stack([qd1, qd2, qdd1, qdd2], -1)
+    return qd1, qd2, (m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det
+
+
+def _integrate(f, x, dt, integrator):
+    """One step of ``x' = f(x)`` for an array ``x`` (..., 4) or a 4-tuple of components."""
+    axpy = lambda a, k, h: jax.tree.map(lambda ai, ki: ai + h * ki, a, k)
+    if integrator == "rk4":
+        k1 = f(x)
+        k2 = f(axpy(x, k1, 0.5 * dt))
+        k3 = f(axpy(x, k2, 0.5 * dt))
+        k4 = f(axpy(x, k3, dt))
+        return jax.tree.map(lambda a, b, c, d, e: a + (dt / 6.0) * (b + 2.0 * c + 2.0 * d + e), x, k1, k2, k3, k4)
+    if integrator == "euler":
+        return axpy(x, f(x), dt)
+    if integrator == "semi_implicit_euler":
+        if isinstance(x, tuple):
+            acc = f(x)[2:]
+            qd = tuple(v + dt * a for v, a in zip(x[2:], acc))
+            return tuple(q + dt * v for q, v in zip(x[:2], qd)) + qd
+        qd = x[..., 2:] + dt * f(x)[..., 2:]
+        return jnp.concatenate([x[..., :2] + dt * qd, qd], -1)
+    raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
 
 
 def step(x, tau, params: ArmParams = ArmParams(), dt=0.01, integrator: str = "rk4"):
@@ -167,18 +192,16 @@ def step(x, tau, params: ArmParams = ArmParams(), dt=0.01, integrator: str = "rk
     ``integrator`` (static): ``"euler"``, ``"semi_implicit_euler"`` (velocities first,
     then angles with the new velocities) or ``"rk4"`` (the default).
     """
-    if integrator == "rk4":
-        k1 = derivative(x, tau, params)
-        k2 = derivative(x + 0.5 * dt * k1, tau, params)
-        k3 = derivative(x + 0.5 * dt * k2, tau, params)
-        k4 = derivative(x + dt * k3, tau, params)
-        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    if integrator == "euler":
-        return x + dt * derivative(x, tau, params)
-    if integrator == "semi_implicit_euler":
-        qd = x[..., 2:] + dt * derivative(x, tau, params)[..., 2:]
-        return jnp.concatenate([x[..., :2] + dt * qd, qd], -1)
-    raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
+    return _integrate(lambda x: derivative(x, tau, params), x, dt, integrator)
+
+
+def step_split(s, tau, params: ArmParams = ArmParams(), dt=0.01, integrator: str = "rk4"):
+    """:func:`step` on components (``s = (q1, q2, q̇1, q̇2)``, ``tau = (τ1, τ2)``; tuple out).
+
+    Same arithmetic. Under vmap this keeps each component a contiguous array: a batch of
+    (n, 4) states stacked and sliced every stage ran 2-5x slower on XLA:CPU.
+    """
+    return _integrate(lambda s: derivative_split(s, tau, params), tuple(s), dt, integrator)
 
 
 def rollout(x0, taus, params: ArmParams = ArmParams(), dt=0.01, integrator: str = "rk4"):
@@ -244,9 +267,14 @@ def inverse_kinematics(hand, params: ArmParams = ArmParams()):
 
 def apply_joint_limits(x, params: ArmParams = ArmParams()):
     """Inelastic stops: angles clipped to the range, velocity into a limit set to zero."""
+    return jnp.stack(apply_joint_limits_split(tuple(x[..., i] for i in range(4)), params), -1)
+
+
+def apply_joint_limits_split(s, params: ArmParams = ArmParams()):
+    """:func:`apply_joint_limits` on the components ``(q1, q2, q̇1, q̇2)`` (tuple out)."""
     out = []
     for i, (lo, hi) in enumerate(((params.q1_min, params.q1_max), (params.q2_min, params.q2_max))):
-        q, qd = x[..., i], x[..., 2 + i]
+        q, qd = s[i], s[2 + i]
         into = ((q <= lo) & (qd < 0)) | ((q >= hi) & (qd > 0))
         out.append((jnp.clip(q, lo, hi), jnp.where(into, 0.0, qd)))
-    return jnp.stack([out[0][0], out[1][0], out[0][1], out[1][1]], -1)
+    return out[0][0], out[1][0], out[0][1], out[1][1]

@@ -222,3 +222,12 @@ def test_joint_limits_stop_inelastically():
     x = jnp.array([[4.0, 0.5, 1.0, 0.3], [0.0, -0.1, -1.0, -2.0], [0.0, 1.0, 1.0, -2.0]])
     out = arm.apply_joint_limits(x, P)
     np.testing.assert_allclose(out, [[np.pi, 0.5, 0.0, 0.3], [0.0, 0.0, -1.0, 0.0], [0.0, 1.0, 1.0, -2.0]], atol=1e-6)
+
+
+@pytest.mark.parametrize("integrator", ["euler", "semi_implicit_euler", "rk4"])
+def test_step_split_equals_step(integrator):
+    x, tau = (jnp.asarray(a, jnp.float32) for a in _random_states(6, 8))
+    whole = arm.step(x, tau, P, 0.01, integrator)
+    split = arm.step_split(tuple(x.T), tuple(tau.T), P, 0.01, integrator)
+    np.testing.assert_allclose(jnp.stack(split, -1), whole, rtol=1e-6, atol=1e-6)
+    assert np.abs(whole - x).max() > 1e-3
