@@ -236,16 +236,17 @@ def _registry_ready() -> bool:
 
 @pytest.mark.skipif(not _registry_ready(), reason="needs elbow_jax.io.load_run and the learners' deploy_spec "
                                                   "(coordinator's registry, not there yet)")
-def test_cli_on_a_trained_run(tmp_path):
+def test_cli_on_a_trained_run(tmp_path, capsys):
     run = tmp_path / "run"
     subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--no-plots",
                     "--no-compare", "--out", str(run)], check=True, capture_output=True, cwd=ROOT)
-    formats = ["numpy", "onnx"] + (["c"] if find_c_compiler() else [])
-    for fmt in formats:
-        proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", str(run), "--format", fmt, "--out",
-                               str(tmp_path / "out"), "--verify", "5000"], capture_output=True, text=True, cwd=ROOT)
-        assert proc.returncode == 0, proc.stderr
-        assert f"{fmt}: ok on 5,000 observations" in proc.stdout
+    proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", str(run), "--format", "numpy", "--out",
+                           str(tmp_path / "out"), "--verify", "5000"], capture_output=True, text=True, cwd=ROOT)
+    assert proc.returncode == 0, proc.stderr
+    assert "numpy: ok on 5,000 observations" in proc.stdout
+    for fmt in ["onnx"] + (["c"] if find_c_compiler() else []):  # in-process: the same main(), less start-up
+        assert export.main([str(run), "--format", fmt, "--out", str(tmp_path / "out"), "--verify", "5000"]) == 0
+        assert f"{fmt}: ok on 5,000 observations" in capsys.readouterr().out
     ctrl = deploy.Controller.load(tmp_path / "out" / "elbow_policy.npz")
     assert ctrl.spec["learner"] == "dqn" and ctrl.obs_dim == 3 and ctrl.metadata["which"] == "best"
     from elbow_jax import evaluate
