@@ -152,10 +152,22 @@ class QNetwork(nn.Module):
         return nn.Dense(self.n_outputs)(x)
 
 
-def masked_q(q, n_actions):
-    """Q-values with indices ``>= n_actions`` set to -inf (last axis)."""
-    valid = jnp.arange(q.shape[-1]) < n_actions
+def masked_q(q, valid):
+    """Q-values with the invalid actions set to -inf (last axis).
+
+    ``valid`` is a count ``n`` (indices ``< n`` are valid) or a boolean mask of the last axis.
+    """
+    valid = jnp.asarray(valid)
+    if valid.dtype != jnp.bool_:
+        valid = jnp.arange(q.shape[-1]) < valid
     return jnp.where(valid, q, -jnp.inf)
+
+
+def random_valid_action(u, mask):
+    """A uniform draw over the True entries of ``mask`` from uniforms ``u`` in [0, 1) (the k-th valid index)."""
+    n = jnp.sum(mask, -1)
+    k = jnp.minimum((u * n).astype(jnp.int32), n - 1)
+    return jnp.argmax(jnp.cumsum(mask, -1) > k[..., None], -1)
 
 
 def epsilon(hp: HParams, episode):
@@ -265,7 +277,7 @@ def make_train(config: DQNConfig = DQNConfig()):
         q_next_online = jax.lax.cond(hp.double_dqn, lambda: q_apply(q_params, next_obs),
                                      lambda: q_next_target)
         y = td_target(reward, terminated, hp.gamma, q_next_target,
-                      jax.lax.stop_gradient(q_next_online), hp.env.n_actions, hp.double_dqn)
+                      jax.lax.stop_gradient(q_next_online), env.valid_action_mask(hp.env), hp.double_dqn)
         y = jax.lax.stop_gradient(y)
         loss = jnp.where(hp.huber, optax.huber_loss(q, y, delta=1.0), (q - y) ** 2)
         return jnp.mean(loss)
@@ -287,10 +299,10 @@ def make_train(config: DQNConfig = DQNConfig()):
 
     def env_step(ts: TrainState, hp: HParams, eps, global_step, noise):
         u_explore, u_action, step_keys, u_batch = noise
-        q = masked_q(q_apply(ts.q_params, ts.obs), n_valid_actions(hp.env))
+        mask = env.valid_action_mask(hp.env)
+        q = masked_q(q_apply(ts.q_params, ts.obs), mask)
         greedy = jnp.argmax(q, -1)
-        n_act = n_valid_actions(hp.env)
-        random = jnp.minimum((u_action * n_act).astype(jnp.int32), n_act - 1)
+        random = random_valid_action(u_action, mask)
         action = jnp.where(u_explore < eps, random, greedy)
         obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             step_keys, ts.env_state, action, hp.env)
@@ -334,7 +346,7 @@ def make_train(config: DQNConfig = DQNConfig()):
                     "mste": jnp.mean(err2), "eval_mste": eval_mste, "eval_return": eval_return}
 
     def evaluate_greedy(q_params, hp: HParams):
-        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), n_valid_actions(hp.env)), -1)
+        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), env.valid_action_mask(hp.env)), -1)
         return evaluation.greedy_episode(env, act, hp.env, steps)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
@@ -357,11 +369,6 @@ def q_values(q_params, obs, config: DQNConfig):
     return make_network(config).apply(q_params, obs)
 
 
-def n_valid_actions(env_params):
-    """Number of action indices in use (``n_actions``; the arm's is its product of per-joint levels)."""
-    return env_params.n_actions
-
-
 def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
     """The greedy (masked argmax) policy of ``q_params`` as a torque controller."""
     net = make_network(config)
@@ -370,7 +377,7 @@ def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
         q_params = params_tree(q_params, config)
 
     def act(obs, state, params):
-        a = jnp.argmax(masked_q(net.apply(q_params, obs), n_valid_actions(params)), -1)
+        a = jnp.argmax(masked_q(net.apply(q_params, obs), env.valid_action_mask(params)), -1)
         return env.action_to_torque(a, params)
 
     return evaluate.stateless(act)
@@ -403,7 +410,7 @@ def policy_from_saved(tree, config: DQNConfig) -> evaluate.Policy:
 __all__ = ["NAME", "DISCRETE", "Config", "DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy",
            "deploy_spec", "params_to_save", "policy_from_saved",
            "policy", "select_params", "q_values", "QNetwork", "TrainState", "params_tree", "epsilon", "td_target",
-           "masked_q", "buffer_add", "buffer_sample", "buffer_gather"]
+           "masked_q", "random_valid_action", "buffer_add", "buffer_sample", "buffer_gather"]
 
 
 def deploy_spec(tree, config: DQNConfig, hparams: HParams) -> dict:
@@ -414,6 +421,9 @@ def deploy_spec(tree, config: DQNConfig, hparams: HParams) -> dict:
 
     env = make_env(config)
     levels = np.asarray(jax.device_get(env.action_to_torque(jnp.arange(env.num_actions), hparams.env)), np.float32)
-    head = {"kind": "argmax", "n_valid": int(np.asarray(n_valid_actions(hparams.env))),
+    mask = np.asarray(env.valid_action_mask(hparams.env))
+    if not mask[: mask.sum()].all():
+        raise ValueError("the export's argmax head needs the valid actions first (the arm's masked product is not)")
+    head = {"kind": "argmax", "n_valid": int(mask.sum()),
             "levels_Nm": levels.reshape(env.num_actions, -1)}
     return common.spec_base(NAME, config, hparams, env, mlp_layers(jax.device_get(tree)), head)
