@@ -132,53 +132,108 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 from jax.sharding import Mesh, NamedSharding, PartitionSpec  # noqa: E402
 
-from elbow_jax import evaluate, stats  # noqa: E402
-from elbow_jax.agents.dqn import DQNConfig, HParams, greedy_policy, make_hparams, make_train  # noqa: E402
-from elbow_jax.env import EnvParams  # noqa: E402
-from elbow_jax.io import (dqn_config_from_dict, dqn_config_to_dict, package_versions,  # noqa: E402
+from elbow_jax import agents, evaluate, stats  # noqa: E402
+from elbow_jax.agents.dqn import DQNConfig  # noqa: E402
+from elbow_jax.io import (config_from_dict, config_to_dict, package_versions,  # noqa: E402
                           write_bytes_atomic, write_json_atomic, write_text_atomic)
 from elbow_jax.references import Constant  # noqa: E402
 
-FORMAT = "elbow_jax.sweep/1"
+FORMAT = "elbow_jax.sweep/2"  # /2: any learner ("learner", "learner_config"); /1 folders are DQN sweeps
+READABLE_FORMATS = ("elbow_jax.sweep/1", FORMAT)
 MESH_AXIS = "runs"
 
-#: The vmappable settings a sweep can vary: name -> value type. Order fixes the grid order.
-SETTINGS: dict[str, type] = {
-    "alpha": float, "beta": float, "n_actions": int, "lr": float, "gamma": float,
-    "torque_max": float, "theta_desired": float, "eps_decay": float, "double_dqn": bool,
-}
+DEFAULT_LEARNER = "dqn"
+#: Grid order of the settings the first sweeps knew (kept so old folders keep their run order);
+#: a learner's other traced fields follow in ``HParams`` order, then the env's.
+_ORDER = ("alpha", "beta", "n_actions", "lr", "gamma", "torque_max", "theta_desired", "eps_decay", "double_dqn")
+#: Env fields that are fixed by the learner's static ``Config`` (horizon, network width) or not numbers.
+_ENV_FIXED = ("max_steps_in_episode", "max_actions", "integrator")
 #: Per-run result columns (besides settings, run, point, seed, batch): units in the names.
-METRICS = ("mste", "steady_state_mse", "settling_time_s", "sum_abs_tau", "overshoot_rad",
-           "greedy_return", "final_return")
-HISTORY_KEYS = ("episode_return", "loss", "epsilon", "mste")
+#: Final greedy policy (``evaluate.metrics`` of ``policy(state, config, "final")``) ...
+FINAL_METRICS = ("mste", "steady_state_mse", "settling_time_s", "sum_abs_tau", "overshoot_rad",
+                 "total_variation", "n_switches", "greedy_return", "final_return")
+#: ... and the best parameters of the in-scan greedy evaluation (``policy(state, config, "best")``).
+BEST_METRICS = ("best_mste", "best_sum_abs_tau", "best_greedy_return", "best_eval_return", "best_episode")
+METRICS = FINAL_METRICS + BEST_METRICS
+HISTORY_KEYS = ("episode_return", "loss", "epsilon", "mste")  # the DQN's; a learner's own keys are all kept
 _EVAL_NAMES = {"mste": "mste", "steady_state_mse": "steady_state_mse", "settling_time_s": "settling_time",
-               "sum_abs_tau": "sum_abs_tau", "overshoot_rad": "overshoot", "greedy_return": "episode_return"}
+               "sum_abs_tau": "sum_abs_tau", "overshoot_rad": "overshoot", "total_variation": "total_variation",
+               "n_switches": "n_switches", "greedy_return": "episode_return"}
+_BEST_EVAL_NAMES = {"best_mste": "mste", "best_sum_abs_tau": "sum_abs_tau", "best_greedy_return": "episode_return"}
 
 
-# ----------------------------------------------------------------------------------------------
-# The grid.
-# ----------------------------------------------------------------------------------------------
-
-def default_settings() -> dict:
-    """Each setting's value when a sweep does not vary it (the ``HParams``/``EnvParams`` defaults)."""
-    hp, env = HParams(), EnvParams()
-    return {"alpha": float(env.alpha), "beta": float(env.beta), "n_actions": int(env.n_actions),
-            "lr": float(hp.lr), "gamma": float(hp.gamma), "torque_max": float(env.torque_max),
-            "theta_desired": float(Constant().theta), "eps_decay": float(hp.eps_decay),
-            "double_dqn": bool(hp.double_dqn)}
+def _scalar_type(value) -> type | None:
+    """bool / int / float for a scalar hyperparameter value; None for anything else (pytrees, arrays)."""
+    if value is None or dataclasses.is_dataclass(value):
+        return None
+    arr = np.asarray(value)
+    if arr.ndim != 0:
+        return None
+    return {"b": bool, "i": int, "u": int, "f": float}.get(arr.dtype.kind)
 
 
-def full_grid(grid: Mapping[str, Sequence]) -> dict[str, tuple]:
-    """``grid`` with every setting of :data:`SETTINGS` (defaults for the missing), values typed, in order.
+def _base_config(learner: str, config=None):
+    agent = agents.get(learner)
+    return agent.config() if config is None else config
+
+
+@functools.lru_cache(maxsize=32)
+def _settings(learner: str, config) -> tuple[tuple[str, type, Any, str], ...]:
+    """``(name, type, default, "agent"|"env")`` of every traced scalar the sweep can vary, in grid order."""
+    agent = agents.get(learner)
+    hp = agent.make_hparams(config)
+    found: dict[str, tuple[type, Any, str]] = {}
+    for f in dataclasses.fields(hp):
+        kind = _scalar_type(getattr(hp, f.name)) if f.name != "env" else None
+        if kind is not None:
+            found[f.name] = (kind, kind(np.asarray(getattr(hp, f.name)).item()), "agent")
+    env = hp.env
+    for f in dataclasses.fields(env):
+        if f.name in _ENV_FIXED or f.name in found or (f.name == "n_actions" and not agent.DISCRETE):
+            continue
+        kind = _scalar_type(getattr(env, f.name))
+        if kind is not None:
+            found[f.name] = (kind, kind(np.asarray(getattr(env, f.name)).item()), "env")
+    if isinstance(getattr(env, "reference", None), Constant):
+        found["theta_desired"] = (float, float(np.asarray(env.reference.theta)), "env")
+    names = [n for n in _ORDER if n in found]
+    names += [n for n, v in found.items() if v[2] == "agent" and n not in names]
+    names += [n for n in found if n not in names]
+    return tuple((n, *found[n]) for n in names)
+
+
+def settings(learner: str = DEFAULT_LEARNER, config=None) -> dict[str, type]:
+    """The vmappable settings a sweep of ``learner`` can vary: name -> value type, in grid order.
+
+    Every scalar (bool/int/float) field of the learner's ``HParams`` and of its
+    env params (``alpha``, ``beta``, ``n_actions`` for discrete learners,
+    ``torque_max``, ``dt``, ...), plus ``theta_desired`` (a constant reference).
+    Static ``Config`` fields are not settings: they fix the compiled shapes.
+    """
+    return {n: t for n, t, _, _ in _settings(learner, _base_config(learner, config))}
+
+
+def default_settings(learner: str = DEFAULT_LEARNER, config=None) -> dict:
+    """Each setting's value when a sweep does not vary it (``make_hparams(config)``'s values)."""
+    return {n: d for n, _, d, _ in _settings(learner, _base_config(learner, config))}
+
+
+#: The DQN's settings (the default learner): name -> value type. Order fixes the grid order.
+SETTINGS: dict[str, type] = settings()
+
+
+def full_grid(grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER, config=None) -> dict[str, tuple]:
+    """``grid`` with every setting of :func:`settings` (defaults for the missing), values typed, in order.
 
     Raises ``ValueError`` for an unknown setting, an empty list or a repeated value.
     """
-    unknown = sorted(set(grid) - set(SETTINGS))
+    known = settings(learner, config)
+    unknown = sorted(set(grid) - set(known))
     if unknown:
-        raise ValueError(f"unknown sweep setting(s): {', '.join(unknown)}")
-    defaults = default_settings()
+        raise ValueError(f"unknown sweep setting(s) for {learner}: {', '.join(unknown)}")
+    defaults = default_settings(learner, config)
     out = {}
-    for name, kind in SETTINGS.items():
+    for name, kind in known.items():
         values = tuple(kind(v) for v in grid.get(name, (defaults[name],)))
         if not values:
             raise ValueError(f"{name}: empty list of values")
@@ -188,30 +243,34 @@ def full_grid(grid: Mapping[str, Sequence]) -> dict[str, tuple]:
     return out
 
 
-def grid_points(grid: Mapping[str, Sequence]) -> list[dict]:
+def grid_points(grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER, config=None) -> list[dict]:
     """The Cartesian product of :func:`full_grid` as dicts, the last setting varying fastest."""
-    full = full_grid(grid)
+    full = full_grid(grid, learner, config)
     return [dict(zip(full, combo)) for combo in itertools.product(*full.values())]
 
 
-def expand_grid(grid: Mapping[str, Sequence], seeds: int) -> list[dict]:
+def expand_grid(grid: Mapping[str, Sequence], seeds: int, learner: str = DEFAULT_LEARNER,
+                config=None) -> list[dict]:
     """Every run of the sweep: ``{"run", "point", "seed", **settings}``; run = point · seeds + seed."""
     if seeds < 1:
         raise ValueError(f"seeds must be >= 1, got {seeds}")
     return [{"run": p * seeds + s, "point": p, "seed": s, **point}
-            for p, point in enumerate(grid_points(grid)) for s in range(seeds)]
+            for p, point in enumerate(grid_points(grid, learner, config)) for s in range(seeds)]
 
 
-def varied_settings(grid: Mapping[str, Sequence]) -> list[str]:
-    """Settings with more than one value, most values first (ties in :data:`SETTINGS` order)."""
-    full = full_grid(grid)
+def varied_settings(grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER, config=None) -> list[str]:
+    """Settings with more than one value, most values first (ties in grid order)."""
+    full = full_grid(grid, learner, config)
     names = [n for n in full if len(full[n]) > 1]
     return sorted(names, key=lambda n: -len(full[n]))
 
 
-def run_config(base: DQNConfig, grid: Mapping[str, Sequence]) -> DQNConfig:
-    """``base`` with ``max_actions`` = the largest ``n_actions`` of the grid (validated)."""
-    return dataclasses.replace(base, max_actions=max(full_grid(grid)["n_actions"])).validate()
+def run_config(base, grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER):
+    """``base`` with ``max_actions`` = the largest ``n_actions`` of the grid (discrete learners; validated)."""
+    full = full_grid(grid, learner, base)
+    if "n_actions" in full and "max_actions" in {f.name for f in dataclasses.fields(base)}:
+        base = dataclasses.replace(base, max_actions=max(full["n_actions"]))
+    return base.validate()
 
 
 def _canonical(x: np.ndarray) -> np.ndarray:
@@ -223,15 +282,15 @@ def _canonical(x: np.ndarray) -> np.ndarray:
     return x.astype(np.float32)
 
 
-def point_hparams(config: DQNConfig, point: Mapping[str, Any]) -> HParams:
-    """The validated :class:`HParams` of one grid point (``ValueError`` names a bad value)."""
-    return make_hparams(config, **{k: point[k] for k in SETTINGS})
+def point_hparams(config, point: Mapping[str, Any], learner: str = DEFAULT_LEARNER):
+    """The validated ``HParams`` of one grid point (``ValueError`` names a bad value)."""
+    return agents.get(learner).make_hparams(config, **{k: point[k] for k in settings(learner, config)})
 
 
-def stack_hparams(config: DQNConfig, runs: Sequence[Mapping[str, Any]]) -> HParams:
+def stack_hparams(config, runs: Sequence[Mapping[str, Any]], learner: str = DEFAULT_LEARNER):
     """The runs' ``HParams`` stacked on a leading axis (NumPy leaves, float32/int32/bool)."""
     points = sorted({r["point"] for r in runs})
-    by_point = {p: point_hparams(config, next(r for r in runs if r["point"] == p)) for p in points}
+    by_point = {p: point_hparams(config, next(r for r in runs if r["point"] == p), learner) for p in points}
     stacked = jax.tree.map(lambda *xs: _canonical(np.stack([np.asarray(x) for x in xs])),
                            *[by_point[p] for p in points])
     index = np.array([points.index(r["point"]) for r in runs])
@@ -243,23 +302,36 @@ def stack_hparams(config: DQNConfig, runs: Sequence[Mapping[str, Any]]) -> HPara
 # ----------------------------------------------------------------------------------------------
 
 def n_params(config: DQNConfig) -> int:
-    """Number of Q-network parameters (weights and biases)."""
+    """Number of the DQN's Q-network parameters (weights and biases)."""
     widths = (3, *config.hidden, config.max_actions)
     return sum(i * o + o for i, o in zip(widths[:-1], widths[1:]))
 
 
-def memory_per_run(config: DQNConfig) -> dict:
+def _nbytes(tree) -> int:
+    return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
+
+
+@functools.lru_cache(maxsize=32)
+def memory_per_run(config, learner: str = DEFAULT_LEARNER) -> dict:
     """Estimated bytes one run holds on its device while training.
 
-    ``replay``: the buffer, ``buffer_size x 9`` float32; ``networks``: online
-    and target parameters and Adam's two moments, float32; ``episode``: one
-    episode's random numbers and per-episode history; ``total``: twice
-    (replay + networks), since a chunk's input and output states can both be
-    live, plus ``episode``.
+    From the shapes of the learner's ``TrainState`` (``jax.eval_shape`` of its
+    ``init``, no compute): ``replay``, the leaves whose path names a buffer;
+    ``networks``, everything else (parameters, targets, optimizer moments,
+    best parameters, env states); ``episode``: one episode's random numbers and
+    per-episode history; ``total``: twice (replay + networks), since a chunk's
+    input and output states can both be live, plus ``episode``.
     """
-    replay = config.buffer_size * 9 * 4
-    networks = 4 * n_params(config) * 4
-    episode = config.steps_per_episode * (config.n_envs * 16 + config.updates_per_step * config.batch_size * 4) + 64
+    agent = agents.get(learner)
+    hp = agent.make_hparams(config)
+    _, init, _ = agent.make_train(config)
+    state = jax.eval_shape(init, jax.random.PRNGKey(0), hp)
+    replay = sum(_nbytes(leaf) for path, leaf in jax.tree_util.tree_leaves_with_path(state)
+                 if "buffer" in jax.tree_util.keystr(path))
+    networks = _nbytes(state) - replay
+    n_envs = getattr(config, "n_envs", 1)
+    minibatch = getattr(config, "updates_per_step", 1) * getattr(config, "batch_size", 0)
+    episode = config.steps_per_episode * (n_envs * 16 + minibatch * 4) + 64
     return {"replay": replay, "networks": networks, "episode": episode, "total": 2 * (replay + networks) + episode}
 
 
@@ -362,42 +434,62 @@ class CompileCounter:
 
 @dataclasses.dataclass
 class _Programs:
-    config: DQNConfig
+    learner: str
+    config: Any
     init_one: Callable
     chunk_fn: Callable
     evaluate_fn: Callable
-    compiled: dict  # (mesh, padded size, chunk) -> compiled training chunk
+    history_keys: tuple
+    compiled: dict  # (padded size, chunk) -> compiled training chunk
+
+
+def _evaluation(agent, config):
+    """``(state, hparams) -> metrics`` of one run: the final and the best greedy policy, and the in-scan record."""
+    steps = config.steps_per_episode
+
+    def one(ts, hp):
+        gamma = getattr(hp, "gamma", 0.99)
+        out = {}
+        for which in ("final", "best"):
+            traj = evaluate.rollout(agent.policy(ts, config, which), hp.env, jax.random.PRNGKey(0), n_steps=steps)
+            out[which] = evaluate.metrics(traj, gamma)
+        best = ts.best
+        out["in_scan"] = {"eval_return": best.eval_return, "eval_mste": best.eval_mste, "episode": best.episode}
+        return out
+
+    return one
 
 
 @functools.lru_cache(maxsize=16)
-def _programs(config: DQNConfig, mesh: Mesh) -> _Programs:
-    """The jitted init, training chunk and evaluation for ``config`` on ``mesh`` (memoized).
+def _programs(learner: str, config, mesh: Mesh) -> _Programs:
+    """The jitted init, training chunk and evaluation of ``learner`` for ``config`` on ``mesh`` (memoized).
 
     The memo only avoids retracing when one process runs several sweeps of the
     same config; it holds no results.
     """
-    _, init, run = make_train(config)
+    agent = agents.get(learner)
+    _, init, run = agent.make_train(config)
     shard = NamedSharding(mesh, PartitionSpec(MESH_AXIS))
 
     def sweep_chunk(state, hparams, first_episode, n_episodes):
         """``n_episodes`` (static) more episodes of every run; ``first_episode`` is shared (unbatched)."""
         return jax.vmap(run, in_axes=(0, 0, None, None))(state, hparams, first_episode, n_episodes)
 
-    def sweep_evaluate(q_params, hparams):
+    one_eval = _evaluation(agent, config)
+
+    def sweep_evaluate(state, hparams):
         """Greedy-policy metrics of every run (vmapped :func:`elbow_jax.evaluate.metrics`)."""
-        def one(q, hp):
-            traj = evaluate.rollout(greedy_policy(q, config), hp.env, jax.random.PRNGKey(0),
-                                    n_steps=config.steps_per_episode)
-            return evaluate.metrics(traj, hp.gamma)
+        return jax.vmap(one_eval)(state, hparams)
 
-        return jax.vmap(one)(q_params, hparams)
-
+    hp = agent.make_hparams(config)
+    state = jax.eval_shape(init, jax.random.PRNGKey(0), hp)
+    history_keys = tuple(jax.eval_shape(lambda s: run(s, hp, 0, 1)[1], state))
     chunk_fn = jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0, out_shardings=shard)
-    return _Programs(config, jax.jit(init), chunk_fn, jax.jit(sweep_evaluate), {})
+    return _Programs(learner, config, jax.jit(init), chunk_fn, jax.jit(sweep_evaluate), history_keys, {})
 
 
 def _compiled_chunk(programs: _Programs, state, hparams, chunk: int):
-    key = (state.q_params.shape[0], chunk)
+    key = (jax.tree.leaves(state)[0].shape[0], chunk)
     if key not in programs.compiled:
         programs.compiled[key] = programs.chunk_fn.lower(state, hparams, 0, chunk).compile()
     return programs.compiled[key]
@@ -450,38 +542,59 @@ class SweepSpec:
     """Everything that fixes a sweep's results.
 
     Attributes:
-      grid: setting -> values (see :data:`SETTINGS`); missing settings keep their defaults.
+      grid: setting -> values (see :func:`settings`); missing settings keep their defaults.
       seeds: seeds per grid point (0 .. seeds-1).
-      config: the static DQN settings; ``max_actions`` is replaced by the grid's largest ``n_actions``.
+      config: the learner's static ``Config`` (None: its defaults); a discrete learner's
+        ``max_actions`` is replaced by the grid's largest ``n_actions``.
       chunk: episodes per compiled call (progress and checkpoint granularity); must divide
         ``config.n_episodes``; None picks :func:`default_chunk`.
+      learner: the registry name (:func:`elbow_jax.agents.get`), ``"dqn"`` by default.
     """
 
     grid: Mapping[str, Sequence]
     seeds: int
-    config: DQNConfig = DQNConfig()
+    config: Any = None
     chunk: int | None = None
+    learner: str = DEFAULT_LEARNER
 
     def resolved(self) -> "SweepSpec":
         """Grid filled and typed, ``max_actions`` and ``chunk`` set; ``ValueError`` on a bad value."""
-        grid = full_grid(self.grid)
+        agent = agents.get(self.learner)
+        base = agent.config() if self.config is None else self.config
+        if not isinstance(base, agent.Config):
+            raise ValueError(f"config is a {type(base).__name__}, not {self.learner}'s Config")
+        grid = full_grid(self.grid, self.learner, base)
         if not isinstance(self.seeds, int) or self.seeds < 1:
             raise ValueError(f"seeds must be a positive integer, got {self.seeds!r}")
-        config = run_config(self.config, grid)
+        config = run_config(base, grid, self.learner)
         chunk = default_chunk(config.n_episodes) if self.chunk is None else self.chunk
         if chunk < 1 or config.n_episodes % chunk:
             raise ValueError(f"chunk must be a positive divisor of the {config.n_episodes} episodes, got {chunk}")
-        for point in grid_points(grid):
-            point_hparams(config, point)
-        return SweepSpec(grid, self.seeds, config, chunk)
+        for point in grid_points(grid, self.learner, config):
+            point_hparams(config, point, self.learner)
+        return SweepSpec(grid, self.seeds, config, chunk, self.learner)
+
+    @property
+    def settings(self) -> dict[str, type]:
+        return settings(self.learner, self.config)
+
+    def runs(self) -> list[dict]:
+        return expand_grid(self.grid, self.seeds, self.learner, self.config)
+
+    def varied(self) -> list[str]:
+        return varied_settings(self.grid, self.learner, self.config)
 
     def to_json(self) -> dict:
-        return {"grid": {k: list(v) for k, v in full_grid(self.grid).items()}, "seeds": self.seeds,
-                "dqn_config": dqn_config_to_dict(self.config), "chunk": self.chunk}
+        return {"learner": self.learner, "grid": {k: list(v) for k, v in full_grid(self.grid, self.learner,
+                                                                                    self.config).items()},
+                "seeds": self.seeds, "learner_config": config_to_dict(self.config), "chunk": self.chunk}
 
     @staticmethod
     def from_json(d: Mapping) -> "SweepSpec":
-        return SweepSpec(d["grid"], int(d["seeds"]), dqn_config_from_dict(d["dqn_config"]), d["chunk"]).resolved()
+        """Inverse of :meth:`to_json`; sweeps written before the learner registry (``dqn_config``) load as DQN."""
+        learner = str(d.get("learner", DEFAULT_LEARNER))
+        config = config_from_dict(d["learner_config"] if "learner_config" in d else d["dqn_config"], learner)
+        return SweepSpec(d["grid"], int(d["seeds"]), config, d["chunk"], learner).resolved()
 
     def fingerprint(self) -> str:
         return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
@@ -494,8 +607,11 @@ class SweepResult:
     Attributes:
       spec: the resolved :class:`SweepSpec`.
       rows: one dict per run: run, point, seed, batch, settings, :data:`METRICS`, train_time_s.
-      histories: ``{key: (n_runs, n_episodes)}`` training curves (:data:`HISTORY_KEYS`).
-      q_params: ``(n_runs, n_params)`` trained flat Q-network parameters.
+      histories: ``{key: (n_runs, n_episodes)}`` training curves (every key of the learner's history).
+      params: the trained (``"final"``) policy parameters, ``agent.select_params(state, "final")``
+        with a leading run axis (the DQN's: ``(n_runs, n_params)`` flat vectors,
+        :func:`elbow_jax.agents.dqn.params_tree` gives the flax tree).
+      best_params: the same for the best parameters of the in-scan greedy evaluation.
       timings: ``compile_s`` (chunk compile, this process), ``train_s`` per batch, ``eval_s``, ``wall_s``.
       lowerings: lowerings of the training chunk in this call (1 for a whole sweep; 0 if memoized).
       batch_size, padded_size, n_devices: the batch plan used.
@@ -504,12 +620,18 @@ class SweepResult:
     spec: SweepSpec
     rows: list
     histories: dict
-    q_params: np.ndarray
+    params: Any
     timings: dict
     lowerings: int
     batch_size: int
     padded_size: int
     n_devices: int
+    best_params: Any = None
+
+    @property
+    def q_params(self):
+        """The DQN's name for :attr:`params`."""
+        return self.params
 
 
 def _log_stderr(msg: str) -> None:
@@ -535,16 +657,21 @@ def _load_npz(path: Path) -> dict:
         return {k: f[k] for k in f.files}
 
 
+def _params_of(programs: _Programs, state, which: str):
+    return jax.vmap(lambda ts: agents.get(programs.learner).select_params(ts, which))(state)
+
+
 def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, padded: int,
                  out: Path | None, b: int, n_batches: int, fingerprint: str, progress: bool,
                  on_chunk: Callable | None, timings: dict) -> dict:
     """Train one batch of runs (checkpointing after every chunk) and evaluate it."""
     config, chunk = spec.config, spec.chunk
+    keys = programs.history_keys
     n_real, n_chunks = len(runs), config.n_episodes // chunk
-    hp_np = _pad(stack_hparams(config, runs), padded)
+    hp_np = _pad(stack_hparams(config, runs, spec.learner), padded)
     seeds = [r["seed"] for r in runs]
     ckpt = None if out is None else _batch_path(out, "checkpoints", b)
-    history = {k: np.zeros((n_real, 0), np.float32) for k in HISTORY_KEYS}
+    history = {k: np.zeros((n_real, 0), np.float32) for k in keys}
     done, train_s = 0, 0.0
     if ckpt is not None and ckpt.is_file():
         saved = _load_npz(ckpt)
@@ -553,7 +680,7 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
         treedef = jax.tree.structure(jax.eval_shape(programs.init_one, jax.random.PRNGKey(0),
                                                     jax.tree.map(lambda x: x[0], hp_np)))
         state_np = jax.tree.unflatten(treedef, [saved[f"state_{i}"] for i in range(treedef.num_leaves)])
-        history = {k: saved[f"hist_{k}"] for k in HISTORY_KEYS}
+        history = {k: saved[f"hist_{k}"] for k in keys}
         done, train_s = int(saved["episodes_done"]), float(saved["train_time_s"])
     else:
         state_np = _initial_state(programs, hp_np, seeds)
@@ -578,7 +705,7 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
             state, hist = compiled(state, hp, c * chunk)
             hist = _fetch(hist)
             train_s += time.perf_counter() - t0
-            history = {k: np.concatenate([history[k], np.asarray(hist[k])[:n_real]], axis=1) for k in HISTORY_KEYS}
+            history = {k: np.concatenate([history[k], np.asarray(hist[k])[:n_real]], axis=1) for k in keys}
             done = (c + 1) * chunk
             if ckpt is not None and done < config.n_episodes:
                 state_host = jax.tree.map(lambda x: np.asarray(x)[:n_real], _fetch(state))
@@ -594,15 +721,39 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
         bar.close()
 
     t0 = time.perf_counter()
-    metrics = _fetch(programs.evaluate_fn(state.q_params, hp))
-    q_params = np.asarray(_fetch(state.q_params))[:n_real]
+    metrics = _fetch(programs.evaluate_fn(state, hp))
+    params = {which: jax.tree.map(lambda x: np.asarray(x)[:n_real], _fetch(_params_of(programs, state, which)))
+              for which in ("final", "best")}
     timings["eval_s"] = timings.get("eval_s", 0.0) + time.perf_counter() - t0
     result = {"run": np.array([r["run"] for r in runs]), "train_time_s": np.float64(train_s),
-              "q_params": q_params, **{f"hist_{k}": v for k, v in history.items()}}
+              **{f"hist_{k}": v for k, v in history.items()}}
+    for which, tree in params.items():
+        result.update({f"params_{which}_{i}": leaf for i, leaf in enumerate(jax.tree.leaves(tree))})
     for col, name in _EVAL_NAMES.items():
-        result[f"metric_{col}"] = np.asarray(metrics[name], np.float64)[:n_real]
+        result[f"metric_{col}"] = np.asarray(metrics["final"][name], np.float64)[:n_real]
+    for col, name in _BEST_EVAL_NAMES.items():
+        result[f"metric_{col}"] = np.asarray(metrics["best"][name], np.float64)[:n_real]
+    result["metric_best_eval_return"] = np.asarray(metrics["in_scan"]["eval_return"], np.float64)[:n_real]
+    result["metric_best_episode"] = np.asarray(metrics["in_scan"]["episode"], np.float64)[:n_real]
     result["metric_final_return"] = np.asarray(history["episode_return"][:, -1], np.float64)
     return result
+
+
+def _upgrade_part(part: dict) -> dict:
+    """A finished batch written before the learner registry (DQN ``q_params``, no best parameters)."""
+    if "q_params" in part and "params_final_0" not in part:
+        part = {**part, "params_final_0": part["q_params"], "params_best_0": part["q_params"]}
+    return part
+
+
+def _params_tree(programs: _Programs, parts: list, which: str):
+    """The ``which`` params of every batch, concatenated over runs, as the learner's pytree."""
+    agent = agents.get(programs.learner)
+    hp = agent.make_hparams(programs.config)
+    shape = jax.eval_shape(lambda: agent.select_params(programs.init_one(jax.random.PRNGKey(0), hp), which))
+    treedef = jax.tree.structure(shape)
+    leaves = [np.concatenate([p[f"params_{which}_{i}"] for _, p in parts]) for i in range(treedef.num_leaves)]
+    return jax.tree.unflatten(treedef, leaves)
 
 
 def run_sweep(spec: SweepSpec, out: str | Path | None = None, devices=None, max_batch: int | None = None,
@@ -623,8 +774,8 @@ def run_sweep(spec: SweepSpec, out: str | Path | None = None, devices=None, max_
     spec = spec.resolved()
     devices = list(jax.devices() if devices is None else devices)
     mesh = Mesh(np.array(devices), (MESH_AXIS,))
-    runs = expand_grid(spec.grid, spec.seeds)
-    mem = memory_per_run(spec.config)
+    runs = spec.runs()
+    mem = memory_per_run(spec.config, spec.learner)
     budget, budget_from = memory_budget(devices)
     if batch_size is None:
         batch_size = plan_batches(len(runs), len(devices), mem["total"], budget, max_batch)
@@ -632,16 +783,17 @@ def run_sweep(spec: SweepSpec, out: str | Path | None = None, devices=None, max_
     batches = [runs[i:i + batch_size] for i in range(0, len(runs), batch_size)]
     out = None if out is None else Path(out)
     n_points = len(runs) // spec.seeds
-    log(f"sweep: {n_points} setting(s) x {spec.seeds} seed(s) = {len(runs)} runs on {len(devices)} "
-        f"{devices[0].platform} device(s); {spec.config.n_episodes} episodes x {spec.config.steps_per_episode} "
-        f"steps x {spec.config.n_envs} env(s), chunks of {spec.chunk} episodes")
+    log(f"sweep ({spec.learner}): {n_points} setting(s) x {spec.seeds} seed(s) = {len(runs)} runs on "
+        f"{len(devices)} {devices[0].platform} device(s); {spec.config.n_episodes} episodes x "
+        f"{spec.config.steps_per_episode} steps x {getattr(spec.config, 'n_envs', 1)} env(s), "
+        f"chunks of {spec.chunk} episodes")
     log(f"memory: about {_mb(mem['total'])} per run (replay buffer {_mb(mem['replay'])}), "
         f"{_mb(mem['total'] * len(runs))} for all {len(runs)} runs; budget "
         f"{'unknown' if budget is None else _mb(budget)} ({budget_from}): {len(batches)} batch(es) of "
         f"{batch_size} run(s), {_mb(mem['total'] * padded)} each"
         + (f" (padded to {padded} for {len(devices)} devices)" if padded != batch_size else ""))
 
-    programs = _programs(spec.config, mesh)
+    programs = _programs(spec.learner, spec.config, mesh)
     timings: dict = {"train_s": []}
     fingerprint = spec.fingerprint()
     parts = []
@@ -649,7 +801,7 @@ def run_sweep(spec: SweepSpec, out: str | Path | None = None, devices=None, max_
         for b, batch_runs in enumerate(batches):
             done_path = None if out is None else _batch_path(out, "batches", b)
             if done_path is not None and done_path.is_file():
-                part = _load_npz(done_path)
+                part = _upgrade_part(_load_npz(done_path))
                 if not np.array_equal(part["run"], [r["run"] for r in batch_runs]):
                     raise ValueError(f"{done_path} holds other runs than batch {b} of this sweep")
                 log(f"batch {b + 1}/{len(batches)}: already done, loaded")
@@ -669,20 +821,21 @@ def run_sweep(spec: SweepSpec, out: str | Path | None = None, devices=None, max_
                 write_results_csv(out / "results.csv", _rows(spec, runs, parts))
     timings["wall_s"] = time.perf_counter() - t_start
     rows = _rows(spec, runs, parts)
-    histories = {k: np.concatenate([p[f"hist_{k}"] for _, p in parts]) for k in HISTORY_KEYS}
-    q_params = np.concatenate([p["q_params"] for _, p in parts])
-    return SweepResult(spec, rows, histories, q_params, timings, counter.lowerings("sweep_chunk"),
-                       batch_size, padded, len(devices))
+    histories = {k: np.concatenate([p[f"hist_{k}"] for _, p in parts]) for k in programs.history_keys}
+    return SweepResult(spec, rows, histories, _params_tree(programs, parts, "final"), timings,
+                       counter.lowerings("sweep_chunk"), batch_size, padded, len(devices),
+                       _params_tree(programs, parts, "best"))
 
 
 def _rows(spec: SweepSpec, runs: list, parts: list) -> list[dict]:
+    names = spec.settings
     rows = []
     for b, part in parts:
         for j, r in enumerate(part["run"]):
             run = runs[int(r)]
             row = {"run": run["run"], "point": run["point"], "seed": run["seed"], "batch": b}
-            row.update({k: run[k] for k in SETTINGS})
-            row.update({m: float(part[f"metric_{m}"][j]) for m in METRICS})
+            row.update({k: run[k] for k in names})
+            row.update({m: float(part[f"metric_{m}"][j]) for m in METRICS if f"metric_{m}" in part})
             row["train_time_s"] = float(part["train_time_s"])
             rows.append(row)
     return sorted(rows, key=lambda row: row["run"])
@@ -720,6 +873,13 @@ def read_csv(path) -> list[dict]:
         return [{k: parse(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
+_NOT_SETTINGS = frozenset({"run", "point", "seed", "batch", "train_time_s", *METRICS})
+
+
+def _setting_names(row: Mapping) -> list[str]:
+    return [k for k in row if k not in _NOT_SETTINGS]
+
+
 def summarize(rows: list[dict]) -> list[dict]:
     """Per grid point over its seeds: settings, ``n_seeds``, ``settled`` and for each metric
     ``<metric>_mean``, ``_std``, ``_ci95`` (half-width), ``_iqm`` (NaN entries left out)."""
@@ -729,18 +889,32 @@ def summarize(rows: list[dict]) -> list[dict]:
     out = []
     for p in sorted(by_point):
         group = by_point[p]
-        s = {"point": p, **{k: group[0][k] for k in SETTINGS}, "n_seeds": len(group),
+        s = {"point": p, **{k: group[0][k] for k in _setting_names(group[0])}, "n_seeds": len(group),
              "settled": int(sum(not math.isnan(r["settling_time_s"]) for r in group))}
         for m in METRICS:
-            st = stats.summarize([r[m] for r in group])
-            s.update({f"{m}_{k}": st[k] for k in ("mean", "std", "ci95", "iqm")})
+            if m in group[0]:
+                st = stats.summarize([r[m] for r in group])
+                s.update({f"{m}_{k}": st[k] for k in ("mean", "std", "ci95", "iqm")})
         out.append(s)
     return out
 
 
+def _rank_metric(summary: list[dict]) -> str:
+    """``best_mste`` (the best in-scan-evaluated parameters) where the rows have it, else ``mste``."""
+    return "best_mste" if summary and "best_mste_mean" in summary[0] else "mste"
+
+
+def _rank_key(s: Mapping, metric: str):
+    tau = s.get(f"{'best_' if metric == 'best_mste' else ''}sum_abs_tau_mean", s["sum_abs_tau_mean"])
+    v = s[f"{metric}_mean"]
+    return (math.inf if math.isnan(v) else v, tau)
+
+
 def best_point(summary: list[dict]) -> dict:
-    """The grid point with the lowest mean MSTE (ties: lower mean Σ|τ|)."""
-    return min(summary, key=lambda s: (s["mste_mean"], s["sum_abs_tau_mean"]))
+    """The grid point with the lowest mean MSTE of its best parameters (``mste`` for rows without them;
+    ties: lower mean Σ|τ|)."""
+    metric = _rank_metric(summary)
+    return min(summary, key=lambda s: _rank_key(s, metric))
 
 
 def _fmt(v: float, spec: str = ".4g") -> str:
@@ -756,15 +930,24 @@ def _label(point: Mapping, names: Sequence[str]) -> str:
 
 
 def format_table(summary: list[dict], varied: Sequence[str], top: int = 10) -> str:
-    """The terminal table: the ``top`` settings by mean MSTE, then a line naming the best."""
-    ranked = sorted(summary, key=lambda s: (s["mste_mean"], s["sum_abs_tau_mean"]))
+    """The terminal table: the ``top`` settings by mean MSTE of their best parameters, then a line naming the best.
+
+    Columns: the best parameters' greedy MSTE (mean ± 95% CI, IQM) and the final
+    parameters' MSTE, steady-state MSE, settling time and Σ|τ|.
+    """
+    metric = _rank_metric(summary)
+    ranked = sorted(summary, key=lambda s: _rank_key(s, metric))
     names = list(varied)
-    header = ["rank", *names, "MSTE (rad²) mean ± 95% CI", "IQM", "steady MSE", "settle (s)", "Σ|τ| (N·m)", "seeds"]
+    first = "best-params MSTE (rad²) mean ± 95% CI" if metric == "best_mste" else "MSTE (rad²) mean ± 95% CI"
+    header = ["rank", *names, first, "IQM", *(["final MSTE"] if metric == "best_mste" else []), "steady MSE",
+              "settle (s)", "Σ|τ| (N·m)", "seeds"]
     body = []
     for i, s in enumerate(ranked[:top]):
         cells = [str(i + 1)] + [_label(s, [k]).split("=", 1)[1] for k in names]
-        ci = "" if math.isnan(s["mste_ci95"]) else f" ± {_fmt(s['mste_ci95'], '.2g')}"
-        cells += [f"{_fmt(s['mste_mean'])}{ci}", _fmt(s["mste_iqm"]), _fmt(s["steady_state_mse_mean"], ".3g"),
+        ci = "" if math.isnan(s[f"{metric}_ci95"]) else f" ± {_fmt(s[f'{metric}_ci95'], '.2g')}"
+        cells += [f"{_fmt(s[f'{metric}_mean'])}{ci}", _fmt(s[f"{metric}_iqm"])]
+        cells += [_fmt(s["mste_mean"])] if metric == "best_mste" else []
+        cells += [_fmt(s["steady_state_mse_mean"], ".3g"),
                   _fmt(s["settling_time_s_mean"], ".3g"), _fmt(s["sum_abs_tau_mean"], ".4g"),
                   f"{s['n_seeds']}" + (f" ({s['settled']} settled)" if s["settled"] < s["n_seeds"] else "")]
         body.append(cells)
@@ -774,14 +957,27 @@ def format_table(summary: list[dict], varied: Sequence[str], top: int = 10) -> s
     if len(ranked) > top:
         lines.append(f"... {len(ranked) - top} more in summary.csv")
     b = ranked[0]
-    ci = "" if math.isnan(b["mste_ci95"]) else f" ± {_fmt(b['mste_ci95'], '.2g')} (95% CI)"
-    lines.append(f"best: {_label(b, names)}: MSTE {_fmt(b['mste_mean'])}{ci} rad² over {b['n_seeds']} seed(s), "
-                 f"Σ|τ| {_fmt(b['sum_abs_tau_mean'], '.4g')} N·m")
+    ci = "" if math.isnan(b[f"{metric}_ci95"]) else f" ± {_fmt(b[f'{metric}_ci95'], '.2g')} (95% CI)"
+    what = "MSTE of the best parameters" if metric == "best_mste" else "MSTE"
+    lines.append(f"best: {_label(b, names)}: {what} {_fmt(b[f'{metric}_mean'])}{ci} rad² over {b['n_seeds']} "
+                 f"seed(s), Σ|τ| {_fmt(b['sum_abs_tau_mean'], '.4g')} N·m")
     return "\n".join(lines)
 
 
+def param_arrays(params, prefix: str) -> dict[str, np.ndarray]:
+    """A params pytree with a leading run axis as named arrays: ``prefix`` for one array, else ``prefix/<path>``."""
+    leaves = jax.tree_util.tree_leaves_with_path(params)
+    if len(leaves) == 1 and not leaves[0][0]:
+        return {prefix: np.asarray(leaves[0][1])}
+    return {f"{prefix}/{jax.tree_util.keystr(path)}": np.asarray(leaf) for path, leaf in leaves}
+
+
 def write_outputs(out: Path, result: SweepResult) -> dict:
-    """``results.csv``, ``summary.csv``, ``histories.npz``, ``params.npz`` and the figures; returns the summary."""
+    """``results.csv``, ``summary.csv``, ``histories.npz``, ``params.npz`` and the figures; returns the summary.
+
+    ``params.npz`` holds ``final`` and ``best`` (``final/<path>`` for a pytree; the DQN's
+    ``final`` is also saved as ``q_params``), each with a leading run axis.
+    """
     out = Path(out)
     summary = summarize(result.rows)
     if jax.process_index() != 0:
@@ -789,8 +985,11 @@ def write_outputs(out: Path, result: SweepResult) -> dict:
     write_results_csv(out / "results.csv", result.rows)
     write_text_atomic(out / "summary.csv", _csv_text(summary))
     _save_npz(out / "histories.npz", {**result.histories, "run": np.array([r["run"] for r in result.rows])})
-    _save_npz(out / "params.npz", {"q_params": result.q_params})
-    varied = varied_settings(result.spec.grid)
+    arrays = {**param_arrays(result.params, "final"), **param_arrays(result.best_params, "best")}
+    if result.spec.learner == "dqn":
+        arrays["q_params"] = np.asarray(result.params)
+    _save_npz(out / "params.npz", arrays)
+    varied = result.spec.varied()
     figures = {}
     try:
         from elbow_jax.plots import sweep as sweep_plots
@@ -814,7 +1013,22 @@ class _Parser(argparse.ArgumentParser):
         raise UsageError(message)
 
 
-_FLAG_OF = {name: "--" + name.replace("_", "-") for name in SETTINGS}
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+_FLAG_OF = {name: _flag(name) for name in SETTINGS}
+#: Short flags of the DQN's static settings (kept from the first command line); other fields are --field-name.
+_CONFIG_ALIASES = {"n_episodes": "--episodes", "steps_per_episode": "--steps", "target_update_period": "--target-update"}
+_HELPS = {"alpha": "weight of e² in the reward (1/rad²)", "beta": "weight of τ² in the reward (1/(N·m)²)",
+          "n_actions": "number of torque levels (integers >= 2)", "lr": "learning rate",
+          "gamma": "discount factor", "torque_max": "torque bound (N·m)", "dt": "control period (s)",
+          "theta_desired": "constant reference angle (rad)", "eps_decay": "ε factor per episode",
+          "double_dqn": "0 (DQN target) or 1 (Double DQN)", "n_episodes": "training episodes",
+          "steps_per_episode": "steps per episode", "n_envs": "envs per run stepped together",
+          "buffer_size": "replay capacity", "batch_size": "minibatch size",
+          "learning_starts": "transitions before learning", "target_update_period": "steps between target copies",
+          "hidden": "hidden widths"}
 
 
 def _parse_list(flag: str, text: str, kind: type, unique: bool = True) -> tuple:
@@ -848,34 +1062,62 @@ def _parse_list(flag: str, text: str, kind: type, unique: bool = True) -> tuple:
     return tuple(values)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def _config_fields(learner: str) -> list[tuple[str, str, Any]]:
+    """``(field, flag, default)`` of the learner's static ``Config`` fields a sweep sets (one value each)."""
+    agent = agents.get(learner)
+    base = agent.config()
+    names = settings(learner, base)
+    out = []
+    for f in dataclasses.fields(base):
+        default = getattr(base, f.name)
+        if f.name in ("env", "max_actions") or f.name in names or not isinstance(default, (bool, int, float, str, tuple)):
+            continue
+        out.append((f.name, _CONFIG_ALIASES.get(f.name, _flag(f.name)), default))
+    return out
+
+
+def _parse_config_value(flag: str, text: str, default):
+    if isinstance(default, tuple):
+        return _parse_list(flag, text, int, unique=False)
+    kind = type(default)
+    if kind is str:
+        return text
+    return _parse_list(flag, text, kind)[0] if "," not in text else _one_value(flag, text)
+
+
+def _one_value(flag: str, text: str):
+    raise UsageError(f"{flag} takes one value (a static setting: it fixes the compiled shapes), got {text!r}")
+
+
+def _fmt_default(d) -> str:
+    if isinstance(d, bool):
+        return str(int(d))
+    if isinstance(d, tuple):
+        return ",".join(map(str, d))
+    return format(d, "g") if isinstance(d, (int, float)) else str(d)
+
+
+def build_parser(learner: str = DEFAULT_LEARNER) -> argparse.ArgumentParser:
+    """The command line of a sweep of ``learner``: its traced settings as comma lists, its static ``Config``
+    fields as single values."""
+    agent = agents.get(learner)
     p = _Parser(prog="sweep.py", allow_abbrev=False,
-                description="Train a grid of DQN runs (settings x seeds) as one vmapped, sharded call.")
-    g = p.add_argument_group("grid (comma lists; the Cartesian product is swept)")
-    helps = {"alpha": "weight of e² in the reward (1/rad²)", "beta": "weight of τ² in the reward (1/(N·m)²)",
-             "n_actions": "number of torque levels (integers >= 2)", "lr": "Adam learning rate",
-             "gamma": "discount factor", "torque_max": "torque bound (N·m)",
-             "theta_desired": "constant reference angle (rad)", "eps_decay": "ε factor per episode",
-             "double_dqn": "0 (DQN target) or 1 (Double DQN)"}
-    defaults = default_settings()
-    for name in SETTINGS:
-        d = defaults[name]
-        g.add_argument(_FLAG_OF[name], dest=name, metavar="LIST",
-                       help=f"{helps[name]} (default {int(d) if isinstance(d, bool) else d:g})")
+                description=f"Train a grid of {learner} runs (settings x seeds) as one vmapped, sharded call.")
+    p.add_argument("--agent", default=DEFAULT_LEARNER, choices=list(agents.names()),
+                   help=f"the learner (default {DEFAULT_LEARNER}); its flags are listed by --agent NAME --help")
+    g = p.add_argument_group(f"grid of {learner}'s traced settings (comma lists; the Cartesian product is swept)")
+    defaults = default_settings(learner)
+    kinds = settings(learner)
+    for name in kinds:
+        where = "env" if name in {f.name for f in dataclasses.fields(agent.make_hparams(agent.config()).env)} \
+            else "agent"
+        g.add_argument(_flag(name), dest=f"set_{name}", metavar="LIST",
+                       help=f"{_HELPS.get(name, f'{where} field {name}')} (default {_fmt_default(defaults[name])})")
     g.add_argument("--seeds", type=int, default=None, help="seeds per setting (default 4)")
-    e = p.add_argument_group("training (one value each; static shapes)")
-    base = DQNConfig()
-    e.add_argument("--episodes", type=int, default=None, help=f"training episodes (default {base.n_episodes})")
-    e.add_argument("--steps", type=int, default=None, help=f"steps per episode (default {base.steps_per_episode})")
-    e.add_argument("--n-envs", type=int, default=None, help=f"envs per run stepped together (default {base.n_envs})")
-    e.add_argument("--buffer-size", type=int, default=None, help=f"replay capacity (default {base.buffer_size})")
-    e.add_argument("--batch-size", type=int, default=None, help=f"minibatch size (default {base.batch_size})")
-    e.add_argument("--learning-starts", type=int, default=None,
-                   help=f"transitions before learning (default {base.learning_starts})")
-    e.add_argument("--target-update", type=int, default=None,
-                   help=f"steps between target copies (default {base.target_update_period})")
-    e.add_argument("--hidden", default=None, metavar="LIST",
-                   help=f"hidden widths (default {','.join(map(str, base.hidden))})")
+    e = p.add_argument_group(f"{learner}'s static settings (one value each; they fix the compiled shapes)")
+    for field, flag, default in _config_fields(learner):
+        e.add_argument(flag, dest=f"cfg_{field}", metavar="LIST" if isinstance(default, tuple) else "VALUE",
+                       help=f"{_HELPS.get(field, field)} (default {_fmt_default(default)})")
     r = p.add_argument_group("execution")
     r.add_argument("--chunk", type=int, default=None, help="episodes per compiled call (divides --episodes; "
                    "default: the largest divisor <= episodes/10)")
@@ -890,41 +1132,48 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-_STATIC_FLAGS = {"episodes": "n_episodes", "steps": "steps_per_episode", "n_envs": "n_envs",
-                 "buffer_size": "buffer_size", "batch_size": "batch_size", "learning_starts": "learning_starts",
-                 "target_update": "target_update_period"}
+def _learner_from_argv(argv: Sequence[str]) -> str:
+    """The ``--agent`` of ``argv`` (default dqn); ``UsageError`` naming the learners if unknown."""
+    pre = _Parser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--agent", default=DEFAULT_LEARNER)
+    name = pre.parse_known_args(list(argv))[0].agent
+    if name not in agents.names():
+        raise UsageError(f"--agent {name!r}: choose one of {', '.join(agents.names())}")
+    return name
 
 
-def spec_from_args(args) -> SweepSpec:
+def spec_from_args(args, learner: str = DEFAULT_LEARNER) -> SweepSpec:
     """The resolved :class:`SweepSpec` of parsed flags (``UsageError`` with one clear line)."""
+    agent = agents.get(learner)
     grid = {}
-    for name, kind in SETTINGS.items():
-        text = getattr(args, name)
+    for name, kind in settings(learner).items():
+        text = getattr(args, f"set_{name}")
         if text is not None:
-            grid[name] = _parse_list(_FLAG_OF[name], text, kind)
+            grid[name] = _parse_list(_flag(name), text, kind)
     if "n_actions" in grid and min(grid["n_actions"]) < 2:
         raise UsageError(f"--n-actions: every value must be an integer >= 2, got {min(grid['n_actions'])}")
     seeds = 4 if args.seeds is None else args.seeds
     if seeds < 1:
         raise UsageError(f"--seeds must be a positive integer, got {seeds}")
     overrides = {}
-    for flag, field in _STATIC_FLAGS.items():
-        v = getattr(args, flag)
-        if v is not None:
-            if v < (0 if flag == "learning_starts" else 1):
-                raise UsageError(f"--{flag.replace('_', '-')} must be a positive integer, got {v}")
-            overrides[field] = v
-    if args.hidden is not None:
-        overrides["hidden"] = _parse_list("--hidden", args.hidden, int, unique=False)
-        if min(overrides["hidden"]) < 1:
-            raise UsageError(f"--hidden: widths must be positive, got {args.hidden!r}")
-    base = DQNConfig()
-    if "learning_starts" not in overrides and "batch_size" in overrides:
+    for field, flag, default in _config_fields(learner):
+        text = getattr(args, f"cfg_{field}")
+        if text is None:
+            continue
+        value = _parse_config_value(flag, text, default)
+        if isinstance(value, int) and not isinstance(value, bool) and value < (0 if field == "learning_starts" else 1):
+            raise UsageError(f"{flag} must be a positive integer, got {value}")
+        if isinstance(value, tuple) and min(value) < 1:
+            raise UsageError(f"{flag}: widths must be positive, got {text!r}")
+        overrides[field] = value
+    base = agent.config()
+    if "learning_starts" not in overrides and "batch_size" in overrides and hasattr(base, "learning_starts"):
         overrides["learning_starts"] = max(base.learning_starts, overrides["batch_size"])
     if args.chunk is not None and args.chunk < 1:
         raise UsageError(f"--chunk must be a positive integer, got {args.chunk}")
     try:
-        return SweepSpec(grid, seeds, dataclasses.replace(base, **overrides), args.chunk).resolved()
+        config = agent.config(**overrides)
+        return SweepSpec(grid, seeds, config, args.chunk, learner).resolved()
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
@@ -952,8 +1201,11 @@ def _select_devices(n: int | None, distributed: bool):
 def _prepare_folder(args, argv) -> tuple[Path, SweepSpec, int | None, bool]:
     """Validate the flags and the folder; returns ``(out, spec, batch_size, resuming)``. Writes nothing."""
     if args.resume is not None:
-        given = [f"--{k.replace('_', '-')}" for k in (*SETTINGS, "seeds", *_STATIC_FLAGS, "hidden", "chunk", "out")
-                 if getattr(args, k) is not None]
+        given = [_FLAG_OF.get(k[4:], _flag(k[4:])) if k.startswith("set_") else
+                 dict((f"cfg_{f}", fl) for f, fl, _ in _config_fields(args.agent)).get(k, _flag(k))
+                 for k, v in vars(args).items()
+                 if v is not None and (k.startswith(("set_", "cfg_")) or k in ("seeds", "chunk", "out"))]
+        given += ["--agent"] if any(a == "--agent" or a.startswith("--agent=") for a in argv) else []
         if given:
             raise UsageError(f"--resume takes every setting from DIR/config.json; do not pass {' '.join(given)}")
         out = Path(args.resume)
@@ -962,25 +1214,37 @@ def _prepare_folder(args, argv) -> tuple[Path, SweepSpec, int | None, bool]:
             raise UsageError(f"--resume {args.resume}: no sweep there (no config.json)")
         try:
             record = json.loads(cfg_path.read_text())
-            if record.get("format") != FORMAT:
+            if record.get("format") not in READABLE_FORMATS:
                 raise ValueError(f"format is {record.get('format')!r}, not {FORMAT!r}")
             spec = SweepSpec.from_json(record["spec"])
             batch_size = int(record["batch_size"])
         except (ValueError, KeyError, TypeError, json.JSONDecodeError) as exc:
             raise UsageError(f"--resume {args.resume}: not a readable sweep folder ({exc})") from None
         return out, spec, batch_size, True
-    spec = spec_from_args(args)
+    spec = spec_from_args(args, args.agent)
     out = Path(args.out) if args.out else Path("runs") / time.strftime("sweep-%Y%m%d-%H%M%S")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise UsageError(f"--out {out}: exists and is not an empty folder (use --resume {out} to complete a sweep)")
     return out, spec, None, False
 
 
+def _resume_learner(argv: Sequence[str]) -> str | None:
+    """The learner of the sweep ``--resume DIR`` names (None without ``--resume`` or a readable record)."""
+    pre = _Parser(add_help=False, allow_abbrev=False)
+    pre.add_argument("--resume", default=None)
+    path = pre.parse_known_args(list(argv))[0].resume
+    try:
+        learner = json.loads((Path(path) / "config.json").read_text())["spec"].get("learner", DEFAULT_LEARNER)
+    except (TypeError, OSError, ValueError, KeyError, AttributeError):
+        return None
+    return learner if learner in agents.names() else None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line (see the module docstring); returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        args = build_parser().parse_args(argv)
+        args = build_parser(_resume_learner(argv) or _learner_from_argv(argv)).parse_args(argv)
         if args.devices is not None and args.devices < 1:
             raise UsageError(f"--devices must be a positive integer, got {args.devices}")
         if args.max_batch is not None and args.max_batch < 1:
@@ -1000,16 +1264,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
     if batch_size is None:
         budget, _ = memory_budget(devices)
-        batch_size = plan_batches(len(expand_grid(spec.grid, spec.seeds)), len(devices),
-                                  memory_per_run(spec.config)["total"], budget, args.max_batch)
-    record = {"format": FORMAT, "status": "running", "spec": spec.to_json(), "batch_size": batch_size,
-              "n_runs": len(expand_grid(spec.grid, spec.seeds)), "varied": varied_settings(spec.grid),
-              "memory_per_run_bytes": memory_per_run(spec.config), "command": ["sweep.py", *argv],
+        batch_size = plan_batches(len(spec.runs()), len(devices),
+                                  memory_per_run(spec.config, spec.learner)["total"], budget, args.max_batch)
+    record = {"format": FORMAT, "status": "running", "learner": spec.learner, "spec": spec.to_json(),
+              "batch_size": batch_size, "n_runs": len(spec.runs()), "varied": spec.varied(),
+              "memory_per_run_bytes": memory_per_run(spec.config, spec.learner), "command": ["sweep.py", *argv],
               "devices": [str(d) for d in devices], "versions": package_versions(),
               "created": time.strftime("%Y-%m-%d %H:%M:%S")}
     if resuming:
         old = json.loads((out / "config.json").read_text())
-        record = {**old, "status": "running", "resumed": [*old.get("resumed", []), time.strftime("%Y-%m-%d %H:%M:%S")]}
+        record = {**old, "format": FORMAT, "learner": spec.learner, "spec": spec.to_json(), "status": "running",
+                  "resumed": [*old.get("resumed", []), time.strftime("%Y-%m-%d %H:%M:%S")]}
     if jax.process_index() == 0:
         out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(out / "config.json", record)
@@ -1032,18 +1297,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     if jax.process_index() == 0:
         record.update(status="complete", timings=result.timings, chunk_lowerings=result.lowerings,
                       padded_size=result.padded_size, finished=time.strftime("%Y-%m-%d %H:%M:%S"),
-                      best=_label(best_point(summary), varied_settings(spec.grid)))
+                      best=_label(best_point(summary), spec.varied()))
         write_json_atomic(out / "config.json", record)
         for sub in ("checkpoints", "batches"):  # the finished sweep's files hold everything they did
             shutil.rmtree(out / sub, ignore_errors=True)
-        print(format_table(summary, varied_settings(spec.grid)))
+        print(format_table(summary, spec.varied()))
         _log_stderr(f"wrote {out}/: results.csv, summary.csv, config.json, histories.npz, params.npz"
                     + ("" if args.no_figures else ", mste_heatmap.png, tradeoff.png, learning_curves.png"))
     return 0
 
 
-__all__ = ["SETTINGS", "METRICS", "SweepSpec", "SweepResult", "CompileCounter",
-           "default_settings", "full_grid", "grid_points", "expand_grid", "varied_settings", "stack_hparams",
+__all__ = ["SETTINGS", "METRICS", "FINAL_METRICS", "BEST_METRICS", "SweepSpec", "SweepResult", "CompileCounter",
+           "settings", "default_settings", "full_grid", "grid_points", "expand_grid", "varied_settings", "stack_hparams",
            "memory_per_run", "memory_budget", "plan_batches", "run_sweep", "enable_compilation_cache", "summarize", "best_point",
            "format_table", "write_outputs", "read_csv", "main"]
 

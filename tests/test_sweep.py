@@ -81,7 +81,10 @@ def test_stacked_hparams_hold_each_runs_settings():
 def test_batch_plan_and_memory_estimate():
     mem = sweep.memory_per_run(CFG)
     assert mem["replay"] == 256 * 9 * 4
-    assert mem["networks"] == 4 * 4 * (3 * 16 + 16 + 16 * 16 + 16 + 16 * 11 + 11)
+    n_par = 3 * 16 + 16 + 16 * 16 + 16 + 16 * 11 + 11
+    assert sweep.n_params(CFG) == n_par
+    # online, target, Adam's two moments and the best parameters, float32; plus env state, key, scalars
+    assert 5 * 4 * n_par <= mem["networks"] < 5 * 4 * n_par + 1024
     assert sweep.plan_batches(16, 2, 100, None, None) == 16
     assert sweep.plan_batches(16, 2, 100, 100 * 5, None) == 4  # 5 fit: 4 batches of 4, not 5+5+5+1
     assert sweep.plan_batches(10, 1, 100, None, 4) == 4  # 3 batches: 4, 4, 2 (padded to 4)
