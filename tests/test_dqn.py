@@ -250,3 +250,23 @@ def test_trained_greedy_return_is_clearly_above_a_random_policy():
     # Random torques cost about -24 over the 2 s episode; a trained policy reaches π/4 and holds it (about -6).
     assert np.mean(trained) > 0.6 * np.mean(rand), (trained, np.mean(rand))
     assert np.min(trained) > np.mean(rand), (trained, np.mean(rand))
+
+
+def test_moved_dqn_reproduces_the_pre_registry_dqn():
+    """Golden numbers from ``elbow_jax.dqn`` before it moved to ``elbow_jax.agents.dqn`` (same config, same key).
+
+    Measured bit-identical on the development machine (jax 0.10.2, XLA:CPU); the
+    tolerance only allows for another CPU's float rounding.
+    """
+    kw = dict(hidden=(16, 16), n_episodes=5, steps_per_episode=40, learning_starts=64, buffer_size=300,
+              batch_size=16, target_update_period=25)
+    config = dqn.DQNConfig(**kw)
+    state, hist = jax.jit(dqn.make_train(config)[0])(jax.random.PRNGKey(11),
+                                                      dqn.make_hparams(config, n_actions=7, eps_decay=0.8))
+    q = np.asarray(state.q_params, np.float64)
+    np.testing.assert_allclose([q.sum(), np.abs(q).sum()], [-8.98385361583587, 115.98267426642906], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(hist["episode_return"]),
+                               [-27.024940490722656, -20.296897888183594, -17.057525634765625, -36.230682373046875,
+                                -23.068069458007812], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(hist["loss"])[1:], [0.13176721334457397, 0.13565875589847565,
+                                                              0.18685618042945862, 0.1983974277973175], rtol=1e-4)
