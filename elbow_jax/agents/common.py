@@ -19,8 +19,16 @@ def make_env(name: str, continuous: bool, max_actions: int):
     if name == "arm":
         from elbow_jax.arm_env import ArmEnv
 
-        return ArmEnv.for_learner(max_actions, continuous=continuous)
+        return ArmEnv(arm_levels(max_actions), continuous=continuous)
     raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENVS)}")
+
+
+def arm_levels(max_actions: int) -> int:
+    """Levels per joint of the arm's product action set of ``max_actions`` (a square), else the default 5."""
+    import math
+
+    n = math.isqrt(max(int(max_actions), 0))
+    return n if n >= 2 and n * n == max_actions else 5
 
 
 def env_params(name: str, max_actions: int, horizon: int, flat: dict):
@@ -40,6 +48,10 @@ def env_params(name: str, max_actions: int, horizon: int, flat: dict):
     if name == "elbow":
         flat.setdefault("n_actions", max_actions)
         flat["max_actions"] = max_actions
+    else:
+        levels = arm_levels(max_actions)
+        flat.setdefault("n_levels", (levels, levels))
+        flat["levels_per_joint"] = levels
     return cls(**flat, max_steps_in_episode=horizon).validate()
 
 
