@@ -441,6 +441,7 @@ class _Programs:
     evaluate_fn: Callable
     history_keys: tuple
     compiled: dict  # (padded size, chunk) -> compiled training chunk
+    split: Any = None  # HParamsSplit: the leaves the chunk is vmapped over
 
 
 def _evaluation(agent, config):
@@ -460,20 +461,82 @@ def _evaluation(agent, config):
     return one
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class HParamsSplit:
+    """Which ``HParams`` leaves vary across a sweep's grid, and the values of those that do not.
+
+    The training chunk is vmapped over the varying leaves only (``in_axes`` from
+    the grid); the constant leaves are closed over as compile-time constants,
+    so a flag the grid does not vary (``double_dqn``, ``huber``) stays a real
+    branch of its ``lax.cond`` / ``jnp.where`` (XLA folds it), not a select
+    that pays for both sides.
+    """
+
+    treedef: Any
+    varies: tuple[bool, ...]
+    constants: tuple  # one NumPy array per leaf that does not vary, None where it does
+
+    @staticmethod
+    def of(stacked) -> "HParamsSplit":
+        """From the ``HParams`` of every grid point stacked on a leading axis (:func:`stack_hparams`)."""
+        leaves, treedef = jax.tree.flatten(stacked)
+
+        def same(x):
+            x = np.asarray(x)
+            eq = x == x[:1]
+            if np.issubdtype(x.dtype, np.floating):
+                eq |= np.isnan(x) & np.isnan(x[:1])
+            return bool(np.all(eq))
+
+        varies = tuple(not same(x) for x in leaves)
+        constants = tuple(None if v else np.asarray(x)[0] for x, v in zip(leaves, varies))
+        return HParamsSplit(treedef, varies, constants)
+
+    def _key(self):
+        return (self.treedef, self.varies, tuple(None if c is None else (c.dtype.str, c.shape, c.tobytes())
+                                                 for c in self.constants))
+
+    def __hash__(self):
+        return hash(self._key())
+
+    def __eq__(self, other):
+        return isinstance(other, HParamsSplit) and self._key() == other._key()
+
+    def batched(self, stacked) -> list:
+        """The varying leaves of stacked ``HParams`` (what the training chunk takes)."""
+        return [x for x, v in zip(jax.tree.leaves(stacked), self.varies) if v]
+
+    def merge(self, varying):
+        """One run's ``HParams`` from its varying leaves and the constants."""
+        it = iter(varying)
+        return jax.tree.unflatten(self.treedef, [next(it) if v else c for v, c in zip(self.varies, self.constants)])
+
+    def names(self) -> list[str]:
+        """Key paths of the varying leaves (for logs)."""
+        paths = jax.tree_util.tree_flatten_with_path(jax.tree.unflatten(self.treedef, list(self.varies)))[0]
+        return [jax.tree_util.keystr(p) for (p, _), v in zip(paths, self.varies) if v]
+
+
 @functools.lru_cache(maxsize=16)
-def _programs(learner: str, config, mesh: Mesh) -> _Programs:
+def _programs(learner: str, config, mesh: Mesh, split: HParamsSplit) -> _Programs:
     """The jitted init, training chunk and evaluation of ``learner`` for ``config`` on ``mesh`` (memoized).
 
     The memo only avoids retracing when one process runs several sweeps of the
-    same config; it holds no results.
+    same config and grid; it holds no results.
     """
     agent = agents.get(learner)
     _, init, run = agent.make_train(config)
     shard = NamedSharding(mesh, PartitionSpec(MESH_AXIS))
 
-    def sweep_chunk(state, hparams, first_episode, n_episodes):
-        """``n_episodes`` (static) more episodes of every run; ``first_episode`` is shared (unbatched)."""
-        return jax.vmap(run, in_axes=(0, 0, None, None))(state, hparams, first_episode, n_episodes)
+    def sweep_chunk(state, varying, first_episode, n_episodes):
+        """``n_episodes`` (static) more episodes of every run; ``first_episode`` is shared (unbatched).
+
+        ``varying``: the batched leaves of :class:`HParamsSplit`; the others are constants.
+        """
+        def one(ts, var):
+            return run(ts, split.merge(var), first_episode, n_episodes)
+
+        return jax.vmap(one)(state, varying)
 
     one_eval = _evaluation(agent, config)
 
@@ -485,7 +548,13 @@ def _programs(learner: str, config, mesh: Mesh) -> _Programs:
     state = jax.eval_shape(init, jax.random.PRNGKey(0), hp)
     history_keys = tuple(jax.eval_shape(lambda s: run(s, hp, 0, 1)[1], state))
     chunk_fn = jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0, out_shardings=shard)
-    return _Programs(learner, config, jax.jit(init), chunk_fn, jax.jit(sweep_evaluate), history_keys, {})
+    return _Programs(learner, config, jax.jit(init), chunk_fn, jax.jit(sweep_evaluate), history_keys, {}, split)
+
+
+def grid_split(spec: "SweepSpec") -> HParamsSplit:
+    """The :class:`HParamsSplit` of a resolved spec's grid (one ``HParams`` per grid point, no seeds)."""
+    points = [{"point": p, **pt} for p, pt in enumerate(grid_points(spec.grid, spec.learner, spec.config))]
+    return HParamsSplit.of(stack_hparams(spec.config, points, spec.learner))
 
 
 def _compiled_chunk(programs: _Programs, state, hparams, chunk: int):
@@ -685,15 +754,16 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
     else:
         state_np = _initial_state(programs, hp_np, seeds)
     hp = _put(hp_np, mesh)
+    hp_var = _put(programs.split.batched(hp_np), mesh)
     state = _put(_pad(state_np, padded), mesh)
 
     if not programs.compiled.get((padded, chunk)):
         t0 = time.perf_counter()
-        _compiled_chunk(programs, state, hp, chunk)
+        _compiled_chunk(programs, state, hp_var, chunk)
         timings["compile_s"] = timings.get("compile_s", 0.0) + time.perf_counter() - t0
         _log_stderr(f"compiled the training chunk ({padded} runs x {chunk} episodes) in "
                     f"{time.perf_counter() - t0:.1f} s")
-    compiled = _compiled_chunk(programs, state, hp, chunk)
+    compiled = _compiled_chunk(programs, state, hp_var, chunk)
 
     from tqdm.auto import tqdm
 
@@ -702,7 +772,7 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
     try:
         for c in range(done // chunk, n_chunks):
             t0 = time.perf_counter()
-            state, hist = compiled(state, hp, c * chunk)
+            state, hist = compiled(state, hp_var, c * chunk)
             hist = _fetch(hist)
             train_s += time.perf_counter() - t0
             history = {k: np.concatenate([history[k], np.asarray(hist[k])[:n_real]], axis=1) for k in keys}
@@ -793,7 +863,9 @@ def run_sweep(spec: SweepSpec, out: str | Path | None = None, devices=None, max_
         f"{batch_size} run(s), {_mb(mem['total'] * padded)} each"
         + (f" (padded to {padded} for {len(devices)} devices)" if padded != batch_size else ""))
 
-    programs = _programs(spec.learner, spec.config, mesh)
+    split = grid_split(spec)
+    programs = _programs(spec.learner, spec.config, mesh, split)
+    log(f"batched hyperparameters: {', '.join(split.names()) or 'none (seeds only)'}; the others are constants")
     timings: dict = {"train_s": []}
     fingerprint = spec.fingerprint()
     parts = []
@@ -1308,7 +1380,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 __all__ = ["SETTINGS", "METRICS", "FINAL_METRICS", "BEST_METRICS", "SweepSpec", "SweepResult", "CompileCounter",
-           "settings", "default_settings", "full_grid", "grid_points", "expand_grid", "varied_settings", "stack_hparams",
+           "settings", "default_settings", "HParamsSplit", "grid_split", "full_grid", "grid_points", "expand_grid", "varied_settings", "stack_hparams",
            "memory_per_run", "memory_budget", "plan_batches", "run_sweep", "enable_compilation_cache", "summarize", "best_point",
            "format_table", "write_outputs", "read_csv", "main"]
 

@@ -269,3 +269,17 @@ def test_summary_and_best_point():
     assert sweep.best_point(summary)["point"] == 1
     table = sweep.format_table(summary, ["alpha"])
     assert table.splitlines()[-1].startswith("best: alpha=1:")
+
+
+def test_only_the_leaves_the_grid_varies_are_batched():
+    spec = sweep.SweepSpec({"alpha": (1.0, 10.0), "n_actions": (3, 5)}, 2, CFG).resolved()
+    split = sweep.grid_split(spec)
+    assert split.names() == [".env.n_actions", ".env.alpha"]
+    hp = sweep.stack_hparams(spec.config, spec.runs())
+    assert [x.shape for x in split.batched(hp)] == [(8,), (8,)]
+    one = split.merge([np.int32(5), np.float32(10.0)])
+    assert one.double_dqn == np.False_ and one.env.alpha == 10.0 and one.env.n_actions == 5 and one.lr == np.float32(1e-3)
+    # a flag the grid does not vary is a constant (a real branch), one it varies is batched
+    assert sweep.grid_split(sweep.SweepSpec({"double_dqn": (0, 1)}, 1, CFG).resolved()).names() == [".double_dqn"]
+    assert sweep.grid_split(sweep.SweepSpec({}, 3, CFG).resolved()).names() == []
+    assert split == sweep.grid_split(spec) and hash(split) == hash(sweep.grid_split(spec))
