@@ -156,3 +156,31 @@ def test_bad_params_raise_naming_the_field(field, value):
     with pytest.raises(ValueError, match="ArmParams.m2"):
         P.replace(physics=P.physics.replace(m2=-1.0)).validate()
     assert isinstance(P.validate(), ArmEnvParams)
+
+
+def test_controllers_reach_and_trajopt_is_the_oracle(tmp_path):
+    from elbow_jax.controllers import arm as ctrl
+    from elbow_jax.plots import arm as arm_plots
+
+    p = P.replace(max_steps_in_episode=80)
+    key = jax.random.PRNGKey(0)
+    trajs, metrics = {}, {}
+    for name, policy in [("ct", ctrl.computed_torque()), ("pdg", ctrl.pd_gravity()), ("lqr", ctrl.lqr()),
+                         ("zero", ctrl.open_loop(jnp.zeros((1, 2))))]:
+        trajs[name] = ctrl.arm_rollout(policy, p, key)
+        metrics[name] = ctrl.arm_metrics(trajs[name])
+    for name in ("ct", "pdg", "lqr"):
+        assert np.abs(trajs[name]["error"][-1]).max() < 0.02  # at the target within 0.8 s
+        assert metrics[name]["discounted_cost"] < 0.2 * metrics["zero"]["discounted_cost"]
+    tr, m = trajs["lqr"], metrics["lqr"]
+    e, tau = np.asarray(tr["error"]), np.asarray(tr["torque"])
+    assert float(m["mste"]) == pytest.approx((e[1:] ** 2).mean(0).sum(), rel=1e-5)
+    assert float(m["sum_abs_dtau"]) == pytest.approx(np.abs(np.diff(tau, axis=0)).sum(), rel=1e-5)
+    r = -p.alpha * (e[1:] ** 2).sum(1) - p.beta * (tau**2).sum(1)
+    assert float(m["discounted_return"]) == pytest.approx((0.99 ** np.arange(80) * r).sum(), rel=1e-4)
+    torque, cost, history = ctrl.arm_trajopt(p, key, n_steps=80, n_iter=15)
+    assert float(cost) <= float(metrics["lqr"]["discounted_cost"]) + 1e-4  # warm start: LQR
+    assert float(cost) < 0.99 * float(min(metrics[k]["discounted_cost"] for k in ("ct", "pdg")))
+    assert float(ctrl.arm_cost(torque, p, key)) == pytest.approx(float(cost), rel=1e-5)
+    png = arm_plots.strobe({"lqr": tr}, tmp_path / "strobe.png")
+    assert png.stat().st_size > 10_000
