@@ -1,0 +1,592 @@
+"""PPO (Schulman et al. 2017) for the elbow MDP, in the PureJaxRL style, with two action heads.
+
+``make_train(config)`` returns ``(train, init, run)``: the whole run is one
+jittable function of ``lax.scan``s, vmappable over keys and :class:`HParams`.
+
+What a history row is. A many-env learner has no "episode" of its own: one
+row of ``history`` (one step of the outer scan, what ``n_episodes``,
+``first_episode`` and ``eval_every`` count) is one **iteration**: a rollout of
+``rollout_steps`` steps of each of the ``n_envs`` envs (``n_envs ·
+rollout_steps`` transitions), GAE(λ) over it, then ``n_epochs`` passes of
+``n_minibatches`` clipped-surrogate Adam steps over a fresh permutation.
+
+- **Heads.** ``discrete=True``: a categorical over the masked torque levels
+  (logits at indices ``>= n_actions``, traced, set to -1e9, so they are never
+  sampled and carry no entropy). ``discrete=False``: a Gaussian in an
+  unbounded space squashed by ``tanh`` onto ``env.torque_bounds``; the ratio
+  is taken on the pre-squash sample, where the tanh Jacobian cancels; the
+  deterministic policy is ``tanh`` of the mean.
+- **Truncation is not termination.** The value target of every step
+  bootstraps from ``V(info["final_observation"])`` (the true successor, also
+  at the horizon, where ``obs`` is already the next episode's) unless
+  ``terminated``; the GAE trace is cut at every episode end. PureJaxRL's PPO
+  treats the time limit as terminal (its issue #20); this one does not.
+- **Staggered envs** (``stagger``): all envs start at rest at t = 0, so their
+  episodes would stay in phase and every rollout would see one slice of the
+  episode. ``init`` plays env ``i`` for ``i · H // n_envs`` steps of the
+  middle torque level (0 N·m for odd ``n_actions``; 0 N·m when continuous),
+  not learned from, so the rollouts cover every phase. (The elbow at rest
+  hanging down stays at rest under zero torque: those envs begin a shorter
+  first episode from the same state.)
+- **Observation normalisation** (``normalize_obs``): running mean and variance
+  (Chan's parallel update) in the carry; a rollout acts with the statistics
+  of the previous iterations, stores its normalised inputs and updates the
+  statistics after the epochs. The statistics are part of the saved policy.
+- Every counter (learning-rate annealing, evaluation) comes from the scan's
+  ``xs``, so chunked runs equal one long run and ``lax.cond``s stay real
+  branches under vmap. Every ``eval_every`` iterations one greedy episode
+  runs in the scan and the best greedy parameters are kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+from jax.flatten_util import ravel_pytree
+
+from elbow_jax import evaluate
+from elbow_jax.agents import common, evaluation
+from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.networks import MLP, ACTIVATIONS
+from elbow_jax.env import EnvParams, EnvState
+
+NAME, DISCRETE = "ppo", True  # the default head; ``is_discrete(config)`` says per config
+MASKED_LOGIT = -1e9
+
+
+def is_discrete(config) -> bool:
+    """True for the masked-levels head (``config.discrete``), False for the continuous one."""
+    return bool(config.discrete)
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """Static settings: shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      hidden: hidden layer widths of the actor and the critic MLPs.
+      activation: "tanh" or "relu".
+      discrete: masked torque levels (on) or a tanh-squashed Gaussian torque (off; train.py --ppo-continuous).
+      max_actions: policy outputs of the discrete head; n_actions may be any value in [2, max_actions].
+      n_envs: envs stepped together.
+      rollout_steps: env steps per env in one iteration (one history row).
+      n_epochs: passes over each rollout.
+      n_minibatches: minibatches per pass (n_envs * rollout_steps must divide by it).
+      n_episodes: iterations (history rows), each a rollout then its updates.
+      steps_per_episode: env steps per episode (the env horizon).
+      normalize_obs: running mean/variance observation normalisation (off: the raw [θ, θ̇, e] are O(1), and
+        statistics from the first rollouts at rest are tiny and blow the later inputs up).
+      anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
+      stagger: start env i i*horizon/n_envs steps into its first episode (at rest, not learned from).
+      eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      env: "elbow" or "arm".
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    discrete: bool = True
+    max_actions: int = 11
+    n_envs: int = 64
+    rollout_steps: int = 16
+    n_epochs: int = 4
+    n_minibatches: int = 4
+    n_episodes: int = 300
+    steps_per_episode: int = 300
+    normalize_obs: bool = False
+    anneal_lr: bool = True
+    stagger: bool = True
+    eval_every: int = 10
+    env: str = "elbow"
+
+    def validate(self) -> "PPOConfig":
+        """Raise ``ValueError`` naming the first invalid field; return self."""
+        common.check_positive_ints(self, ("max_actions", "n_envs", "rollout_steps", "n_epochs", "n_minibatches",
+                                          "n_episodes", "steps_per_episode", "eval_every"), "PPOConfig")
+        if self.env not in common.ENVS:
+            raise ValueError(f"PPOConfig.env must be one of {common.ENVS}, got {self.env!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"PPOConfig.activation must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
+        if self.max_actions < 2:
+            raise ValueError(f"PPOConfig.max_actions must be >= 2, got {self.max_actions}")
+        if (self.n_envs * self.rollout_steps) % self.n_minibatches:
+            raise ValueError(f"PPOConfig.n_minibatches ({self.n_minibatches}) must divide n_envs * rollout_steps "
+                             f"({self.n_envs * self.rollout_steps})")
+        common.check_hidden(self.hidden, "PPOConfig")
+        return self
+
+
+Config = PPOConfig
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+
+    Attributes:
+      env: the MDP, :class:`~elbow_jax.env.EnvParams`.
+      lr: Adam learning rate (annealed linearly to 0 with anneal_lr).
+      gamma: discount factor.
+      gae_lambda: GAE λ.
+      clip_eps: PPO ratio clip ε.
+      vf_coef: weight of the value loss.
+      ent_coef: weight of the entropy bonus.
+      max_grad_norm: gradient-norm clip, applied to the actor (with log σ) and the critic apart.
+      init_log_std: initial log standard deviation of the continuous head (pre-tanh).
+    """
+
+    env: EnvParams = EnvParams()
+    lr: float = 3e-3
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_eps: float = 0.2
+    vf_coef: float = 0.5
+    ent_coef: float = 0.01
+    max_grad_norm: float = 0.5
+    init_log_std: float = 0.0
+
+
+_AGENT_FIELDS = ("lr", "gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef", "max_grad_norm", "init_log_std")
+
+
+def make_hparams(config: PPOConfig = PPOConfig(), **flat: Any) -> HParams:
+    """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields)."""
+    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    env = common.env_params(config.env, config.max_actions, config.steps_per_episode, rest)
+    hp = HParams(env=env, **agent)
+    unit = lambda v: (v >= 0) & (v <= 1)
+    common.check_ranges(hp, {"lr": lambda v: v > 0, "gamma": unit, "gae_lambda": unit, "clip_eps": lambda v: v > 0,
+                             "vf_coef": lambda v: v >= 0, "ent_coef": lambda v: v >= 0,
+                             "max_grad_norm": lambda v: v > 0, "init_log_std": lambda v: v < 5}, "HParams")
+    return hp
+
+
+# --------------------------------------------------------------------------- pieces with tests of their own
+
+def gae(reward, value, next_value, terminated, done, gamma, lam):
+    """``(advantages, value_targets)`` by a reverse scan over the leading (time) axis.
+
+    ``δ_t = r_t + γ (1 - terminated_t) V(s'_t) - V(s_t)`` with ``s'_t`` the true
+    successor (``final_observation``), ``A_t = δ_t + γ λ (1 - done_t) A_{t+1}``
+    (``done`` = terminated or truncated cuts the trace), ``A_T = 0``.
+    """
+    def body(adv_next, x):
+        r, v, nv, term, d = x
+        delta = r + gamma * (1.0 - term) * nv - v
+        adv = delta + gamma * lam * (1.0 - d) * adv_next
+        return adv, adv
+
+    xs = (reward, value, next_value, terminated.astype(reward.dtype), done.astype(reward.dtype))
+    _, adv = jax.lax.scan(body, jnp.zeros_like(reward[0]), xs, reverse=True)
+    return adv, adv + value
+
+
+def clipped_surrogate(ratio, advantage, clip_eps):
+    """PPO's loss ``-mean(min(ρ A, clip(ρ, 1 - ε, 1 + ε) A))``."""
+    return -jnp.mean(jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantage))
+
+
+def masked_logits(logits, n_actions):
+    """Logits with indices ``>= n_actions`` set to -1e9 (last axis): probability exactly 0 in float32."""
+    return jnp.where(jnp.arange(logits.shape[-1]) < n_actions, logits, MASKED_LOGIT)
+
+
+def categorical_logp_entropy(logits, action, n_actions):
+    """``(log π(action), entropy)`` of the masked categorical."""
+    logp_all = jax.nn.log_softmax(masked_logits(logits, n_actions), -1)
+    valid = jnp.arange(logits.shape[-1]) < n_actions
+    ent = -jnp.sum(jnp.where(valid, jnp.exp(logp_all) * logp_all, 0.0), -1)
+    return jnp.take_along_axis(logp_all, action[..., None], -1)[..., 0], ent
+
+
+def sample_discrete(logits, n_actions, gumbel):
+    """``(action, log π(action))``: Gumbel-max sampling of the masked categorical (``gumbel`` like ``logits``)."""
+    masked = masked_logits(logits, n_actions)
+    action = jnp.argmax(masked + gumbel, -1)
+    return action, jnp.take_along_axis(jax.nn.log_softmax(masked, -1), action[..., None], -1)[..., 0]
+
+
+def gaussian_logp_entropy(mean, log_std, u):
+    """``(log N(u; mean, σ), entropy)`` summed over the action axis (``u`` is the pre-tanh sample)."""
+    logp = -0.5 * ((u - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
+    ent = log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e)
+    return jnp.sum(logp, -1), jnp.sum(jnp.broadcast_to(ent, mean.shape), -1)
+
+
+def squash(u, low, high):
+    """``low + (tanh(u) + 1) / 2 · (high - low)``: the continuous head's torque (N·m)."""
+    return low + 0.5 * (jnp.tanh(u) + 1.0) * (high - low)
+
+
+@struct.dataclass
+class ObsStats:
+    """Running observation mean and variance over ``count`` observations."""
+
+    mean: jax.Array
+    var: jax.Array
+    count: jax.Array
+
+
+def init_stats(obs_dim: int) -> ObsStats:
+    return ObsStats(jnp.zeros((obs_dim,), jnp.float32), jnp.ones((obs_dim,), jnp.float32), jnp.float32(1e-4))
+
+
+def update_stats(s: ObsStats, x) -> ObsStats:
+    """Chan's parallel update of ``s`` with the rows of ``x`` (n, obs_dim)."""
+    n = jnp.float32(x.shape[0])
+    b_mean, b_var = jnp.mean(x, 0), jnp.var(x, 0)
+    delta, total = b_mean - s.mean, s.count + n
+    m2 = s.var * s.count + b_var * n + delta ** 2 * s.count * n / total
+    return ObsStats(s.mean + delta * n / total, m2 / total, total)
+
+
+def normalize(stats: ObsStats, obs):
+    return (obs - stats.mean) / jnp.sqrt(stats.var + 1e-8)
+
+
+# --------------------------------------------------------------------------- networks and state
+
+class Actor(NamedTuple):
+    """What the deterministic policy needs: all flat parameters and the observation statistics."""
+
+    params: jax.Array
+    obs_mean: jax.Array
+    obs_var: jax.Array
+
+
+@struct.dataclass
+class TrainState:
+    """The scan carry: flat parameters (actor, critic, log σ), Adam state, obs statistics, envs, key, best."""
+
+    params: jax.Array
+    opt_state: Any
+    stats: ObsStats
+    obs: jax.Array
+    env_state: EnvState
+    key: jax.Array
+    best: Best
+
+
+class Transition(NamedTuple):
+    obs: jax.Array        # normalised input the policy saw
+    raw_obs: jax.Array
+    action: jax.Array     # index (discrete) or pre-tanh sample (continuous)
+    logp: jax.Array
+    value: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    done: jax.Array
+    final_obs: jax.Array  # the true successor (info["final_observation"])
+    err2: jax.Array
+
+
+def make_env(config: PPOConfig):
+    return common.make_env(config.env, not config.discrete, config.max_actions)
+
+
+def networks(config: PPOConfig):
+    """``(actor, critic, obs_dim, action_dim)``: the two MLPs and the widths they work on."""
+    env = make_env(config)
+    n_out = config.max_actions if config.discrete else env.action_dim
+    actor = MLP(tuple(config.hidden), n_out, config.activation, head_scale=0.01)
+    critic = MLP(tuple(config.hidden), 1, config.activation)
+    return actor, critic, env.obs_shape[0], env.action_dim
+
+
+def _init_tree(config: PPOConfig, key):
+    actor, critic, obs_dim, action_dim = networks(config)
+    k_a, k_c = jax.random.split(key)
+    x = jnp.zeros((obs_dim,))
+    tree = {"actor": actor.init(k_a, x), "critic": critic.init(k_c, x)}
+    if not config.discrete:
+        tree["log_std"] = jnp.zeros((action_dim,), jnp.float32)
+    return tree
+
+
+def unraveler(config: PPOConfig):
+    """``flat -> {"actor", "critic"[, "log_std"]}`` (shapes only, no compute)."""
+    shapes = jax.eval_shape(lambda: _init_tree(config, jax.random.PRNGKey(0)))
+    return ravel_pytree(jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))[1]
+
+
+def make_optimizer():
+    return optax.inject_hyperparams(optax.adam)(learning_rate=3e-4, eps=1e-5)
+
+
+def make_train(config: PPOConfig = PPOConfig()):
+    """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
+
+    - ``init(key, hparams) -> TrainState`` (staggers the envs when ``config.stagger``).
+    - ``run(state, hparams, first_episode, n_episodes) -> (state, history)``:
+      ``n_episodes`` iterations (static); ``first_episode`` (int, unbatched
+      under vmap) is the index of the first, for the lr schedule and the evaluation cadence.
+    - ``train(key, hparams)``: ``init`` then ``config.n_episodes`` iterations.
+
+    ``history`` has one row per iteration: ``episode_return`` (mean reward per
+    env step of the rollout × ``steps_per_episode``: with staggered envs, an
+    estimate of the behaviour policy's episode return), ``mste`` (mean over
+    the rollout's envs and steps of Σ e², rad²), ``eval_mste``, ``eval_return``
+    (greedy episode; NaN on iterations without one), ``loss``, ``pg_loss``,
+    ``v_loss``, ``entropy``, ``approx_kl``, ``clip_frac`` (means over the
+    iteration's minibatch steps) and ``lr``.
+    """
+    config.validate()
+    env = make_env(config)
+    actor_net, critic_net, obs_dim, action_dim = networks(config)
+    unravel = unraveler(config)
+    tx = make_optimizer()
+    n_envs, T, H = config.n_envs, config.rollout_steps, config.steps_per_episode
+    batch_n = n_envs * T
+    mb_size = batch_n // config.n_minibatches
+    discrete = config.discrete
+
+    def heads(flat, obs_n):
+        tree = unravel(flat)
+        out = actor_net.apply(tree["actor"], obs_n)
+        value = critic_net.apply(tree["critic"], obs_n)[..., 0]
+        log_std = tree["log_std"] if not discrete else None
+        return out, value, log_std
+
+    def value_of(flat, obs_n):
+        return critic_net.apply(unravel(flat)["critic"], obs_n)[..., 0]
+
+    def prep(stats, obs):
+        return normalize(stats, obs) if config.normalize_obs else obs
+
+    def deterministic(flat, stats_mean, stats_var, obs, env_params):
+        """The greedy action of the env's action mode (index, or torque vector in N·m)."""
+        obs_n = prep(ObsStats(stats_mean, stats_var, jnp.float32(1.0)), obs)
+        out = actor_net.apply(unravel(flat)["actor"], obs_n)
+        if discrete:
+            return jnp.argmax(masked_logits(out, env_params.n_actions), -1)
+        low, high = env.torque_bounds(env_params)
+        return squash(out, low, high)
+
+    def neutral_action(env_params):
+        if discrete:
+            return jnp.full((n_envs,), (jnp.asarray(env_params.n_actions) - 1) // 2, jnp.int32)
+        return jnp.zeros((n_envs, action_dim), jnp.float32)
+
+    def init(key, hp: HParams) -> TrainState:
+        key, k_net, k_env, k_warm = jax.random.split(key, 4)
+        tree = _init_tree(config, k_net)
+        if not discrete:
+            tree["log_std"] = jnp.full((action_dim,), hp.init_log_std, jnp.float32)
+        params = ravel_pytree(tree)[0]
+        opt_state = tx.init(params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        if config.stagger:
+            lead = (jnp.arange(n_envs) * jnp.asarray(hp.env.max_steps_in_episode)) // n_envs
+            action = neutral_action(hp.env)
+
+            def warm(carry, xs):
+                t, keys = xs
+                o, s = carry
+                o2, s2, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, s, action, hp.env)
+                keep = t < lead
+                pick = lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+                return (pick(o2, o), jax.tree.map(pick, s2, s)), None
+
+            (obs, env_state), _ = jax.lax.scan(warm, (obs, env_state),
+                                               (jnp.arange(H - 1), jax.random.split(k_warm, (H - 1, n_envs))))
+        return TrainState(params, opt_state, init_stats(obs_dim), obs, env_state, key,
+                          evaluation.init_best(Actor(params, init_stats(obs_dim).mean, init_stats(obs_dim).var)))
+
+    def rollout(ts: TrainState, hp: HParams, key):
+        k_noise, k_step = jax.random.split(key)
+        if discrete:
+            u = jax.random.uniform(k_noise, (T, n_envs, config.max_actions), minval=1e-10, maxval=1.0)
+            noise = -jnp.log(-jnp.log(u))  # Gumbel: argmax(logits + g) samples the categorical
+        else:
+            noise = jax.random.normal(k_noise, (T, n_envs, action_dim))
+        low, high = env.torque_bounds(hp.env)
+
+        def step(carry, xs):
+            obs, env_state = carry
+            g, keys = xs
+            obs_n = prep(ts.stats, obs)
+            out, value, log_std = heads(ts.params, obs_n)
+            if discrete:
+                action, logp = sample_discrete(out, hp.env.n_actions, g)
+                env_action = action
+            else:
+                action = out + jnp.exp(log_std) * g
+                logp = gaussian_logp_entropy(out, log_std, action)[0]
+                env_action = squash(action, low, high)
+            obs2, env_state, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                keys, env_state, env_action, hp.env)
+            err2 = jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1)
+            return (obs2, env_state), Transition(obs_n, obs, action, logp, value, reward, term, term | trunc,
+                                                 info["final_observation"], err2)
+
+        (obs, env_state), traj = jax.lax.scan(step, (ts.obs, ts.env_state),
+                                              (noise, jax.random.split(k_step, (T, n_envs))))
+        return obs, env_state, traj
+
+    def loss_fn(params, mb, hp: HParams):
+        out, value, log_std = heads(params, mb["obs"])
+        if discrete:
+            logp, ent = categorical_logp_entropy(out, mb["action"], hp.env.n_actions)
+        else:
+            logp, ent = gaussian_logp_entropy(out, log_std, mb["action"])
+        log_ratio = logp - mb["logp"]
+        ratio = jnp.exp(log_ratio)
+        adv = (mb["adv"] - jnp.mean(mb["adv"])) / (jnp.std(mb["adv"]) + 1e-8)
+        pg = clipped_surrogate(ratio, adv, hp.clip_eps)
+        v_loss = 0.5 * jnp.mean((value - mb["target"]) ** 2)
+        entropy = jnp.mean(ent)
+        total = pg + hp.vf_coef * v_loss - hp.ent_coef * entropy
+        kl = jnp.mean((ratio - 1.0) - log_ratio)
+        clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > hp.clip_eps).astype(jnp.float32))
+        return total, (pg, v_loss, entropy, kl, clip_frac)
+
+    def sgd_step(carry, mb, hp: HParams):
+        params, opt_state = carry
+        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, hp)
+        # Actor and critic gradients clipped apart: a burst of value error (an arm that
+        # spun over the top) must not shrink the policy's step to nothing.
+        g = unravel(grads)
+        clip = lambda t: jax.tree.map(lambda x: x * jnp.minimum(1.0, hp.max_grad_norm / jnp.maximum(
+            optax.tree.norm(t), 1e-12)), t)
+        g = {**g, "critic": clip(g["critic"]), **clip({k: v for k, v in g.items() if k != "critic"})}
+        grads = ravel_pytree(g)[0]
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return (optax.apply_updates(params, updates), opt_state), (loss,) + aux
+
+    def iteration(ts: TrainState, hp: HParams, it):
+        key, k_roll, k_perm = jax.random.split(ts.key, 3)
+        obs, env_state, traj = rollout(ts, hp, k_roll)
+        next_value = value_of(ts.params, prep(ts.stats, traj.final_obs))
+        adv, target = gae(traj.reward, traj.value, next_value, traj.terminated, traj.done, hp.gamma, hp.gae_lambda)
+        batch = {"obs": traj.obs, "action": traj.action, "logp": traj.logp, "adv": adv, "target": target}
+        batch = jax.tree.map(lambda x: x.reshape((batch_n,) + x.shape[2:]), batch)
+        lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
+        opt_state = ts.opt_state
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
+
+        def epoch(carry, k):
+            perm = jax.random.permutation(k, batch_n)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((config.n_minibatches, mb_size) + x.shape[1:]), batch)
+            return jax.lax.scan(lambda c, mb: sgd_step(c, mb, hp), carry, mbs)
+
+        (params, opt_state), stats_out = jax.lax.scan(epoch, (ts.params, opt_state),
+                                                      jax.random.split(k_perm, config.n_epochs))
+        loss, pg, v_loss, entropy, kl, clip_frac = (jnp.mean(s) for s in stats_out)
+        stats = update_stats(ts.stats, traj.raw_obs.reshape(batch_n, obs_dim)) if config.normalize_obs else ts.stats
+        actor = Actor(params, stats.mean, stats.var)
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(
+            ts.best, actor, it, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
+        ts = TrainState(params, opt_state, stats, obs, env_state, key, best)
+        return ts, {"episode_return": jnp.mean(traj.reward) * H, "mste": jnp.mean(traj.err2),
+                    "eval_mste": eval_mste, "eval_return": eval_return, "loss": loss, "pg_loss": pg,
+                    "v_loss": v_loss, "entropy": entropy, "approx_kl": kl, "clip_frac": clip_frac,
+                    "lr": jnp.asarray(lr, jnp.float32)}
+
+    def evaluate_greedy(a: Actor, hp: HParams):
+        act = lambda obs: deterministic(a.params, a.obs_mean, a.obs_var, obs, hp.env)
+        return evaluation.greedy_episode(env, act, hp.env, H)
+
+    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp: HParams):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
+# --------------------------------------------------------------------------- the trained policy
+
+def select_params(ts: TrainState, which: str = "best") -> Actor:
+    """The ``"best"`` evaluated :class:`Actor` (the final one if never evaluated) or the ``"final"`` one."""
+    if which not in ("best", "final"):
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    final = Actor(ts.params, ts.stats.mean, ts.stats.var)
+    if which == "final":
+        return final
+    return jax.tree.map(lambda b, f: jnp.where(ts.best.episode >= 0, b, f), ts.best.params, final)
+
+
+def params_to_save(actor: Actor, config: PPOConfig):
+    """``{"actor": flax params of the actor MLP, "obs_mean", "obs_std"}`` (the critic and σ are not saved)."""
+    tree = unraveler(config)(actor.params)
+    std = jnp.sqrt(actor.obs_var + 1e-8) if config.normalize_obs else jnp.ones_like(actor.obs_var)
+    mean = actor.obs_mean if config.normalize_obs else jnp.zeros_like(actor.obs_mean)
+    return {"actor": tree["actor"], "obs_mean": mean, "obs_std": std}
+
+
+def policy_from_saved(tree, config: PPOConfig) -> evaluate.Policy:
+    """The deterministic policy (argmax of the masked logits, or tanh of the mean) of a saved tree."""
+    actor_net = networks(config)[0]
+    env = make_env(config)
+    params = jax.tree.map(jnp.asarray, tree["actor"])
+    mean, std = jnp.asarray(tree["obs_mean"]), jnp.asarray(tree["obs_std"])
+
+    def act(obs, state, env_params):
+        out = actor_net.apply(params, (obs - mean) / std)
+        if config.discrete:
+            return env.action_to_torque(jnp.argmax(masked_logits(out, env_params.n_actions), -1), env_params)
+        low, high = env.torque_bounds(env_params)
+        torque = squash(out, low, high)
+        return torque[0] if config.env == "elbow" else torque
+
+    return evaluate.stateless(act)
+
+
+def policy(ts: TrainState, config: PPOConfig, which: str = "best") -> evaluate.Policy:
+    """The deterministic policy of the ``"best"`` evaluated or the ``"final"`` parameters of ``ts``."""
+    return policy_from_saved(params_to_save(select_params(ts, which), config), config)
+
+
+def deploy_spec(tree, config: PPOConfig, hparams: HParams) -> dict:
+    """The ``elbow_jax.controller/1`` spec (see :mod:`elbow_jax.deploy`) of a saved tree."""
+    p = jax.tree.map(np.asarray, tree["actor"])["params"]
+    n = len(config.hidden)
+    layers = [{"W": p[f"Dense_{i}"]["kernel"], "b": p[f"Dense_{i}"]["bias"], "layernorm": None,
+               "activation": "none" if i == n else config.activation} for i in range(n + 1)]
+    env = make_env(config)
+    envp = hparams.env
+    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(envp))
+    if config.discrete:
+        levels = np.asarray(env.action_to_torque(jnp.arange(config.max_actions), envp), np.float32)
+        head = {"kind": "argmax", "n_valid": int(np.asarray(envp.n_actions)),
+                "levels_Nm": levels.reshape(config.max_actions, -1)}
+    else:
+        head = {"kind": "tanh", "low_Nm": low, "high_Nm": high}
+    obs_low, obs_high = _observed_range(tree, config, envp)
+    return {"format": "elbow_jax.controller/1", "learner": NAME, "env": config.env, "obs_dim": env.obs_shape[0],
+            "action_dim": env.action_dim, "obs_names": _obs_names(env), "obs_mean": np.asarray(tree["obs_mean"]),
+            "obs_std": np.asarray(tree["obs_std"]), "layers": layers, "head": head, "torque_low_Nm": low,
+            "torque_high_Nm": high, "obs_low": obs_low, "obs_high": obs_high,
+            "metadata": {"config": dataclasses.asdict(config), "discrete": config.discrete,
+                         "hparams": {k: np.asarray(getattr(hparams, k)).tolist() for k in _AGENT_FIELDS}}}
+
+
+def _obs_names(env):
+    base = ["theta_rad", "theta_dot_rad_s", "error_rad"]
+    return base if env.obs_shape[0] == 3 else [f"obs_{i}" for i in range(env.obs_shape[0])]
+
+
+def _observed_range(tree, config: PPOConfig, env_params, margin: float = 0.25):
+    """Observation box of one deterministic episode from the env's reset, widened by ``margin`` of its span."""
+    env = make_env(config)
+    pol = policy_from_saved(tree, config)
+    if config.env != "elbow":
+        return np.full(env.obs_shape, -1e3, np.float32), np.full(env.obs_shape, 1e3, np.float32)
+    traj = evaluate.rollout(pol, env_params, jax.random.PRNGKey(evaluation.EVAL_SEED))
+    obs = np.stack([np.asarray(traj["theta"]), np.asarray(traj["theta_dot"]), np.asarray(traj["error"])], 1)
+    lo, hi = obs.min(0), obs.max(0)
+    pad = margin * np.maximum(hi - lo, 0.1)
+    return (lo - pad).astype(np.float32), (hi + pad).astype(np.float32)
+
+
+__all__ = ["NAME", "DISCRETE", "is_discrete", "Config", "PPOConfig", "HParams", "make_hparams", "make_train",
+           "TrainState", "Actor", "gae", "clipped_surrogate", "masked_logits", "sample_discrete", "categorical_logp_entropy",
+           "gaussian_logp_entropy", "squash", "ObsStats", "update_stats", "policy", "select_params",
+           "params_to_save", "policy_from_saved", "deploy_spec"]

@@ -1,0 +1,417 @@
+"""PQN (Gallici et al., "Simplifying Deep Temporal Difference Learning", ICLR 2025) for the elbow MDP.
+
+Q-learning with no replay buffer and no target network, stabilised by a
+LayerNorm MLP and many parallel envs, with Q(λ) targets; after the paper and
+``mttga/purejaxql``, in the PureJaxRL style. ``make_train(config)`` returns
+``(train, init, run)``: one jittable function of ``lax.scan``s, vmappable over
+keys and :class:`HParams` together.
+
+What a history row is. One row of ``history`` (one step of the outer scan,
+what ``n_episodes``, ``first_episode`` and ``eval_every`` count) is one
+**iteration**: ε-greedy rollouts of ``rollout_steps`` steps of each of the
+``n_envs`` envs, Q(λ) targets over them by a reverse scan, then
+``n_epochs`` passes of ``n_minibatches`` Adam steps on ``(Q(s, a) - G)²``
+over a fresh permutation.
+
+- **Q(λ) targets** (:func:`q_lambda_targets`), computed once per iteration with
+  the parameters that acted (they play the target network's part):
+  ``G_t = r_t + γ (1 - terminated_t) [λ' G_{t+1} + (1 - λ') max_a Q(s'_t, a)]``
+  with ``λ' = λ`` inside an episode, ``λ' = 0`` at its last step (and at the
+  rollout's last step, where ``G_{t+1}`` does not exist). ``s'_t`` is
+  ``info["final_observation"]``, the true successor, so a truncation bootstraps
+  from the last state of its own episode. rejax's PQN caches Q(s_{t+1}) where
+  Q(s_t) is needed (keraJLi/rejax#34) and purejaxql's targets are off by one
+  step (mttga/purejaxql#12); ``tests/test_pqn.py`` checks ours against a plain
+  Python loop over a hand-built rollout with a truncation and a termination.
+- **ε-greedy over the valid levels**: with probability ε a uniform level below
+  ``n_actions`` (traced), else the argmax of the masked Q-values. ε is linear
+  from ``eps_start`` to ``eps_end`` over the first ``eps_decay`` fraction of
+  the ``n_episodes`` iterations (a function of the iteration index from xs).
+- **Staggered envs** (``stagger``), as in :mod:`.ppo`: env ``i`` starts
+  ``i · H // n_envs`` steps into its first episode (middle torque level, at
+  rest, not learned from), so every rollout covers every phase of the episode.
+- Every ``eval_every`` iterations one greedy episode runs inside the scan and
+  the best greedy parameters are kept (:mod:`elbow_jax.agents.evaluation`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from elbow_jax import evaluate
+from elbow_jax.agents import common, evaluation, networks, schedules
+from elbow_jax.agents.evaluation import Best
+from elbow_jax.env import EnvParams, EnvState
+
+NAME, DISCRETE = "pqn", True
+
+
+@dataclasses.dataclass(frozen=True)
+class PQNConfig:
+    """Static settings: shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      hidden: hidden layer widths of the LayerNorm ReLU Q-network.
+      max_actions: Q-network outputs; n_actions may be any value in [2, max_actions].
+      n_envs: envs stepped together.
+      rollout_steps: env steps per env in one iteration (one history row).
+      n_epochs: passes over each rollout.
+      n_minibatches: minibatches per pass (n_envs * rollout_steps must divide by it).
+      n_episodes: iterations (history rows), each a rollout then its updates.
+      steps_per_episode: env steps per episode (the env horizon).
+      anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
+      stagger: start env i i*horizon/n_envs steps into its first episode (at rest, not learned from).
+      eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      env: "elbow" or "arm".
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    max_actions: int = 11
+    n_envs: int = 64
+    rollout_steps: int = 16
+    n_epochs: int = 2
+    n_minibatches: int = 4
+    n_episodes: int = 300
+    steps_per_episode: int = 300
+    anneal_lr: bool = True
+    stagger: bool = True
+    eval_every: int = 10
+    env: str = "elbow"
+
+    def validate(self) -> "PQNConfig":
+        """Raise ``ValueError`` naming the first invalid field; return self."""
+        common.check_positive_ints(self, ("max_actions", "n_envs", "rollout_steps", "n_epochs", "n_minibatches",
+                                          "n_episodes", "steps_per_episode", "eval_every"), "PQNConfig")
+        if self.env not in common.ENVS:
+            raise ValueError(f"PQNConfig.env must be one of {common.ENVS}, got {self.env!r}")
+        if self.max_actions < 2:
+            raise ValueError(f"PQNConfig.max_actions must be >= 2, got {self.max_actions}")
+        if (self.n_envs * self.rollout_steps) % self.n_minibatches:
+            raise ValueError(f"PQNConfig.n_minibatches ({self.n_minibatches}) must divide n_envs * rollout_steps "
+                             f"({self.n_envs * self.rollout_steps})")
+        common.check_hidden(self.hidden, "PQNConfig")
+        return self
+
+
+Config = PQNConfig
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+
+    Attributes:
+      env: the MDP, :class:`~elbow_jax.env.EnvParams`.
+      lr: Adam learning rate (annealed linearly to 0 with anneal_lr).
+      gamma: discount factor.
+      lam: λ of the Q(λ) targets.
+      eps_start, eps_end: ε of the ε-greedy rollouts, linear from start to end.
+      eps_decay: fraction of the n_episodes iterations over which ε decays.
+      max_grad_norm: global gradient-norm clip.
+    """
+
+    env: EnvParams = EnvParams()
+    lr: float = 1e-3
+    gamma: float = 0.99
+    lam: float = 0.65
+    eps_start: float = 1.0
+    eps_end: float = 0.05
+    eps_decay: float = 0.5
+    max_grad_norm: float = 10.0
+
+
+_AGENT_FIELDS = ("lr", "gamma", "lam", "eps_start", "eps_end", "eps_decay", "max_grad_norm")
+
+
+def make_hparams(config: PQNConfig = PQNConfig(), **flat: Any) -> HParams:
+    """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields)."""
+    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    env = common.env_params(config.env, config.max_actions, config.steps_per_episode, rest)
+    hp = HParams(env=env, **agent)
+    unit = lambda v: (v >= 0) & (v <= 1)
+    common.check_ranges(hp, {"lr": lambda v: v > 0, "gamma": unit, "lam": unit, "eps_start": unit, "eps_end": unit,
+                             "eps_decay": lambda v: (v > 0) & (v <= 1), "max_grad_norm": lambda v: v > 0}, "HParams")
+    return hp
+
+
+def masked_q(q, n_actions):
+    """Q-values with indices ``>= n_actions`` set to -inf (last axis)."""
+    return jnp.where(jnp.arange(q.shape[-1]) < n_actions, q, -jnp.inf)
+
+
+def epsilon(hp: HParams, iteration, n_iterations: int):
+    """ε of (0-based) ``iteration``: linear from ``eps_start`` to ``eps_end`` over ``eps_decay · n_iterations``."""
+    return schedules.linear(hp.eps_start, hp.eps_end, hp.eps_decay * n_iterations, iteration)
+
+
+def explore(q, n_actions, eps, u_explore, u_action):
+    """ε-greedy action indices: where ``u_explore < eps`` the level ``floor(u_action · n_actions)``, else the masked argmax."""
+    greedy = jnp.argmax(masked_q(q, n_actions), -1)
+    random = jnp.minimum((u_action * n_actions).astype(jnp.int32), n_actions - 1)
+    return jnp.where(u_explore < eps, random, greedy)
+
+
+def q_lambda_targets(reward, terminated, done, q_next_max, gamma, lam):
+    """Q(λ) returns ``G`` (time on the leading axis) by a reverse scan; see the module docstring.
+
+    ``q_next_max[t]`` is ``max_a Q(s'_t, a)`` over the valid levels, ``s'_t`` the
+    true successor of step t; ``done`` (terminated or truncated) ends the trace.
+    """
+    def body(g_next, x):
+        r, term, d, qn, last = x
+        lam_t = jnp.where(d | last, 0.0, lam)
+        g = r + gamma * (1.0 - term.astype(r.dtype)) * (lam_t * g_next + (1.0 - lam_t) * qn)
+        return g, g
+
+    last = jnp.zeros(reward.shape, bool).at[-1].set(True)
+    _, g = jax.lax.scan(body, jnp.zeros_like(reward[0]), (reward, terminated, done, q_next_max, last), reverse=True)
+    return g
+
+
+@struct.dataclass
+class TrainState:
+    """The scan carry: flat Q-network parameters, Adam state, envs, key, best greedy parameters."""
+
+    q_params: jax.Array
+    opt_state: Any
+    obs: jax.Array
+    env_state: EnvState
+    key: jax.Array
+    best: Best
+
+
+class Transition(NamedTuple):
+    obs: jax.Array
+    action: jax.Array
+    reward: jax.Array
+    terminated: jax.Array
+    done: jax.Array
+    final_obs: jax.Array
+    err2: jax.Array
+
+
+def make_network(config: PQNConfig) -> networks.MLP:
+    return networks.MLP(tuple(config.hidden), config.max_actions, "relu", layernorm=True)
+
+
+def make_env(config: PQNConfig):
+    return common.make_env(config.env, False, config.max_actions)
+
+
+def make_optimizer():
+    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
+
+
+def make_train(config: PQNConfig = PQNConfig()):
+    """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
+
+    - ``init(key, hparams) -> TrainState`` (staggers the envs when ``config.stagger``).
+    - ``run(state, hparams, first_episode, n_episodes) -> (state, history)``:
+      ``n_episodes`` iterations (static); ``first_episode`` (int, unbatched under
+      vmap) is the index of the first, for ε, the lr schedule and the evaluation cadence.
+    - ``train(key, hparams)``: ``init`` then ``config.n_episodes`` iterations.
+
+    ``history`` has one row per iteration: ``episode_return`` (mean reward per
+    env step of the rollout × ``steps_per_episode``: with staggered envs, an
+    estimate of the ε-greedy policy's episode return), ``mste`` (mean over the
+    rollout's envs and steps of Σ e², rad²), ``eval_mste``, ``eval_return``
+    (greedy episode; NaN on iterations without one), ``loss`` (mean over the
+    iteration's minibatch steps), ``q_mean`` (mean Q(s, a) of the rollout),
+    ``epsilon`` and ``lr``.
+    """
+    config.validate()
+    env = make_env(config)
+    obs_dim = env.obs_shape[0]
+    net = make_network(config)
+    q_apply = networks.flat_apply(net, obs_dim)
+    tx = make_optimizer()
+    n_envs, T, H = config.n_envs, config.rollout_steps, config.steps_per_episode
+    batch_n = n_envs * T
+    mb_size = batch_n // config.n_minibatches
+
+    def init(key, hp: HParams) -> TrainState:
+        key, k_net, k_env, k_warm = jax.random.split(key, 4)
+        q_params = networks.init_flat(net, k_net, obs_dim)
+        opt_state = tx.init(q_params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        if config.stagger:
+            obs, env_state = stagger(obs, env_state, hp.env, k_warm)
+        return TrainState(q_params, opt_state, obs, env_state, key, evaluation.init_best(q_params))
+
+    def stagger(obs, env_state, env_params, key):
+        lead = (jnp.arange(n_envs) * jnp.asarray(env_params.max_steps_in_episode)) // n_envs
+        action = jnp.full((n_envs,), (jnp.asarray(env_params.n_actions) - 1) // 2, jnp.int32)
+
+        def warm(carry, xs):
+            t, keys = xs
+            o, s = carry
+            o2, s2, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, s, action, env_params)
+            pick = lambda new, old: jnp.where((t < lead).reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+            return (pick(o2, o), jax.tree.map(pick, s2, s)), None
+
+        (obs, env_state), _ = jax.lax.scan(warm, (obs, env_state),
+                                           (jnp.arange(H - 1), jax.random.split(key, (H - 1, n_envs))))
+        return obs, env_state
+
+    def rollout(ts: TrainState, hp: HParams, eps, key):
+        k_u, k_a, k_step = jax.random.split(key, 3)
+        u_explore = jax.random.uniform(k_u, (T, n_envs))
+        u_action = jax.random.uniform(k_a, (T, n_envs))
+        n_act = hp.env.n_actions
+
+        def step(carry, xs):
+            obs, env_state = carry
+            ue, ua, keys = xs
+            action = explore(q_apply(ts.q_params, obs), n_act, eps, ue, ua)
+            obs2, env_state, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+                keys, env_state, action, hp.env)
+            err2 = jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1)
+            return (obs2, env_state), Transition(obs, action, reward, term, term | trunc,
+                                                 info["final_observation"], err2)
+
+        (obs, env_state), traj = jax.lax.scan(step, (ts.obs, ts.env_state),
+                                              (u_explore, u_action, jax.random.split(k_step, (T, n_envs))))
+        return obs, env_state, traj
+
+    def loss_fn(q_params, mb):
+        q = jnp.take_along_axis(q_apply(q_params, mb["obs"]), mb["action"][:, None], -1)[:, 0]
+        return 0.5 * jnp.mean((q - mb["target"]) ** 2), q
+
+    def sgd_step(carry, mb, hp: HParams):
+        q_params, opt_state = carry
+        (loss, q), grads = jax.value_and_grad(loss_fn, has_aux=True)(q_params, mb)
+        grads = grads * jnp.minimum(1.0, hp.max_grad_norm / jnp.maximum(optax.tree.norm(grads), 1e-12))
+        updates, opt_state = tx.update(grads, opt_state, q_params)
+        return (optax.apply_updates(q_params, updates), opt_state), (loss, jnp.mean(q))
+
+    def iteration(ts: TrainState, hp: HParams, it):
+        eps = epsilon(hp, it, config.n_episodes)
+        key, k_roll, k_perm = jax.random.split(ts.key, 3)
+        obs, env_state, traj = rollout(ts, hp, eps, k_roll)
+        q_next_max = jnp.max(masked_q(q_apply(ts.q_params, traj.final_obs), hp.env.n_actions), -1)
+        target = q_lambda_targets(traj.reward, traj.terminated, traj.done, q_next_max, hp.gamma, hp.lam)
+        batch = {"obs": traj.obs, "action": traj.action, "target": target}
+        batch = jax.tree.map(lambda x: x.reshape((batch_n,) + x.shape[2:]), batch)
+        lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
+        opt_state = ts.opt_state
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
+
+        def epoch(carry, k):
+            perm = jax.random.permutation(k, batch_n)
+            mbs = jax.tree.map(lambda x: x[perm].reshape((config.n_minibatches, mb_size) + x.shape[1:]), batch)
+            return jax.lax.scan(lambda c, mb: sgd_step(c, mb, hp), carry, mbs)
+
+        (q_params, opt_state), (loss, q_mean) = jax.lax.scan(epoch, (ts.q_params, opt_state),
+                                                             jax.random.split(k_perm, config.n_epochs))
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(
+            ts.best, q_params, it, config.eval_every, config.n_episodes, lambda q: evaluate_greedy(q, hp))
+        ts = TrainState(q_params, opt_state, obs, env_state, key, best)
+        return ts, {"episode_return": jnp.mean(traj.reward) * H, "mste": jnp.mean(traj.err2),
+                    "eval_mste": eval_mste, "eval_return": eval_return, "loss": jnp.mean(loss),
+                    "q_mean": jnp.mean(q_mean), "epsilon": jnp.asarray(eps, jnp.float32),
+                    "lr": jnp.asarray(lr, jnp.float32)}
+
+    def evaluate_greedy(q_params, hp: HParams):
+        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), hp.env.n_actions), -1)
+        return evaluation.greedy_episode(env, act, hp.env, H)
+
+    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp: HParams):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
+# --------------------------------------------------------------------------- the trained policy
+
+def q_values(q_params, obs, config: PQNConfig):
+    """Q-values ``(*batch, max_actions)`` of ``obs``; ``q_params`` flat or the flax pytree."""
+    net = make_network(config)
+    return net.apply(networks.as_tree(q_params, net, make_env(config).obs_shape[0]), obs)
+
+
+def greedy_policy(q_params, config: PQNConfig) -> evaluate.Policy:
+    """The greedy (masked argmax) policy of ``q_params`` (flat or pytree) as a torque controller."""
+    env = make_env(config)
+
+    def act(obs, state, params):
+        return env.action_to_torque(jnp.argmax(masked_q(q_values(q_params, obs, config), params.n_actions), -1),
+                                    params)
+
+    return evaluate.stateless(act)
+
+
+def select_params(ts: TrainState, which: str = "best"):
+    """``ts.best.params`` (``"best"``; the final ones if never evaluated) or ``ts.q_params`` (``"final"``)."""
+    if which not in ("best", "final"):
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    if which == "final":
+        return ts.q_params
+    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.q_params)
+
+
+def policy(ts: TrainState, config: PQNConfig, which: str = "best") -> evaluate.Policy:
+    """The greedy policy of the ``"best"`` evaluated or the ``"final"`` parameters of ``ts``."""
+    return greedy_policy(select_params(ts, which), config)
+
+
+def params_to_save(params, config: PQNConfig):
+    """The flax pytree of the Q-network written to a run folder."""
+    net = make_network(config)
+    return networks.as_tree(params, net, make_env(config).obs_shape[0])
+
+
+def policy_from_saved(tree, config: PQNConfig) -> evaluate.Policy:
+    return greedy_policy(jax.tree.map(jnp.asarray, tree), config)
+
+
+def deploy_spec(tree, config: PQNConfig, hparams: HParams) -> dict:
+    """The ``elbow_jax.controller/1`` spec (see :mod:`elbow_jax.deploy`) of a saved Q-network."""
+    p = jax.tree.map(np.asarray, tree)["params"]
+    n = len(config.hidden)
+    layers = []
+    for i in range(n + 1):
+        ln = None if i == n else {"scale": p[f"LayerNorm_{i}"]["scale"], "bias": p[f"LayerNorm_{i}"]["bias"],
+                                  "eps": 1e-6}
+        layers.append({"W": p[f"Dense_{i}"]["kernel"], "b": p[f"Dense_{i}"]["bias"], "layernorm": ln,
+                       "activation": "none" if i == n else "relu"})
+    env = make_env(config)
+    envp = hparams.env
+    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(envp))
+    levels = np.asarray(env.action_to_torque(jnp.arange(config.max_actions), envp), np.float32)
+    head = {"kind": "argmax", "n_valid": int(np.asarray(envp.n_actions)), "levels_Nm": levels.reshape(config.max_actions, -1)}
+    obs_low, obs_high = _observed_range(tree, config, envp)
+    names = ["theta_rad", "theta_dot_rad_s", "error_rad"] if env.obs_shape[0] == 3 else \
+        [f"obs_{i}" for i in range(env.obs_shape[0])]
+    return {"format": "elbow_jax.controller/1", "learner": NAME, "env": config.env, "obs_dim": env.obs_shape[0],
+            "action_dim": env.action_dim, "obs_names": names, "obs_mean": None, "obs_std": None, "layers": layers,
+            "head": head, "torque_low_Nm": low, "torque_high_Nm": high, "obs_low": obs_low, "obs_high": obs_high,
+            "metadata": {"config": dataclasses.asdict(config),
+                         "hparams": {k: np.asarray(getattr(hparams, k)).tolist() for k in _AGENT_FIELDS}}}
+
+
+def _observed_range(tree, config: PQNConfig, env_params, margin: float = 0.25):
+    """Observation box of one greedy episode from the env's reset, widened by ``margin`` of its span."""
+    env = make_env(config)
+    if config.env != "elbow":
+        return np.full(env.obs_shape, -1e3, np.float32), np.full(env.obs_shape, 1e3, np.float32)
+    traj = evaluate.rollout(policy_from_saved(tree, config), env_params, jax.random.PRNGKey(evaluation.EVAL_SEED))
+    obs = np.stack([np.asarray(traj["theta"]), np.asarray(traj["theta_dot"]), np.asarray(traj["error"])], 1)
+    lo, hi = obs.min(0), obs.max(0)
+    pad = margin * np.maximum(hi - lo, 0.1)
+    return (lo - pad).astype(np.float32), (hi + pad).astype(np.float32)
+
+
+__all__ = ["NAME", "DISCRETE", "Config", "PQNConfig", "HParams", "make_hparams", "make_train", "TrainState",
+           "q_lambda_targets", "explore", "masked_q", "epsilon", "q_values", "greedy_policy", "policy", "select_params",
+           "params_to_save", "policy_from_saved", "deploy_spec"]
