@@ -86,6 +86,12 @@ def jax_outputs_from_spec(spec: dict):
     return outputs
 
 
+def _all_finite(x):
+    """Whether every entry of each row is finite, ``(..., 1)``: ``sum(x * 0) == 0`` (NaN for any NaN or ±inf, never an
+    overflow); the same as ``all(isfinite(x))`` in 3 ONNX nodes instead of 7."""
+    return jnp.sum(x * 0.0, axis=-1, keepdims=True) == 0.0
+
+
 def jax_policy_from_spec(spec: dict):
     """The controller of ``spec`` as a pure ``jnp`` function ``obs (..., obs_dim) -> torque (..., action_dim)`` (N·m).
 
@@ -102,9 +108,9 @@ def jax_policy_from_spec(spec: dict):
 
     def policy(obs):
         obs = jnp.asarray(obs, jnp.float32)
-        ok = jnp.all(jnp.isfinite(obs), axis=-1, keepdims=True)
+        ok = _all_finite(obs)
         y = outputs(jnp.where(ok, obs, 0.0))
-        ok = ok & jnp.all(jnp.isfinite(y), axis=-1, keepdims=True)
+        ok = ok & _all_finite(y)
         if head["kind"] == "argmax":
             t = jnp.take(levels, jnp.argmax(y[..., :n_valid], axis=-1), axis=0)
         elif head["kind"] == "tanh":
