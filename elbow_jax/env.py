@@ -23,6 +23,9 @@ import numpy as np
 from flax import struct
 
 from elbow_jax import dynamics, patients, realism, tasks
+from elbow_jax import spaces as _own_spaces
+from elbow_jax.hashing import _fmix32, hash_uniforms, uniform_from_key  # noqa: F401 (public here too)
+from elbow_jax.spaces import Box, Discrete  # noqa: F401 (public here too)
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.references import Constant
 
@@ -192,48 +195,6 @@ def apply_joint_limits(x, params: EnvParams):
     on = params.use_joint_limits
     # Per component, then stacked: a select of the stacked state fuses badly under vmap.
     return jnp.stack([jnp.where(on, clipped, theta), jnp.where(on & into_limit, 0.0, theta_dot)])
-
-
-def _fmix32(h):
-    """murmur3's 32-bit finaliser: a bijection of uint32 with full avalanche."""
-    h = h ^ (h >> 16)
-    h = h * jnp.uint32(0x85EBCA6B)
-    h = h ^ (h >> 13)
-    h = h * jnp.uint32(0xC2B2AE35)
-    return h ^ (h >> 16)
-
-
-def uniform_from_key(key, shape, dtype=float):
-    """Floats in [0, 1) of ``shape`` (static, small), with 24-bit resolution, from ``key``.
-
-    Hashes the key's words (``jax.random.key_data``; any key implementation,
-    typed or legacy ``uint32[2]``) with a counter per element. A few integer
-    ops that fuse into the caller's kernel; one key gives one draw, so split
-    keys as usual.
-    """
-    words = jnp.asarray(jax.random.key_data(key), jnp.uint32)
-    h = (jnp.arange(int(np.prod(shape)), dtype=jnp.uint32) + jnp.uint32(1)) * jnp.uint32(0x9E3779B9)
-    for i in range(words.shape[-1]):
-        h = _fmix32(h ^ words[..., i, None])
-    u = (h >> 8).astype(jnp.result_type(dtype)) * (2.0**-24)
-    return u.reshape(words.shape[:-1] + tuple(shape))
-
-
-def hash_uniforms(key, n: int, salt: int):
-    """``n`` floats in [0, 1) with 16-bit resolution from ``key`` and a ``salt`` (one stream per use).
-
-    The key's words are hashed once into a seed, then each counter once, giving
-    two floats per hash: a quarter of :func:`uniform_from_key`'s hashes for long draws.
-    """
-    words = jnp.asarray(jax.random.key_data(key), jnp.uint32)
-    h = jnp.uint32((0x85EBCA77 * (salt + 1)) & 0xFFFFFFFF)
-    for i in range(words.shape[-1]):
-        h = _fmix32(h ^ words[..., i])
-    m = (n + 1) // 2
-    c = (jnp.arange(m, dtype=jnp.uint32) + jnp.uint32(1)) * jnp.uint32(0x9E3779B9)
-    g = _fmix32(h[..., None] + c)
-    bits = jnp.concatenate([g >> 16, g & jnp.uint32(0xFFFF)], axis=-1)[..., :n]
-    return bits.astype(jnp.result_type(float)) * (2.0**-16)
 
 
 def continuous_torque(action, params: EnvParams):
@@ -459,30 +420,4 @@ def _spaces_module():
     without making gymnax a dependency (or paying its import time).
     """
     spaces = sys.modules.get("gymnax.environments.spaces")
-    return spaces if spaces is not None else sys.modules[__name__]
-
-
-class Discrete:
-    """``n`` integer actions, gymnax-compatible (``sample``, ``contains``, ``n``)."""
-
-    def __init__(self, n: int):
-        self.n, self.shape, self.dtype = n, (), jnp.int32
-
-    def sample(self, key):
-        return jax.random.randint(key, (), 0, self.n)
-
-    def contains(self, x):
-        return (x >= 0) & (x < self.n)
-
-
-class Box:
-    """Real vectors in ``[low, high]``, gymnax-compatible."""
-
-    def __init__(self, low, high, shape, dtype=jnp.float32):
-        self.low, self.high, self.shape, self.dtype = low, high, shape, dtype
-
-    def sample(self, key):
-        return jax.random.uniform(key, self.shape, minval=self.low, maxval=self.high)
-
-    def contains(self, x):
-        return jnp.all((x >= self.low) & (x <= self.high))
+    return spaces if spaces is not None else _own_spaces

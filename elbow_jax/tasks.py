@@ -240,7 +240,7 @@ def draw(u, dist: TaskDistribution) -> tuple[Task, jax.Array, jax.Array]:
     moving = is_["steps"] | is_["reaches"] | is_["submovements"]
     seg_delta = jnp.where(moving, delta, 0.0)
     seg_t0 = jnp.where(is_["steps"], step_t0, jnp.where(is_["reaches"], reach_t0, sub_t0))
-    seg_dur = jnp.where(is_["steps"], jnp.inf, jnp.where(is_["reaches"], dur, sub_dur))
+    seg_dur = jnp.where(is_["reaches"], dur, jnp.where(is_["submovements"], sub_dur, jnp.inf))  # inf: a step
 
     half_range = 0.5 * (dist.range_high_rad - dist.range_low_rad)
     amp = jnp.minimum(_lerp(u_sin[0], dist.sine_amp_low_rad, dist.sine_amp_high_rad), half_range)
@@ -286,3 +286,12 @@ def family(name: str, **overrides) -> TaskDistribution:
         raise ValueError(f"task must be one of {FAMILIES + ('mixed',)}, got {name!r}")
     kwargs = {"weights": jnp.asarray(weights), "start_mode": start, **overrides}
     return TaskDistribution(**kwargs).validate()
+
+
+# --------------------------------------------------------------------------- front-end flags
+
+def env_options_from_flags(**flags) -> tuple[dict, dict]:
+    """``(ElbowEnv kwargs, EnvParams.replace kwargs)`` of the front-end flags; see :mod:`elbow_jax.task_flags`."""
+    from elbow_jax import task_flags
+
+    return task_flags.env_options_from_flags(**flags)

@@ -298,3 +298,118 @@ def test_discrete_mode_unchanged_by_action_to_torque_method():
     np.testing.assert_allclose(np.asarray(env.action_to_torque(jnp.arange(11), params)),
                                np.linspace(-5, 5, 11), atol=1e-6)
     assert not env.continuous and env.action_dim == 1
+
+
+# --------------------------------------------------------------------------- rehabilitation options
+
+from elbow_jax import realism as realism_mod  # noqa: E402
+from elbow_jax import tasks as tasks_mod  # noqa: E402
+
+
+def _torques(env, params, commands):
+    """Motor torques (info["torque"]) and observations for a hand-made command sequence (N·m)."""
+    _, s = env.reset(jax.random.key(0), params)
+    out = []
+    for c in commands:
+        obs, s, _, _, info = env.step_torque(None, s, jnp.asarray(c), params)
+        out.append((float(info["torque"]), np.asarray(obs)))
+    return [t for t, _ in out], [o for _, o in out]
+
+
+def test_control_delay_applies_commands_k_steps_later_and_observes_them():
+    env = ElbowEnv(delay_steps=2)
+    assert env.obs_shape == (5,) and env.observation_space().shape == (5,)
+    torques, obs = _torques(env, env.default_params, [1.0, 2.0, 3.0, -1.0, 0.5])
+    assert torques == [0.0, 0.0, 1.0, 2.0, 3.0]
+    np.testing.assert_allclose(obs[0][3:], [0.0, 1.0])  # pending, oldest first
+    np.testing.assert_allclose(obs[3][3:], [3.0, -1.0])
+    # The discrete step goes through the same queue.
+    _, s = env.reset(jax.random.key(0), env.default_params)
+    first = [float(env.step(jax.random.key(1), s, 10, env.default_params)[5]["torque"])]
+    assert first == [0.0]
+
+
+def test_rate_limit_and_first_order_lag():
+    p = EnvParams(realism=realism_mod.Realism(rate_limit_nm_s=50.0)).validate()  # 1 N·m per 0.02 s step
+    torques, _ = _torques(ElbowEnv(), p, [5.0, 5.0, 5.0, -5.0, -5.0, 0.3])
+    np.testing.assert_allclose(torques, [1.0, 2.0, 3.0, 2.0, 1.0, 0.3], atol=1e-6)
+    tau_s = realism_mod.LAG_3P7_HZ_S
+    assert tau_s == pytest.approx(0.043, abs=5e-4)
+    p = EnvParams(realism=realism_mod.Realism(lag_s=tau_s)).validate()
+    torques, _ = _torques(ElbowEnv(), p, [2.0] * 10)
+    # Step response: the mean over step k of 2 (1 - e^{-t/T}), exactly.
+    k = np.arange(10)
+    want = 2.0 * (1 - tau_s / 0.02 * (np.exp(-k * 0.02 / tau_s) - np.exp(-(k + 1) * 0.02 / tau_s)))
+    np.testing.assert_allclose(torques, want, rtol=1e-5)
+    # Off (the defaults): commands pass through unchanged.
+    torques, _ = _torques(ElbowEnv(), EnvParams(realism=realism_mod.Realism()), [1.0, -3.0])
+    np.testing.assert_allclose(torques, [1.0, -3.0])
+
+
+def test_sensor_noise_statistics_and_true_error():
+    p = EnvParams(realism=realism_mod.Realism(noise_theta_rad=0.01, noise_theta_dot_rad_s=0.05)).validate()
+    s = EnvState(x=jnp.asarray([0.3, 0.2]), time=jnp.asarray(0, jnp.int32))
+    s = s.replace(actuator=realism_mod.init(jnp.zeros(4), p.realism, 0, jnp.float32))
+    keys = jax.random.split(jax.random.key(3), 4000)
+    obs, new, _, _, info = jax.jit(jax.vmap(lambda k: ENV.step_torque(k, s, 0.0, p)))(keys)
+    x = np.asarray(new.x[0])
+    d_theta, d_dot = np.asarray(obs[:, 0]) - x[0], np.asarray(obs[:, 1]) - x[1]
+    assert stats.kstest(d_theta, stats.norm(0, 0.01).cdf).pvalue > 1e-3
+    assert stats.kstest(d_dot, stats.norm(0, 0.05).cdf).pvalue > 1e-3
+    assert abs(np.corrcoef(d_theta, d_dot)[0, 1]) < 0.06
+    np.testing.assert_allclose(np.asarray(obs[:, 2]) - np.asarray(obs[:, 0]), -np.pi / 4 + 0 * d_theta, atol=1e-6)
+    np.testing.assert_allclose(info["error"], x[0] - np.pi / 4, rtol=1e-6)  # the reward sees the truth
+
+
+def test_volitional_torque_moves_the_arm_unseen():
+    p = EnvParams(realism=realism_mod.Realism(volitional_nm=2.0)).validate()
+    _, s = ENV.reset(jax.random.key(0), p)
+    w1, ph1, w2, ph2 = np.asarray(s.actuator.volitional)
+    assert 2 * np.pi * 0.2 <= min(w1, w2) and max(w1, w2) <= 2 * np.pi * 1.0
+    s = s.replace(time=jnp.asarray(10, jnp.int32))
+    _, with_vol, _, _, info = ENV.step_torque(None, s, 0.0, p)
+    t = 10 * 0.02
+    vol = 1.0 * (np.sin(w1 * t + ph1) + np.sin(w2 * t + ph2))
+    want = dynamics.step(s.x, vol, p.physics, 0.02)
+    np.testing.assert_allclose(with_vol.x, want, rtol=1e-5, atol=1e-7)
+    assert float(info["torque"]) == 0.0  # the motor's torque, not the patient's
+
+
+@pytest.mark.parametrize("obs, width", [("rates", 6), ("preview", 8)])
+def test_observation_options(obs, width):
+    env = ElbowEnv(obs=obs, preview_steps=5, preview_dt_s=0.1)
+    ref = MinimumJerk(0.2, 1.4, 1.5)
+    p = EnvParams(reference=ref)
+    s = EnvState(x=jnp.asarray([0.5, 0.3]), time=jnp.asarray(20, jnp.int32))
+    o = np.asarray(env.observe(None, s, p))
+    assert env.obs_shape == (width,) and o.shape == (width,)
+    t = 0.4
+    theta_d, theta_d_dot = ref(t)
+    np.testing.assert_allclose(o[:3], [0.5, 0.3, 0.5 - theta_d], rtol=1e-6)
+    if obs == "rates":
+        np.testing.assert_allclose(o[3:], [0.3 - theta_d_dot, theta_d_dot, ref.acceleration(t)], rtol=1e-5)
+    else:
+        np.testing.assert_allclose(o[3:], [0.5 - ref(t + 0.1 * j)[0] for j in range(1, 6)], rtol=1e-5)
+    # With a drawn task, the observation follows the episode's reference.
+    pt = EnvParams(task=tasks_mod.family("sinusoids"))
+    o, st = env.reset(jax.random.key(2), pt)
+    np.testing.assert_allclose(o[2], st.x[0] - st.task.evaluate(0.0)[0], atol=1e-6)
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    (dict(obs="full"), "ElbowEnv.obs"), (dict(delay_steps=-1), "ElbowEnv.delay_steps"),
+    (dict(preview_steps=0), "ElbowEnv.preview_steps"), (dict(preview_dt_s=0.0), "ElbowEnv.preview_dt_s"),
+])
+def test_bad_env_options_raise(kwargs, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        ElbowEnv(**kwargs)
+
+
+@pytest.mark.parametrize("change, field", [
+    (dict(noise_theta_rad=-0.1), "Realism.noise_theta_rad"), (dict(lag_s=float("nan")), "Realism.lag_s"),
+    (dict(rate_limit_nm_s=-1.0), "Realism.rate_limit_nm_s"),
+    (dict(volitional_freq_low_hz=2.0), "Realism.volitional_freq_low_hz"),
+])
+def test_bad_realism_values_raise(change, field):
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        EnvParams(realism=realism_mod.Realism(**change)).validate()

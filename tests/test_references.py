@@ -60,3 +60,31 @@ def test_vmap_over_parameters_and_jit(ref):
         np.testing.assert_allclose(got_theta[i], want_theta, rtol=1e-6)
         np.testing.assert_allclose(got_dot[i], want_dot, rtol=1e-6, atol=1e-7)
     assert len(set(np.round(np.asarray(got_theta), 6))) == 3
+
+
+def test_recorded_interpolates_smoothly_and_loads_csv(x64, tmp_path):
+    from elbow_jax.references import Recorded
+
+    t = np.array([0.0, 0.5, 1.2, 2.0, 3.0])
+    a = np.array([0.2, 0.5, 1.3, 1.1, 0.9])
+    path = tmp_path / "therapist.csv"
+    path.write_text("time_s,angle_rad\n" + "\n".join(f"{x},{y}" for x, y in zip(t, a)))
+    ref = Recorded.from_csv(path)
+    theta, theta_dot = ref(jnp.asarray(t))
+    np.testing.assert_allclose(theta, a, atol=1e-12)  # passes through the knots
+    np.testing.assert_allclose(np.asarray(theta_dot)[[0, -1]], 0.0)  # at rest at the ends
+    np.testing.assert_allclose(theta_dot[2], (1.1 - 0.5) / (2.0 - 0.5), rtol=1e-9)  # Catmull-Rom tangent
+    np.testing.assert_allclose(ref(jnp.asarray([-1.0, 5.0]))[0], [0.2, 0.9])  # holds outside
+    ts = jnp.linspace(0.01, 2.99, 157)
+    h = 1e-6
+    np.testing.assert_allclose(ref(ts)[1], (ref(ts + h)[0] - ref(ts - h)[0]) / (2 * h), atol=1e-6)
+    np.testing.assert_allclose(ref.acceleration(ts), (ref(ts + h)[1] - ref(ts - h)[1]) / (2 * h), atol=1e-5)
+    # C¹ at the knots: left and right velocities agree.
+    for knot in t[1:-1]:
+        np.testing.assert_allclose(ref(knot - 1e-7)[1], ref(knot + 1e-7)[1], atol=1e-5)
+    bad = tmp_path / "bad.csv"
+    bad.write_text("0,1\n0,2\n")
+    with pytest.raises(ValueError, match="Recorded.times_s"):
+        Recorded.from_csv(bad)
+    with pytest.raises(ValueError, match="unreadable"):
+        Recorded.from_csv(tmp_path / "missing.csv")
