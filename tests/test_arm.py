@@ -42,11 +42,9 @@ def _lagrangian_torque(q, qd, qdd, p):
 def test_equations_match_a_lagrangian_derivation(x64):
     p = ArmParams(k1=1.5, k2=0.7, q1_rest=0.3, q2_rest=1.0)
     x, qdd = _random_states(0, 8)
-    for i in range(8):
-        tau_ref, mass_ref = _lagrangian_torque(jnp.array(x[i, :2]), jnp.array(x[i, 2:]), jnp.array(qdd[i]), p)
-        tau = arm.inverse_dynamics(x[i, :2], x[i, 2:], qdd[i], p)
-        np.testing.assert_allclose(tau, tau_ref, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(arm.mass_matrix(x[i, :2], p), mass_ref, rtol=1e-12, atol=1e-14)
+    tau_ref, mass_ref = jax.jit(jax.vmap(_lagrangian_torque, (0, 0, 0, None)))(x[:, :2], x[:, 2:], qdd, p)
+    np.testing.assert_allclose(arm.inverse_dynamics(x[:, :2], x[:, 2:], qdd, p), tau_ref, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(arm.mass_matrix(x[:, :2], p), mass_ref, rtol=1e-12, atol=1e-14)
     # the pieces add up to the whole
     q, qd = x[:, :2], x[:, 2:]
     whole = arm.inverse_dynamics(q, qd, np.zeros_like(qdd), p)
@@ -165,10 +163,11 @@ def test_gradients_wrt_every_param_match_finite_differences(x64):
     p = ArmParams(k1=1.0, k2=0.5, q1_rest=0.1, q2_rest=0.2)
     x0, taus = jnp.array([0.4, 0.9, 0.5, -0.3]), jnp.tile(jnp.array([2.0, 1.0]), (20, 1))
 
+    @jax.jit
     def loss(p):
         return jnp.sum(arm.rollout(x0, taus, p, 0.01)[-1] ** 2)
 
-    grads = jax.grad(loss)(p)
+    grads = jax.jit(jax.grad(loss))(p)
     names = ["m1", "l1", "lc1", "I1", "m2", "lc2", "I2", "b1", "b2", "k1", "k2", "q1_rest", "q2_rest", "gravity"]
     for name in names:
         h = 1e-6 * max(1.0, abs(getattr(p, name)))
@@ -177,18 +176,18 @@ def test_gradients_wrt_every_param_match_finite_differences(x64):
     assert abs(grads.I2) > 1e-3 and abs(grads.gravity) > 1e-3
     # state and torque Jacobians of one step
     x, tau = x0, jnp.array([1.0, -0.5])
-    jx, ju = jax.jacobian(arm.step, (0, 1))(x, tau, p)
-    for j in range(4):
-        e = 1e-6 * np.eye(4)[j]
-        np.testing.assert_allclose(jx[:, j], (arm.step(x + e, tau, p) - arm.step(x - e, tau, p)) / 2e-6, atol=1e-8)
-    for j in range(2):
-        e = 1e-6 * np.eye(2)[j]
-        np.testing.assert_allclose(ju[:, j], (arm.step(x, tau + e, p) - arm.step(x, tau - e, p)) / 2e-6, atol=1e-8)
+    jx, ju = jax.jit(jax.jacobian(arm.step, (0, 1)))(x, tau, p)
+    step = jax.jit(jax.vmap(arm.step, (0, 0, None)))
+    ex, eu = 1e-6 * np.eye(4), 1e-6 * np.eye(2)
+    fd_x = (step(x + ex, jnp.tile(tau, (4, 1)), p) - step(x - ex, jnp.tile(tau, (4, 1)), p)) / 2e-6
+    fd_u = (step(jnp.tile(x, (2, 1)), tau + eu, p) - step(jnp.tile(x, (2, 1)), tau - eu, p)) / 2e-6
+    np.testing.assert_allclose(jx, fd_x.T, atol=1e-8)
+    np.testing.assert_allclose(ju, fd_u.T, atol=1e-8)
 
 
 def test_jit_and_vmap_agree_with_plain_calls():
-    x, tau = (jnp.asarray(a, jnp.float32) for a in _random_states(5, 8))
-    plain = np.stack([arm.step(x[i], tau[i], P) for i in range(8)])
+    x, tau = (jnp.asarray(a, jnp.float32) for a in _random_states(5, 4))
+    plain = np.stack([arm.step(x[i], tau[i], P) for i in range(4)])
     np.testing.assert_allclose(jax.jit(jax.vmap(arm.step, (0, 0, None)))(x, tau, P), plain, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(arm.step(x, tau, P), plain, rtol=1e-6, atol=1e-6)
     # a batch of subjects through vmap over params

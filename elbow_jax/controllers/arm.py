@@ -90,16 +90,17 @@ def lqr_gain(q_target, params: ArmEnvParams, model, gamma: float = 0.99):
 
 
 def lqr(gamma: float = 0.99, model=None) -> Policy:
-    """Discounted LQR about the episode's target (the gain of :func:`lqr_gain`, recomputed each
-    step: the target is per episode) plus the static torque of the reference."""
+    """Discounted LQR about the episode's target plus the static torque of the reference; the
+    gain (:func:`lqr_gain`, the carry) is computed at the episode's first step (time 0)."""
 
-    def act(carry, obs, state, params):
+    def act(k, obs, state, params):
         physics = _model(state, params, model)
-        k, _ = lqr_gain(jnp.stack(state.target), params, physics, gamma)
+        k = jax.lax.cond(state.time == 0, lambda: lqr_gain(jnp.stack(state.target), params, physics, gamma)[0],
+                         lambda: k)
         q_d, qd_d, _ = _reference(state, params, physics)
-        return _static_torque(q_d, physics) - k @ (state.x - jnp.concatenate([q_d, qd_d])), carry
+        return _static_torque(q_d, physics) - k @ (state.x - jnp.concatenate([q_d, qd_d])), k
 
-    return Policy(init=lambda params: (), act=act)
+    return Policy(init=lambda params: jnp.zeros((2, 4), jnp.result_type(float)), act=act)
 
 
 def arm_rollout(policy: Policy, params: ArmEnvParams, key, n_steps: int | None = None) -> dict:
