@@ -18,6 +18,9 @@ controller and :func:`elbow_jax.evaluate.rollout` take one as ``EnvParams.refere
   each held ``step_hold_*_s``;
 - ``reaches``: minimum-jerk reaches between uniform targets, durations
   ``reach_duration_*_s`` (0.6-2 s), holds ``reach_hold_*_s`` before each;
+  every reach is slowed to peak acceleration ``accel_max_rad_s2``
+  (5.77 Δ/d² <= a_max: with the paper's 1 kg·m² arm and ±5 N·m, a 2 rad reach
+  in 0.6 s would need ~30 N·m), and sinusoids' amplitudes capped to ``a_max/ω²``;
 - ``sinusoids``: offset, amplitude ``sine_amp_*_rad`` and period ``sine_period_*_s``
   (2-10 s) uniform, random phase, inside the range;
 - ``submovements`` (recorded-style): overlapping minimum-jerk submovements whose
@@ -134,6 +137,7 @@ class TaskDistribution:
     sine_amp_high_rad: float = 0.8
     sine_period_low_s: float = 2.0
     sine_period_high_s: float = 10.0
+    accel_max_rad_s2: float = 1.0
     sub_gap_low: float = 0.4
     sub_gap_high: float = 1.0
     rec_shift_max_s: float = 0.0
@@ -156,7 +160,8 @@ class TaskDistribution:
                                     ("reach_hold_low_s", "reach_hold_high_s", False),
                                     ("sine_amp_low_rad", "sine_amp_high_rad", False),
                                     ("sine_period_low_s", "sine_period_high_s", True),
-                                    ("sub_gap_low", "sub_gap_high", True)):
+                                    ("sub_gap_low", "sub_gap_high", True),
+                                    ("accel_max_rad_s2", "accel_max_rad_s2", True)):
             lo = _concrete(f"TaskDistribution.{low}", getattr(self, low))
             hi = _concrete(f"TaskDistribution.{high}", getattr(self, high))
             if lo is None or hi is None:
@@ -215,7 +220,9 @@ def draw(u, dist: TaskDistribution) -> tuple[Task, jax.Array, jax.Array]:
 
     targets = _lerp(u_tgt, dist.range_low_rad, dist.range_high_rad)  # (K + 1,)
     delta = targets[1:] - targets[:-1]
-    dur = _lerp(u_dur, dist.reach_duration_low_s, dist.reach_duration_high_s)
+    # Minimum-jerk peak acceleration is (10/√3) Δ/d²: slow each reach to at most accel_max.
+    d_min = jnp.sqrt(10.0 / np.sqrt(3.0) * jnp.abs(delta) / dist.accel_max_rad_s2)
+    dur = jnp.maximum(_lerp(u_dur, dist.reach_duration_low_s, dist.reach_duration_high_s), d_min)
     step_hold = _lerp(u_hold, dist.step_hold_low_s, dist.step_hold_high_s)
     reach_hold = _lerp(u_hold, dist.reach_hold_low_s, dist.reach_hold_high_s)
     gap_frac = _lerp(u_hold, dist.sub_gap_low, dist.sub_gap_high)
@@ -243,9 +250,10 @@ def draw(u, dist: TaskDistribution) -> tuple[Task, jax.Array, jax.Array]:
     seg_dur = jnp.where(is_["reaches"], dur, jnp.where(is_["submovements"], sub_dur, jnp.inf))  # inf: a step
 
     half_range = 0.5 * (dist.range_high_rad - dist.range_low_rad)
-    amp = jnp.minimum(_lerp(u_sin[0], dist.sine_amp_low_rad, dist.sine_amp_high_rad), half_range)
-    offset = _lerp(u_sin[1], dist.range_low_rad + amp, dist.range_high_rad - amp)
     period = _lerp(u_sin[2], dist.sine_period_low_s, dist.sine_period_high_s)
+    cap = jnp.minimum(half_range, dist.accel_max_rad_s2 * (period / (2 * jnp.pi)) ** 2)
+    amp = jnp.minimum(_lerp(u_sin[0], dist.sine_amp_low_rad, dist.sine_amp_high_rad), cap)
+    offset = _lerp(u_sin[1], dist.range_low_rad + amp, dist.range_high_rad - amp)
     phase = 2 * jnp.pi * u_sin[3]
 
     start = jnp.where(is_["paper"], jnp.asarray(dist.paper_target_rad, u.dtype),

@@ -56,6 +56,8 @@ def test_minimum_jerk_sequences_stay_in_range_and_are_smooth(x64, name):
     np.testing.assert_allclose(np.asarray(state.x)[:, 1], theta_dot[:, 0], atol=1e-12)
     assert np.abs(np.diff(theta, axis=1)).max() <= 1.05 * np.abs(theta_dot).max() * 0.02
     assert np.abs(theta_dot).max() <= 15 / 8 * 2.1 / 0.6 + 1e-9
+    if name == "reaches":  # slowed to the peak acceleration a_max = 1 rad/s²
+        assert np.abs(np.asarray(theta_ddot)).max() <= 1.0 + 1e-6
     assert np.mean(np.abs(theta_dot).max(axis=1) > 0.1) > 0.99  # they do move
     # θ̇_d and θ̈_d against central differences of θ_d and θ̇_d, for a few episodes.
     h = 1e-6
@@ -75,7 +77,8 @@ def test_sinusoid_draws():
     amp = np.asarray(state.task.sin_amp_rad)
     assert np.all((period >= 2.0 - 1e-5) & (period <= 10.0 + 1e-4))
     assert stats.kstest(period, stats.uniform(2.0, 8.0).cdf).pvalue > 1e-3
-    assert np.all((amp >= 0.2 - 1e-6) & (amp <= 0.8 + 1e-6))
+    assert np.all(amp <= 0.8 + 1e-6) and np.all((amp >= 0.2 - 1e-6) | np.isclose(amp, (period / 2 / np.pi) ** 2, rtol=1e-4))
+    assert np.all(amp * (2 * np.pi / period) ** 2 <= 1.0 + 1e-5)  # peak acceleration capped
     assert np.asarray(theta).min() >= 0.1 - 1e-5 and np.asarray(theta).max() <= 2.2 + 1e-5
 
 
