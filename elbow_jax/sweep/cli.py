@@ -51,6 +51,19 @@ axis; the DQN's flat vectors also as ``q_params``,
 ``mste_heatmap.png``, ``tradeoff.png`` and ``learning_curves.png``. A table of
 the best settings is printed at the end.
 
+Several machines (Ray): ``--ray`` runs each batch as one Ray task
+(:mod:`elbow_jax.sweep.ray_backend`); bare, it starts a local Ray instance;
+``--ray auto`` or ``--ray HOST:PORT`` joins a running cluster, started with
+Ray's own tools: ``ray start --head --port=6379`` on one node and ``ray start
+--address=HEAD:6379`` on the others (by hand, or one ``srun`` per node of a
+SLURM allocation: https://docs.ray.io/en/latest/cluster/vms/user-guides/community/slurm.html),
+or a KubeRay ``RayCluster`` on Kubernetes
+(https://docs.ray.io/en/latest/cluster/kubernetes/index.html). Each task takes
+``--ray-cpus-per-task`` CPUs (default 1) and as many XLA host devices; finished
+batches land in the run folder as they finish; a task lost with its worker is
+retried; ``--resume`` works across backends; results are bit-identical to the
+local backend's. Ray is the optional extra ``pip install -e .[cluster]``.
+
 Several hosts (``jax.distributed``): start the same command on every host with
 ``--distributed``; it calls ``jax.distributed.initialize()`` (which reads the
 cluster from the environment: SLURM, Open MPI, TPU pods, or
@@ -84,7 +97,7 @@ import jax
 from elbow_jax import agents
 from elbow_jax.io import package_versions, write_json_atomic, write_text_atomic
 from elbow_jax.sweep.grid import DEFAULT_LEARNER, SETTINGS, SweepSpec, default_settings, settings
-from elbow_jax.sweep.plan import memory_budget, memory_per_run, plan_batches
+from elbow_jax.sweep.plan import memory_per_run
 from elbow_jax.sweep.results import (_csv_text, _label, _log_stderr, best_point, format_table, read_csv, summarize,
                                      write_outputs, write_results_csv)
 
@@ -207,6 +220,11 @@ def build_parser(learner: str = DEFAULT_LEARNER) -> argparse.ArgumentParser:
     r.add_argument("--max-batch", type=int, default=None, help="at most this many runs per compiled call")
     r.add_argument("--devices", type=int, default=None,
                    help="devices to shard over (default all; on CPU, one host device per usable core)")
+    r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run each batch as a Ray task: bare, a local Ray instance; 'auto' or HOST:PORT, a running "
+                        "cluster (needs: pip install -e .[cluster])")
+    r.add_argument("--ray-cpus-per-task", type=int, default=1, metavar="N",
+                   help="CPUs (and XLA host devices) per Ray task (default 1)")
     r.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() (multi-host)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
@@ -328,6 +346,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise UsageError(f"--devices must be a positive integer, got {args.devices}")
         if args.max_batch is not None and args.max_batch < 1:
             raise UsageError(f"--max-batch must be a positive integer, got {args.max_batch}")
+        if args.ray is not None:
+            from elbow_jax.sweep import ray_backend
+
+            if not ray_backend.available():
+                print(f"sweep.py: error: {ray_backend.INSTALL_HINT}", file=sys.stderr)
+                return 2
+            if args.ray_cpus_per_task < 1:
+                raise UsageError(f"--ray-cpus-per-task must be a positive integer, got {args.ray_cpus_per_task}")
+            if args.distributed or args.devices is not None:
+                raise UsageError("--ray takes its devices from the Ray tasks; do not pass --distributed or --devices")
         out, spec, batch_size, resuming = _prepare_folder(args, argv)
         if args.distributed:
             jax.distributed.initialize()
@@ -335,6 +363,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UsageError as exc:
         print(f"sweep.py: error: {exc}", file=sys.stderr)
         return 2
+    backend = None
+    if args.ray is not None:
+        from elbow_jax.sweep import ray_backend
+
+        backend = ray_backend.RayBackend(None if args.ray == "local" else args.ray, args.ray_cpus_per_task)
+    else:
+        from elbow_jax.sweep.local import LocalBackend
+
+        backend = LocalBackend(devices)
     if resuming:
         old = json.loads((out / "config.json").read_text())
         if old.get("status") == "complete" and (out / "summary.csv").is_file():
@@ -342,23 +379,25 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(format_table(read_csv(out / "summary.csv"), old.get("varied", [])))
             return 0
     if batch_size is None:
-        budget, _ = memory_budget(devices)
-        batch_size = plan_batches(len(spec.runs()), len(devices),
-                                  memory_per_run(spec.config, spec.learner)["total"], budget, args.max_batch)
+        batch_size = backend.plan(len(spec.runs()), memory_per_run(spec.config, spec.learner)["total"],
+                                  args.max_batch)[0]
     record = {"format": FORMAT, "status": "running", "learner": spec.learner, "spec": spec.to_json(),
               "batch_size": batch_size, "n_runs": len(spec.runs()), "varied": spec.varied(),
               "memory_per_run_bytes": memory_per_run(spec.config, spec.learner), "command": ["sweep.py", *argv],
-              "devices": [str(d) for d in devices], "versions": package_versions(),
+              "backend": backend.name, "devices": backend.describe() if args.ray else [str(d) for d in devices],
+              "versions": package_versions(),
               "created": time.strftime("%Y-%m-%d %H:%M:%S")}
     if resuming:
         old = json.loads((out / "config.json").read_text())
         record = {**old, "format": FORMAT, "learner": spec.learner, "spec": spec.to_json(), "status": "running",
-                  "resumed": [*old.get("resumed", []), time.strftime("%Y-%m-%d %H:%M:%S")]}
+                  "resumed": [*old.get("resumed", []), time.strftime("%Y-%m-%d %H:%M:%S")],
+                  "resumed_backends": [*old.get("resumed_backends", []), backend.name]}
     if jax.process_index() == 0:
         out.mkdir(parents=True, exist_ok=True)
         write_json_atomic(out / "config.json", record)
     try:
-        result = _package().run_sweep(spec, out, devices=devices, batch_size=batch_size, progress=not args.no_progress)
+        result = _package().run_sweep(spec, out, batch_size=batch_size, progress=not args.no_progress,
+                                      backend=backend)
     except KeyboardInterrupt:
         _log_stderr(f"\ninterrupted: finished batches and the last checkpoint are in {out}; "
                     f"complete with: python sweep.py --resume {out}")

@@ -236,8 +236,13 @@ def _params_of(programs: _Programs, state, which: str):
 
 def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, padded: int,
                  out: Path | None, b: int, n_batches: int, fingerprint: str, progress: bool,
-                 on_chunk: Callable | None, timings: dict) -> dict:
-    """Train one batch of runs (checkpointing after every chunk) and evaluate it."""
+                 on_chunk: Callable | None, timings: dict, saved: dict | None = None) -> dict:
+    """Train one batch of runs and evaluate it; returns the batch's part (NumPy arrays, see :func:`part_file`).
+
+    With ``out`` the batch's state is checkpointed after every chunk and an
+    existing checkpoint resumes it; ``saved`` (a checkpoint's arrays) resumes it
+    where no folder is at hand (a Ray worker).
+    """
     config, chunk = spec.config, spec.chunk
     keys = programs.history_keys
     n_real, n_chunks = len(runs), config.n_episodes // chunk
@@ -246,8 +251,9 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
     ckpt = None if out is None else _batch_path(out, "checkpoints", b)
     history = {k: np.zeros((n_real, 0), np.float32) for k in keys}
     done, train_s = 0, 0.0
-    if ckpt is not None and ckpt.is_file():
+    if saved is None and ckpt is not None and ckpt.is_file():
         saved = _load_npz(ckpt)
+    if saved is not None:
         if str(saved["fingerprint"]) != fingerprint:
             raise ValueError(f"checkpoint {ckpt} was written by another sweep")
         treedef = jax.tree.structure(jax.eval_shape(programs.init_one, jax.random.PRNGKey(0),
@@ -318,11 +324,12 @@ def _upgrade_part(part: dict) -> dict:
         part = {**part, "params_final_0": part["q_params"], "params_best_0": part["q_params"]}
     return part
 
-def _params_tree(programs: _Programs, parts: list, which: str):
+def _params_tree(learner: str, config, parts: list, which: str):
     """The ``which`` params of every batch, concatenated over runs, as the learner's pytree."""
-    agent = agents.get(programs.learner)
-    hp = agent.make_hparams(programs.config)
-    shape = jax.eval_shape(lambda: agent.select_params(programs.init_one(jax.random.PRNGKey(0), hp), which))
+    agent = agents.get(learner)
+    hp = agent.make_hparams(config)
+    init = agent.make_train(config)[1]
+    shape = jax.eval_shape(lambda: agent.select_params(init(jax.random.PRNGKey(0), hp), which))
     treedef = jax.tree.structure(shape)
     leaves = [np.concatenate([p[f"params_{which}_{i}"] for _, p in parts]) for i in range(treedef.num_leaves)]
     return jax.tree.unflatten(treedef, leaves)
