@@ -15,11 +15,11 @@ def test_episode_metrics_on_hand_made_errors():
     tau = np.where(np.arange(300) % 2 == 0, 1.0, -1.0)
     m = rehab.episode_metrics(jnp.asarray(err), jnp.asarray(tau), 0.02)
     assert float(m["rms_after_2s"]) == pytest.approx(0.1 * np.sqrt(100 / 201), rel=1e-5)  # Σ sin² = 100
-    assert float(m["max_error"]) == pytest.approx(0.1, rel=1e-3)  # the 1 rad before 2 s does not count
+    assert float(m["max_error"]) == pytest.approx(0.1 * np.sin(2 * np.pi * 0.24), rel=1e-5)  # not the 1 rad before 2 s
     assert bool(m["success"])
     assert float(m["sum_abs_dtau"]) == pytest.approx(2.0 * 299) and float(m["sum_abs_tau"]) == pytest.approx(300)
     m = rehab.episode_metrics(jnp.asarray(err + 0.1), jnp.asarray(tau), 0.02)
-    assert float(m["max_error"]) == pytest.approx(0.2, rel=1e-3) and bool(m["success"])
+    assert float(m["max_error"]) == pytest.approx(0.1 + 0.1 * np.sin(2 * np.pi * 0.24), rel=1e-5) and bool(m["success"])
     assert not bool(rehab.episode_metrics(jnp.asarray(err + 0.08), jnp.asarray(tau), 0.02)["success"])
 
 
