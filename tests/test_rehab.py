@@ -18,8 +18,9 @@ def test_episode_metrics_on_hand_made_errors():
     assert float(m["max_error"]) == pytest.approx(0.1 * np.sin(2 * np.pi * 0.24), rel=1e-5)  # not the 1 rad before 2 s
     assert bool(m["success"])
     assert float(m["sum_abs_dtau"]) == pytest.approx(2.0 * 299) and float(m["sum_abs_tau"]) == pytest.approx(300)
-    m = rehab.episode_metrics(jnp.asarray(err + 0.1), jnp.asarray(tau), 0.02)
-    assert float(m["max_error"]) == pytest.approx(0.1 + 0.1 * np.sin(2 * np.pi * 0.24), rel=1e-5) and bool(m["success"])
+    m = rehab.episode_metrics(jnp.asarray(err + 0.07), jnp.asarray(tau), 0.02)
+    assert float(m["max_error"]) == pytest.approx(0.07 + 0.1 * np.sin(2 * np.pi * 0.24), rel=1e-5)
+    assert bool(m["success"])  # 0.1698 <= 0.175
     assert not bool(rehab.episode_metrics(jnp.asarray(err + 0.08), jnp.asarray(tau), 0.02)["success"])
 
 
