@@ -115,18 +115,22 @@ def reference_policies(params: EnvParams, gamma: float = 0.99, grid: ctl.Grid = 
 # --------------------------------------------------------------------------- the comparison table
 
 def evaluate_policies(policies: Mapping[str, Policy], params: EnvParams, key=None, gamma: float = 0.99,
-                      band: float = DEFAULT_BAND_RAD) -> dict[str, tuple[dict, dict]]:
-    """``{name: (trajectory, metrics)}`` of one jitted rollout per policy (numpy arrays and floats)."""
+                      band: float = DEFAULT_BAND_RAD, envs: Mapping | None = None) -> dict[str, tuple[dict, dict]]:
+    """``{name: (trajectory, metrics)}`` of one jitted rollout per policy (numpy arrays and floats).
+
+    ``envs`` optionally gives a policy its own env (a learner trained with another observation mode).
+    """
     key = jax.random.PRNGKey(0) if key is None else key
     out = {}
     for name, policy in policies.items():
-        traj, m = jax.jit(lambda k, p=policy: evaluate.evaluate(p, params, k, gamma, band))(key)
+        env = (envs or {}).get(name)
+        traj, m = jax.jit(lambda k, p=policy, e=env: evaluate.evaluate(p, params, k, gamma, band, env=e))(key)
         out[name] = ({k: np.asarray(v) for k, v in traj.items()}, {k: float(v) for k, v in m.items()})
     return out
 
 
 def compare(policies: Mapping[str, Policy], params: EnvParams, key=None, gamma: float = 0.99,
-            band: float = DEFAULT_BAND_RAD) -> list[dict]:
+            band: float = DEFAULT_BAND_RAD, envs: Mapping | None = None) -> list[dict]:
     """One row per policy on the MDP ``params``: the :func:`elbow_jax.evaluate.metrics` of a greedy episode.
 
     Args:
@@ -141,7 +145,7 @@ def compare(policies: Mapping[str, Policy], params: EnvParams, key=None, gamma: 
       "overshoot": ..., "sum_abs_tau": ..., "discounted_return": ..., ...}, ...]``, plain floats
       (NaN where an episode never settles); print with :func:`format_table`.
     """
-    results = evaluate_policies(policies, params, key, gamma, band)
+    results = evaluate_policies(policies, params, key, gamma, band, envs)
     return [{"controller": name, **m} for name, (_, m) in results.items()]
 
 
@@ -311,6 +315,9 @@ def _load_learner(args, log):
             args.gamma = float(run.hparams.gamma)
         discrete = getattr(run.agent.module, "is_discrete", lambda c: run.agent.DISCRETE)(run.config)
         log(f"{run.agent.name}: {run.which} parameters of {args.run}")
+        from elbow_jax.agents.common import rollout_env
+
+        args.learner_env = rollout_env(run.config)
         return run.agent.name, policy, run.hparams.env, bool(discrete)
     policy, params = train_dqn(2 if args.quick and args.episodes == 300 else args.episodes, args.seed, args.gamma, log)
     return "dqn", policy, params, True
@@ -358,7 +365,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                                            trajopt=not discrete))
         if not discrete and learned is not None:  # the DQN beside a continuous learner, on its own levels
             policies = {name: learned, **{k: v for k, v in policies.items() if k != name}}
-        results = evaluate_policies(policies, params, jax.random.PRNGKey(args.seed), args.gamma)
+        results = evaluate_policies(policies, params, jax.random.PRNGKey(args.seed), args.gamma,
+                                    envs={name: getattr(args, "learner_env", None)})
         rows = [{"controller": k, **m} for k, (_, m) in results.items()]
         gap = learner_gap(results, name)
         _emit(rows, args.out, "comparison", TABLE_COLUMNS, "controller", log, footer=gap)

@@ -119,8 +119,8 @@ def metrics(traj: dict, gamma: float = 0.99, band: float = DEFAULT_BAND_RAD) -> 
 
 
 def evaluate(policy: Policy, params: EnvParams, key: jax.Array | None = None, gamma: float = 0.99,
-             band: float = DEFAULT_BAND_RAD) -> tuple[dict, dict]:
-    """Roll out ``policy`` once and return ``(trajectory, metrics)``."""
+             band: float = DEFAULT_BAND_RAD, env: ElbowEnv | None = None) -> tuple[dict, dict]:
+    """Roll out ``policy`` once (on ``env``, see :func:`rollout`) and return ``(trajectory, metrics)``."""
     key = jax.random.PRNGKey(0) if key is None else key
-    traj = rollout(policy, params, key)
+    traj = rollout(policy, params, key, env=env)
     return traj, metrics(traj, gamma, band)

@@ -140,12 +140,8 @@ def config_from_dict(d: dict, learner: str = "dqn"):
     from elbow_jax import agents
 
     cls = agents.get(learner).Config
-    kwargs = {}
-    for f in dataclasses.fields(cls):
-        if f.name in d:
-            v = d[f.name]
-            kwargs[f.name] = tuple(int(h) for h in v) if isinstance(v, list) else v
-    return cls(**kwargs)
+    tupled = lambda v: tuple(tupled(x) for x in v) if isinstance(v, list) else v
+    return cls(**{f.name: tupled(d[f.name]) for f in dataclasses.fields(cls) if f.name in d})
 
 
 dqn_config_to_dict = config_to_dict  # the names before the learner registry

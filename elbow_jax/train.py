@@ -37,8 +37,13 @@ PROG = "train.py"
 DEFAULT_CHUNK_EPISODES = 10
 EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
 ENV_FLAGS = ("alpha", "beta", "n_actions", "dt", "torque_max", "theta_desired", "integrator")
+ELBOW_ONLY = ("n_actions", "torque_max", "theta_desired")
 DISCRETE_ONLY = ("n_actions", "max_actions")
-RUN_FLAGS = ("agent", "seed", "polyak", "max_actions")
+RUN_FLAGS = ("agent", "env", "seed", "polyak", "max_actions")
+TASK_FLAGS = ("task", "targets", "start", "recorded", "patients", "stiffness", "rest_angle", "obs", "delay_steps",
+              "noise_theta", "noise_theta_dot", "rate_limit", "lag", "volitional")
+ARM_FLAGS = ("arm_task", "subjects", "arm_levels")
+ARM_TASKS = ("joint", "hand", "min_jerk", "mixed")
 
 _pos_float = F.number(float, lambda v: v > 0, "> 0")
 _nonneg_float = F.number(float, lambda v: v >= 0, ">= 0")
@@ -69,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = F.Parser(prog=PROG, description="Train a torque controller for the 1-DOF elbow (paper defaults; "
                  "[brackets] give each default, per learner where they differ).", allow_abbrev=False)
     p.add_argument("--agent", choices=[lr.name for lr in learners], help="the learner [dqn]")
+    p.add_argument("--env", choices=("elbow", "arm"), help="the 1-DOF elbow or the two-joint shoulder-elbow arm [elbow]")
     g = p.add_argument_group("MDP (env)")
     g.add_argument("--alpha", type=_nonneg_float, help="reward weight on e² (1/rad²) [1.0]")
     g.add_argument("--beta", type=_nonneg_float, help="reward weight on τ² (1/(N·m)²) [0.001]")
@@ -77,6 +83,17 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--torque-max", type=_pos_float, help="torque bound (N·m) [5.0]")
     g.add_argument("--theta-desired", type=F.number(float), help="constant target angle (rad) [π/4]")
     g.add_argument("--integrator", choices=("euler", "semi_implicit_euler", "rk4"), help="ODE integrator [rk4]")
+    g = p.add_argument_group("movements, patients, exoskeleton (elbow; off by default: the paper's MDP)")
+    from elbow_jax.task_flags import FLAGS as TASK_HELP
+
+    for name, text in TASK_HELP.items():
+        g.add_argument(name, metavar=name[2:].upper().replace("-", "_"), help=text)
+    g = p.add_argument_group("two-joint arm (--env arm)")
+    g.add_argument("--arm-task", choices=ARM_TASKS, help="reach a joint target, a hand target, follow a "
+                   "minimum-jerk hand path, or one drawn per episode [joint]")
+    g.add_argument("--subjects", action=argparse.BooleanOptionalAction,
+                   help="a subject per episode from body mass 50-100 kg and height 1.5-1.95 m [off]")
+    g.add_argument("--arm-levels", type=_n_actions, help="discrete levels per joint (product action set) [5]")
     p.add_argument("--seed", type=F.number(int, lambda v: v >= 0, "an integer >= 0"), help="PRNG seed [0]")
     p._owners = F.add_learner_groups(p, learners)
     g = p.add_argument_group("dqn extras")
@@ -103,24 +120,36 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def result_flags(parser: argparse.ArgumentParser) -> tuple[str, ...]:
     """Every flag that defines a run's result (stored under ``args`` and checked on ``--resume``)."""
-    return (*RUN_FLAGS, *ENV_FLAGS, *parser._owners)
+    return (*RUN_FLAGS, *ENV_FLAGS, *TASK_FLAGS, *ARM_FLAGS, *parser._owners)
 
 
 # --------------------------------------------------------------------------- resolution
 
-def library_defaults(agent: str = "dqn") -> dict:
-    """The default of every result flag of ``agent`` (the learner's ``Config``/``HParams``, the env's)."""
+def library_defaults(agent: str = "dqn", env_name: str = "elbow") -> dict:
+    """The default of every result flag of ``agent`` on ``env_name`` (the learner's ``Config``/``HParams``, the env's)."""
     from elbow_jax import agents
     from elbow_jax.env import EnvParams
 
     learner = agents.get(agent)
     out = {F.dest(f): (list(v) if isinstance(v, tuple) else v) for f, (v, _) in F.learner_fields(learner).items()}
     env = EnvParams()
-    out.update(agent=agent, seed=0, polyak=None, max_actions=None, alpha=env.alpha, beta=env.beta,
+    out.update(agent=agent, env=env_name, seed=0, polyak=None, max_actions=None, alpha=env.alpha, beta=env.beta,
                n_actions=env.n_actions, dt=env.dt, torque_max=env.torque_max,
                theta_desired=float(env.reference.theta), integrator=env.integrator)
+    if env_name == "arm":
+        from elbow_jax.arm_env import ArmEnvParams
+
+        arm = ArmEnvParams()
+        for k in ELBOW_ONLY:
+            out.pop(k)
+        out.update(alpha=arm.alpha, beta=arm.beta, dt=arm.dt, arm_task="joint", subjects=False,
+                   arm_levels=arm.levels_per_joint)
+    else:
+        out.update(task="paper", patients="0", obs="paper", delay_steps=0)
     if not learner_is_discrete(learner, out):
-        out.pop("n_actions"), out.pop("max_actions")
+        out.pop("max_actions")
+        out.pop("n_actions", None)
+        out.pop("arm_levels", None)
     if agent != "dqn":
         out.pop("polyak")
     return out
@@ -160,6 +189,19 @@ def build_objects(resolved: dict):
     hp_names = [f.name for f in dataclasses.fields(learner.HParams) if f.name not in F.SKIP]
     hp_kw = {f: resolved[F.dest(f)] for f in hp_names if F.dest(f) in resolved}
     env_kw = {k: resolved[k] for k in ENV_FLAGS if k in resolved}
+    env_name = resolved.get("env", "elbow")
+    cfg_kw["env"] = env_name
+    if env_name == "arm":
+        env_kw.update(_arm_env_kwargs(resolved))
+        if "arm_levels" in resolved:
+            cfg_kw["max_actions"] = int(resolved["arm_levels"]) ** 2
+    else:
+        options, changes = _task_options(resolved)
+        if options:
+            if "env_options" not in {f.name for f in dataclasses.fields(learner.Config)}:
+                raise ValueError(f"--agent {learner.name} cannot take --obs/--delay-steps (no env_options)")
+            cfg_kw["env_options"] = tuple(sorted(options.items()))
+        env_kw.update(changes)
     if "n_actions" in env_kw:
         n_actions = int(env_kw["n_actions"])
         max_actions = n_actions if resolved.get("max_actions") is None else int(resolved["max_actions"])
@@ -173,6 +215,19 @@ def build_objects(resolved: dict):
     config = learner.config(**cfg_kw)
     hp = learner.make_hparams(config, **hp_kw, **env_kw)
     return learner, config, hp
+
+
+def _task_options(resolved: dict) -> tuple[dict, dict]:
+    """The rehabilitation flags as ``(ElbowEnv options, EnvParams fields)`` (:mod:`elbow_jax.task_flags`)."""
+    from elbow_jax.task_flags import env_options_from_flags
+
+    given = {k: resolved[k] for k in TASK_FLAGS if resolved.get(k) is not None}
+    return env_options_from_flags(**given)
+
+
+def _arm_env_kwargs(resolved: dict) -> dict:
+    task = ARM_TASKS.index(resolved.get("arm_task") or "joint")
+    return {"task": -1 if task == 3 else task, "random_subject": bool(resolved.get("subjects"))}
 
 
 def _explain(exc: Exception, owners: dict) -> str:
@@ -194,11 +249,18 @@ def _check_applicable(agent: str, explicit: dict, owners: dict, learner) -> None
         if k in owners and agent not in owners[k]:
             raise UsageError(f"{F.flag(k)} does not apply to --agent {agent} (it is a flag of "
                              f"{', '.join(owners[k])})")
-    defaults = library_defaults(agent)
-    for k in (*DISCRETE_ONLY, "polyak"):
-        if k in explicit and k not in defaults:
-            raise UsageError(f"{F.flag(k)} does not apply to --agent {agent} "
-                             f"({'it learns a continuous torque' if k in DISCRETE_ONLY else 'dqn only'})")
+    env_name = explicit.get("env", "elbow")
+    defaults = library_defaults(agent, env_name)
+    for k in (*DISCRETE_ONLY, "polyak", "arm_levels"):
+        if k in explicit and k not in defaults and k in (*ELBOW_ONLY, *DISCRETE_ONLY, "polyak", "arm_levels"):
+            why = {"polyak": "dqn only"}.get(k, "it learns a continuous torque")
+            if env_name == "arm" and k in ELBOW_ONLY:
+                why = "an elbow flag"
+            raise UsageError(f"{F.flag(k)} does not apply to --agent {agent} ({why})")
+    wrong = [k for k in explicit if (env_name == "arm" and (k in ELBOW_ONLY or k in TASK_FLAGS))
+             or (env_name == "elbow" and k in ARM_FLAGS)]
+    if wrong:
+        raise UsageError(f"{F.flag(wrong[0])} does not apply to --env {env_name}")
 
 
 def resolve(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> dict:
@@ -237,7 +299,7 @@ def resolve(args: argparse.Namespace, parser: argparse.ArgumentParser | None = N
         from elbow_jax import agents
 
         _check_applicable(agent, explicit, owners, agents.get(agent))
-        resolved = {k: _normalize(v) for k, v in library_defaults(agent).items()}
+        resolved = {k: _normalize(v) for k, v in library_defaults(agent, explicit.get("env", "elbow")).items()}
         resolved.update(explicit)
         chunk = args.chunk_episodes or DEFAULT_CHUNK_EPISODES
         out = Path(args.out) if args.out is not None else \

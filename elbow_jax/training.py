@@ -110,7 +110,7 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     import numpy as np
     from tqdm import tqdm
 
-    from elbow_jax import evaluate, io
+    from elbow_jax import io
 
     out: Path = spec["out"]
     learner, config, hp = spec["learner"], spec["config"], spec["hparams"]
@@ -184,8 +184,7 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     t_eval = time.perf_counter()
     params = {w: learner.select_params(state, w) for w in ("best", "final")}
     trees = {w: jax.device_get(learner.params_to_save(p, config)) for w, p in params.items()}
-    eval_fn = jax.jit(lambda t, k: evaluate.evaluate(learner.policy_from_saved(t, config), hp.env, k, gamma=hp.gamma))
-    results = {w: jax.device_get(eval_fn(trees[w], jax.random.PRNGKey(seed))) for w in trees}
+    results = _evaluate(learner, config, hp, trees, seed)
     eval_s = time.perf_counter() - t_eval
     traj, m = results["best"]
     metrics = {k: float(v) for k, v in m.items()}
@@ -202,22 +201,100 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     io.save_params(out / io.PARAMS_FILE, trees["final"])
     io.save_params(out / io.BEST_PARAMS_FILE, trees["best"])
     io.write_history_csv(out / io.HISTORY_FILE, history)
-    figures = {}
-    if spec["plots"]:
-        from elbow_jax.plots import training as training_plots
-
-        figures = {k: p.name for k, p in training_plots.write_all(history, traj, out, float(hp.env.torque_max),
-                                                                   learner.name).items()}
+    figures = _figures(spec, learner, config, hp, history, traj, out) if spec["plots"] else {}
     io.write_json_atomic(out / io.METRICS_FILE, metrics)
     record.update(status="complete", figures=figures,
                   timings={"compile_s": compile_s, "train_s": train_s, "eval_s": eval_s},
                   finished=datetime.datetime.now().isoformat(timespec="seconds"))
     io.write_json_atomic(out / io.CONFIG_FILE, record)
-    print(summary(out, metrics, learner.name))
-    if spec["compare"]:
+    print(summary(out, metrics, learner.name) if config.env == "elbow" else _arm_summary(out, metrics, learner.name))
+    if spec["compare"] and config.env == "arm":
+        _print_arm_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp, seed)
+    elif spec["compare"]:
         _print_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
-                          float(hp.gamma), discrete=bool(getattr(learner, "DISCRETE", True)))
+                          float(hp.gamma), discrete=_is_discrete(learner, config), env=_rollout_env(config))
     return 0
+
+
+def _evaluate(learner, config, hp, trees: dict, seed: int) -> dict:
+    """``{which: (trajectory, metrics)}`` of one greedy episode per saved parameter set."""
+    import jax
+
+    from elbow_jax import evaluate
+
+    key = jax.random.PRNGKey(seed)
+    if config.env == "arm":
+        from elbow_jax.controllers import arm as arm_ctl
+
+        fn = jax.jit(lambda t: _with_metrics(arm_ctl.arm_rollout(learner.policy_from_saved(t, config), hp.env, key),
+                                             arm_ctl.arm_metrics, hp.gamma))
+    else:
+        from elbow_jax.agents.common import rollout_env
+
+        env = rollout_env(config)
+        fn = jax.jit(lambda t: evaluate.evaluate(learner.policy_from_saved(t, config), hp.env, key, gamma=hp.gamma,
+                                                 env=env))
+    return {w: jax.device_get(fn(t)) for w, t in trees.items()}
+
+
+def _with_metrics(traj, metrics_fn, gamma):
+    return traj, metrics_fn(traj, gamma)
+
+
+def _figures(spec, learner, config, hp, history, traj, out) -> dict:
+    from elbow_jax.plots import training as training_plots
+
+    if config.env == "arm":
+        from elbow_jax.plots import arm as arm_plots
+
+        paths = {"learning_curve": training_plots.learning_curve(history, out / training_plots.FIGURES["learning_curve"],
+                                                                 learner=learner.name),
+                 "training_loss": training_plots.training_loss(history, out / training_plots.FIGURES["training_loss"]),
+                 "strobe": arm_plots.strobe({learner.name: traj}, out / "arm_strobe.png",
+                                            title=f"{learner.name}: greedy reach of the two-joint arm")}
+        return {k: p.name for k, p in paths.items()}
+    paths = training_plots.write_all(history, traj, out, float(hp.env.torque_max), learner.name)
+    return {k: p.name for k, p in paths.items()}
+
+
+def _arm_summary(out: Path, m: dict, learner: str) -> str:
+    return "\n".join([
+        f"run folder: {out}",
+        f"{learner} greedy policy on the arm (best evaluated, episode {m.get('best_episode')}): "
+        f"MSTE {m['mste']:.4f} rad² (summed over joints), discounted cost {m['discounted_cost']:.3f}, "
+        f"Σ|τ| {m['sum_abs_tau']:.1f} N·m",
+        f"time: compile {m['compile_time_s']:.1f} s, train {m['train_time_s']:.1f} s",
+    ])
+
+
+def _print_arm_comparison(out: Path, name: str, policy, hp, seed: int) -> None:
+    """The learner against the arm's classical controllers and the trajopt oracle on one episode."""
+    import jax
+
+    from elbow_jax import compare as compare_mod
+    from elbow_jax import io
+    from elbow_jax.controllers import arm as arm_ctl
+
+    try:
+        key = jax.random.PRNGKey(seed)
+        plan = arm_ctl.arm_trajopt(hp.env, key, float(hp.gamma), n_steps=int(hp.env.max_steps_in_episode))
+        policies = {name: policy, "computed_torque": arm_ctl.computed_torque(), "pd_gravity": arm_ctl.pd_gravity(),
+                    "lqr": arm_ctl.lqr(float(hp.gamma)), "trajopt": arm_ctl.open_loop(_plan_torque(plan))}
+        rows = []
+        for k, pol in policies.items():
+            traj = jax.jit(lambda p=pol: arm_ctl.arm_rollout(p, hp.env, key))()
+            rows.append({"controller": k, **{m: float(v) for m, v in arm_ctl.arm_metrics(traj, float(hp.gamma)).items()}})
+        table = compare_mod.format_table(rows, tuple((c, c) for c in rows[0] if c != "controller"))
+    except Exception as exc:  # never fail a finished run over the comparison
+        print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return
+    io.write_text_atomic(out / "comparison.md", table + "\n")
+    print(f"\ncomparison on the training episode (also in {out / 'comparison.md'}):")
+    print(table)
+
+
+def _plan_torque(plan):
+    return plan.torque if hasattr(plan, "torque") else plan[0]
 
 
 def _gradient_steps(config) -> int:
@@ -240,7 +317,18 @@ def summary(out: Path, m: dict, learner: str = "dqn") -> str:
     ])
 
 
-def _print_comparison(out: Path, name: str, policy, env_params, gamma: float, discrete: bool = True) -> None:
+def _is_discrete(learner, config) -> bool:
+    return bool(getattr(learner.module, "is_discrete", lambda c: learner.DISCRETE)(config))
+
+
+def _rollout_env(config):
+    from elbow_jax.agents.common import rollout_env
+
+    return rollout_env(config)
+
+
+def _print_comparison(out: Path, name: str, policy, env_params, gamma: float, discrete: bool = True,
+                      env=None) -> None:
     """The learner against the reference controllers (``elbow_jax.compare``) on the training MDP.
 
     Discrete learners meet classical control on their levels; continuous ones
@@ -252,7 +340,7 @@ def _print_comparison(out: Path, name: str, policy, env_params, gamma: float, di
     try:
         t0 = time.perf_counter()
         refs = compare_mod.reference_policies(env_params, gamma, quantize=discrete, trajopt=not discrete)
-        rows = compare_mod.compare({name: policy, **refs}, env_params, gamma=gamma)
+        rows = compare_mod.compare({name: policy, **refs}, env_params, gamma=gamma, envs={name: env})
         table = compare_mod.format_table(rows)
     except Exception as exc:  # never fail a finished run over the comparison
         print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)

@@ -10,17 +10,42 @@ import numpy as np
 ENVS = ("elbow", "arm")
 
 
-def make_env(name: str, continuous: bool, max_actions: int):
-    """The env ``name`` (``"elbow"`` or ``"arm"``) in the learner's action mode."""
+def make_env(name: str, continuous: bool, max_actions: int, options: tuple = ()):
+    """The env ``name`` (``"elbow"`` or ``"arm"``) in the learner's action mode.
+
+    ``options``: static ``(keyword, value)`` pairs for the elbow's constructor (the
+    observation mode, preview length, control delay: everything that changes a shape).
+    """
     if name == "elbow":
         from elbow_jax.env import ElbowEnv
 
-        return ElbowEnv(max_actions, continuous=continuous)
+        return ElbowEnv(max_actions, continuous=continuous, **dict(options))
     if name == "arm":
         from elbow_jax.arm_env import ArmEnv
 
         return ArmEnv(arm_levels(max_actions), continuous=continuous)
     raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENVS)}")
+
+
+def rollout_env(config):
+    """The elbow env a learner's policy is evaluated on: its observation options, discrete levels of the config.
+
+    :func:`elbow_jax.evaluate.rollout` applies torques, so the action mode does not matter.
+    """
+    return make_env("elbow", False, getattr(config, "max_actions", 11), getattr(config, "env_options", ()))
+
+
+def check_env(config, cls_name: str) -> None:
+    """``ValueError`` unless ``config.env`` is known and its ``env_options`` build an env."""
+    if config.env not in ENVS:
+        raise ValueError(f"{cls_name}.env must be one of {ENVS}, got {config.env!r}")
+    options = getattr(config, "env_options", ())
+    if options and config.env != "elbow":
+        raise ValueError(f"{cls_name}.env_options apply to the elbow only, got {options!r}")
+    try:
+        dict(options)
+    except (TypeError, ValueError):
+        raise ValueError(f"{cls_name}.env_options must be (keyword, value) pairs, got {options!r}") from None
 
 
 def arm_levels(max_actions: int) -> int:

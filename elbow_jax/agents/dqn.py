@@ -57,6 +57,7 @@ class DQNConfig:
       polyak: soft target update ``θ⁻ ← τ θ + (1 - τ) θ⁻`` after every gradient step instead.
       eval_every: episodes between greedy evaluations inside the scan (and the last episode).
       env: ``"elbow"`` or ``"arm"``.
+      env_options: static ``(keyword, value)`` pairs of the elbow env (obs mode, preview, delay).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -72,14 +73,14 @@ class DQNConfig:
     polyak: bool = False
     eval_every: int = 10
     env: str = "elbow"
+    env_options: tuple = ()
 
     def validate(self) -> "DQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
         common.check_positive_ints(self, ("max_actions", "buffer_size", "batch_size", "n_envs", "n_episodes",
                                           "steps_per_episode", "updates_per_step", "target_update_period",
                                           "eval_every"), "DQNConfig")
-        if self.env not in common.ENVS:
-            raise ValueError(f"DQNConfig.env must be one of {common.ENVS}, got {self.env!r}")
+        common.check_env(self, "DQNConfig")
         if self.max_actions < 2:
             raise ValueError(f"DQNConfig.max_actions must be >= 2, got {self.max_actions}")
         if self.learning_starts < self.batch_size:
@@ -211,7 +212,7 @@ def make_network(config: DQNConfig) -> QNetwork:
 
 
 def make_env(config: DQNConfig):
-    return common.make_env(config.env, False, config.max_actions)
+    return common.make_env(config.env, False, config.max_actions, config.env_options)
 
 
 def _unraveler(config: DQNConfig):
