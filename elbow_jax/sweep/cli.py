@@ -64,16 +64,6 @@ batches land in the run folder as they finish; a task lost with its worker is
 retried; ``--resume`` works across backends; results are bit-identical to the
 local backend's. Ray is the optional extra ``pip install -e .[cluster]``.
 
-Several hosts (``jax.distributed``): start the same command on every host with
-``--distributed``; it calls ``jax.distributed.initialize()`` (which reads the
-cluster from the environment: SLURM, Open MPI, TPU pods, or
-``JAX_COORDINATOR_ADDRESS``, ``JAX_NUM_PROCESSES`` and ``JAX_PROCESS_ID``),
-after which ``jax.devices()`` lists every host's devices and the run axis is
-sharded over all of them. Each process builds the same inputs and places its
-own shards (``jax.make_array_from_callback``); results are gathered with
-``multihost_utils.process_allgather``; only process 0 writes the folder, which
-must be on a file system every host sees for ``--resume``.
-
 The persistent compilation cache (``JAX_COMPILATION_CACHE_DIR``, default
 ``~/.cache/elbow_jax/jax``) makes a repeated sweep of the same shapes skip the
 compile.
@@ -105,12 +95,15 @@ FORMAT = "elbow_jax.sweep/2"  # /2: any learner ("learner", "learner_config"); /
 
 READABLE_FORMATS = ("elbow_jax.sweep/1", FORMAT)
 
+
 class UsageError(Exception):
     """Bad command-line input: one line on stderr, exit status 2."""
+
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, no usage dump
         raise UsageError(message)
+
 
 def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
@@ -129,6 +122,7 @@ _HELPS = {"alpha": "weight of e² in the reward (1/rad²)", "beta": "weight of �
           "buffer_size": "replay capacity", "batch_size": "minibatch size",
           "learning_starts": "transitions before learning", "target_update_period": "steps between target copies",
           "hidden": "hidden widths"}
+
 
 def _parse_list(flag: str, text: str, kind: type, unique: bool = True) -> tuple:
     items = [t.strip() for t in text.split(",")]
@@ -160,6 +154,7 @@ def _parse_list(flag: str, text: str, kind: type, unique: bool = True) -> tuple:
         raise UsageError(f"{flag}: repeated value in {text!r}")
     return tuple(values)
 
+
 def _config_fields(learner: str) -> list[tuple[str, str, Any]]:
     """``(field, flag, default)`` of the learner's static ``Config`` fields a sweep sets (one value each)."""
     agent = agents.get(learner)
@@ -173,6 +168,7 @@ def _config_fields(learner: str) -> list[tuple[str, str, Any]]:
         out.append((f.name, _CONFIG_ALIASES.get(f.name, _flag(f.name)), default))
     return out
 
+
 def _parse_config_value(flag: str, text: str, default):
     if isinstance(default, tuple):
         return _parse_list(flag, text, int, unique=False)
@@ -181,8 +177,10 @@ def _parse_config_value(flag: str, text: str, default):
         return text
     return _parse_list(flag, text, kind)[0] if "," not in text else _one_value(flag, text)
 
+
 def _one_value(flag: str, text: str):
     raise UsageError(f"{flag} takes one value (a static setting: it fixes the compiled shapes), got {text!r}")
+
 
 def _fmt_default(d) -> str:
     if isinstance(d, bool):
@@ -190,6 +188,7 @@ def _fmt_default(d) -> str:
     if isinstance(d, tuple):
         return ",".join(map(str, d))
     return format(d, "g") if isinstance(d, (int, float)) else str(d)
+
 
 def build_parser(learner: str = DEFAULT_LEARNER) -> argparse.ArgumentParser:
     """The command line of a sweep of ``learner``: its traced settings as comma lists, its static ``Config``
@@ -225,10 +224,10 @@ def build_parser(learner: str = DEFAULT_LEARNER) -> argparse.ArgumentParser:
                         "cluster (needs: pip install -e .[cluster])")
     r.add_argument("--ray-cpus-per-task", type=int, default=1, metavar="N",
                    help="CPUs (and XLA host devices) per Ray task (default 1)")
-    r.add_argument("--distributed", action="store_true", help="call jax.distributed.initialize() (multi-host)")
     r.add_argument("--no-progress", action="store_true", help="no progress bar")
     r.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     return p
+
 
 def _learner_from_argv(argv: Sequence[str]) -> str:
     """The ``--agent`` of ``argv`` (default dqn); ``UsageError`` naming the learners if unknown."""
@@ -238,6 +237,7 @@ def _learner_from_argv(argv: Sequence[str]) -> str:
     if name not in agents.names():
         raise UsageError(f"--agent {name!r}: choose one of {', '.join(agents.names())}")
     return name
+
 
 def spec_from_args(args, learner: str = DEFAULT_LEARNER) -> SweepSpec:
     """The resolved :class:`SweepSpec` of parsed flags (``UsageError`` with one clear line)."""
@@ -274,6 +274,7 @@ def spec_from_args(args, learner: str = DEFAULT_LEARNER) -> SweepSpec:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
 
+
 def enable_compilation_cache() -> None:
     """Use JAX's persistent compilation cache (``JAX_COMPILATION_CACHE_DIR``, default ``~/.cache/elbow_jax/jax``).
 
@@ -283,14 +284,16 @@ def enable_compilation_cache() -> None:
         path = os.environ.get("JAX_COMPILATION_CACHE_DIR") or str(Path.home() / ".cache" / "elbow_jax" / "jax")
         jax.config.update("jax_compilation_cache_dir", path)
 
-def _select_devices(n: int | None, distributed: bool):
+
+def _select_devices(n: int | None):
     devices = jax.devices()
-    if n is None or distributed:
+    if n is None:
         return devices
     if n > len(devices):
         raise UsageError(f"--devices {n}: only {len(devices)} {devices[0].platform} device(s) available "
                          "(on CPU set XLA_FLAGS=--xla_force_host_platform_device_count before starting)")
     return devices[:n]
+
 
 def _prepare_folder(args, argv) -> tuple[Path, SweepSpec, int | None, bool]:
     """Validate the flags and the folder; returns ``(out, spec, batch_size, resuming)``. Writes nothing."""
@@ -321,6 +324,7 @@ def _prepare_folder(args, argv) -> tuple[Path, SweepSpec, int | None, bool]:
         raise UsageError(f"--out {out}: exists and is not an empty folder (use --resume {out} to complete a sweep)")
     return out, spec, None, False
 
+
 def _resume_learner(argv: Sequence[str]) -> str | None:
     """The learner of the sweep ``--resume DIR`` names (None without ``--resume`` or a readable record)."""
     pre = _Parser(add_help=False, allow_abbrev=False)
@@ -331,6 +335,7 @@ def _resume_learner(argv: Sequence[str]) -> str | None:
     except (TypeError, OSError, ValueError, KeyError, AttributeError):
         return None
     return learner if learner in agents.names() else None
+
 
 def _package():
     """The ``elbow_jax.sweep`` package (its ``run_sweep`` may be replaced, as the tests do)."""
@@ -354,12 +359,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return 2
             if args.ray_cpus_per_task < 1:
                 raise UsageError(f"--ray-cpus-per-task must be a positive integer, got {args.ray_cpus_per_task}")
-            if args.distributed or args.devices is not None:
-                raise UsageError("--ray takes its devices from the Ray tasks; do not pass --distributed or --devices")
+            if args.devices is not None:
+                raise UsageError("--ray takes its devices from the Ray tasks; do not pass --devices")
         out, spec, batch_size, resuming = _prepare_folder(args, argv)
-        if args.distributed:
-            jax.distributed.initialize()
-        devices = _select_devices(args.devices, args.distributed)
+        devices = _select_devices(args.devices)
     except UsageError as exc:
         print(f"sweep.py: error: {exc}", file=sys.stderr)
         return 2
@@ -392,9 +395,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         record = {**old, "format": FORMAT, "learner": spec.learner, "spec": spec.to_json(), "status": "running",
                   "resumed": [*old.get("resumed", []), time.strftime("%Y-%m-%d %H:%M:%S")],
                   "resumed_backends": [*old.get("resumed_backends", []), backend.name]}
-    if jax.process_index() == 0:
-        out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(out / "config.json", record)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(out / "config.json", record)
     try:
         result = _package().run_sweep(spec, out, batch_size=batch_size, progress=not args.no_progress,
                                       backend=backend)
@@ -407,19 +409,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.no_figures:
         summary = summarize(result.rows)
-        if jax.process_index() == 0:
-            write_results_csv(out / "results.csv", result.rows)
-            write_text_atomic(out / "summary.csv", _csv_text(summary))
+        write_results_csv(out / "results.csv", result.rows)
+        write_text_atomic(out / "summary.csv", _csv_text(summary))
     else:
         summary = write_outputs(out, result)["summary"]
-    if jax.process_index() == 0:
-        record.update(status="complete", timings=result.timings, chunk_lowerings=result.lowerings,
-                      padded_size=result.padded_size, finished=time.strftime("%Y-%m-%d %H:%M:%S"),
-                      best=_label(best_point(summary), spec.varied()))
-        write_json_atomic(out / "config.json", record)
-        for sub in ("checkpoints", "batches"):  # the finished sweep's files hold everything they did
-            shutil.rmtree(out / sub, ignore_errors=True)
-        print(format_table(summary, spec.varied()))
-        _log_stderr(f"wrote {out}/: results.csv, summary.csv, config.json, histories.npz, params.npz"
-                    + ("" if args.no_figures else ", mste_heatmap.png, tradeoff.png, learning_curves.png"))
+    record.update(status="complete", timings=result.timings, chunk_lowerings=result.lowerings,
+                  padded_size=result.padded_size, finished=time.strftime("%Y-%m-%d %H:%M:%S"),
+                  best=_label(best_point(summary), spec.varied()))
+    write_json_atomic(out / "config.json", record)
+    for sub in ("checkpoints", "batches"):  # the finished sweep's files hold everything they did
+        shutil.rmtree(out / sub, ignore_errors=True)
+    print(format_table(summary, spec.varied()))
+    _log_stderr(f"wrote {out}/: results.csv, summary.csv, config.json, histories.npz, params.npz"
+                + ("" if args.no_figures else ", mste_heatmap.png, tradeoff.png, learning_curves.png"))
     return 0

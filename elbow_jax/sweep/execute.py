@@ -35,6 +35,7 @@ _LOWER_EVENT = "/jax/core/compile/jaxpr_to_mlir_module_duration"
 
 _COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
 
+
 class CompileCounter:
     """Counts lowerings and XLA compilations per function name while active (``jax.monitoring``).
 
@@ -71,6 +72,7 @@ class CompileCounter:
     def compilations(self, name_part: str) -> int:
         return sum(n for k, n in self.compiled.items() if name_part in k)
 
+
 @dataclasses.dataclass
 class _Programs:
     learner: str
@@ -81,6 +83,7 @@ class _Programs:
     history_keys: tuple
     compiled: dict  # (padded size, chunk) -> compiled training chunk
     split: Any = None  # HParamsSplit: the leaves the chunk is vmapped over
+
 
 def _evaluation(agent, config):
     """``(state, hparams) -> metrics`` of one run: the final and the best greedy policy, and the in-scan record."""
@@ -97,6 +100,7 @@ def _evaluation(agent, config):
         return out
 
     return one
+
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class HParamsSplit:
@@ -153,6 +157,7 @@ class HParamsSplit:
         paths = jax.tree_util.tree_flatten_with_path(jax.tree.unflatten(self.treedef, list(self.varies)))[0]
         return [jax.tree_util.keystr(p) for (p, _), v in zip(paths, self.varies) if v]
 
+
 @functools.lru_cache(maxsize=16)
 def _programs(learner: str, config, mesh: Mesh, split: HParamsSplit) -> _Programs:
     """The jitted init, training chunk and evaluation of ``learner`` for ``config`` on ``mesh`` (memoized).
@@ -186,10 +191,12 @@ def _programs(learner: str, config, mesh: Mesh, split: HParamsSplit) -> _Program
     chunk_fn = jax.jit(sweep_chunk, static_argnums=3, donate_argnums=0, out_shardings=shard)
     return _Programs(learner, config, jax.jit(init), chunk_fn, jax.jit(sweep_evaluate), history_keys, {}, split)
 
+
 def grid_split(spec: "SweepSpec") -> HParamsSplit:
     """The :class:`HParamsSplit` of a resolved spec's grid (one ``HParams`` per grid point, no seeds)."""
     points = [{"point": p, **pt} for p, pt in enumerate(grid_points(spec.grid, spec.learner, spec.config))]
     return HParamsSplit.of(stack_hparams(spec.config, points, spec.learner))
+
 
 def _compiled_chunk(programs: _Programs, state, hparams, chunk: int):
     key = (jax.tree.leaves(state)[0].shape[0], chunk)
@@ -197,8 +204,9 @@ def _compiled_chunk(programs: _Programs, state, hparams, chunk: int):
         programs.compiled[key] = programs.chunk_fn.lower(state, hparams, 0, chunk).compile()
     return programs.compiled[key]
 
+
 def _put(tree, mesh: Mesh):
-    """NumPy leaves with a leading run axis -> global arrays sharded over ``mesh`` (multi-host safe)."""
+    """NumPy leaves with a leading run axis -> arrays sharded over ``mesh``."""
     shard = NamedSharding(mesh, PartitionSpec(MESH_AXIS))
 
     def one(x):
@@ -207,13 +215,11 @@ def _put(tree, mesh: Mesh):
 
     return jax.tree.map(one, tree)
 
-def _fetch(tree):
-    """Global arrays -> NumPy on every process."""
-    if jax.process_count() == 1:
-        return jax.device_get(tree)
-    from jax.experimental import multihost_utils
 
-    return jax.tree.map(lambda x: np.asarray(multihost_utils.process_allgather(x, tiled=True)), tree)
+def _fetch(tree):
+    """Sharded arrays -> NumPy."""
+    return jax.device_get(tree)
+
 
 def _pad(tree, n: int):
     """Pad the leading axis to ``n`` with copies of the last entry."""
@@ -223,6 +229,7 @@ def _pad(tree, n: int):
 
     return jax.tree.map(one, tree)
 
+
 def _initial_state(programs: _Programs, hparams, seeds):
     """Each run's ``init(PRNGKey(seed), hparams)`` (one compile of the unbatched init), stacked in NumPy."""
     states = []
@@ -231,8 +238,10 @@ def _initial_state(programs: _Programs, hparams, seeds):
         states.append(jax.device_get(programs.init_one(jax.random.PRNGKey(int(seed)), hp)))
     return jax.tree.map(lambda *xs: np.stack(xs), *states)
 
+
 def _params_of(programs: _Programs, state, which: str):
     return jax.vmap(lambda ts: agents.get(programs.learner).select_params(ts, which))(state)
+
 
 def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, padded: int,
                  out: Path | None, b: int, n_batches: int, fingerprint: str, progress: bool,
@@ -278,7 +287,7 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
     from tqdm.auto import tqdm
 
     bar = tqdm(total=n_chunks, initial=done // chunk, unit="chunk", file=sys.stderr, dynamic_ncols=True,
-               desc=f"batch {b + 1}/{n_batches} ({n_real} runs)", disable=not progress or jax.process_index() != 0)
+               desc=f"batch {b + 1}/{n_batches} ({n_real} runs)", disable=not progress)
     try:
         for c in range(done // chunk, n_chunks):
             t0 = time.perf_counter()
@@ -318,11 +327,13 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
     result["metric_final_return"] = np.asarray(history["episode_return"][:, -1], np.float64)
     return result
 
+
 def _upgrade_part(part: dict) -> dict:
     """A finished batch written before the learner registry (DQN ``q_params``, no best parameters)."""
     if "q_params" in part and "params_final_0" not in part:
         part = {**part, "params_final_0": part["q_params"], "params_best_0": part["q_params"]}
     return part
+
 
 def _params_tree(learner: str, config, parts: list, which: str):
     """The ``which`` params of every batch, concatenated over runs, as the learner's pytree."""

@@ -33,6 +33,7 @@ _ORDER = ("alpha", "beta", "n_actions", "lr", "gamma", "torque_max", "theta_desi
 #: Env fields that are fixed by the learner's static ``Config`` (horizon, network width) or not numbers.
 _ENV_FIXED = ("max_steps_in_episode", "max_actions", "integrator")
 
+
 def _scalar_type(value) -> type | None:
     """bool / int / float for a scalar hyperparameter value; None for anything else (pytrees, arrays)."""
     if value is None or dataclasses.is_dataclass(value):
@@ -42,9 +43,11 @@ def _scalar_type(value) -> type | None:
         return None
     return {"b": bool, "i": int, "u": int, "f": float}.get(arr.dtype.kind)
 
+
 def _base_config(learner: str, config=None):
     agent = agents.get(learner)
     return agent.config() if config is None else config
+
 
 @functools.lru_cache(maxsize=32)
 def _settings(learner: str, config) -> tuple[tuple[str, type, Any, str], ...]:
@@ -70,6 +73,7 @@ def _settings(learner: str, config) -> tuple[tuple[str, type, Any, str], ...]:
     names += [n for n in found if n not in names]
     return tuple((n, *found[n]) for n in names)
 
+
 def settings(learner: str = DEFAULT_LEARNER, config=None) -> dict[str, type]:
     """The vmappable settings a sweep of ``learner`` can vary: name -> value type, in grid order.
 
@@ -80,12 +84,14 @@ def settings(learner: str = DEFAULT_LEARNER, config=None) -> dict[str, type]:
     """
     return {n: t for n, t, _, _ in _settings(learner, _base_config(learner, config))}
 
+
 def default_settings(learner: str = DEFAULT_LEARNER, config=None) -> dict:
     """Each setting's value when a sweep does not vary it (``make_hparams(config)``'s values)."""
     return {n: d for n, _, d, _ in _settings(learner, _base_config(learner, config))}
 
 #: The DQN's settings (the default learner): name -> value type. Order fixes the grid order.
 SETTINGS: dict[str, type] = settings()
+
 
 def full_grid(grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER, config=None) -> dict[str, tuple]:
     """``grid`` with every setting of :func:`settings` (defaults for the missing), values typed, in order.
@@ -107,10 +113,12 @@ def full_grid(grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER, conf
         out[name] = values
     return out
 
+
 def grid_points(grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER, config=None) -> list[dict]:
     """The Cartesian product of :func:`full_grid` as dicts, the last setting varying fastest."""
     full = full_grid(grid, learner, config)
     return [dict(zip(full, combo)) for combo in itertools.product(*full.values())]
+
 
 def expand_grid(grid: Mapping[str, Sequence], seeds: int, learner: str = DEFAULT_LEARNER,
                 config=None) -> list[dict]:
@@ -120,11 +128,13 @@ def expand_grid(grid: Mapping[str, Sequence], seeds: int, learner: str = DEFAULT
     return [{"run": p * seeds + s, "point": p, "seed": s, **point}
             for p, point in enumerate(grid_points(grid, learner, config)) for s in range(seeds)]
 
+
 def varied_settings(grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER, config=None) -> list[str]:
     """Settings with more than one value, most values first (ties in grid order)."""
     full = full_grid(grid, learner, config)
     names = [n for n in full if len(full[n]) > 1]
     return sorted(names, key=lambda n: -len(full[n]))
+
 
 def run_config(base, grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNER):
     """``base`` with ``max_actions`` = the largest ``n_actions`` of the grid (discrete learners; validated)."""
@@ -132,6 +142,7 @@ def run_config(base, grid: Mapping[str, Sequence], learner: str = DEFAULT_LEARNE
     if "n_actions" in full and "max_actions" in {f.name for f in dataclasses.fields(base)}:
         base = dataclasses.replace(base, max_actions=max(full["n_actions"]))
     return base.validate()
+
 
 def _canonical(x: np.ndarray) -> np.ndarray:
     """float32 / int32 / bool: the dtypes a traced hyperparameter has in a single run."""
@@ -141,9 +152,11 @@ def _canonical(x: np.ndarray) -> np.ndarray:
         return x.astype(np.int32)
     return x.astype(np.float32)
 
+
 def point_hparams(config, point: Mapping[str, Any], learner: str = DEFAULT_LEARNER):
     """The validated ``HParams`` of one grid point (``ValueError`` names a bad value)."""
     return agents.get(learner).make_hparams(config, **{k: point[k] for k in settings(learner, config)})
+
 
 def stack_hparams(config, runs: Sequence[Mapping[str, Any]], learner: str = DEFAULT_LEARNER):
     """The runs' ``HParams`` stacked on a leading axis (NumPy leaves, float32/int32/bool)."""
@@ -153,6 +166,7 @@ def stack_hparams(config, runs: Sequence[Mapping[str, Any]], learner: str = DEFA
                            *[by_point[p] for p in points])
     index = np.array([points.index(r["point"]) for r in runs])
     return jax.tree.map(lambda x: x[index], stacked)
+
 
 def default_chunk(n_episodes: int) -> int:
     """Episodes per chunk: the largest divisor of ``n_episodes`` not above a tenth of it (at least 1)."""

@@ -116,11 +116,11 @@ def run_sweep(spec: SweepSpec, out: str | Path | None = None, devices=None, max_
         if out is not None:
             _save_npz(_batch_path(out, "batches", b), part)
             ckpt = _batch_path(out, "checkpoints", b)
-            if ckpt.is_file() and jax.process_index() == 0:
+            if ckpt.is_file():
                 ckpt.unlink()
         log(f"batch {b + 1}/{len(batches)}: {len(batches[b])} runs trained in {float(part['train_time_s']):.1f} s")
         parts.append((b, part))
-        if out is not None and jax.process_index() == 0:
+        if out is not None:
             write_results_csv(out / "results.csv", _rows(spec, runs, sorted(parts, key=lambda p: p[0])))
     parts.sort(key=lambda p: p[0])
     timings["train_s"] = [float(p["train_time_s"]) for _, p in parts]

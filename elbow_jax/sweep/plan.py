@@ -20,13 +20,16 @@ import numpy as np
 from elbow_jax import agents
 from elbow_jax.sweep.grid import DEFAULT_LEARNER
 
+
 def n_params(config) -> int:
     """Number of the DQN's Q-network parameters (weights and biases)."""
     widths = (3, *config.hidden, config.max_actions)
     return sum(i * o + o for i, o in zip(widths[:-1], widths[1:]))
 
+
 def _nbytes(tree) -> int:
     return int(sum(np.prod(x.shape, dtype=np.int64) * np.dtype(x.dtype).itemsize for x in jax.tree.leaves(tree)))
+
 
 @functools.lru_cache(maxsize=32)
 def memory_per_run(config, learner: str = DEFAULT_LEARNER) -> dict:
@@ -51,6 +54,7 @@ def memory_per_run(config, learner: str = DEFAULT_LEARNER) -> dict:
     episode = config.steps_per_episode * (n_envs * 16 + minibatch * 4) + 64
     return {"replay": replay, "networks": networks, "episode": episode, "total": 2 * (replay + networks) + episode}
 
+
 def memory_budget(devices) -> tuple[int | None, str]:
     """Half of the memory free for the runs: ``(bytes, where from)``; ``(None, why)`` if unknown."""
     dev = devices[0]
@@ -71,6 +75,7 @@ def memory_budget(devices) -> tuple[int | None, str]:
     except (TypeError, KeyError, AttributeError, RuntimeError):
         return None, "device memory unknown"
 
+
 def plan_batches(n_runs: int, n_devices: int, per_run_bytes: int, budget_bytes: int | None,
                  max_batch: int | None) -> int:
     """Runs per batch: all in one unless memory or ``max_batch`` forbid; batches as equal as possible."""
@@ -80,9 +85,11 @@ def plan_batches(n_runs: int, n_devices: int, per_run_bytes: int, budget_bytes: 
     n_batches = math.ceil(n_runs / cap)
     return math.ceil(n_runs / n_batches)
 
+
 def padded_size(batch_size: int, n_devices: int) -> int:
     """``batch_size`` rounded up to a multiple of ``n_devices``."""
     return math.ceil(batch_size / n_devices) * n_devices
+
 
 def _mb(n_bytes: float) -> str:
     if n_bytes < 2**20:

@@ -45,6 +45,7 @@ _EVAL_NAMES = {"mste": "mste", "steady_state_mse": "steady_state_mse", "settling
 
 _BEST_EVAL_NAMES = {"best_mste": "mste", "best_sum_abs_tau": "sum_abs_tau", "best_greedy_return": "episode_return"}
 
+
 @dataclasses.dataclass
 class SweepResult:
     """What :func:`run_sweep` returns (every array over runs in run order).
@@ -78,24 +79,26 @@ class SweepResult:
         """The DQN's name for :attr:`params`."""
         return self.params
 
+
 def _log_stderr(msg: str) -> None:
-    if jax.process_index() == 0:
-        print(msg, file=sys.stderr, flush=True)
+    print(msg, file=sys.stderr, flush=True)
+
 
 def _batch_path(out: Path, kind: str, b: int) -> Path:
     return out / kind / f"batch_{b:04d}.npz"
 
+
 def _save_npz(path: Path, arrays: Mapping[str, np.ndarray]) -> None:
-    if jax.process_index() != 0:
-        return
     path.parent.mkdir(parents=True, exist_ok=True)
     buf = _stdio.BytesIO()
     np.savez(buf, **arrays)
     write_bytes_atomic(path, buf.getvalue())
 
+
 def _load_npz(path: Path) -> dict:
     with np.load(path, allow_pickle=False) as f:
         return {k: f[k] for k in f.files}
+
 
 def _rows(spec: SweepSpec, runs: list, parts: list) -> list[dict]:
     names = spec.settings
@@ -110,6 +113,7 @@ def _rows(spec: SweepSpec, runs: list, parts: list) -> list[dict]:
             rows.append(row)
     return sorted(rows, key=lambda row: row["run"])
 
+
 def _csv_text(rows: list[dict]) -> str:
     buf = _stdio.StringIO()
     if rows:
@@ -120,9 +124,11 @@ def _csv_text(rows: list[dict]) -> str:
                              for k, v in row.items()})
     return buf.getvalue()
 
+
 def write_results_csv(path: Path, rows: list[dict]) -> None:
     """``results.csv``: a row per run (booleans as 0/1, floats at full precision, NaN as ``nan``)."""
     write_text_atomic(path, _csv_text(rows))
+
 
 def read_csv(path) -> list[dict]:
     """Rows of a CSV written here, numbers parsed (ints stay ints)."""
@@ -137,8 +143,10 @@ def read_csv(path) -> list[dict]:
 
 _NOT_SETTINGS = frozenset({"run", "point", "seed", "batch", "train_time_s", *METRICS})
 
+
 def _setting_names(row: Mapping) -> list[str]:
     return [k for k in row if k not in _NOT_SETTINGS]
+
 
 def summarize(rows: list[dict]) -> list[dict]:
     """Per grid point over its seeds: settings, ``n_seeds``, ``settled`` and for each metric
@@ -158,14 +166,17 @@ def summarize(rows: list[dict]) -> list[dict]:
         out.append(s)
     return out
 
+
 def _rank_metric(summary: list[dict]) -> str:
     """``best_mste`` (the best in-scan-evaluated parameters) where the rows have it, else ``mste``."""
     return "best_mste" if summary and "best_mste_mean" in summary[0] else "mste"
+
 
 def _rank_key(s: Mapping, metric: str):
     tau = s.get(f"{'best_' if metric == 'best_mste' else ''}sum_abs_tau_mean", s["sum_abs_tau_mean"])
     v = s[f"{metric}_mean"]
     return (math.inf if math.isnan(v) else v, tau)
+
 
 def best_point(summary: list[dict]) -> dict:
     """The grid point with the lowest mean MSTE of its best parameters (``mste`` for rows without them;
@@ -173,8 +184,10 @@ def best_point(summary: list[dict]) -> dict:
     metric = _rank_metric(summary)
     return min(summary, key=lambda s: _rank_key(s, metric))
 
+
 def _fmt(v: float, spec: str = ".4g") -> str:
     return "nan" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
 
 def _label(point: Mapping, names: Sequence[str]) -> str:
     def value(k):
@@ -182,6 +195,7 @@ def _label(point: Mapping, names: Sequence[str]) -> str:
         return str(int(v)) if isinstance(v, bool) else format(v, "g")
 
     return ", ".join(f"{k}={value(k)}" for k in names) or "(single setting)"
+
 
 def format_table(summary: list[dict], varied: Sequence[str], top: int = 10) -> str:
     """The terminal table: the ``top`` settings by mean MSTE of their best parameters, then a line naming the best.
@@ -217,12 +231,14 @@ def format_table(summary: list[dict], varied: Sequence[str], top: int = 10) -> s
                  f"seed(s), Σ|τ| {_fmt(b['sum_abs_tau_mean'], '.4g')} N·m")
     return "\n".join(lines)
 
+
 def param_arrays(params, prefix: str) -> dict[str, np.ndarray]:
     """A params pytree with a leading run axis as named arrays: ``prefix`` for one array, else ``prefix/<path>``."""
     leaves = jax.tree_util.tree_leaves_with_path(params)
     if len(leaves) == 1 and not leaves[0][0]:
         return {prefix: np.asarray(leaves[0][1])}
     return {f"{prefix}/{jax.tree_util.keystr(path)}": np.asarray(leaf) for path, leaf in leaves}
+
 
 def write_outputs(out: Path, result: SweepResult) -> dict:
     """``results.csv``, ``summary.csv``, ``histories.npz``, ``params.npz`` and the figures; returns the summary.
@@ -232,8 +248,6 @@ def write_outputs(out: Path, result: SweepResult) -> dict:
     """
     out = Path(out)
     summary = summarize(result.rows)
-    if jax.process_index() != 0:
-        return {"summary": summary}
     write_results_csv(out / "results.csv", result.rows)
     write_text_atomic(out / "summary.csv", _csv_text(summary))
     _save_npz(out / "histories.npz", {**result.histories, "run": np.array([r["run"] for r in result.rows])})
