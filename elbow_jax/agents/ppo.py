@@ -36,6 +36,16 @@ rollout_steps`` transitions), GAE(λ) over it, then ``n_epochs`` passes of
   ``xs``, so chunked runs equal one long run and ``lax.cond``s stay real
   branches under vmap. Every ``eval_every`` iterations one greedy episode
   runs in the scan and the best greedy parameters are kept.
+
+Defaults (64 envs x 16 steps, 4 epochs x 4 minibatches, lr 3e-3 annealed to 0
+over 300 iterations = 307k env steps, entropy 0.01, λ 0.95, tanh 64-64, no
+observation normalisation) come from vmapped grids on the paper scenario
+(2-3 seeds each, ``benchmarks/time_to_quality.py`` for the 5-seed numbers):
+lr 1e-3 learns too slowly, 1e-2 diverges on some seeds; λ 0.8 stays ~10 %
+above the optimum; running-statistics normalisation collapsed every run (the
+first rollouts at rest have a tiny variance). The actor's and the critic's
+gradients are clipped apart: with one global norm, the value error of an arm
+spinning over the top starved the policy gradient for the rest of the run.
 """
 
 from __future__ import annotations

@@ -32,6 +32,14 @@ over a fresh permutation.
   rest, not learned from), so every rollout covers every phase of the episode.
 - Every ``eval_every`` iterations one greedy episode runs inside the scan and
   the best greedy parameters are kept (:mod:`elbow_jax.agents.evaluation`).
+
+Defaults (64 envs x 16 steps, 4 epochs x 4 minibatches, LayerNorm ReLU
+128-128, lr 3e-3 annealed to 0 over 300 iterations = 307k env steps, λ 0.65,
+ε 1 -> 0.01 over the first quarter) come from vmapped grids on the paper
+scenario (2 seeds each): 64-wide networks and 2 epochs level off 3-5 % above
+the value-iteration optimum; λ 0.8-0.95 learns the ε-greedy behaviour's
+values (Peng's Q(λ) is on-policy-biased) and stays 4-9 % above; ε floor 0.05
+likewise.
 """
 
 from __future__ import annotations
@@ -72,11 +80,11 @@ class PQNConfig:
       env: "elbow" or "arm".
     """
 
-    hidden: tuple[int, ...] = (64, 64)
+    hidden: tuple[int, ...] = (128, 128)
     max_actions: int = 11
     n_envs: int = 64
     rollout_steps: int = 16
-    n_epochs: int = 2
+    n_epochs: int = 4
     n_minibatches: int = 4
     n_episodes: int = 300
     steps_per_episode: int = 300
@@ -118,12 +126,12 @@ class HParams:
     """
 
     env: EnvParams = EnvParams()
-    lr: float = 1e-3
+    lr: float = 3e-3
     gamma: float = 0.99
     lam: float = 0.65
     eps_start: float = 1.0
-    eps_end: float = 0.05
-    eps_decay: float = 0.5
+    eps_end: float = 0.01
+    eps_decay: float = 0.25
     max_grad_norm: float = 10.0
 
 

@@ -1,0 +1,553 @@
+"""Time to quality: how much training each learner needs to reach, and keep, a near-optimal greedy policy.
+
+For every learner in the registry (DQN at the paper config and in fast mode,
+DDPG/TD3/SAC when present, PPO with its discrete and its continuous head,
+PQN), ``--seeds`` seeds (default 5), each in a process of its own with
+``configure_cpu(single_run=True)`` as ``train.py``:
+
+- training wall time, compile apart: ``init`` and ``run`` compiled with
+  ``lower().compile()``, then the run in chunks of ``eval_every`` history
+  rows (chunked runs equal one long run bit for bit), each chunk timed, so
+  every in-scan greedy evaluation has a real cumulative wall time;
+- the env steps (and seconds) until the in-scan greedy evaluation first
+  reaches **and then keeps** (every later evaluation, to the end of training)
+  an MSTE within ``--tolerance`` (2 %) of the learner family's yardstick:
+  value iteration on the learner's torque levels for discrete learners,
+  trajectory optimisation (continuous torque) for continuous ones.
+
+Env steps count every transition of every env, the stagger warm-up of PPO
+and PQN included (``n_envs · H / 2`` steps at rest, not learned from).
+
+Peers in the same run, at the same env steps as our PPO / PQN:
+Stable-Baselines3's PPO on ``elbow_jax.gym`` (``DummyVecEnv`` of ``n_envs``
+envs, our PPO's settings, 1 torch thread; ``--sb3-seeds``, default 2, it is
+slow), and rejax's PPO and PQN through the gymnax-1.x adapter
+(``ttq_rejax.py``), our settings, its greedy MSTE measured in its own scan.
+
+Writes ``benchmarks/results/time_to_quality.md`` (and ``.json``) and the
+figure ``docs/time_to_quality.png`` (greedy MSTE against training seconds,
+median over seeds with a min-max band). ``--sweep`` instead measures the
+README sweep target: PQN on α ∈ {1, 10} × n_actions ∈ {11, 21} × 4 seeds (16
+runs) in one vmapped call, each setting's median against its own
+value-iteration optimum (``results/time_to_quality_sweep.md``).
+
+    python benchmarks/time_to_quality.py                  # everything (~15-25 min on 2 quiet cores)
+    python benchmarks/time_to_quality.py --quick          # tiny budgets, to check the script
+    python benchmarks/time_to_quality.py --only ppo,pqn --skip-peers
+    python benchmarks/time_to_quality.py --sweep
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+sys.path.insert(0, str(ROOT))
+
+from _common import RESULTS_DIR, OneLineParser, emit_json, log, machine_info, package_versions  # noqa: E402
+
+FIGURE = ROOT / "docs" / "time_to_quality.png"
+
+# label -> (registry name, Config overrides, HParams overrides); quick budgets replace n_episodes.
+LEARNERS = {
+    "DQN paper config": ("dqn", {}, {}),
+    "DQN fast mode (8 envs)": ("dqn", {"n_envs": 8, "n_episodes": 72}, {"eps_decay": 0.995 ** 8}),
+    "DDPG": ("ddpg", {}, {}),
+    "TD3": ("td3", {}, {}),
+    "SAC": ("sac", {}, {}),
+    "PPO discrete": ("ppo", {}, {}),
+    "PPO continuous": ("ppo", {"discrete": False}, {}),
+    "PQN": ("pqn", {}, {}),
+}
+KEYS = {"dqn": "dqn", "ddpg": "ddpg", "td3": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn"}
+
+
+# ----------------------------------------------------------------------------------------------- workers
+
+def _configure():
+    from elbow_jax._cpu import configure_cpu
+
+    configure_cpu(single_run=True)
+
+
+def family(learner, config) -> str:
+    disc = learner.is_discrete(config) if hasattr(learner, "is_discrete") else learner.DISCRETE
+    return "discrete" if disc else "continuous"
+
+
+def rows_env_steps(config) -> tuple[int, int]:
+    """``(env steps per history row, warm-up env steps)`` of a learner's config."""
+    per_row = config.n_envs * getattr(config, "rollout_steps", config.steps_per_episode)
+    warm = 0
+    if getattr(config, "stagger", False):
+        warm = sum(i * config.steps_per_episode // config.n_envs for i in range(config.n_envs))
+    return per_row, warm
+
+
+def ours_worker(label: str, seeds: int, quick: bool) -> dict:
+    _configure()
+    import jax
+    import numpy as np
+
+    jax.config.update("jax_enable_compilation_cache", False)
+    from elbow_jax import agents
+
+    name, cfg_over, hp_over = LEARNERS[label]
+    learner = agents.get(name)
+    cfg_over = dict(cfg_over)
+    if quick:
+        cfg_over["n_episodes"] = 20 if name == "dqn" else 40
+    config = learner.config(**cfg_over)
+    hp = learner.make_hparams(config, **hp_over)
+    _, init, run = learner.make_train(config)
+    chunk, n_rows = config.eval_every, config.n_episodes
+    n_full, tail = divmod(n_rows, chunk)
+    key0 = jax.random.PRNGKey(0)
+    t0 = time.perf_counter()
+    init_c = jax.jit(init).lower(key0, hp).compile()
+    state0 = init_c(key0, hp)
+    run_j = jax.jit(run, static_argnums=3)
+    run_c = run_j.lower(state0, hp, 0, chunk).compile()
+    tail_c = run_j.lower(state0, hp, 0, tail).compile() if tail else None
+    compile_s = time.perf_counter() - t0
+    per_row, warm = rows_env_steps(config)
+    out = {"label": label, "learner": name, "family": family(learner, config), "config": repr(config),
+           "compile_s": compile_s, "rows": n_rows, "env_steps_per_row": per_row, "warmup_env_steps": warm,
+           "env_steps": n_rows * per_row + warm, "wall_s": [], "cpu_s": [], "init_s": [], "eval_rows": None,
+           "eval_mste": [], "eval_wall_s": [], "final_mste": [], "best_mste": []}
+    for seed in range(seeds):
+        key = jax.random.PRNGKey(seed)
+        t0 = time.perf_counter()
+        state = jax.block_until_ready(init_c(key, hp))
+        out["init_s"].append(time.perf_counter() - t0)
+        wall, cpu, ev, ev_t = 0.0, 0.0, [], []
+        first = 0
+        for c in range(n_full + (1 if tail else 0)):
+            n = chunk if c < n_full else tail
+            fn = run_c if c < n_full else tail_c
+            t0, c0 = time.perf_counter(), time.process_time()
+            state, hist = jax.block_until_ready(fn(state, hp, first))
+            wall += time.perf_counter() - t0
+            cpu += time.process_time() - c0
+            e = np.asarray(hist["eval_mste"])
+            for j in np.where(~np.isnan(e))[0]:
+                ev.append((first + int(j), float(e[j])))
+                ev_t.append(wall)
+            first += n
+        out["wall_s"].append(wall)
+        out["cpu_s"].append(cpu)
+        out["eval_rows"] = [r for r, _ in ev]
+        out["eval_mste"].append([m for _, m in ev])
+        out["eval_wall_s"].append(ev_t)
+        out["final_mste"].append(ev[-1][1])
+        out["best_mste"].append(float(state.best.eval_mste))
+        log(f"{label} seed {seed}: {wall:.2f} s, final greedy MSTE {ev[-1][1]:.4f}")
+    return out
+
+
+def yardstick_worker(quick: bool) -> dict:
+    _configure()
+    from elbow_jax import compare, evaluate, trajopt
+    from elbow_jax import controllers as ctl
+    from elbow_jax.env import EnvParams
+
+    out = {"vi": {}, "trajopt": None}
+    grid = ctl.Grid(101, 101) if quick else ctl.Grid()
+    for alpha in (1.0, 10.0):
+        for n in (11, 21):
+            p = EnvParams(alpha=alpha, n_actions=n, max_actions=max(n, 11))
+            pol = ctl.optimum_policy(ctl.value_iteration(p, grid, 0.99))
+            out["vi"][f"{alpha:g},{n}"] = float(evaluate.evaluate(pol, p)[1]["mste"])
+            log(f"value iteration alpha={alpha:g} n_actions={n}: MSTE {out['vi'][f'{alpha:g},{n}']:.5f}")
+    res = trajopt.optimize(EnvParams(), 0.99, tail_steps=compare.TRAJOPT_TAIL_STEPS)
+    out["trajopt"] = float(res.mste)
+    log(f"trajopt: MSTE {out['trajopt']:.5f}")
+    return out
+
+
+def _peer_settings(quick: bool) -> dict:
+    """Our PPO / PQN defaults, and their total env steps, for the peers (same env steps as ours)."""
+    from elbow_jax.agents import ppo, pqn
+
+    pc, ph = ppo.PPOConfig(), ppo.HParams()
+    qc, qh = pqn.PQNConfig(), pqn.HParams()
+    if quick:
+        pc, qc = ppo.PPOConfig(n_episodes=40), pqn.PQNConfig(n_episodes=40)
+    p_steps = pc.n_episodes * pc.n_envs * pc.rollout_steps
+    q_steps = qc.n_episodes * qc.n_envs * qc.rollout_steps
+    return {
+        "ppo": {"n_envs": pc.n_envs, "rollout_steps": pc.rollout_steps, "n_epochs": pc.n_epochs,
+                "n_minibatches": pc.n_minibatches, "lr": float(ph.lr), "gamma": float(ph.gamma),
+                "gae_lambda": float(ph.gae_lambda), "clip_eps": float(ph.clip_eps), "vf_coef": float(ph.vf_coef),
+                "ent_coef": float(ph.ent_coef), "max_grad_norm": float(ph.max_grad_norm), "hidden": list(pc.hidden),
+                "activation": pc.activation, "total_steps": p_steps,
+                "eval_steps": pc.eval_every * pc.n_envs * pc.rollout_steps},
+        "pqn": {"n_envs": qc.n_envs, "rollout_steps": qc.rollout_steps, "n_epochs": qc.n_epochs,
+                "n_minibatches": qc.n_minibatches, "lr": float(qh.lr), "gamma": float(qh.gamma), "lam": float(qh.lam),
+                "eps_start": float(qh.eps_start), "eps_end": float(qh.eps_end), "eps_decay": float(qh.eps_decay),
+                "max_grad_norm": float(qh.max_grad_norm), "hidden": list(qc.hidden), "total_steps": q_steps,
+                "eval_steps": qc.eval_every * qc.n_envs * qc.rollout_steps},
+    }
+
+
+def rejax_worker(algo: str, seeds: int, quick: bool) -> dict:
+    _configure()
+    from ttq_rejax import train_rejax
+
+    return train_rejax(algo, _peer_settings(quick)[algo], seeds)
+
+
+def sb3_worker(seed: int, quick: bool) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from _common import greedy_mste_gym
+    from elbow_jax.env import EnvParams
+    from elbow_jax.gym import ElbowGymEnv
+
+    s = _peer_settings(quick)["ppo"]
+    venv = DummyVecEnv([lambda: ElbowGymEnv(EnvParams()) for _ in range(s["n_envs"])])
+    batch = s["n_envs"] * s["rollout_steps"]
+    model = PPO("MlpPolicy", venv, learning_rate=lambda f: s["lr"] * f, n_steps=s["rollout_steps"],
+                batch_size=batch // s["n_minibatches"], n_epochs=s["n_epochs"], gamma=s["gamma"],
+                gae_lambda=s["gae_lambda"], clip_range=s["clip_eps"], ent_coef=s["ent_coef"], vf_coef=s["vf_coef"],
+                max_grad_norm=s["max_grad_norm"], seed=seed, device="cpu", verbose=0,
+                policy_kwargs={"net_arch": list(s["hidden"]), "activation_fn": torch.nn.Tanh})
+    t0, c0 = time.perf_counter(), time.process_time()
+    model.learn(total_timesteps=s["total_steps"])
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    env = ElbowGymEnv(EnvParams())
+    mste = greedy_mste_gym(lambda o: int(model.predict(o, deterministic=True)[0]), env)
+    return {"impl": "sb3 ppo", "seed": seed, "wall_s": wall, "cpu_s": cpu, "mste": float(mste),
+            "env_steps": s["total_steps"], "settings": s}
+
+
+def sweep_worker(quick: bool) -> dict:
+    """PQN over α ∈ {1, 10} × n_actions ∈ {11, 21} × 4 seeds in one vmapped, jitted call (sweep.py has no --agent yet)."""
+    os.environ.setdefault("XLA_FLAGS", "")
+    _configure()
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from elbow_jax import evaluate
+    from elbow_jax.agents import pqn
+
+    cfg = pqn.PQNConfig(max_actions=21, **({"n_episodes": 40} if quick else {}))
+    settings = [(a, n) for a in (1.0, 10.0) for n in (11, 21)]
+    hps = [pqn.make_hparams(cfg, alpha=a, n_actions=n) for a, n in settings for _ in range(4)]
+    keys = jnp.stack([jax.random.PRNGKey(s) for _ in settings for s in range(4)])
+    hp = jax.tree.map(lambda *x: jnp.stack(x), *hps)
+    train = jax.jit(jax.vmap(pqn.make_train(cfg)[0]))
+    t0 = time.perf_counter()
+    compiled = train.lower(keys, hp).compile()
+    compile_s = time.perf_counter() - t0
+    t0, c0 = time.perf_counter(), time.process_time()
+    state, hist = jax.block_until_ready(compiled(keys, hp))
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+
+    @jax.jit
+    def greedy(state, hp):
+        return jax.vmap(lambda s, h: evaluate.evaluate(pqn.policy(s, cfg, "best"), h.env)[1]["mste"])(state, hp)
+
+    mste = np.asarray(greedy(state, hp)).reshape(len(settings), 4)
+    return {"compile_s": compile_s, "wall_s": wall, "cpu_s": cpu, "settings": settings, "mste": mste.tolist(),
+            "env_steps_per_run": cfg.n_episodes * cfg.n_envs * cfg.rollout_steps, "config": repr(cfg)}
+
+
+# ----------------------------------------------------------------------------------------------- orchestrator
+
+def _worker(args_list: list[str]) -> dict:
+    env = {**os.environ}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    proc = subprocess.run([sys.executable, str(Path(__file__).resolve()), *args_list], env=env, capture_output=True,
+                          text=True)
+    results = [line[7:] for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
+    for line in proc.stderr.splitlines():
+        if line.startswith("["):
+            print(line, file=sys.stderr, flush=True)
+    if proc.returncode != 0 or not results:
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-6:]
+        raise RuntimeError(f"worker {' '.join(args_list)} failed (exit {proc.returncode}): " + " | ".join(tail))
+    return json.loads(results[-1])
+
+
+def reach_and_keep(rows, mstes, target) -> int | None:
+    """Index into ``rows`` of the first evaluation from which every evaluation is <= ``target`` (None: never)."""
+    for j in range(len(mstes)):
+        if all(m <= target for m in mstes[j:]):
+            return j
+    return None
+
+
+def _median(xs):
+    xs = sorted(x for x in xs if x is not None and not math.isnan(x))
+    if not xs:
+        return float("nan")
+    n = len(xs)
+    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+
+
+def _finite(x):
+    return None if x is None or math.isinf(x) or math.isnan(x) else x
+
+
+def orchestrate(args) -> dict:
+    from elbow_jax import agents
+
+    res = {"machine": machine_info(), "versions": package_versions(("jax", "jaxlib", "flax", "optax", "numpy", "torch",
+                                                                     "stable-baselines3", "rejax", "gymnax")),
+           "started": time.strftime("%Y-%m-%d %H:%M:%S"), "quick": args.quick, "tolerance": args.tolerance,
+           "seeds": args.seeds}
+    log(f"load average at start {res['machine']['load_avg_1_5_15']}")
+    log("yardsticks (value iteration, trajopt)")
+    res["yardsticks"] = _worker(["--worker", "yardsticks"] + (["--quick"] if args.quick else []))
+    present = set(agents.names())
+    only = set(args.only.split(",")) if args.only else None
+    res["ours"] = []
+    for label, (name, _, _) in LEARNERS.items():
+        if name not in present or (only and name not in only):
+            continue
+        log(f"{label}: {args.seeds} seed(s)")
+        r = _worker(["--worker", "ours", "--label", label, "--seeds", str(args.seeds)]
+                    + (["--quick"] if args.quick else []))
+        r["load_after"] = os.getloadavg()[0]
+        res["ours"].append(r)
+    res["peers"] = {}
+    if not args.skip_peers:
+        for algo in ("ppo", "pqn"):
+            log(f"rejax {algo}: {args.seeds} seed(s)")
+            try:
+                res["peers"][f"rejax {algo}"] = _worker(["--worker", "rejax", "--algo", algo, "--seeds",
+                                                         str(args.seeds)] + (["--quick"] if args.quick else []))
+            except RuntimeError as err:
+                res["peers"][f"rejax {algo}"] = {"error": str(err)}
+                log(f"rejax {algo} failed: {err}")
+        sb3 = []
+        for seed in range(args.sb3_seeds):
+            log(f"SB3 PPO seed {seed}")
+            sb3.append(_worker(["--worker", "sb3", "--seed", str(seed)] + (["--quick"] if args.quick else [])))
+        res["peers"]["sb3 ppo"] = sb3
+    res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+    res["load_at_end"] = [round(v, 2) for v in os.getloadavg()]
+    return res
+
+
+def yardstick_of(res, fam) -> float:
+    return res["yardsticks"]["vi"]["1,11"] if fam == "discrete" else res["yardsticks"]["trajopt"]
+
+
+def summarize(res) -> list[dict]:
+    out = []
+    tol = res["tolerance"]
+    for r in res["ours"]:
+        ys = yardstick_of(res, r["family"])
+        target = ys * (1 + tol)
+        steps, secs = [], []
+        for mstes, walls in zip(r["eval_mste"], r["eval_wall_s"]):
+            j = reach_and_keep(r["eval_rows"], mstes, target)
+            steps.append(None if j is None else (r["eval_rows"][j] + 1) * r["env_steps_per_row"] + r["warmup_env_steps"])
+            secs.append(None if j is None else walls[j])
+        out.append({"label": r["label"], "family": r["family"], "yardstick": ys, "target": target,
+                    "wall": _median(r["wall_s"]), "cpu": _median(r["cpu_s"]), "compile": r["compile_s"],
+                    "env_steps": r["env_steps"], "reached": sum(s is not None for s in steps), "seeds": len(steps),
+                    # medians over all seeds, a seed that never gets there counting as infinitely late
+                    "steps_to": _finite(_median([math.inf if s is None else s for s in steps])),
+                    "secs_to": _finite(_median([math.inf if s is None else s for s in secs])),
+                    "steps_all": steps, "secs_all": secs,
+                    "final": _median(r["final_mste"]), "best": _median(r["best_mste"]),
+                    "finals": r["final_mste"], "load": r.get("load_after")})
+    return out
+
+
+def render(res) -> str:
+    m, v = res["machine"], res["versions"]
+    tol = res["tolerance"]
+    ys = res["yardsticks"]
+    lines = [f"# Time to quality ({'quick' if res['quick'] else 'default'} budgets, {res['seeds']} seeds)", "",
+             f"Machine: {m['cpu']}, {m['usable_cores']} usable cores, load average at start {m['load_avg_1_5_15']}, "
+             f"at end {res['load_at_end']}; {m['os']}; Python {m['python']}; "
+             + ", ".join(f"{k} {val}" for k, val in v.items() if val) + f". Run {res['started']} - {res['finished']}.",
+             "", f"Yardsticks (greedy MSTE from rest, rad²): value iteration on 11 levels {ys['vi']['1,11']:.5f} "
+             f"(discrete learners), trajectory optimisation {ys['trajopt']:.5f} (continuous learners). 'Reach and keep': "
+             f"the first in-scan greedy evaluation from which every later one is within {tol:.0%} of the yardstick. "
+             "Wall = training only (compile apart), median over seeds; each learner ran in its own process "
+             "(`configure_cpu(single_run=True)`), seeds one after another. Env steps count every env's transitions "
+             "(PPO/PQN: plus the stagger warm-up).", "",
+             "| learner | env steps (total) | train wall (s) | train CPU (s) | compile (s) | seeds reaching and keeping | "
+             "env steps to reach and keep (median) | seconds to reach and keep (median) | final greedy MSTE (median) | "
+             "load after |", "|---|---|---|---|---|---|---|---|---|---|"]
+    summ = summarize(res)
+    for s in summ:
+        to = "-" if s["steps_to"] is None else f"{s['steps_to']:,.0f}"
+        sec = "-" if s["secs_to"] is None else f"{s['secs_to']:.2f}"
+        lines.append(f"| {s['label']} | {s['env_steps']:,} | {s['wall']:.2f} | {s['cpu']:.2f} | {s['compile']:.1f} | "
+                     f"{s['reached']}/{s['seeds']} | {to} | {sec} | {s['final']:.4f} | {s['load']:.1f} |")
+    lines.append("")
+    lines.append("Per seed (seconds to reach and keep; '-' never): " + "; ".join(
+        f"{s['label']}: " + ", ".join("-" if x is None else f"{x:.2f}" for x in s["secs_all"]) for s in summ))
+    lines.append("")
+    peers = res.get("peers") or {}
+    if peers:
+        lines += ["## Peers at the same env steps", "",
+                  "| implementation | env steps | train wall (s, median) | train CPU (s) | compile (s) | final greedy MSTE "
+                  "(median) | ours (wall, MSTE) | speed-up |", "|---|---|---|---|---|---|---|---|"]
+        ours = {s["label"]: s for s in summ}
+        for name, p in peers.items():
+            mine = ours.get("PQN") if "pqn" in name else ours.get("PPO discrete")
+            if isinstance(p, dict) and "error" in p:
+                lines.append(f"| {name} | - | failed: {p['error'][:120]} | | | | | |")
+                continue
+            if isinstance(p, list):
+                if not p:
+                    continue
+                wall, cpu, comp = _median([x["wall_s"] for x in p]), _median([x["cpu_s"] for x in p]), "-"
+                final, steps = _median([x["mste"] for x in p]), p[0]["env_steps"]
+                n = len(p)
+            else:
+                wall, cpu, comp = _median(p["wall_s"]), _median(p["cpu_s"]), f"{p['compile_s']:.1f}"
+                final, steps, n = _median([c[-1] for c in p["eval_mste"]]), p["env_steps"], len(p["wall_s"])
+            ratio = "-" if mine is None else f"{wall / mine['wall']:.1f}x"
+            ours_cell = "-" if mine is None else f"{mine['wall']:.2f} s, {mine['final']:.4f}"
+            lines.append(f"| {name} ({n} seeds) | {steps:,} | {wall:.2f} | {cpu:.2f} | {comp} | {final:.4f} | "
+                         f"{ours_cell} | {ratio} |")
+        lines.append("")
+    lines += ["## Targets", ""] + [f"- {t}" for t in targets(res, summ)] + [""]
+    return "\n".join(lines)
+
+
+def targets(res, summ) -> list[str]:
+    out = []
+    by = {s["label"]: s for s in summ}
+    for label in ("PPO discrete", "PPO continuous", "PQN"):
+        s = by.get(label)
+        if s is None:
+            continue
+        ok = s["secs_to"] is not None and s["secs_to"] <= 2.0
+        secs = "-" if s["secs_to"] is None else f"{s['secs_to']:.2f} s"
+        out.append(f"{label}: reach and keep within {res['tolerance']:.0%} of {s['yardstick']:.4f} in <= 2 s of training "
+                   f"(median of {s['seeds']}): {s['reached']}/{s['seeds']} seeds, median {secs}: "
+                   f"{'met' if ok else 'NOT met'}")
+    peers = res.get("peers") or {}
+    for name, mine_label, factor in (("sb3 ppo", "PPO discrete", 10.0), ("rejax ppo", "PPO discrete", 2.0),
+                                     ("rejax pqn", "PQN", 2.0)):
+        p, mine = peers.get(name), by.get(mine_label)
+        if not p or mine is None or (isinstance(p, dict) and "error" in p):
+            continue
+        if isinstance(p, list):
+            wall, final = _median([x["wall_s"] for x in p]), _median([x["mste"] for x in p])
+        else:
+            wall, final = _median(p["wall_s"]), _median([c[-1] for c in p["eval_mste"]])
+        speed = wall / mine["wall"]
+        ok = speed >= factor and mine["final"] <= final
+        out.append(f"{mine_label} vs {name} at equal env steps: {speed:.1f}x faster (target >= {factor:g}x), median "
+                   f"MSTE {mine['final']:.4f} vs {final:.4f} (target: equal or better): {'met' if ok else 'NOT met'}")
+    return out
+
+
+def write_outputs(res, out: Path) -> None:
+    from elbow_jax.io import write_text_atomic
+
+    report = render(res)
+    print(report)
+    write_text_atomic(out, report + "\n")
+    write_text_atomic(out.with_suffix(".json"), json.dumps(res, indent=1) + "\n")
+    try:
+        from elbow_jax.plots.time_to_quality import plot_time_to_quality
+
+        plot_time_to_quality(res, FIGURE)
+        log(f"wrote {FIGURE}")
+    except Exception as err:  # the table is the result; a figure failure is reported, not fatal
+        log(f"figure not written: {err}")
+    log(f"wrote {out} and {out.with_suffix('.json')}")
+
+
+def sweep_render(r: dict, ys: dict, tol: float) -> str:
+    m = machine_info()
+    lines = ["# README sweep with PQN: alpha 1,10 x n_actions 11,21 x 4 seeds (16 runs, one vmapped call)", "",
+             f"Machine: {m['cpu']}, {m['usable_cores']} usable cores, load average {m['load_avg_1_5_15']}. "
+             "`sweep.py --agent` is not there yet, so this is `jax.jit(jax.vmap(pqn.make_train(cfg)[0]))` over the 16 "
+             f"(key, hparams) pairs directly, {r['config']}; {r['env_steps_per_run']:,} env steps per run.", "",
+             f"Compile {r['compile_s']:.1f} s; training {r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU "
+             "(target <= 20 s).", "",
+             "| alpha | n_actions | value-iteration optimum (rad²) | median greedy MSTE, best params (rad²) | gap | "
+             f"within {tol:.0%} |", "|---|---|---|---|---|---|"]
+    all_ok = True
+    for (a, n), row in zip(r["settings"], r["mste"]):
+        opt = ys["vi"][f"{a:g},{n}"]
+        med = _median(row)
+        ok = med <= opt * (1 + tol)
+        all_ok &= ok
+        lines.append(f"| {a:g} | {n} | {opt:.5f} | {med:.5f} ({', '.join(f'{x:.4f}' for x in row)}) | "
+                     f"{med / opt - 1:+.1%} | {'yes' if ok else 'no'} |")
+    lines += ["", f"Target: <= 20 s of training with every setting's median within {tol:.0%}: "
+              f"{'met' if (all_ok and r['wall_s'] <= 20) else 'NOT met'}.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = OneLineParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--seeds", type=int, default=5)
+    parser.add_argument("--sb3-seeds", type=int, default=2)
+    parser.add_argument("--quick", action="store_true", help="tiny budgets (checks the script, numbers meaningless)")
+    parser.add_argument("--only", default=None, help="comma-separated registry names (dqn,ppo,pqn,...)")
+    parser.add_argument("--skip-peers", action="store_true")
+    parser.add_argument("--tolerance", type=float, default=0.02)
+    parser.add_argument("--sweep", action="store_true", help="measure the README sweep target with PQN instead")
+    parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--worker", choices=["ours", "yardsticks", "rejax", "sb3", "sweep"], help=argparse.SUPPRESS)
+    parser.add_argument("--label", help=argparse.SUPPRESS)
+    parser.add_argument("--algo", help=argparse.SUPPRESS)
+    parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.seeds < 1 or args.sb3_seeds < 0 or not 0 <= args.tolerance < 1:
+        print("error: --seeds must be >= 1, --sb3-seeds >= 0 and --tolerance in [0, 1)", file=sys.stderr)
+        return 2
+    if args.worker == "ours":
+        emit_json(ours_worker(args.label, args.seeds, args.quick))
+    elif args.worker == "yardsticks":
+        emit_json(yardstick_worker(args.quick))
+    elif args.worker == "rejax":
+        emit_json(rejax_worker(args.algo, args.seeds, args.quick))
+    elif args.worker == "sb3":
+        emit_json(sb3_worker(args.seed, args.quick))
+    elif args.worker == "sweep":
+        emit_json(sweep_worker(args.quick))
+    elif args.sweep:
+        from elbow_jax.io import write_text_atomic
+
+        out = args.out or RESULTS_DIR / "time_to_quality_sweep.md"
+        try:
+            ys = _worker(["--worker", "yardsticks"] + (["--quick"] if args.quick else []))
+            r = _worker(["--worker", "sweep"] + (["--quick"] if args.quick else []))
+        except RuntimeError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        report = sweep_render(r, ys, 0.05)
+        print(report)
+        write_text_atomic(out, report + "\n")
+        write_text_atomic(out.with_suffix(".json"), json.dumps({"sweep": r, "yardsticks": ys}, indent=1) + "\n")
+    else:
+        try:
+            res = orchestrate(args)
+        except RuntimeError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 1
+        write_outputs(res, args.out or RESULTS_DIR / "time_to_quality.md")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
