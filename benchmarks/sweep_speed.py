@@ -30,6 +30,16 @@ step when it was measured at another size), or ``--sb3-seconds``.
     python benchmarks/sweep_speed.py --quick          # tiny config, a few minutes
     python benchmarks/sweep_speed.py --sequential-runs 16 --sb3-seconds 112
 
+Parts (``--only``): ``base`` (1-6 above), ``scale`` (16-, 64- and 256-run
+sweeps of the paper config: time per run, peak RSS, the batches planned
+against the memory budget, and 256 runs under a budget of about 64 runs per
+batch), ``ray`` (the README sweep on a local Ray instance against the local
+backend, side by side; the Ray start counts in its wall time) and ``learners``
+(each other learner present, PQN, PPO, TD3, SAC: a 4-seed sweep at its default
+config, time per run and median best-params MSTE).
+
+    python benchmarks/sweep_speed.py --only scale ray learners --scale-episodes 20 --out benchmarks/results/sweep_scaling.md
+
 Writes a markdown table to stdout and ``benchmarks/results/sweep_speed.md``
 (raw numbers in ``sweep_speed.json``).
 """
@@ -120,16 +130,43 @@ def worker_sweep(args) -> dict:
     from elbow_jax import sweep
 
     kw = {} if args.eps_decay is None else {"eps_decay": [args.eps_decay]}
-    spec = sweep.SweepSpec({**json.loads(args.grid), **kw}, args.seeds, _config(args, args.n_envs))
+    if args.learner == "dqn":
+        config = _config(args, args.n_envs)
+    else:
+        from elbow_jax import agents
+
+        config = agents.get(args.learner).config(n_episodes=args.episodes)
+    spec = sweep.SweepSpec({**json.loads(args.grid), **kw}, args.seeds, config, learner=args.learner)
     rss_import = _rss_mb()
+    plan_log = []
+    if args.budget_mb is not None:  # a smaller memory budget than half the free RAM: memory-bounded batches
+        import elbow_jax.sweep.local as local
+
+        local.memory_budget = lambda devices: (int(args.budget_mb * 2**20), f"--budget-mb {args.budget_mb:g}")
+    backend = None
+    if args.ray:
+        import ray
+
+        from elbow_jax.sweep.ray_backend import RayBackend
+
+        t0 = time.perf_counter()
+        ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False, log_to_driver=False)
+        ray_init_s = time.perf_counter() - t0
+        backend = RayBackend()
     with sweep.CompileCounter() as cc:
-        res = sweep.run_sweep(spec, progress=False, log=lambda m: None)
+        t0 = time.perf_counter()
+        res = sweep.run_sweep(spec, progress=False, log=plan_log.append, backend=backend)
+        if args.ray:
+            res.timings["wall_s"] = time.perf_counter() - t0 + ray_init_s  # the Ray start counts
     mste = np.array([r["mste"] for r in res.rows])
+    best = np.array([r["best_mste"] for r in res.rows])
     return {"kind": "sweep", "runs": len(res.rows), "devices": res.n_devices, "padded": res.padded_size,
             "batch_size": res.batch_size, "compile_s": res.timings.get("compile_s", 0.0),
             "train_s": sum(res.timings["train_s"]), "eval_s": res.timings.get("eval_s", 0.0),
             "wall_s": res.timings["wall_s"], "lowerings": res.lowerings,
             "compilations": cc.compilations("sweep_chunk"), "mste_mean": float(np.nanmean(mste)),
+            "best_mste_median": float(np.nanmedian(best)), "learner": args.learner, "backend": "ray" if args.ray
+            else "local", "n_batches": len(res.timings["train_s"]), "plan": [m for m in plan_log if "memory" in m],
             "mste_min": float(np.nanmin(mste)), "peak_rss_mb": _rss_mb(), "rss_start_mb": rss_start,
             "rss_after_import_mb": rss_import, "estimate_mb": sweep.memory_per_run(res.spec.config)["total"]
             * res.padded_size / 2**20, "n_envs": res.spec.config.n_envs, "episodes": res.spec.config.n_episodes,
@@ -284,6 +321,21 @@ def orchestrate(args) -> dict:
     if load and load[0] > 0.5:
         log(f"warning: load average {load}: timings will be noisy")
 
+    parts = set(args.only or PARTS)
+    if "scale" in parts:
+        _scaling(args, res, steps, learning_starts, episodes)
+    if "ray" in parts:
+        log("README sweep on a local Ray instance (one task per batch) and the same sweep locally, side by side")
+        ray_size = _size_args(args.scale_episodes or episodes, steps, learning_starts)
+        res["ray_episodes"] = args.scale_episodes or episodes
+        grid_args = ["--worker", "sweep", "--grid", grid, "--seeds", str(README_SEEDS), *ray_size]
+        res["ray_local"] = _run_worker(grid_args, _sweep_env())
+        res["ray"] = _run_worker([*grid_args, "--ray"], _sweep_env())
+    if "learners" in parts:
+        _learners(args, res)
+    if "base" not in parts:
+        res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
+        return res
     log(f"one paper-config run ({episodes} x {steps})")
     res["single"] = _run_worker(["--worker", "single", "--grid", "{}", "--seeds", "1", "--runs", "1", *size])
     log("README sweep: 2 alpha x 2 n_actions x 4 seeds = 16 runs, one call")
@@ -316,6 +368,94 @@ def orchestrate(args) -> dict:
     return res
 
 
+PARTS = ("base", "scale", "ray", "learners")
+SCALE_RUNS = (64, 256)
+OTHER_LEARNERS = ("pqn", "ppo", "td3", "sac")
+
+
+def _scaling(args, res, steps, learning_starts, episodes) -> None:
+    """64- and 256-run sweeps (seeds of the paper config): time per run, peak RSS, batches planned."""
+    eps = args.scale_episodes or episodes
+    size = _size_args(eps, steps, learning_starts)
+    res["scale_episodes"] = eps
+    res["scale"] = []
+    log(f"16 runs ({eps} episodes), the per-run reference of the scaling rows")
+    res["scale"].append(_run_worker(["--worker", "sweep", "--grid", "{}", "--seeds", "16", *size], _sweep_env()))
+    for n in SCALE_RUNS:
+        log(f"{n} runs ({eps} episodes), the default memory plan")
+        res["scale"].append(_run_worker(["--worker", "sweep", "--grid", "{}", "--seeds", str(n), *size],
+                                        _sweep_env()))
+    from elbow_jax.agents.dqn import DQNConfig
+    from elbow_jax.sweep.plan import memory_per_run
+
+    per_run = memory_per_run(DQNConfig(n_episodes=eps, steps_per_episode=steps, **(
+        {} if learning_starts is None else {"learning_starts": learning_starts})))["total"]
+    budget = 64.5 * per_run / 2**20  # MB: room for 64 runs per batch
+    log(f"256 runs ({eps} episodes), memory budget {budget:g} MB: memory-bounded batches")
+    res["scale"].append(_run_worker(["--worker", "sweep", "--grid", "{}", "--seeds", "256", *size,
+                                     "--budget-mb", repr(budget)], _sweep_env()))
+
+
+def _learners(args, res) -> None:
+    """Each other learner present: a 4-seed sweep at its default config (time per run, median quality)."""
+    from elbow_jax import agents
+
+    res["learners"] = []
+    for name in OTHER_LEARNERS:
+        if name not in agents.names():
+            continue
+        log(f"{name}: 4 seeds, {args.learner_episodes} episodes, its default config")
+        try:
+            res["learners"].append(_run_worker(["--worker", "sweep", "--grid", "{}", "--seeds", "4", "--learner", name,
+                                                "--episodes", str(args.learner_episodes)], _sweep_env()))
+        except RuntimeError as err:
+            res["learners"].append({"learner": name, "error": str(err)[:300]})
+
+
+def render_extra(res: dict) -> str:
+    """The scaling, Ray and learner tables (whichever were measured)."""
+    lines = []
+    if "scale" in res:
+        ref = res["scale"][0]
+        ref_per_run = ref["train_s"] / ref["runs"]
+        lines += [f"### Scaling: sweeps of paper-config runs ({res['scale_episodes']} episodes each)", "",
+                  "Load average at the start: " + str(res["machine"]["load_avg_1_5_15"]) + ".", "",
+                  "| runs | batches x runs | estimate per batch (MB) | train (s) | wall (s) | train per run (s) | "
+                  "vs 16 runs | peak RSS (MB) | chunk compiles | plan |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for w in res["scale"]:
+            per_run = w["train_s"] / w["runs"]
+            plan = (w.get("plan") or [""])[0].split("; ", 1)[-1]
+            lines.append(f"| {w['runs']} | {w['n_batches']} x {w['batch_size']} | {w['estimate_mb']:.0f} | "
+                         f"{w['train_s']:.1f} | {w['wall_s']:.1f} | {per_run:.2f} | {per_run / ref_per_run:.2f}x | "
+                         f"{w['peak_rss_mb']:.0f} | {w['lowerings']} | {plan} |")
+        lines.append("")
+    if "ray" in res:
+        r, loc = res["ray"], res["ray_local"]
+        same = r["mste_mean"] == loc["mste_mean"] and r["best_mste_median"] == loc["best_mste_median"]
+        lines += [f"### Ray: the README sweep ({res['ray_episodes']} episodes) on a local Ray instance against the "
+                  "local backend (same run)", "",
+                  "| backend | batches x runs | train (s) | wall incl. start (s) | greedy MSTE (mean) |",
+                  "|---|---|---|---|---|",
+                  f"| local | {loc['n_batches']} x {loc['batch_size']} | {loc['train_s']:.1f} | {loc['wall_s']:.1f} | "
+                  f"{loc['mste_mean']:.6g} |",
+                  f"| ray | {r['n_batches']} x {r['batch_size']} | {r['train_s']:.1f} | {r['wall_s']:.1f} | "
+                  f"{r['mste_mean']:.6g} |", "",
+                  f"Ray wall / local wall: {r['wall_s'] / loc['wall_s']:.2f} (target <= 1.15: "
+                  f"{'met' if r['wall_s'] <= 1.15 * loc['wall_s'] else 'NOT met'}); results identical: {same}.", ""]
+    if res.get("learners"):
+        lines += ["### Other learners: 4 seeds at their default config", "",
+                  "| learner | episodes | train (s) | train per run (s) | wall (s) | median best-params MSTE (rad²) | "
+                  "peak RSS (MB) |", "|---|---|---|---|---|---|---|"]
+        for w in res["learners"]:
+            if "error" in w:
+                lines.append(f"| {w['learner']} | failed: {w['error']} | | | | | |")
+                continue
+            lines.append(f"| {w['learner']} | {w['episodes']} | {w['train_s']:.1f} | {w['train_s'] / w['runs']:.2f} | "
+                         f"{w['wall_s']:.1f} | {w['best_mste_median']:.4g} | {w['peak_rss_mb']:.0f} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
 def _mean(xs):
     xs = [x for x in xs if x is not None and not math.isnan(x)]
     return sum(xs) / len(xs) if xs else float("nan")
@@ -335,6 +475,15 @@ def _gflops(res: dict, w: dict, max_actions: int, n_envs: int = 1) -> float:
 
 
 def render(res: dict) -> str:
+    if "single" not in res:
+        m = res["machine"]
+        return (f"## Sweep speed: scaling, Ray, learners\n\nMachine: {m['cpu']}, {m['usable_cores']} usable cores, "
+                f"load average at start {m['load_avg_1_5_15']}. Run {res['started']} - {res['finished']}.\n\n"
+                + render_extra(res))
+    return _render_base(res) + "\n" + render_extra(res)
+
+
+def _render_base(res: dict) -> str:
     m, v = res["machine"], res["versions"]
     single, s16, seq = res["single"], res["sweep16"], res["sequential"]
     one_train = _mean(single["wall_s"])
@@ -431,7 +580,14 @@ def main(argv=None) -> int:
     p.add_argument("--skip-variants", action="store_true", help="skip the PJRT_NPROC=1 sweep")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "sweep_speed.md")
     # worker mode (internal)
+    p.add_argument("--only", nargs="+", choices=PARTS, default=None,
+                   help="run only these parts (base: the tables above; scale: 64 and 256 runs; ray; learners)")
+    p.add_argument("--scale-episodes", type=int, default=None, help="episodes of the scaling rows (default: all)")
+    p.add_argument("--learner-episodes", type=int, default=30, help="episodes of the other learners' rows")
     p.add_argument("--worker", choices=["single", "sweep", "machine"], help=argparse.SUPPRESS)
+    p.add_argument("--learner", default="dqn", help=argparse.SUPPRESS)
+    p.add_argument("--budget-mb", type=float, default=None, help=argparse.SUPPRESS)
+    p.add_argument("--ray", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--grid", default="{}", help=argparse.SUPPRESS)
     p.add_argument("--seeds", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--runs", type=int, default=1, help=argparse.SUPPRESS)

@@ -30,6 +30,8 @@ def _tiny_config(agent):
 def test_every_learner_sweeps_in_one_compile(name):
     if name not in agents.names():
         pytest.skip(f"agents.{agents._MODULES[name]} is not there yet")
+    if name == "dqn":
+        pytest.skip("the DQN's sweeps are tested in test_sweep.py (same code path, stronger checks)")
     agent = agents.get(name)
     config = _tiny_config(agent)
     names = sweep.settings(name, config)

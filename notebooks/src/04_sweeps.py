@@ -1,8 +1,9 @@
 # %% [markdown]
 # # 04 · A hyperparameter sweep from Python
 #
-# `elbow_jax.sweep` trains a whole grid of DQN runs (settings × seeds) as one compiled, vmapped call,
-# with the run axis sharded over the devices. This notebook runs a small grid (reward weight $\alpha$
+# `elbow_jax.sweep` trains a whole grid of runs of one learner (settings × seeds) as one compiled, vmapped
+# call, with the run axis sharded over the devices. The learner is any name of `elbow_jax.agents.names()`
+# (`learner="dqn"` here, the default); its traced hyperparameters and env fields are the settings. This notebook runs a small grid (reward weight $\alpha$
 # × number of torque levels) from Python, then reads the results table it wrote: the same folder
 # `python sweep.py --alpha 1,10 --n-actions 5,11 --seeds 2` would write.
 
@@ -32,8 +33,9 @@ print("devices:", jax.devices())
 # %% [markdown]
 # ## Run the grid
 #
-# A `SweepSpec` is the grid, the number of seeds and the static DQN settings shared by every run.
-# `run_sweep` trains and evaluates every run (one greedy episode each) and `write_outputs` writes
+# A `SweepSpec` is the grid, the number of seeds, the learner and its static `Config` shared by every run.
+# `run_sweep` trains every run and evaluates its final and its best parameters (the best of the greedy
+# evaluations inside the training scan; one greedy episode each), and `write_outputs` writes
 # `results.csv` (a row per run), `summary.csv` (per setting over seeds), the training histories, the
 # trained parameters and three figures.
 
@@ -44,7 +46,7 @@ if FAST:
 else:  # 24 runs of 100 episodes: a few minutes on a CPU
     config = DQNConfig(n_episodes=100)
     grid, seeds = {"alpha": [1.0, 10.0], "n_actions": [5, 11, 21]}, 4
-spec = sweep.SweepSpec(grid=grid, seeds=seeds, config=config)
+spec = sweep.SweepSpec(grid=grid, seeds=seeds, config=config, learner="dqn")
 out = Path(tempfile.mkdtemp(prefix="elbow_sweep_"))
 result = sweep.run_sweep(spec, out=out, progress=False, log=print)
 outputs = sweep.write_outputs(out, result)
@@ -54,15 +56,16 @@ print("compile", f"{result.timings.get('compile_s', float('nan')):.1f} s,",
 # %% [markdown]
 # ## Read the results table
 #
-# The summary ranks the settings by mean MSTE over seeds (with a 95 % confidence interval and the
-# interquartile mean); `results.csv` has every run.
+# The summary ranks the settings by the mean MSTE of their best parameters over seeds (with a 95 %
+# confidence interval and the interquartile mean); `results.csv` has every run, with the final
+# parameters' metrics (`mste`, ...) and the best ones' (`best_mste`, `best_episode`, ...).
 
 # %%
 varied = sweep.varied_settings(spec.grid)
 print(sweep.format_table(outputs["summary"], varied))
 print()
 rows = sweep.read_csv(out / "results.csv")
-columns = ["run", *varied, "seed", "mste", "settling_time_s", "sum_abs_tau", "greedy_return"]
+columns = ["run", *varied, "seed", "best_mste", "best_episode", "mste", "settling_time_s", "sum_abs_tau"]
 print(" ".join(f"{c:>15}" for c in columns))
 for row in rows:
     print(" ".join(f"{row[c]:>15.4g}" if isinstance(row[c], float) else f"{row[c]:>15}" for c in columns))
@@ -97,3 +100,12 @@ plt.show()
 for name, path in outputs.get("figures", {}).items():
     print(name)
     display(Image(filename=str(path), width=640))
+
+# %% [markdown]
+# The same spec runs on a Ray cluster, one Ray task per batch of runs, with bit-identical results
+# (`pip install -e .[cluster]`; see `elbow_jax.sweep.ray_backend` for starting a cluster):
+#
+# ```python
+# from elbow_jax.sweep.ray_backend import RayBackend
+# result = sweep.run_sweep(spec, out=out, backend=RayBackend("auto"))  # or RayBackend() for a local instance
+# ```
