@@ -1,0 +1,120 @@
+# %% [markdown]
+# # 05 · Rehabilitation: one controller for many movements and many patients
+#
+# The paper's controller tracks one step (rest to π/4) for one patient. A therapist needs more: steps across
+# the range of motion, smooth reaches, cycles, a recorded movement, for patients who differ. This notebook
+# draws those tasks and patients per episode, trains one controller over them, and runs the held-out suite
+# (`elbow_jax.rehab`) against PID, computed torque, LQR and the trajectory-optimization oracle.
+
+# %%
+import os
+
+FAST = os.environ.get("ELBOW_NB_FAST") == "1"  # the tests set this: tiny budgets, same story
+
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import matplotlib.pyplot as plt
+import numpy as np
+from IPython.display import Image, Markdown, display
+
+from elbow_jax import agents, anthropometry, patients, rehab, tasks
+from elbow_jax.env import ElbowEnv, EnvParams
+
+# %% [markdown]
+# ## Patients: the paper's arm and a real forearm
+#
+# Winter's tables (forearm + hand: mass 0.022 of body mass, length 0.146 of height, centre of mass at 0.682
+# and radius of gyration about the elbow 0.827 *of the forearm length*) give, for a 75 kg, 1.75 m adult,
+# m = 1.65 kg, l = 0.174 m and I ≈ 0.074 kg·m². The paper's I = 1 kg·m² is about 13x that. Passive elbow
+# damping is about 0.2 N·m·s/rad (Bennett et al. 1992), a tenth of the paper's b = 2.
+
+# %%
+adult = anthropometry.elbow_patient(75.0, 1.75)
+print(f"75 kg, 1.75 m: m = {adult.mass:.3f} kg, l = {adult.length:.3f} m, I = {adult.inertia:.4f} kg·m², "
+      f"b = {adult.damping} N·m·s/rad; paper I / adult I = {1.0 / adult.inertia:.1f}x")
+
+# %% [markdown]
+# ## Tasks drawn per episode
+#
+# `EnvParams(task=tasks.family(name))` draws the episode's reference in `reset`, from the env's key: one compiled
+# step covers every family and every mixture (the weights are traced). Reaches are slowed to a peak
+# acceleration of 1 rad/s², which the paper's heavy arm can follow under ±5 N·m.
+
+# %%
+env = ElbowEnv()
+t = jnp.arange(301) * 0.02
+fig, axes = plt.subplots(1, 4, figsize=(15, 3), sharey=True)
+for ax, name in zip(axes, ["steps", "reaches", "sinusoids", "submovements"]):
+    p = EnvParams(task=tasks.family(name), population=patients.uniform(0.3))
+    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), 5), p)
+    theta_d = jax.vmap(lambda task: jax.vmap(task.evaluate)(t)[0])(states.task)
+    ax.plot(t, theta_d.T)
+    ax.set(title=name, xlabel="t (s)")
+axes[0].set_ylabel("θ_d (rad)")
+plt.show()
+
+# %% [markdown]
+# ## Train one controller over movements and patients
+#
+# The flags `--task mixed --patients 0.3 --obs rates` become env options through
+# `tasks.env_options_from_flags`; the observation adds ė, θ̇_d and θ̈_d so that a moving reference is
+# Markov. α = 10 asks for accuracy (with the paper's α = 1 the reward-optimal hold sits ~1e-3 rad off).
+
+# %%
+env_kw, changes = tasks.env_options_from_flags(task="mixed", patients="0.3", obs="rates")
+learner = agents.get("dqn")
+if FAST:
+    config = learner.config(hidden=(16, 16), n_episodes=4, steps_per_episode=300, buffer_size=500,
+                            learning_starts=100, env_options=tuple(env_kw.items()))
+else:
+    config = learner.config(n_episodes=300, env_options=tuple(env_kw.items()))
+hp = learner.make_hparams(config, alpha=10.0, **changes)
+train, _, _ = learner.make_train(config)
+state, history = jax.jit(train)(jax.random.key(0), hp)
+policy = learner.policy(state, config, which="best")
+print("episodes:", len(np.asarray(history["episode_return"])))
+
+# %% [markdown]
+# ## The held-out suite
+#
+# Every family on patients drawn with a seed no training uses; the learned row against PID, computed
+# torque (nominal model), LQR with feed-forward, computed torque with each patient's true model and the
+# oracle (open-loop trajectory optimization per patient, the lower bound; fewer episodes, it is costly).
+
+# %%
+n = 16 if FAST else 300
+out = Path(tempfile.mkdtemp(prefix="elbow_rehab_"))
+details = {}
+rows = rehab.suite({"learned": rehab.fixed(policy)}, n, base=hp.env, env=ElbowEnv(config.max_actions, **env_kw),
+                   n_oracle=2 if FAST else 16, oracle_iter=20 if FAST else 150, details=details)
+paths = rehab.write_outputs(out, rows, details)
+display(Markdown(rehab.format_table(rows)))
+display(Image(filename=str(paths["box"])))
+display(Image(filename=str(paths["tracking_reaches"])))
+
+# %% [markdown]
+# Where learned control wins or loses: compare the `learned` rows with `pid` and `computed_torque` per family.
+# The classical controllers know the reference's derivatives exactly and PID's integral removes the patient's
+# model error; a learned controller has to infer all of that from its observation.
+
+# %%
+for fam in rehab.SUITE_FAMILIES:
+    by = {r["controller"]: r["rms_after_2s_median"] for r in rows if r["family"] == fam}
+    verdict = "wins" if by["learned"] <= min(by["pid"], by["computed_torque"]) else "loses"
+    print(f"{fam:15s} learned {by['learned']:.3g} rad, PID {by['pid']:.3g}, CT {by['computed_torque']:.3g}: {verdict}")
+
+# %% [markdown]
+# ## Anthropometric patients
+#
+# The same suite on Winter's adults (50-100 kg, 1.5-1.95 m). Controllers tuned for the paper's 1 kg·m² arm
+# now drive an arm 13x lighter: gains that placed poles at 5 rad/s place them far faster, beyond what a
+# 0.02 s control period holds. Only the controllers that know the true model keep their accuracy.
+
+# %%
+anthro = patients.anthropometric_range()
+rows_a = rehab.suite({}, 8 if FAST else 300, population=anthro, families=("steps", "reaches"),
+                     n_oracle=0)
+display(Markdown(rehab.format_table(rows_a)))
