@@ -1,0 +1,128 @@
+"""Every registered learner on the two-joint arm (``env="arm"``), unchanged, with its sizes from the env.
+
+For each learner a tiny jitted run (2 episodes x 30 steps, small nets) must give a finite history, and its
+``policy(state, config)`` must act with (2,) torques inside the arm's bounds through
+``controllers.arm.arm_rollout``, and replay, step for step, the greedy evaluation episode the learner scored
+inside its own scan (``best.eval_return``). One learner must also learn a short joint-space reach: its greedy
+policy's discounted cost on held-out episodes must be below half the zero-torque policy's.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from elbow_jax import agents
+from elbow_jax.agents import evaluation
+from elbow_jax.arm_env import ArmEnv
+from elbow_jax.controllers import arm as arm_ctl
+
+N_EPISODES, STEPS = 2, 30
+N_PRODUCT = ArmEnv().num_actions  # the discrete learners' outputs: the env's product action set (5 x 5)
+
+REPLAY = dict(hidden=(16,), n_envs=2, buffer_size=128, batch_size=16, learning_starts=32)
+ON_POLICY = dict(hidden=(16,), n_envs=4, rollout_steps=10, n_epochs=1, n_minibatches=2)
+TINY = {
+    "dqn": dict(REPLAY, max_actions=N_PRODUCT),
+    "td3": REPLAY, "ddpg": REPLAY, "sac": REPLAY,
+    "ppo": dict(ON_POLICY, discrete=False),
+    "ppo-discrete": dict(ON_POLICY, discrete=True, max_actions=N_PRODUCT),
+    "pqn": dict(ON_POLICY, max_actions=N_PRODUCT),
+}
+# Learners that read ``EnvParams.n_actions`` (a prefix count, the elbow's masking) instead of
+# ``env.valid_action_mask(params)``: the arm's params have per-joint ``n_levels`` and a product mask.
+NEEDS_MASK = {"pqn": "elbow_jax/agents/pqn.py reads hp.env.n_actions (stagger, rollout, targets, greedy policy)",
+              "ppo-discrete": "elbow_jax/agents/ppo.py's discrete head reads hp.env.n_actions"}
+
+
+def _cases():
+    out = []
+    for name in agents.names():
+        for case in (name, f"{name}-discrete"):
+            if case not in TINY:
+                continue
+            marks = [pytest.mark.xfail(raises=AttributeError, strict=True, reason=NEEDS_MASK[case])] \
+                if case in NEEDS_MASK else []
+            out.append(pytest.param(case, marks=marks, id=case))
+    return out
+
+
+def test_every_registered_learner_has_an_arm_case():
+    assert set(agents.names()) <= set(TINY), sorted(set(agents.names()) - set(TINY))
+
+
+def _tiny(case):
+    learner = agents.get(case.removesuffix("-discrete"))
+    config = learner.config(env="arm", n_episodes=N_EPISODES, steps_per_episode=STEPS, eval_every=1, **TINY[case])
+    return learner, config, learner.make_hparams(config)
+
+
+@pytest.mark.parametrize("case", _cases())
+def test_learner_runs_on_the_arm_with_sizes_from_the_env(case):
+    learner, config, hp = _tiny(case)
+    env = ArmEnv()  # reset and torque bounds do not depend on the action mode
+    assert env.obs_shape == (8,) and env.action_dim == 2
+    assert type(hp.env).__name__ == "ArmEnvParams" and int(hp.env.max_steps_in_episode) == STEPS
+
+    ts, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(0), hp)
+    hist = jax.device_get(hist)
+    for k in ("episode_return", "mste", "eval_return", "eval_mste"):
+        v = np.asarray(hist[k])
+        assert v.shape == (N_EPISODES,), (k, v.shape)
+        assert np.all(np.isfinite(v)), (k, v)  # eval_every=1: every episode is evaluated
+    assert np.all(np.asarray(hist["episode_return"]) < 0) and np.all(np.asarray(hist["mste"]) > 0)
+    for k, v in hist.items():  # the learner's own entries: finite or NaN (NaN before learning starts)
+        assert not np.any(np.isinf(np.asarray(v, np.float64))), k
+
+    low, high = (np.asarray(b) for b in env.torque_bounds(hp.env))
+    np.testing.assert_allclose(high, [30.0, 15.0])
+    policy = learner.policy(ts, config)
+    k_reset, _ = jax.random.split(jax.random.PRNGKey(evaluation.EVAL_SEED))
+
+    @jax.jit
+    def replay_eval():
+        traj = arm_ctl.arm_rollout(policy, hp.env, k_reset, STEPS)
+        obs0, state0 = env.reset(k_reset, hp.env)
+        raw, _ = policy.act(policy.init(hp.env), obs0, state0, hp.env)  # before arm_rollout's clip
+        return traj, raw
+
+    traj, raw = jax.device_get(replay_eval())
+    assert raw.shape == (2,) and np.all(raw >= low - 1e-4) and np.all(raw <= high + 1e-4), raw
+    assert traj["torque"].shape == (STEPS, 2) and np.all(np.isfinite(traj["torque"]))
+    np.testing.assert_allclose(traj["torque"][0], raw, rtol=1e-6, atol=1e-6)
+    # The policy is the learner's greedy one: it replays the episode that scored best.eval_return.
+    best = jax.device_get(ts.best)
+    assert int(best.episode) in range(N_EPISODES)
+    np.testing.assert_allclose(traj["reward"].sum(), float(best.eval_return), rtol=2e-4)
+    np.testing.assert_allclose(float(best.eval_return), np.nanmax(hist["eval_return"]), rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- it learns a reach
+
+LEARN_NAME = "ppo"
+LEARN_STEPS = 50  # a 0.5 s joint-space reach (dt 0.01 s), default subject
+LEARN_CONFIG = dict(hidden=(32, 32), n_envs=64, rollout_steps=25, n_epochs=4, n_minibatches=4, n_episodes=40,
+                    steps_per_episode=LEARN_STEPS, discrete=False, eval_every=10)
+LEARN_HP = dict(lr=3e-3, gamma=0.95, ent_coef=0.0, init_log_std=1.0)
+HELD_OUT = 16
+
+
+def test_a_learner_beats_zero_torque_on_a_short_joint_reach():
+    learner = agents.get(LEARN_NAME)
+    config = learner.config(env="arm", **LEARN_CONFIG)
+    hp = learner.make_hparams(config, task=0, **LEARN_HP)
+    ts, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(0), hp)
+    policy = learner.policy(ts, config)
+    zero = arm_ctl.open_loop(jnp.zeros((LEARN_STEPS, 2)))
+    keys = jax.random.split(jax.random.PRNGKey(2024), HELD_OUT)  # episodes the learner never trained on
+
+    @jax.jit
+    def cost(keys):
+        run = lambda pol, k: arm_ctl.arm_metrics(arm_ctl.arm_rollout(pol, hp.env, k), float(hp.gamma))
+        return (jax.vmap(lambda k: run(policy, k)["discounted_cost"])(keys),
+                jax.vmap(lambda k: run(zero, k)["discounted_cost"])(keys))
+
+    learned, hold = (np.asarray(c) for c in cost(keys))
+    assert np.all(hold > 0)
+    assert np.median(learned / hold) < 0.5, (np.median(learned / hold), learned, hold)
+    assert np.mean(learned) < 0.5 * np.mean(hold), (learned.mean(), hold.mean())
