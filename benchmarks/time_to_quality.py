@@ -123,13 +123,13 @@ def ours_worker(label: str, seeds: int, quick: bool) -> dict:
     out = {"label": label, "learner": name, "family": family(learner, config), "config": repr(config),
            "compile_s": compile_s, "rows": n_rows, "env_steps_per_row": per_row, "warmup_env_steps": warm,
            "env_steps": n_rows * per_row + warm, "wall_s": [], "cpu_s": [], "init_s": [], "eval_rows": None,
-           "eval_mste": [], "eval_wall_s": [], "final_mste": [], "best_mste": []}
+           "eval_mste": [], "eval_wall_s": [], "eval_cpu_s": [], "final_mste": [], "best_mste": []}
     for seed in range(seeds):
         key = jax.random.PRNGKey(seed)
         t0 = time.perf_counter()
         state = jax.block_until_ready(init_c(key, hp))
         out["init_s"].append(time.perf_counter() - t0)
-        wall, cpu, ev, ev_t = 0.0, 0.0, [], []
+        wall, cpu, ev, ev_t, ev_c = 0.0, 0.0, [], [], []
         first = 0
         for c in range(n_full + (1 if tail else 0)):
             n = chunk if c < n_full else tail
@@ -142,12 +142,14 @@ def ours_worker(label: str, seeds: int, quick: bool) -> dict:
             for j in np.where(~np.isnan(e))[0]:
                 ev.append((first + int(j), float(e[j])))
                 ev_t.append(wall)
+                ev_c.append(cpu)
             first += n
         out["wall_s"].append(wall)
         out["cpu_s"].append(cpu)
         out["eval_rows"] = [r for r, _ in ev]
         out["eval_mste"].append([m for _, m in ev])
         out["eval_wall_s"].append(ev_t)
+        out["eval_cpu_s"].append(ev_c)
         out["final_mste"].append(ev[-1][1])
         out["best_mste"].append(float(state.best.eval_mste))
         log(f"{label} seed {seed}: {wall:.2f} s, final greedy MSTE {ev[-1][1]:.4f}")
@@ -355,18 +357,20 @@ def summarize(res) -> list[dict]:
     for r in res["ours"]:
         ys = yardstick_of(res, r["family"])
         target = ys * (1 + tol)
-        steps, secs = [], []
-        for mstes, walls in zip(r["eval_mste"], r["eval_wall_s"]):
+        steps, secs, cpus = [], [], []
+        for mstes, walls, cs in zip(r["eval_mste"], r["eval_wall_s"], r["eval_cpu_s"]):
             j = reach_and_keep(r["eval_rows"], mstes, target)
             steps.append(None if j is None else (r["eval_rows"][j] + 1) * r["env_steps_per_row"] + r["warmup_env_steps"])
             secs.append(None if j is None else walls[j])
+            cpus.append(None if j is None else cs[j])
         out.append({"label": r["label"], "family": r["family"], "yardstick": ys, "target": target,
                     "wall": _median(r["wall_s"]), "cpu": _median(r["cpu_s"]), "compile": r["compile_s"],
                     "env_steps": r["env_steps"], "reached": sum(s is not None for s in steps), "seeds": len(steps),
                     # medians over all seeds, a seed that never gets there counting as infinitely late
                     "steps_to": _finite(_median([math.inf if s is None else s for s in steps])),
                     "secs_to": _finite(_median([math.inf if s is None else s for s in secs])),
-                    "steps_all": steps, "secs_all": secs,
+                    "cpu_to": _finite(_median([math.inf if s is None else s for s in cpus])),
+                    "steps_all": steps, "secs_all": secs, "cpus_all": cpus,
                     "final": _median(r["final_mste"]), "best": _median(r["best_mste"]),
                     "finals": r["final_mste"], "load": r.get("load_after")})
     return out
@@ -387,14 +391,15 @@ def render(res) -> str:
              "(`configure_cpu(single_run=True)`), seeds one after another. Env steps count every env's transitions "
              "(PPO/PQN: plus the stagger warm-up).", "",
              "| learner | env steps (total) | train wall (s) | train CPU (s) | compile (s) | seeds reaching and keeping | "
-             "env steps to reach and keep (median) | seconds to reach and keep (median) | final greedy MSTE (median) | "
-             "load after |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "env steps to reach and keep (median) | wall s to reach and keep (median) | CPU s to reach and keep (median) | "
+             "final greedy MSTE (median) | load after |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     summ = summarize(res)
     for s in summ:
         to = "-" if s["steps_to"] is None else f"{s['steps_to']:,.0f}"
         sec = "-" if s["secs_to"] is None else f"{s['secs_to']:.2f}"
+        cpu = "-" if s["cpu_to"] is None else f"{s['cpu_to']:.2f}"
         lines.append(f"| {s['label']} | {s['env_steps']:,} | {s['wall']:.2f} | {s['cpu']:.2f} | {s['compile']:.1f} | "
-                     f"{s['reached']}/{s['seeds']} | {to} | {sec} | {s['final']:.4f} | {s['load']:.1f} |")
+                     f"{s['reached']}/{s['seeds']} | {to} | {sec} | {cpu} | {s['final']:.4f} | {s['load']:.1f} |")
     lines.append("")
     lines.append("Per seed (seconds to reach and keep; '-' never): " + "; ".join(
         f"{s['label']}: " + ", ".join("-" if x is None else f"{x:.2f}" for x in s["secs_all"]) for s in summ))
@@ -436,10 +441,12 @@ def targets(res, summ) -> list[str]:
         if s is None:
             continue
         ok = s["secs_to"] is not None and s["secs_to"] <= 2.0
-        secs = "-" if s["secs_to"] is None else f"{s['secs_to']:.2f} s"
+        secs = "-" if s["secs_to"] is None else f"{s['secs_to']:.2f} s wall"
+        cpu = "" if s["cpu_to"] is None else f" ({s['cpu_to']:.2f} s CPU)"
         out.append(f"{label}: reach and keep within {res['tolerance']:.0%} of {s['yardstick']:.4f} in <= 2 s of training "
-                   f"(median of {s['seeds']}): {s['reached']}/{s['seeds']} seeds, median {secs}: "
-                   f"{'met' if ok else 'NOT met'}")
+                   f"(median of {s['seeds']}): {s['reached']}/{s['seeds']} seeds, median {secs}{cpu}: "
+                   f"{'met' if ok else 'NOT met'} on wall time"
+                   + ("" if s["cpu_to"] is None else f", {'met' if s['cpu_to'] <= 2.0 else 'NOT met'} on CPU time"))
     peers = res.get("peers") or {}
     for name, mine_label, factor in (("sb3 ppo", "PPO discrete", 10.0), ("rejax ppo", "PPO discrete", 2.0),
                                      ("rejax pqn", "PQN", 2.0)):

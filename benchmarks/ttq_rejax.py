@@ -23,6 +23,8 @@ class RejaxElbow:
         self.env = env
 
     def __getattr__(self, name):
+        if name == "env":  # not set yet (rejax deep-copies its config, env included)
+            raise AttributeError(name)
         return getattr(self.env, name)
 
     def step(self, key, state, action, params):

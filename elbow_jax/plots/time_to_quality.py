@@ -22,46 +22,57 @@ import numpy as np
 from elbow_jax.plots import save_png
 
 
-def plot_time_to_quality(res: dict, path, y_max: float = 1.0):
-    """Draw the figure of ``res`` and write it to ``path`` (PNG, atomically); returns the path."""
+def plot_time_to_quality(res: dict, path, y_range=(None, 0.3)):
+    """Draw the figure of ``res`` and write it to ``path`` (PNG, atomically); returns the path.
+
+    Two panels: greedy MSTE against training wall-clock seconds, and against
+    process CPU seconds (the steadier measure on a shared machine).
+    """
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5.5))
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for i, r in enumerate(res["ours"]):
-        t = np.median(np.asarray(r["eval_wall_s"]), 0)
-        m = np.asarray(r["eval_mste"])
-        c = colors[i % len(colors)]
-        ax.plot(t, np.median(m, 0), color=c, lw=1.8, label=f"{r['label']} ({len(m)} seeds)")
-        ax.fill_between(t, m.min(0), m.max(0), color=c, alpha=0.15, lw=0)
-    k = len(res["ours"])
-    for j, (name, p) in enumerate((res.get("peers") or {}).items()):
-        c = colors[(k + j) % len(colors)]
-        if isinstance(p, dict) and "eval_mste" in p:
-            m = np.asarray(p["eval_mste"])
-            steps = np.asarray(p["eval_env_steps"], float)
-            t = np.median(p["wall_s"]) * steps / steps[-1]
-            ax.plot(t, np.median(m, 0), color=c, lw=1.4, ls="-.", label=f"{name} ({len(m)} seeds)")
-            ax.fill_between(t, m.min(0), m.max(0), color=c, alpha=0.10, lw=0)
-        elif isinstance(p, list) and p:
-            ax.scatter([x["wall_s"] for x in p], [x["mste"] for x in p], color=c, marker="x", s=50, zorder=5,
-                       label=f"{name} (final, {len(p)} seeds)")
+    fig, axes = plt.subplots(1, 2, figsize=(13, 5.5), sharey=True)
+    colors = list(plt.get_cmap("tab10").colors) + ["#222222", "#8c564b80"]
     ys, tol = res["yardsticks"], res.get("tolerance", 0.02)
-    for value, text in ((ys["vi"]["1,11"], "value iteration (11 levels)"), (ys["trajopt"], "trajopt (continuous)")):
-        ax.axhline(value, color="k", lw=0.8, ls="--")
-        ax.axhline(value * (1 + tol), color="k", lw=0.6, ls=":")
-        ax.text(0.01, value * 0.985, text, fontsize=7, va="top", transform=ax.get_yaxis_transform())
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlim(left=1e-2)
-    ax.set_ylim(ys["trajopt"] * 0.9, y_max)
-    ax.set_xlabel("training wall-clock time (s, compile apart)")
-    ax.set_ylabel("greedy MSTE from rest (rad²)")
+    for ax, clock in zip(axes, ("wall", "cpu")):
+        for i, r in enumerate(res["ours"]):
+            key = "eval_wall_s" if clock == "wall" else "eval_cpu_s"
+            if key not in r:
+                continue
+            t = np.median(np.asarray(r[key]), 0)
+            m = np.asarray(r["eval_mste"])
+            c = colors[i % len(colors)]
+            ax.plot(t, np.median(m, 0), color=c, lw=1.8, label=f"{r['label']} ({len(m)} seeds)")
+            ax.fill_between(t, m.min(0), m.max(0), color=c, alpha=0.15, lw=0)
+        k = len(res["ours"])
+        for j, (name, p) in enumerate((res.get("peers") or {}).items()):
+            c = colors[(k + j) % len(colors)]
+            if isinstance(p, dict) and "eval_mste" in p:
+                m = np.asarray(p["eval_mste"])
+                steps = np.asarray(p["eval_env_steps"], float)
+                total = np.median(p["wall_s"] if clock == "wall" else p["cpu_s"])
+                t = total * steps / steps[-1]
+                ax.plot(t, np.median(m, 0), color=c, lw=1.4, ls="-.", label=f"{name} ({len(m)} seeds, time spread evenly)")
+                ax.fill_between(t, m.min(0), m.max(0), color=c, alpha=0.10, lw=0)
+            elif isinstance(p, list) and p:
+                ax.scatter([x["wall_s" if clock == "wall" else "cpu_s"] for x in p], [x["mste"] for x in p], color=c,
+                           marker="x", s=60, zorder=5, label=f"{name} (at the end, {len(p)} seed(s))")
+        for value, text, va in ((ys["vi"]["1,11"], "value iteration, 11 levels", "bottom"),
+                                (ys["trajopt"], "trajopt, continuous", "top")):
+            ax.axhline(value, color="k", lw=0.8, ls="--")
+            ax.axhline(value * (1 + tol), color="k", lw=0.5, ls=":")
+            ax.text(0.99, value, text, fontsize=7, ha="right", va=va, transform=ax.get_yaxis_transform())
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_ylim(y_range[0] or min(ys["trajopt"], ys["vi"]["1,11"]) * 0.93, y_range[1])
+        ax.set_xlabel("training wall-clock time (s, compile apart)" if clock == "wall"
+                      else "training process CPU time (s, compile apart)")
+        ax.grid(True, which="both", alpha=0.25)
+    axes[0].set_ylabel("greedy MSTE from rest (rad²)")
+    axes[1].legend(fontsize=7, loc="upper right")
     m = res["machine"]
-    ax.set_title(f"Time to quality: median over seeds, band min-max ({m['usable_cores']} cores, "
-                 f"load {m['load_avg_1_5_15'][0] if m['load_avg_1_5_15'] else '?'} at start)", fontsize=10)
-    ax.grid(True, which="both", alpha=0.25)
-    ax.legend(fontsize=7, loc="upper right", ncol=2)
+    load = m["load_avg_1_5_15"][0] if m["load_avg_1_5_15"] else "?"
+    fig.suptitle(f"Time to quality: in-scan greedy MSTE, median over seeds, band min-max; dotted: +{tol:.0%} "
+                 f"({m['usable_cores']} cores, load average {load} at start)", fontsize=10)
     fig.tight_layout()
     return save_png(fig, path)
 
