@@ -243,7 +243,7 @@ def test_help_states_the_library_defaults():
     special = {"π/4": np.pi / 4, "off": False, "on": True, "n_actions": None}
     checked = 0
     for action in parser._actions:
-        if not action.help or action.dest in ("polyak", "seed", "agent", "max_actions"):
+        if not action.help or action.dest in ("polyak", "seed", "agent", "env", "max_actions", *train_cli.TASK_FLAGS):
             continue
         found = re.findall(r"\[([^\]]*)\]$", action.help)
         if not found:
@@ -306,3 +306,49 @@ def test_a_run_folder_from_before_the_registry_still_loads(tmp_path, full_run):
     np.testing.assert_allclose(float(m["mste"]), final["mste"], rtol=1e-5)
     status = train_cli.main(["--resume", str(old)])
     assert status == 2
+
+
+# --------------------------------------------------------------------------- other learners and the arm
+
+def _tiny_for(agent):
+    from elbow_jax import agents
+
+    if agent not in agents.names():
+        pytest.skip(f"{agent} not in the registry")
+    flags = ["--agent", agent, "--episodes", "4", "--steps", "20", "--hidden", "16,16", "--chunk-episodes", "2",
+             "--dt", "0.05", "--seed", "1", "--eval-every", "2", "--no-compare"]
+    names = {a.dest for a in train_cli.build_parser()._actions}
+    for flag, value in (("buffer_size", "64"), ("batch_size", "16"), ("learning_starts", "16")):
+        if flag in names and flag in train_cli.library_defaults(agent):
+            flags += ["--" + flag.replace("_", "-"), value]
+    return flags
+
+
+def test_a_continuous_learner_resumes_to_the_same_run_and_loads(tmp_path, cli_env):
+    """SAC through the same front end: run folder, resume equality, load_policy, a continuous torque."""
+    tiny = _tiny_for("sac")
+    full, stopped = tmp_path / "sac", tmp_path / "sac_stopped"
+    proc = _train([*tiny, "--out", str(full), "--no-plots"], cli_env, tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    proc = _train([*tiny, "--out", str(stopped), "--no-plots", "--stop-after", "2"], cli_env, tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    proc = _train(["--resume", str(stopped), "--no-plots"], cli_env, tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    _assert_same_result(full, stopped)
+    assert json.loads((full / io.CONFIG_FILE).read_text())["learner"] == "sac"
+    policy, params = io.load_policy(full)
+    traj, _ = jax.jit(lambda k: evaluate.evaluate(policy, params, k))(jax.random.PRNGKey(0))
+    tau = np.asarray(traj["torque"])
+    assert np.all(np.abs(tau) <= 5.0) and len(np.unique(np.round(tau, 4))) > 3  # not a few levels
+
+
+def test_the_arm_trains_through_train_py(tmp_path, cli_env):
+    out = tmp_path / "arm"
+    tiny = [a for a in _tiny_for("dqn") if a not in ("--dt", "0.05")]
+    proc = _train([*tiny, "--env", "arm", "--arm-levels", "3", "--out", str(out)], cli_env, tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    cfg = json.loads((out / io.CONFIG_FILE).read_text())
+    assert cfg["learner_config"]["env"] == "arm" and cfg["learner_config"]["max_actions"] == 9
+    assert (out / "arm_strobe.png").read_bytes().startswith(PNG_MAGIC)
+    metrics = json.loads((out / io.METRICS_FILE).read_text())
+    assert metrics["mste"] > 0 and np.isfinite(metrics["discounted_cost"])
