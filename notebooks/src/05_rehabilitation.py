@@ -86,10 +86,13 @@ print("episodes:", len(np.asarray(history["episode_return"])))
 
 # %%
 n = 16 if FAST else 300
+families = ("reaches", "paper") if FAST else rehab.SUITE_FAMILIES  # FAST: fewer compiles, same story
+builtins = ("pid", "computed_torque", "computed_torque_true", "oracle") if FAST else rehab.BUILTIN
 out = Path(tempfile.mkdtemp(prefix="elbow_rehab_"))
 details = {}
 rows = rehab.suite({"learned": rehab.fixed(policy)}, n, base=hp.env, env=ElbowEnv(config.max_actions, **env_kw),
-                   n_oracle=2 if FAST else 16, oracle_iter=20 if FAST else 150, details=details)
+                   families=families, builtins=builtins, n_oracle=2 if FAST else 16,
+                   oracle_iter=20 if FAST else 150, details=details)
 paths = rehab.write_outputs(out, rows, details)
 display(Markdown(rehab.format_table(rows)))
 display(Image(filename=str(paths["box"])))
@@ -101,7 +104,7 @@ display(Image(filename=str(paths["tracking_reaches"])))
 # model error; a learned controller has to infer all of that from its observation.
 
 # %%
-for fam in rehab.SUITE_FAMILIES:
+for fam in families:
     by = {r["controller"]: r["rms_after_2s_median"] for r in rows if r["family"] == fam}
     verdict = "wins" if by["learned"] <= min(by["pid"], by["computed_torque"]) else "loses"
     print(f"{fam:15s} learned {by['learned']:.3g} rad, PID {by['pid']:.3g}, CT {by['computed_torque']:.3g}: {verdict}")
@@ -115,6 +118,6 @@ for fam in rehab.SUITE_FAMILIES:
 
 # %%
 anthro = patients.anthropometric_range()
-rows_a = rehab.suite({}, 8 if FAST else 300, population=anthro, families=("steps", "reaches"),
-                     n_oracle=0)
+rows_a = rehab.suite({}, 8 if FAST else 300, population=anthro, families=("steps",) if FAST else ("steps", "reaches"),
+                     builtins=("pid", "computed_torque", "computed_torque_true"), n_oracle=0)
 display(Markdown(rehab.format_table(rows_a)))
