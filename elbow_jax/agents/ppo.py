@@ -113,6 +113,7 @@ class PPOConfig:
     stagger: bool = True
     eval_every: int = 10
     env: str = "elbow"
+    env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
     def validate(self) -> "PPOConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -296,7 +297,7 @@ class Transition(NamedTuple):
 
 
 def make_env(config: PPOConfig):
-    return common.make_env(config.env, not config.discrete, config.max_actions)
+    return common.make_env(config.env, not config.discrete, config.max_actions, config.env_options)
 
 
 def networks(config: PPOConfig):

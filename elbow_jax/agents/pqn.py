@@ -92,6 +92,7 @@ class PQNConfig:
     stagger: bool = True
     eval_every: int = 10
     env: str = "elbow"
+    env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
     def validate(self) -> "PQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -210,7 +211,7 @@ def make_network(config: PQNConfig) -> networks.MLP:
 
 
 def make_env(config: PQNConfig):
-    return common.make_env(config.env, False, config.max_actions)
+    return common.make_env(config.env, False, config.max_actions, config.env_options)
 
 
 def make_optimizer():
