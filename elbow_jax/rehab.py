@@ -50,6 +50,7 @@ from elbow_jax.optim import lbfgs_minimize
 SUITE_SEED = 911_2027  # held out: no training or sweep in elbow_jax uses it
 SUCCESS_RAD = 0.175
 WINDOW_S = 2.0
+SUITE_EPISODE_S = 6.0  # episode length of a run folder's policy in the suite (the paper's 300 x 0.02 s)
 SUITE_FAMILIES = ("steps", "reaches", "sinusoids", "recorded_style", "paper")
 METRICS = ("rms_after_2s", "max_error", "sum_abs_dtau", "sum_abs_tau")
 BUILTIN = ("pid", "computed_torque", "lqr_ff", "computed_torque_true", "oracle")
@@ -284,6 +285,7 @@ def main(argv=None) -> int:
     ap.add_argument("--population", default="0.3", help="patients: SPREAD, lognormal:SIGMA, anthro[...] [0.3]")
     ap.add_argument("--oracle", default="32", help="episodes per family for the trajopt oracle (0: none) [32]")
     ap.add_argument("--quantize", action="store_true", help="classical controllers on the run's torque levels")
+    ap.add_argument("--which", choices=("best", "final"), default="best", help="the run's parameters [best]")
     ap.add_argument("--out", default="runs/rehab", help="output folder [runs/rehab]")
     args = ap.parse_args(argv)
     try:
@@ -301,7 +303,7 @@ def main(argv=None) -> int:
             raise ValueError("--population must describe a population (0 is the nominal patient only)")
         policies, base, env = {}, EnvParams(), ElbowEnv()
         if args.run is not None:
-            policies, base, env = _load_run(args.run)
+            policies, base, env = _load_run(args.run, args.which)
     except ValueError as err:
         print(f"rehab: {err}", file=sys.stderr)
         return 2
@@ -316,21 +318,22 @@ def main(argv=None) -> int:
     return 0
 
 
-def _load_run(run_dir):
-    """``({"learned": factory}, base EnvParams, env)`` of a run folder (``ValueError`` if unusable)."""
-    from elbow_jax import io
+def _load_run(run_dir, which: str = "best"):
+    """``({name: factory}, base EnvParams, env)`` of a run folder (``ValueError`` if unusable).
 
-    loader = getattr(io, "load_policy", None)
-    if loader is None:  # before the learner registry
-        from elbow_jax.evaluate import load_policy as loader  # noqa: N813
-        policy, params = loader(run_dir)
-    else:
-        policy, params = loader(run_dir, which="best")
-    env_options = {}
-    record = io.read_config(run_dir)
-    env_options.update(record.get("env_options") or {})
-    env = ElbowEnv(params.max_actions, **{k: v for k, v in env_options.items() if k != "max_actions"})
-    return {"learned": fixed(policy)}, params, env
+    The env carries the run's observation options (``Config.env_options``), so a policy trained
+    on ``--obs rates`` or with a delay sees what it was trained on.
+    """
+    from elbow_jax import io
+    from elbow_jax.agents.common import rollout_env
+
+    run = io.load_run(run_dir, which)
+    if run.config.env != "elbow":
+        raise ValueError(f"the rehabilitation suite is for the elbow; {run_dir} was trained on {run.config.env!r}")
+    policy = run.agent.policy_from_saved(run.params, run.config)
+    base = run.hparams.env  # the suite's episodes are the paper's 6 s, whatever the training horizon
+    base = base.replace(max_steps_in_episode=int(round(SUITE_EPISODE_S / float(base.dt))))
+    return {run.agent.name: fixed(policy)}, base, rollout_env(run.config)
 
 
 if __name__ == "__main__":
