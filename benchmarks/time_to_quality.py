@@ -514,6 +514,7 @@ def main(argv=None) -> int:
     parser.add_argument("--tolerance", type=float, default=0.02)
     parser.add_argument("--sweep", action="store_true", help="measure the README sweep target with PQN instead")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--from-json", type=Path, default=None, help="re-render the table and figure of a saved run")
     parser.add_argument("--worker", choices=["ours", "yardsticks", "rejax", "sb3", "sweep"], help=argparse.SUPPRESS)
     parser.add_argument("--label", help=argparse.SUPPRESS)
     parser.add_argument("--algo", help=argparse.SUPPRESS)
@@ -532,6 +533,8 @@ def main(argv=None) -> int:
         emit_json(sb3_worker(args.seed, args.quick))
     elif args.worker == "sweep":
         emit_json(sweep_worker(args.quick))
+    elif args.from_json is not None:
+        write_outputs(json.loads(args.from_json.read_text()), args.out or RESULTS_DIR / "time_to_quality.md")
     elif args.sweep:
         from elbow_jax.io import write_text_atomic
 
