@@ -17,8 +17,9 @@ cost (γ = 0.99) of one episode, ``controllers.arm.arm_metrics``.
   gravity compensation, discounted LQR about the target.
 - Learners (SAC, TD3, PPO with the continuous head): one jitted ``train``; compile time apart
   (``lower().compile()``); training wall time and the process's CPU time (one XLA thread,
-  ``PJRT_NPROC=1``: the CPU time is what the run takes on one idle core). The best learner of
-  seed 0 is rerun with ``--seeds`` seeds.
+  ``PJRT_NPROC=1``: the CPU time is what the run takes on one idle core). The first learner
+  of ``--learners`` (PPO, the fastest to learn in a first look) runs ``--seeds`` seeds (one compile
+  for all: the compile column is ~0 after the first), the others one.
 
     python benchmarks/arm_learning.py               # all of it (long under load)
     python benchmarks/arm_learning.py --quick       # small budgets, to check it runs
@@ -47,14 +48,14 @@ TASK = dict(task=0, random_subject=True, body_mass_range=(50.0, 100.0), height_r
 
 # Settings per learner (the env fields come from TASK; the horizon is steps_per_episode = 200).
 LEARNERS = {
-    "ppo": (dict(hidden=(64, 64), discrete=False, n_envs=256, rollout_steps=20, n_epochs=4, n_minibatches=4,
-                 n_episodes=200, steps_per_episode=200, eval_every=10),
+    "ppo": (dict(hidden=(64, 64), discrete=False, n_envs=512, rollout_steps=20, n_epochs=4, n_minibatches=8,
+                 n_episodes=300, steps_per_episode=200, eval_every=50),
             dict(lr=1e-3, gamma=0.99, gae_lambda=0.95, ent_coef=0.0, init_log_std=0.0)),
-    "sac": (dict(hidden=(64, 64), n_envs=8, buffer_size=200_000, batch_size=128, learning_starts=2_000,
-                 n_episodes=100, steps_per_episode=200, eval_every=10),
+    "sac": (dict(hidden=(64, 64), n_envs=16, buffer_size=200_000, batch_size=128, learning_starts=2_000,
+                 n_episodes=150, steps_per_episode=200, eval_every=10),
             dict(lr=1e-3, gamma=0.99, tau=0.005)),
-    "td3": (dict(hidden=(64, 64), n_envs=8, buffer_size=200_000, batch_size=128, learning_starts=2_000,
-                 n_episodes=100, steps_per_episode=200, eval_every=10),
+    "td3": (dict(hidden=(64, 64), n_envs=16, buffer_size=200_000, batch_size=128, learning_starts=2_000,
+                 n_episodes=150, steps_per_episode=200, eval_every=10),
             dict(lr_actor=1e-3, lr_critic=1e-3, gamma=0.99, tau=0.005, expl_noise=0.2, expl_noise_decay=0.98)),
 }
 QUICK_EPISODES = {"ppo": 10, "sac": 4, "td3": 4}
@@ -102,6 +103,9 @@ def oracle_costs(params, keys, n_iter: int, chunk: int = 16):
     return np.concatenate(out), time.perf_counter() - t0
 
 
+_COMPILED = {}
+
+
 def train_one(name, cfg_kw, hp_kw, seed):
     """Train ``name`` once; ``(train_state, config, hparams, compile_s, wall_s, cpu_s)``."""
     import jax
@@ -113,7 +117,10 @@ def train_one(name, cfg_kw, hp_kw, seed):
     hp = learner.make_hparams(config, **hp_kw, **TASK)
     key = jax.random.PRNGKey(seed)
     t = time.perf_counter()
-    compiled = jax.jit(learner.make_train(config)[0]).lower(key, hp).compile()
+    cache_key = (name, config)
+    if cache_key not in _COMPILED:  # one compile per learner: seeds are an argument
+        _COMPILED[cache_key] = jax.jit(learner.make_train(config)[0]).lower(key, hp).compile()
+    compiled = _COMPILED[cache_key]
     compile_s = time.perf_counter() - t
     t, c = time.perf_counter(), time.process_time()
     ts, hist = compiled(key, hp)
@@ -140,10 +147,10 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small budgets and few episodes")
     ap.add_argument("--episodes", type=int, default=1000, help="held-out episodes [1000]")
-    ap.add_argument("--oracle-episodes", type=int, default=128, help="held-out episodes with the oracle [128]")
+    ap.add_argument("--oracle-episodes", type=int, default=64, help="held-out episodes with the oracle [64]")
     ap.add_argument("--oracle-iters", type=int, default=100, help="trajopt L-BFGS iterations [100]")
     ap.add_argument("--learners", default="ppo,sac,td3")
-    ap.add_argument("--seeds", type=int, default=5, help="seeds of the winner [5]")
+    ap.add_argument("--seeds", type=int, default=3, help="seeds of the first learner [3]")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
     if args.quick:
@@ -171,30 +178,33 @@ def main(argv=None) -> int:
         print(f"{k}: ratio median/p95 {ratio_stats(c, oracle)}", flush=True)
 
     runs = []  # (name, seed, which, costs, compile_s, wall_s, cpu_s, load)
-    for name in args.learners.split(","):
+    names = args.learners.split(",")
+    plan = [(names[0], seed) for seed in range(args.seeds)] + [(n, 0) for n in names[1:]]
+    for name, seed in plan:  # the first learner (PPO, the expected winner: fastest in a first look) gets every seed
         cfg_kw, hp_kw = LEARNERS[name]
         if args.quick:
             cfg_kw = {**cfg_kw, "n_episodes": QUICK_EPISODES[name]}
-        learner, ts, config, hp, hist, comp, wall, cpu = train_one(name, cfg_kw, hp_kw, 0)
+        learner, ts, config, hp, hist, comp, wall, cpu = train_one(name, cfg_kw, hp_kw, seed)
         which, c = evaluate_run(learner, ts, config, hp.env, val_keys, keys)
-        runs.append((name, 0, which, c, comp, wall, cpu, load()))
-        print(f"{name} seed 0: compile {comp:.0f} s, train {wall:.0f} s wall / {cpu:.0f} s CPU, {which}: "
+        runs.append((name, seed, which, c, comp, wall, cpu, load()))
+        print(f"{name} seed {seed}: compile {comp:.0f} s, train {wall:.0f} s wall / {cpu:.0f} s CPU, {which}: "
               f"ratio median/p95 {ratio_stats(c, oracle)}; {runs[-1][-1]}", flush=True)
-    winner = min((r for r in runs), key=lambda r: ratio_stats(r[3], oracle)[0])[0]
-    for seed in range(1, args.seeds):
-        cfg_kw, hp_kw = LEARNERS[winner]
-        if args.quick:
-            cfg_kw = {**cfg_kw, "n_episodes": QUICK_EPISODES[winner]}
-        learner, ts, config, hp, hist, comp, wall, cpu = train_one(winner, cfg_kw, hp_kw, seed)
-        which, c = evaluate_run(learner, ts, config, hp.env, val_keys, keys)
-        runs.append((winner, seed, which, c, comp, wall, cpu, load()))
-        print(f"{winner} seed {seed}: train {wall:.0f} s wall / {cpu:.0f} s CPU, {which}: "
-              f"ratio median/p95 {ratio_stats(c, oracle)}", flush=True)
+        partial = report(args, params, oracle, oracle_s, load_oracle, base, zero, runs, winner_of(runs, oracle))
+        io.write_text_atomic(args.out, partial)  # a partial table survives an interrupted run
+    winner = winner_of(runs, oracle)
 
     text = report(args, params, oracle, oracle_s, load_oracle, base, zero, runs, winner)
     io.write_text_atomic(args.out, text)
     print(text)
     return 0
+
+
+def winner_of(runs, oracle):
+    """The learner with the lowest median ratio over its seeds' medians."""
+    by = {}
+    for r in runs:
+        by.setdefault(r[0], []).append(ratio_stats(r[3], oracle)[0])
+    return min(by, key=lambda n: float(np.median(by[n])))
 
 
 def report(args, params, oracle, oracle_s, load_oracle, base, zero, runs, winner) -> str:
