@@ -198,14 +198,15 @@ if not FAST:
 #
 # PPO with the continuous (tanh-Gaussian) torque head from `elbow_jax.agents`, unchanged: the env
 # gives it its sizes (8 observations, 2 torques). `benchmarks/arm_learning.py` trains it for the full
-# budget over 5 seeds against the oracle; here a short run (tiny in the fast mode), evaluated on the
-# same held-out episodes as the baselines.
+# budget (512 envs x 20 steps x 300 iterations = 3.1M env steps, about 20 s of one core) over 3 seeds
+# against the oracle; here the same run (tiny in the fast mode), evaluated on the same held-out
+# episodes as the baselines.
 
 # %%
 ppo = agents.get("ppo")
-config = ppo.config(env="arm", discrete=False, hidden=(64, 64), n_envs=32 if FAST else 256,
-                    rollout_steps=20, n_epochs=4, n_minibatches=4, n_episodes=8 if FAST else 150,
-                    steps_per_episode=200, eval_every=4 if FAST else 10)
+config = ppo.config(env="arm", discrete=False, hidden=(64, 64), n_envs=32 if FAST else 512,
+                    rollout_steps=20, n_epochs=4, n_minibatches=8, n_episodes=8 if FAST else 300,
+                    steps_per_episode=200, eval_every=4 if FAST else 50)
 hp = ppo.make_hparams(config, task=0, random_subject=True, lr=1e-3, gamma=0.99, ent_coef=0.0)
 train = jax.jit(ppo.make_train(config)[0])
 t0 = time.perf_counter()
