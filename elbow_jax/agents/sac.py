@@ -1,0 +1,427 @@
+"""Soft actor-critic for continuous torque, in one ``lax.scan``, in the PureJaxRL style.
+
+Haarnoja et al. (2018, "SAC: algorithms and applications"): a Gaussian actor
+squashed by tanh onto the torque range ``env.torque_bounds``, two Q-networks
+(the min of the two in the targets and in the actor loss), Polyak-averaged
+target critics, and a temperature α tuned so that the policy's entropy moves
+toward a target. Loop structure, random warm-up, counters and truncation
+handling as in :mod:`.td3`.
+
+Each gradient step, in this order (as CleanRL and SB3):
+
+1. critics: ``y = r + γ (1 - terminated) (min_i Q⁻_i(s', a') - α log π(a'|s'))``, ``a' ~ π(·|s')``;
+2. actor: minimise ``E[α log π(a|s) - min_i Q_i(s, a)]``, ``a ~ π(·|s)`` (reparametrised), with the new critics;
+3. temperature: minimise ``-log α · (log π(a|s) + H̄)`` (α = exp(log α)); α rises while the entropy
+   ``-log π`` is below the target ``H̄`` and falls while it is above;
+4. target critics: ``θ⁻ ← τ θ + (1 - τ) θ⁻``.
+
+Log-probabilities are those of the action in the tanh's [-1, 1] space (SB3's
+convention): ``log N(u; m, σ) - Σ log(1 - tanh(u)²)`` with ``a = tanh(u)``, the
+last term computed as ``2 (log 2 - u - softplus(-2u))``. The target entropy is
+``H̄ = target_entropy · action_dim`` with the usual ``target_entropy = -1`` per
+dimension. The log-std is squashed smoothly into [LOG_STD_MIN, LOG_STD_MAX].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from elbow_jax import evaluate
+from elbow_jax.agents import common, evaluation, replay, schedules
+from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.networks import ACTIVATIONS, MLP, as_tree, flat_apply, init_flat
+from elbow_jax.agents.replay import buffer_add, buffer_gather
+from elbow_jax.agents.td3 import (ENV_MAX_ACTIONS, _nanmean, dense_layers, obs_names, observation_box,
+                                  scale_action, unscale_action)
+from elbow_jax.env import EnvParams, EnvState
+
+NAME, DISCRETE = "sac", False
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+
+
+@dataclasses.dataclass(frozen=True)
+class SACConfig:
+    """Static settings: shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      hidden: hidden widths of the actor's and each critic's MLP.
+      activation: hidden activation of both, ``"relu"`` or ``"tanh"`` (smooth: a smooth critic has a
+        smooth action gradient near the set point, which the hold's precision needs).
+      critic_layernorm: LayerNorm before each hidden activation of the critics.
+      buffer_size: replay capacity in transitions.
+      batch_size: minibatch size.
+      n_envs: envs stepped together; each step adds ``n_envs`` transitions.
+      n_episodes, steps_per_episode: loop lengths (the horizon is ``steps_per_episode``).
+      learning_starts: transitions stored (with uniform random actions) before the first gradient step.
+      updates_per_step: gradient steps per (vectorized) env step.
+      eval_every: episodes between greedy evaluations inside the scan (and the last episode).
+      env: ``"elbow"`` or ``"arm"``.
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    critic_layernorm: bool = False
+    buffer_size: int = 100_000
+    batch_size: int = 64
+    n_envs: int = 1
+    n_episodes: int = 300
+    steps_per_episode: int = 300
+    learning_starts: int = 1_000
+    updates_per_step: int = 1
+    eval_every: int = 10
+    env: str = "elbow"
+
+    def validate(self) -> "SACConfig":
+        """Raise ``ValueError`` naming the first invalid field; return self."""
+        common.check_positive_ints(self, ("buffer_size", "batch_size", "n_envs", "n_episodes", "steps_per_episode",
+                                          "learning_starts", "updates_per_step", "eval_every"), "SACConfig")
+        if self.env not in common.ENVS:
+            raise ValueError(f"SACConfig.env must be one of {common.ENVS}, got {self.env!r}")
+        if self.learning_starts < self.batch_size:
+            raise ValueError(f"SACConfig.learning_starts must be >= batch_size ({self.batch_size}), "
+                             f"got {self.learning_starts}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"{type(self).__name__}.activation must be one of {tuple(ACTIVATIONS)}, "
+                             f"got {self.activation!r}")
+        common.check_hidden(self.hidden, "SACConfig")
+        return self
+
+
+Config = SACConfig
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+
+    Attributes:
+      env: the MDP, :class:`~elbow_jax.env.EnvParams`.
+      lr_actor, lr_critic, lr_alpha: Adam learning rates (actor, critics, log α).
+      gamma: discount factor.
+      tau: Polyak rate of the target critics (every gradient step).
+      init_alpha: the temperature α before the first step.
+      target_entropy: target entropy per action dimension (nats, in the [-1, 1] action space).
+      lr_final_frac: the three learning rates decay linearly per episode from ``lr`` to ``lr · lr_final_frac``
+        at the last episode (1: constant).
+    """
+
+    env: EnvParams = EnvParams()
+    lr_actor: float = 1e-3
+    lr_critic: float = 1e-3
+    lr_alpha: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    init_alpha: float = 0.1
+    target_entropy: float = -1.0
+    lr_final_frac: float = 0.1
+
+
+_AGENT_FIELDS = ("lr_actor", "lr_critic", "lr_alpha", "gamma", "tau", "init_alpha", "target_entropy", "lr_final_frac")
+
+
+def make_hparams(config: SACConfig = SACConfig(), **flat: Any) -> HParams:
+    """Validated :class:`HParams` from flat names: agent fields, ``lr`` (all three rates), else env fields."""
+    if "lr" in flat:
+        lr = flat.pop("lr")
+        for k in ("lr_actor", "lr_critic", "lr_alpha"):
+            flat.setdefault(k, lr)
+    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    env = common.env_params(config.env, ENV_MAX_ACTIONS, config.steps_per_episode, rest)
+    hp = HParams(env=env, **agent)
+    common.check_ranges(hp, {
+        "lr_actor": lambda v: v > 0, "lr_critic": lambda v: v > 0, "lr_alpha": lambda v: v >= 0,
+        "gamma": lambda v: (v >= 0) & (v <= 1), "tau": lambda v: (v > 0) & (v <= 1),
+        "init_alpha": lambda v: v > 0, "target_entropy": lambda v: v == v,
+        "lr_final_frac": lambda v: (v > 0) & (v <= 1)}, "HParams")
+    return hp
+
+
+def squash_log_std(raw):
+    """Network output -> log σ in [LOG_STD_MIN, LOG_STD_MAX] (smooth)."""
+    return LOG_STD_MIN + 0.5 * (LOG_STD_MAX - LOG_STD_MIN) * (jnp.tanh(raw) + 1.0)
+
+
+def tanh_gaussian_log_prob(mean, log_std, u):
+    """``log π(tanh(u))`` (last axis summed) of ``a = tanh(u)``, ``u ~ N(mean, exp(log_std)²)``."""
+    z = (u - mean) * jnp.exp(-log_std)
+    log_normal = -0.5 * z ** 2 - log_std - 0.5 * math.log(2.0 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - u - jax.nn.softplus(-2.0 * u))  # log(1 - tanh(u)²), stable
+    return jnp.sum(log_normal - log_det, axis=-1)
+
+
+def sample_action(mean, log_std, eps):
+    """Reparametrised ``(a, log π(a))``: ``a = tanh(mean + σ eps)`` in [-1, 1]."""
+    u = mean + jnp.exp(log_std) * eps
+    return jnp.tanh(u), tanh_gaussian_log_prob(mean, log_std, u)
+
+
+def td_target(reward, terminated, gamma, q_next, alpha, log_prob_next):
+    """``r + γ (1 - terminated) (min_i Q⁻_i(s', a') - α log π(a'|s'))``; ``q_next`` is ``(2, batch)``.
+
+    A truncation is not ``terminated``: it bootstraps from the stored ``final_observation``.
+    """
+    return reward + gamma * (1.0 - terminated) * (jnp.min(q_next, axis=0) - alpha * log_prob_next)
+
+
+def alpha_loss(log_alpha, log_prob, target_entropy):
+    """``-log α · mean(log π + H̄)`` with ``log π`` held fixed: its gradient raises α when the entropy is below H̄."""
+    return -log_alpha * jnp.mean(jax.lax.stop_gradient(log_prob) + target_entropy)
+
+
+@struct.dataclass
+class TrainState:
+    """The training carry. Parameters are flat float32 vectors; the critics' are stacked ``(2, P)``."""
+
+    actor: jax.Array
+    critics: jax.Array
+    target_critics: jax.Array
+    log_alpha: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    alpha_opt: Any
+    buffer: jax.Array
+    obs: jax.Array
+    env_state: EnvState
+    key: jax.Array
+    best: Best
+
+
+def make_env(config: SACConfig):
+    return common.make_env(config.env, True, ENV_MAX_ACTIONS)
+
+
+def make_actor(config: SACConfig, action_dim: int) -> MLP:
+    """Outputs ``[mean (action_dim), raw log-std (action_dim)]``."""
+    return MLP(tuple(config.hidden), 2 * action_dim, config.activation)
+
+
+def make_critic(config: SACConfig) -> MLP:
+    return MLP(tuple(config.hidden), 1, config.activation, config.critic_layernorm)
+
+
+def make_optimizer():
+    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
+
+
+def make_target(config: SACConfig):
+    """``target(actor, target_critics, log_alpha, batch, eps, hp) -> y``: the critics' soft regression target of
+    packed buffer rows, ``a' = tanh(m + σ eps)`` (``eps``: standard normals ``(batch, action_dim)``)."""
+    env = make_env(config)
+    obs_dim, act_dim = env.obs_shape[0], env.action_dim
+    actor_apply = flat_apply(make_actor(config, act_dim), obs_dim)
+    critic_apply = flat_apply(make_critic(config), obs_dim + act_dim)
+    lay = replay.layout(obs_dim, act_dim)
+
+    def target(actor, target_critics, log_alpha, batch, eps, hp: HParams):
+        _, _, reward, next_obs, terminated = replay.unpack(lay, batch)
+        out = actor_apply(actor, next_obs)
+        u_next, logp_next = sample_action(out[..., :act_dim], squash_log_std(out[..., act_dim:]), eps)
+        x = jnp.concatenate([next_obs, u_next], -1)
+        q_next = jax.vmap(lambda c: critic_apply(c, x)[..., 0])(target_critics)
+        return td_target(reward, terminated, hp.gamma, q_next, jnp.exp(log_alpha), logp_next)
+
+    return target
+
+
+def make_train(config: SACConfig = SACConfig()):
+    """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
+
+    - ``init(key, hparams) -> TrainState``
+    - ``run(state, hparams, first_episode, n_episodes) -> (state, history)``:
+      ``n_episodes`` static, ``first_episode`` an unbatched int; chunked runs equal one long run.
+    - ``train(key, hparams)``: ``init`` then all ``config.n_episodes`` episodes.
+
+    ``history`` holds per-episode arrays: ``episode_return`` (mean over envs of
+    the summed reward), ``mste`` (mean over envs and steps of Σ e², rad²),
+    ``critic_loss`` (summed critics' MSE), ``actor_loss`` and ``entropy``
+    (``-log π`` of the actor's samples), each the mean over the episode's
+    gradient steps (NaN before learning starts), ``alpha`` (α at the episode's
+    end), ``eval_mste``, ``eval_return`` (greedy evaluation; NaN on episodes
+    without one).
+    """
+    config.validate()
+    env = make_env(config)
+    obs_dim, act_dim = env.obs_shape[0], env.action_dim
+    actor_net, critic_net = make_actor(config, act_dim), make_critic(config)
+    actor_apply = flat_apply(actor_net, obs_dim)
+    critic_apply = flat_apply(critic_net, obs_dim + act_dim)
+    tx = make_optimizer()
+    lay = replay.layout(obs_dim, act_dim)
+    n_envs, steps, n_upd, batch_size = config.n_envs, config.steps_per_episode, config.updates_per_step, config.batch_size
+
+    def dist(actor, obs):
+        out = actor_apply(actor, obs)
+        return out[..., :act_dim], squash_log_std(out[..., act_dim:])
+
+    def q_all(critics, obs, u):
+        x = jnp.concatenate([obs, u], -1)
+        return jax.vmap(lambda c: critic_apply(c, x)[..., 0])(critics)
+
+    def with_lr(opt_state, lr):
+        return opt_state._replace(hyperparams={**opt_state.hyperparams,
+                                               "learning_rate": jnp.asarray(lr, jnp.float32)})
+
+    def init(key, hp: HParams) -> TrainState:
+        key, k_actor, k_critic, k_env = jax.random.split(key, 4)
+        actor = init_flat(actor_net, k_actor, obs_dim)
+        critics = jax.vmap(lambda k: init_flat(critic_net, k, obs_dim + act_dim))(jax.random.split(k_critic, 2))
+        log_alpha = jnp.log(jnp.asarray(hp.init_alpha, jnp.float32))
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        buffer = jnp.zeros((config.buffer_size, lay.width), jnp.float32)
+        return TrainState(actor, critics, critics, log_alpha, with_lr(tx.init(actor), hp.lr_actor),
+                          with_lr(tx.init(critics), hp.lr_critic), with_lr(tx.init(log_alpha), hp.lr_alpha),
+                          buffer, obs, env_state, key, evaluation.init_best(actor))
+
+    target = make_target(config)
+
+    def critic_loss(critics, actor, target_critics, log_alpha, batch, eps, hp: HParams):
+        obs, a, _, _, _ = replay.unpack(lay, batch)
+        low, high = env.torque_bounds(hp.env)
+        y = target(actor, target_critics, log_alpha, batch, eps, hp)
+        q = q_all(critics, obs, unscale_action(a, low, high))
+        return jnp.sum(jnp.mean((q - jax.lax.stop_gradient(y)[None]) ** 2, axis=1))
+
+    def actor_loss(actor, critics, log_alpha, obs, eps):
+        u, logp = sample_action(*dist(actor, obs), eps)
+        return jnp.mean(jnp.exp(log_alpha) * logp - jnp.min(q_all(critics, obs, u), axis=0)), logp
+
+    def gradient_step(nets, batch, eps, hp: HParams):
+        actor, critics, t_critics, log_alpha, a_opt, c_opt, al_opt = nets
+        c_loss, grads = jax.value_and_grad(critic_loss)(critics, actor, t_critics, log_alpha, batch, eps[0], hp)
+        updates, c_opt = tx.update(grads, c_opt, critics)
+        critics = optax.apply_updates(critics, updates)
+        obs = replay.unpack(lay, batch)[0]
+        (a_loss, logp), grads = jax.value_and_grad(actor_loss, has_aux=True)(actor, critics, log_alpha, obs, eps[1])
+        updates, a_opt = tx.update(grads, a_opt, actor)
+        actor = optax.apply_updates(actor, updates)
+        grad = jax.grad(alpha_loss)(log_alpha, logp, hp.target_entropy * act_dim)
+        updates, al_opt = tx.update(grad, al_opt, log_alpha)
+        log_alpha = optax.apply_updates(log_alpha, updates)
+        t_critics = optax.incremental_update(critics, t_critics, hp.tau)
+        return (actor, critics, t_critics, log_alpha, a_opt, c_opt, al_opt), (c_loss, a_loss, -jnp.mean(logp))
+
+    def update(nets, batches, eps, hp: HParams):
+        nets, out = jax.lax.scan(lambda n, xs: gradient_step(n, xs[0], xs[1], hp), nets, (batches, eps))
+        return nets, tuple(jnp.mean(v) for v in out)
+
+    def env_step(ts: TrainState, hp: HParams, global_step, noise):
+        step_keys, u_random, eps_act, u_batch, eps_upd = noise
+        low, high = env.torque_bounds(hp.env)
+        u, _ = sample_action(*dist(ts.actor, ts.obs), eps_act)
+        u = jnp.where(global_step * n_envs < config.learning_starts, 2.0 * u_random - 1.0, u)
+        action = scale_action(u, low, high)
+        obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            step_keys, ts.env_state, action, hp.env)
+        rows = replay.rows(lay, ts.obs, action, reward, info["final_observation"], terminated)
+        buffer = buffer_add(ts.buffer, rows, global_step * n_envs)
+
+        n_stored = (global_step + 1) * n_envs
+        learn = n_stored >= config.learning_starts
+        batches = buffer_gather(buffer, u_batch, jnp.minimum(n_stored, config.buffer_size))
+        nets = (ts.actor, ts.critics, ts.target_critics, ts.log_alpha, ts.actor_opt, ts.critic_opt, ts.alpha_opt)
+        nan = jnp.float32(jnp.nan)
+        nets, losses = jax.lax.cond(learn, lambda n: update(n, batches, eps_upd, hp),
+                                    lambda n: (n, (nan, nan, nan)), nets)
+        ts = TrainState(*nets, buffer, obs, env_state, ts.key, ts.best)
+        err2 = jnp.mean(jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1))
+        return ts, (jnp.mean(reward), err2) + losses
+
+    def episode_noise(key):
+        k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+        return (jax.random.split(k1, (steps, n_envs)), jax.random.uniform(k2, (steps, n_envs, act_dim)),
+                jax.random.normal(k3, (steps, n_envs, act_dim)), jax.random.uniform(k4, (steps, n_upd, batch_size)),
+                jax.random.normal(k5, (steps, n_upd, 2, batch_size, act_dim)))
+
+    def evaluate_greedy(actor, hp: HParams):
+        low, high = env.torque_bounds(hp.env)
+        return evaluation.greedy_episode(env, lambda obs: scale_action(jnp.tanh(dist(actor, obs)[0]), low, high),
+                                         hp.env, steps)
+
+    def episode(ts: TrainState, hp: HParams, ep):
+        key, k_ep = jax.random.split(ts.key)
+        frac = schedules.linear(1.0, hp.lr_final_frac, max(config.n_episodes - 1, 1), ep)
+        ts = ts.replace(key=key, actor_opt=with_lr(ts.actor_opt, hp.lr_actor * frac),
+                        critic_opt=with_lr(ts.critic_opt, hp.lr_critic * frac),
+                        alpha_opt=with_lr(ts.alpha_opt, hp.lr_alpha * frac))
+        ts, (reward, err2, c_loss, a_loss, entropy) = jax.lax.scan(
+            lambda t, xs: env_step(t, hp, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), episode_noise(k_ep)))
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(
+            ts.best, ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
+        ts = ts.replace(best=best)
+        return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": _nanmean(c_loss),
+                    "actor_loss": _nanmean(a_loss), "entropy": _nanmean(entropy), "alpha": jnp.exp(ts.log_alpha),
+                    "eval_mste": eval_mste, "eval_return": eval_return}
+
+    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, ep: episode(t, hp, ep), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp: HParams):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
+# --------------------------------------------------------------------------- policy, saving, export
+
+def greedy_policy(actor_params, config: SACConfig) -> evaluate.Policy:
+    """The deterministic policy ``tanh(mean)`` of an actor (flat vector or flax pytree) as a torque controller."""
+    env = make_env(config)
+    net = make_actor(config, env.action_dim)
+    tree = as_tree(actor_params, net, env.obs_shape[0])
+
+    def act(obs, state, params):
+        low, high = env.torque_bounds(params)
+        mean = net.apply(tree, obs)[..., :env.action_dim]
+        return env.action_to_torque(scale_action(jnp.tanh(mean), low, high), params)
+
+    return evaluate.stateless(act)
+
+
+def select_params(ts: TrainState, which: str = "best"):
+    """The actor of ``ts.best`` (``"best"``; the final one if never evaluated) or ``ts.actor`` (``"final"``)."""
+    if which not in ("best", "final"):
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    if which == "final":
+        return ts.actor
+    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.actor)
+
+
+def policy(ts: TrainState, config: SACConfig, which: str = "best") -> evaluate.Policy:
+    """The deterministic policy of the ``"best"`` evaluated or the ``"final"`` actor of ``ts``."""
+    return greedy_policy(select_params(ts, which), config)
+
+
+def params_to_save(params, config: SACConfig):
+    """The actor's flax pytree (what a run folder stores)."""
+    env = make_env(config)
+    return as_tree(params, make_actor(config, env.action_dim), env.obs_shape[0])
+
+
+def policy_from_saved(tree, config: SACConfig) -> evaluate.Policy:
+    return greedy_policy(tree, config)
+
+
+def deploy_spec(tree, config: SACConfig, hparams: HParams) -> dict:
+    """The ``elbow_jax.controller/1`` spec of a saved actor: its mean head (the log-std outputs dropped) and a
+    tanh head onto the torque bounds."""
+    env = make_env(config)
+    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(hparams.env))
+    obs_low, obs_high = observation_box(greedy_policy(tree, config), config, hparams.env)
+    return {"format": "elbow_jax.controller/1", "learner": NAME, "env": config.env,
+            "obs_dim": env.obs_shape[0], "action_dim": env.action_dim, "obs_names": obs_names(config),
+            "obs_mean": None, "obs_std": None, "layers": dense_layers(tree, len(config.hidden), env.action_dim, config.activation),
+            "head": {"kind": "tanh", "low_Nm": low, "high_Nm": high}, "torque_low_Nm": low, "torque_high_Nm": high,
+            "obs_low": obs_low, "obs_high": obs_high, "metadata": {"hidden": list(config.hidden)}}
+
+
+__all__ = ["NAME", "DISCRETE", "Config", "SACConfig", "HParams", "make_hparams", "make_train", "TrainState",
+           "greedy_policy", "policy", "select_params", "params_to_save", "policy_from_saved", "deploy_spec",
+           "td_target", "make_target", "tanh_gaussian_log_prob", "sample_action", "squash_log_std", "alpha_loss"]

@@ -1,0 +1,519 @@
+"""TD3 (and DDPG as a setting of it) for continuous torque, in one ``lax.scan``, in the PureJaxRL style.
+
+Fujimoto et al. (2018): a deterministic actor ``μ(s)`` squashed by tanh onto
+the torque range ``env.torque_bounds``, ``n_critics`` Q-networks (2: clipped
+double Q), target networks updated by Polyak averaging, target policy smoothing
+(clipped Gaussian noise on the target action) and delayed actor and target
+updates (every ``policy_delay`` gradient steps). DDPG (Lillicrap et al.) is
+``n_critics=1, policy_delay=1, policy_noise=0``: the registry name ``ddpg``.
+
+Loop structure as in :mod:`.dqn`: an outer scan over episodes, an inner scan
+over the ``steps_per_episode`` steps of ``n_envs`` synchronous envs. Each step
+stores ``n_envs`` transitions; until ``learning_starts`` transitions are
+stored the actions are uniform over the torque range, then
+``μ(s) + N(0, σ_k²)`` clipped to it, ``σ_k`` the exploration schedule of
+episode k. From then on each step takes ``updates_per_step`` gradient steps.
+
+Documented update steps: gradient steps are counted ``c = 1, 2, ...`` from the
+first one; every one updates the critics; the actor and all target networks
+are updated on the steps with ``c % policy_delay == 0`` only (so with the
+default 2: the 2nd, 4th, ...; Fujimoto's and SB3's convention). Every counter
+comes from the scan's ``xs``, so under vmap the ``lax.cond``s stay branches.
+
+Targets bootstrap through truncation: the buffer's ``next_obs`` is
+``info["final_observation"]`` and only ``terminated`` stops the bootstrap.
+Actions are stored in N·m; the critics see them normalised to [-1, 1].
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from elbow_jax import evaluate
+from elbow_jax.agents import common, evaluation, replay, schedules
+from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.networks import ACTIVATIONS, MLP, as_tree, flat_apply, init_flat
+from elbow_jax.agents.replay import buffer_add, buffer_gather
+from elbow_jax.env import EnvParams, EnvState
+
+NAME, DISCRETE = "td3", False
+ENV_MAX_ACTIONS = 11  # unused by a continuous learner; the EnvParams default, so hp.env equals the DQN's MDP
+
+
+@dataclasses.dataclass(frozen=True)
+class TD3Config:
+    """Static settings: shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      hidden: hidden widths of the actor's and each critic's MLP.
+      activation: hidden activation of both, ``"relu"`` or ``"tanh"`` (smooth: a smooth critic has a
+        smooth action gradient near the set point, which the hold's precision needs).
+      critic_layernorm: LayerNorm before each hidden activation of the critics.
+      n_critics: 2 (TD3's clipped double Q: the min of the two targets) or 1 (DDPG).
+      policy_delay: gradient steps per actor and target update (1: every step, DDPG).
+      buffer_size: replay capacity in transitions.
+      batch_size: minibatch size.
+      n_envs: envs stepped together; each step adds ``n_envs`` transitions.
+      n_episodes, steps_per_episode: loop lengths (the horizon is ``steps_per_episode``).
+      learning_starts: transitions stored (with uniform random actions) before the first gradient step.
+      updates_per_step: gradient steps per (vectorized) env step.
+      eval_every: episodes between greedy evaluations inside the scan (and the last episode).
+      env: ``"elbow"`` or ``"arm"``.
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    activation: str = "relu"
+    critic_layernorm: bool = False
+    n_critics: int = 2
+    policy_delay: int = 2
+    buffer_size: int = 100_000
+    batch_size: int = 64
+    n_envs: int = 1
+    n_episodes: int = 300
+    steps_per_episode: int = 300
+    learning_starts: int = 1_000
+    updates_per_step: int = 1
+    eval_every: int = 10
+    env: str = "elbow"
+
+    def validate(self) -> "TD3Config":
+        """Raise ``ValueError`` naming the first invalid field; return self."""
+        name = type(self).__name__
+        common.check_positive_ints(self, ("n_critics", "policy_delay", "buffer_size", "batch_size", "n_envs",
+                                          "n_episodes", "steps_per_episode", "learning_starts",
+                                          "updates_per_step", "eval_every"), name)
+        if self.n_critics not in (1, 2):
+            raise ValueError(f"{name}.n_critics must be 1 or 2, got {self.n_critics}")
+        if self.env not in common.ENVS:
+            raise ValueError(f"{name}.env must be one of {common.ENVS}, got {self.env!r}")
+        if self.learning_starts < self.batch_size:
+            raise ValueError(f"{name}.learning_starts must be >= batch_size ({self.batch_size}), "
+                             f"got {self.learning_starts}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(f"{type(self).__name__}.activation must be one of {tuple(ACTIVATIONS)}, "
+                             f"got {self.activation!r}")
+        common.check_hidden(self.hidden, name)
+        return self
+
+
+Config = TD3Config
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+
+    Noise scales are fractions of the torque half-range (``torque_max``), i.e.
+    standard deviations in the tanh's [-1, 1] action space.
+
+    Attributes:
+      env: the MDP, :class:`~elbow_jax.env.EnvParams`.
+      lr_actor, lr_critic: Adam learning rates.
+      gamma: discount factor.
+      tau: Polyak rate of the target networks (at each actor update).
+      expl_noise: exploration std at episode 0; episode k uses
+        ``max(expl_noise_min, expl_noise · expl_noise_decay**k)``.
+      policy_noise: std of the target policy smoothing noise (0: none, DDPG).
+      noise_clip: the smoothing noise is clipped to ±noise_clip.
+      saturation_penalty: λ of the actor's saturation leash ``λ · mean(max(|y| - SATURATION_LIMIT, 0)²)`` on
+        its pre-tanh output ``y``: zero inside ``|y| <= 3`` (|torque| <= 0.995 torque_max), it pulls a saturated
+        actor back to where tanh has a gradient (0: plain TD3).
+      lr_final_frac: both learning rates decay linearly per episode from ``lr`` to ``lr · lr_final_frac``
+        at the last episode (1: constant).
+    """
+
+    env: EnvParams = EnvParams()
+    lr_actor: float = 1e-3
+    lr_critic: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.005
+    expl_noise: float = 0.3
+    expl_noise_decay: float = 0.99
+    expl_noise_min: float = 0.01
+    policy_noise: float = 0.1
+    noise_clip: float = 0.25
+    saturation_penalty: float = 1.0
+    lr_final_frac: float = 0.1
+
+
+_AGENT_FIELDS = ("lr_actor", "lr_critic", "gamma", "tau", "expl_noise", "expl_noise_decay", "expl_noise_min",
+                 "policy_noise", "noise_clip", "saturation_penalty", "lr_final_frac")
+SATURATION_LIMIT = 3.0  # pre-tanh |y| beyond which the leash pulls (tanh(3) = 0.995)
+
+
+def make_hparams(config: TD3Config = TD3Config(), **flat: Any) -> HParams:
+    """Validated :class:`HParams` from flat names: agent fields, ``lr`` (both rates), else env fields."""
+    if "lr" in flat:
+        lr = flat.pop("lr")
+        flat.setdefault("lr_actor", lr)
+        flat.setdefault("lr_critic", lr)
+    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    env = common.env_params(config.env, ENV_MAX_ACTIONS, config.steps_per_episode, rest)
+    hp = HParams(env=env, **agent)
+    frac = lambda v: (v >= 0) & (v <= 1)
+    common.check_ranges(hp, {
+        "lr_actor": lambda v: v > 0, "lr_critic": lambda v: v > 0, "gamma": frac,
+        "tau": lambda v: (v > 0) & (v <= 1), "expl_noise": lambda v: v >= 0,
+        "expl_noise_decay": lambda v: (v > 0) & (v <= 1), "expl_noise_min": lambda v: v >= 0,
+        "policy_noise": lambda v: v >= 0, "noise_clip": lambda v: v >= 0, "saturation_penalty": lambda v: v >= 0,
+        "lr_final_frac": lambda v: (v > 0) & (v <= 1)}, "HParams")
+    return hp
+
+
+def expl_noise(hp: HParams, episode):
+    """Exploration std (fraction of the half-range) of (0-based) ``episode``."""
+    return schedules.exponential(hp.expl_noise, hp.expl_noise_decay, hp.expl_noise_min, episode)
+
+
+def td_target(reward, terminated, gamma, q_next):
+    """``r + γ (1 - terminated) min_i Q⁻_i(s', a')``; ``q_next`` is ``(n_critics, batch)``.
+
+    A truncation is not ``terminated``: it bootstraps from the stored ``final_observation``.
+    """
+    return reward + gamma * (1.0 - terminated) * jnp.min(q_next, axis=0)
+
+
+def smoothed_target_action(a_next, noise, policy_noise, noise_clip):
+    """Target policy smoothing in [-1, 1] units: ``clip(a' + clip(σ ε, -c, c), -1, 1)``."""
+    return jnp.clip(a_next + jnp.clip(policy_noise * noise, -noise_clip, noise_clip), -1.0, 1.0)
+
+
+def scale_action(u, low, high):
+    """[-1, 1] -> N·m."""
+    return low + (u + 1.0) * 0.5 * (high - low)
+
+
+def unscale_action(a, low, high):
+    """N·m -> [-1, 1]."""
+    return 2.0 * (a - low) / (high - low) - 1.0
+
+
+@struct.dataclass
+class TrainState:
+    """The training carry. Parameters are flat float32 vectors; the critics' are stacked ``(n_critics, P)``."""
+
+    actor: jax.Array
+    critics: jax.Array
+    target_actor: jax.Array
+    target_critics: jax.Array
+    actor_opt: Any
+    critic_opt: Any
+    buffer: jax.Array
+    obs: jax.Array
+    env_state: EnvState
+    key: jax.Array
+    best: Best
+
+
+def make_env(config: TD3Config):
+    return common.make_env(config.env, True, ENV_MAX_ACTIONS)
+
+
+def make_actor(config: TD3Config, action_dim: int) -> MLP:
+    return MLP(tuple(config.hidden), action_dim, config.activation)
+
+
+def make_critic(config: TD3Config) -> MLP:
+    return MLP(tuple(config.hidden), 1, config.activation, config.critic_layernorm)
+
+
+def make_optimizer():
+    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
+
+
+def make_target(config: TD3Config):
+    """``target(target_actor, target_critics, batch, noise, hp) -> y``: the critics' regression target of packed
+    buffer rows, with target policy smoothing (``noise``: standard normals ``(batch, action_dim)``)."""
+    env = make_env(config)
+    obs_dim, act_dim = env.obs_shape[0], env.action_dim
+    actor_apply = flat_apply(make_actor(config, act_dim), obs_dim)
+    critic_apply = flat_apply(make_critic(config), obs_dim + act_dim)
+    lay = replay.layout(obs_dim, act_dim)
+
+    def target(target_actor, target_critics, batch, noise, hp: HParams):
+        _, _, reward, next_obs, terminated = replay.unpack(lay, batch)
+        u_next = smoothed_target_action(jnp.tanh(actor_apply(target_actor, next_obs)), noise, hp.policy_noise,
+                                        hp.noise_clip)
+        x = jnp.concatenate([next_obs, u_next], -1)
+        q_next = jax.vmap(lambda c: critic_apply(c, x)[..., 0])(target_critics)
+        return td_target(reward, terminated, hp.gamma, q_next)
+
+    return target
+
+
+def make_train(config: TD3Config = TD3Config()):
+    """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
+
+    - ``init(key, hparams) -> TrainState``
+    - ``run(state, hparams, first_episode, n_episodes) -> (state, history)``:
+      ``n_episodes`` static, ``first_episode`` an unbatched int; chunked runs equal one long run.
+    - ``train(key, hparams)``: ``init`` then all ``config.n_episodes`` episodes.
+
+    ``history`` holds per-episode arrays: ``episode_return`` (mean over envs of
+    the summed reward), ``mste`` (mean over envs and steps of Σ e², rad²),
+    ``critic_loss`` (mean over the episode's gradient steps of the summed
+    critics' MSE; NaN before learning starts), ``actor_loss`` (mean of
+    ``-Q₁(s, μ(s))`` plus the leash over its actor updates; NaN without one), ``expl_noise``
+    (the episode's exploration std), ``eval_mste``, ``eval_return`` (greedy
+    evaluation; NaN on episodes without one).
+    """
+    config.validate()
+    env = make_env(config)
+    obs_dim, act_dim = env.obs_shape[0], env.action_dim
+    actor_net, critic_net = make_actor(config, act_dim), make_critic(config)
+    actor_apply = flat_apply(actor_net, obs_dim)
+    critic_apply = flat_apply(critic_net, obs_dim + act_dim)
+    tx = make_optimizer()
+    lay = replay.layout(obs_dim, act_dim)
+    n_envs, steps, n_upd, batch_size = config.n_envs, config.steps_per_episode, config.updates_per_step, config.batch_size
+    delay = config.policy_delay
+    first_learn_step = -(-config.learning_starts // n_envs) - 1  # the global step that stores learning_starts
+
+    def mu(actor, obs):
+        """The deterministic action in [-1, 1]."""
+        return jnp.tanh(actor_apply(actor, obs))
+
+    def q_all(critics, obs, u):
+        """``(n_critics, batch)`` Q-values of normalised actions ``u``."""
+        x = jnp.concatenate([obs, u], -1)
+        return jax.vmap(lambda c: critic_apply(c, x)[..., 0])(critics)
+
+    def with_lr(opt_state, lr):
+        return opt_state._replace(hyperparams={**opt_state.hyperparams,
+                                               "learning_rate": jnp.asarray(lr, jnp.float32)})
+
+    def init(key, hp: HParams) -> TrainState:
+        key, k_actor, k_critic, k_env = jax.random.split(key, 4)
+        actor = init_flat(actor_net, k_actor, obs_dim)
+        critics = jax.vmap(lambda k: init_flat(critic_net, k, obs_dim + act_dim))(
+            jax.random.split(k_critic, config.n_critics))
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        buffer = jnp.zeros((config.buffer_size, lay.width), jnp.float32)
+        return TrainState(actor, critics, actor, critics, with_lr(tx.init(actor), hp.lr_actor),
+                          with_lr(tx.init(critics), hp.lr_critic), buffer, obs, env_state, key,
+                          evaluation.init_best(actor))
+
+    target = make_target(config)
+
+    def critic_loss(critics, target_actor, target_critics, batch, noise, hp: HParams):
+        obs, a, _, _, _ = replay.unpack(lay, batch)
+        low, high = env.torque_bounds(hp.env)
+        y = jax.lax.stop_gradient(target(target_actor, target_critics, batch, noise, hp))
+        q = q_all(critics, obs, unscale_action(a, low, high))
+        return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
+
+    def actor_loss(actor, critics, obs, hp: HParams):
+        y = actor_apply(actor, obs)
+        leash = jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(y) - SATURATION_LIMIT) ** 2, -1))
+        return -jnp.mean(q_all(critics[:1], obs, jnp.tanh(y))[0]) + hp.saturation_penalty * leash
+
+    def gradient_step(nets, batch, noise, count, hp: HParams):
+        """One critic step, then (when ``count % policy_delay == 0``) the actor step and the target updates."""
+        actor, critics, t_actor, t_critics, a_opt, c_opt = nets
+        c_loss, grads = jax.value_and_grad(critic_loss)(critics, t_actor, t_critics, batch, noise, hp)
+        updates, c_opt = tx.update(grads, c_opt, critics)
+        critics = optax.apply_updates(critics, updates)
+
+        def actor_step(args):
+            actor, t_actor, t_critics, a_opt = args
+            obs = replay.unpack(lay, batch)[0]
+            a_loss, grads = jax.value_and_grad(actor_loss)(actor, critics, obs, hp)
+            updates, a_opt = tx.update(grads, a_opt, actor)
+            actor = optax.apply_updates(actor, updates)
+            t_actor = optax.incremental_update(actor, t_actor, hp.tau)
+            t_critics = optax.incremental_update(critics, t_critics, hp.tau)
+            return (actor, t_actor, t_critics, a_opt), a_loss
+
+        args = (actor, t_actor, t_critics, a_opt)
+        if delay == 1:
+            args, a_loss = actor_step(args)
+        else:
+            args, a_loss = jax.lax.cond(count % delay == 0, actor_step,
+                                        lambda a: (a, jnp.float32(jnp.nan)), args)
+        actor, t_actor, t_critics, a_opt = args
+        return (actor, critics, t_actor, t_critics, a_opt, c_opt), (c_loss, a_loss)
+
+    def update(nets, batches, noises, first_count, hp: HParams):
+        """``updates_per_step`` gradient steps on the pre-sampled ``batches``; counts from ``first_count``."""
+        counts = first_count + jnp.arange(n_upd)
+        nets, (c_loss, a_loss) = jax.lax.scan(
+            lambda n, xs: gradient_step(n, xs[0], xs[1], xs[2], hp), nets, (batches, noises, counts))
+        return nets, (jnp.mean(c_loss), _nanmean(a_loss))
+
+    def env_step(ts: TrainState, hp: HParams, sigma, global_step, noise):
+        step_keys, u_random, eps_expl, u_batch, eps_smooth = noise
+        low, high = env.torque_bounds(hp.env)
+        u = jnp.clip(mu(ts.actor, ts.obs) + sigma * eps_expl, -1.0, 1.0)
+        u = jnp.where(global_step * n_envs < config.learning_starts, 2.0 * u_random - 1.0, u)
+        action = scale_action(u, low, high)
+        obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+            step_keys, ts.env_state, action, hp.env)
+        rows = replay.rows(lay, ts.obs, action, reward, info["final_observation"], terminated)
+        buffer = buffer_add(ts.buffer, rows, global_step * n_envs)
+
+        n_stored = (global_step + 1) * n_envs
+        learn = n_stored >= config.learning_starts
+        # Sample outside the cond: the buffer never enters a branch, so it is never copied.
+        batches = buffer_gather(buffer, u_batch, jnp.minimum(n_stored, config.buffer_size))
+        first_count = (global_step - first_learn_step) * n_upd + 1
+        nets = (ts.actor, ts.critics, ts.target_actor, ts.target_critics, ts.actor_opt, ts.critic_opt)
+        nan = jnp.float32(jnp.nan)
+        nets, (c_loss, a_loss) = jax.lax.cond(learn, lambda n: update(n, batches, eps_smooth, first_count, hp),
+                                              lambda n: (n, (nan, nan)), nets)
+        ts = TrainState(*nets, buffer, obs, env_state, ts.key, ts.best)
+        err2 = jnp.mean(jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1))
+        return ts, (jnp.mean(reward), c_loss, a_loss, err2)
+
+    def episode_noise(key):
+        """All of an episode's random numbers, drawn at once."""
+        k1, k2, k3, k4, k5 = jax.random.split(key, 5)
+        return (jax.random.split(k1, (steps, n_envs)), jax.random.uniform(k2, (steps, n_envs, act_dim)),
+                jax.random.normal(k3, (steps, n_envs, act_dim)), jax.random.uniform(k4, (steps, n_upd, batch_size)),
+                jax.random.normal(k5, (steps, n_upd, batch_size, act_dim)))
+
+    def evaluate_greedy(actor, hp: HParams):
+        low, high = env.torque_bounds(hp.env)
+        return evaluation.greedy_episode(env, lambda obs: scale_action(mu(actor, obs), low, high), hp.env, steps)
+
+    def episode(ts: TrainState, hp: HParams, ep):
+        sigma = expl_noise(hp, ep)
+        key, k_ep = jax.random.split(ts.key)
+        frac = schedules.linear(1.0, hp.lr_final_frac, max(config.n_episodes - 1, 1), ep)
+        ts = ts.replace(key=key, actor_opt=with_lr(ts.actor_opt, hp.lr_actor * frac),
+                        critic_opt=with_lr(ts.critic_opt, hp.lr_critic * frac))
+        ts, (reward, c_loss, a_loss, err2) = jax.lax.scan(
+            lambda t, xs: env_step(t, hp, sigma, ep * steps + xs[0], xs[1]), ts,
+            (jnp.arange(steps), episode_noise(k_ep)))
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(
+            ts.best, ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
+        ts = ts.replace(best=best)
+        return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": _nanmean(c_loss),
+                    "actor_loss": _nanmean(a_loss), "expl_noise": sigma, "eval_mste": eval_mste,
+                    "eval_return": eval_return}
+
+    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, ep: episode(t, hp, ep), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp: HParams):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
+def _nanmean(x):
+    """Mean of the non-NaN entries; NaN if there are none."""
+    n = jnp.sum(~jnp.isnan(x))
+    return jnp.where(n > 0, jnp.nansum(x) / jnp.maximum(n, 1), jnp.nan).astype(jnp.float32)
+
+
+# --------------------------------------------------------------------------- policy, saving, export
+
+def greedy_policy(actor_params, config: TD3Config) -> evaluate.Policy:
+    """The deterministic actor ``μ`` (flat vector or flax pytree) as a torque controller."""
+    env = make_env(config)
+    net = make_actor(config, env.action_dim)
+    tree = as_tree(actor_params, net, env.obs_shape[0])
+
+    def act(obs, state, params):
+        low, high = env.torque_bounds(params)
+        return env.action_to_torque(scale_action(jnp.tanh(net.apply(tree, obs)), low, high), params)
+
+    return evaluate.stateless(act)
+
+
+def select_params(ts: TrainState, which: str = "best"):
+    """The actor of ``ts.best`` (``"best"``; the final one if never evaluated) or ``ts.actor`` (``"final"``)."""
+    if which not in ("best", "final"):
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    if which == "final":
+        return ts.actor
+    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.actor)
+
+
+def policy(ts: TrainState, config: TD3Config, which: str = "best") -> evaluate.Policy:
+    """The deterministic policy of the ``"best"`` evaluated or the ``"final"`` actor of ``ts``."""
+    return greedy_policy(select_params(ts, which), config)
+
+
+def params_to_save(params, config: TD3Config):
+    """The actor's flax pytree (what a run folder stores)."""
+    env = make_env(config)
+    return as_tree(params, make_actor(config, env.action_dim), env.obs_shape[0])
+
+
+def policy_from_saved(tree, config: TD3Config) -> evaluate.Policy:
+    return greedy_policy(tree, config)
+
+
+def dense_layers(tree, n_hidden: int, n_out: int | None = None, activation: str = "relu") -> list:
+    """The export spec's layer list of an MLP pytree (``activation`` hidden layers, linear head).
+
+    ``n_out`` keeps only the head's first ``n_out`` outputs (SAC's mean, without its log-std).
+    """
+    p = tree.get("params", tree)
+    layers = []
+    for i in range(n_hidden + 1):
+        w, b = np.asarray(p[f"Dense_{i}"]["kernel"]), np.asarray(p[f"Dense_{i}"]["bias"])
+        if i == n_hidden and n_out is not None:
+            w, b = w[:, :n_out], b[:n_out]
+        layers.append({"W": w, "b": b, "layernorm": None, "activation": "none" if i == n_hidden else activation})
+    return layers
+
+
+def observation_box(policy_: evaluate.Policy, config, env_params, n_rollouts: int = 8, margin: float = 0.25):
+    """Observation ranges ``(low, high)`` of ``n_rollouts`` greedy episodes (one per reset key), widened by
+    ``margin`` of their span (at least 0.1 per entry) on each side: the ``in_distribution`` box of the export."""
+    env = make_env(config)
+    steps = int(np.max(np.asarray(env_params.max_steps_in_episode)))
+
+    def one(key):
+        obs, state = env.reset(key, env_params)
+
+        def body(carry, k):
+            obs, state, pc = carry
+            tau, pc = policy_.act(pc, obs, state, env_params)
+            obs2, state, _, _, _ = env.step_env(k, state, tau, env_params)
+            return (obs2, state, pc), obs2
+
+        _, seen = jax.lax.scan(body, (obs, state, policy_.init(env_params)), jax.random.split(key, steps))
+        return jnp.concatenate([obs[None], seen])
+
+    seen = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(evaluation.EVAL_SEED), n_rollouts)))
+    seen = seen.reshape(-1, seen.shape[-1])
+    low, high = seen.min(0), seen.max(0)
+    pad = np.maximum(margin * (high - low), 0.1)
+    return (low - pad).astype(np.float32), (high + pad).astype(np.float32)
+
+
+def obs_names(config) -> list:
+    if config.env == "elbow":
+        return ["theta_rad", "theta_dot_rad_s", "error_rad"]
+    return [f"obs{i}" for i in range(make_env(config).obs_shape[0])]
+
+
+def deploy_spec(tree, config: TD3Config, hparams: HParams) -> dict:
+    """The ``elbow_jax.controller/1`` spec (see :mod:`elbow_jax.deploy`) of a saved actor: a tanh head onto the
+    torque bounds; observation box from :func:`observation_box`."""
+    env = make_env(config)
+    learner = "ddpg" if config.n_critics == 1 and config.policy_delay == 1 else NAME
+    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(hparams.env))
+    obs_low, obs_high = observation_box(greedy_policy(tree, config), config, hparams.env)
+    return {"format": "elbow_jax.controller/1", "learner": learner, "env": config.env,
+            "obs_dim": env.obs_shape[0], "action_dim": env.action_dim, "obs_names": obs_names(config),
+            "obs_mean": None, "obs_std": None, "layers": dense_layers(tree, len(config.hidden), None, config.activation),
+            "head": {"kind": "tanh", "low_Nm": low, "high_Nm": high}, "torque_low_Nm": low, "torque_high_Nm": high,
+            "obs_low": obs_low, "obs_high": obs_high,
+            "metadata": {"hidden": list(config.hidden), "n_critics": config.n_critics,
+                         "policy_delay": config.policy_delay}}
+
+
+__all__ = ["NAME", "DISCRETE", "Config", "TD3Config", "HParams", "make_hparams", "make_train", "TrainState",
+           "greedy_policy", "policy", "select_params", "params_to_save", "policy_from_saved", "deploy_spec",
+           "td_target", "make_target", "smoothed_target_action", "expl_noise", "scale_action", "unscale_action"]
