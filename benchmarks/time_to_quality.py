@@ -244,7 +244,6 @@ def sweep_worker(quick: bool) -> dict:
     import jax.numpy as jnp
     import numpy as np
 
-    from elbow_jax import evaluate
     from elbow_jax.agents import pqn
 
     cfg = pqn.PQNConfig(max_actions=21, **({"n_episodes": 40} if quick else {}))
@@ -260,12 +259,12 @@ def sweep_worker(quick: bool) -> dict:
     state, hist = jax.block_until_ready(compiled(keys, hp))
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
 
-    @jax.jit
-    def greedy(state, hp):
-        return jax.vmap(lambda s, h: evaluate.evaluate(pqn.policy(s, cfg, "best"), h.env)[1]["mste"])(state, hp)
-
-    mste = np.asarray(greedy(state, hp)).reshape(len(settings), 4)
+    # the in-scan greedy MSTE of each run's best parameters (the env is deterministic: the same episode
+    # evaluate.evaluate would play from the reset state)
+    mste = np.asarray(state.best.eval_mste).reshape(len(settings), 4)
+    final = np.asarray(hist["eval_mste"])[:, -1].reshape(len(settings), 4)
     return {"compile_s": compile_s, "wall_s": wall, "cpu_s": cpu, "settings": settings, "mste": mste.tolist(),
+            "final_mste": final.tolist(),
             "env_steps_per_run": cfg.n_episodes * cfg.n_envs * cfg.rollout_steps, "config": repr(cfg)}
 
 
@@ -490,15 +489,16 @@ def sweep_render(r: dict, ys: dict, tol: float) -> str:
              f"Compile {r['compile_s']:.1f} s; training {r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU "
              "(target <= 20 s).", "",
              "| alpha | n_actions | value-iteration optimum (rad²) | median greedy MSTE, best params (rad²) | gap | "
-             f"within {tol:.0%} |", "|---|---|---|---|---|---|"]
+             f"within {tol:.0%} | median final-iteration greedy MSTE |", "|---|---|---|---|---|---|---|"]
     all_ok = True
-    for (a, n), row in zip(r["settings"], r["mste"]):
+    for i, ((a, n), row) in enumerate(zip(r["settings"], r["mste"])):
         opt = ys["vi"][f"{a:g},{n}"]
         med = _median(row)
         ok = med <= opt * (1 + tol)
         all_ok &= ok
+        fin = _median(r["final_mste"][i]) if "final_mste" in r else float("nan")
         lines.append(f"| {a:g} | {n} | {opt:.5f} | {med:.5f} ({', '.join(f'{x:.4f}' for x in row)}) | "
-                     f"{med / opt - 1:+.1%} | {'yes' if ok else 'no'} |")
+                     f"{med / opt - 1:+.1%} | {'yes' if ok else 'no'} | {fin:.5f} |")
     lines += ["", f"Target: <= 20 s of training with every setting's median within {tol:.0%}: "
               f"{'met' if (all_ok and r['wall_s'] <= 20) else 'NOT met'}.", ""]
     return "\n".join(lines)
