@@ -78,6 +78,7 @@ class SACConfig:
     updates_per_step: int = 1
     eval_every: int = 10
     env: str = "elbow"
+    env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
     def validate(self) -> "SACConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -195,7 +196,7 @@ class TrainState:
 
 
 def make_env(config: SACConfig):
-    return common.make_env(config.env, True, ENV_MAX_ACTIONS)
+    return common.make_env(config.env, True, ENV_MAX_ACTIONS, config.env_options)
 
 
 def make_actor(config: SACConfig, action_dim: int) -> MLP:

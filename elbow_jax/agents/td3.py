@@ -82,6 +82,7 @@ class TD3Config:
     updates_per_step: int = 1
     eval_every: int = 10
     env: str = "elbow"
+    env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
     def validate(self) -> "TD3Config":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -213,7 +214,7 @@ class TrainState:
 
 
 def make_env(config: TD3Config):
-    return common.make_env(config.env, True, ENV_MAX_ACTIONS)
+    return common.make_env(config.env, True, ENV_MAX_ACTIONS, config.env_options)
 
 
 def make_actor(config: TD3Config, action_dim: int) -> MLP:
