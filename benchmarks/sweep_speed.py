@@ -168,7 +168,7 @@ def worker_sweep(args) -> dict:
             "best_mste_median": float(np.nanmedian(best)), "learner": args.learner, "backend": "ray" if args.ray
             else "local", "n_batches": len(res.timings["train_s"]), "plan": [m for m in plan_log if "memory" in m],
             "mste_min": float(np.nanmin(mste)), "peak_rss_mb": _rss_mb(), "rss_start_mb": rss_start,
-            "rss_after_import_mb": rss_import, "estimate_mb": sweep.memory_per_run(res.spec.config)["total"]
+            "rss_after_import_mb": rss_import, "estimate_mb": sweep.memory_per_run(res.spec.config, res.spec.learner)["total"]
             * res.padded_size / 2**20, "n_envs": res.spec.config.n_envs, "episodes": res.spec.config.n_episodes,
             "xla_flags": os.environ.get("XLA_FLAGS", ""), "pjrt_nproc": os.environ.get("PJRT_NPROC"),
             "env_steps_per_run": res.spec.config.n_episodes * res.spec.config.steps_per_episode

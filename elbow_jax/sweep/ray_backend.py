@@ -152,8 +152,11 @@ class RayBackend:
         ray = self._ray()
         env_vars = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={self.cpus_per_task}",
                     "JAX_PLATFORMS": "cpu"}
-        if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-            env_vars["JAX_COMPILATION_CACHE_DIR"] = os.environ["JAX_COMPILATION_CACHE_DIR"]
+        import jax
+
+        cache = jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR")
+        if cache:  # the driver's persistent compilation cache (on a cluster: a path every node can use)
+            env_vars["JAX_COMPILATION_CACHE_DIR"] = str(cache)
         task = ray.remote(_batch_task).options(num_cpus=self.cpus_per_task, max_retries=self.max_retries,
                                                retry_exceptions=False, runtime_env={"env_vars": env_vars})
         spec_json, fingerprint = spec.to_json(), spec.fingerprint()
