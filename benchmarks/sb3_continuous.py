@@ -91,7 +91,7 @@ def train(algo_name: str, seed: int, episodes: int, steps: int) -> dict:
                         target_policy_noise=float(hp.policy_noise), target_noise_clip=float(hp.noise_clip), **common)
     else:
         model = sb3.SAC("MlpPolicy", env, ent_coef=f"auto_{float(hp.init_alpha)}",
-                        target_entropy=float(hp.target_entropy) * 1, **common)
+                        target_entropy=float(hp.target_entropy) * env.action_space.shape[0], **common)
     t0 = time.perf_counter()
     model.learn(total_timesteps=episodes * steps, callback=callbacks or None)
     wall = time.perf_counter() - t0
