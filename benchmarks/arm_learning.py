@@ -151,8 +151,13 @@ def main(argv=None) -> int:
     ap.add_argument("--oracle-iters", type=int, default=100, help="trajopt L-BFGS iterations [100]")
     ap.add_argument("--learners", default="ppo,sac,td3")
     ap.add_argument("--seeds", type=int, default=3, help="seeds of the first learner [3]")
+    ap.add_argument("--n-episodes", default="", metavar="NAME=N,...",
+                    help="override a learner's n_episodes (its training budget), e.g. sac=600")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)
+    for item in filter(None, args.n_episodes.split(",")):
+        name, n = item.split("=")
+        LEARNERS[name] = ({**LEARNERS[name][0], "n_episodes": int(n)}, LEARNERS[name][1])
     if args.quick:
         args.episodes, args.oracle_episodes, args.oracle_iters, args.seeds = 64, 16, 30, 2
 
