@@ -26,7 +26,7 @@ slow), and rejax's PPO and PQN through the gymnax-1.x adapter
 
 Writes ``benchmarks/results/time_to_quality.md`` (and ``.json``) and the
 figure ``docs/time_to_quality.png`` (greedy MSTE against training seconds,
-median over seeds with a min-max band). ``--sweep`` instead measures the
+median over seeds with an interquartile band). ``--sweep`` instead measures the
 README sweep target: PQN on α ∈ {1, 10} × n_actions ∈ {11, 21} × 4 seeds (16
 runs) in one vmapped call, each setting's median against its own
 value-iteration optimum (``results/time_to_quality_sweep.md``).

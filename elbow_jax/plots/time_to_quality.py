@@ -2,8 +2,8 @@
 
 Reads the result dict of ``benchmarks/time_to_quality.py`` (its ``.json``):
 each of our learners is the median over seeds of the in-scan greedy MSTE at
-each evaluation, against the median cumulative training time there, with a
-min-max band over seeds; rejax's peers are their in-scan curves (time spread
+each evaluation, against the median cumulative training time there, with an
+interquartile band over seeds; rejax's peers are their in-scan curves (time spread
 evenly over their run); SB3's PPO, evaluated once at the end, is a marker per
 seed. Dashed lines: the yardsticks (value iteration for discrete learners,
 trajectory optimisation for continuous ones) and the 2 % bands above them.
@@ -22,7 +22,7 @@ import numpy as np
 from elbow_jax.plots import save_png
 
 
-def plot_time_to_quality(res: dict, path, y_range=(None, 0.3)):
+def plot_time_to_quality(res: dict, path, y_range=(None, 0.2)):
     """Draw the figure of ``res`` and write it to ``path`` (PNG, atomically); returns the path.
 
     Two panels: greedy MSTE against training wall-clock seconds, and against
@@ -42,7 +42,7 @@ def plot_time_to_quality(res: dict, path, y_range=(None, 0.3)):
             m = np.asarray(r["eval_mste"])
             c = colors[i % len(colors)]
             ax.plot(t, np.median(m, 0), color=c, lw=1.8, label=f"{r['label']} ({len(m)} seeds)")
-            ax.fill_between(t, m.min(0), m.max(0), color=c, alpha=0.15, lw=0)
+            ax.fill_between(t, np.percentile(m, 25, 0), np.percentile(m, 75, 0), color=c, alpha=0.12, lw=0)
         k = len(res["ours"])
         for j, (name, p) in enumerate((res.get("peers") or {}).items()):
             c = colors[(k + j) % len(colors)]
@@ -52,7 +52,7 @@ def plot_time_to_quality(res: dict, path, y_range=(None, 0.3)):
                 total = np.median(p["wall_s"] if clock == "wall" else p["cpu_s"])
                 t = total * steps / steps[-1]
                 ax.plot(t, np.median(m, 0), color=c, lw=1.4, ls="-.", label=f"{name} ({len(m)} seeds, time spread evenly)")
-                ax.fill_between(t, m.min(0), m.max(0), color=c, alpha=0.10, lw=0)
+                ax.fill_between(t, np.percentile(m, 25, 0), np.percentile(m, 75, 0), color=c, alpha=0.08, lw=0)
             elif isinstance(p, list) and p:
                 ax.scatter([x["wall_s" if clock == "wall" else "cpu_s"] for x in p], [x["mste"] for x in p], color=c,
                            marker="x", s=60, zorder=5, label=f"{name} (at the end, {len(p)} seed(s))")
@@ -71,7 +71,7 @@ def plot_time_to_quality(res: dict, path, y_range=(None, 0.3)):
     axes[1].legend(fontsize=7, loc="upper right")
     m = res["machine"]
     load = m["load_avg_1_5_15"][0] if m["load_avg_1_5_15"] else "?"
-    fig.suptitle(f"Time to quality: in-scan greedy MSTE, median over seeds, band min-max; dotted: +{tol:.0%} "
+    fig.suptitle(f"Time to quality: in-scan greedy MSTE, median over seeds, band 25-75 %; dotted: +{tol:.0%} "
                  f"({m['usable_cores']} cores, load average {load} at start)", fontsize=10)
     fig.tight_layout()
     return save_png(fig, path)
