@@ -26,6 +26,7 @@ and merges it with the groups already in the JSON (to run SB3 beside the rest).
     python benchmarks/learners.py                      # everything (hours on a loaded 2-core machine)
     python benchmarks/learners.py --quick              # 20 x 300 steps, 2 seeds, 1 SB3 seed
     python benchmarks/learners.py --part sb3 --sb3-seeds 2
+    python benchmarks/learners.py --render             # rewrite learners.md from learners.json
 """
 
 from __future__ import annotations
@@ -193,7 +194,9 @@ def targets(rows: dict) -> list[str]:
         if r is None:
             continue
         mt = r["metrics"]
-        mste, ss, tv = (_stats(mt[k])[0] for k in ("mste", "steady_state_mse", "total_variation"))
+        # an unsettled seed (steady-state MSE NaN) counts as the worst
+        mste, ss, tv = (_stats([math.inf if math.isnan(x) else x for x in mt[k]])[0]
+                        for k in ("mste", "steady_state_mse", "total_variation"))
         within = sum(1 for x in mt["mste"] if x <= 1.02 * ref)
         ok = lambda c: "met" if c else "NOT met"
         out.append(f"- {algo.upper()}: median MSTE {mste:.5f} ≤ 0.0350: {ok(mste <= 0.0350)}; median steady-state MSE "
@@ -280,6 +283,7 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=300)
     p.add_argument("--quick", action="store_true", help="20 episodes x 300 steps, 2 seeds, 1 SB3 seed")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "learners.md")
+    p.add_argument("--render", action="store_true", help="only rewrite the report from its JSON")
     a = p.parse_args(argv)
     for name in ("seeds", "sb3_seeds", "episodes", "steps"):
         v = getattr(a, name)
@@ -290,6 +294,11 @@ def main(argv=None) -> int:
         return 0
     if a.worker == "trajopt":
         emit_json(trajopt_worker())
+        return 0
+    if a.render:
+        res = json.loads(a.out.with_suffix(".json").read_text())
+        _write(res, a)
+        print(render(res))
         return 0
     try:
         res = orchestrate(a)
