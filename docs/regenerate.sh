@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Regenerate every figure and table the README shows (about 3 minutes on 2 cores).
+# Regenerate the figures and tables the README shows from training runs (about 10 minutes on 2 quiet cores).
 # Usage: bash docs/regenerate.sh   (from the repository root, with the package installed)
+# The benchmark figures (docs/time_to_quality.png) come from their benchmark: python benchmarks/time_to_quality.py
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python}
@@ -8,11 +9,16 @@ out=runs/docs
 rm -rf "$out" && mkdir -p "$out"
 $PY train.py --seed 0 --out "$out/train" --no-compare
 $PY -m elbow_jax.compare --run "$out/train" --out "$out/compare"
+$PY train.py --agent sac --seed 0 --out "$out/sac" --no-compare
+$PY -m elbow_jax.compare --run "$out/sac" --out "$out/compare_sac" --patients 200
 cp "$out/train/learning_curve.png" docs/train_learning_curve.png
 cp "$out/train/angle_tracking.png" docs/train_tracking.png
 cp "$out/train/torque_signal.png" docs/train_torque.png
+cp "$out/sac/torque_signal.png" docs/sac_torque.png
 cp "$out/compare/tracking.png" docs/comparison_tracking.png
 cp "$out/compare/robustness.png" docs/comparison_robustness.png
 cp "$out/compare/comparison.md" docs/comparison.md
 cp "$out/compare/robustness.md" docs/robustness.md
+cp "$out/compare_sac/comparison.md" docs/comparison_sac.md
+cp "$out/compare_sac/tracking.png" docs/comparison_sac_tracking.png
 echo "figures and tables copied to docs/"
