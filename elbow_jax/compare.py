@@ -368,7 +368,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = evaluate_policies(policies, params, jax.random.PRNGKey(args.seed), args.gamma,
                                     envs={name: getattr(args, "learner_env", None)})
         rows = [{"controller": k, **m} for k, (_, m) in results.items()]
-        gap = learner_gap(results, name)
+        gap = learner_gap(results, name, None if discrete else "trajopt")
         _emit(rows, args.out, "comparison", TABLE_COLUMNS, "controller", log, footer=gap)
         from elbow_jax.plots import comparison as plots
 
@@ -391,12 +391,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
 
 
-def learner_gap(results: Mapping[str, tuple[dict, dict]], name: str = "dqn") -> str:
+def learner_gap(results: Mapping[str, tuple[dict, dict]], name: str = "dqn", ref: str | None = None) -> str:
     """One line: the learner's MSTE and discounted return against its yardstick ("" if absent).
 
-    The yardstick is ``optimum`` (value iteration on the levels) when present, else ``trajopt``.
+    The yardstick ``ref`` is ``optimum`` (value iteration on the levels) for discrete learners and
+    ``trajopt`` (the continuous optimum) for continuous ones; by default ``optimum`` when present.
     """
-    ref = "optimum" if "optimum" in results else "trajopt"
+    ref = ref or ("optimum" if "optimum" in results else "trajopt")
     if name not in results or ref not in results:
         return ""
     d, o = results[name][1], results[ref][1]

@@ -29,10 +29,9 @@ TINY = {
     "ppo-discrete": dict(ON_POLICY, discrete=True, max_actions=N_PRODUCT),
     "pqn": dict(ON_POLICY, max_actions=N_PRODUCT),
 }
-# Learners that read ``EnvParams.n_actions`` (a prefix count, the elbow's masking) instead of
-# ``env.valid_action_mask(params)``: the arm's params have per-joint ``n_levels`` and a product mask.
-NEEDS_MASK = {"pqn": "elbow_jax/agents/pqn.py reads hp.env.n_actions (stagger, rollout, targets, greedy policy)",
-              "ppo-discrete": "elbow_jax/agents/ppo.py's discrete head reads hp.env.n_actions"}
+# Learners that would need ``env.valid_action_mask(params)`` instead of ``EnvParams.n_actions`` (a prefix
+# count) to run on the arm's product mask: none since pqn and ppo's discrete head take the mask.
+NEEDS_MASK: dict = {}
 
 
 def _cases():

@@ -202,15 +202,22 @@ def clipped_surrogate(ratio, advantage, clip_eps):
     return -jnp.mean(jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantage))
 
 
+def _valid(valid, n: int):
+    """A boolean mask of ``n`` actions from a count (indices ``< count`` valid) or a mask (the arm's product)."""
+    valid = jnp.asarray(valid)
+    return valid if valid.dtype == jnp.bool_ else jnp.arange(n) < valid
+
+
 def masked_logits(logits, n_actions):
-    """Logits with indices ``>= n_actions`` set to -1e9 (last axis): probability exactly 0 in float32."""
-    return jnp.where(jnp.arange(logits.shape[-1]) < n_actions, logits, MASKED_LOGIT)
+    """Logits of the invalid actions (``n_actions``: a count, indices ``>=`` it; or a boolean mask) set to -1e9
+    (last axis): probability exactly 0 in float32."""
+    return jnp.where(_valid(n_actions, logits.shape[-1]), logits, MASKED_LOGIT)
 
 
 def categorical_logp_entropy(logits, action, n_actions):
     """``(log π(action), entropy)`` of the masked categorical."""
     logp_all = jax.nn.log_softmax(masked_logits(logits, n_actions), -1)
-    valid = jnp.arange(logits.shape[-1]) < n_actions
+    valid = _valid(n_actions, logits.shape[-1])
     ent = -jnp.sum(jnp.where(valid, jnp.exp(logp_all) * logp_all, 0.0), -1)
     return jnp.take_along_axis(logp_all, action[..., None], -1)[..., 0], ent
 
@@ -374,13 +381,16 @@ def make_train(config: PPOConfig = PPOConfig()):
         obs_n = prep(ObsStats(stats_mean, stats_var, jnp.float32(1.0)), obs)
         out = actor_net.apply(unravel(flat)["actor"], obs_n)
         if discrete:
-            return jnp.argmax(masked_logits(out, env_params.n_actions), -1)
+            return jnp.argmax(masked_logits(out, env.valid_action_mask(env_params)), -1)
         low, high = env.torque_bounds(env_params)
         return squash(out, low, high)
 
     def neutral_action(env_params):
         if discrete:
-            return jnp.full((n_envs,), (jnp.asarray(env_params.n_actions) - 1) // 2, jnp.int32)
+            if hasattr(env_params, "n_actions"):
+                return jnp.full((n_envs,), (jnp.asarray(env_params.n_actions) - 1) // 2, jnp.int32)
+            n = jnp.asarray(env_params.n_levels)  # the arm: each joint's middle level
+            return jnp.full((n_envs,), ((n[0] - 1) // 2) * env.levels_per_joint + (n[1] - 1) // 2, jnp.int32)
         return jnp.zeros((n_envs, action_dim), jnp.float32)
 
     def init(key, hp: HParams) -> TrainState:
@@ -424,7 +434,7 @@ def make_train(config: PPOConfig = PPOConfig()):
             obs_n = prep(ts.stats, obs)
             out, value, log_std = heads(ts.params, obs_n)
             if discrete:
-                action, logp = sample_discrete(out, hp.env.n_actions, g)
+                action, logp = sample_discrete(out, env.valid_action_mask(hp.env), g)
                 env_action = action
             else:
                 action = out + jnp.exp(log_std) * g
@@ -443,7 +453,7 @@ def make_train(config: PPOConfig = PPOConfig()):
     def loss_fn(params, mb, hp: HParams):
         out, value, log_std = heads(params, mb["obs"])
         if discrete:
-            logp, ent = categorical_logp_entropy(out, mb["action"], hp.env.n_actions)
+            logp, ent = categorical_logp_entropy(out, mb["action"], env.valid_action_mask(hp.env))
         else:
             logp, ent = gaussian_logp_entropy(out, log_std, mb["action"])
         log_ratio = logp - mb["logp"]
@@ -542,7 +552,7 @@ def policy_from_saved(tree, config: PPOConfig) -> evaluate.Policy:
     def act(obs, state, env_params):
         out = actor_net.apply(params, (obs - mean) / std)
         if config.discrete:
-            return env.action_to_torque(jnp.argmax(masked_logits(out, env_params.n_actions), -1), env_params)
+            return env.action_to_torque(jnp.argmax(masked_logits(out, env.valid_action_mask(env_params)), -1), env_params)
         low, high = env.torque_bounds(env_params)
         torque = squash(out, low, high)
         return torque[0] if config.env == "elbow" else torque

@@ -150,9 +150,15 @@ def make_hparams(config: PQNConfig = PQNConfig(), **flat: Any) -> HParams:
     return hp
 
 
-def masked_q(q, n_actions):
-    """Q-values with indices ``>= n_actions`` set to -inf (last axis)."""
-    return jnp.where(jnp.arange(q.shape[-1]) < n_actions, q, -jnp.inf)
+def _valid(valid, n: int):
+    """A boolean mask of ``n`` actions from a count (indices ``< count`` valid) or a mask."""
+    valid = jnp.asarray(valid)
+    return valid if valid.dtype == jnp.bool_ else jnp.arange(n) < valid
+
+
+def masked_q(q, valid):
+    """Q-values with the invalid actions (a count ``n``: indices ``>= n``; or a boolean mask) set to -inf."""
+    return jnp.where(_valid(valid, q.shape[-1]), q, -jnp.inf)
 
 
 def epsilon(hp: HParams, iteration, n_iterations: int):
@@ -160,10 +166,14 @@ def epsilon(hp: HParams, iteration, n_iterations: int):
     return schedules.linear(hp.eps_start, hp.eps_end, hp.eps_decay * n_iterations, iteration)
 
 
-def explore(q, n_actions, eps, u_explore, u_action):
-    """ε-greedy action indices: where ``u_explore < eps`` the level ``floor(u_action · n_actions)``, else the masked argmax."""
-    greedy = jnp.argmax(masked_q(q, n_actions), -1)
-    random = jnp.minimum((u_action * n_actions).astype(jnp.int32), n_actions - 1)
+def explore(q, valid, eps, u_explore, u_action):
+    """ε-greedy action indices: where ``u_explore < eps`` the ``floor(u_action · n)``-th of the ``n`` valid
+    actions (``valid``: a count or a boolean mask), else the masked argmax."""
+    mask = _valid(valid, q.shape[-1])
+    greedy = jnp.argmax(masked_q(q, mask), -1)
+    n = jnp.sum(mask)
+    k = jnp.minimum((u_action * n).astype(jnp.int32), n - 1)
+    random = jnp.argmax(jnp.cumsum(mask) > k[..., None], -1)
     return jnp.where(u_explore < eps, random, greedy)
 
 
@@ -255,9 +265,16 @@ def make_train(config: PQNConfig = PQNConfig()):
             obs, env_state = stagger(obs, env_state, hp.env, k_warm)
         return TrainState(q_params, opt_state, obs, env_state, key, evaluation.init_best(q_params))
 
+    def middle_action(env_params):
+        """The middle torque level (0 N·m for odd counts): the elbow's, or each joint's of the arm's product."""
+        if hasattr(env_params, "n_actions"):
+            return (jnp.asarray(env_params.n_actions) - 1) // 2
+        n = jnp.asarray(env_params.n_levels)
+        return ((n[0] - 1) // 2) * env.levels_per_joint + (n[1] - 1) // 2
+
     def stagger(obs, env_state, env_params, key):
         lead = (jnp.arange(n_envs) * jnp.asarray(env_params.max_steps_in_episode)) // n_envs
-        action = jnp.full((n_envs,), (jnp.asarray(env_params.n_actions) - 1) // 2, jnp.int32)
+        action = jnp.full((n_envs,), middle_action(env_params), jnp.int32)
 
         def warm(carry, xs):
             t, keys = xs
@@ -274,7 +291,7 @@ def make_train(config: PQNConfig = PQNConfig()):
         k_u, k_a, k_step = jax.random.split(key, 3)
         u_explore = jax.random.uniform(k_u, (T, n_envs))
         u_action = jax.random.uniform(k_a, (T, n_envs))
-        n_act = hp.env.n_actions
+        n_act = env.valid_action_mask(hp.env)
 
         def step(carry, xs):
             obs, env_state = carry
@@ -305,7 +322,7 @@ def make_train(config: PQNConfig = PQNConfig()):
         eps = epsilon(hp, it, config.n_episodes)
         key, k_roll, k_perm = jax.random.split(ts.key, 3)
         obs, env_state, traj = rollout(ts, hp, eps, k_roll)
-        q_next_max = jnp.max(masked_q(q_apply(ts.q_params, traj.final_obs), hp.env.n_actions), -1)
+        q_next_max = jnp.max(masked_q(q_apply(ts.q_params, traj.final_obs), env.valid_action_mask(hp.env)), -1)
         target = q_lambda_targets(traj.reward, traj.terminated, traj.done, q_next_max, hp.gamma, hp.lam)
         batch = {"obs": traj.obs, "action": traj.action, "target": target}
         batch = jax.tree.map(lambda x: x.reshape((batch_n,) + x.shape[2:]), batch)
@@ -329,7 +346,7 @@ def make_train(config: PQNConfig = PQNConfig()):
                     "lr": jnp.asarray(lr, jnp.float32)}
 
     def evaluate_greedy(q_params, hp: HParams):
-        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), hp.env.n_actions), -1)
+        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), env.valid_action_mask(hp.env)), -1)
         return evaluation.greedy_episode(env, act, hp.env, H)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
@@ -354,7 +371,7 @@ def greedy_policy(q_params, config: PQNConfig) -> evaluate.Policy:
     env = make_env(config)
 
     def act(obs, state, params):
-        return env.action_to_torque(jnp.argmax(masked_q(q_values(q_params, obs, config), params.n_actions), -1),
+        return env.action_to_torque(jnp.argmax(masked_q(q_values(q_params, obs, config), env.valid_action_mask(params)), -1),
                                     params)
 
     return evaluate.stateless(act)
