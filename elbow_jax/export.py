@@ -15,6 +15,8 @@ Bad input is one line on stderr and exit status 2; a failed verification is exit
 
 from __future__ import annotations
 
+import contextlib
+
 import argparse
 import ctypes
 import json
@@ -153,11 +155,34 @@ def to_onnx(spec: dict, out_dir, name: str = "elbow_policy") -> Path:
     except ImportError:
         raise RuntimeError("ONNX export needs jax2onnx: pip install -e '.[deploy]'") from None
     s = deploy.validate_spec(spec)
-    model = jax2onnx.to_onnx(jax_policy_from_spec(s), inputs=[("B", s["obs_dim"])], model_name=name,
-                             input_names=["obs"], output_names=["tau_Nm"])
+    with _jax_namespaces_restored():
+        model = jax2onnx.to_onnx(jax_policy_from_spec(s), inputs=[("B", s["obs_dim"])], model_name=name,
+                                 input_names=["obs"], output_names=["tau_Nm"])
     prop = model.metadata_props.add()
     prop.key, prop.value = "elbow_jax.controller", json.dumps(_summary(s))
     return io.write_bytes_atomic(_out(out_dir) / f"{name}.onnx", model.SerializeToString())
+
+
+@contextlib.contextmanager
+def _jax_namespaces_restored():
+    """Undo what jax2onnx's conversion leaves patched in jax's namespaces.
+
+    jax2onnx 0.17 monkey-patches functions such as ``jnp.cumsum`` while it traces and leaves
+    some in place afterwards (its ``cumsum`` then refuses a positional axis), which breaks
+    ordinary JAX code run later in the same process.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    spaces = [jnp, jax.lax, jax.nn, jax.numpy.linalg]
+    saved = [dict(vars(m)) for m in spaces]
+    try:
+        yield
+    finally:
+        for module, before in zip(spaces, saved):
+            for key, value in before.items():
+                if vars(module).get(key) is not value:
+                    setattr(module, key, value)
 
 
 def to_c(spec: dict, out_dir, name: str = "elbow_policy") -> tuple[Path, Path]:

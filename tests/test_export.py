@@ -256,3 +256,14 @@ def test_cli_on_a_trained_run(tmp_path, capsys):
     mste_jax = float(evaluate.metrics(jax.jit(lambda k: evaluate.rollout(policy, params, k))(key))["mste"])
     mste_np, _ = _closed_loop_mste(ctrl, params, key, int(params.max_steps_in_episode))
     assert mste_np == pytest.approx(mste_jax, rel=1e-6, abs=0)
+
+
+def test_onnx_export_leaves_jax_as_it_found_it(tmp_path):
+    """jax2onnx patches jnp functions while tracing; after the export, plain JAX code must run unchanged."""
+    pytest.importorskip("jax2onnx")
+    import jax.numpy as jnp
+
+    before = jnp.cumsum
+    export.to_onnx(synth.make()[0], tmp_path)
+    assert jnp.cumsum is before
+    np.testing.assert_array_equal(np.asarray(jnp.cumsum(jnp.ones(3, bool), -1)), [1, 2, 3])

@@ -168,7 +168,7 @@ def random_valid_action(u, mask):
     """A uniform draw over the True entries of ``mask`` from uniforms ``u`` in [0, 1) (the k-th valid index)."""
     n = jnp.sum(mask, -1)
     k = jnp.minimum((u * n).astype(jnp.int32), n - 1)
-    return jnp.argmax(jnp.cumsum(mask, -1) > k[..., None], -1)
+    return jnp.argmax(jnp.cumsum(mask, axis=-1) > k[..., None], axis=-1)
 
 
 def epsilon(hp: HParams, episode):

@@ -173,7 +173,7 @@ def explore(q, valid, eps, u_explore, u_action):
     greedy = jnp.argmax(masked_q(q, mask), -1)
     n = jnp.sum(mask)
     k = jnp.minimum((u_action * n).astype(jnp.int32), n - 1)
-    random = jnp.argmax(jnp.cumsum(mask) > k[..., None], -1)
+    random = jnp.argmax(jnp.cumsum(mask.astype(jnp.int32), axis=-1) > k[..., None], axis=-1)
     return jnp.where(u_explore < eps, random, greedy)
 
 
