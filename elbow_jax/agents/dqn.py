@@ -31,7 +31,7 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from elbow_jax import evaluate
-from elbow_jax.agents import common, evaluation, replay, schedules
+from elbow_jax.agents import common, evaluation, replay, schedules, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.replay import buffer_add, buffer_gather, buffer_sample
 from elbow_jax.env import EnvParams, EnvState
@@ -391,11 +391,7 @@ def policy(ts: TrainState, config: DQNConfig, which: str = "best") -> evaluate.P
 
 def select_params(ts: TrainState, which: str = "best"):
     """``ts.best.params`` (``"best"``; the final ones if never evaluated) or ``ts.q_params`` (``"final"``)."""
-    if which not in ("best", "final"):
-        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
-    if which == "final":
-        return ts.q_params
-    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.q_params)
+    return evaluation.select(ts.best, ts.q_params, which)
 
 
 def params_to_save(params, config: DQNConfig):
@@ -416,15 +412,6 @@ __all__ = ["NAME", "DISCRETE", "Config", "DQNConfig", "HParams", "make_hparams",
 
 def deploy_spec(tree, config: DQNConfig, hparams: HParams) -> dict:
     """The greedy policy of a saved Q-network as an export spec: argmax over the valid levels."""
-    import numpy as np
-
-    from elbow_jax.export import mlp_layers
-
     env = make_env(config)
-    levels = np.asarray(jax.device_get(env.action_to_torque(jnp.arange(env.num_actions), hparams.env)), np.float32)
-    mask = np.asarray(env.valid_action_mask(hparams.env))
-    if not mask[: mask.sum()].all():
-        raise ValueError("the export's argmax head needs the valid actions first (the arm's masked product is not)")
-    head = {"kind": "argmax", "n_valid": int(mask.sum()),
-            "levels_Nm": levels.reshape(env.num_actions, -1)}
-    return common.spec_base(NAME, config, hparams, env, mlp_layers(jax.device_get(tree)), head)
+    return spec.spec(NAME, config, hparams, env, greedy_policy(tree, config), spec.layers(tree, "relu"),
+                     spec.argmax_head(env, hparams.env))

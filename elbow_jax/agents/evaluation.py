@@ -73,3 +73,12 @@ def maybe_evaluate(best: Best, params, episode, eval_every: int, n_episodes: int
 
     best, mste, ret = jax.lax.cond(is_eval_episode(episode, eval_every, n_episodes), run, skip, best)
     return best, mste.astype(jnp.float32), ret.astype(jnp.float32)
+
+
+def select(best: Best, final, which: str = "best"):
+    """The ``"best"`` evaluated parameters (``final`` if none was evaluated yet) or the ``"final"`` ones."""
+    if which not in ("best", "final"):
+        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
+    if which == "final":
+        return final
+    return jax.tree.map(lambda b, f: jnp.where(best.episode >= 0, b, f), best.params, final)

@@ -55,13 +55,12 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from elbow_jax import evaluate
-from elbow_jax.agents import common, evaluation
+from elbow_jax.agents import common, evaluation, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.networks import MLP, ACTIVATIONS
 from elbow_jax.env import EnvParams, EnvState
@@ -526,12 +525,7 @@ def make_train(config: PPOConfig = PPOConfig()):
 
 def select_params(ts: TrainState, which: str = "best") -> Actor:
     """The ``"best"`` evaluated :class:`Actor` (the final one if never evaluated) or the ``"final"`` one."""
-    if which not in ("best", "final"):
-        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
-    final = Actor(ts.params, ts.stats.mean, ts.stats.var)
-    if which == "final":
-        return final
-    return jax.tree.map(lambda b, f: jnp.where(ts.best.episode >= 0, b, f), ts.best.params, final)
+    return evaluation.select(ts.best, Actor(ts.params, ts.stats.mean, ts.stats.var), which)
 
 
 def params_to_save(actor: Actor, config: PPOConfig):
@@ -566,45 +560,12 @@ def policy(ts: TrainState, config: PPOConfig, which: str = "best") -> evaluate.P
 
 
 def deploy_spec(tree, config: PPOConfig, hparams: HParams) -> dict:
-    """The ``elbow_jax.controller/1`` spec (see :mod:`elbow_jax.deploy`) of a saved tree."""
-    p = jax.tree.map(np.asarray, tree["actor"])["params"]
-    n = len(config.hidden)
-    layers = [{"W": p[f"Dense_{i}"]["kernel"], "b": p[f"Dense_{i}"]["bias"], "layernorm": None,
-               "activation": "none" if i == n else config.activation} for i in range(n + 1)]
+    """The export spec of a saved tree: the actor MLP after the observation normalisation, and an argmax
+    head over the valid levels or a tanh head onto the torque bounds."""
     env = make_env(config)
-    envp = hparams.env
-    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(envp))
-    if config.discrete:
-        levels = np.asarray(env.action_to_torque(jnp.arange(config.max_actions), envp), np.float32)
-        head = {"kind": "argmax", "n_valid": int(np.asarray(envp.n_actions)),
-                "levels_Nm": levels.reshape(config.max_actions, -1)}
-    else:
-        head = {"kind": "tanh", "low_Nm": low, "high_Nm": high}
-    obs_low, obs_high = _observed_range(tree, config, envp)
-    return {"format": "elbow_jax.controller/1", "learner": NAME, "env": config.env, "obs_dim": env.obs_shape[0],
-            "action_dim": env.action_dim, "obs_names": _obs_names(env), "obs_mean": np.asarray(tree["obs_mean"]),
-            "obs_std": np.asarray(tree["obs_std"]), "layers": layers, "head": head, "torque_low_Nm": low,
-            "torque_high_Nm": high, "obs_low": obs_low, "obs_high": obs_high,
-            "metadata": {"config": dataclasses.asdict(config), "discrete": config.discrete,
-                         "hparams": {k: np.asarray(getattr(hparams, k)).tolist() for k in _AGENT_FIELDS}}}
-
-
-def _obs_names(env):
-    base = ["theta_rad", "theta_dot_rad_s", "error_rad"]
-    return base if env.obs_shape[0] == 3 else [f"obs_{i}" for i in range(env.obs_shape[0])]
-
-
-def _observed_range(tree, config: PPOConfig, env_params, margin: float = 0.25):
-    """Observation box of one deterministic episode from the env's reset, widened by ``margin`` of its span."""
-    env = make_env(config)
-    pol = policy_from_saved(tree, config)
-    if config.env != "elbow":
-        return np.full(env.obs_shape, -1e3, np.float32), np.full(env.obs_shape, 1e3, np.float32)
-    traj = evaluate.rollout(pol, env_params, jax.random.PRNGKey(evaluation.EVAL_SEED))
-    obs = np.stack([np.asarray(traj["theta"]), np.asarray(traj["theta_dot"]), np.asarray(traj["error"])], 1)
-    lo, hi = obs.min(0), obs.max(0)
-    pad = margin * np.maximum(hi - lo, 0.1)
-    return (lo - pad).astype(np.float32), (hi + pad).astype(np.float32)
+    head = spec.argmax_head(env, hparams.env) if config.discrete else spec.tanh_head(env, hparams.env)
+    return spec.spec(NAME, config, hparams, env, policy_from_saved(tree, config),
+                     spec.layers(tree["actor"], config.activation), head, tree["obs_mean"], tree["obs_std"])
 
 
 __all__ = ["NAME", "DISCRETE", "is_discrete", "Config", "PPOConfig", "HParams", "make_hparams", "make_train",

@@ -49,12 +49,11 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
 from elbow_jax import evaluate
-from elbow_jax.agents import common, evaluation, networks, schedules
+from elbow_jax.agents import common, evaluation, networks, schedules, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.env import EnvParams, EnvState
 
@@ -379,11 +378,7 @@ def greedy_policy(q_params, config: PQNConfig) -> evaluate.Policy:
 
 def select_params(ts: TrainState, which: str = "best"):
     """``ts.best.params`` (``"best"``; the final ones if never evaluated) or ``ts.q_params`` (``"final"``)."""
-    if which not in ("best", "final"):
-        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
-    if which == "final":
-        return ts.q_params
-    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.q_params)
+    return evaluation.select(ts.best, ts.q_params, which)
 
 
 def policy(ts: TrainState, config: PQNConfig, which: str = "best") -> evaluate.Policy:
@@ -402,40 +397,10 @@ def policy_from_saved(tree, config: PQNConfig) -> evaluate.Policy:
 
 
 def deploy_spec(tree, config: PQNConfig, hparams: HParams) -> dict:
-    """The ``elbow_jax.controller/1`` spec (see :mod:`elbow_jax.deploy`) of a saved Q-network."""
-    p = jax.tree.map(np.asarray, tree)["params"]
-    n = len(config.hidden)
-    layers = []
-    for i in range(n + 1):
-        ln = None if i == n else {"scale": p[f"LayerNorm_{i}"]["scale"], "bias": p[f"LayerNorm_{i}"]["bias"],
-                                  "eps": 1e-6}
-        layers.append({"W": p[f"Dense_{i}"]["kernel"], "b": p[f"Dense_{i}"]["bias"], "layernorm": ln,
-                       "activation": "none" if i == n else "relu"})
+    """The export spec of a saved LayerNorm Q-network: argmax over the valid levels."""
     env = make_env(config)
-    envp = hparams.env
-    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(envp))
-    levels = np.asarray(env.action_to_torque(jnp.arange(config.max_actions), envp), np.float32)
-    head = {"kind": "argmax", "n_valid": int(np.asarray(envp.n_actions)), "levels_Nm": levels.reshape(config.max_actions, -1)}
-    obs_low, obs_high = _observed_range(tree, config, envp)
-    names = ["theta_rad", "theta_dot_rad_s", "error_rad"] if env.obs_shape[0] == 3 else \
-        [f"obs_{i}" for i in range(env.obs_shape[0])]
-    return {"format": "elbow_jax.controller/1", "learner": NAME, "env": config.env, "obs_dim": env.obs_shape[0],
-            "action_dim": env.action_dim, "obs_names": names, "obs_mean": None, "obs_std": None, "layers": layers,
-            "head": head, "torque_low_Nm": low, "torque_high_Nm": high, "obs_low": obs_low, "obs_high": obs_high,
-            "metadata": {"config": dataclasses.asdict(config),
-                         "hparams": {k: np.asarray(getattr(hparams, k)).tolist() for k in _AGENT_FIELDS}}}
-
-
-def _observed_range(tree, config: PQNConfig, env_params, margin: float = 0.25):
-    """Observation box of one greedy episode from the env's reset, widened by ``margin`` of its span."""
-    env = make_env(config)
-    if config.env != "elbow":
-        return np.full(env.obs_shape, -1e3, np.float32), np.full(env.obs_shape, 1e3, np.float32)
-    traj = evaluate.rollout(policy_from_saved(tree, config), env_params, jax.random.PRNGKey(evaluation.EVAL_SEED))
-    obs = np.stack([np.asarray(traj["theta"]), np.asarray(traj["theta_dot"]), np.asarray(traj["error"])], 1)
-    lo, hi = obs.min(0), obs.max(0)
-    pad = margin * np.maximum(hi - lo, 0.1)
-    return (lo - pad).astype(np.float32), (hi + pad).astype(np.float32)
+    return spec.spec(NAME, config, hparams, env, policy_from_saved(tree, config),
+                     spec.layers(tree, "relu"), spec.argmax_head(env, hparams.env))
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "PQNConfig", "HParams", "make_hparams", "make_train", "TrainState",

@@ -30,17 +30,15 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
 from elbow_jax import evaluate
-from elbow_jax.agents import common, evaluation, replay, schedules
+from elbow_jax.agents import common, evaluation, replay, schedules, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.networks import ACTIVATIONS, MLP, as_tree, flat_apply, init_flat
 from elbow_jax.agents.replay import buffer_add, buffer_gather
-from elbow_jax.agents.td3 import (ENV_MAX_ACTIONS, _nanmean, dense_layers, obs_names, observation_box,
-                                  scale_action, unscale_action)
+from elbow_jax.agents.td3 import ENV_MAX_ACTIONS, _nanmean, scale_action, unscale_action
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "sac", False
@@ -388,11 +386,7 @@ def greedy_policy(actor_params, config: SACConfig) -> evaluate.Policy:
 
 def select_params(ts: TrainState, which: str = "best"):
     """The actor of ``ts.best`` (``"best"``; the final one if never evaluated) or ``ts.actor`` (``"final"``)."""
-    if which not in ("best", "final"):
-        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
-    if which == "final":
-        return ts.actor
-    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.actor)
+    return evaluation.select(ts.best, ts.actor, which)
 
 
 def policy(ts: TrainState, config: SACConfig, which: str = "best") -> evaluate.Policy:
@@ -411,16 +405,11 @@ def policy_from_saved(tree, config: SACConfig) -> evaluate.Policy:
 
 
 def deploy_spec(tree, config: SACConfig, hparams: HParams) -> dict:
-    """The ``elbow_jax.controller/1`` spec of a saved actor: its mean head (the log-std outputs dropped) and a
-    tanh head onto the torque bounds."""
+    """The export spec of a saved actor: its mean head (the log-std outputs dropped) and a tanh head onto the
+    torque bounds."""
     env = make_env(config)
-    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(hparams.env))
-    obs_low, obs_high = observation_box(greedy_policy(tree, config), config, hparams.env)
-    return {"format": "elbow_jax.controller/1", "learner": NAME, "env": config.env,
-            "obs_dim": env.obs_shape[0], "action_dim": env.action_dim, "obs_names": obs_names(config),
-            "obs_mean": None, "obs_std": None, "layers": dense_layers(tree, len(config.hidden), env.action_dim, config.activation),
-            "head": {"kind": "tanh", "low_Nm": low, "high_Nm": high}, "torque_low_Nm": low, "torque_high_Nm": high,
-            "obs_low": obs_low, "obs_high": obs_high, "metadata": {"hidden": list(config.hidden)}}
+    return spec.spec(NAME, config, hparams, env, greedy_policy(tree, config),
+                     spec.layers(tree, config.activation, n_out=env.action_dim), spec.tanh_head(env, hparams.env))
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "SACConfig", "HParams", "make_hparams", "make_train", "TrainState",

@@ -32,12 +32,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 import optax
 from flax import struct
 
 from elbow_jax import evaluate
-from elbow_jax.agents import common, evaluation, replay, schedules
+from elbow_jax.agents import common, evaluation, replay, schedules, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.networks import ACTIVATIONS, MLP, as_tree, flat_apply, init_flat
 from elbow_jax.agents.replay import buffer_add, buffer_gather
@@ -431,11 +430,7 @@ def greedy_policy(actor_params, config: TD3Config) -> evaluate.Policy:
 
 def select_params(ts: TrainState, which: str = "best"):
     """The actor of ``ts.best`` (``"best"``; the final one if never evaluated) or ``ts.actor`` (``"final"``)."""
-    if which not in ("best", "final"):
-        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
-    if which == "final":
-        return ts.actor
-    return jnp.where(ts.best.episode >= 0, ts.best.params, ts.actor)
+    return evaluation.select(ts.best, ts.actor, which)
 
 
 def policy(ts: TrainState, config: TD3Config, which: str = "best") -> evaluate.Policy:
@@ -453,66 +448,12 @@ def policy_from_saved(tree, config: TD3Config) -> evaluate.Policy:
     return greedy_policy(tree, config)
 
 
-def dense_layers(tree, n_hidden: int, n_out: int | None = None, activation: str = "relu") -> list:
-    """The export spec's layer list of an MLP pytree (``activation`` hidden layers, linear head).
-
-    ``n_out`` keeps only the head's first ``n_out`` outputs (SAC's mean, without its log-std).
-    """
-    p = tree.get("params", tree)
-    layers = []
-    for i in range(n_hidden + 1):
-        w, b = np.asarray(p[f"Dense_{i}"]["kernel"]), np.asarray(p[f"Dense_{i}"]["bias"])
-        if i == n_hidden and n_out is not None:
-            w, b = w[:, :n_out], b[:n_out]
-        layers.append({"W": w, "b": b, "layernorm": None, "activation": "none" if i == n_hidden else activation})
-    return layers
-
-
-def observation_box(policy_: evaluate.Policy, config, env_params, n_rollouts: int = 8, margin: float = 0.25):
-    """Observation ranges ``(low, high)`` of ``n_rollouts`` greedy episodes (one per reset key), widened by
-    ``margin`` of their span (at least 0.1 per entry) on each side: the ``in_distribution`` box of the export."""
-    env = make_env(config)
-    steps = int(np.max(np.asarray(env_params.max_steps_in_episode)))
-
-    def one(key):
-        obs, state = env.reset(key, env_params)
-
-        def body(carry, k):
-            obs, state, pc = carry
-            tau, pc = policy_.act(pc, obs, state, env_params)
-            obs2, state, _, _, _ = env.step_env(k, state, tau, env_params)
-            return (obs2, state, pc), obs2
-
-        _, seen = jax.lax.scan(body, (obs, state, policy_.init(env_params)), jax.random.split(key, steps))
-        return jnp.concatenate([obs[None], seen])
-
-    seen = np.asarray(jax.jit(jax.vmap(one))(jax.random.split(jax.random.PRNGKey(evaluation.EVAL_SEED), n_rollouts)))
-    seen = seen.reshape(-1, seen.shape[-1])
-    low, high = seen.min(0), seen.max(0)
-    pad = np.maximum(margin * (high - low), 0.1)
-    return (low - pad).astype(np.float32), (high + pad).astype(np.float32)
-
-
-def obs_names(config) -> list:
-    if config.env == "elbow":
-        return ["theta_rad", "theta_dot_rad_s", "error_rad"]
-    return [f"obs{i}" for i in range(make_env(config).obs_shape[0])]
-
-
 def deploy_spec(tree, config: TD3Config, hparams: HParams) -> dict:
-    """The ``elbow_jax.controller/1`` spec (see :mod:`elbow_jax.deploy`) of a saved actor: a tanh head onto the
-    torque bounds; observation box from :func:`observation_box`."""
+    """The export spec (:mod:`elbow_jax.deploy`) of a saved actor: its MLP and a tanh head onto the torque bounds."""
     env = make_env(config)
     learner = "ddpg" if config.n_critics == 1 and config.policy_delay == 1 else NAME
-    low, high = (np.asarray(v, np.float32) for v in env.torque_bounds(hparams.env))
-    obs_low, obs_high = observation_box(greedy_policy(tree, config), config, hparams.env)
-    return {"format": "elbow_jax.controller/1", "learner": learner, "env": config.env,
-            "obs_dim": env.obs_shape[0], "action_dim": env.action_dim, "obs_names": obs_names(config),
-            "obs_mean": None, "obs_std": None, "layers": dense_layers(tree, len(config.hidden), None, config.activation),
-            "head": {"kind": "tanh", "low_Nm": low, "high_Nm": high}, "torque_low_Nm": low, "torque_high_Nm": high,
-            "obs_low": obs_low, "obs_high": obs_high,
-            "metadata": {"hidden": list(config.hidden), "n_critics": config.n_critics,
-                         "policy_delay": config.policy_delay}}
+    return spec.spec(learner, config, hparams, env, greedy_policy(tree, config),
+                     spec.layers(tree, config.activation), spec.tanh_head(env, hparams.env))
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "TD3Config", "HParams", "make_hparams", "make_train", "TrainState",

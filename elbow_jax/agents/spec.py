@@ -1,0 +1,95 @@
+"""The export spec of a learner's deterministic policy (the format of :mod:`elbow_jax.deploy`), built in one place.
+
+Each learner's ``deploy_spec`` picks its layers and head and calls :func:`spec`; the observation
+box (what ``Controller.in_distribution`` checks and the exporters verify over) comes from greedy
+rollouts of the policy itself (:func:`observation_box`), on any env.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from elbow_jax.agents.evaluation import EVAL_SEED
+
+FORMAT = "elbow_jax.controller/1"
+ELBOW_OBS_NAMES = ("theta_rad", "theta_dot_rad_s", "error_rad")
+
+
+def layers(tree, activation: str, n_out: int | None = None) -> list:
+    """The spec's layer list of an :class:`~elbow_jax.agents.networks.MLP` pytree (LayerNorm included).
+
+    ``n_out`` keeps only the head's first ``n_out`` outputs (SAC's mean, without its log-std).
+    """
+    from elbow_jax.export import mlp_layers
+
+    out = mlp_layers(jax.device_get(tree), activation)
+    if n_out is not None:
+        out[-1] = {**out[-1], "W": out[-1]["W"][:, :n_out], "b": out[-1]["b"][:n_out]}
+    return out
+
+
+def argmax_head(env, env_params) -> dict:
+    """Argmax over the valid levels; ``ValueError`` unless they come first (the arm's masked product may not)."""
+    mask = np.asarray(env.valid_action_mask(env_params))
+    if not mask[: mask.sum()].all():
+        raise ValueError("the export's argmax head needs the valid actions first (the arm's masked product is not)")
+    levels = np.asarray(jax.device_get(env.action_to_torque(jnp.arange(env.num_actions), env_params)), np.float32)
+    return {"kind": "argmax", "n_valid": int(mask.sum()), "levels_Nm": levels.reshape(env.num_actions, -1)}
+
+
+def tanh_head(env, env_params) -> dict:
+    """``low + (tanh(y) + 1) / 2 · (high - low)`` onto the env's torque bounds."""
+    low, high = (np.asarray(v, np.float32).reshape(-1) for v in env.torque_bounds(env_params))
+    return {"kind": "tanh", "low_Nm": low, "high_Nm": high}
+
+
+def observation_box(env, policy, env_params, n_rollouts: int = 8, margin: float = 0.25):
+    """``(low, high)`` of the observations of ``n_rollouts`` greedy episodes (one per reset key), widened
+    by ``margin`` of their span (at least 0.1 per entry) on each side."""
+    steps = int(np.max(np.asarray(env_params.max_steps_in_episode)))
+    low_t, high_t = env.torque_bounds(env_params)
+
+    def one(key):
+        obs, state = env.reset(key, env_params)
+
+        def body(carry, k):
+            obs, state, pc = carry
+            tau, pc = policy.act(pc, obs, state, env_params)
+            tau = jnp.reshape(jnp.clip(jnp.reshape(tau, (-1,)), low_t, high_t), jnp.shape(tau))
+            obs, state, _, _, _ = env.step_torque(k, state, tau, env_params)
+            return (obs, state, pc), obs
+
+        _, seen = jax.lax.scan(body, (obs, state, policy.init(env_params)), jax.random.split(key, steps))
+        return jnp.concatenate([obs[None], seen])
+
+    keys = jax.random.split(jax.random.PRNGKey(EVAL_SEED), n_rollouts)
+    seen = np.asarray(jax.jit(jax.vmap(one))(keys)).reshape(-1, env.obs_shape[0])
+    low, high = seen.min(0), seen.max(0)
+    pad = np.maximum(margin * (high - low), 0.1)
+    return (low - pad).astype(np.float32), (high + pad).astype(np.float32)
+
+
+def obs_names(env) -> list:
+    """Names with units of the observation entries (the elbow's paper observation; ``obs_i`` otherwise)."""
+    n = env.obs_shape[0]
+    return list(ELBOW_OBS_NAMES) if n == 3 and env.action_dim == 1 else [f"obs_{i}" for i in range(n)]
+
+
+def spec(name: str, config, hparams, env, policy, layer_list: list, head: dict, obs_mean=None, obs_std=None,
+         metadata: dict | None = None) -> dict:
+    """The whole spec: the learner's layers and head, the env's torque range, the policy's observation box."""
+    from elbow_jax import io
+
+    low, high = (np.asarray(v, np.float32).reshape(-1) for v in env.torque_bounds(hparams.env))
+    obs_low, obs_high = observation_box(env, policy, hparams.env)
+    as32 = lambda v: None if v is None else np.asarray(v, np.float32)
+    return {
+        "format": FORMAT, "learner": name, "env": config.env, "obs_dim": int(env.obs_shape[0]),
+        "action_dim": int(env.action_dim), "obs_names": obs_names(env), "obs_mean": as32(obs_mean),
+        "obs_std": as32(obs_std), "layers": layer_list, "head": head, "torque_low_Nm": low, "torque_high_Nm": high,
+        "obs_low": obs_low, "obs_high": obs_high,
+        "metadata": {"learner_config": io.config_to_dict(config), "hparams": io.flatten_dataclass(hparams),
+                     **(metadata or {})},
+    }
