@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics, patients, realism, tasks
+from elbow_jax import augment, dynamics, patients, realism, tasks
 from elbow_jax import spaces as _own_spaces
 from elbow_jax.hashing import _fmix32, hash_uniforms, uniform_from_key  # noqa: F401 (public here too)
 from elbow_jax.spaces import Box, Discrete  # noqa: F401 (public here too)
@@ -38,7 +38,8 @@ class EnvState:
 
     With ``EnvParams.task`` / ``population`` / ``realism`` (or a delay) set, the
     episode's drawn :class:`~elbow_jax.tasks.Task`, :class:`~elbow_jax.patients.Patient`
-    and :class:`~elbow_jax.realism.ActuatorState`; otherwise None.
+    and :class:`~elbow_jax.realism.ActuatorState`; otherwise None. ``aux``: the ∫e dt and a
+    residual base controller's carry, :class:`~elbow_jax.augment.AugState` (None when off).
     """
 
     x: jax.Array
@@ -46,6 +47,7 @@ class EnvState:
     task: Any = None
     patient: Any = None
     actuator: Any = None
+    aux: Any = None
 
 
 @struct.dataclass
@@ -217,11 +219,14 @@ class ElbowEnv:
 
     Learners use only: ``continuous``, ``action_dim``, ``obs_shape``,
     ``num_actions``, :meth:`valid_action_mask`, :meth:`action_to_torque`,
-    :meth:`torque_bounds` and the gymnax methods.
+    :meth:`torque_bounds` and the gymnax methods. ``integral_max_rad_s`` (> 0: observe ∫e dt
+    clipped to ±it) and ``residual`` (``"pid"``/``"ct"``: the action is a correction of ±``residual_scale``
+    ·torque_max added to that classical controller): see :mod:`elbow_jax.augment`.
     """
 
     def __init__(self, max_actions: int = 11, continuous: bool = False, obs: str = "paper",
-                 preview_steps: int = 5, preview_dt_s: float = 0.1, delay_steps: int = 0):
+                 preview_steps: int = 5, preview_dt_s: float = 0.1, delay_steps: int = 0,
+                 integral_max_rad_s: float = 0.0, residual: str = "none", residual_scale: float = 1.0):
         if obs not in OBS_MODES:
             raise ValueError(f"ElbowEnv.obs must be one of {OBS_MODES}, got {obs!r}")
         for name, value in (("preview_steps", preview_steps), ("delay_steps", delay_steps)):
@@ -234,15 +239,19 @@ class ElbowEnv:
         self.continuous = bool(continuous)
         self.obs, self.preview_steps, self.preview_dt_s = obs, int(preview_steps), float(preview_dt_s)
         self.delay_steps = int(delay_steps)
+        augment.check(integral_max_rad_s, residual, residual_scale)
+        self.integral_max_rad_s, self.residual = float(integral_max_rad_s), residual
+        self.residual_scale = float(residual_scale)
         extra = {"paper": 0, "rates": 3, "preview": self.preview_steps}[obs]
-        self.obs_shape = (3 + extra + self.delay_steps,)
+        self.obs_shape = (3 + extra + self.delay_steps + augment.n_obs(self),)
         self.action_dim = 1
 
     def options(self) -> dict:
         """The static constructor options (``ElbowEnv(**env.options())`` rebuilds this env)."""
         return {"max_actions": self.max_actions, "continuous": self.continuous, "obs": self.obs,
                 "preview_steps": self.preview_steps, "preview_dt_s": self.preview_dt_s,
-                "delay_steps": self.delay_steps}
+                "delay_steps": self.delay_steps, "integral_max_rad_s": self.integral_max_rad_s,
+                "residual": self.residual, "residual_scale": self.residual_scale}
 
     def valid_action_mask(self, params: EnvParams):
         """``(num_actions,)`` booleans: True for the levels in use (discrete mode)."""
@@ -252,11 +261,13 @@ class ElbowEnv:
         """Applied torque (N·m, scalar) of ``action`` in this env's action mode."""
         if self.continuous:
             return continuous_torque(action, params)
-        return action_to_torque(action, params)
+        scale = self.residual_scale if self.residual != "none" else 1.0
+        return scale * action_to_torque(action, params)
 
     def torque_bounds(self, params: EnvParams):
         """``(low, high)`` torque bounds in N·m, each of shape ``(action_dim,)``."""
-        high = jnp.reshape(jnp.asarray(params.torque_max, jnp.result_type(float)), (1,))
+        scale = self.residual_scale if self.residual != "none" else 1.0
+        high = jnp.reshape(jnp.asarray(scale * params.torque_max, jnp.result_type(float)), (1,))
         return -high, high
 
     @property
@@ -280,6 +291,7 @@ class ElbowEnv:
         ``info["error"]`` the true error. ``key`` (may be None: no sensor noise) draws the noise.
         """
         tau = jnp.clip(tau, -params.torque_max, params.torque_max)
+        tau, aux = augment.command(self, state, tau, params)  # + a residual's base controller
         actuator = state.actuator
         if actuator is not None:
             vol = realism.volitional_torque(actuator, state.time * params.dt, params.realism)
@@ -295,6 +307,7 @@ class ElbowEnv:
         time = state.time + 1
         new_state = state.replace(x=x, time=time, actuator=actuator)
         e = state_error(new_state, params)
+        new_state = new_state.replace(aux=augment.integrate(self, aux, e, params))
         reward = -params.alpha * e**2 - params.beta * tau**2
         obs = self.observe(key, new_state, params, e)
         info = {"torque": tau, "error": e}
@@ -304,11 +317,12 @@ class ElbowEnv:
         """The observation of ``state`` (shape ``obs_shape``); ``error`` (rad) if already known.
 
         ``paper``: ``[θ, θ̇, e]``; ``rates`` adds ``[ė, θ̇_d, θ̈_d]``; ``preview`` adds
-        ``θ - θ_d(t + j·preview_dt_s)`` for j = 1..preview_steps; then the pending torques.
+        ``θ - θ_d(t + j·preview_dt_s)`` for j = 1..preview_steps; then the pending torques; then
+        ``∫e dt / integral_max_rad_s`` when that option is on (:mod:`elbow_jax.augment`).
         """
         x = state.x
         noise = params.realism is not None and key is not None
-        if self.obs == "paper" and not noise and state.actuator is None:
+        if self.obs == "paper" and not noise and state.actuator is None and state.aux is None:
             e = state_error(state, params) if error is None else error
             return jnp.stack([x[0], x[1], e])
         t = state.time * params.dt
@@ -324,6 +338,7 @@ class ElbowEnv:
                 parts.append(theta - reference_terms(ref, t + j * self.preview_dt_s)[0])
         if state.actuator is not None and state.actuator.pending is not None:
             parts += [state.actuator.pending[i] for i in range(self.delay_steps)]
+        parts += augment.observation(self, state.aux)
         return jnp.stack([jnp.asarray(v, x.dtype) for v in parts])
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
@@ -353,8 +368,9 @@ class ElbowEnv:
         if params.realism is not None or self.delay_steps > 0:
             u = hash_uniforms(key, realism.N_UNIFORMS, salt=3).astype(x.dtype)
             actuator = realism.init(u, params.realism, self.delay_steps, x.dtype)
-        state = EnvState(x=x, time=time, task=task, patient=patient, actuator=actuator)
-        if task is None and actuator is None and self.obs == "paper":
+        state = EnvState(x=x, time=time, task=task, patient=patient, actuator=actuator,
+                         aux=augment.init(self, params, x.dtype))
+        if task is None and actuator is None and state.aux is None and self.obs == "paper":
             return observation(x, time, params), state
         return self.observe(key, state, params), state
 

@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from elbow_jax import controllers as ctl
-from elbow_jax import dynamics, patients, tasks
+from elbow_jax import augment, dynamics, patients, tasks
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState, reference_of, reference_terms, state_error
 from elbow_jax.evaluate import Policy
 from elbow_jax.optim import lbfgs_minimize
@@ -77,8 +77,8 @@ def fixed(policy: Policy) -> Factory:
 def builtin_factories(nominal: dynamics.ElbowParams, gamma: float = 0.99, quantize: bool = False) -> dict:
     """The classical rows (all but the oracle), each a factory of (episode params, initial state)."""
     wrap = ctl.quantized if quantize else ctl.saturated
-    pid = wrap(ctl.pid(ctl.pid_gains(ctl.PID_POLE, np.pi / 4, nominal), nominal))
-    ct = wrap(ctl.computed_torque(model=nominal))
+    pid = wrap(augment.classical("pid", nominal))  # the residual envs' bases are these same controllers
+    ct = wrap(augment.classical("ct", nominal))
 
     def lqr_ff(params, state0):
         ref = reference_of(state0, params)
@@ -204,13 +204,16 @@ def suite(policies: Mapping[str, Factory] | None = None, n_patients: int = 1000,
         raise ValueError(f"builtins must be among {BUILTIN}, got {sorted(unknown)}")
     base = base.replace(task=None, population=None)
     factories = dict(policies or {})
-    factories.update({k: v for k, v in builtin_factories(base.physics, quantize=quantize).items() if k in builtins})
+    classical = {k: v for k, v in builtin_factories(base.physics, quantize=quantize).items() if k in builtins}
+    factories.update(classical)
+    # The classical rows drive the motor themselves: on a residual env they run without its base.
+    plain = ElbowEnv(**{**env.options(), "residual": "none"}) if env.residual != "none" else env
     rows = []
     for fam in families:
         params, states = draw_episodes(fam, n_patients, base, population, seed, env)
         for name, factory in factories.items():
             t0 = time.perf_counter()
-            m, traj = run_policy(env, factory, params, states, seed, keep)
+            m, traj = run_policy(plain if name in classical else env, factory, params, states, seed, keep)
             rows.append(summarize(name, fam, m))
             if details is not None:
                 details[(name, fam)] = (m, traj)
@@ -220,7 +223,7 @@ def suite(policies: Mapping[str, Factory] | None = None, n_patients: int = 1000,
         if "oracle" in builtins and n_oracle > 0:
             t0 = time.perf_counter()
             sub = jax.tree.map(lambda v: v[:min(n_oracle, n_patients)], states)
-            m = oracle(env, params, sub, oracle_iter)
+            m = oracle(plain, params, sub, oracle_iter)
             rows.append(summarize("oracle", fam, m))
             if details is not None:
                 details[("oracle", fam)] = (m, {})

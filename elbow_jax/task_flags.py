@@ -27,6 +27,10 @@ FLAGS = {
     "--rate-limit": "torque-rate limit, N·m/s (0: off) [0]",
     "--lag": "actuator lag time constant, s (0: off; 3.7 Hz: 0.043) [0]",
     "--volitional": "volitional torque amplitude, N·m [0]",
+    "--integral": "also observe ∫e dt, clipped to ±Z rad·s (anti-windup), as z/Z (0: off) [0]",
+    "--residual": "learn a correction added to a classical controller: none, pid, ct (the suite's PID or "
+                  "nominal computed torque; such runs cannot be exported) [none]",
+    "--residual-scale": "the correction's range as a fraction of the torque bound, in (0, 1] [1]",
 }
 
 
@@ -86,7 +90,8 @@ def population_from_flag(text: str, stiffness=None, rest_angle=None):
 
 def env_options_from_flags(task: str = "paper", targets=None, start=None, recorded=None, patients="0",
                            stiffness=None, rest_angle=None, obs: str = "paper", delay_steps=0, noise_theta=0.0,
-                           noise_theta_dot=0.0, rate_limit=0.0, lag=0.0, volitional=0.0) -> tuple[dict, dict]:
+                           noise_theta_dot=0.0, rate_limit=0.0, lag=0.0, volitional=0.0, integral=0.0,
+                           residual="none", residual_scale=1.0) -> tuple[dict, dict]:
     """``(ElbowEnv kwargs, EnvParams.replace kwargs)`` of the front-end flags in :data:`FLAGS` (strings or numbers).
 
     The defaults give ``({}, {})``-equivalent options: the paper's MDP. ``ValueError``
@@ -111,6 +116,20 @@ def env_options_from_flags(task: str = "paper", targets=None, start=None, record
         raise ValueError(f"--delay-steps must be an integer >= 0, got {delay_steps!r}")
     if delay:
         env_kwargs["delay_steps"] = int(delay)
+    z_max = _number("--integral", integral)
+    if z_max:
+        env_kwargs["integral_max_rad_s"] = z_max
+    if str(residual) not in ("none", "pid", "ct"):
+        raise ValueError(f"--residual must be none, pid or ct, got {residual!r}")
+    scale = _number("--residual-scale", residual_scale)
+    if not 0 < scale <= 1:
+        raise ValueError(f"--residual-scale must be in (0, 1], got {residual_scale!r}")
+    if str(residual) != "none":
+        env_kwargs["residual"] = str(residual)
+        if scale != 1:
+            env_kwargs["residual_scale"] = scale
+    elif scale != 1:
+        raise ValueError("--residual-scale needs --residual pid or ct")
 
     changes: dict = {}
     overrides = {}

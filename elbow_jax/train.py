@@ -41,7 +41,8 @@ ELBOW_ONLY = ("n_actions", "torque_max", "theta_desired")
 DISCRETE_ONLY = ("n_actions", "max_actions")
 RUN_FLAGS = ("agent", "env", "seed", "polyak", "max_actions")
 TASK_FLAGS = ("task", "targets", "start", "recorded", "patients", "stiffness", "rest_angle", "obs", "delay_steps",
-              "noise_theta", "noise_theta_dot", "rate_limit", "lag", "volitional")
+              "noise_theta", "noise_theta_dot", "rate_limit", "lag", "volitional", "integral", "residual",
+              "residual_scale")
 ARM_FLAGS = ("arm_task", "subjects", "arm_levels")
 ARM_TASKS = ("joint", "hand", "min_jerk", "mixed")
 
@@ -145,7 +146,8 @@ def library_defaults(agent: str = "dqn", env_name: str = "elbow") -> dict:
         out.update(alpha=arm.alpha, beta=arm.beta, dt=arm.dt, arm_task="joint", subjects=False,
                    arm_levels=arm.levels_per_joint)
     else:
-        out.update(task="paper", patients="0", obs="paper", delay_steps=0)
+        out.update(task="paper", patients="0", obs="paper", delay_steps=0, integral=0.0, residual="none",
+                   residual_scale=1.0)
     if not learner_is_discrete(learner, out):
         out.pop("max_actions")
         out.pop("n_actions", None)
@@ -199,7 +201,8 @@ def build_objects(resolved: dict):
         options, changes = _task_options(resolved)
         if options:
             if "env_options" not in {f.name for f in dataclasses.fields(learner.Config)}:
-                raise ValueError(f"--agent {learner.name} cannot take --obs/--delay-steps (no env_options)")
+                raise ValueError(f"--agent {learner.name} cannot take --obs/--delay-steps/--integral/--residual "
+                                 "(no env_options)")
             cfg_kw["env_options"] = tuple(sorted(options.items()))
         env_kw.update(changes)
     if "n_actions" in env_kw:

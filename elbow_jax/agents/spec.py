@@ -82,6 +82,10 @@ def spec(name: str, config, hparams, env, policy, layer_list: list, head: dict, 
     """The whole spec: the learner's layers and head, the env's torque range, the policy's observation box."""
     from elbow_jax import io
 
+    residual = getattr(env, "residual", "none")
+    if residual != "none":
+        raise ValueError(f"this run learned a residual on the {residual!r} base controller (--residual {residual}); "
+                         "its network alone is only the correction, so residual runs cannot be exported")
     low, high = (np.asarray(v, np.float32).reshape(-1) for v in env.torque_bounds(hparams.env))
     obs_low, obs_high = observation_box(env, policy, hparams.env)
     as32 = lambda v: None if v is None else np.asarray(v, np.float32)

@@ -91,10 +91,17 @@ def pid_gains(pole: float = 5.0, theta_d: float = math.pi / 4, model: ElbowParam
     ``I ë + b ė + k e = -(kp e + ki ∫e + kd ė)`` with the gravity stiffness
     ``k = m g l cos θ_d``; matching ``I (s + p)³`` gives ``kd = 3 p I - b``,
     ``kp = 3 p² I - k`` and ``ki = p³ I``. The default tuning :data:`PID_POLE` = 5 rad/s
-    gives kp ≈ 73.6, ki = 125, kd = 13 on the nominal arm at π/4.
+    gives kp ≈ 73.6, ki = 125, kd = 13 on the nominal arm at π/4. Python floats for a concrete
+    ``model``; jax scalars when any of its leaves (or ``theta_d``) is traced.
     """
-    inertia, damping = float(model.inertia), float(model.damping)
-    stiffness = float(model.mass) * float(model.gravity) * float(model.length) * math.cos(float(theta_d))
+    leaves = (model.inertia, model.damping, model.mass, model.gravity, model.length, theta_d)
+    if any(isinstance(v, jax.core.Tracer) for v in leaves):  # a traced model (a residual env in training)
+        inertia, damping, mass, gravity, length, theta_d = leaves
+        cos = jnp.cos(theta_d)
+    else:
+        inertia, damping, mass, gravity, length = (float(v) for v in leaves[:5])
+        cos = math.cos(float(theta_d))
+    stiffness = mass * gravity * length * cos
     return PIDGains(kp=3 * pole**2 * inertia - stiffness, ki=pole**3 * inertia, kd=3 * pole * inertia - damping)
 
 
@@ -120,9 +127,11 @@ def pid(gains: PIDGains | None = None, model: ElbowParams = ElbowParams(), gravi
     """
     if anti_windup not in ANTI_WINDUP:
         raise ValueError(f"anti_windup must be one of {ANTI_WINDUP}, got {anti_windup!r}")
-    gains = pid_gains(PID_POLE, math.pi / 4, model) if gains is None else gains
+    gains = pid_gains(PID_POLE, math.pi / 4, model) if gains is None else gains  # traced gains: not back_calculation
     kp, ki, kd = gains
-    t_track = (kd / ki) ** 0.5 if tracking_time is None and ki > 0 and kd > 0 else (tracking_time or 1.0)
+    t_track = None
+    if anti_windup == "back_calculation":  # the only mode that needs it (and concrete gains)
+        t_track = (kd / ki) ** 0.5 if tracking_time is None and ki > 0 and kd > 0 else (tracking_time or 1.0)
 
     def init(params):
         return jnp.zeros((), jnp.result_type(float))
