@@ -1,0 +1,120 @@
+"""The ∫e dt observation and residual learning (elbow_jax.augment): semantics, suite equality, flags, export."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from elbow_jax import evaluate, export, rehab, tasks
+from elbow_jax.env import ElbowEnv, EnvParams
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_integral_accumulates_the_error_clips_and_resets_per_episode():
+    z_max, dt = 0.03, 0.02
+    env = ElbowEnv(11, continuous=True, integral_max_rad_s=z_max)
+    params = EnvParams(max_steps_in_episode=6)
+    assert env.obs_shape == (4,)
+    obs, state = env.reset(jax.random.key(0), params)
+    assert float(obs[-1]) == 0.0 and float(state.aux.integral_rad_s) == 0.0
+    torques = [5.0, 5.0, -2.0, 0.0, 1.0]
+    z = 0.0
+    for tau in torques:  # by hand: z_k = clip(z_{k-1} + e_k dt, ±Z), e_k the error after step k
+        obs, state, _, _, info = env.step_torque(None, state, jnp.asarray(tau), params)
+        z = float(np.clip(z + float(info["error"]) * dt, -z_max, z_max))
+        assert float(state.aux.integral_rad_s) == pytest.approx(z, rel=1e-6)
+        assert float(obs[-1]) == pytest.approx(z / z_max, rel=1e-6)
+    assert z == -z_max  # the error from rest to π/4 saturates the integral within 5 steps
+    # The step that ends the episode (step 6) auto-resets: the new episode's integral starts at 0.
+    obs, state, _, _, trunc, info = env.step(jax.random.key(1), state, jnp.asarray([0.0]), params)
+    assert bool(trunc) and float(state.aux.integral_rad_s) == 0.0 and float(obs[-1]) == 0.0
+    assert float(info["final_observation"][-1]) == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize("base, row", [("pid", "pid"), ("ct", "computed_torque")])
+def test_zero_residual_is_exactly_the_suites_classical_row(base, row):
+    env = ElbowEnv(11, continuous=True, obs="rates", integral_max_rad_s=0.1, residual=base)
+    zero = evaluate.stateless(lambda obs, state, params: jnp.zeros(()))
+    details = {}
+    rehab.suite({"zero": rehab.fixed(zero)}, 4, env=env, builtins=(row,), n_oracle=0, keep=4,
+                families=("steps", "reaches"), details=details)
+    for fam in ("steps", "reaches"):
+        (m_zero, t_zero), (m_base, t_base) = details[("zero", fam)], details[(row, fam)]
+        for k in ("error", "torque", "theta"):
+            np.testing.assert_array_equal(t_zero[k], t_base[k])
+        np.testing.assert_array_equal(m_zero["rms_after_2s"], m_base["rms_after_2s"])
+    assert np.max(np.abs(details[("zero", "reaches")][1]["torque"])) > 0.1  # the base did drive the arm
+
+
+def test_residual_action_ranges_add_to_the_base_and_clip_at_the_motor_limit():
+    params = EnvParams()
+    discrete = ElbowEnv(11, residual="pid", residual_scale=0.2)
+    assert float(discrete.action_to_torque(jnp.asarray(10), params)) == pytest.approx(1.0)
+    cont = ElbowEnv(11, continuous=True, residual="ct", residual_scale=0.5)
+    low, high = cont.torque_bounds(params)
+    assert float(high[0]) == pytest.approx(2.5) and float(low[0]) == pytest.approx(-2.5)
+    _, state = cont.reset(jax.random.key(0), params)
+    # From rest far from π/4 the computed torque saturates at +5 N·m: the motor stays at the limit.
+    _, _, _, _, info = cont.step_torque(None, state, jnp.asarray(2.0), params)
+    assert float(info["torque"]) == pytest.approx(5.0)
+    _, _, _, _, info = cont.step_torque(None, state, jnp.asarray(-9.0), params)  # the correction is clipped to -2.5
+    assert float(info["torque"]) == pytest.approx(2.5)
+
+
+def test_residual_trains_under_jit_with_traced_params():
+    env = ElbowEnv(11, residual="pid", integral_max_rad_s=0.1)
+    params = EnvParams()
+    _, state = env.reset(jax.random.key(0), params)
+    step = jax.jit(lambda s, p: env.step(jax.random.key(1), s, jnp.asarray(5), p)[1])
+    traced, concrete = step(state, params), env.step(jax.random.key(1), state, jnp.asarray(5), params)[1]
+    np.testing.assert_allclose(np.asarray(traced.x), np.asarray(concrete.x), rtol=1e-5)
+
+
+def test_flags_give_the_env_options_and_bad_values_name_their_flag():
+    env_kw, _ = tasks.env_options_from_flags(obs="preview", integral="0.1", residual="pid", residual_scale="0.5")
+    assert env_kw == {"obs": "preview", "integral_max_rad_s": 0.1, "residual": "pid", "residual_scale": 0.5}
+    assert ElbowEnv(**env_kw).obs_shape == (3 + 5 + 1,)
+    assert tasks.env_options_from_flags(integral="0", residual="none") == ({}, {})
+    for bad, flag in [(dict(integral="-1"), "--integral"), (dict(integral="x"), "--integral"),
+                      (dict(residual="lqr"), "--residual"), (dict(residual="pid", residual_scale="0"),
+                                                             "--residual-scale"),
+                      (dict(residual_scale="0.5"), "--residual-scale")]:
+        with pytest.raises(ValueError, match=flag):
+            tasks.env_options_from_flags(**bad)
+    for kwargs in (dict(integral_max_rad_s=-1.0), dict(residual="lqr"), dict(residual="pid", residual_scale=1.5)):
+        with pytest.raises(ValueError, match="ElbowEnv"):
+            ElbowEnv(**kwargs)
+
+
+@pytest.mark.parametrize("argv, needle", [(["--integral", "-0.1"], "--integral"),
+                                          (["--residual", "lqr"], "--residual"),
+                                          (["--residual", "pid", "--residual-scale", "2"], "--residual-scale"),
+                                          (["--env", "arm", "--residual", "pid"], "--residual")])
+def test_train_py_bad_values_exit_2_with_one_line(argv, needle, tmp_path, capsys):
+    from elbow_jax import train as train_cli
+
+    out = tmp_path / "run"
+    status = train_cli.main([*argv, "--out", str(out)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and err[0].startswith("train.py: error:") and needle in err[0]
+    assert not out.exists()
+
+
+def test_export_of_a_residual_run_is_refused_with_one_line(tmp_path, capsys):
+    run = tmp_path / "run"
+    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--hidden",
+                           "8,8", "--buffer-size", "64", "--batch-size", "16", "--learning-starts", "16",
+                           "--residual", "pid", "--integral", "0.1", "--no-plots", "--no-compare", "--out", str(run)],
+                          capture_output=True, text=True, cwd=ROOT, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    status = export.main([str(run), "--format", "numpy", "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and "residual" in err[0] and "cannot be exported" in err[0]
+    assert not (tmp_path / "out").exists()
+    env = rehab._load_run(run)[2]  # the suite rebuilds the run's env, base and integral included
+    assert env.residual == "pid" and env.integral_max_rad_s == 0.1 and env.obs_shape == (4,)
