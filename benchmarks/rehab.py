@@ -79,6 +79,7 @@ def parse_args(argv):
                     help="a Config or HParams field of one learner (repeatable)")
     ap.add_argument("--alpha", type=float, default=10.0, help="reward weight on e² [10]")
     ap.add_argument("--beta", type=float, default=1e-3, help="reward weight on τ² [0.001]")
+    ap.add_argument("--alpha-abs", type=float, default=0.0, help="reward weight on |e| (1/rad) [0]")
     ap.add_argument("--suite-patients", type=int, default=1000, help="episodes per suite family [1000]")
     ap.add_argument("--oracle", type=int, default=32, help="oracle episodes per family [32]")
     ap.add_argument("--no-specialist", action="store_true", help="skip the specialists (no MSTE target)")
@@ -133,7 +134,7 @@ def train_one(agent, args, obs: str, task: str, patients: str):
     for k, v in args.sets.get(agent.name, {}).items():
         (overrides if k in fields else hp_over)[k] = v
     config = agent.config(**overrides)
-    hp = agent.make_hparams(config, alpha=args.alpha, beta=args.beta, **hp_over, **changes)
+    hp = agent.make_hparams(config, alpha=args.alpha, beta=args.beta, alpha_abs=args.alpha_abs, **hp_over, **changes)
     train, _, _ = agent.make_train(config)
     key = jax.random.key(args.seed)
     t0 = time.perf_counter()
@@ -200,7 +201,7 @@ def main(argv=None) -> int:
         f"Machine: {info['cpu']}, {info['usable_cores']} usable cores, load average {info['load_avg_1_5_15']}; "
         f"agents {','.join(args.agents)}, obs {args.obs}, integral {args.integral}, residual {args.residual} "
         f"(scale {args.residual_scale}), task {args.task}, patients {args.patients}, α = {args.alpha}, "
-        f"β = {args.beta}, episodes {args.episodes or 'default'}, sets {args.set or 'none'}, seed {args.seed}; "
+        f"β = {args.beta}, α_abs = {args.alpha_abs}, episodes {args.episodes or 'default'}, sets {args.set or 'none'}, seed {args.seed}; "
         f"suite {args.suite_patients} episodes per family, oracle on {args.oracle}. "
         f"Total {time.perf_counter() - t_start:.0f} s.", "", *run_lines, "",
         rehab.format_table(rows), *targets_md]) + "\n"

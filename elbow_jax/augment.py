@@ -3,11 +3,13 @@
 Two static :class:`~elbow_jax.env.ElbowEnv` options, both off by default (the paper's MDP):
 
 - **Integral of the error** (``integral_max_rad_s = Z > 0``). The env keeps
-  ``z_k = clip(z_{k-1} + e_k·dt, -Z, Z)`` (rad·s), with ``e_k`` the true error of the
-  state reached by step k and ``z_0 = 0`` at every reset, and the observation appends
-  ``z_k / Z`` (dimensionless, in [-1, 1]) after everything else. The clip is the
-  anti-windup: after a jump of the reference the integral saturates at ±Z instead of
-  growing for as long as the arm is away. Why: the torque that holds a target against
+  ``z_k = clip(z_{k-1} + [|e_k| <= B]·e_k·dt, -Z, Z)`` (rad·s), with ``e_k`` the true error
+  of the state reached by step k, ``B = integral_band_rad`` (0: no band, always integrate)
+  and ``z_0 = 0`` at every reset, and the observation appends ``z_k / Z`` (dimensionless,
+  in [-1, 1]) after everything else. Two anti-windups: the clip bounds the integral, and
+  the band (conditional integration) freezes it while the arm is far from the reference,
+  so the transient after a jump of the reference does not leave it saturated for the
+  hold that follows. Why: the torque that holds a target against
   gravity depends on the patient's m and l, which a memoryless policy of
   ``[θ, θ̇, e]`` cannot know; a PID's integral finds it, and so can a policy that sees
   ``z``. With ``z`` in the state the MDP stays Markov.
@@ -57,12 +59,19 @@ class AugState:
     base: Any = None
 
 
-def check(integral_max_rad_s, residual, residual_scale) -> None:
+def _nonneg(value) -> bool:
+    return not isinstance(value, bool) and isinstance(value, (int, float, np.number)) and bool(np.isfinite(value)) \
+        and value >= 0
+
+
+def check(integral_max_rad_s, residual, residual_scale, integral_band_rad=0.0) -> None:
     """``ValueError`` naming the first bad option (see the module docstring)."""
-    if isinstance(integral_max_rad_s, bool) or not isinstance(integral_max_rad_s, (int, float, np.number)) \
-            or not np.isfinite(integral_max_rad_s) or integral_max_rad_s < 0:
+    if not _nonneg(integral_max_rad_s):
         raise ValueError(f"ElbowEnv.integral_max_rad_s must be a finite number >= 0 (0: off), got "
                          f"{integral_max_rad_s!r}")
+    if not _nonneg(integral_band_rad):
+        raise ValueError(f"ElbowEnv.integral_band_rad must be a finite number >= 0 (0: no band), got "
+                         f"{integral_band_rad!r}")
     if residual not in RESIDUALS:
         raise ValueError(f"ElbowEnv.residual must be one of {RESIDUALS}, got {residual!r}")
     if isinstance(residual_scale, bool) or not isinstance(residual_scale, (int, float, np.number)) \
@@ -124,11 +133,12 @@ def command(env, state, tau, params):
 
 
 def integrate(env, aux: AugState, error, params) -> AugState:
-    """The memory after a step whose new state has true error ``error`` (rad): ``z ← clip(z + e·dt, ±Z)``."""
+    """The memory after a step whose new state has true error ``error`` (rad): ``z ← clip(z + [|e| <= B]·e·dt, ±Z)``."""
     if aux is None or aux.integral_rad_s is None:
         return aux
-    z_max = env.integral_max_rad_s
-    z = jnp.clip(aux.integral_rad_s + error * params.dt, -z_max, z_max)
+    z_max, band = env.integral_max_rad_s, env.integral_band_rad
+    inc = error * params.dt if band <= 0 else jnp.where(jnp.abs(error) <= band, error * params.dt, 0.0)
+    z = jnp.clip(aux.integral_rad_s + inc, -z_max, z_max)
     return aux.replace(integral_rad_s=z.astype(aux.integral_rad_s.dtype))
 
 

@@ -60,6 +60,7 @@ class EnvParams:
       torque_max: torque bound in N·m; the levels span ``[-torque_max, torque_max]``.
       n_actions: number of torque levels in use (traced; 2 <= n_actions <= max_actions).
       alpha, beta: reward weights on e² (1/rad²) and τ² (1/(N·m)²).
+      alpha_abs: reward weight on |e| (1/rad; 0: the paper's reward ``-α e² - β τ²``).
       max_steps_in_episode: horizon in steps; reaching it truncates (never terminates).
       reference: desired trajectory θ_d(t), a pytree from :mod:`elbow_jax.references`.
       theta0_low, theta0_high, theta_dot0_low, theta_dot0_high: uniform initial-state
@@ -83,6 +84,7 @@ class EnvParams:
     n_actions: int = 11
     alpha: float = 1.0
     beta: float = 0.001
+    alpha_abs: float = 0.0
     max_steps_in_episode: int = 300
     reference: Any = Constant()
     theta0_low: float = 0.0
@@ -103,10 +105,10 @@ class EnvParams:
         self.physics.validate()
         for name in ("dt", "torque_max", "max_steps_in_episode"):
             dynamics._check_positive(f"EnvParams.{name}", getattr(self, name))
-        for name in ("alpha", "beta", "theta0_low", "theta0_high", "theta_dot0_low",
+        for name in ("alpha", "beta", "alpha_abs", "theta0_low", "theta0_high", "theta_dot0_low",
                      "theta_dot0_high", "theta_min", "theta_max"):
             dynamics._check_finite(f"EnvParams.{name}", getattr(self, name))
-        for name in ("alpha", "beta"):
+        for name in ("alpha", "beta", "alpha_abs"):
             if np.any(np.asarray(getattr(self, name)) < 0):
                 raise ValueError(f"EnvParams.{name} must be >= 0, got {getattr(self, name)!r}")
         for low, high in (("theta0_low", "theta0_high"), ("theta_dot0_low", "theta_dot0_high"),
@@ -220,13 +222,14 @@ class ElbowEnv:
     Learners use only: ``continuous``, ``action_dim``, ``obs_shape``,
     ``num_actions``, :meth:`valid_action_mask`, :meth:`action_to_torque`,
     :meth:`torque_bounds` and the gymnax methods. ``integral_max_rad_s`` (> 0: observe ∫e dt
-    clipped to ±it) and ``residual`` (``"pid"``/``"ct"``: the action is a correction of ±``residual_scale``
+    clipped to ±it, integrating only while |e| <= ``integral_band_rad`` when that is > 0) and ``residual`` (``"pid"``/``"ct"``: the action is a correction of ±``residual_scale``
     ·torque_max added to that classical controller): see :mod:`elbow_jax.augment`.
     """
 
     def __init__(self, max_actions: int = 11, continuous: bool = False, obs: str = "paper",
                  preview_steps: int = 5, preview_dt_s: float = 0.1, delay_steps: int = 0,
-                 integral_max_rad_s: float = 0.0, residual: str = "none", residual_scale: float = 1.0):
+                 integral_max_rad_s: float = 0.0, residual: str = "none", residual_scale: float = 1.0,
+                 integral_band_rad: float = 0.0):
         if obs not in OBS_MODES:
             raise ValueError(f"ElbowEnv.obs must be one of {OBS_MODES}, got {obs!r}")
         for name, value in (("preview_steps", preview_steps), ("delay_steps", delay_steps)):
@@ -239,8 +242,9 @@ class ElbowEnv:
         self.continuous = bool(continuous)
         self.obs, self.preview_steps, self.preview_dt_s = obs, int(preview_steps), float(preview_dt_s)
         self.delay_steps = int(delay_steps)
-        augment.check(integral_max_rad_s, residual, residual_scale)
-        self.integral_max_rad_s, self.residual = float(integral_max_rad_s), residual
+        augment.check(integral_max_rad_s, residual, residual_scale, integral_band_rad)
+        self.integral_max_rad_s, self.integral_band_rad = float(integral_max_rad_s), float(integral_band_rad)
+        self.residual = residual
         self.residual_scale = float(residual_scale)
         extra = {"paper": 0, "rates": 3, "preview": self.preview_steps}[obs]
         self.obs_shape = (3 + extra + self.delay_steps + augment.n_obs(self),)
@@ -251,7 +255,7 @@ class ElbowEnv:
         return {"max_actions": self.max_actions, "continuous": self.continuous, "obs": self.obs,
                 "preview_steps": self.preview_steps, "preview_dt_s": self.preview_dt_s,
                 "delay_steps": self.delay_steps, "integral_max_rad_s": self.integral_max_rad_s,
-                "residual": self.residual, "residual_scale": self.residual_scale}
+                "integral_band_rad": self.integral_band_rad, "residual": self.residual, "residual_scale": self.residual_scale}
 
     def valid_action_mask(self, params: EnvParams):
         """``(num_actions,)`` booleans: True for the levels in use (discrete mode)."""
@@ -308,7 +312,7 @@ class ElbowEnv:
         new_state = state.replace(x=x, time=time, actuator=actuator)
         e = state_error(new_state, params)
         new_state = new_state.replace(aux=augment.integrate(self, aux, e, params))
-        reward = -params.alpha * e**2 - params.beta * tau**2
+        reward = -params.alpha * e**2 - params.alpha_abs * jnp.abs(e) - params.beta * tau**2
         obs = self.observe(key, new_state, params, e)
         info = {"torque": tau, "error": e}
         return obs, new_state, reward, jnp.array(False), info

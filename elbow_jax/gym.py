@@ -68,6 +68,7 @@ class ElbowGymEnv(gymnasium.Env):
         self._n_actions = int(round(_scalar(params.n_actions)))
         self._alpha = _scalar(params.alpha)
         self._beta = _scalar(params.beta)
+        self._alpha_abs = _scalar(params.alpha_abs)
         self._horizon = int(round(_scalar(params.max_steps_in_episode)))
         self._low = np.array([_scalar(params.theta0_low), _scalar(params.theta_dot0_low)])
         self._high = np.array([_scalar(params.theta0_high), _scalar(params.theta_dot0_high)])
@@ -126,7 +127,7 @@ class ElbowGymEnv(gymnasium.Env):
         self._theta, self._theta_dot = theta, theta_dot
         self._time += 1
         e = theta - self._reference(self._time)
-        reward = -self._alpha * e * e - self._beta * tau * tau
+        reward = -self._alpha * e * e - self._alpha_abs * abs(e) - self._beta * tau * tau
         truncated = self._time >= self._horizon
         info = {"torque": tau, "error": e, "time": self._time}
         return self._obs(e), reward, False, truncated, info

@@ -27,7 +27,8 @@ FLAGS = {
     "--rate-limit": "torque-rate limit, N·m/s (0: off) [0]",
     "--lag": "actuator lag time constant, s (0: off; 3.7 Hz: 0.043) [0]",
     "--volitional": "volitional torque amplitude, N·m [0]",
-    "--integral": "also observe ∫e dt, clipped to ±Z rad·s (anti-windup), as z/Z (0: off) [0]",
+    "--integral": "also observe ∫e dt as z/Z, clipped to ±Z rad·s, integrating only while |e| <= B rad "
+                  "(anti-windup): Z[:B] (0: off; no B: always integrate) [0]",
     "--residual": "learn a correction added to a classical controller: none, pid, ct (the suite's PID or "
                   "nominal computed torque; such runs cannot be exported) [none]",
     "--residual-scale": "the correction's range as a fraction of the torque bound, in (0, 1] [1]",
@@ -116,9 +117,15 @@ def env_options_from_flags(task: str = "paper", targets=None, start=None, record
         raise ValueError(f"--delay-steps must be an integer >= 0, got {delay_steps!r}")
     if delay:
         env_kwargs["delay_steps"] = int(delay)
-    z_max = _number("--integral", integral)
+    z_text, _, band_text = str(integral).partition(":")
+    z_max = _number("--integral", z_text)
+    band = _number("--integral", band_text) if band_text else 0.0
+    if band and not z_max:
+        raise ValueError(f"--integral Z:B needs Z > 0, got {integral!r}")
     if z_max:
         env_kwargs["integral_max_rad_s"] = z_max
+    if band:
+        env_kwargs["integral_band_rad"] = band
     if str(residual) not in ("none", "pid", "ct"):
         raise ValueError(f"--residual must be none, pid or ct, got {residual!r}")
     scale = _number("--residual-scale", residual_scale)

@@ -36,8 +36,8 @@ from elbow_jax.flags import UsageError
 PROG = "train.py"
 DEFAULT_CHUNK_EPISODES = 10
 EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
-ENV_FLAGS = ("alpha", "beta", "n_actions", "dt", "torque_max", "theta_desired", "integrator")
-ELBOW_ONLY = ("n_actions", "torque_max", "theta_desired")
+ENV_FLAGS = ("alpha", "beta", "alpha_abs", "n_actions", "dt", "torque_max", "theta_desired", "integrator")
+ELBOW_ONLY = ("n_actions", "torque_max", "theta_desired", "alpha_abs")
 DISCRETE_ONLY = ("n_actions", "max_actions")
 RUN_FLAGS = ("agent", "env", "seed", "polyak", "max_actions")
 TASK_FLAGS = ("task", "targets", "start", "recorded", "patients", "stiffness", "rest_angle", "obs", "delay_steps",
@@ -79,6 +79,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("MDP (env)")
     g.add_argument("--alpha", type=_nonneg_float, help="reward weight on e² (1/rad²) [1.0]")
     g.add_argument("--beta", type=_nonneg_float, help="reward weight on τ² (1/(N·m)²) [0.001]")
+    g.add_argument("--alpha-abs", type=_nonneg_float, help="reward weight on |e| (1/rad) [0.0]")
     g.add_argument("--n-actions", type=_n_actions, help="number of torque levels (discrete learners) [11]")
     g.add_argument("--dt", type=_pos_float, help="control period (s) [0.02]")
     g.add_argument("--torque-max", type=_pos_float, help="torque bound (N·m) [5.0]")
@@ -135,7 +136,7 @@ def library_defaults(agent: str = "dqn", env_name: str = "elbow") -> dict:
     out = {F.dest(f): (list(v) if isinstance(v, tuple) else v) for f, (v, _) in F.learner_fields(learner).items()}
     env = EnvParams()
     out.update(agent=agent, env=env_name, seed=0, polyak=None, max_actions=None, alpha=env.alpha, beta=env.beta,
-               n_actions=env.n_actions, dt=env.dt, torque_max=env.torque_max,
+               alpha_abs=env.alpha_abs, n_actions=env.n_actions, dt=env.dt, torque_max=env.torque_max,
                theta_desired=float(env.reference.theta), integrator=env.integrator)
     if env_name == "arm":
         from elbow_jax.arm_env import ArmEnvParams

@@ -36,6 +36,19 @@ def test_integral_accumulates_the_error_clips_and_resets_per_episode():
     assert float(info["final_observation"][-1]) == pytest.approx(-1.0)
 
 
+def test_integral_band_freezes_the_integral_while_the_arm_is_far():
+    env = ElbowEnv(11, continuous=True, integral_max_rad_s=1.0, integral_band_rad=0.5)
+    params = EnvParams()
+    _, state = env.reset(jax.random.key(0), params)
+    z = 0.0
+    for _ in range(40):  # from rest at 0 towards π/4 under +5 N·m: |e| > 0.5 rad first, then inside the band
+        _, state, _, _, info = env.step_torque(None, state, jnp.asarray(5.0), params)
+        e = float(info["error"])
+        z += e * params.dt if abs(e) <= 0.5 else 0.0
+        assert float(state.aux.integral_rad_s) == pytest.approx(z, rel=1e-5, abs=1e-9)
+    assert z != 0.0
+
+
 @pytest.mark.parametrize("base, row", [("pid", "pid"), ("ct", "computed_torque")])
 def test_zero_residual_is_exactly_the_suites_classical_row(base, row):
     env = ElbowEnv(11, continuous=True, obs="rates", integral_max_rad_s=0.1, residual=base)
@@ -80,13 +93,16 @@ def test_flags_give_the_env_options_and_bad_values_name_their_flag():
     assert env_kw == {"obs": "preview", "integral_max_rad_s": 0.1, "residual": "pid", "residual_scale": 0.5}
     assert ElbowEnv(**env_kw).obs_shape == (3 + 5 + 1,)
     assert tasks.env_options_from_flags(integral="0", residual="none") == ({}, {})
+    assert tasks.env_options_from_flags(integral="0.02:0.05")[0] == {"integral_max_rad_s": 0.02,
+                                                                      "integral_band_rad": 0.05}
     for bad, flag in [(dict(integral="-1"), "--integral"), (dict(integral="x"), "--integral"),
+                      (dict(integral="0:0.1"), "--integral"), (dict(integral="0.1:-1"), "--integral"),
                       (dict(residual="lqr"), "--residual"), (dict(residual="pid", residual_scale="0"),
                                                              "--residual-scale"),
                       (dict(residual_scale="0.5"), "--residual-scale")]:
         with pytest.raises(ValueError, match=flag):
             tasks.env_options_from_flags(**bad)
-    for kwargs in (dict(integral_max_rad_s=-1.0), dict(residual="lqr"), dict(residual="pid", residual_scale=1.5)):
+    for kwargs in (dict(integral_max_rad_s=-1.0), dict(integral_band_rad=float("nan")), dict(residual="lqr"), dict(residual="pid", residual_scale=1.5)):
         with pytest.raises(ValueError, match="ElbowEnv"):
             ElbowEnv(**kwargs)
 

@@ -128,7 +128,7 @@ def _transition(x, params: EnvParams, model: ElbowParams):
     x_next = dynamics.step(x, taus, model, params.dt, params.integrator)
     x_next = jnp.vectorize(lambda s: apply_joint_limits(s, params), signature="(2)->(2)")(x_next)
     e = x_next[..., 0] - params.reference.theta
-    reward = -params.alpha * e**2 - params.beta * taus**2
+    reward = -params.alpha * e**2 - params.alpha_abs * jnp.abs(e) - params.beta * taus**2
     reward = jnp.where(valid_action_mask(params), reward, -jnp.inf)
     return x_next, reward, taus
 
