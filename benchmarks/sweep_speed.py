@@ -144,6 +144,10 @@ def worker_sweep(args) -> dict:
 
         local.memory_budget = lambda devices: (int(args.budget_mb * 2**20), f"--budget-mb {args.budget_mb:g}")
     backend = None
+    if args.processes:
+        from elbow_jax.sweep.processes import ProcessBackend
+
+        backend = ProcessBackend()
     if args.ray:
         import ray
 
@@ -165,7 +169,7 @@ def worker_sweep(args) -> dict:
             "train_s": sum(res.timings["train_s"]), "eval_s": res.timings.get("eval_s", 0.0),
             "wall_s": res.timings["wall_s"], "lowerings": res.lowerings,
             "compilations": cc.compilations("sweep_chunk"), "mste_mean": float(np.nanmean(mste)),
-            "best_mste_median": float(np.nanmedian(best)), "learner": args.learner, "backend": "ray" if args.ray
+            "best_mste_median": float(np.nanmedian(best)), "learner": args.learner, "backend": backend.name if backend
             else "local", "n_batches": len(res.timings["train_s"]), "plan": [m for m in plan_log if "memory" in m],
             "mste_min": float(np.nanmin(mste)), "peak_rss_mb": _rss_mb(), "rss_start_mb": rss_start,
             "rss_after_import_mb": rss_import, "estimate_mb": sweep.memory_per_run(res.spec.config, res.spec.learner)["total"]
@@ -308,6 +312,56 @@ def _sb3_per_run(args, episodes, steps) -> tuple[float | None, str]:
     return per_step * episodes * steps, how
 
 
+def _backends(args, res, steps, learning_starts, episodes, grid) -> None:
+    """The README sweep on each backend and one run, alternated ``--repeats`` times (each in its own process)."""
+    size = _size_args(args.backend_episodes or episodes, steps, learning_starts)
+    res["backend_episodes"] = args.backend_episodes or episodes
+    sweep_args = ["--worker", "sweep", "--grid", grid, "--seeds", str(README_SEEDS), *size]
+    cases = {"single": (["--worker", "single", "--grid", "{}", "--seeds", "1", "--runs", "1", *size], None),
+             "in-process": (sweep_args, _sweep_env()), "processes": ([*sweep_args, "--processes"], _sweep_env()),
+             "ray": ([*sweep_args, "--ray"], _sweep_env())}
+    res["backends"] = {name: [] for name in cases}
+    for rep in range(args.repeats):
+        for name, (flags, env) in cases.items():
+            log(f"backends, repeat {rep + 1}/{args.repeats}: {name} (load {os.getloadavg()[0]:.1f})")
+            res["backends"][name].append(_run_worker(flags, env) if env is not None else _run_worker(flags))
+
+
+def _render_backends(res) -> list:
+    import numpy as np
+
+    b = {k: [dict(x) for x in v] for k, v in res["backends"].items()}
+    for x in b["single"]:  # the single worker times its training call; wall = compile + that call
+        x.update(train_s=x["wall_s"][0], wall_s=x["compile_s"] + x["wall_s"][0], mste_mean=x["mste"][0],
+                 n_batches=1)
+    one = np.median([w["train_s"] for w in b["single"]])
+    lines = [f"### Backends: the README sweep ({res['backend_episodes']} episodes x 300 steps, 16 runs) and one "
+             f"paper-config run, alternated {len(b['single'])} times", "",
+             "Median [min-max] over the repeats; train = the training calls only (per batch, summed), wall = the "
+             "whole call (worker start, compile, training, evaluation; Ray's start included).", "",
+             "| case | batches x runs | compile (s) | train (s) | wall (s) | sweep train / one run's | "
+             "greedy MSTE (mean) |", "|---|---|---|---|---|---|---|"]
+
+    def cell(xs):
+        return f"{np.median(xs):.1f} [{min(xs):.1f}-{max(xs):.1f}]"
+
+    for name, ws in b.items():
+        w = ws[0]
+        shape = "-" if name == "single" else f"{w['n_batches']} x {w['batch_size']}"
+        trains = [x["train_s"] / (x["n_batches"] if name in ("processes", "ray") else 1) for x in ws]
+        ratio = "-" if name == "single" else f"{np.median(trains) / one:.2f}x"
+        mste = w["mste_mean"]
+        lines.append(f"| {name} | {shape} | {cell([x['compile_s'] for x in ws])} | {cell(trains)} | "
+                     f"{cell([x['wall_s'] for x in ws])} | {ratio} | {mste:.6g} |")
+    walls = {k: np.median([x["wall_s"] for x in v]) for k, v in b.items()}
+    same = len({round(b[k][0]["mste_mean"], 12) for k in ("in-process", "processes", "ray")}) == 1
+    lines += ["", "Train of processes and Ray: one batch's (the batches run at the same time). "
+              f"Ray wall / in-process wall: {walls['ray'] / walls['in-process']:.2f}, Ray / processes: "
+              f"{walls['ray'] / walls['processes']:.2f} (target <= 1.15); processes / in-process: "
+              f"{walls['processes'] / walls['in-process']:.2f}; results identical across backends: {same}.", ""]
+    return lines
+
+
 def orchestrate(args) -> dict:
     quick = args.quick
     episodes, steps = (6, 100) if quick else (PAPER_EPISODES, PAPER_STEPS)
@@ -331,6 +385,8 @@ def orchestrate(args) -> dict:
         grid_args = ["--worker", "sweep", "--grid", grid, "--seeds", str(README_SEEDS), *ray_size]
         res["ray_local"] = _run_worker(grid_args, _sweep_env())
         res["ray"] = _run_worker([*grid_args, "--ray"], _sweep_env())
+    if "backends" in parts:
+        _backends(args, res, steps, learning_starts, episodes, grid)
     if "learners" in parts:
         _learners(args, res)
     if "base" not in parts:
@@ -368,7 +424,7 @@ def orchestrate(args) -> dict:
     return res
 
 
-PARTS = ("base", "scale", "ray", "learners")
+PARTS = ("base", "scale", "ray", "backends", "learners")
 SCALE_RUNS = (64, 256)
 OTHER_LEARNERS = ("pqn", "ppo", "td3", "sac")
 
@@ -442,6 +498,8 @@ def render_extra(res: dict) -> str:
                   f"{r['mste_mean']:.6g} |", "",
                   f"Ray wall / local wall: {r['wall_s'] / loc['wall_s']:.2f} (target <= 1.15: "
                   f"{'met' if r['wall_s'] <= 1.15 * loc['wall_s'] else 'NOT met'}); results identical: {same}.", ""]
+    if res.get("backends"):
+        lines += _render_backends(res)
     if res.get("learners"):
         lines += ["### Other learners: 4 seeds at their default config", "",
                   "| learner | episodes | train (s) | train per run (s) | wall (s) | median best-params MSTE (rad²) | "
@@ -588,6 +646,9 @@ def main(argv=None) -> int:
     p.add_argument("--learner", default="dqn", help=argparse.SUPPRESS)
     p.add_argument("--budget-mb", type=float, default=None, help=argparse.SUPPRESS)
     p.add_argument("--ray", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--processes", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--repeats", type=int, default=3, help="repeats of the backends part (alternated)")
+    p.add_argument("--backend-episodes", type=int, default=None, help="episodes of the backends part (default all)")
     p.add_argument("--grid", default="{}", help=argparse.SUPPRESS)
     p.add_argument("--seeds", type=int, default=1, help=argparse.SUPPRESS)
     p.add_argument("--runs", type=int, default=1, help=argparse.SUPPRESS)

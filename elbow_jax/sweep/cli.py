@@ -51,6 +51,16 @@ axis; the DQN's flat vectors also as ``q_params``,
 ``mste_heatmap.png``, ``tradeoff.png`` and ``learning_curves.png``. A table of
 the best settings is printed at the end.
 
+Worker processes: on a multi-core CPU a long sweep (at least
+``WORKER_STEPS_PER_CORE`` env steps per core, e.g. the README sweep) trains its
+batches in one worker process per core, each with one host device and
+one-thread XLA pools (:mod:`elbow_jax.sweep.processes`): about 1.2x faster
+training than one process sharded over one host device per core, whose
+devices contend in XLA's shared thread pools. ``--workers 1`` keeps
+everything in this process; ``--workers N`` asks for N workers. Each worker
+checkpoints its batch after every chunk, so Ctrl-C and ``--resume`` work as
+above; results are bit-identical either way.
+
 Several machines (Ray): ``--ray`` runs each batch as one Ray task
 (:mod:`elbow_jax.sweep.ray_backend`); bare, it starts a local Ray instance;
 ``--ray auto`` or ``--ray HOST:PORT`` joins a running cluster, started with
@@ -94,6 +104,11 @@ from elbow_jax.sweep.results import (_csv_text, _label, _log_stderr, best_point,
 FORMAT = "elbow_jax.sweep/2"  # /2: any learner ("learner", "learner_config"); /1 folders are DQN sweeps
 
 READABLE_FORMATS = ("elbow_jax.sweep/1", FORMAT)
+
+
+#: Env steps per core from which a sweep defaults to worker processes: below it their start-up (a JAX import
+#: and a compile per worker, 5-10 s) costs more than the ~1.2x faster training saves (benchmarks/README.md).
+WORKER_STEPS_PER_CORE = 500_000
 
 
 class UsageError(Exception):
@@ -219,6 +234,10 @@ def build_parser(learner: str = DEFAULT_LEARNER) -> argparse.ArgumentParser:
     r.add_argument("--max-batch", type=int, default=None, help="at most this many runs per compiled call")
     r.add_argument("--devices", type=int, default=None,
                    help="devices to shard over (default all; on CPU, one host device per usable core)")
+    r.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="worker processes, each training whole batches on one core (default on a multi-core CPU: "
+                        f"one per usable core when the sweep has >= {WORKER_STEPS_PER_CORE:,} env steps per core, "
+                        "else 1; 1: train in this process, sharded over --devices)")
     r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run each batch as a Ray task: bare, a local Ray instance; 'auto' or HOST:PORT, a running "
                         "cluster (needs: pip install -e .[cluster])")
@@ -337,6 +356,18 @@ def _resume_learner(argv: Sequence[str]) -> str | None:
     return learner if learner in agents.names() else None
 
 
+def _use_workers(args, spec: SweepSpec, devices) -> bool:
+    """Worker processes unless told otherwise: on a multi-core CPU, for a sweep long enough to repay their start."""
+    from elbow_jax.sweep.hostdev import usable_cores
+
+    if args.workers is not None:
+        return args.workers > 1
+    cores = usable_cores()
+    steps = len(spec.runs()) * spec.config.n_episodes * spec.config.steps_per_episode * getattr(spec.config, "n_envs", 1)
+    return (args.devices is None and devices[0].platform == "cpu" and cores > 1 and len(spec.runs()) > 1
+            and steps / cores >= WORKER_STEPS_PER_CORE)
+
+
 def _package():
     """The ``elbow_jax.sweep`` package (its ``run_sweep`` may be replaced, as the tests do)."""
     return sys.modules["elbow_jax.sweep"]
@@ -359,8 +390,12 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return 2
             if args.ray_cpus_per_task < 1:
                 raise UsageError(f"--ray-cpus-per-task must be a positive integer, got {args.ray_cpus_per_task}")
-            if args.devices is not None:
-                raise UsageError("--ray takes its devices from the Ray tasks; do not pass --devices")
+            if args.devices is not None or args.workers is not None:
+                raise UsageError("--ray takes its devices from the Ray tasks; do not pass --devices or --workers")
+        if args.workers is not None and args.workers < 1:
+            raise UsageError(f"--workers must be a positive integer, got {args.workers}")
+        if args.workers is not None and args.workers > 1 and args.devices is not None:
+            raise UsageError("--devices shards one process; do not pass it with --workers N > 1")
         out, spec, batch_size, resuming = _prepare_folder(args, argv)
         devices = _select_devices(args.devices)
     except UsageError as exc:
@@ -371,6 +406,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         from elbow_jax.sweep import ray_backend
 
         backend = ray_backend.RayBackend(None if args.ray == "local" else args.ray, args.ray_cpus_per_task)
+    elif _use_workers(args, spec, devices):
+        from elbow_jax.sweep.processes import ProcessBackend
+
+        backend = ProcessBackend(args.workers)
     else:
         from elbow_jax.sweep.local import LocalBackend
 
@@ -387,7 +426,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     record = {"format": FORMAT, "status": "running", "learner": spec.learner, "spec": spec.to_json(),
               "batch_size": batch_size, "n_runs": len(spec.runs()), "varied": spec.varied(),
               "memory_per_run_bytes": memory_per_run(spec.config, spec.learner), "command": ["sweep.py", *argv],
-              "backend": backend.name, "devices": backend.describe() if args.ray else [str(d) for d in devices],
+              "backend": backend.name,
+              "devices": [str(d) for d in devices] if backend.name == "local" else backend.describe(),
               "versions": package_versions(),
               "created": time.strftime("%Y-%m-%d %H:%M:%S")}
     if resuming:

@@ -40,13 +40,10 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator
 
-import numpy as np
-
 from elbow_jax.sweep.plan import _mb, plan_batches
+from elbow_jax.sweep.worker import FAIL_ONCE_VAR, train_batch, worker_environment
 
 INSTALL_HINT = "the Ray backend needs ray: pip install -e .[cluster]"
-#: Testing hook: a file path; the first task to see it missing creates it and kills its own worker.
-FAIL_ONCE_VAR = "ELBOW_JAX_SWEEP_FAIL_ONCE"
 
 
 def available() -> bool:
@@ -54,40 +51,6 @@ def available() -> bool:
     import importlib.util
 
     return importlib.util.find_spec("ray") is not None
-
-
-def _batch_task(spec_json: dict, b: int, batch_runs: list, padded: int, fingerprint: str, n_devices: int,
-                saved: dict | None, fail_once: str | None) -> dict:
-    """One batch on a Ray worker: the local backend's program on this worker's ``n_devices`` host devices."""
-    from elbow_jax.sweep import hostdev
-
-    hostdev.configure_host_devices(n_devices)  # a no-op where the runtime_env already set it
-    import jax
-    from jax.sharding import Mesh
-
-    from elbow_jax.sweep import execute
-    from elbow_jax.sweep.grid import SweepSpec
-
-    if jax.config.jax_compilation_cache_dir is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
-        jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
-    spec = SweepSpec.from_json(spec_json)
-    devices = jax.devices()[:n_devices]
-    mesh = Mesh(np.array(devices), (execute.MESH_AXIS,))
-    programs = execute._programs(spec.learner, spec.config, mesh, execute.grid_split(spec))
-
-    def maybe_fail(batch, chunk):
-        if fail_once and not os.path.exists(fail_once):
-            Path(fail_once).write_text(f"batch {batch}, chunk {chunk}, pid {os.getpid()}\n")
-            os._exit(1)  # the worker dies mid-batch; Ray retries the task elsewhere
-
-    timings: dict = {}
-    with execute.CompileCounter() as counter:
-        part = execute._train_batch(programs, spec, mesh, batch_runs, padded, None, b, 1, fingerprint, False,
-                                    maybe_fail if fail_once else None, timings, saved)
-    part["chunk_lowerings"] = np.int64(counter.lowerings("sweep_chunk"))
-    part["compile_s"] = np.float64(timings.get("compile_s", 0.0))
-    part["node"] = np.str_(f"{os.uname().nodename}:{os.getpid()}")
-    return part
 
 
 class RayBackend:
@@ -150,14 +113,13 @@ class RayBackend:
         from elbow_jax.sweep.execute import _batch_path, _load_npz
 
         ray = self._ray()
-        env_vars = {"XLA_FLAGS": f"--xla_force_host_platform_device_count={self.cpus_per_task}",
-                    "JAX_PLATFORMS": "cpu"}
+        env_vars = worker_environment(self.cpus_per_task, one_thread_pools=self.cpus_per_task == 1)
         import jax
 
         cache = jax.config.jax_compilation_cache_dir or os.environ.get("JAX_COMPILATION_CACHE_DIR")
         if cache:  # the driver's persistent compilation cache (on a cluster: a path every node can use)
             env_vars["JAX_COMPILATION_CACHE_DIR"] = str(cache)
-        task = ray.remote(_batch_task).options(num_cpus=self.cpus_per_task, max_retries=self.max_retries,
+        task = ray.remote(train_batch).options(num_cpus=self.cpus_per_task, max_retries=self.max_retries,
                                                retry_exceptions=False, runtime_env={"env_vars": env_vars})
         spec_json, fingerprint = spec.to_json(), spec.fingerprint()
         refs = {}

@@ -1,0 +1,119 @@
+"""The worker-process backend: bit-identical to the in-process backend, a killed worker's batch resumed from its
+checkpoint, resume across backends, and the command line's default on a multi-core CPU."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from elbow_jax import sweep
+from elbow_jax.agents.dqn import DQNConfig
+from elbow_jax.sweep.processes import ProcessBackend
+
+CFG = DQNConfig(hidden=(16, 16), buffer_size=256, batch_size=16, n_episodes=4, steps_per_episode=40,
+                learning_starts=32, target_update_period=20)
+SPEC = sweep.SweepSpec({"alpha": (1.0, 10.0), "n_actions": (3, 5)}, 1, CFG, 2)  # 4 runs, 2 chunks of 2 episodes
+quiet = dict(progress=False, log=lambda m: None)
+
+
+@pytest.fixture(scope="module")
+def local():
+    """The in-process backend, all 4 runs in one batch (the workers take 2 each)."""
+    return sweep.run_sweep(SPEC, batch_size=4, **quiet)
+
+
+def assert_identical(a, b):
+    assert [r["run"] for r in a.rows] == [r["run"] for r in b.rows]
+    for ra, rb in zip(a.rows, b.rows):
+        for m in sweep.METRICS:
+            assert (math.isnan(ra[m]) and math.isnan(rb[m])) or ra[m] == rb[m], m
+    np.testing.assert_array_equal(a.params, b.params)
+    np.testing.assert_array_equal(a.best_params, b.best_params)
+    for k in a.histories:
+        np.testing.assert_array_equal(a.histories[k], b.histories[k])
+
+
+def test_plan_gives_every_worker_a_batch():
+    size, note = ProcessBackend(2).plan(16, 1_000_000, None)
+    assert size == 8 and "2 worker(s)" in note
+    assert ProcessBackend(2).plan(16, 1_000_000, 3)[0] == 3  # --max-batch still caps it
+    with pytest.raises(ValueError, match="workers must be >= 1"):
+        ProcessBackend(0)
+
+
+def test_worker_processes_are_bit_identical_to_the_in_process_backend(local, tmp_path):
+    out = tmp_path / "proc"
+    res = sweep.run_sweep(SPEC, out=out, batch_size=2, backend=ProcessBackend(2), **quiet)
+    assert len(res.timings["train_s"]) == 2 and res.lowerings == 1
+    assert sorted(p.name for p in (out / "batches").iterdir()) == ["batch_0000.npz", "batch_0001.npz"]
+    assert_identical(res, local)
+
+
+def test_a_killed_worker_is_restarted_and_its_batch_resumes_from_its_checkpoint(local, tmp_path):
+    marker = tmp_path / "killed"
+    logs = []
+    res = sweep.run_sweep(SPEC, out=tmp_path / "proc", batch_size=2,
+                          backend=ProcessBackend(2, fail_once=str(marker)), progress=False, log=logs.append)
+    assert marker.read_text().startswith("batch ")  # a worker did die after its first chunk
+    assert any("a worker died; restarting" in m for m in logs)
+    assert_identical(res, local)
+
+
+def test_resume_from_the_in_process_backend(local, tmp_path):
+    out = tmp_path / "mixed"
+
+    def stop(b, c):  # Ctrl-C in the in-process backend after batch 0 and one chunk of batch 1
+        if (b, c) == (1, 0):
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sweep.run_sweep(SPEC, out=out, batch_size=2, on_chunk=stop, **quiet)
+    assert (out / "checkpoints" / "batch_0001.npz").is_file()
+    res = sweep.run_sweep(SPEC, out=out, batch_size=2, backend=ProcessBackend(2), **quiet)
+    assert not (out / "checkpoints" / "batch_0001.npz").exists()
+    assert_identical(res, local)
+
+
+TINY = ["--episodes", "4", "--steps", "40", "--buffer-size", "256", "--batch-size", "16", "--learning-starts",
+        "32", "--target-update", "20", "--hidden", "16,16", "--chunk", "2", "--no-progress", "--no-figures"]
+
+
+def test_the_command_line_trains_on_worker_processes(local, tmp_path):
+    out = tmp_path / "cli"
+    assert sweep.main(["--alpha", "1,10", "--n-actions", "3,5", "--seeds", "1", "--workers", "2", *TINY,
+                       "--out", str(out)]) == 0
+    record = json.loads((out / "config.json").read_text())
+    assert record["backend"] == "processes" and record["batch_size"] == 2
+    rows = sweep.read_csv(out / "results.csv")
+    assert [r["mste"] for r in rows] == [r["mste"] for r in local.rows]
+
+
+def test_long_sweeps_default_to_worker_processes_on_a_multicore_cpu(monkeypatch):
+    from types import SimpleNamespace
+
+    from elbow_jax.sweep import cli, hostdev
+
+    cpu = [SimpleNamespace(platform="cpu")] * 2
+    args = SimpleNamespace(workers=None, devices=None)
+    readme = sweep.SweepSpec({"alpha": (1.0, 10.0), "n_actions": (11, 21)}, 4, DQNConfig(), 30)  # 1.44 M steps
+    short = sweep.SweepSpec({"alpha": (1.0, 10.0)}, 2, DQNConfig(n_episodes=20), 2)
+    monkeypatch.setattr(hostdev, "usable_cores", lambda: 2)
+    assert cli._use_workers(args, readme, cpu) and not cli._use_workers(args, short, cpu)
+    assert not cli._use_workers(SimpleNamespace(workers=1, devices=None), readme, cpu)
+    assert not cli._use_workers(SimpleNamespace(workers=None, devices=2), readme, cpu)
+    monkeypatch.setattr(hostdev, "usable_cores", lambda: 1)
+    assert not cli._use_workers(args, readme, cpu)
+
+
+@pytest.mark.parametrize("flags, message", [
+    (["--workers", "0"], "--workers must be a positive integer"),
+    (["--workers", "2", "--devices", "1"], "do not pass it with --workers"),
+])
+def test_bad_worker_flags_are_one_line_and_exit_2(flags, message, tmp_path, capsys):
+    assert sweep.main([*flags, "--out", str(tmp_path / "never")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+    assert not (tmp_path / "never").exists()
