@@ -393,6 +393,9 @@ def render(res: dict) -> str:
                          f"{cs[b]['median_cpu_s'] / cs[a]['median_cpu_s']:.2f}x CPU per episode; final states "
                          f"{'bit-identical' if cs[a]['state_sha256'] == cs[b]['state_sha256'] else 'differ'}.")
     lay = cs.get("sweep", {}).get("layouts")
+    if lay and "sweep" in cs:  # the same-shape reference above includes the 3-wide input and 21-wide output layers
+        lines += ["", f"Against the pure 64x64x64 batched product (runs-major, same process, the update's biggest "
+                  f"shape and XLA's best case): the sweep reaches {100 * cs['sweep']['achieved_gflops'] / lay['runs_major']:.0f}%."]
     if lay:
         lines += ["", "Batched 64x64 products (GFLOP/s, same process as the sweep case): runs-major "
                   f"(vmap's layout) {lay['runs_major']:.1f}, batch-major {lay['batch_major']:.1f}; two 64-row "

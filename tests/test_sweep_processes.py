@@ -1,5 +1,5 @@
 """The worker-process backend: bit-identical to the in-process backend, a killed worker's batch resumed from its
-checkpoint, resume across backends, and the command line's default on a multi-core CPU."""
+checkpoint, resume across backends, and ``sweep.py --workers N``."""
 
 from __future__ import annotations
 
@@ -89,23 +89,9 @@ def test_the_command_line_trains_on_worker_processes(local, tmp_path):
     assert record["backend"] == "processes" and record["batch_size"] == 2
     rows = sweep.read_csv(out / "results.csv")
     assert [r["mste"] for r in rows] == [r["mste"] for r in local.rows]
-
-
-def test_long_sweeps_default_to_worker_processes_on_a_multicore_cpu(monkeypatch):
-    from types import SimpleNamespace
-
-    from elbow_jax.sweep import cli, hostdev
-
-    cpu = [SimpleNamespace(platform="cpu")] * 2
-    args = SimpleNamespace(workers=None, devices=None)
-    readme = sweep.SweepSpec({"alpha": (1.0, 10.0), "n_actions": (11, 21)}, 4, DQNConfig(), 30)  # 1.44 M steps
-    short = sweep.SweepSpec({"alpha": (1.0, 10.0)}, 2, DQNConfig(n_episodes=20), 2)
-    monkeypatch.setattr(hostdev, "usable_cores", lambda: 2)
-    assert cli._use_workers(args, readme, cpu) and not cli._use_workers(args, short, cpu)
-    assert not cli._use_workers(SimpleNamespace(workers=1, devices=None), readme, cpu)
-    assert not cli._use_workers(SimpleNamespace(workers=None, devices=2), readme, cpu)
-    monkeypatch.setattr(hostdev, "usable_cores", lambda: 1)
-    assert not cli._use_workers(args, readme, cpu)
+    out1 = tmp_path / "default"
+    assert sweep.main(["--alpha", "1", "--seeds", "2", *TINY, "--out", str(out1)]) == 0
+    assert json.loads((out1 / "config.json").read_text())["backend"] == "local"  # in-process by default
 
 
 @pytest.mark.parametrize("flags, message", [

@@ -51,15 +51,14 @@ axis; the DQN's flat vectors also as ``q_params``,
 ``mste_heatmap.png``, ``tradeoff.png`` and ``learning_curves.png``. A table of
 the best settings is printed at the end.
 
-Worker processes: on a multi-core CPU a long sweep (at least
-``WORKER_STEPS_PER_CORE`` env steps per core, e.g. the README sweep) trains its
-batches in one worker process per core, each with one host device and
-one-thread XLA pools (:mod:`elbow_jax.sweep.processes`): about 1.2x faster
-training than one process sharded over one host device per core, whose
-devices contend in XLA's shared thread pools. ``--workers 1`` keeps
-everything in this process; ``--workers N`` asks for N workers. Each worker
-checkpoints its batch after every chunk, so Ctrl-C and ``--resume`` work as
-above; results are bit-identical either way.
+Worker processes: ``--workers N`` trains the batches in N worker processes
+(:mod:`elbow_jax.sweep.processes`), each with one host device and one-thread
+XLA pools, instead of one process sharded over one host device per core.
+Measured on 2 cores (benchmarks/README.md, "Sweep backends"), the README
+sweep's training was 1.1x faster that way but its wall time the same (each
+worker imports JAX and compiles: 5-10 s), so it is not the default. Each
+worker checkpoints its batch after every chunk, so Ctrl-C and ``--resume``
+work as above; results are bit-identical either way.
 
 Several machines (Ray): ``--ray`` runs each batch as one Ray task
 (:mod:`elbow_jax.sweep.ray_backend`); bare, it starts a local Ray instance;
@@ -104,11 +103,6 @@ from elbow_jax.sweep.results import (_csv_text, _label, _log_stderr, best_point,
 FORMAT = "elbow_jax.sweep/2"  # /2: any learner ("learner", "learner_config"); /1 folders are DQN sweeps
 
 READABLE_FORMATS = ("elbow_jax.sweep/1", FORMAT)
-
-
-#: Env steps per core from which a sweep defaults to worker processes: below it their start-up (a JAX import
-#: and a compile per worker, 5-10 s) costs more than the ~1.2x faster training saves (benchmarks/README.md).
-WORKER_STEPS_PER_CORE = 500_000
 
 
 class UsageError(Exception):
@@ -235,9 +229,8 @@ def build_parser(learner: str = DEFAULT_LEARNER) -> argparse.ArgumentParser:
     r.add_argument("--devices", type=int, default=None,
                    help="devices to shard over (default all; on CPU, one host device per usable core)")
     r.add_argument("--workers", type=int, default=None, metavar="N",
-                   help="worker processes, each training whole batches on one core (default on a multi-core CPU: "
-                        f"one per usable core when the sweep has >= {WORKER_STEPS_PER_CORE:,} env steps per core, "
-                        "else 1; 1: train in this process, sharded over --devices)")
+                   help="train the batches in N worker processes, one core and one-thread XLA pools each "
+                        "(default 1: this process, sharded over --devices)")
     r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help="run each batch as a Ray task: bare, a local Ray instance; 'auto' or HOST:PORT, a running "
                         "cluster (needs: pip install -e .[cluster])")
@@ -356,18 +349,6 @@ def _resume_learner(argv: Sequence[str]) -> str | None:
     return learner if learner in agents.names() else None
 
 
-def _use_workers(args, spec: SweepSpec, devices) -> bool:
-    """Worker processes unless told otherwise: on a multi-core CPU, for a sweep long enough to repay their start."""
-    from elbow_jax.sweep.hostdev import usable_cores
-
-    if args.workers is not None:
-        return args.workers > 1
-    cores = usable_cores()
-    steps = len(spec.runs()) * spec.config.n_episodes * spec.config.steps_per_episode * getattr(spec.config, "n_envs", 1)
-    return (args.devices is None and devices[0].platform == "cpu" and cores > 1 and len(spec.runs()) > 1
-            and steps / cores >= WORKER_STEPS_PER_CORE)
-
-
 def _package():
     """The ``elbow_jax.sweep`` package (its ``run_sweep`` may be replaced, as the tests do)."""
     return sys.modules["elbow_jax.sweep"]
@@ -406,7 +387,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         from elbow_jax.sweep import ray_backend
 
         backend = ray_backend.RayBackend(None if args.ray == "local" else args.ray, args.ray_cpus_per_task)
-    elif _use_workers(args, spec, devices):
+    elif args.workers is not None and args.workers > 1:
         from elbow_jax.sweep.processes import ProcessBackend
 
         backend = ProcessBackend(args.workers)

@@ -1,15 +1,18 @@
 """The worker-process backend: one process per core, each training whole batches with one-thread XLA pools.
 
-On a multi-core CPU this beats sharding one process over one host device per
-core: the in-process devices share XLA's thread pools, whose small-op work
-splitting makes them contend, while separate processes with ``PJRT_NPROC=1``
-each keep a core to themselves (benchmarks/README.md, "Sweep backends":
-the README sweep trains about 1.3x faster per episode). The batches are
-planned so every worker gets one when memory allows; each worker
-checkpoints its batch into the run folder after every chunk, so Ctrl-C or a
-lost worker keeps the work of every finished chunk, and ``--resume``
-completes the sweep with any backend. Results are bit-identical to the
-in-process backend's.
+``python sweep.py --workers N``. Against one process sharded over one host
+device per core, whose devices share XLA's thread pools (the small ops' work
+is split over every core, so the devices contend), separate processes with
+``PJRT_NPROC=1`` each keep a core to themselves: on 2 cores the README sweep
+trained 1.1x faster, at the same wall time once each worker's JAX import and
+compile are counted (benchmarks/README.md, "Sweep backends"). The batches are
+planned so every worker gets one when memory allows; each worker checkpoints
+its batch into the run folder after every chunk, so Ctrl-C or a lost worker
+keeps the work of every finished chunk, and ``--resume`` completes the sweep
+with any backend. Results are bit-identical to the in-process backend's.
+
+Scripts that use this backend must guard their entry point with
+``if __name__ == "__main__":`` (workers are spawned, and re-import the main module).
 """
 
 from __future__ import annotations
