@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -82,6 +83,8 @@ def parse_args(argv):
     ap.add_argument("--alpha-abs", type=float, default=0.0, help="reward weight on |e| (1/rad) [0]")
     ap.add_argument("--suite-patients", type=int, default=1000, help="episodes per suite family [1000]")
     ap.add_argument("--oracle", type=int, default=32, help="oracle episodes per family [32]")
+    ap.add_argument("--which", choices=("best", "final"), default="best",
+                    help="the best in-scan greedy evaluation's parameters or the final ones [best]")
     ap.add_argument("--no-specialist", action="store_true", help="skip the specialists (no MSTE target)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="tiny budget and suite (pipeline check)")
@@ -144,7 +147,7 @@ def train_one(agent, args, obs: str, task: str, patients: str):
     state, history = compiled(key, hp)
     jax.block_until_ready(state)
     train_s = time.perf_counter() - t0
-    return agent.policy(state, config, which="best"), rollout_env(config), hp.env, train_s, compile_s
+    return agent.policy(state, config, which=args.which), rollout_env(config), hp.env, train_s, compile_s
 
 
 def main(argv=None) -> int:
@@ -156,7 +159,7 @@ def main(argv=None) -> int:
 
     population = tasks.env_options_from_flags(patients=args.patients)[1]["population"]
     t_start = time.perf_counter()
-    results = {"runs": {}}
+    results = {"runs": {}, "load_start": list(os.getloadavg())}
     learned_rows, targets_md, run_lines, base = [], [], [], None
     for name in args.agents:
         agent = agents.get(name)
@@ -196,12 +199,16 @@ def main(argv=None) -> int:
         targets_md.append(f"**{label}**: " + "; ".join(f"{k}: {v}" for k, v in run["targets"].items()))
     results["classical_rows"] = classical
     info = machine_info()
+    load_start = results["load_start"]
     md = "\n".join([
         "### Rehabilitation suite", "",
-        f"Machine: {info['cpu']}, {info['usable_cores']} usable cores, load average {info['load_avg_1_5_15']}; "
+        f"Machine: {info['cpu']}, {info['usable_cores']} usable cores, load average (1, 5, 15 min) at start "
+        f"{[round(v, 2) for v in load_start]}, at end {info['load_avg_1_5_15']}; "
         f"agents {','.join(args.agents)}, obs {args.obs}, integral {args.integral}, residual {args.residual} "
         f"(scale {args.residual_scale}), task {args.task}, patients {args.patients}, α = {args.alpha}, "
-        f"β = {args.beta}, α_abs = {args.alpha_abs}, episodes {args.episodes or 'default'}, sets {args.set or 'none'}, seed {args.seed}; "
+        f"β = {args.beta}, α_abs = {args.alpha_abs}, episodes {args.episodes or 'default'}, "
+        f"sets {args.set or 'none'}, "
+        f"params {args.which}, seed {args.seed}; "
         f"suite {args.suite_patients} episodes per family, oracle on {args.oracle}. "
         f"Total {time.perf_counter() - t_start:.0f} s.", "", *run_lines, "",
         rehab.format_table(rows), *targets_md]) + "\n"

@@ -133,7 +133,10 @@ def command(env, state, tau, params):
 
 
 def integrate(env, aux: AugState, error, params) -> AugState:
-    """The memory after a step whose new state has true error ``error`` (rad): ``z ← clip(z + [|e| <= B]·e·dt, ±Z)``."""
+    """The memory after a step whose new state has true error ``error`` (rad).
+
+    ``z ← clip(z + [|e| <= B]·e·dt, ±Z)`` (no band when ``B = 0``).
+    """
     if aux is None or aux.integral_rad_s is None:
         return aux
     z_max, band = env.integral_max_rad_s, env.integral_band_rad

@@ -102,7 +102,8 @@ def test_flags_give_the_env_options_and_bad_values_name_their_flag():
                       (dict(residual_scale="0.5"), "--residual-scale")]:
         with pytest.raises(ValueError, match=flag):
             tasks.env_options_from_flags(**bad)
-    for kwargs in (dict(integral_max_rad_s=-1.0), dict(integral_band_rad=float("nan")), dict(residual="lqr"), dict(residual="pid", residual_scale=1.5)):
+    for kwargs in (dict(integral_max_rad_s=-1.0), dict(integral_band_rad=float("nan")), dict(residual="lqr"),
+                   dict(residual="pid", residual_scale=1.5)):
         with pytest.raises(ValueError, match="ElbowEnv"):
             ElbowEnv(**kwargs)
 
