@@ -104,7 +104,7 @@ def parse_args(argv):
             raise ValueError("--suite-patients and --episodes must be >= 1, --oracle >= 0")
         args.sets = parse_sets(args.set, args.agents)
     except (ValueError, KeyError) as err:
-        ap.exit(2, f"rehab.py: {str(err).strip(chr(39))}\n")
+        ap.exit(2, f"rehab.py: {err.args[0] if isinstance(err, KeyError) else err}\n")
     if args.quick:
         args.suite_patients, args.oracle = min(args.suite_patients, 32), min(args.oracle, 4)
         args.episodes = args.episodes or 20
