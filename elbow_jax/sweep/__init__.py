@@ -12,8 +12,10 @@ The steps of a sweep, one module each:
 - :mod:`.plan`: memory per run, the memory budget, batches and padding;
 - :mod:`.execute`: the compiled programs (vmapped over the ``HParams`` leaves
   the grid varies), sharding over devices, chunks of episodes, checkpoints;
-- backends: :mod:`.local` (:func:`run_sweep`, this process's devices) and
-  :mod:`.ray_backend` (one Ray task per batch on a cluster);
+- backends: :mod:`.local` (:func:`run_sweep`, this process's devices),
+  :mod:`.processes` (a worker process per core, ``--workers N``) and
+  :mod:`.ray_backend` (one Ray task per batch on a cluster), the last two
+  training each batch with :mod:`.worker`;
 - :mod:`.results`: a row per run, the summary per setting, files and figures;
 - :mod:`.cli`: the command line (its docstring documents flags, the run
   folder and starting a Ray cluster).
