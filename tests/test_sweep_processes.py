@@ -4,36 +4,18 @@ checkpoint, resume across backends, and ``sweep.py --workers N``."""
 from __future__ import annotations
 
 import json
-import math
 
-import numpy as np
 import pytest
 
 from elbow_jax import sweep
-from elbow_jax.agents.dqn import DQNConfig
 from elbow_jax.sweep.processes import ProcessBackend
-
-CFG = DQNConfig(hidden=(16, 16), buffer_size=256, batch_size=16, n_episodes=4, steps_per_episode=40,
-                learning_starts=32, target_update_period=20)
-SPEC = sweep.SweepSpec({"alpha": (1.0, 10.0), "n_actions": (3, 5)}, 1, CFG, 2)  # 4 runs, 2 chunks of 2 episodes
-quiet = dict(progress=False, log=lambda m: None)
+from _sweep_backends import SPEC, assert_identical, quiet
 
 
 @pytest.fixture(scope="module")
 def local():
     """The in-process backend, all 4 runs in one batch (the workers take 2 each)."""
     return sweep.run_sweep(SPEC, batch_size=4, **quiet)
-
-
-def assert_identical(a, b):
-    assert [r["run"] for r in a.rows] == [r["run"] for r in b.rows]
-    for ra, rb in zip(a.rows, b.rows):
-        for m in sweep.METRICS:
-            assert (math.isnan(ra[m]) and math.isnan(rb[m])) or ra[m] == rb[m], m
-    np.testing.assert_array_equal(a.params, b.params)
-    np.testing.assert_array_equal(a.best_params, b.best_params)
-    for k in a.histories:
-        np.testing.assert_array_equal(a.histories[k], b.histories[k])
 
 
 def test_plan_gives_every_worker_a_batch():
@@ -44,14 +26,6 @@ def test_plan_gives_every_worker_a_batch():
         ProcessBackend(0)
 
 
-def test_worker_processes_are_bit_identical_to_the_in_process_backend(local, tmp_path):
-    out = tmp_path / "proc"
-    res = sweep.run_sweep(SPEC, out=out, batch_size=2, backend=ProcessBackend(2), **quiet)
-    assert len(res.timings["train_s"]) == 2 and res.lowerings == 1
-    assert sorted(p.name for p in (out / "batches").iterdir()) == ["batch_0000.npz", "batch_0001.npz"]
-    assert_identical(res, local)
-
-
 def test_a_killed_worker_is_restarted_and_its_batch_resumes_from_its_checkpoint(local, tmp_path):
     marker = tmp_path / "killed"
     logs = []
@@ -59,7 +33,9 @@ def test_a_killed_worker_is_restarted_and_its_batch_resumes_from_its_checkpoint(
                           backend=ProcessBackend(2, fail_once=str(marker)), progress=False, log=logs.append)
     assert marker.read_text().startswith("batch ")  # a worker did die after its first chunk
     assert any("a worker died; restarting" in m for m in logs)
-    assert_identical(res, local)
+    assert len(res.timings["train_s"]) == 2 and res.lowerings == 1
+    assert sorted(p.name for p in (tmp_path / "proc" / "batches").iterdir()) == ["batch_0000.npz", "batch_0001.npz"]
+    assert_identical(res, local)  # bit-identical to the in-process backend, the retried batch included
 
 
 def test_resume_from_the_in_process_backend(local, tmp_path):
@@ -88,7 +64,8 @@ def test_the_command_line_trains_on_worker_processes(local, tmp_path):
     record = json.loads((out / "config.json").read_text())
     assert record["backend"] == "processes" and record["batch_size"] == 2
     rows = sweep.read_csv(out / "results.csv")
-    assert [r["mste"] for r in rows] == [r["mste"] for r in local.rows]
+    for m in ("mste", "best_mste", "greedy_return", "sum_abs_tau"):
+        assert [r[m] for r in rows] == [r[m] for r in local.rows], m
     out1 = tmp_path / "default"
     assert sweep.main(["--alpha", "1", "--seeds", "2", *TINY, "--out", str(out1)]) == 0
     assert json.loads((out1 / "config.json").read_text())["backend"] == "local"  # in-process by default

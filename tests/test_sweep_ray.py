@@ -3,20 +3,13 @@ resume across backends; without ray, ``--ray`` says how to install it."""
 
 from __future__ import annotations
 
-import math
 import os
 
-import numpy as np
 import pytest
 
 from elbow_jax import sweep
-from elbow_jax.agents.dqn import DQNConfig
 from elbow_jax.sweep import ray_backend
-
-CFG = DQNConfig(hidden=(16, 16), buffer_size=256, batch_size=16, n_episodes=4, steps_per_episode=40,
-                learning_starts=32, target_update_period=20)
-SPEC = sweep.SweepSpec({"alpha": (1.0, 10.0), "n_actions": (3, 5)}, 1, CFG, 2)  # 4 runs, 2 chunks of 2 episodes
-quiet = dict(progress=False, log=lambda m: None)
+from _sweep_backends import SPEC, assert_identical, quiet
 
 
 @pytest.fixture(scope="module")
@@ -37,17 +30,6 @@ def ray_instance(tmp_path_factory):
 def local():
     """The local backend, all 4 runs in one batch (the Ray tasks take 2 each)."""
     return sweep.run_sweep(SPEC, batch_size=4, **quiet)
-
-
-def assert_identical(a, b):
-    assert [r["run"] for r in a.rows] == [r["run"] for r in b.rows]
-    for ra, rb in zip(a.rows, b.rows):
-        for m in sweep.METRICS:
-            assert (math.isnan(ra[m]) and math.isnan(rb[m])) or ra[m] == rb[m], m
-    np.testing.assert_array_equal(a.params, b.params)
-    np.testing.assert_array_equal(a.best_params, b.best_params)
-    for k in a.histories:
-        np.testing.assert_array_equal(a.histories[k], b.histories[k])
 
 
 def test_ray_backend_is_bit_identical_to_the_local_backend(ray_instance, local, tmp_path):
