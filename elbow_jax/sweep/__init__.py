@@ -17,8 +17,9 @@ The steps of a sweep, one module each:
   :mod:`.ray_backend` (one Ray task per batch on a cluster), the last two
   training each batch with :mod:`.worker`;
 - :mod:`.results`: a row per run, the summary per setting, files and figures;
-- :mod:`.cli`: the command line (its docstring documents flags, the run
-  folder and starting a Ray cluster).
+- :mod:`.flags` (the learner's settings as flags, parsed into a
+  :class:`SweepSpec`) and :mod:`.cli`: the command line (its docstring
+  documents flags, the run folder and starting a Ray cluster).
 """
 
 from elbow_jax.sweep.grid import (DEFAULT_LEARNER, SETTINGS, SweepSpec, default_chunk, default_settings,  # noqa: F401
