@@ -194,7 +194,7 @@ def orchestrate(args) -> dict:
         if skip:
             continue
         res[name] = []
-        for s in range(seeds):
+        for s in range(seeds if args.peer_seeds is None else args.peer_seeds):
             log(f"{name} seed {s}")
             res[name].append(_run_worker([str(HERE / script), "--seed", str(s), "--episodes", str(episodes),
                                           "--steps", str(steps)]))
@@ -326,6 +326,8 @@ def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=None, help="seeds per contender (default 3; 1 with --quick)")
     parser.add_argument("--quick", action="store_true", help="tiny config (8 x 200 steps) to check the script")
+    parser.add_argument("--peer-seeds", type=int, default=None,
+                        help="seeds of the PyTorch and SB3 DQNs (default: --seeds; each SB3 run takes minutes)")
     parser.add_argument("--skip-sb3", action="store_true")
     parser.add_argument("--skip-torch", action="store_true")
     parser.add_argument("--skip-threads", action="store_true", help="skip the threading study")
