@@ -123,6 +123,29 @@ def test_each_run_equals_a_separate_train_call(swept):
     assert np.max(np.abs(result.q_params[0] - np.asarray(init.q_params))) > 1e-3
 
 
+def test_rehabilitation_flags_reach_every_run_and_the_folder(tmp_path, capsys):
+    """``--task/--patients/--obs/--integral`` go into Config.env_options and every run's EnvParams; a run equals the
+    same run trained on its own, and ``--resume`` refuses them (they come from the folder)."""
+    from elbow_jax import task_flags
+
+    out = tmp_path / "rehab"
+    flags = ["--task", "mixed", "--patients", "0.3", "--obs", "preview", "--integral", "0.02:0.05"]
+    assert sweep.main(["--alpha", "1,10", "--seeds", "1", *flags, *CLI_TINY, "--no-progress", "--no-figures",
+                       "--out", str(out)]) == 0
+    spec = sweep.SweepSpec.from_json(json.loads((out / "config.json").read_text())["spec"])
+    options, changes = task_flags.env_options_from_flags(task="mixed", patients="0.3", obs="preview",
+                                                         integral="0.02:0.05")
+    assert dict(spec.config.env_options) == options and dict(spec.task)["obs"] == "preview"
+    hp = sweep.point_hparams(spec.config, spec.runs()[1], "dqn", spec.task)
+    assert hp.env.population is not None and hp.env.task is not None and float(hp.env.alpha) == 10.0
+    _, hist = jax.jit(make_train(spec.config)[0])(jax.random.PRNGKey(0), hp)
+    row = sweep.read_csv(out / "results.csv")[1]
+    assert row["final_return"] == pytest.approx(float(hist["episode_return"][-1]), rel=1e-5)
+    capsys.readouterr()
+    assert sweep.main(["--resume", str(out), "--obs", "paper"]) == 2
+    assert "do not pass --obs" in capsys.readouterr().err
+
+
 def _resume_argv(out):
     return ["--alpha", "1,10", "--n-actions", "3,5", "--seeds", "2", "--max-batch", "4", *CLI_TINY,
             "--no-progress", "--no-figures", "--out", str(out)]
@@ -213,6 +236,9 @@ def test_two_cpu_devices_give_the_results_of_one(tmp_path):
     (["--bogus", "3"], "unrecognized arguments"),
     (["--episodes", "10", "--chunk", "3"], "chunk"),
     (["--resume", "/nonexistent/sweep"], "no sweep there"),
+    (["--task", "nope"], "--task must be one of"),
+    (["--obs", "preview:x"], "--obs"),
+    (["--agent", "sac", "--n-actions", "3"], "unrecognized arguments"),
 ])
 def test_bad_flags_exit_2_with_one_line_and_write_nothing(argv, needle, tmp_path, capsys):
     out = tmp_path / "never"

@@ -17,6 +17,13 @@ trained by one compile of the training chunk. Its static ``Config`` fields
 value each: they fix the compiled shapes. A discrete learner's network has
 ``max(n_actions)`` outputs; a run's own ``n_actions`` masks the rest.
 
+The rehabilitation flags of ``train.py`` (``--task``, ``--targets``,
+``--patients``, ``--obs``, ``--integral``, ``--residual``, the realism flags;
+:mod:`elbow_jax.task_flags`) take one value each and apply to every run:
+shape-changing ones go into the learner's ``Config.env_options``, the others
+into each run's ``EnvParams``; the folder records them, so ``--resume`` needs
+none of them.
+
 Run ``i`` is grid point ``i // seeds`` with seed ``i % seeds``, trained from
 ``jax.random.PRNGKey(seed)``: it equals ``train(PRNGKey(seed),
 agent.make_hparams(config, **settings))`` run on its own. Its final and its
@@ -127,10 +134,10 @@ def _select_devices(n: int | None):
 def _prepare_folder(args, argv) -> tuple[Path, SweepSpec, int | None, bool]:
     """Validate the flags and the folder; returns ``(out, spec, batch_size, resuming)``. Writes nothing."""
     if args.resume is not None:
-        given = [_FLAG_OF.get(k[4:], _flag(k[4:])) if k.startswith("set_") else
+        given = [_FLAG_OF.get(k[4:], _flag(k[4:])) if k.startswith("set_") else _flag(k[5:]) if k.startswith("task_") else
                  dict((f"cfg_{f}", fl) for f, fl, _ in _config_fields(args.agent)).get(k, _flag(k))
                  for k, v in vars(args).items()
-                 if v is not None and (k.startswith(("set_", "cfg_")) or k in ("seeds", "chunk", "out"))]
+                 if v is not None and (k.startswith(("set_", "cfg_", "task_")) or k in ("seeds", "chunk", "out"))]
         given += ["--agent"] if any(a == "--agent" or a.startswith("--agent=") for a in argv) else []
         if given:
             raise UsageError(f"--resume takes every setting from DIR/config.json; do not pass {' '.join(given)}")

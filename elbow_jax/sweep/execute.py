@@ -87,13 +87,17 @@ class _Programs:
 
 def _evaluation(agent, config):
     """``(state, hparams) -> metrics`` of one run: the final and the best greedy policy, and the in-scan record."""
+    from elbow_jax.agents.common import rollout_env
+
     steps = config.steps_per_episode
+    env = rollout_env(config)  # the run's observation and residual options
 
     def one(ts, hp):
         gamma = getattr(hp, "gamma", 0.99)
         out = {}
         for which in ("final", "best"):
-            traj = evaluate.rollout(agent.policy(ts, config, which), hp.env, jax.random.PRNGKey(0), n_steps=steps)
+            traj = evaluate.rollout(agent.policy(ts, config, which), hp.env, jax.random.PRNGKey(0), n_steps=steps,
+                                    env=env)
             out[which] = evaluate.metrics(traj, gamma)
         best = ts.best
         out["in_scan"] = {"eval_return": best.eval_return, "eval_mste": best.eval_mste, "episode": best.episode}
@@ -195,7 +199,7 @@ def _programs(learner: str, config, mesh: Mesh, split: HParamsSplit) -> _Program
 def grid_split(spec: "SweepSpec") -> HParamsSplit:
     """The :class:`HParamsSplit` of a resolved spec's grid (one ``HParams`` per grid point, no seeds)."""
     points = [{"point": p, **pt} for p, pt in enumerate(grid_points(spec.grid, spec.learner, spec.config))]
-    return HParamsSplit.of(stack_hparams(spec.config, points, spec.learner))
+    return HParamsSplit.of(stack_hparams(spec.config, points, spec.learner, spec.task))
 
 
 def _compiled_chunk(programs: _Programs, state, hparams, chunk: int):
@@ -255,7 +259,7 @@ def _train_batch(programs: _Programs, spec: SweepSpec, mesh: Mesh, runs: list, p
     config, chunk = spec.config, spec.chunk
     keys = programs.history_keys
     n_real, n_chunks = len(runs), config.n_episodes // chunk
-    hp_np = _pad(stack_hparams(config, runs, spec.learner), padded)
+    hp_np = _pad(stack_hparams(config, runs, spec.learner, spec.task), padded)
     seeds = [r["seed"] for r in runs]
     ckpt = None if out is None else _batch_path(out, "checkpoints", b)
     history = {k: np.zeros((n_real, 0), np.float32) for k in keys}

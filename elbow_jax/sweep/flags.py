@@ -132,6 +132,14 @@ def build_parser(learner: str = DEFAULT_LEARNER) -> argparse.ArgumentParser:
     for field, flag, default in _config_fields(learner):
         e.add_argument(flag, dest=f"cfg_{field}", metavar="LIST" if isinstance(default, tuple) else "VALUE",
                        help=f"{_HELPS.get(field, field)} (default {_fmt_default(default)})")
+    if agent.Config is not None and "env_options" in {f.name for f in dataclasses.fields(agent.Config)}:
+        from elbow_jax.task_flags import FLAGS as TASK_HELP
+
+        t = p.add_argument_group("movements, patients, observation and realism (one value each, shared by every "
+                                 "run; see train.py --help)")
+        for flag, text in TASK_HELP.items():
+            if flag not in p._option_string_actions:  # a traced scalar of the env is a grid setting above
+                t.add_argument(flag, dest="task_" + flag[2:].replace("-", "_"), metavar="VALUE", help=text)
     r = p.add_argument_group("execution")
     r.add_argument("--chunk", type=int, default=None, help="episodes per compiled call (divides --episodes; "
                    "default: the largest divisor <= episodes/10)")
@@ -192,8 +200,9 @@ def spec_from_args(args, learner: str = DEFAULT_LEARNER) -> SweepSpec:
         overrides["learning_starts"] = max(base.learning_starts, overrides["batch_size"])
     if args.chunk is not None and args.chunk < 1:
         raise UsageError(f"--chunk must be a positive integer, got {args.chunk}")
+    task = tuple(sorted((k[5:], v) for k, v in vars(args).items() if k.startswith("task_") and v is not None))
     try:
         config = agent.config(**overrides)
-        return SweepSpec(grid, seeds, config, args.chunk, learner).resolved()
+        return SweepSpec(grid, seeds, config, args.chunk, learner, task).resolved()
     except ValueError as exc:
         raise UsageError(str(exc)) from None

@@ -153,15 +153,26 @@ def _canonical(x: np.ndarray) -> np.ndarray:
     return x.astype(np.float32)
 
 
-def point_hparams(config, point: Mapping[str, Any], learner: str = DEFAULT_LEARNER):
-    """The validated ``HParams`` of one grid point (``ValueError`` names a bad value)."""
-    return agents.get(learner).make_hparams(config, **{k: point[k] for k in settings(learner, config)})
+def task_options(task: Sequence[tuple[str, Any]]) -> tuple[dict, dict]:
+    """``(ElbowEnv options, EnvParams fields)`` of a sweep's rehabilitation flags (:mod:`elbow_jax.task_flags`)."""
+    if not task:
+        return {}, {}
+    from elbow_jax.task_flags import env_options_from_flags
+
+    return env_options_from_flags(**dict(task))
 
 
-def stack_hparams(config, runs: Sequence[Mapping[str, Any]], learner: str = DEFAULT_LEARNER):
+def point_hparams(config, point: Mapping[str, Any], learner: str = DEFAULT_LEARNER, task=()):
+    """The validated ``HParams`` of one grid point (``ValueError`` names a bad value); ``task`` as in :class:`SweepSpec`."""
+    hp = agents.get(learner).make_hparams(config, **{k: point[k] for k in settings(learner, config)})
+    changes = task_options(task)[1]
+    return hp.replace(env=hp.env.replace(**changes).validate()) if changes else hp
+
+
+def stack_hparams(config, runs: Sequence[Mapping[str, Any]], learner: str = DEFAULT_LEARNER, task=()):
     """The runs' ``HParams`` stacked on a leading axis (NumPy leaves, float32/int32/bool)."""
     points = sorted({r["point"] for r in runs})
-    by_point = {p: point_hparams(config, next(r for r in runs if r["point"] == p), learner) for p in points}
+    by_point = {p: point_hparams(config, next(r for r in runs if r["point"] == p), learner, task) for p in points}
     stacked = jax.tree.map(lambda *xs: _canonical(np.stack([np.asarray(x) for x in xs])),
                            *[by_point[p] for p in points])
     index = np.array([points.index(r["point"]) for r in runs])
@@ -186,6 +197,10 @@ class SweepSpec:
       chunk: episodes per compiled call (progress and checkpoint granularity); must divide
         ``config.n_episodes``; None picks :func:`default_chunk`.
       learner: the registry name (:func:`elbow_jax.agents.get`), ``"dqn"`` by default.
+      task: the rehabilitation flags every run shares, ``(name, value)`` pairs as
+        :func:`elbow_jax.task_flags.env_options_from_flags` takes them (``("task", "mixed")``,
+        ``("patients", "0.3")``, ``("obs", "preview")``, ...): shape-changing options go into the
+        learner's ``Config.env_options``, the rest into every run's ``EnvParams``.
     """
 
     grid: Mapping[str, Sequence]
@@ -193,6 +208,7 @@ class SweepSpec:
     config: Any = None
     chunk: int | None = None
     learner: str = DEFAULT_LEARNER
+    task: tuple = ()
 
     def resolved(self) -> "SweepSpec":
         """Grid filled and typed, ``max_actions`` and ``chunk`` set; ``ValueError`` on a bad value."""
@@ -200,6 +216,12 @@ class SweepSpec:
         base = agent.config() if self.config is None else self.config
         if not isinstance(base, agent.Config):
             raise ValueError(f"config is a {type(base).__name__}, not {self.learner}'s Config")
+        task = tuple(sorted((str(k), v) for k, v in dict(self.task).items()))
+        options = task_options(task)[0]
+        if options:
+            if "env_options" not in {f.name for f in dataclasses.fields(base)}:
+                raise ValueError(f"{self.learner} takes no env options (--obs, --delay-steps, --integral, --residual)")
+            base = dataclasses.replace(base, env_options=tuple(sorted({**dict(base.env_options), **options}.items())))
         grid = full_grid(self.grid, self.learner, base)
         if not isinstance(self.seeds, int) or self.seeds < 1:
             raise ValueError(f"seeds must be a positive integer, got {self.seeds!r}")
@@ -208,8 +230,8 @@ class SweepSpec:
         if chunk < 1 or config.n_episodes % chunk:
             raise ValueError(f"chunk must be a positive divisor of the {config.n_episodes} episodes, got {chunk}")
         for point in grid_points(grid, self.learner, config):
-            point_hparams(config, point, self.learner)
-        return SweepSpec(grid, self.seeds, config, chunk, self.learner)
+            point_hparams(config, point, self.learner, task)
+        return SweepSpec(grid, self.seeds, config, chunk, self.learner, task)
 
     @property
     def settings(self) -> dict[str, type]:
@@ -224,14 +246,16 @@ class SweepSpec:
     def to_json(self) -> dict:
         return {"learner": self.learner, "grid": {k: list(v) for k, v in full_grid(self.grid, self.learner,
                                                                                     self.config).items()},
-                "seeds": self.seeds, "learner_config": config_to_dict(self.config), "chunk": self.chunk}
+                "seeds": self.seeds, "learner_config": config_to_dict(self.config), "chunk": self.chunk,
+                **({"task": [list(kv) for kv in self.task]} if self.task else {})}
 
     @staticmethod
     def from_json(d: Mapping) -> "SweepSpec":
         """Inverse of :meth:`to_json`; sweeps written before the learner registry (``dqn_config``) load as DQN."""
         learner = str(d.get("learner", DEFAULT_LEARNER))
         config = config_from_dict(d["learner_config"] if "learner_config" in d else d["dqn_config"], learner)
-        return SweepSpec(d["grid"], int(d["seeds"]), config, d["chunk"], learner).resolved()
+        task = tuple(tuple(kv) for kv in d.get("task", ()))
+        return SweepSpec(d["grid"], int(d["seeds"]), config, d["chunk"], learner, task).resolved()
 
     def fingerprint(self) -> str:
         return hashlib.sha256(json.dumps(self.to_json(), sort_keys=True).encode()).hexdigest()[:16]
