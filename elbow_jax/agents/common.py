@@ -102,6 +102,23 @@ def check_positive_ints(config, names, cls_name: str) -> None:
             raise ValueError(f"{cls_name}.{name} must be a positive integer, got {value!r}")
 
 
+def check_config(config, positive_ints, replay: bool = False) -> None:
+    """The checks every learner's ``Config`` shares, named after its class: ``positive_ints`` are positive ints,
+    ``env``/``env_options`` build an env (:func:`check_env`), ``hidden`` (and ``activation`` where it has one)
+    are valid, and with ``replay`` the first gradient step waits for a full minibatch."""
+    from elbow_jax.agents.networks import ACTIVATIONS
+
+    name = type(config).__name__
+    check_positive_ints(config, positive_ints, name)
+    check_env(config, name)
+    if replay and config.learning_starts < config.batch_size:
+        raise ValueError(f"{name}.learning_starts must be >= batch_size ({config.batch_size}), "
+                         f"got {config.learning_starts}")
+    if hasattr(config, "activation") and config.activation not in ACTIVATIONS:
+        raise ValueError(f"{name}.activation must be one of {tuple(ACTIVATIONS)}, got {config.activation!r}")
+    check_hidden(config.hidden, name)
+
+
 def check_hidden(hidden, cls_name: str, field: str = "hidden") -> None:
     if not hidden or any(not isinstance(h, int) or h < 1 for h in hidden):
         raise ValueError(f"{cls_name}.{field} must be positive integers, got {hidden!r}")

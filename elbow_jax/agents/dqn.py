@@ -77,16 +77,11 @@ class DQNConfig:
 
     def validate(self) -> "DQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
-        common.check_positive_ints(self, ("max_actions", "buffer_size", "batch_size", "n_envs", "n_episodes",
-                                          "steps_per_episode", "updates_per_step", "target_update_period",
-                                          "eval_every"), "DQNConfig")
-        common.check_env(self, "DQNConfig")
+        common.check_config(self, ("max_actions", "buffer_size", "batch_size", "n_envs", "n_episodes",
+                                   "steps_per_episode", "updates_per_step", "target_update_period", "eval_every"),
+                            replay=True)
         if self.max_actions < 2:
             raise ValueError(f"DQNConfig.max_actions must be >= 2, got {self.max_actions}")
-        if self.learning_starts < self.batch_size:
-            raise ValueError(f"DQNConfig.learning_starts must be >= batch_size ({self.batch_size}), "
-                             f"got {self.learning_starts}")
-        common.check_hidden(self.hidden, "DQNConfig")
         return self
 
 

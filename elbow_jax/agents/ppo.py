@@ -62,7 +62,7 @@ from jax.flatten_util import ravel_pytree
 from elbow_jax import evaluate
 from elbow_jax.agents import common, evaluation, spec
 from elbow_jax.agents.evaluation import Best
-from elbow_jax.agents.networks import MLP, ACTIVATIONS
+from elbow_jax.agents.networks import MLP
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "ppo", True  # the default head; ``is_discrete(config)`` says per config
@@ -116,18 +116,13 @@ class PPOConfig:
 
     def validate(self) -> "PPOConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
-        common.check_positive_ints(self, ("max_actions", "n_envs", "rollout_steps", "n_epochs", "n_minibatches",
-                                          "n_episodes", "steps_per_episode", "eval_every"), "PPOConfig")
-        if self.env not in common.ENVS:
-            raise ValueError(f"PPOConfig.env must be one of {common.ENVS}, got {self.env!r}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"PPOConfig.activation must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}")
+        common.check_config(self, ("max_actions", "n_envs", "rollout_steps", "n_epochs", "n_minibatches",
+                                   "n_episodes", "steps_per_episode", "eval_every"))
         if self.max_actions < 2:
             raise ValueError(f"PPOConfig.max_actions must be >= 2, got {self.max_actions}")
         if (self.n_envs * self.rollout_steps) % self.n_minibatches:
             raise ValueError(f"PPOConfig.n_minibatches ({self.n_minibatches}) must divide n_envs * rollout_steps "
                              f"({self.n_envs * self.rollout_steps})")
-        common.check_hidden(self.hidden, "PPOConfig")
         return self
 
 

@@ -95,16 +95,13 @@ class PQNConfig:
 
     def validate(self) -> "PQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
-        common.check_positive_ints(self, ("max_actions", "n_envs", "rollout_steps", "n_epochs", "n_minibatches",
-                                          "n_episodes", "steps_per_episode", "eval_every"), "PQNConfig")
-        if self.env not in common.ENVS:
-            raise ValueError(f"PQNConfig.env must be one of {common.ENVS}, got {self.env!r}")
+        common.check_config(self, ("max_actions", "n_envs", "rollout_steps", "n_epochs", "n_minibatches",
+                                   "n_episodes", "steps_per_episode", "eval_every"))
         if self.max_actions < 2:
             raise ValueError(f"PQNConfig.max_actions must be >= 2, got {self.max_actions}")
         if (self.n_envs * self.rollout_steps) % self.n_minibatches:
             raise ValueError(f"PQNConfig.n_minibatches ({self.n_minibatches}) must divide n_envs * rollout_steps "
                              f"({self.n_envs * self.rollout_steps})")
-        common.check_hidden(self.hidden, "PQNConfig")
         return self
 
 

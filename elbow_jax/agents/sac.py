@@ -36,7 +36,7 @@ from flax import struct
 from elbow_jax import evaluate
 from elbow_jax.agents import common, evaluation, replay, schedules, spec
 from elbow_jax.agents.evaluation import Best
-from elbow_jax.agents.networks import ACTIVATIONS, MLP, as_tree, flat_apply, init_flat
+from elbow_jax.agents.networks import MLP, as_tree, flat_apply, init_flat
 from elbow_jax.agents.replay import buffer_add, buffer_gather
 from elbow_jax.agents.td3 import ENV_MAX_ACTIONS, _nanmean, scale_action, unscale_action
 from elbow_jax.env import EnvParams, EnvState
@@ -80,17 +80,8 @@ class SACConfig:
 
     def validate(self) -> "SACConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
-        common.check_positive_ints(self, ("buffer_size", "batch_size", "n_envs", "n_episodes", "steps_per_episode",
-                                          "learning_starts", "updates_per_step", "eval_every"), "SACConfig")
-        if self.env not in common.ENVS:
-            raise ValueError(f"SACConfig.env must be one of {common.ENVS}, got {self.env!r}")
-        if self.learning_starts < self.batch_size:
-            raise ValueError(f"SACConfig.learning_starts must be >= batch_size ({self.batch_size}), "
-                             f"got {self.learning_starts}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"{type(self).__name__}.activation must be one of {tuple(ACTIVATIONS)}, "
-                             f"got {self.activation!r}")
-        common.check_hidden(self.hidden, "SACConfig")
+        common.check_config(self, ("buffer_size", "batch_size", "n_envs", "n_episodes", "steps_per_episode",
+                                   "learning_starts", "updates_per_step", "eval_every"), replay=True)
         return self
 
 

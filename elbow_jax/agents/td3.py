@@ -38,7 +38,7 @@ from flax import struct
 from elbow_jax import evaluate
 from elbow_jax.agents import common, evaluation, replay, schedules, spec
 from elbow_jax.agents.evaluation import Best
-from elbow_jax.agents.networks import ACTIVATIONS, MLP, as_tree, flat_apply, init_flat
+from elbow_jax.agents.networks import MLP, as_tree, flat_apply, init_flat
 from elbow_jax.agents.replay import buffer_add, buffer_gather
 from elbow_jax.env import EnvParams, EnvState
 
@@ -85,21 +85,11 @@ class TD3Config:
 
     def validate(self) -> "TD3Config":
         """Raise ``ValueError`` naming the first invalid field; return self."""
-        name = type(self).__name__
-        common.check_positive_ints(self, ("n_critics", "policy_delay", "buffer_size", "batch_size", "n_envs",
-                                          "n_episodes", "steps_per_episode", "learning_starts",
-                                          "updates_per_step", "eval_every"), name)
+        common.check_config(self, ("n_critics", "policy_delay", "buffer_size", "batch_size", "n_envs",
+                                   "n_episodes", "steps_per_episode", "learning_starts", "updates_per_step",
+                                   "eval_every"), replay=True)
         if self.n_critics not in (1, 2):
-            raise ValueError(f"{name}.n_critics must be 1 or 2, got {self.n_critics}")
-        if self.env not in common.ENVS:
-            raise ValueError(f"{name}.env must be one of {common.ENVS}, got {self.env!r}")
-        if self.learning_starts < self.batch_size:
-            raise ValueError(f"{name}.learning_starts must be >= batch_size ({self.batch_size}), "
-                             f"got {self.learning_starts}")
-        if self.activation not in ACTIVATIONS:
-            raise ValueError(f"{type(self).__name__}.activation must be one of {tuple(ACTIVATIONS)}, "
-                             f"got {self.activation!r}")
-        common.check_hidden(self.hidden, name)
+            raise ValueError(f"{type(self).__name__}.n_critics must be 1 or 2, got {self.n_critics}")
         return self
 
 
