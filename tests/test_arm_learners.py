@@ -28,6 +28,7 @@ TINY = {
     "ppo": dict(ON_POLICY, discrete=False),
     "ppo-discrete": dict(ON_POLICY, discrete=True, max_actions=N_PRODUCT),
     "pqn": dict(ON_POLICY, max_actions=N_PRODUCT),
+    "apg": dict(hidden=(16,), n_envs=4, unroll_steps=10),
 }
 # Learners that would need ``env.valid_action_mask(params)`` instead of ``EnvParams.n_actions`` (a prefix
 # count) to run on the arm's product mask: none since pqn and ppo's discrete head take the mask.

@@ -12,7 +12,8 @@ from elbow_jax import agents, sweep
 
 #: Shrinks tried in order; the first one the learner's Config accepts is used (fields it lacks are left out).
 _TINY = ({"hidden": (8, 8), "n_episodes": 2, "steps_per_episode": 20, "buffer_size": 128, "batch_size": 8,
-          "learning_starts": 16, "eval_every": 1, "n_envs": 2, "rollout_steps": 10, "n_minibatches": 2, "n_epochs": 1},
+          "learning_starts": 16, "eval_every": 1, "n_envs": 2, "rollout_steps": 10, "n_minibatches": 2, "n_epochs": 1,
+          "unroll_steps": 10},
          {"hidden": (8, 8), "n_episodes": 2, "steps_per_episode": 20, "eval_every": 1})
 
 
@@ -35,7 +36,8 @@ def test_every_learner_sweeps_in_one_compile(name):
     agent = agents.get(name)
     config = _tiny_config(agent)
     names = sweep.settings(name, config)
-    assert {"alpha", "beta", "gamma"} <= set(names) and ("n_actions" in names) == bool(agent.DISCRETE)
+    assert {"alpha", "beta"} <= set(names) and ("n_actions" in names) == bool(agent.DISCRETE)
+    assert ("gamma" in names) == ("gamma" in {f.name for f in dataclasses.fields(agent.HParams)})
     spec = sweep.SweepSpec({"alpha": (1.0, 10.0)}, 1, config, 1, learner=name)
     assert spec.resolved().to_json()["learner"] == name
     assert sweep.SweepSpec.from_json(spec.resolved().to_json()) == spec.resolved()

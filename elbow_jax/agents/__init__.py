@@ -15,6 +15,7 @@ Names and what they give:
   smoothing and no policy delay.
 - ``sac``: :mod:`.sac`, soft actor-critic with a tuned temperature.
 - ``ppo``, ``pqn``: many-env learners (when present).
+- ``apg``: :mod:`.apg`, analytic policy gradients through the differentiable elbow (continuous torque).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ class Learner:
         return getattr(self.module, attr)
 
 
-_MODULES = {"dqn": "dqn", "td3": "td3", "ddpg": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn"}
+_MODULES = {"dqn": "dqn", "td3": "td3", "ddpg": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn", "apg": "apg"}
 _SETTINGS = {"ddpg": ((("n_critics", 1), ("policy_delay", 1)), (("policy_noise", 0.0),))}
 
 

@@ -122,3 +122,25 @@ def check_config(config, positive_ints, replay: bool = False) -> None:
 def check_hidden(hidden, cls_name: str, field: str = "hidden") -> None:
     if not hidden or any(not isinstance(h, int) or h < 1 for h in hidden):
         raise ValueError(f"{cls_name}.{field} must be positive integers, got {hidden!r}")
+
+
+def stagger(env, obs, env_state, env_params, action, key, horizon: int):
+    """Envs spread over the episode's phases: env ``i`` of ``n`` plays ``action`` (one per env, not learned
+    from) for ``i · max_steps_in_episode // n`` steps, so a many-env learner's rollouts do not all see the
+    same slice of the episode. ``horizon`` (static) bounds the warm-up scan at ``horizon - 1`` steps."""
+    import jax
+    import jax.numpy as jnp
+
+    n_envs = action.shape[0]
+    lead = (jnp.arange(n_envs) * jnp.asarray(env_params.max_steps_in_episode)) // n_envs
+
+    def warm(carry, xs):
+        t, keys = xs
+        o, s = carry
+        o2, s2, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, s, action, env_params)
+        pick = lambda new, old: jnp.where((t < lead).reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
+        return (pick(o2, o), jax.tree.map(pick, s2, s)), None
+
+    (obs, env_state), _ = jax.lax.scan(warm, (obs, env_state),
+                                       (jnp.arange(horizon - 1), jax.random.split(key, (horizon - 1, n_envs))))
+    return obs, env_state

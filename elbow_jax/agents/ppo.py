@@ -397,19 +397,7 @@ def make_train(config: PPOConfig = PPOConfig()):
         opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
         if config.stagger:
-            lead = (jnp.arange(n_envs) * jnp.asarray(hp.env.max_steps_in_episode)) // n_envs
-            action = neutral_action(hp.env)
-
-            def warm(carry, xs):
-                t, keys = xs
-                o, s = carry
-                o2, s2, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, s, action, hp.env)
-                keep = t < lead
-                pick = lambda new, old: jnp.where(keep.reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-                return (pick(o2, o), jax.tree.map(pick, s2, s)), None
-
-            (obs, env_state), _ = jax.lax.scan(warm, (obs, env_state),
-                                               (jnp.arange(H - 1), jax.random.split(k_warm, (H - 1, n_envs))))
+            obs, env_state = common.stagger(env, obs, env_state, hp.env, neutral_action(hp.env), k_warm, H)
         return TrainState(params, opt_state, init_stats(obs_dim), obs, env_state, key,
                           evaluation.init_best(Actor(params, init_stats(obs_dim).mean, init_stats(obs_dim).var)))
 

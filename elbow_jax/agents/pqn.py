@@ -269,19 +269,8 @@ def make_train(config: PQNConfig = PQNConfig()):
         return ((n[0] - 1) // 2) * env.levels_per_joint + (n[1] - 1) // 2
 
     def stagger(obs, env_state, env_params, key):
-        lead = (jnp.arange(n_envs) * jnp.asarray(env_params.max_steps_in_episode)) // n_envs
         action = jnp.full((n_envs,), middle_action(env_params), jnp.int32)
-
-        def warm(carry, xs):
-            t, keys = xs
-            o, s = carry
-            o2, s2, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, s, action, env_params)
-            pick = lambda new, old: jnp.where((t < lead).reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
-            return (pick(o2, o), jax.tree.map(pick, s2, s)), None
-
-        (obs, env_state), _ = jax.lax.scan(warm, (obs, env_state),
-                                           (jnp.arange(H - 1), jax.random.split(key, (H - 1, n_envs))))
-        return obs, env_state
+        return common.stagger(env, obs, env_state, env_params, action, key, H)
 
     def rollout(ts: TrainState, hp: HParams, eps, key):
         k_u, k_a, k_step = jax.random.split(key, 3)

@@ -1,0 +1,281 @@
+"""APG: analytic policy gradients through the differentiable elbow, in one ``lax.scan``.
+
+No critic, no replay, no likelihood ratio: the episode cost is differentiated
+through the simulator itself (:mod:`elbow_jax.dynamics` is differentiable in
+the state and the torque), the way Brax's APG trains on a differentiable
+physics engine (Freeman et al. 2021) and SHAC shortens the backpropagation
+window to keep its gradients well behaved (Xu et al. 2022). What this buys on
+the elbow: the exact gradient of the tracking error with respect to every
+weight, over a batch of movements and patients, so a policy can be tuned to a
+fraction of a milliradian, where sampled-gradient learners stop at the noise
+of their estimates.
+
+What a history row is. As for :mod:`.ppo`, one row (one step of the outer
+scan, what ``n_episodes``, ``first_episode`` and ``eval_every`` count) is one
+**iteration**: ``n_envs`` envs play ``unroll_steps`` steps of the
+deterministic policy ``τ = squash(μ(obs))`` from where the last iteration left
+them; the loss is the mean over those steps and envs of the negated reward
+(``α e² + α_abs |e| + β τ²`` on the paper's reward, whatever the env's reward
+is otherwise); its gradient by reverse-mode through the window goes to Adam
+after clipping its global norm.
+
+- **Truncated windows.** The state entering a window is a constant
+  (``stop_gradient``): an action is charged for the errors it causes up to
+  the end of its window, not later. ``unroll_steps`` is the horizon of that
+  credit (0.02 s · 50 = 1 s by default, about a step response's settling
+  time); longer windows see later overshoot, at the cost of longer products
+  of Jacobians.
+- **Auto-reset inside a window** is the env's own (``step`` selects the reset
+  state where an episode ends), so windows straddle episodes; nothing flows
+  from one episode into the next, since a reset state does not depend on the
+  parameters.
+- **Staggered envs** (``stagger``) as in :mod:`.ppo`, with zero torque, so the
+  windows cover every phase of the episode.
+- **Discontinuities.** The torque clip, the joint stops and the integral's
+  band are piecewise: their gradients are those of the branch taken (zero
+  through a saturated clip). ``|e|`` has the subgradient ``sign(e)``.
+- Every counter (learning-rate annealing, evaluation) comes from the scan's
+  ``xs``, so chunked runs equal one long run. Every ``eval_every`` iterations
+  one greedy episode runs in the scan and the best parameters are kept.
+
+Continuous torque only (a discrete level has no derivative), on the elbow or
+the two-joint arm (:mod:`elbow_jax.arm` is differentiable too).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from elbow_jax import evaluate
+from elbow_jax.agents import common, evaluation, networks, spec
+from elbow_jax.agents.evaluation import Best
+from elbow_jax.env import EnvParams, EnvState
+
+NAME, DISCRETE = "apg", False
+
+
+@dataclasses.dataclass(frozen=True)
+class APGConfig:
+    """Static settings: shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      hidden: hidden layer widths of the policy MLP.
+      activation: "tanh" or "relu".
+      n_envs: envs stepped together (the batch of movements and patients of one gradient).
+      unroll_steps: env steps per env in one iteration: the backpropagation window.
+      n_episodes: iterations (history rows), each a window then one Adam step.
+      steps_per_episode: env steps per episode (the env horizon).
+      anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
+      stagger: start env i i*horizon/n_envs steps into its first episode (zero torque, not learned from).
+      eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      env: "elbow" or "arm" (both models are differentiable).
+    """
+
+    hidden: tuple[int, ...] = (64, 64)
+    activation: str = "tanh"
+    n_envs: int = 64
+    unroll_steps: int = 50
+    n_episodes: int = 1000
+    steps_per_episode: int = 300
+    anneal_lr: bool = True
+    stagger: bool = True
+    eval_every: int = 10
+    env: str = "elbow"
+    env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay, integral)
+
+    def validate(self) -> "APGConfig":
+        """Raise ``ValueError`` naming the first invalid field; return self."""
+        common.check_config(self, ("n_envs", "unroll_steps", "n_episodes", "steps_per_episode", "eval_every"))
+        return self
+
+
+Config = APGConfig
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+
+    Attributes:
+      env: the MDP, :class:`~elbow_jax.env.EnvParams`.
+      lr: Adam learning rate (annealed linearly to 0 with anneal_lr).
+      max_grad_norm: global-norm clip of each iteration's gradient.
+    """
+
+    env: EnvParams = EnvParams()
+    lr: float = 3e-3
+    max_grad_norm: float = 1.0
+
+
+_AGENT_FIELDS = ("lr", "max_grad_norm")
+
+
+def make_hparams(config: APGConfig = APGConfig(), **flat: Any) -> HParams:
+    """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields)."""
+    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    env = common.env_params(config.env, N_LEVELS, config.steps_per_episode, rest)
+    hp = HParams(env=env, **agent)
+    common.check_ranges(hp, {"lr": lambda v: v > 0, "max_grad_norm": lambda v: v > 0}, "HParams")
+    return hp
+
+
+@struct.dataclass
+class TrainState:
+    """The scan carry: flat policy parameters, Adam state, the envs where the last window left them, key, best."""
+
+    params: jax.Array
+    opt_state: Any
+    obs: jax.Array
+    env_state: EnvState
+    key: jax.Array
+    best: Best
+
+
+N_LEVELS = 11  # unused by the continuous env, but EnvParams carries a level count
+
+
+def make_env(config: APGConfig):
+    return common.make_env(config.env, True, N_LEVELS, config.env_options)
+
+
+def make_actor(config: APGConfig, action_dim: int = 1) -> networks.MLP:
+    return networks.MLP(tuple(config.hidden), action_dim, config.activation, head_scale=0.01)
+
+
+def squash(u, low, high):
+    """``low + (tanh(u) + 1) / 2 · (high - low)``: the policy's torque (N·m) from its output ``u``."""
+    return low + 0.5 * (jnp.tanh(u) + 1.0) * (high - low)
+
+
+def make_optimizer():
+    return optax.inject_hyperparams(
+        lambda learning_rate, max_grad_norm: optax.chain(optax.clip_by_global_norm(max_grad_norm),
+                                                         optax.adam(learning_rate)))(
+        learning_rate=3e-3, max_grad_norm=1.0)
+
+
+def make_train(config: APGConfig = APGConfig()):
+    """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
+
+    - ``init(key, hparams) -> TrainState`` (staggers the envs when ``config.stagger``).
+    - ``run(state, hparams, first_episode, n_episodes) -> (state, history)``: ``n_episodes``
+      iterations (static); ``first_episode`` (int, unbatched under vmap) is the index of the
+      first, for the lr schedule and the evaluation cadence.
+    - ``train(key, hparams)``: ``init`` then ``config.n_episodes`` iterations.
+
+    ``history`` has one row per iteration: ``episode_return`` (mean reward per env step of
+    the window × ``steps_per_episode``), ``mste`` (mean over the window's envs and steps of
+    e², rad²), ``eval_mste``, ``eval_return`` (greedy episode; NaN on iterations without
+    one), ``loss`` (the window's mean cost), ``grad_norm`` (before clipping) and ``lr``.
+    """
+    config.validate()
+    env = make_env(config)
+    obs_dim, action_dim = env.obs_shape[0], env.action_dim
+    net = make_actor(config, action_dim)
+    apply = networks.flat_apply(net, obs_dim)
+    tx = make_optimizer()
+    n_envs, T, H = config.n_envs, config.unroll_steps, config.steps_per_episode
+    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def act(flat, obs, env_params):
+        low, high = env.torque_bounds(env_params)
+        return squash(apply(flat, obs), low, high)
+
+    def init(key, hp: HParams) -> TrainState:
+        key, k_net, k_env, k_warm = jax.random.split(key, 4)
+        params = networks.init_flat(net, k_net, obs_dim)
+        opt_state = tx.init(params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
+        opt_state.hyperparams["max_grad_norm"] = jnp.asarray(hp.max_grad_norm, jnp.float32)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        if config.stagger:
+            zero = jnp.zeros((n_envs, action_dim), jnp.float32)
+            obs, env_state = common.stagger(env, obs, env_state, hp.env, zero, k_warm, H)
+        return TrainState(params, opt_state, obs, env_state, key, evaluation.init_best(params))
+
+    def window(flat, obs, env_state, keys, hp: HParams):
+        """The mean cost of ``T`` steps from ``(obs, env_state)`` and where they end."""
+        def step(carry, k):
+            obs, s = carry
+            obs, s, reward, _, _, info = step_all(k, s, act(flat, obs, hp.env), hp.env)
+            return (obs, s), (reward, info["error"] ** 2)
+
+        (obs, env_state), (reward, err2) = jax.lax.scan(step, (obs, env_state), keys)
+        return -jnp.mean(reward), (obs, env_state, reward, err2)
+
+    def iteration(ts: TrainState, hp: HParams, it):
+        key, k_steps = jax.random.split(ts.key)
+        keys = jax.random.split(k_steps, (T, n_envs))
+        start = jax.lax.stop_gradient((ts.obs, ts.env_state))
+        (loss, (obs, env_state, reward, err2)), grads = jax.value_and_grad(window, has_aux=True)(
+            ts.params, *start, keys, hp)
+        lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
+        opt_state = ts.opt_state
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
+        updates, opt_state = tx.update(grads, opt_state, ts.params)
+        params = optax.apply_updates(ts.params, updates)
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(
+            ts.best, params, it, config.eval_every, config.n_episodes, lambda p: evaluate_greedy(p, hp))
+        row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,
+               "eval_return": eval_return, "loss": loss, "grad_norm": optax.tree.norm(grads),
+               "lr": jnp.asarray(lr, jnp.float32)}
+        return TrainState(params, opt_state, obs, env_state, key, best), row
+
+    def evaluate_greedy(flat, hp: HParams):
+        return evaluation.greedy_episode(env, lambda obs: act(flat, obs, hp.env), hp.env, H)
+
+    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp: HParams):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
+# --------------------------------------------------------------------------- the trained policy
+
+def select_params(ts: TrainState, which: str = "best"):
+    """The ``"best"`` evaluated flat parameters (the final ones if never evaluated) or the ``"final"`` ones."""
+    return evaluation.select(ts.best, ts.params, which)
+
+
+def params_to_save(params, config: APGConfig):
+    """The flax pytree of the policy MLP."""
+    env = make_env(config)
+    return networks.as_tree(params, make_actor(config, env.action_dim), env.obs_shape[0])
+
+
+def policy_from_saved(tree, config: APGConfig) -> evaluate.Policy:
+    """The deterministic policy ``squash(μ(obs))`` (N·m) of a saved tree (or flat vector)."""
+    env = make_env(config)
+    net = make_actor(config, env.action_dim)
+    tree = jax.tree.map(jnp.asarray, networks.as_tree(tree, net, env.obs_shape[0]))
+
+    def act(obs, state, env_params):
+        low, high = env.torque_bounds(env_params)
+        return env.action_to_torque(squash(net.apply(tree, obs), low, high), env_params)
+
+    return evaluate.stateless(act)
+
+
+def policy(ts: TrainState, config: APGConfig, which: str = "best") -> evaluate.Policy:
+    """The deterministic policy of the ``"best"`` evaluated or the ``"final"`` parameters of ``ts``."""
+    return policy_from_saved(select_params(ts, which), config)
+
+
+def deploy_spec(tree, config: APGConfig, hparams: HParams) -> dict:
+    """The export spec (:mod:`elbow_jax.deploy`): the policy MLP and a tanh head onto the torque bounds."""
+    env = make_env(config)
+    return spec.spec(NAME, config, hparams, env, policy_from_saved(tree, config),
+                     spec.layers(params_to_save(tree, config), config.activation), spec.tanh_head(env, hparams.env))
+
+
+__all__ = ["NAME", "DISCRETE", "Config", "APGConfig", "HParams", "make_hparams", "make_train", "TrainState",
+           "squash", "policy", "select_params", "params_to_save", "policy_from_saved", "deploy_spec"]
