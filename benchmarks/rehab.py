@@ -86,7 +86,9 @@ def parse_args(argv):
     ap.add_argument("--which", choices=("best", "final"), default="best",
                     help="the best in-scan greedy evaluation's parameters or the final ones [best]")
     ap.add_argument("--no-specialist", action="store_true", help="skip the specialists (no MSTE target)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=0, help="first training seed [0]")
+    ap.add_argument("--seeds", type=int, default=1, help="training seeds per learner and option, seed..seed+N-1; "
+                    "with N > 1 a summary gives each family's median over seeds and the seeds meeting each target [1]")
     ap.add_argument("--quick", action="store_true", help="tiny budget and suite (pipeline check)")
     ap.add_argument("--out", default=str(RESULTS_DIR / "rehab.md"))
     args = ap.parse_args(argv)
@@ -100,8 +102,9 @@ def parse_args(argv):
         for o in args.obs_list:
             tasks.env_options_from_flags(obs=o, **options(args))
         tasks.env_options_from_flags(task=args.task, patients=args.patients)
-        if args.suite_patients < 1 or args.oracle < 0 or (args.episodes is not None and args.episodes < 1):
-            raise ValueError("--suite-patients and --episodes must be >= 1, --oracle >= 0")
+        if args.suite_patients < 1 or args.oracle < 0 or args.seeds < 1 or args.seed < 0 or \
+                (args.episodes is not None and args.episodes < 1):
+            raise ValueError("--suite-patients, --seeds and --episodes must be >= 1, --oracle and --seed >= 0")
         args.sets = parse_sets(args.set, args.agents)
     except (ValueError, KeyError) as err:
         ap.exit(2, f"rehab.py: {err.args[0] if isinstance(err, KeyError) else err}\n")
@@ -116,7 +119,7 @@ def options(args) -> dict:
     return {"integral": args.integral, "residual": args.residual, "residual_scale": args.residual_scale}
 
 
-def train_one(agent, args, obs: str, task: str, patients: str):
+def train_one(agent, args, obs: str, task: str, patients: str, seed: int):
     """``(policy, env, env_params, train_s, compile_s)`` of one training run."""
     import dataclasses
 
@@ -139,7 +142,7 @@ def train_one(agent, args, obs: str, task: str, patients: str):
     config = agent.config(**overrides)
     hp = agent.make_hparams(config, alpha=args.alpha, beta=args.beta, alpha_abs=args.alpha_abs, **hp_over, **changes)
     train, _, _ = agent.make_train(config)
-    key = jax.random.key(args.seed)
+    key = jax.random.key(seed)
     t0 = time.perf_counter()
     compiled = jax.jit(train).lower(key, hp).compile()
     compile_s = time.perf_counter() - t0
@@ -152,10 +155,7 @@ def train_one(agent, args, obs: str, task: str, patients: str):
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    import jax
-
-    from elbow_jax import agents, evaluate, rehab, tasks
-    from elbow_jax.env import EnvParams
+    from elbow_jax import agents, rehab, tasks
 
     population = tasks.env_options_from_flags(patients=args.patients)[1]["population"]
     t_start = time.perf_counter()
@@ -164,31 +164,18 @@ def main(argv=None) -> int:
     for name in args.agents:
         agent = agents.get(name)
         for obs in args.obs_list:
-            label = f"{name}_{obs.replace(':', '')}"
-            spec_mste = spec_s = None
-            paper = None
-            if not args.no_specialist:
-                policy, env, spec_params, spec_s, spec_c = train_one(agent, args, obs, "paper", "0")
-                paper = EnvParams(alpha=spec_params.alpha, beta=spec_params.beta,
-                                  max_actions=spec_params.max_actions, n_actions=spec_params.n_actions)
-                spec_mste = float(evaluate.evaluate(policy, paper, env=env)[1]["mste"])
-                print(f"{label} specialist (paper scenario): MSTE {spec_mste:.5f} rad², trained in {spec_s:.1f} s "
-                      f"(compile {spec_c:.1f} s)", flush=True)
-            policy, env, params, train_s, compile_s = train_one(agent, args, obs, args.task, args.patients)
-            paper = paper or EnvParams(alpha=params.alpha, beta=params.beta, max_actions=params.max_actions,
-                                       n_actions=params.n_actions)
-            traj = jax.jit(lambda k: evaluate.rollout(policy, paper, k, env=env))(jax.random.key(0))
-            mste = float(evaluate.metrics(traj)["mste"])
-            print(f"{label}: trained in {train_s:.1f} s (compile {compile_s:.1f} s); paper MSTE {mste:.5f}", flush=True)
-            base = params if base is None else base
-            rows = rehab.suite({label: rehab.fixed(policy)}, args.suite_patients, population=population,
-                               base=params, env=env, builtins=(), log=print)
-            learned_rows += rows
-            results["runs"][label] = {"train_s": train_s, "compile_s": compile_s, "paper_mste": mste,
-                                      "specialist_mste": spec_mste, "specialist_train_s": spec_s, "rows": rows}
-            run_lines.append(f"- {label}: trained {train_s:.1f} s (compile {compile_s:.1f} s), paper MSTE "
-                             f"{mste:.5f} rad²" + ("" if spec_mste is None else
-                                                  f", specialist {spec_mste:.5f} rad² ({spec_s:.1f} s)"))
+            for seed in range(args.seed, args.seed + args.seeds):
+                label = f"{name}_{obs.replace(':', '')}" + (f"_s{seed}" if args.seeds > 1 else "")
+                run, rows = evaluate_one(agent, args, obs, seed, label, population)
+                params = run.pop("params")
+                base = params if base is None else base
+                results["runs"][label] = {**run, "base": f"{name}_{obs.replace(':', '')}", "seed": seed,
+                                          "rows": rows}
+                learned_rows += rows
+                run_lines.append(f"- {label}: trained {run['train_s']:.1f} s (compile {run['compile_s']:.1f} s), "
+                                 f"paper MSTE {run['paper_mste']:.5f} rad²" +
+                                 ("" if run["specialist_mste"] is None else
+                                  f", specialist {run['specialist_mste']:.5f} rad² ({run['specialist_train_s']:.1f} s)"))
     classical = rehab.suite({}, args.suite_patients, population=population, base=base, n_oracle=args.oracle, log=print)
     by_family = {}
     for r in learned_rows + classical:
@@ -211,7 +198,7 @@ def main(argv=None) -> int:
         f"params {args.which}, seed {args.seed}; "
         f"suite {args.suite_patients} episodes per family, oracle on {args.oracle}. "
         f"Total {time.perf_counter() - t_start:.0f} s.", "", *run_lines, "",
-        rehab.format_table(rows), *targets_md]) + "\n"
+        rehab.format_table(rows), *targets_md, *seed_summary(results["runs"], rows, args.seeds)]) + "\n"
     print(md)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -220,6 +207,66 @@ def main(argv=None) -> int:
                                                       indent=2, default=lambda o: np.asarray(o).tolist()))
     print(f"wrote {out} and {out.with_suffix('.json')}")
     return 0
+
+
+def evaluate_one(agent, args, obs: str, seed: int, label: str, population):
+    """``(run, rows)``: train ``agent`` (and its specialist) with ``seed``, then the suite on its policy."""
+    import jax
+
+    from elbow_jax import evaluate, rehab
+    from elbow_jax.env import EnvParams
+
+    spec_mste = spec_s = paper = None
+    if not args.no_specialist:
+        policy, env, spec_params, spec_s, spec_c = train_one(agent, args, obs, "paper", "0", seed)
+        paper = EnvParams(alpha=spec_params.alpha, beta=spec_params.beta,
+                          max_actions=spec_params.max_actions, n_actions=spec_params.n_actions)
+        spec_mste = float(evaluate.evaluate(policy, paper, env=env)[1]["mste"])
+        print(f"{label} specialist (paper scenario): MSTE {spec_mste:.5f} rad², trained in {spec_s:.1f} s "
+              f"(compile {spec_c:.1f} s)", flush=True)
+    policy, env, params, train_s, compile_s = train_one(agent, args, obs, args.task, args.patients, seed)
+    paper = paper or EnvParams(alpha=params.alpha, beta=params.beta, max_actions=params.max_actions,
+                               n_actions=params.n_actions)
+    traj = jax.jit(lambda k: evaluate.rollout(policy, paper, k, env=env))(jax.random.key(0))
+    mste = float(evaluate.metrics(traj)["mste"])
+    print(f"{label}: trained in {train_s:.1f} s (compile {compile_s:.1f} s); paper MSTE {mste:.5f}", flush=True)
+    rows = rehab.suite({label: rehab.fixed(policy)}, args.suite_patients, population=population,
+                       base=params, env=env, builtins=(), log=print)
+    return {"train_s": train_s, "compile_s": compile_s, "paper_mste": mste, "specialist_mste": spec_mste,
+            "specialist_train_s": spec_s, "params": params}, rows
+
+
+def seed_summary(runs: dict, rows: list, n_seeds: int) -> list:
+    """Markdown lines: per learner and option, each family's median RMS over seeds (median [min-max]) and the
+    number of seeds meeting each target; nothing for one seed."""
+    if n_seeds < 2:
+        return []
+    fams = list(dict.fromkeys(r["family"] for r in rows))
+    ref = {(r["family"], r["controller"]): r["rms_after_2s_median"] for r in rows}
+    out = ["", f"#### Over {n_seeds} training seeds", "",
+           "Median RMS after 2 s (rad): median [min-max] over seeds of each seed's median over the family's "
+           "patients; then how many seeds meet each target.", "",
+           "| learner | " + " | ".join(fams) + " | all RMS targets | success ≥ 99 % | MSTE ≤ 1.02x | ≤ 60 s |",
+           "|---|" + "---:|" * (len(fams) + 4)]
+    bases = list(dict.fromkeys(run["base"] for run in runs.values()))
+    for b in bases + ["pid", "computed_torque"]:
+        mine = {k: v for k, v in runs.items() if v.get("base") == b}
+        if not mine:
+            cells = [f"{ref[(f, b)]:.2g}" for f in fams]
+            out.append(f"| {b} | " + " | ".join(cells) + " | | | | |")
+            continue
+        cells = []
+        for f in fams:
+            v = np.array([ref[(f, k)] for k in mine])
+            cells.append(f"{np.median(v):.2g} [{v.min():.2g}-{v.max():.2g}]")
+        count = lambda pred: f"{sum(pred(run) for run in mine.values())}/{len(mine)}"
+        rms_ok = lambda run: all(t.startswith("met") for k, t in run["targets"].items() if "RMS" in k)
+        succ_ok = lambda run: all(t.startswith("met") for k, t in run["targets"].items() if "success" in k)
+        mste_ok = lambda run: run["targets"].get("paper MSTE <= 1.02x specialist", "not met").startswith("met")
+        time_ok = lambda run: run["targets"]["training <= 60 s"].startswith("met")
+        out.append(f"| {b} | " + " | ".join(cells) + f" | {count(rms_ok)} | {count(succ_ok)} | {count(mste_ok)} "
+                   f"| {count(time_ok)} |")
+    return out
 
 
 def check_targets(rows, name, mste, spec_mste, train_s) -> dict:

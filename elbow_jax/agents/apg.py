@@ -14,10 +14,10 @@ What a history row is. As for :mod:`.ppo`, one row (one step of the outer
 scan, what ``n_episodes``, ``first_episode`` and ``eval_every`` count) is one
 **iteration**: ``n_envs`` envs play ``unroll_steps`` steps of the
 deterministic policy ``τ = squash(μ(obs))`` from where the last iteration left
-them; the loss is the mean over those steps and envs of the negated reward
-(``α e² + α_abs |e| + β τ²`` on the paper's reward, whatever the env's reward
-is otherwise); its gradient by reverse-mode through the window goes to Adam
-after clipping its global norm.
+them; the loss is the mean over the envs of the negated reward (``α e² + α_abs
+|e| + β τ²``), discounted over the window's steps (``Σ γ^t c_t / Σ γ^t``, as
+SHAC discounts within its windows); its gradient by reverse-mode through the
+window goes to Adam after clipping its global norm.
 
 - **Truncated windows.** The state entering a window is a constant
   (``stop_gradient``): an action is charged for the errors it causes up to
@@ -105,15 +105,17 @@ class HParams:
     Attributes:
       env: the MDP, :class:`~elbow_jax.env.EnvParams`.
       lr: Adam learning rate (annealed linearly to 0 with anneal_lr).
+      gamma: discount of the step costs within a window (and of the discounted cost the run reports).
       max_grad_norm: global-norm clip of each iteration's gradient.
     """
 
     env: EnvParams = EnvParams()
     lr: float = 3e-3
+    gamma: float = 0.99
     max_grad_norm: float = 1.0
 
 
-_AGENT_FIELDS = ("lr", "max_grad_norm")
+_AGENT_FIELDS = ("lr", "gamma", "max_grad_norm")
 
 
 def make_hparams(config: APGConfig = APGConfig(), **flat: Any) -> HParams:
@@ -121,7 +123,8 @@ def make_hparams(config: APGConfig = APGConfig(), **flat: Any) -> HParams:
     agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
     env = common.env_params(config.env, N_LEVELS, config.steps_per_episode, rest)
     hp = HParams(env=env, **agent)
-    common.check_ranges(hp, {"lr": lambda v: v > 0, "max_grad_norm": lambda v: v > 0}, "HParams")
+    common.check_ranges(hp, {"lr": lambda v: v > 0, "gamma": lambda v: (v > 0) & (v < 1),
+                             "max_grad_norm": lambda v: v > 0}, "HParams")
     return hp
 
 
@@ -153,6 +156,23 @@ def squash(u, low, high):
     return low + 0.5 * (jnp.tanh(u) + 1.0) * (high - low)
 
 
+def window_cost(env, act, obs, env_state, keys, env_params, gamma=1.0):
+    """``(cost, (obs, env_state, reward, err2))``: the discounted mean negated reward
+    ``Σ_t γ^t mean_envs(-r_t) / Σ_t γ^t`` of ``keys.shape[0]`` steps of ``act(obs) -> action`` on a batch of
+    envs from ``(obs, env_state)`` (``keys``: (steps, n_envs)), where they end, and the per-step rewards and
+    squared errors (rad²). Differentiable in whatever ``act`` closes over."""
+    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def step(carry, k):
+        obs, s = carry
+        obs, s, reward, _, _, info = step_all(k, s, act(obs), env_params)
+        return (obs, s), (reward, jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1))
+
+    (obs, env_state), (reward, err2) = jax.lax.scan(step, (obs, env_state), keys)
+    weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
+    return -jnp.sum(weight * jnp.mean(reward, 1)) / jnp.sum(weight), (obs, env_state, reward, err2)
+
+
 def make_optimizer():
     return optax.inject_hyperparams(
         lambda learning_rate, max_grad_norm: optax.chain(optax.clip_by_global_norm(max_grad_norm),
@@ -171,7 +191,7 @@ def make_train(config: APGConfig = APGConfig()):
 
     ``history`` has one row per iteration: ``episode_return`` (mean reward per env step of
     the window × ``steps_per_episode``), ``mste`` (mean over the window's envs and steps of
-    e², rad²), ``eval_mste``, ``eval_return`` (greedy episode; NaN on iterations without
+    Σ e², rad²), ``eval_mste``, ``eval_return`` (greedy episode; NaN on iterations without
     one), ``loss`` (the window's mean cost), ``grad_norm`` (before clipping) and ``lr``.
     """
     config.validate()
@@ -181,7 +201,6 @@ def make_train(config: APGConfig = APGConfig()):
     apply = networks.flat_apply(net, obs_dim)
     tx = make_optimizer()
     n_envs, T, H = config.n_envs, config.unroll_steps, config.steps_per_episode
-    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     def act(flat, obs, env_params):
         low, high = env.torque_bounds(env_params)
@@ -199,22 +218,12 @@ def make_train(config: APGConfig = APGConfig()):
             obs, env_state = common.stagger(env, obs, env_state, hp.env, zero, k_warm, H)
         return TrainState(params, opt_state, obs, env_state, key, evaluation.init_best(params))
 
-    def window(flat, obs, env_state, keys, hp: HParams):
-        """The mean cost of ``T`` steps from ``(obs, env_state)`` and where they end."""
-        def step(carry, k):
-            obs, s = carry
-            obs, s, reward, _, _, info = step_all(k, s, act(flat, obs, hp.env), hp.env)
-            return (obs, s), (reward, info["error"] ** 2)
-
-        (obs, env_state), (reward, err2) = jax.lax.scan(step, (obs, env_state), keys)
-        return -jnp.mean(reward), (obs, env_state, reward, err2)
-
     def iteration(ts: TrainState, hp: HParams, it):
         key, k_steps = jax.random.split(ts.key)
         keys = jax.random.split(k_steps, (T, n_envs))
         start = jax.lax.stop_gradient((ts.obs, ts.env_state))
-        (loss, (obs, env_state, reward, err2)), grads = jax.value_and_grad(window, has_aux=True)(
-            ts.params, *start, keys, hp)
+        cost = lambda flat: window_cost(env, lambda o: act(flat, o, hp.env), *start, keys, hp.env, hp.gamma)
+        (loss, (obs, env_state, reward, err2)), grads = jax.value_and_grad(cost, has_aux=True)(ts.params)
         lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
         opt_state = ts.opt_state
         opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
