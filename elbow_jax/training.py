@@ -210,6 +210,9 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     print(summary(out, metrics, learner.name) if config.env == "elbow" else _arm_summary(out, metrics, learner.name))
     if spec["compare"] and config.env == "arm":
         _print_arm_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp, seed)
+    elif spec["compare"] and (hp.env.task is not None or hp.env.population is not None):
+        _print_rehab_suite(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
+                           _rollout_env(config))
     elif spec["compare"]:
         _print_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
                           float(hp.gamma), discrete=_is_discrete(learner, config), env=_rollout_env(config))
@@ -290,6 +293,31 @@ def _print_arm_comparison(out: Path, name: str, policy, hp, seed: int) -> None:
         return
     io.write_text_atomic(out / "comparison.md", table + "\n")
     print(f"\ncomparison on the training episode (also in {out / 'comparison.md'}):")
+    print(table)
+
+
+SUITE_PATIENTS = 200  # per family at the end of a train.py run; compare --suite rehab defaults to 1,000
+
+
+def _print_rehab_suite(out: Path, name: str, policy, env_params, env) -> None:
+    """A run trained over movements or patients: the held-out rehabilitation suite (:mod:`elbow_jax.rehab`,
+    ``SUITE_PATIENTS`` per family of the run's population, ±30 % for a movements-only run; no oracle)."""
+    from elbow_jax import patients, rehab
+
+    try:
+        t0 = time.perf_counter()
+        population = env_params.population if env_params.population is not None else patients.uniform(0.3)
+        base = env_params.replace(max_steps_in_episode=int(round(rehab.SUITE_EPISODE_S / float(env_params.dt))))
+        rows = rehab.suite({name: rehab.fixed(policy)}, SUITE_PATIENTS, population=population, base=base, env=env,
+                           n_oracle=0)
+        table = rehab.format_table(rows)
+        rehab.write_outputs(out / "rehab", rows, meta=f"Held-out suite at the end of training: {SUITE_PATIENTS} "
+                            f"episodes per family (seed {rehab.SUITE_SEED}), the run's best parameters.")
+    except Exception as exc:  # never fail a finished run over the comparison
+        print(f"{PROG}: rehabilitation suite skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return
+    print(f"\nheld-out rehabilitation suite, {SUITE_PATIENTS} patients per family ({time.perf_counter() - t0:.1f} s; "
+          f"also in {out / 'rehab'}; more: python -m elbow_jax.compare --run {out} --suite rehab):")
     print(table)
 
 

@@ -183,3 +183,22 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
     proc = _train([*tiny[:-2], "--alpha-abs", "-1", "--out", str(tmp_path / "bad")], cli_env, tmp_path)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
     assert not (tmp_path / "bad").exists()
+
+
+def test_a_population_run_ends_with_the_held_out_suite(tmp_path, monkeypatch, capsys):
+    """What train.py prints after a run over movements or patients: the suite on the run's own population."""
+    from elbow_jax import rehab, training
+
+    real = rehab.suite
+    monkeypatch.setattr(rehab, "suite", lambda *a, **k: real(*a, **k, families=("steps", "paper"), builtins=("pid",)))
+    options, changes = tasks.env_options_from_flags(task="mixed", patients="0.2", obs="rates")
+    cfg = apg.APGConfig(hidden=(8,), env_options=tuple(sorted(options.items())))
+    hp = apg.make_hparams(cfg, **changes)
+    policy = apg.policy_from_saved(networks.init_flat(apg.make_actor(cfg), jax.random.PRNGKey(0), 6), cfg)
+    monkeypatch.setattr(training, "SUITE_PATIENTS", 3)
+    training._print_rehab_suite(tmp_path, "apg", policy, hp.env, apg.make_env(cfg))
+    text = capsys.readouterr().out
+    assert "held-out rehabilitation suite, 3 patients per family" in text
+    table = (tmp_path / "rehab" / "rehab.md").read_text()
+    for row in ("| steps | apg | 3 |", "| paper | pid | 3 |", "| paper | apg | 3 |"):
+        assert row in table, row

@@ -59,23 +59,30 @@ plt.show()
 # %% [markdown]
 # ## Train one controller over movements and patients
 #
-# The flags `--task mixed --patients 0.3 --obs rates` become env options through
-# `tasks.env_options_from_flags`; the observation adds ė, θ̇_d and θ̈_d so that a moving reference is
-# Markov. α = 10 asks for accuracy (with the paper's α = 1 the reward-optimal hold sits ~1e-3 rad off).
+# The flags `--task mixed --patients 0.3 --obs rates --integral 0.02:0.05` become env options through
+# `tasks.env_options_from_flags`. The observation adds ė, θ̇_d and θ̈_d, so that a moving reference is Markov,
+# and ∫e dt (clipped to ±0.02 rad·s, integrated only while |e| ≤ 0.05 rad), so that the policy can find the
+# torque a patient it cannot see needs to hold a target. The reward `-10 e² - 10 |e| - 0.001 τ²` asks for
+# accuracy: with the paper's α = 1 the reward-optimal hold sits ~1e-3 rad off.
+#
+# The learner is `apg`: analytic policy gradients, the tracking cost of 64 envs (each its own movement and
+# patient) differentiated through the simulator over 50-step windows. 3,000 iterations take about 15 s on
+# two cores (`python train.py --agent apg --task mixed --patients 0.3 --obs rates --integral 0.02:0.05
+# --alpha 10 --alpha-abs 10 --episodes 3000` is the same run from the command line).
 
 # %%
-env_kw, changes = tasks.env_options_from_flags(task="mixed", patients="0.3", obs="rates")
-learner = agents.get("dqn")
-if FAST:
-    config = learner.config(hidden=(16, 16), n_episodes=4, steps_per_episode=300, buffer_size=500,
-                            learning_starts=100, env_options=tuple(env_kw.items()))
-else:
-    config = learner.config(n_episodes=300, env_options=tuple(env_kw.items()))
-hp = learner.make_hparams(config, alpha=10.0, **changes)
+env_kw, changes = tasks.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="0.02:0.05")
+learner = agents.get("apg")
+config = learner.config(n_episodes=20 if FAST else 3000, env_options=tuple(sorted(env_kw.items())))
+hp = learner.make_hparams(config, alpha=10.0, alpha_abs=10.0, **changes)
 train, _, _ = learner.make_train(config)
 state, history = jax.jit(train)(jax.random.key(0), hp)
-policy = learner.policy(state, config, which="best")
-print("episodes:", len(np.asarray(history["episode_return"])))
+policy = learner.policy(state, config, which="final")
+plt.figure(figsize=(6, 3))
+plt.semilogy(np.asarray(history["mste"]))
+plt.gca().set(title="APG over movements and patients: training windows' mean e²", xlabel="iteration",
+              ylabel="mean e² (rad²)")
+plt.show()
 
 # %% [markdown]
 # ## The held-out suite
@@ -90,7 +97,7 @@ families = ("reaches", "paper") if FAST else rehab.SUITE_FAMILIES  # FAST: fewer
 builtins = ("pid", "computed_torque", "computed_torque_true", "oracle") if FAST else rehab.BUILTIN
 out = Path(tempfile.mkdtemp(prefix="elbow_rehab_"))
 details = {}
-rows = rehab.suite({"learned": rehab.fixed(policy)}, n, base=hp.env, env=ElbowEnv(config.max_actions, **env_kw),
+rows = rehab.suite({"learned": rehab.fixed(policy)}, n, base=hp.env, env=learner.make_env(config),
                    families=families, builtins=builtins, n_oracle=2 if FAST else 16,
                    oracle_iter=20 if FAST else 150, details=details)
 paths = rehab.write_outputs(out, rows, details)
@@ -100,8 +107,9 @@ display(Image(filename=str(paths["tracking_reaches"])))
 
 # %% [markdown]
 # Where learned control wins or loses: compare the `learned` rows with `pid` and `computed_torque` per family.
-# The classical controllers know the reference's derivatives exactly and PID's integral removes the patient's
-# model error; a learned controller has to infer all of that from its observation.
+# Computed torque knows the reference's derivatives and the nominal model, PID's integral removes the patient's
+# model error on holds; the learned policy sees the same derivatives and its own integral, and was tuned on the
+# whole population at once. Only the controllers that know each patient's true model (and the oracle) do better.
 
 # %%
 for fam in families:
@@ -114,10 +122,17 @@ for fam in families:
 #
 # The same suite on Winter's adults (50-100 kg, 1.5-1.95 m). Controllers tuned for the paper's 1 kg·m² arm
 # now drive an arm 13x lighter: gains that placed poles at 5 rad/s place them far faster, beyond what a
-# 0.02 s control period holds. Only the controllers that know the true model keep their accuracy.
+# 0.02 s control period holds. Only the controllers that know the true model keep their accuracy, and a
+# controller learned on these patients (the same command with `--patients anthro`) is tuned for them.
 
 # %%
 anthro = patients.anthropometric_range()
-rows_a = rehab.suite({}, 8 if FAST else 300, population=anthro, families=("steps",) if FAST else ("steps", "reaches"),
+env_kw_a, changes_a = tasks.env_options_from_flags(task="mixed", patients="anthro", obs="rates", integral="0.02:0.05")
+config_a = learner.config(n_episodes=20 if FAST else 3000, env_options=tuple(sorted(env_kw_a.items())))
+hp_a = learner.make_hparams(config_a, alpha=10.0, alpha_abs=10.0, **changes_a)
+state_a, _ = jax.jit(learner.make_train(config_a)[0])(jax.random.key(0), hp_a)
+rows_a = rehab.suite({"learned (adults)": rehab.fixed(learner.policy(state_a, config_a, which="final"))},
+                     8 if FAST else 300, population=anthro, base=hp_a.env, env=learner.make_env(config_a),
+                     families=("steps",) if FAST else ("steps", "reaches"),
                      builtins=("pid", "computed_torque", "computed_torque_true"), n_oracle=0)
 display(Markdown(rehab.format_table(rows_a)))
