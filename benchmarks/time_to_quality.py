@@ -67,8 +67,9 @@ LEARNERS = {
     "PPO discrete": ("ppo", {}, {}),
     "PPO continuous": ("ppo", {"discrete": False}, {}),
     "PQN": ("pqn", {}, {}),
+    "APG": ("apg", {}, {}),
 }
-KEYS = {"dqn": "dqn", "ddpg": "ddpg", "td3": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn"}
+KEYS = {"dqn": "dqn", "ddpg": "ddpg", "td3": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn", "apg": "apg"}
 
 
 # ----------------------------------------------------------------------------------------------- workers
@@ -86,7 +87,7 @@ def family(learner, config) -> str:
 
 def rows_env_steps(config) -> tuple[int, int]:
     """``(env steps per history row, warm-up env steps)`` of a learner's config."""
-    per_row = config.n_envs * getattr(config, "rollout_steps", config.steps_per_episode)
+    per_row = config.n_envs * getattr(config, "rollout_steps", getattr(config, "unroll_steps", config.steps_per_episode))
     warm = 0
     if getattr(config, "stagger", False):
         warm = sum(i * config.steps_per_episode // config.n_envs for i in range(config.n_envs))
@@ -463,7 +464,7 @@ def targets(res, summ) -> list[str]:
     return out
 
 
-def write_outputs(res, out: Path) -> None:
+def write_outputs(res, out: Path, figure: Path = FIGURE) -> None:
     from elbow_jax.io import write_text_atomic
 
     report = render(res)
@@ -473,8 +474,8 @@ def write_outputs(res, out: Path) -> None:
     try:
         from elbow_jax.plots.time_to_quality import plot_time_to_quality
 
-        plot_time_to_quality(res, FIGURE)
-        log(f"wrote {FIGURE}")
+        plot_time_to_quality(res, figure)
+        log(f"wrote {figure}")
     except Exception as err:  # the table is the result; a figure failure is reported, not fatal
         log(f"figure not written: {err}")
     log(f"wrote {out} and {out.with_suffix('.json')}")
@@ -555,7 +556,9 @@ def main(argv=None) -> int:
         except RuntimeError as err:
             print(f"error: {err}", file=sys.stderr)
             return 1
-        write_outputs(res, args.out or RESULTS_DIR / "time_to_quality.md")
+        # a subset (--only, --out) keeps the README's figure: its own figure goes beside its table
+        figure = FIGURE if args.out is None else args.out.with_suffix(".png")
+        write_outputs(res, args.out or RESULTS_DIR / "time_to_quality.md", figure)
     return 0
 
 
