@@ -515,6 +515,8 @@ def main(argv=None) -> int:
     parser.add_argument("--tolerance", type=float, default=0.02)
     parser.add_argument("--sweep", action="store_true", help="measure the README sweep target with PQN instead")
     parser.add_argument("--out", type=Path, default=None)
+    parser.add_argument("--figure", type=Path, default=None,
+                        help="the figure's path [docs/time_to_quality.png; beside --out when --out is given]")
     parser.add_argument("--from-json", type=Path, default=None, help="re-render the table and figure of a saved run")
     parser.add_argument("--worker", choices=["ours", "yardsticks", "rejax", "sb3", "sweep"], help=argparse.SUPPRESS)
     parser.add_argument("--label", help=argparse.SUPPRESS)
@@ -557,7 +559,7 @@ def main(argv=None) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 1
         # a subset (--only, --out) keeps the README's figure: its own figure goes beside its table
-        figure = FIGURE if args.out is None else args.out.with_suffix(".png")
+        figure = args.figure or (FIGURE if args.out is None else args.out.with_suffix(".png"))
         write_outputs(res, args.out or RESULTS_DIR / "time_to_quality.md", figure)
     return 0
 

@@ -22,9 +22,11 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import augment, dynamics, patients, realism, tasks
+from elbow_jax import augment, dynamics, observations, patients, realism, tasks
 from elbow_jax import spaces as _own_spaces
 from elbow_jax.hashing import _fmix32, hash_uniforms, uniform_from_key  # noqa: F401 (public here too)
+from elbow_jax.observations import (observation, reference_of, reference_terms, state_error,  # noqa: F401
+                                    tracking_error)  # (public here too)
 from elbow_jax.spaces import Box, Discrete  # noqa: F401 (public here too)
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.references import Constant
@@ -149,44 +151,9 @@ def torque_levels(params: EnvParams):
     return action_to_torque(jnp.arange(params.max_actions), params)
 
 
-def tracking_error(x, time, params: EnvParams):
-    """``e = θ - θ_d(time·dt)`` in rad."""
-    theta_d, _ = params.reference(time * params.dt)
-    return x[..., 0] - theta_d
-
-
-def reference_of(state: EnvState, params: EnvParams):
-    """The reference the episode of ``state`` tracks: its drawn task, else ``params.reference``."""
-    if state.task is None:
-        return params.reference
-    if params.task is not None and params.task.recorded is not None:
-        return state.task.replace(recorded=params.task.recorded)
-    return state.task
-
-
 def physics_of(state: EnvState, params: EnvParams) -> ElbowParams:
     """The arm of the episode of ``state``: its drawn patient, else ``params.physics``."""
     return params.physics if state.patient is None else state.patient.physics
-
-
-def state_error(state: EnvState, params: EnvParams):
-    """True tracking error ``θ - θ_d`` (rad) of ``state`` against its episode's reference."""
-    if state.task is None:
-        return tracking_error(state.x, state.time, params)
-    return state.x[0] - reference_terms(reference_of(state, params), state.time * params.dt)[0]
-
-
-def reference_terms(reference, t):
-    """``(θ_d, θ̇_d, θ̈_d)`` of any reference at time ``t`` (s)."""
-    if isinstance(reference, tasks.Task):
-        return reference.evaluate(t)
-    theta_d, theta_d_dot = reference(t)
-    return theta_d, theta_d_dot, reference.acceleration(t)
-
-
-def observation(x, time, params: EnvParams):
-    """``[θ, θ̇, e]`` as a float array of shape ``(3,)``."""
-    return jnp.stack([x[0], x[1], tracking_error(x, time, params)])
 
 
 def apply_joint_limits(x, params: EnvParams):
@@ -319,31 +286,8 @@ class ElbowEnv:
 
     def observe(self, key, state: EnvState, params: EnvParams, error=None):
         """The observation of ``state`` (shape ``obs_shape``); ``error`` (rad) if already known.
-
-        ``paper``: ``[θ, θ̇, e]``; ``rates`` adds ``[ė, θ̇_d, θ̈_d]``; ``preview`` adds
-        ``θ - θ_d(t + j·preview_dt_s)`` for j = 1..preview_steps; then the pending torques; then
-        ``∫e dt / integral_max_rad_s`` when that option is on (:mod:`elbow_jax.augment`).
-        """
-        x = state.x
-        noise = params.realism is not None and key is not None
-        if self.obs == "paper" and not noise and state.actuator is None and state.aux is None:
-            e = state_error(state, params) if error is None else error
-            return jnp.stack([x[0], x[1], e])
-        t = state.time * params.dt
-        ref = reference_of(state, params)
-        theta_d, theta_d_dot, theta_d_ddot = reference_terms(ref, t)
-        u = hash_uniforms(key, 2, salt=4) if noise else None
-        theta, theta_dot = realism.noisy(x[0], x[1], u, params.realism)
-        parts = [theta, theta_dot, theta - theta_d]
-        if self.obs == "rates":
-            parts += [theta_dot - theta_d_dot, theta_d_dot, theta_d_ddot]
-        elif self.obs == "preview":
-            for j in range(1, self.preview_steps + 1):
-                parts.append(theta - reference_terms(ref, t + j * self.preview_dt_s)[0])
-        if state.actuator is not None and state.actuator.pending is not None:
-            parts += [state.actuator.pending[i] for i in range(self.delay_steps)]
-        parts += augment.observation(self, state.aux)
-        return jnp.stack([jnp.asarray(v, x.dtype) for v in parts])
+        See :func:`elbow_jax.observations.observe`."""
+        return observations.observe(self, key, state, params, error)
 
     def step_env(self, key, state: EnvState, action, params: EnvParams):
         """One transition under ``action`` (an index, or a torque when continuous; no auto-reset)."""
