@@ -6,9 +6,10 @@ the state and the torque), the way Brax's APG trains on a differentiable
 physics engine (Freeman et al. 2021) and SHAC shortens the backpropagation
 window to keep its gradients well behaved (Xu et al. 2022). What this buys on
 the elbow: the exact gradient of the tracking error with respect to every
-weight, over a batch of movements and patients, so a policy can be tuned to a
-fraction of a milliradian, where sampled-gradient learners stop at the noise
-of their estimates.
+weight, over a batch of movements and patients: on the rehabilitation suite
+it tracks held-out movements on held-out patients to a fraction of a
+milliradian, where the sampled-gradient learners here stopped 2-3x short of
+PID and computed torque (``benchmarks/README.md``).
 
 What a history row is. As for :mod:`.ppo`, one row (one step of the outer
 scan, what ``n_episodes``, ``first_episode`` and ``eval_every`` count) is one
@@ -40,6 +41,12 @@ window goes to Adam after clipping its global norm.
 
 Continuous torque only (a discrete level has no derivative), on the elbow or
 the two-joint arm (:mod:`elbow_jax.arm` is differentiable too).
+
+Defaults (64 envs x 50-step windows, lr 3e-3 annealed to 0, γ 0.99, clip 1.0,
+tanh 64-64) come from single-seed runs on the rehabilitation task (``--task
+mixed --patients 0.3``, 100 held-out patients per family): 128 envs x 100-step
+windows were no better per second; 300 iterations already beat PID there,
+3,000 (15 s) is what the benchmark uses; the paper task needs ~100.
 """
 
 from __future__ import annotations
