@@ -68,7 +68,10 @@ plt.show()
 # The learner is `apg`: analytic policy gradients, the tracking cost of 64 envs (each its own movement and
 # patient) differentiated through the simulator over 50-step windows. 3,000 iterations take about 15 s on
 # two cores (`python train.py --agent apg --task mixed --patients 0.3 --obs rates --integral 0.02:0.05
-# --alpha 10 --alpha-abs 10 --episodes 3000` is the same run from the command line).
+# --alpha 10 --alpha-abs 10 --episodes 3000` is the same run from the command line). The window cost drops within
+~100 iterations and then sits near the floor that the transients after each jump of a step reference set; what the
+later iterations buy is the hold accuracy the suite below measures (300 iterations: steps 0.00026 rad, reaches
+0.0031; 3,000: 0.00029 and 0.00049).
 
 # %%
 env_kw, changes = tasks.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="0.02:0.05")
@@ -78,10 +81,12 @@ hp = learner.make_hparams(config, alpha=10.0, alpha_abs=10.0, **changes)
 train, _, _ = learner.make_train(config)
 state, history = jax.jit(train)(jax.random.key(0), hp)
 policy = learner.policy(state, config, which="final")
+cost = np.asarray(history["loss"])
+window = min(50, len(cost))
 plt.figure(figsize=(6, 3))
-plt.semilogy(np.asarray(history["mste"]))
-plt.gca().set(title="APG over movements and patients: training windows' mean e²", xlabel="iteration",
-              ylabel="mean e² (rad²)")
+plt.semilogy(np.convolve(cost, np.ones(window) / window, mode="valid"))
+plt.gca().set(title=f"APG over movements and patients: window cost ({window}-iteration mean)", xlabel="iteration",
+              ylabel="α e² + α_abs |e| + β τ² per step")
 plt.show()
 
 # %% [markdown]
