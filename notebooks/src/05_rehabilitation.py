@@ -94,7 +94,8 @@ plt.show()
 #
 # Every family on patients drawn with a seed no training uses; the learned row against PID, computed
 # torque (nominal model), LQR with feed-forward, computed torque with each patient's true model and the
-# oracle (open-loop trajectory optimization per patient, a lower bound on moving references, not on holds, where it optimises a discounted cost rather than the RMS after 2 s; fewer episodes, it is costly).
+# oracle (open-loop trajectory optimization per patient: a lower bound on moving references, not on holds,
+# where it optimises a discounted cost rather than the RMS after 2 s; fewer episodes, it is costly).
 
 # %%
 n = 16 if FAST else 300
