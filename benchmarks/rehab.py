@@ -209,24 +209,31 @@ def main(argv=None) -> int:
     return 0
 
 
+def paper_scenario(params):
+    """The paper's step (nominal patient, π/4 from rest, 6 s) with a run's reward, levels, control period and
+    torque bound (a run trained at another ``dt`` is evaluated at its own)."""
+    from elbow_jax.env import EnvParams
+
+    dt = float(params.dt)
+    return EnvParams(alpha=params.alpha, beta=params.beta, max_actions=params.max_actions, n_actions=params.n_actions,
+                     dt=dt, torque_max=params.torque_max, max_steps_in_episode=int(round(6.0 / dt)))
+
+
 def evaluate_one(agent, args, obs: str, seed: int, label: str, population):
     """``(run, rows)``: train ``agent`` (and its specialist) with ``seed``, then the suite on its policy."""
     import jax
 
     from elbow_jax import evaluate, rehab
-    from elbow_jax.env import EnvParams
 
     spec_mste = spec_s = paper = None
     if not args.no_specialist:
         policy, env, spec_params, spec_s, spec_c = train_one(agent, args, obs, "paper", "0", seed)
-        paper = EnvParams(alpha=spec_params.alpha, beta=spec_params.beta,
-                          max_actions=spec_params.max_actions, n_actions=spec_params.n_actions)
+        paper = paper_scenario(spec_params)
         spec_mste = float(evaluate.evaluate(policy, paper, env=env)[1]["mste"])
         print(f"{label} specialist (paper scenario): MSTE {spec_mste:.5f} rad², trained in {spec_s:.1f} s "
               f"(compile {spec_c:.1f} s)", flush=True)
     policy, env, params, train_s, compile_s = train_one(agent, args, obs, args.task, args.patients, seed)
-    paper = paper or EnvParams(alpha=params.alpha, beta=params.beta, max_actions=params.max_actions,
-                               n_actions=params.n_actions)
+    paper = paper or paper_scenario(params)
     traj = jax.jit(lambda k: evaluate.rollout(policy, paper, k, env=env))(jax.random.key(0))
     mste = float(evaluate.metrics(traj)["mste"])
     print(f"{label}: trained in {train_s:.1f} s (compile {compile_s:.1f} s); paper MSTE {mste:.5f}", flush=True)
