@@ -88,6 +88,29 @@ def jax_outputs_from_spec(spec: dict):
     return outputs
 
 
+def float64_torque(spec: dict, obs) -> np.ndarray:
+    """The torque (N·m) of a continuous head (``tanh``/``clip``) for finite ``obs (n, obs_dim)``, computed in float64
+    with NumPy from the spec's float32 weights: the exact value every float32 implementation rounds."""
+    s = deploy.validate_spec(spec)
+    x = np.asarray(obs, np.float64)
+    if s["obs_mean"] is not None:
+        x = (x - s["obs_mean"]) / s["obs_std"].astype(np.float64)
+    for la in s["layers"]:
+        x = x @ la["W"].astype(np.float64) + la["b"]
+        ln = la["layernorm"]
+        if ln is not None:
+            m = x.mean(axis=-1, keepdims=True)
+            x = (x - m) / np.sqrt(x.var(axis=-1, keepdims=True) + ln["eps"]) * ln["scale"] + ln["bias"]
+        if la["activation"] == "relu":
+            x = np.maximum(x, 0.0)
+        elif la["activation"] == "tanh":
+            x = np.tanh(x)
+    head = s["head"]
+    lo, hi = head["low_Nm"].astype(np.float64), head["high_Nm"].astype(np.float64)
+    t = lo + (np.tanh(x) + 1.0) / 2.0 * (hi - lo) if head["kind"] == "tanh" else np.clip(x, lo, hi)
+    return np.clip(t, s["torque_low_Nm"], s["torque_high_Nm"])
+
+
 def _all_finite(x):
     """Whether every entry of each row is finite, ``(..., 1)``: ``sum(x * 0) == 0`` (NaN for any NaN or ±inf, never an
     overflow); the same as ``all(isfinite(x))`` in 3 ONNX nodes instead of 7."""
@@ -270,18 +293,27 @@ def verify(spec: dict, files, n: int = 100_000, seed: int = 0) -> list[dict]:
     """Compare each exported file in ``files`` (``.npz``, ``.onnx``, ``.c``; others ignored) with the JAX reference.
 
     Observations: ``n`` uniform over ``[obs_low, obs_high]`` (float32, ``seed``); apart, guard rows: NaN and ±inf must
-    give 0 N·m, and rows far outside the range a finite torque within the clamp (``guards_ok``). Continuous heads pass if ``max |Δτ| <= 1e-5`` N·m; argmax heads if the torque is the reference
-    level, or, at a tie (an output within ``1e-6 · max|y|`` of the best), the level of one of the tied outputs.
-    One dict per file: ``format, path, n, max_abs_diff_Nm, ties, mismatches, first_mismatch`` (``{"obs", "expected_Nm",
-    "got_Nm"}`` or ``None``), ``guards_ok``, ``ok``.
+    give 0 N·m, and rows far outside the range a finite torque within the clamp (``guards_ok``).
+
+    Continuous heads are compared with the float64 torque (:func:`float64_torque`) and pass if ``max |Δτ| <=
+    tolerance_Nm = max(1e-5, 2 · float32_floor_Nm)``, where ``float32_floor_Nm`` is the JAX float32 reference's own
+    largest deviation from float64 on the same observations: an export may round no worse than twice what float32
+    itself does on this network (a high-gain policy amplifies rounding past 1e-5 N·m). Argmax heads pass if the
+    torque is the reference level, or, at a tie (an output within ``1e-6 · max|y|`` of the best), the level of one
+    of the tied outputs. One dict per file: ``format, path, n, max_abs_diff_Nm, tolerance_Nm, float32_floor_Nm,
+    ties, mismatches, first_mismatch`` (``{"obs", "expected_Nm", "got_Nm"}`` or ``None``), ``guards_ok``, ``ok``.
     """
     s = deploy.validate_spec(spec)
     rng = np.random.default_rng(seed)
     obs = rng.uniform(s["obs_low"], s["obs_high"], size=(n, s["obs_dim"])).astype(np.float32)
     ref = np.asarray(jax.jit(jax_policy_from_spec(s))(obs))
     guard_obs = _guard_obs(s)
-    allowed = None
-    if s["head"]["kind"] == "argmax":
+    allowed, tol, floor = None, CONTINUOUS_TOL_NM, 0.0
+    if s["head"]["kind"] != "argmax":
+        exact = float64_torque(s, obs)
+        floor = float(np.abs(ref.astype(np.float64) - exact).max())
+        ref, tol = exact, max(CONTINUOUS_TOL_NM, 2.0 * floor)
+    else:
         y = np.asarray(jax.jit(jax_outputs_from_spec(s))(obs))[:, : s["head"]["n_valid"]]
         top = y.max(axis=1, keepdims=True)
         near = top - y <= TIE_REL * np.abs(y).max(axis=1, keepdims=True)  # (n, n_valid): the tied outputs
@@ -295,14 +327,15 @@ def verify(spec: dict, files, n: int = 100_000, seed: int = 0) -> list[dict]:
         got = np.asarray(fn(obs), np.float32).reshape(n, s["action_dim"])
         diff = np.abs(got.astype(np.float64) - ref).max(axis=1)
         if allowed is None:
-            bad, ties = ~(diff <= CONTINUOUS_TOL_NM), 0
+            bad, ties = ~(diff <= tol), 0
         else:
             match = (got[:, None, :] == levels[None, :, :]).all(axis=2) & allowed
             bad, ties = ~match.any(axis=1), n_ties
         g = np.asarray(fn(guard_obs), np.float32).reshape(len(guard_obs), s["action_dim"])
         i = int(np.argmax(bad)) if bad.any() else None
         results.append({
-            "format": fmt, "path": str(path), "n": n, "max_abs_diff_Nm": float(diff.max()), "ties": ties,
+            "format": fmt, "path": str(path), "n": n, "max_abs_diff_Nm": float(diff.max()), "tolerance_Nm": tol,
+            "float32_floor_Nm": floor, "ties": ties,
             "mismatches": int(bad.sum()), "guards_ok": _guards_ok(g, s),
             "first_mismatch": None if i is None else {"obs": obs[i].tolist(), "expected_Nm": ref[i].tolist(),
                                                        "got_Nm": got[i].tolist()},
@@ -314,7 +347,7 @@ def verify(spec: dict, files, n: int = 100_000, seed: int = 0) -> list[dict]:
 def describe(r: dict) -> str:
     """One line for a :func:`verify` result."""
     line = (f"{r['format']}: {'ok' if r['ok'] else 'FAILED'} on {r['n']:,} observations, max |Δτ| "
-            f"{r['max_abs_diff_Nm']:.3g} N·m, {r['ties']} ties, {r['mismatches']} mismatches, guards "
+            f"{r['max_abs_diff_Nm']:.3g} N·m (tolerance {r['tolerance_Nm']:.3g}), {r['ties']} ties, {r['mismatches']} mismatches, guards "
             f"{'ok' if r['guards_ok'] else 'FAILED'}")
     m = r["first_mismatch"]
     return line if m is None else f"{line}; first at obs {m['obs']}: expected {m['expected_Nm']}, got {m['got_Nm']}"

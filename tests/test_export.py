@@ -60,8 +60,9 @@ def _check(results, kind):
     assert r["n"] == N and r["mismatches"] == 0 and r["guards_ok"] and r["first_mismatch"] is None
     if kind == "argmax":
         assert r["ties"] <= 10 and (r["max_abs_diff_Nm"] == 0 or r["ties"] > 0)
-    else:
-        assert r["max_abs_diff_Nm"] <= export.CONTINUOUS_TOL_NM
+    else:  # against the float64 torque, within twice the float32 reference's own rounding (at least 1e-5 N·m)
+        assert r["tolerance_Nm"] == max(export.CONTINUOUS_TOL_NM, 2 * r["float32_floor_Nm"])
+        assert r["max_abs_diff_Nm"] <= r["tolerance_Nm"] and r["float32_floor_Nm"] < 1e-4
 
 
 ONNX_CASES = {"argmax_layernorm": dict(kind="argmax", layernorm=True),
@@ -131,6 +132,17 @@ def test_c_entry_points(tmp_path):
     assert pol.scalar(nan.ctypes.data_as(fp)) == 0.0 and pol.in_distribution(nan.ctypes.data_as(fp)) == 0
 
 
+@pytest.mark.parametrize("kw", [dict(kind="tanh", layernorm=True, activation="tanh"), dict(kind="clip", out_scale=6.0)])
+def test_float64_torque_is_the_jax_reference_without_its_rounding(kw):
+    spec, _, _ = synth.make(**kw)
+    obs = synth.uniform_obs(4_096)
+    exact = export.float64_torque(spec, obs)
+    ref = np.asarray(export.jax_policy_from_spec(spec)(obs), np.float64)
+    assert exact.dtype == np.float64 and exact.shape == ref.shape
+    np.testing.assert_allclose(ref, exact, rtol=0, atol=5e-6)
+    assert np.abs(ref - exact).max() > 0  # float32 does round: the comparison is not with itself
+
+
 def test_verify_reports_a_mismatch(tmp_path):
     spec, _, _ = synth.make(kind="tanh")
     wrong = deploy.validate_spec(spec)
@@ -140,7 +152,8 @@ def test_verify_reports_a_mismatch(tmp_path):
     assert not r["ok"] and r["guards_ok"] and 0 < r["mismatches"] <= 2_000 and r["max_abs_diff_Nm"] > 1e-5
     m = r["first_mismatch"]
     ref = np.asarray(export.jax_policy_from_spec(spec)(np.array(m["obs"], np.float32)))
-    assert abs(float(ref[0]) - m["expected_Nm"][0]) <= 1e-6
+    assert abs(float(ref[0]) - m["expected_Nm"][0]) <= 1e-5  # expected: the float64 torque
+    np.testing.assert_allclose(export.float64_torque(spec, np.array([m["obs"]], np.float32))[0], m["expected_Nm"])
     assert abs(deploy.Controller(wrong)(np.array(m["obs"], np.float32))[0] - m["got_Nm"][0]) <= 1e-6
     assert "FAILED" in export.describe(r) and "first at obs" in export.describe(r)
 
