@@ -163,7 +163,7 @@ def _train(args, env, cwd):
                           capture_output=True, text=True, timeout=300)
 
 
-def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loads(tmp_path, cli_env):
+def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loads(tmp_path, cli_env, capsys):
     tiny = ["--agent", "apg", "--episodes", "6", "--steps", "30", "--hidden", "16", "--n-envs", "4",
             "--unroll-steps", "10", "--chunk-episodes", "2", "--eval-every", "2", "--seed", "3", "--no-compare",
             "--no-plots", "--task", "mixed", "--patients", "0.3", "--obs", "rates", "--integral", "0.02:0.05",
@@ -180,8 +180,11 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
     assert json.loads((full / io.CONFIG_FILE).read_text())["learner"] == "apg"
     run = io.load_run(full)
     assert run.agent.name == "apg" and run.config.env_options
-    proc = _train([*tiny[:-2], "--alpha-abs", "-1", "--out", str(tmp_path / "bad")], cli_env, tmp_path)
-    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+    from elbow_jax import train as train_cli  # bad input is refused before jax is needed: in process
+
+    assert train_cli.main([*tiny[:-2], "--alpha-abs", "-1", "--out", str(tmp_path / "bad")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--alpha-abs" in err[0], err
     assert not (tmp_path / "bad").exists()
 
 
