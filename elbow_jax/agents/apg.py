@@ -62,6 +62,7 @@ from flax import struct
 from elbow_jax import evaluate
 from elbow_jax.agents import common, evaluation, networks, spec
 from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.heads import squash
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "apg", False
@@ -156,11 +157,6 @@ def make_env(config: APGConfig):
 
 def make_actor(config: APGConfig, action_dim: int = 1) -> networks.MLP:
     return networks.MLP(tuple(config.hidden), action_dim, config.activation, head_scale=0.01)
-
-
-def squash(u, low, high):
-    """``low + (tanh(u) + 1) / 2 · (high - low)``: the policy's torque (N·m) from its output ``u``."""
-    return low + 0.5 * (jnp.tanh(u) + 1.0) * (high - low)
 
 
 def window_cost(env, act, obs, env_state, keys, env_params, gamma=1.0):

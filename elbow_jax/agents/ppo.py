@@ -62,11 +62,13 @@ from jax.flatten_util import ravel_pytree
 from elbow_jax import evaluate
 from elbow_jax.agents import common, evaluation, spec
 from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.heads import (MASKED_LOGIT, categorical_logp_entropy, gaussian_logp_entropy,  # noqa: F401
+                                    masked_logits, sample_discrete, squash)
 from elbow_jax.agents.networks import MLP
+from elbow_jax.agents.obs_stats import ObsStats, init_stats, normalize, update_stats
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "ppo", True  # the default head; ``is_discrete(config)`` says per config
-MASKED_LOGIT = -1e9
 
 
 def is_discrete(config) -> bool:
@@ -194,71 +196,6 @@ def gae(reward, value, next_value, terminated, done, gamma, lam):
 def clipped_surrogate(ratio, advantage, clip_eps):
     """PPO's loss ``-mean(min(ρ A, clip(ρ, 1 - ε, 1 + ε) A))``."""
     return -jnp.mean(jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantage))
-
-
-def _valid(valid, n: int):
-    """A boolean mask of ``n`` actions from a count (indices ``< count`` valid) or a mask (the arm's product)."""
-    valid = jnp.asarray(valid)
-    return valid if valid.dtype == jnp.bool_ else jnp.arange(n) < valid
-
-
-def masked_logits(logits, n_actions):
-    """Logits of the invalid actions (``n_actions``: a count, indices ``>=`` it; or a boolean mask) set to -1e9
-    (last axis): probability exactly 0 in float32."""
-    return jnp.where(_valid(n_actions, logits.shape[-1]), logits, MASKED_LOGIT)
-
-
-def categorical_logp_entropy(logits, action, n_actions):
-    """``(log π(action), entropy)`` of the masked categorical."""
-    logp_all = jax.nn.log_softmax(masked_logits(logits, n_actions), -1)
-    valid = _valid(n_actions, logits.shape[-1])
-    ent = -jnp.sum(jnp.where(valid, jnp.exp(logp_all) * logp_all, 0.0), -1)
-    return jnp.take_along_axis(logp_all, action[..., None], -1)[..., 0], ent
-
-
-def sample_discrete(logits, n_actions, gumbel):
-    """``(action, log π(action))``: Gumbel-max sampling of the masked categorical (``gumbel`` like ``logits``)."""
-    masked = masked_logits(logits, n_actions)
-    action = jnp.argmax(masked + gumbel, -1)
-    return action, jnp.take_along_axis(jax.nn.log_softmax(masked, -1), action[..., None], -1)[..., 0]
-
-
-def gaussian_logp_entropy(mean, log_std, u):
-    """``(log N(u; mean, σ), entropy)`` summed over the action axis (``u`` is the pre-tanh sample)."""
-    logp = -0.5 * ((u - mean) / jnp.exp(log_std)) ** 2 - log_std - 0.5 * jnp.log(2 * jnp.pi)
-    ent = log_std + 0.5 * jnp.log(2 * jnp.pi * jnp.e)
-    return jnp.sum(logp, -1), jnp.sum(jnp.broadcast_to(ent, mean.shape), -1)
-
-
-def squash(u, low, high):
-    """``low + (tanh(u) + 1) / 2 · (high - low)``: the continuous head's torque (N·m)."""
-    return low + 0.5 * (jnp.tanh(u) + 1.0) * (high - low)
-
-
-@struct.dataclass
-class ObsStats:
-    """Running observation mean and variance over ``count`` observations."""
-
-    mean: jax.Array
-    var: jax.Array
-    count: jax.Array
-
-
-def init_stats(obs_dim: int) -> ObsStats:
-    return ObsStats(jnp.zeros((obs_dim,), jnp.float32), jnp.ones((obs_dim,), jnp.float32), jnp.float32(1e-4))
-
-
-def update_stats(s: ObsStats, x) -> ObsStats:
-    """Chan's parallel update of ``s`` with the rows of ``x`` (n, obs_dim)."""
-    n = jnp.float32(x.shape[0])
-    b_mean, b_var = jnp.mean(x, 0), jnp.var(x, 0)
-    delta, total = b_mean - s.mean, s.count + n
-    m2 = s.var * s.count + b_var * n + delta ** 2 * s.count * n / total
-    return ObsStats(s.mean + delta * n / total, m2 / total, total)
-
-
-def normalize(stats: ObsStats, obs):
-    return (obs - stats.mean) / jnp.sqrt(stats.var + 1e-8)
 
 
 # --------------------------------------------------------------------------- networks and state
