@@ -140,7 +140,7 @@ def bench_policy(label: str, spec: dict, calls: int, warmup: int, tmp: Path) -> 
     import jax
     import numpy as np
 
-    from elbow_jax import deploy, export
+    from elbow_jax import deploy, export, export_verify
     from elbow_jax.export_c import C_FLAGS, find_c_compiler
 
     rng = np.random.default_rng(0)
@@ -164,7 +164,7 @@ def bench_policy(label: str, spec: dict, calls: int, warmup: int, tmp: Path) -> 
     else:
         import onnxruntime as ort
 
-        sess = export.onnx_session(onnx_path)
+        sess = export_verify.onnx_session(onnx_path)
         batch1 = [o[None] for o in singles]
         add("onnxruntime run", time_python(lambda x: sess.run(None, {"obs": x}), batch1, calls, warmup))
         buf_in, buf_out = np.zeros((1, s["obs_dim"]), np.float32), np.zeros((1, s["action_dim"]), np.float32)
@@ -184,7 +184,7 @@ def bench_policy(label: str, spec: dict, calls: int, warmup: int, tmp: Path) -> 
         log("C skipped: no C compiler")
     else:
         c_path, _ = export.to_c(s, d)
-        pol = export.CPolicy(c_path, s["obs_dim"], s["action_dim"])
+        pol = export_verify.CPolicy(c_path, s["obs_dim"], s["action_dim"])
         fp = ctypes.POINTER(ctypes.c_float)
         ptrs = [o.ctypes.data_as(fp) for o in singles]
         fn = pol.scalar if s["action_dim"] == 1 else None

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import _deploy_specs as synth
-from elbow_jax import deploy, export, io
+from elbow_jax import deploy, export, export_verify, io
 from elbow_jax.export_c import C_FLAGS, compile_c, find_c_compiler
 
 N = 100_000
@@ -56,7 +56,7 @@ def test_mlp_layers_of_the_learners_network(layernorm, activation):
 def _check(results, kind):
     assert len(results) == 1
     r = results[0]
-    assert r["ok"], export.describe(r)
+    assert r["ok"], export_verify.describe(r)
     assert r["n"] == N and r["mismatches"] == 0 and r["guards_ok"] and r["first_mismatch"] is None
     if kind == "argmax":
         assert r["ties"] <= 10 and (r["max_abs_diff_Nm"] == 0 or r["ties"] > 0)
@@ -82,7 +82,7 @@ def test_onnx_matches_reference(case, tmp_path):
     meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
     summary = json.loads(meta["elbow_jax.controller"])
     assert summary["obs_names"][2] == "error_rad" and summary["torque_high_Nm"] == [4.0 * spec["action_dim"]] * spec["action_dim"]
-    _check(export.verify(spec, [path], n=N, seed=3), spec["head"]["kind"])
+    _check(export_verify.verify(spec, [path], n=N, seed=3), spec["head"]["kind"])
 
 
 def test_onnx_without_jax2onnx_says_what_to_install(tmp_path, monkeypatch):
@@ -106,14 +106,14 @@ def test_c_matches_reference(case, tmp_path):
     compile_c([c_path], tmp_path / "strict.o", shared=False, flags=(*C_FLAGS, "-Werror", "-c"))  # no warnings
     assert "static const float L0_W[" in c_path.read_text()
     assert (f"float elbow_policy(const float *obs);" in h_path.read_text()) == (spec["action_dim"] == 1)
-    _check(export.verify(spec, [c_path, h_path], n=N, seed=3), spec["head"]["kind"])
+    _check(export_verify.verify(spec, [c_path, h_path], n=N, seed=3), spec["head"]["kind"])
 
 
 @needs_cc
 def test_c_entry_points(tmp_path):
     spec, _, _ = synth.make(kind="tanh", seed=6)
     c_path, _ = export.to_c(spec, tmp_path)
-    pol = export.CPolicy(c_path, 3, 1)
+    pol = export_verify.CPolicy(c_path, 3, 1)
     ctrl = deploy.Controller(spec)
     fp = ctypes.POINTER(ctypes.c_float)
     obs = synth.uniform_obs(200)
@@ -136,7 +136,7 @@ def test_c_entry_points(tmp_path):
 def test_float64_torque_is_the_jax_reference_without_its_rounding(kw):
     spec, _, _ = synth.make(**kw)
     obs = synth.uniform_obs(4_096)
-    exact = export.float64_torque(spec, obs)
+    exact = export_verify.float64_torque(spec, obs)
     ref = np.asarray(export.jax_policy_from_spec(spec)(obs), np.float64)
     assert exact.dtype == np.float64 and exact.shape == ref.shape
     np.testing.assert_allclose(ref, exact, rtol=0, atol=5e-6)
@@ -148,14 +148,14 @@ def test_verify_reports_a_mismatch(tmp_path):
     wrong = deploy.validate_spec(spec)
     wrong["layers"][2]["b"] = wrong["layers"][2]["b"] + np.float32(1e-3)  # a 1e-3 shift before the tanh
     path = export.to_numpy(wrong, tmp_path)
-    (r,) = export.verify(spec, [path], n=2_000)
+    (r,) = export_verify.verify(spec, [path], n=2_000)
     assert not r["ok"] and r["guards_ok"] and 0 < r["mismatches"] <= 2_000 and r["max_abs_diff_Nm"] > 1e-5
     m = r["first_mismatch"]
     ref = np.asarray(export.jax_policy_from_spec(spec)(np.array(m["obs"], np.float32)))
     assert abs(float(ref[0]) - m["expected_Nm"][0]) <= 1e-5  # expected: the float64 torque
-    np.testing.assert_allclose(export.float64_torque(spec, np.array([m["obs"]], np.float32))[0], m["expected_Nm"])
+    np.testing.assert_allclose(export_verify.float64_torque(spec, np.array([m["obs"]], np.float32))[0], m["expected_Nm"])
     assert abs(deploy.Controller(wrong)(np.array(m["obs"], np.float32))[0] - m["got_Nm"][0]) <= 1e-6
-    assert "FAILED" in export.describe(r) and "first at obs" in export.describe(r)
+    assert "FAILED" in export_verify.describe(r) and "first at obs" in export_verify.describe(r)
 
 
 def _closed_loop_mste(act, params, key, n_steps):
