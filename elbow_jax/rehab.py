@@ -334,9 +334,12 @@ def _load_run(run_dir, which: str = "best"):
     if run.config.env != "elbow":
         raise ValueError(f"the rehabilitation suite is for the elbow; {run_dir} was trained on {run.config.env!r}")
     policy = run.agent.policy_from_saved(run.params, run.config)
-    base = run.hparams.env  # the suite's episodes are the paper's 6 s, whatever the training horizon
-    base = base.replace(max_steps_in_episode=int(round(SUITE_EPISODE_S / float(base.dt))))
-    return {run.agent.name: fixed(policy)}, base, rollout_env(run.config)
+    return {run.agent.name: fixed(policy)}, suite_base(run.hparams.env), rollout_env(run.config)
+
+
+def suite_base(env_params: EnvParams) -> EnvParams:
+    """A run's training MDP as the suite's base: its episodes are the paper's 6 s, whatever the training horizon."""
+    return env_params.replace(max_steps_in_episode=int(round(SUITE_EPISODE_S / float(env_params.dt))))
 
 
 if __name__ == "__main__":

@@ -307,9 +307,8 @@ def _print_rehab_suite(out: Path, name: str, policy, env_params, env) -> None:
     try:
         t0 = time.perf_counter()
         population = env_params.population if env_params.population is not None else patients.uniform(0.3)
-        base = env_params.replace(max_steps_in_episode=int(round(rehab.SUITE_EPISODE_S / float(env_params.dt))))
-        rows = rehab.suite({name: rehab.fixed(policy)}, SUITE_PATIENTS, population=population, base=base, env=env,
-                           n_oracle=0)
+        rows = rehab.suite({name: rehab.fixed(policy)}, SUITE_PATIENTS, population=population,
+                           base=rehab.suite_base(env_params), env=env, n_oracle=0)
         table = rehab.format_table(rows)
         rehab.write_outputs(out / "rehab", rows, meta=f"Held-out suite at the end of training: {SUITE_PATIENTS} "
                             f"episodes per family (seed {rehab.SUITE_SEED}), the run's best parameters.")
