@@ -1,0 +1,20 @@
+"""Hill-type muscles and the muscle-driven elbow (issue 21).
+
+``curves`` (DeGroote-Fregly 2016 and MuJoCo muscle curves), ``activation`` (first-order
+activation dynamics), ``geometry`` (path lengths and moment arms), ``elbow`` (the model).
+The validation against OpenSim (``opensim_model``) and MuJoCo (``mujoco_model``) import
+their simulators and are not imported here.
+"""
+
+from elbow_jax.muscles import activation, curves, geometry
+from elbow_jax.muscles.elbow import (MUSCLE_NAMES, MuscleElbowParams, MujocoMuscleParams,
+                                     MuscleParams, arm26, derivative, initial_state, muscle_forces,
+                                     muscle_torque, rollout, scale_to_segment, simulate, step, weaken)
+from elbow_jax.muscles.geometry import (PathGeometry, PolynomialGeometry, length_and_moment_arm,
+                                        moment_arm, muscle_tendon_length)
+
+__all__ = ["activation", "curves", "geometry", "MUSCLE_NAMES", "MuscleElbowParams",
+           "MujocoMuscleParams", "MuscleParams", "arm26", "derivative", "initial_state",
+           "muscle_forces", "muscle_torque", "rollout", "scale_to_segment", "simulate", "step",
+           "weaken", "PathGeometry", "PolynomialGeometry", "length_and_moment_arm", "moment_arm",
+           "muscle_tendon_length"]

@@ -1,0 +1,146 @@
+"""Muscle-tendon path geometry about the elbow: lengths l_MT(θ) (m) and moment arms r(θ) (m).
+
+Two geometries, both pytrees with traced fields (they vmap over patients):
+
+- :class:`PathGeometry`: straight segments through via points fixed in the humerus frame and
+  the forearm frame (OpenSim arm26 style, no wrapping surfaces). The forearm frame sits at the
+  elbow centre ``elbow_m`` (humerus frame) and turns by θ about the humerus z axis, so
+  θ = 0 is the forearm hanging along the humerus and θ > 0 is flexion.
+- :class:`PolynomialGeometry`: l_MT(θ) as a polynomial in the normalized angle
+  (θ - centre)/scale per muscle, for wrapped paths measured elsewhere (MuJoCo's
+  ``actuator_length``): see :func:`fit_polynomial`.
+
+The moment arm is r(θ) = -d l_MT/dθ by forward-mode autodiff of the length (never written by
+hand), positive for a flexor; a muscle of tension F adds r F (N·m) to the flexion torque.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+
+@struct.dataclass
+class PathGeometry:
+    """Via-point paths of ``n`` muscles, each padded to ``P`` points.
+
+    Attributes:
+      points_m: (..., n, P, 3) point positions, each in its own body's frame, m.
+      on_forearm: (..., n, P) 1.0 where the point is fixed in the forearm, 0.0 in the humerus.
+      segment_mask: (..., n, P - 1) 1.0 for a real segment (point k to k + 1), 0.0 for padding.
+      elbow_m: (..., 3) elbow centre (forearm frame origin) in the humerus frame, m.
+    """
+
+    points_m: jax.Array
+    on_forearm: jax.Array
+    segment_mask: jax.Array
+    elbow_m: jax.Array
+
+
+@struct.dataclass
+class PolynomialGeometry:
+    """l_MT(θ) = Σ_k coeffs[k] x^k with x = (θ - centre_rad)/scale_rad, per muscle.
+
+    Attributes:
+      coeffs_m: (..., n, degree + 1) ascending powers, m.
+      centre_rad, scale_rad: the normalization of θ (scalars, or batched with the patients).
+    """
+
+    coeffs_m: jax.Array
+    centre_rad: jax.Array = 0.0
+    scale_rad: jax.Array = 1.0
+
+
+def path_geometry(paths, elbow_m) -> PathGeometry:
+    """A :class:`PathGeometry` from ``paths``: one list per muscle of (body, (x, y, z)) points,
+    body ``"humerus"`` or ``"forearm"``, in path order; ``elbow_m`` in the humerus frame."""
+    n_points = max(len(p) for p in paths)
+    points = np.zeros((len(paths), n_points, 3))
+    forearm = np.zeros((len(paths), n_points))
+    mask = np.zeros((len(paths), n_points - 1))
+    for i, path in enumerate(paths):
+        if len(path) < 2:
+            raise ValueError(f"path {i} needs at least 2 points, got {len(path)}")
+        for k in range(n_points):
+            body, xyz = path[min(k, len(path) - 1)]
+            if body not in ("humerus", "forearm"):
+                raise ValueError(f"path {i} point {k}: body must be 'humerus' or 'forearm', got {body!r}")
+            points[i, k] = xyz
+            forearm[i, k] = body == "forearm"
+        mask[i, : len(path) - 1] = 1.0
+    return PathGeometry(points_m=jnp.asarray(points), on_forearm=jnp.asarray(forearm),
+                        segment_mask=jnp.asarray(mask), elbow_m=jnp.asarray(elbow_m, dtype=float))
+
+
+def _path_lengths(theta, geom: PathGeometry):
+    """l_MT (m) of every muscle at θ (shape (...)): shape (..., n)."""
+    c, s = jnp.cos(theta)[..., None, None], jnp.sin(theta)[..., None, None]
+    p = geom.points_m
+    rotated = jnp.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1], p[..., 2]], -1)
+    world = jnp.where(geom.on_forearm[..., None] > 0.5, geom.elbow_m + rotated, p)
+    d2 = jnp.sum((world[..., 1:, :] - world[..., :-1, :]) ** 2, axis=-1)
+    mask = geom.segment_mask
+    seg = jnp.sqrt(jnp.where(mask > 0.5, d2, 1.0)) * mask  # padding: no 0-length sqrt (its grad is NaN)
+    return jnp.sum(seg, axis=-1)
+
+
+def _poly_lengths(theta, geom: PolynomialGeometry):
+    x = ((theta - geom.centre_rad) / geom.scale_rad)[..., None]
+    coeffs = geom.coeffs_m
+    out = coeffs[..., -1] + 0.0 * x
+    for k in range(coeffs.shape[-1] - 2, -1, -1):  # Horner, highest power first
+        out = out * x + coeffs[..., k]
+    return out
+
+
+def muscle_tendon_length(theta, geom):
+    """l_MT (m) of every muscle at the elbow angle θ (rad, shape (...)): shape (..., n).
+
+    θ's batch shape broadcasts against an unbatched geometry; for batched geometries vmap.
+    """
+    if isinstance(geom, PathGeometry):
+        return _path_lengths(theta, geom)
+    if isinstance(geom, PolynomialGeometry):
+        return _poly_lengths(theta, geom)
+    raise TypeError(f"geometry must be PathGeometry or PolynomialGeometry, got {type(geom).__name__}")
+
+
+def length_and_moment_arm(theta, geom):
+    """(l_MT (m), r = -d l_MT/dθ (m)) of every muscle at θ, the derivative by ``jax.jvp``."""
+    theta = jnp.asarray(theta)
+    length, dl = jax.jvp(lambda t: muscle_tendon_length(t, geom), (theta,), (jnp.ones_like(theta),))
+    return length, -dl
+
+
+def moment_arm(theta, geom):
+    """r(θ) = -d l_MT/dθ (m) of every muscle: positive flexes the elbow."""
+    return length_and_moment_arm(theta, geom)[1]
+
+
+def fit_polynomial(theta_rad, lengths_m, degree: int = 6) -> PolynomialGeometry:
+    """Least-squares :class:`PolynomialGeometry` through samples (θ_j, l_MT,i(θ_j)).
+
+    ``theta_rad`` shape (J,), ``lengths_m`` shape (J, n); θ is centred and scaled to [-1, 1].
+    """
+    theta = np.asarray(theta_rad, dtype=np.float64)
+    lengths = np.asarray(lengths_m, dtype=np.float64)
+    if theta.ndim != 1 or lengths.shape[0] != theta.shape[0] or theta.shape[0] <= degree:
+        raise ValueError(f"need J > degree samples: theta {theta.shape}, lengths {lengths.shape}")
+    centre = 0.5 * (theta.max() + theta.min())
+    scale = max(0.5 * (theta.max() - theta.min()), 1e-12)
+    coeffs = np.polynomial.polynomial.polyfit((theta - centre) / scale, lengths, degree)  # (deg+1, n)
+    return PolynomialGeometry(coeffs_m=jnp.asarray(coeffs.T), centre_rad=float(centre),
+                              scale_rad=float(scale))
+
+
+def scale_geometry(geom, length_scale):
+    """The geometry of a limb ``length_scale`` times as long (every point and length scales)."""
+    if isinstance(geom, PathGeometry):
+        return geom.replace(points_m=geom.points_m * length_scale, elbow_m=geom.elbow_m * length_scale)
+    return geom.replace(coeffs_m=geom.coeffs_m * length_scale)
+
+
+__all__ = ["PathGeometry", "PolynomialGeometry", "path_geometry", "muscle_tendon_length",
+           "length_and_moment_arm", "moment_arm", "fit_polynomial", "scale_geometry"]
