@@ -16,6 +16,8 @@ Names and what they give:
 - ``sac``: :mod:`.sac`, soft actor-critic with a tuned temperature.
 - ``ppo``, ``pqn``: many-env learners (when present).
 - ``apg``: :mod:`.apg`, analytic policy gradients through the differentiable elbow (continuous torque).
+- ``pid``, ``ct_integral``, ``impedance``: :mod:`.tuned`, classical laws whose few gains APG's loop tunes
+  through the differentiable elbow.
 """
 
 from __future__ import annotations
@@ -47,8 +49,10 @@ class Learner:
         return getattr(self.module, attr)
 
 
-_MODULES = {"dqn": "dqn", "td3": "td3", "ddpg": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn", "apg": "apg"}
-_SETTINGS = {"ddpg": ((("n_critics", 1), ("policy_delay", 1)), (("policy_noise", 0.0),))}
+_MODULES = {"dqn": "dqn", "td3": "td3", "ddpg": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn", "apg": "apg",
+            "pid": "tuned", "ct_integral": "tuned", "impedance": "tuned"}
+_SETTINGS = {"ddpg": ((("n_critics", 1), ("policy_delay", 1)), (("policy_noise", 0.0),)),
+             **{law: ((("law", law),), ()) for law in ("pid", "ct_integral", "impedance")}}
 
 
 def names() -> tuple[str, ...]:

@@ -1,0 +1,293 @@
+"""Classical controllers tuned by gradient: APG's training loop with a tiny structured policy, a few log-gains.
+
+The policy is a classical law of :mod:`elbow_jax.controllers.tuned_laws` (``pid``: PID with gravity and reference
+feed-forward; ``ct_integral``: computed torque with integral action on a tuned model; ``impedance``: stiffness,
+viscosity and feed-forward) whose 3-6 gains are ``exp(params)``, so they stay positive. It reads the observation
+the learners read (measured θ, θ̇, e; the reference's rates with ``obs="rates"``; ``∫e dt`` from the env's integral
+entry) and its torque is ``clip(law, ±torque_max)``. The gains start at the paper-tuned designs
+(:data:`~elbow_jax.controllers.tuned_laws.INITIAL`) and are trained exactly as :mod:`.apg` trains its network:
+``n_envs`` envs on the training distribution (the same movements, patients, realism and reward as any learner)
+play ``unroll_steps``-step windows; the window's discounted mean cost is differentiated through the simulator and
+Adam (global-norm clip, lr annealed) moves the log-gains; every ``eval_every`` iterations a greedy episode keeps the
+best gains. What a history row is and the truncated-window semantics are :mod:`.apg`'s.
+
+**Torque rate** (``beta_rate``, 1/(N·m/s)²): each step's cost adds ``beta_rate · (Δτ/dt)²`` of the commanded torque
+(Δτ from the previous step's command; 0 at an episode's start, where the actuator rests at 0 N·m). With the
+default dt 0.02 s a 0.1 N·m step costs ``beta_rate · 25``: ``beta_rate = 4e-5`` prices it as ``β = 1e-3`` prices a
+1 N·m hold. It is a training cost only: the greedy evaluation and the in-scan best keep the env's reward.
+
+**Integral action.** ``pid`` and ``ct_integral`` need ``∫e dt``: :meth:`TunedConfig.validate` adds the env option
+``integral_max_rad_s = 1.0`` (rad·s, the clip of the integral) when the options lack it, so a run's observation
+carries it and the exported controller reads it as an input.
+
+**Export.** Without gravity compensation (``gravity=False``, ``--no-gravity``) each law is linear in the
+observation and :func:`deploy_spec` writes it as one linear layer (the gains over the observation entries) with the
+``clip`` head: the exported NumPy/C controller *is* the tuned law. With it (the default), ``mgl·sin θ`` is not a
+layer of the spec format (:mod:`elbow_jax.deploy.runtime`), so :func:`deploy_spec` raises ``ValueError``; the gains
+are still read with :func:`gains`.
+
+Registry names: ``pid``, ``ct_integral``, ``impedance`` (this module with ``law`` set).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import struct
+
+from elbow_jax.agents import common, evaluation, spec
+from elbow_jax.agents.apg import make_optimizer
+from elbow_jax.agents.evaluation import Best
+from elbow_jax.controllers import tuned_laws as laws
+from elbow_jax.env import EnvParams, EnvState, evaluate
+
+NAME, DISCRETE = "tuned", False
+N_LEVELS = 11  # unused by the continuous env, but EnvParams carries a level count
+INTEGRAL_MAX_RAD_S = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class TunedConfig:
+    """Static settings: the law, shapes and loop lengths (changing one recompiles).
+
+    Attributes:
+      law: the classical law, "pid", "ct_integral" or "impedance" (tuned_laws.LAWS).
+      gravity: tune a gravity compensation mgl·sin θ (not exportable; off: the law is linear in the observation).
+      n_envs: envs stepped together (the batch of movements and patients of one gradient).
+      unroll_steps: env steps per env in one iteration: the backpropagation window.
+      n_episodes: iterations (history rows), each a window then one Adam step.
+      steps_per_episode: env steps per episode (the env horizon).
+      anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
+      stagger: start env i i*horizon/n_envs steps into its first episode (zero torque, not learned from).
+      eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      env: "elbow" (the laws are the elbow's).
+    """
+
+    law: str = "pid"
+    gravity: bool = True
+    n_envs: int = 64
+    unroll_steps: int = 50
+    n_episodes: int = 300
+    steps_per_episode: int = 300
+    anneal_lr: bool = True
+    stagger: bool = True
+    eval_every: int = 10
+    env: str = "elbow"
+    env_options: tuple = (("integral_max_rad_s", INTEGRAL_MAX_RAD_S), ("obs", "rates"))
+
+    def validate(self) -> "TunedConfig":
+        """``ValueError`` naming the first invalid field; the config, with the integral option added if needed."""
+        common.check_positive_ints(self, ("n_envs", "unroll_steps", "n_episodes", "steps_per_episode", "eval_every"),
+                                   type(self).__name__)
+        common.check_env(self, type(self).__name__)
+        if self.env != "elbow":
+            raise ValueError(f"TunedConfig.env must be 'elbow' (the laws are the elbow's), got {self.env!r}")
+        laws.gain_names(self.law)  # ValueError for an unknown law
+        options = dict(self.env_options)
+        if "ki" in laws.INITIAL[self.law] and not options.get("integral_max_rad_s"):
+            options["integral_max_rad_s"] = INTEGRAL_MAX_RAD_S
+            return dataclasses.replace(self, env_options=tuple(sorted(options.items())))
+        return self
+
+
+Config = TunedConfig
+
+
+@struct.dataclass
+class HParams:
+    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+
+    Attributes:
+      env: the MDP, :class:`~elbow_jax.env.EnvParams`.
+      lr: Adam learning rate of the log-gains (annealed linearly to 0 with anneal_lr).
+      gamma: discount of the step costs within a window.
+      max_grad_norm: global-norm clip of each iteration's gradient.
+      beta_rate: training cost on the commanded torque rate, beta_rate·(Δτ/dt)² per step (1/(N·m/s)²).
+    """
+
+    env: EnvParams = EnvParams()
+    lr: float = 1e-2
+    gamma: float = 0.99
+    max_grad_norm: float = 1.0
+    beta_rate: float = 0.0
+
+
+_AGENT_FIELDS = ("lr", "gamma", "max_grad_norm", "beta_rate")
+
+
+def make_hparams(config: TunedConfig = TunedConfig(), **flat: Any) -> HParams:
+    """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields)."""
+    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    env = common.env_params(config.env, N_LEVELS, config.steps_per_episode, rest)
+    hp = HParams(env=env, **agent)
+    common.check_ranges(hp, {"lr": lambda v: v > 0, "gamma": lambda v: (v > 0) & (v < 1),
+                             "max_grad_norm": lambda v: v > 0, "beta_rate": lambda v: v >= 0}, "HParams")
+    return hp
+
+
+@struct.dataclass
+class TrainState:
+    """The scan carry: log-gains, Adam state, the envs and their last commanded torques (N·m), key, best."""
+
+    params: jax.Array
+    opt_state: Any
+    obs: jax.Array
+    env_state: EnvState
+    prev_tau: jax.Array
+    key: jax.Array
+    best: Best
+
+
+def make_env(config: TunedConfig):
+    return common.make_env(config.env, True, N_LEVELS, config.validate().env_options)
+
+
+def names(config: TunedConfig) -> tuple[str, ...]:
+    """The tuned gains of ``config``, in the order of the parameter vector."""
+    config = config.validate()
+    return laws.gain_names(config.law, config.gravity, "integral_max_rad_s" in dict(config.env_options))
+
+
+def make_act(config: TunedConfig, env=None):
+    """``act(log_gains, obs, env_params) -> τ`` (N·m, clipped to the env's bounds, shape ``(..., 1)``)."""
+    env = make_env(config) if env is None else env
+    layout, keys = laws.obs_layout(env), names(config)
+
+    def act(log_gains, obs, env_params):
+        gains = {k: jnp.exp(log_gains[..., i]) for i, k in enumerate(keys)}
+        low, high = env.torque_bounds(env_params)
+        return jnp.clip(laws.torque(config.law, gains, obs, layout)[..., None], low, high)
+
+    return act
+
+
+def window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma, beta_rate):
+    """``(cost, (obs, env_state, prev_tau, reward, err2, rate_cost))``: APG's discounted mean negated reward of a
+    window (:func:`elbow_jax.agents.apg.window_cost`) plus ``beta_rate · (Δτ/dt)²`` per step of the commands."""
+    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def step(carry, k):
+        obs, s, prev = carry
+        tau = act(obs)
+        rate = jnp.sum(((tau - prev) / env_params.dt) ** 2, -1)
+        obs, s, reward, term, trunc, info = step_all(k, s, tau, env_params)
+        prev = jnp.where((term | trunc)[:, None], 0.0, tau)
+        return (obs, s, prev), (reward, jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1),
+                                beta_rate * rate)
+
+    (obs, env_state, prev), (reward, err2, rate_cost) = jax.lax.scan(step, (obs, env_state, prev_tau), keys)
+    weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
+    cost = jnp.sum(weight * jnp.mean(rate_cost - reward, 1)) / jnp.sum(weight)
+    return cost, (obs, env_state, prev, reward, err2, rate_cost)
+
+
+def make_train(config: TunedConfig = TunedConfig()):
+    """Return ``(train, init, run)`` closures for ``config``: :func:`elbow_jax.agents.apg.make_train`'s contract and
+    history (plus ``rate_cost``, the window's mean ``beta_rate·(Δτ/dt)²``), with the law's log-gains as parameters."""
+    config = config.validate()
+    env = make_env(config)
+    act = make_act(config, env)
+    tx = make_optimizer()
+    n_envs, T, H = config.n_envs, config.unroll_steps, config.steps_per_episode
+    start_params = jnp.asarray(laws.initial_log_gains(config.law, names(config)))
+
+    def init(key, hp: HParams) -> TrainState:
+        key, k_env, k_warm = jax.random.split(key, 3)
+        opt_state = tx.init(start_params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
+        opt_state.hyperparams["max_grad_norm"] = jnp.asarray(hp.max_grad_norm, jnp.float32)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        zero = jnp.zeros((n_envs, env.action_dim), jnp.float32)
+        if config.stagger:
+            obs, env_state = common.stagger(env, obs, env_state, hp.env, zero, k_warm, H)
+        return TrainState(start_params, opt_state, obs, env_state, zero, key, evaluation.init_best(start_params))
+
+    def iteration(ts: TrainState, hp: HParams, it):
+        key, k_steps = jax.random.split(ts.key)
+        keys = jax.random.split(k_steps, (T, n_envs))
+        start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
+        cost = lambda p: window_cost(env, lambda o: act(p, o, hp.env), *start, keys, hp.env, hp.gamma, hp.beta_rate)
+        (loss, (obs, env_state, prev, reward, err2, rate_cost)), grads = jax.value_and_grad(cost, has_aux=True)(
+            ts.params)
+        lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
+        opt_state = ts.opt_state
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
+        updates, opt_state = tx.update(grads, opt_state, ts.params)
+        params = optax.apply_updates(ts.params, updates)
+        greedy = lambda p: evaluation.greedy_episode(env, lambda o: act(p, o, hp.env), hp.env, H)
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, params, it, config.eval_every,
+                                                                 config.n_episodes, greedy)
+        row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,
+               "eval_return": eval_return, "loss": loss, "grad_norm": optax.tree.norm(grads),
+               "rate_cost": jnp.mean(rate_cost), "lr": jnp.asarray(lr, jnp.float32)}
+        return TrainState(params, opt_state, obs, env_state, prev, key, best), row
+
+    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp: HParams):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
+# --------------------------------------------------------------------------- the trained controller
+
+def select_params(ts: TrainState, which: str = "best"):
+    """The ``"best"`` evaluated log-gains (the final ones if never evaluated) or the ``"final"`` ones."""
+    return evaluation.select(ts.best, ts.params, which)
+
+
+def params_to_save(params, config: TunedConfig) -> dict:
+    """``{gain name: log gain}`` (float32 scalars)."""
+    flat = _flat(params, config)
+    return {k: np.asarray(flat[i], np.float32) for i, k in enumerate(names(config))}
+
+
+def _flat(tree, config: TunedConfig):
+    if isinstance(tree, dict):
+        return jnp.stack([jnp.asarray(tree[k], jnp.float32) for k in names(config)])
+    return jnp.asarray(tree, jnp.float32)
+
+
+def gains(tree, config: TunedConfig) -> dict:
+    """``{gain name: value}`` in physical units (:func:`elbow_jax.controllers.tuned_laws.units`) of saved log-gains."""
+    flat = np.exp(np.asarray(jax.device_get(_flat(tree, config)), np.float64))
+    return {k: float(flat[i]) for i, k in enumerate(names(config))}
+
+
+def policy_from_saved(tree, config: TunedConfig) -> evaluate.Policy:
+    """The tuned law ``clip(law(obs), ±torque_max)`` (N·m) of saved log-gains (a dict or the flat vector)."""
+    env = make_env(config)
+    act, flat = make_act(config, env), _flat(tree, config)
+    return evaluate.stateless(lambda obs, state, p: env.action_to_torque(act(flat, obs, p), p))
+
+
+def policy(ts: TrainState, config: TunedConfig, which: str = "best") -> evaluate.Policy:
+    """The tuned law with the ``"best"`` evaluated or the ``"final"`` gains of ``ts``."""
+    return policy_from_saved(select_params(ts, which), config)
+
+
+def deploy_spec(tree, config: TunedConfig, hparams: HParams) -> dict:
+    """The export spec: one linear layer (the law's gains over the observation entries) and the ``clip`` head.
+
+    ``ValueError`` with gravity compensation (not linear in the observation; see the module docstring)."""
+    config = config.validate()
+    env = make_env(config)
+    g = gains(tree, config)
+    w, b = laws.linear_weights(config.law, g, laws.obs_layout(env), env.obs_shape[0])
+    low, high = (np.asarray(v, np.float32).reshape(-1) for v in env.torque_bounds(hparams.env))
+    layer = {"W": w.astype(np.float32)[:, None], "b": np.array([b], np.float32), "layernorm": None,
+             "activation": "none"}
+    meta = {"law": config.law, "gains": g, "gain_units": {k: laws.units(config.law, k) for k in g}}
+    return spec.spec(config.law, config, hparams, env, policy_from_saved(tree, config), [layer],
+                     {"kind": "clip", "low_Nm": low, "high_Nm": high}, metadata=meta)
+
+
+__all__ = ["NAME", "DISCRETE", "Config", "TunedConfig", "HParams", "make_hparams", "make_train", "TrainState",
+           "names", "gains", "policy", "select_params", "params_to_save", "policy_from_saved", "deploy_spec"]
