@@ -1,12 +1,16 @@
 """Classical reference controllers: PID, computed torque, discounted LQR, and torque wrappers.
 
-Every controller is an :class:`elbow_jax.evaluate.Policy` and carries its own
+Every controller is an :class:`elbow_jax.env.evaluate.Policy` and carries its own
 model of the patient (``model``, an :class:`~elbow_jax.dynamics.ElbowParams`,
 the nominal one by default), so a controller tuned on one arm can be run on
 another. The reference ``θ_d(t)`` comes from the task (``params.reference``),
 evaluated at ``t = state.time · params.dt``. Torques are in N·m; the rollout
 clips them to ``±params.torque_max``; :func:`saturated` and :func:`quantized`
 make the limit and the DQN's discrete levels explicit.
+
+Every controller acts on the measured state, :func:`measured_x` (the sensor's θ and θ̇ that the
+policy observes, and the error of the measured θ); without realism that is the true state, bit for bit.
+Only the model a controller carries may be the truth (``computed_torque_true`` in the suites).
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import jax.numpy as jnp
 from elbow_jax import dynamics
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams, action_to_torque
-from elbow_jax.evaluate import Policy
+from elbow_jax.env.evaluate import Policy
 
 ANTI_WINDUP = ("clamp", "back_calculation", "none")
 
@@ -62,6 +66,14 @@ def quantized(policy: Policy) -> Policy:
         return quantize_torque(tau, params), carry
 
     return Policy(init=policy.init, act=act)
+
+
+def measured_x(state):
+    """``[θ, θ̇]`` (rad, rad/s) as the sensor reports them, ``state.measured``; ``state.x`` when there is none."""
+    m = getattr(state, "measured", None)
+    if m is None:
+        return state.x
+    return jnp.stack([m.theta_rad, m.theta_dot_rad_s]).astype(state.x.dtype)
 
 
 def _reference(state, params: EnvParams):
@@ -137,7 +149,8 @@ def pid(gains: PIDGains | None = None, model: ElbowParams = ElbowParams(), gravi
         return jnp.zeros((), jnp.result_type(float))
 
     def act(z, obs, state, params):
-        theta, theta_dot = state.x[0], state.x[1]
+        x = measured_x(state)
+        theta, theta_dot = x[0], x[1]
         theta_d, theta_d_dot, _ = _reference(state, params)
         e, e_dot = theta - theta_d, theta_dot - theta_d_dot
         ff = dynamics.gravity_torque(theta_d, model) if gravity_ff else 0.0
@@ -173,7 +186,8 @@ def computed_torque(omega: float = CT_OMEGA, zeta: float = 1.0, model: ElbowPara
     kp, kd = omega**2, 2.0 * zeta * omega
 
     def act(obs, state, params):
-        theta, theta_dot = state.x[0], state.x[1]
+        x = measured_x(state)
+        theta, theta_dot = x[0], x[1]
         theta_d, theta_d_dot, theta_d_ddot = _reference(state, params)
         accel = theta_d_ddot - kd * (theta_dot - theta_d_dot) - kp * (theta - theta_d)
         return dynamics.inverse_dynamics(theta, theta_dot, accel, model)
@@ -285,7 +299,7 @@ def lqr(params: EnvParams, gamma: float = 0.99, model: ElbowParams | None = None
     def act(obs, state, p):
         theta_d, theta_d_dot, theta_d_ddot = _reference(state, p)
         ff = dynamics.inverse_dynamics(theta_d, theta_d_dot, theta_d_ddot, model)
-        dx = state.x - jnp.stack([theta_d, theta_d_dot])
+        dx = measured_x(state) - jnp.stack([theta_d, theta_d_dot])
         return ff - k @ dx
 
     return Policy(init=lambda p: (), act=lambda carry, obs, state, p: (act(obs, state, p), carry))
