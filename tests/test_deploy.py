@@ -10,7 +10,7 @@ import pytest
 
 import _deploy_specs as synth
 from elbow_jax import deploy
-from elbow_jax.export import jax_outputs_from_spec, jax_policy_from_spec
+from elbow_jax.deploy.export import jax_outputs_from_spec, jax_policy_from_spec
 
 N = 100_000
 
@@ -27,7 +27,8 @@ CASES = {  # name: make() kwargs
 def test_import_does_not_load_jax():
     code = ("import sys, elbow_jax.deploy; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax', 'optax')"
-            " or (m.startswith('elbow_jax') and m not in ('elbow_jax', 'elbow_jax.deploy'))))")
+            " or (m.startswith('elbow_jax') and m not in ('elbow_jax', 'elbow_jax.deploy', 'elbow_jax.deploy.runtime',"
+            " 'elbow_jax.deploy.safety'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

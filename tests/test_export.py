@@ -1,4 +1,4 @@
-"""elbow_jax.export: the JAX reference against flax, ONNX and C artefacts verified on 100k observations, the CLI."""
+"""elbow_jax.deploy.export: the JAX reference against flax, ONNX and C artefacts verified on 100k observations, the CLI."""
 
 import ctypes
 import json
@@ -12,8 +12,12 @@ import numpy as np
 import pytest
 
 import _deploy_specs as synth
-from elbow_jax import deploy, export, export_verify, io
-from elbow_jax.export_c import C_FLAGS, compile_c, find_c_compiler
+from elbow_jax.cli import export as export_cli
+from elbow_jax.agents import runs
+from elbow_jax import deploy, io
+from elbow_jax.deploy import export
+from elbow_jax.deploy import verify as export_verify
+from elbow_jax.deploy.c import C_FLAGS, compile_c, find_c_compiler
 
 N = 100_000
 ROOT = Path(__file__).resolve().parents[1]
@@ -37,11 +41,12 @@ def test_reference_is_the_flax_network(kw):
 @pytest.mark.parametrize("layernorm, activation", [(True, "relu"), (False, "tanh")])
 def test_mlp_layers_of_the_learners_network(layernorm, activation):
     from elbow_jax.agents.networks import MLP
+    from elbow_jax.agents.spec import mlp_layers
 
     net = MLP(hidden=(32, 16), n_outputs=5, activation=activation, layernorm=layernorm)
     tree = jax.tree.map(lambda p: p + 0.1, net.init(jax.random.key(1), np.zeros(3, np.float32)))  # ln bias != 0
     spec, _, _ = synth.make(kind="argmax", normalize=False)
-    spec.update(layers=export.mlp_layers(tree, activation), head={"kind": "argmax", "n_valid": 5,
+    spec.update(layers=mlp_layers(tree, activation), head={"kind": "argmax", "n_valid": 5,
                                                                  "levels_Nm": np.linspace(-4, 4, 5)[:, None]})
     assert [la["activation"] for la in spec["layers"]] == [activation, activation, "none"]
     assert (spec["layers"][0]["layernorm"] is not None) == layernorm
@@ -50,7 +55,7 @@ def test_mlp_layers_of_the_learners_network(layernorm, activation):
                                rtol=0, atol=2e-6)
     np.testing.assert_allclose(deploy.Controller(spec).outputs(obs), np.asarray(net.apply(tree, obs)), rtol=0, atol=1e-5)
     with pytest.raises(ValueError, match="not an MLP"):
-        export.mlp_layers({"params": {"Conv_0": {}}})
+        mlp_layers({"params": {"Conv_0": {}}})
 
 
 def _check(results, kind):
@@ -198,25 +203,22 @@ def _fake_run(spec, params=True):
 def test_cli_with_a_stand_in_load_run(tmp_path, monkeypatch, capsys):
     spec, _, _ = synth.make(kind="argmax", layernorm=True)
     calls = []
-    monkeypatch.setattr(io, "load_run", lambda d, which: calls.append(which) or _fake_run(spec), raising=False)
+    monkeypatch.setattr(runs, "load_run", lambda d, which: calls.append(which) or _fake_run(spec), raising=False)
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     out = tmp_path / "out"
-    assert export.main([str(run_dir), "--format", "numpy", "--which", "final", "--out", str(out), "--verify", "3000"]) == 0
+    assert export_cli.main([str(run_dir), "--format", "numpy", "--which", "final", "--out", str(out), "--verify", "3000"]) == 0
     text = capsys.readouterr().out
     assert calls == ["final"] and "numpy: ok on 3,000 observations" in text
     ctrl = deploy.Controller.load(out / "elbow_policy.npz")
     assert ctrl.metadata["fingerprint"] == "abc123" and ctrl.metadata["which"] == "final" and ctrl.metadata["lr"] == 1e-3
-    monkeypatch.setattr(io, "load_run", lambda d, which: _fake_run(spec, params=False), raising=False)
-    assert export.main([str(run_dir), "--format", "c", "--out", str(out)]) == 2
+    monkeypatch.setattr(runs, "load_run", lambda d, which: _fake_run(spec, params=False), raising=False)
+    assert export_cli.main([str(run_dir), "--format", "c", "--out", str(out)]) == 2
     assert capsys.readouterr().err.strip() == f"error: the run in {str(run_dir)!r} has no best params"
-    monkeypatch.delattr(io, "load_run", raising=False)
-    assert export.main([str(run_dir), "--format", "c", "--out", str(out)]) == 2
-    assert "no io.load_run" in capsys.readouterr().err
 
 
 def test_cli_missing_folder_is_one_line_exit_2(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", "does/not/exist", "--format", "numpy", "--out",
+    proc = subprocess.run([sys.executable, "-m", "elbow_jax.cli.export", "does/not/exist", "--format", "numpy", "--out",
                            "x"], capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr == "error: run folder 'does/not/exist' does not exist\n"
@@ -230,7 +232,7 @@ def test_cli_missing_folder_is_one_line_exit_2(tmp_path):
 ])
 def test_cli_bad_flags_are_one_line_exit_2(args, message, tmp_path, capsys):
     try:
-        rc = export.main([str(tmp_path), "--out", str(tmp_path / "x"), *args])
+        rc = export_cli.main([str(tmp_path), "--out", str(tmp_path / "x"), *args])
     except SystemExit as exc:
         rc = exc.code
     err = capsys.readouterr().err
@@ -247,24 +249,24 @@ def _registry_ready() -> bool:
         return False
 
 
-@pytest.mark.skipif(not _registry_ready(), reason="needs elbow_jax.io.load_run and the learners' deploy_spec "
+@pytest.mark.skipif(not _registry_ready(), reason="needs elbow_jax.agents.runs.load_run and the learners' deploy_spec "
                                                   "(coordinator's registry, not there yet)")
 def test_cli_on_a_trained_run(tmp_path, capsys):
     run = tmp_path / "run"
     subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--no-plots",
                     "--no-compare", "--out", str(run)], check=True, capture_output=True, cwd=ROOT)
-    proc = subprocess.run([sys.executable, "-m", "elbow_jax.export", str(run), "--format", "numpy", "--out",
+    proc = subprocess.run([sys.executable, "-m", "elbow_jax.cli.export", str(run), "--format", "numpy", "--out",
                            str(tmp_path / "out"), "--verify", "5000"], capture_output=True, text=True, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr
     assert "numpy: ok on 5,000 observations" in proc.stdout
     for fmt in ["onnx"] + (["c"] if find_c_compiler() else []):  # in-process: the same main(), less start-up
-        assert export.main([str(run), "--format", fmt, "--out", str(tmp_path / "out"), "--verify", "5000"]) == 0
+        assert export_cli.main([str(run), "--format", fmt, "--out", str(tmp_path / "out"), "--verify", "5000"]) == 0
         assert f"{fmt}: ok on 5,000 observations" in capsys.readouterr().out
     ctrl = deploy.Controller.load(tmp_path / "out" / "elbow_policy.npz")
     assert ctrl.spec["learner"] == "dqn" and ctrl.obs_dim == 3 and ctrl.metadata["which"] == "best"
-    from elbow_jax import evaluate
+    from elbow_jax.env import evaluate
 
-    policy, params = io.load_policy(run)  # the closed-loop check: the paper scenario, same MSTE
+    policy, params = runs.load_policy(run)  # the closed-loop check: the paper scenario, same MSTE
     key = jax.random.key(0)
     mste_jax = float(evaluate.metrics(jax.jit(lambda k: evaluate.rollout(policy, params, k))(key))["mste"])
     mste_np, _ = _closed_loop_mste(ctrl, params, key, int(params.max_steps_in_episode))

@@ -10,11 +10,14 @@ existed loads as) or a dict of these fields (missing ones take :data:`DEFAULTS`)
   positions of ``"theta_rad"`` and ``"theta_dot_rad_s"`` in ``obs_names``; a spec without those names must give them.
 - ``theta_min_rad``, ``theta_max_rad`` (0.0, 2.6): the range of motion; the library's joint limits
   (``elbow_jax.env.EnvParams.theta_min/theta_max``, full extension to ≈149° of flexion).
-- ``ramp_rad`` (0.2) and ``lookahead_s`` (0.5): the range-of-motion guard. With the predicted angle
-  ``θp = θ + θ̇ · lookahead_s``, a torque toward a limit is scaled down linearly over the last ``ramp_rad`` before it:
-  ``τ ≤ torque_high · clip((theta_max - θp) / ramp, 0, 1)`` and ``τ ≥ torque_low · clip((θp - theta_min) / ramp, 0, 1)``;
-  a torque away from the limit (braking, returning) is never cut. ``lookahead_s`` defaults to I/b of the paper's
-  patient (1 kg·m² / 2 N·m·s/rad): unpowered, the joint coasts θ̇ · I/b further, so the guard lets go that early.
+- ``ramp_rad`` (0.2) and ``lookahead_s`` (0.5): the range-of-motion guard, a one-sided virtual wall on the predicted
+  angle ``θp = θ + θ̇ · lookahead_s``. With ``u = clip((theta_max - θp) / ramp, -1, 1)``, the torque is at most
+  ``torque_high · u`` for ``u >= 0`` (a torque toward the limit is scaled down linearly over the last ``ramp_rad``,
+  none at it) and at most ``-torque_low · u`` (< 0: pushing back, full torque a ramp beyond) for ``u < 0``; the same,
+  mirrored, at ``theta_min``. Inside the range that is a spring-damper wall of stiffness ``torque_max / ramp``
+  (25 N·m/rad) and damping ``torque_max / ramp · lookahead_s`` that only ever bounds the policy's torque; a torque away
+  from the limit (braking, returning) is never cut. ``lookahead_s`` defaults to I/b of the paper's patient
+  (1 kg·m² / 2 N·m·s/rad): unpowered, the joint coasts θ̇ · I/b further. The range must exceed ``2 · ramp_rad``.
 - ``theta_dot_max_rad_s`` (2π): ``|θ̇|`` above it is a *velocity fault*. Twice what the paper's patient reaches with
   |τ| ≤ 5 N·m inside the range ((5 N·m) / b = 2.5 rad/s): a trip means the plant or the sensor is not what the policy
   was trained on. Set it per patient.
@@ -87,8 +90,8 @@ def validate_safety(safety, obs_names: list, action_dim: int) -> dict | None:
             raise ValueError(f"spec: safety.{key} must be > 0, got {out[key]!r}")
     if out["lookahead_s"] < 0:
         raise ValueError(f"spec: safety.lookahead_s must be >= 0, got {out['lookahead_s']!r}")
-    if not out["theta_min_rad"] < out["theta_max_rad"]:
-        raise ValueError("spec: safety.theta_min_rad must be < safety.theta_max_rad")
+    if not out["theta_max_rad"] - out["theta_min_rad"] > 2 * out["ramp_rad"]:
+        raise ValueError("spec: safety.theta_min_rad must be < safety.theta_max_rad - 2 * safety.ramp_rad")
     n = safety.get("watchdog_repeats", DEFAULTS["watchdog_repeats"])
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
         raise ValueError(f"spec: safety.watchdog_repeats must be an int >= 0, got {n!r}")
@@ -154,9 +157,10 @@ class Envelope:
         """The guarded, rate-limited torque (N·m) of a fault-free call with the policy's clamped ``tau_Nm``."""
         tau = _F32(tau_Nm)
         theta_p = _F32(obs[self._i] + _F32(obs[self._j] * self._look))
-        up = min(max(_F32((self._th_max - theta_p) / self._ramp), _F32(0.0)), _F32(1.0))
-        down = min(max(_F32((theta_p - self._th_min) / self._ramp), _F32(0.0)), _F32(1.0))
-        tau = max(min(tau, _F32(self._hi * up)), _F32(self._lo * down))
+        up = min(max(_F32((self._th_max - theta_p) / self._ramp), _F32(-1.0)), _F32(1.0))
+        down = min(max(_F32((theta_p - self._th_min) / self._ramp), _F32(-1.0)), _F32(1.0))
+        tau = min(tau, _F32((self._hi if up >= 0 else -self._lo) * up))
+        tau = max(tau, _F32((self._lo if down >= 0 else -self._hi) * down))
         tau = max(min(tau, _F32(self.tau_prev_Nm + self.max_step_Nm)), _F32(self.tau_prev_Nm - self.max_step_Nm))
         self.tau_prev_Nm = tau
         return tau
