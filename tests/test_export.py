@@ -229,6 +229,8 @@ def test_cli_missing_folder_is_one_line_exit_2(tmp_path):
     (["--format", "tflite"], "argument --format: invalid choice: 'tflite'"),
     (["--format", "c", "--verify", "-1"], "error: --verify must be >= 0, got -1"),
     (["--format", "numpy", "--name", "../up"], "error: --name must be a C identifier"),
+    (["--format", "numpy", "--theta-range", "0-2"], "argument --theta-range: expected LO:HI in rad, got '0-2'"),
+    (["--format", "numpy", "--torque-rate-max", "fast"], "argument --torque-rate-max: invalid float value"),
 ])
 def test_cli_bad_flags_are_one_line_exit_2(args, message, tmp_path, capsys):
     try:
@@ -269,7 +271,7 @@ def test_cli_on_a_trained_run(tmp_path, capsys):
     policy, params = runs.load_policy(run)  # the closed-loop check: the paper scenario, same MSTE
     key = jax.random.key(0)
     mste_jax = float(evaluate.metrics(jax.jit(lambda k: evaluate.rollout(policy, params, k))(key))["mste"])
-    mste_np, _ = _closed_loop_mste(ctrl, params, key, int(params.max_steps_in_episode))
+    mste_np, _ = _closed_loop_mste(ctrl.policy, params, key, int(params.max_steps_in_episode))  # the bare policy
     assert mste_np == pytest.approx(mste_jax, rel=1e-6, abs=0)
 
 

@@ -217,3 +217,43 @@ def test_runtime_and_safety_copied_alone_run_the_envelope(tmp_path):
             "sorted(m for m in sys.modules if m.startswith(('elbow_jax.', 'jax'))))")
     out = subprocess.run([sys.executable, "-I", "-c", code], capture_output=True, text=True, cwd=tmp_path, check=True)
     assert out.stdout.split() == ["2.0", "0", "[]"]
+
+
+def test_cli_safety_flags(tmp_path, monkeypatch, capsys):
+    import types
+
+    from elbow_jax.agents import runs
+    from elbow_jax.cli import export as export_cli
+
+    spec = bad_spec("push_up")
+    spec["metadata"] = {"hparams": {"env.dt": 0.01, "env.theta_min": 0.1, "env.theta_max": 2.4,
+                                    "env.physics.inertia": 0.074, "env.physics.damping": 0.5}}
+    agent = types.SimpleNamespace(__name__="fake", deploy_spec=lambda p, c, h: dict(spec))
+    run = types.SimpleNamespace(agent=agent, config=None, hparams=None, params={}, record={}, fingerprint="f")
+    monkeypatch.setattr(runs, "load_run", lambda d, which: run, raising=False)
+    out = tmp_path / "out"
+    argv = [str(tmp_path), "--format", "numpy", "--out", str(out), "--verify", "0"]
+    assert export_cli.main(argv + ["--torque-rate-max", "40", "--no-latch"]) == 0
+    s = runtime.Controller.load(out / "elbow_policy.npz").spec["safety"]
+    assert (s["dt_s"], s["theta_min_rad"], s["theta_max_rad"], s["torque_rate_max_Nm_s"], s["latch"]) == (
+        0.01, 0.1, 2.4, 40.0, False)
+    assert s["lookahead_s"] == pytest.approx(0.074 / 0.5) and s["theta_dot_max_rad_s"] == safety.DEFAULTS["theta_dot_max_rad_s"]
+    assert export_cli.main(argv + ["--theta-range", "1:2", "--no-safety"]) == 2
+    assert capsys.readouterr().err.strip() == "error: --no-safety with envelope flags (theta_max_rad, theta_min_rad)"
+    assert export_cli.main(argv + ["--torque-rate-max", "-1"]) == 2
+    assert capsys.readouterr().err.strip() == "error: spec: safety.torque_rate_max_Nm_s must be > 0, got -1.0"
+    assert export_cli.main(argv + ["--no-safety"]) == 0
+    assert runtime.Controller.load(out / "elbow_policy.npz").envelope is None
+
+
+def test_verify_passes_every_format_with_an_envelope(tmp_path):
+    pytest.importorskip("jax2onnx")
+    from elbow_jax.deploy import verify
+
+    spec = bad_spec("alternate", theta_dot_max_rad_s=3.0, watchdog_repeats=3)
+    formats = ["numpy", "onnx"] + (["c"] if find_c_compiler() else [])
+    files = [f for fmt in formats for f in export.export(spec, fmt, tmp_path)]
+    results = verify.verify(spec, files, n=500)
+    assert [r["format"] for r in results] == formats
+    for r in results:
+        assert r["ok"] and r["envelope_steps"] == 10_000 and r["envelope_mismatches"] == 0, verify.describe(r)
