@@ -84,7 +84,8 @@ def test_device_draws_under_vmap_lie_in_the_spread_and_match_plain_calls():
                "rate_limit_nm_s": 100.0, "coulomb_nm": 0.1, "viscous_nm_s_rad": 0.02}
     for name, v in nominal.items():
         d = np.asarray(getattr(dev, name))
-        assert d.shape == (64,) and np.all(d >= v * (1 - s) * (1 - 1e-6)) and np.all(d <= v * (1 + s) * (1 + 1e-6)), name
+        assert d.shape == (64,), name
+        assert np.all(d >= v * (1 - s) * (1 - 1e-6)) and np.all(d <= v * (1 + s) * (1 + 1e-6)), name
         assert d.std() > 0.1 * v * s, name  # actually drawn
     one = env.reset(keys[5], params)[1].actuator.device
     for name in nominal:
