@@ -2,7 +2,7 @@
 
 import sys
 
-from elbow_jax.train import main
+from elbow_jax.cli.train import main
 
 if __name__ == "__main__":
     sys.exit(main())

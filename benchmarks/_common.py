@@ -74,8 +74,8 @@ def gym_env_params(settings: PeerSettings):
 def greedy_mste_gym(act, env, seed: int = 0) -> float:
     """MSTE (rad²) of one greedy episode: mean e² over the states after each step.
 
-    ``act(obs) -> action index``; ``env`` is an :class:`elbow_jax.gym.ElbowGymEnv`.
-    Same definition as ``elbow_jax.evaluate.metrics(...)["mste"]``.
+    ``act(obs) -> action index``; ``env`` is an :class:`elbow_jax.env.gym.ElbowGymEnv`.
+    Same definition as ``elbow_jax.env.evaluate.metrics(...)["mste"]``.
     """
     obs, _ = env.reset(seed=seed)
     total, n, done = 0.0, 0, False

@@ -4,12 +4,12 @@ Task: ``ArmEnvParams(task=0, random_subject=True)``: a joint target drawn unifor
 [0, π/2] x [0.2, 2.0] rad, a subject drawn per episode (body mass 50-100 kg, height
 1.5-1.95 m, Winter's segments), start at rest at q = (0, 0.1) rad, 200 steps of 0.01 s,
 reward -‖e‖² - 1e-4 ‖τ‖², torques within ±(30, 15) N·m. Every figure is the discounted
-cost (γ = 0.99) of one episode, ``controllers.arm.arm_metrics``.
+cost (γ = 0.99) of one episode, ``arm.baselines.arm_metrics``.
 
 - Held-out episodes: ``--episodes`` resets from ``HELD_OUT_SEED`` (the learners never train on
   these keys); a further ``VALIDATION`` set picks, per run, between the learner's ``best``
   (its in-scan greedy evaluation, one episode) and ``final`` parameters.
-- Oracle: ``controllers.arm.arm_trajopt`` per episode (L-BFGS over the open-loop torques of
+- Oracle: ``arm.baselines.arm_trajopt`` per episode (L-BFGS over the open-loop torques of
   that subject and target, warm-started from LQR, ``--oracle-iters`` iterations), vmapped in
   chunks, on the first ``--oracle-episodes`` held-out episodes. The cost ratio of a controller
   is its cost over the oracle's on the same episode; median and 95th percentile.
@@ -69,7 +69,7 @@ def load() -> str:
 
 
 def env_params():
-    from elbow_jax.arm_env import ArmEnvParams
+    from elbow_jax.arm.env import ArmEnvParams
 
     return ArmEnvParams(**TASK).validate()
 
@@ -78,7 +78,7 @@ def costs_of(policy, params, keys):
     """Discounted cost (γ = 0.99) of ``policy`` on the reset of every key, ``(n,)``."""
     import jax
 
-    from elbow_jax.controllers import arm as arm_ctl
+    from elbow_jax.arm import baselines as arm_ctl
 
     run = lambda k: arm_ctl.arm_metrics(arm_ctl.arm_rollout(policy, params, k), GAMMA)["discounted_cost"]
     return np.asarray(jax.jit(jax.vmap(run))(keys))
@@ -88,7 +88,7 @@ def oracle_costs(params, keys, n_iter: int, chunk: int = 16):
     """trajopt's cost per episode, ``(n,)``, and the seconds it took (compile included)."""
     import jax
 
-    from elbow_jax.controllers import arm as arm_ctl
+    from elbow_jax.arm import baselines as arm_ctl
 
     steps = int(params.max_steps_in_episode)
     fn = jax.jit(jax.vmap(lambda k: arm_ctl.arm_trajopt(params, k, GAMMA, steps, n_iter)[1]))
@@ -164,7 +164,7 @@ def main(argv=None) -> int:
     import jax
 
     from elbow_jax import io
-    from elbow_jax.controllers import arm as arm_ctl
+    from elbow_jax.arm import baselines as arm_ctl
 
     print(load(), flush=True)
     params = env_params()

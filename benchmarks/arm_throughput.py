@@ -7,7 +7,7 @@ default task (joint reach, fixed subject) at 1 to 16,384 envs, and at 16,384 env
 generic path (task drawn per episode, subject drawn per episode: minimum-jerk inverse
 kinematics every step).
 
-Peers in the same run: MuJoCo (CPU) on the MJCF of ``elbow_jax.arm_mjcf`` at the env's
+Peers in the same run: MuJoCo (CPU) on the MJCF of ``elbow_jax.arm.mjcf`` at the env's
 dt = 0.01 s as one step (RK4, timestep 0.01, comparable accuracy) through
 ``mujoco.rollout`` over a batch with all threads, and a Python loop of ``mj_step``
 (one env). MuJoCo MJX is reported when ``mujoco.mjx`` imports.
@@ -37,7 +37,7 @@ SIZES = (1, 256, 4096, 16384)
 
 
 def jax_rows(sizes, repeats, budget):
-    from elbow_jax.arm_env import ArmEnv
+    from elbow_jax.arm.env import ArmEnv
 
     env = ArmEnv()
     default = env.default_params
@@ -60,7 +60,7 @@ def mujoco_rows(n_batch, n_steps, repeats):
         from mujoco import rollout
     except ImportError:
         return [("MuJoCo: not installed", float("nan"), float("nan"))]
-    from elbow_jax import arm_mjcf
+    from elbow_jax.arm import mjcf as arm_mjcf
     from elbow_jax.arm import ArmParams
 
     model = arm_mjcf.model(ArmParams(), timestep=0.01)

@@ -122,7 +122,7 @@ def time_python(fn, inputs, calls: int, warmup: int) -> dict:
 
 
 def time_c_loop(c_path: Path, spec: dict, calls: int, warmup: int, flags: tuple, tmp: Path) -> dict:
-    from elbow_jax.export_c import _lit, compile_c
+    from elbow_jax.deploy.c import _lit, compile_c
 
     fmt = lambda v: ", ".join(_lit(x) for x in v)  # noqa: E731
     src = tmp / "harness.c"
@@ -140,8 +140,10 @@ def bench_policy(label: str, spec: dict, calls: int, warmup: int, tmp: Path) -> 
     import jax
     import numpy as np
 
-    from elbow_jax import deploy, export, export_verify
-    from elbow_jax.export_c import C_FLAGS, find_c_compiler
+    from elbow_jax import deploy
+    from elbow_jax.deploy import export
+    from elbow_jax.deploy import verify as export_verify
+    from elbow_jax.deploy.c import C_FLAGS, find_c_compiler
 
     rng = np.random.default_rng(0)
     s = deploy.validate_spec(spec)
@@ -226,15 +228,18 @@ def main(argv=None) -> int:
     if calls < 100 or args.warmup < 0:
         print("error: --calls must be >= 100 and --warmup >= 0", file=sys.stderr)
         return 2
-    from elbow_jax._cpu import configure_cpu
+    from elbow_jax.cli.cpu import configure_cpu
 
     configure_cpu(single_run=True)
-    from elbow_jax import export, io
-    from elbow_jax.export_c import find_c_compiler
+    from elbow_jax import io
+    from elbow_jax.deploy import export
+    from elbow_jax.deploy.c import find_c_compiler
 
     if args.run:
         try:
-            specs = {"run": export.run_spec(args.run, args.which)}
+            from elbow_jax.cli import export as export_cli
+
+            specs = {"run": export_cli.run_spec(args.run, args.which)}
         except ValueError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2

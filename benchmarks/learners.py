@@ -7,14 +7,14 @@ compile: the persistent compilation cache is off in the workers):
   one single-seed run (compile timed apart: ``jit(train).lower(...).compile()``) and
   the ``--seeds`` seeds vmapped as one call (compiled apart too);
 - rejax 0.1.x TD3 and SAC through the gymnax-0.0.x adapter (``rejax_peers.py``), timed the same way;
-- SB3 TD3 and SAC on ``elbow_jax.gym.ElbowGymEnv(continuous=True)`` (``sb3_continuous.py``),
+- SB3 TD3 and SAC on ``elbow_jax.env.gym.ElbowGymEnv(continuous=True)`` (``sb3_continuous.py``),
   one process per seed, ``--sb3-seeds`` of them (slow: one seed is ~7 min on a quiet core);
-- the ``trajopt`` row: ``elbow_jax.trajopt.optimize`` of the same discounted cost (the
+- the ``trajopt`` row: ``elbow_jax.controllers.trajopt.optimize`` of the same discounted cost (the
   continuous-torque optimum, as ``compare`` plans it), the yardstick of the MSTE.
 
 Same env steps, updates per step, batch, buffer, network sizes and hyperparameters for
 every implementation of an algorithm (see each peer's docstring for what cannot match).
-Quality: one greedy episode from rest per seed, scored by ``elbow_jax.evaluate.metrics``
+Quality: one greedy episode from rest per seed, scored by ``elbow_jax.env.evaluate.metrics``
 (ours: the ``best`` evaluated parameters, the default a run folder loads, and the final
 ones). Reported per learner: compile time, training time per run and for the vmapped
 seeds, greedy MSTE, steady-state MSE, Σ|Δτ|, Σ|τ| as the median [min–max] over seeds.
@@ -52,14 +52,15 @@ METRICS = ("mste", "steady_state_mse", "total_variation", "sum_abs_tau", "n_swit
 # ----------------------------------------------------------------------------------------------- workers
 
 def ours_worker(name: str, seeds: int, episodes: int, steps: int) -> dict:
-    from elbow_jax._cpu import configure_cpu
+    from elbow_jax.cli.cpu import configure_cpu
 
     configure_cpu(single_run=True)
     import jax
     import jax.numpy as jnp
 
     jax.config.update("jax_enable_compilation_cache", False)  # cold compiles
-    from elbow_jax import agents, evaluate
+    from elbow_jax import agents
+    from elbow_jax.env import evaluate
 
     learner = agents.get(name)
     cfg = learner.config(n_episodes=episodes, steps_per_episode=steps)
@@ -96,8 +97,9 @@ def ours_worker(name: str, seeds: int, episodes: int, steps: int) -> dict:
 def trajopt_worker() -> dict:
     import jax
 
-    from elbow_jax import agents, trajopt
-    from elbow_jax.compare import TRAJOPT_TAIL_STEPS
+    from elbow_jax import agents
+    from elbow_jax.controllers import trajopt
+    from elbow_jax.evaluation.compare import TRAJOPT_TAIL_STEPS
 
     cfg = agents.get("sac").config()
     hp = agents.get("sac").make_hparams(cfg)

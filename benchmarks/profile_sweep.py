@@ -3,7 +3,7 @@
 Each case runs in its own process (its own XLA device and thread settings):
 
 - ``sweep``: ``--alpha 1,10 --n-actions 11,21 --seeds 4`` (16 runs), the
-  training chunk of :mod:`elbow_jax.sweep` (one episode per call) sharded over
+  training chunk of :mod:`elbow_jax.cli.sweep` (one episode per call) sharded over
   one XLA host device per usable core;
 - ``single``: one run, ``jax.jit`` of the DQN's unbatched ``run``, one-thread
   pools (what ``train.py`` uses);
@@ -237,9 +237,9 @@ def worker(args) -> dict:
         jax.config.update("jax_default_matmul_precision", args.precision)
     from jax.sharding import Mesh
 
-    from elbow_jax import sweep
+    from elbow_jax.cli import sweep
     from elbow_jax.agents import dqn
-    from elbow_jax.sweep import execute
+    from elbow_jax.cli.sweep import execute
     from sweep_speed import step_flops
 
     cfg = _config(args)

@@ -5,7 +5,7 @@ Trains each of ``--agent`` (comma list of registered learners, or ``all``) with
 rates, preview[:K]; with ``--integral Z``, ``--residual pid|ct`` and
 ``--residual-scale S`` as in train.py), plus a specialist per learner and option
 on the paper scenario alone (same learner, options and budget; the nominal patient),
-then runs :func:`elbow_jax.rehab.suite` on every trained policy. The classical rows
+then runs :func:`elbow_jax.evaluation.rehab.suite` on every trained policy. The classical rows
 (PID, computed torque, LQR + feed-forward, the true-model computed torque, the
 trajopt oracle) are computed once on the same held-out episodes, and everything
 goes into one combined table. Prints and writes ``benchmarks/results/rehab.md``
@@ -92,7 +92,8 @@ def parse_args(argv):
     ap.add_argument("--quick", action="store_true", help="tiny budget and suite (pipeline check)")
     ap.add_argument("--out", default=str(RESULTS_DIR / "rehab.md"))
     args = ap.parse_args(argv)
-    from elbow_jax import agents, tasks
+    from elbow_jax import agents
+    from elbow_jax.env import tasks
 
     try:
         args.agents = list(agents.names()) if args.agent == "all" else [a.strip() for a in args.agent.split(",")]
@@ -115,7 +116,7 @@ def parse_args(argv):
 
 
 def options(args) -> dict:
-    """The memory and residual flags of ``args`` as :func:`elbow_jax.tasks.env_options_from_flags` keywords."""
+    """The memory and residual flags of ``args`` as :func:`elbow_jax.env.tasks.env_options_from_flags` keywords."""
     return {"integral": args.integral, "residual": args.residual, "residual_scale": args.residual_scale}
 
 
@@ -125,7 +126,7 @@ def train_one(agent, args, obs: str, task: str, patients: str, seed: int):
 
     import jax
 
-    from elbow_jax import tasks
+    from elbow_jax.env import tasks
     from elbow_jax.agents.common import rollout_env
 
     env_kw, changes = tasks.env_options_from_flags(task=task, patients=patients, obs=obs, **options(args))
@@ -155,7 +156,9 @@ def train_one(agent, args, obs: str, task: str, patients: str, seed: int):
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    from elbow_jax import agents, rehab, tasks
+    from elbow_jax import agents
+    from elbow_jax.evaluation import rehab
+    from elbow_jax.env import tasks
 
     population = tasks.env_options_from_flags(patients=args.patients)[1]["population"]
     t_start = time.perf_counter()
@@ -223,7 +226,8 @@ def evaluate_one(agent, args, obs: str, seed: int, label: str, population):
     """``(run, rows)``: train ``agent`` (and its specialist) with ``seed``, then the suite on its policy."""
     import jax
 
-    from elbow_jax import evaluate, rehab
+    from elbow_jax.env import evaluate
+    from elbow_jax.evaluation import rehab
 
     spec_mste = spec_s = paper = None
     if not args.no_specialist:

@@ -16,7 +16,7 @@ learning rate for every network (ours: ``lr_critic``), no exploration-noise
 decay (ours: its episode-mean value), α starting at 1 (ours: ``init_alpha``).
 Its in-training evaluation (128 episodes every ``eval_freq`` steps) is turned off;
 the greedy policy (TD3: the actor; SAC: tanh of the mean) is scored afterwards by
-``elbow_jax.evaluate`` exactly as ours.
+``elbow_jax.env.evaluate`` exactly as ours.
 
     python benchmarks/rejax_peers.py --algo sac --seeds 5 [--episodes 300 --steps 300]
 """
@@ -96,10 +96,10 @@ def make_algo(name: str, episodes: int, steps: int):
 
 
 def greedy_policy(name: str, algo, ts):
-    """The deterministic policy of a trained rejax state as an ``elbow_jax.evaluate.Policy``."""
+    """The deterministic policy of a trained rejax state as an ``elbow_jax.env.evaluate.Policy``."""
     import jax.numpy as jnp
 
-    from elbow_jax import evaluate
+    from elbow_jax.env import evaluate
 
     if name == "td3":
         fn = lambda obs: algo.actor.apply(ts.actor_ts.params, obs)
@@ -111,13 +111,13 @@ def greedy_policy(name: str, algo, ts):
 
 
 def worker(name: str, seeds: int, episodes: int, steps: int) -> dict:
-    from elbow_jax._cpu import configure_cpu
+    from elbow_jax.cli.cpu import configure_cpu
 
     configure_cpu(single_run=True)
     import jax
 
     jax.config.update("jax_enable_compilation_cache", False)
-    from elbow_jax import evaluate
+    from elbow_jax.env import evaluate
 
     algo, cfg, hp = make_algo(name, episodes, steps)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)

@@ -1,4 +1,4 @@
-"""Stable-Baselines3's TD3 and SAC on ``elbow_jax.gym.ElbowGymEnv(continuous=True)``: peers of ``learners.py``.
+"""Stable-Baselines3's TD3 and SAC on ``elbow_jax.env.gym.ElbowGymEnv(continuous=True)``: peers of ``learners.py``.
 
 One seed per process. Same settings as ours (``elbow_jax.agents.td3`` / ``sac``
 defaults): env steps, ``train_freq=1`` and ``gradient_steps`` = updates per
@@ -11,7 +11,7 @@ SAC: ``ent_coef="auto_<init_alpha>"``, the target entropy. SB3 has one learning
 rate for all networks: ours are equal by default (checked). SB3 bootstraps
 through the truncation (it keeps ``terminal_observation``), as ours do.
 
-The greedy policy (``predict(deterministic=True)``) is scored by ``elbow_jax.evaluate.metrics``
+The greedy policy (``predict(deterministic=True)``) is scored by ``elbow_jax.env.evaluate.metrics``
 on the gym env's trajectory from rest, the same metrics as ours.
 
     python benchmarks/sb3_continuous.py --algo sac --seed 0 [--episodes 300 --steps 300]
@@ -29,10 +29,10 @@ from _common import OneLineParser, emit_json, machine_info  # noqa: E402
 
 
 def gym_metrics(predict, env) -> dict:
-    """``elbow_jax.evaluate.metrics`` of one greedy episode of ``predict(obs) -> action`` from ``env.reset``."""
+    """``elbow_jax.env.evaluate.metrics`` of one greedy episode of ``predict(obs) -> action`` from ``env.reset``."""
     import numpy as np
 
-    from elbow_jax import evaluate
+    from elbow_jax.env import evaluate
 
     obs, _ = env.reset(seed=0)
     obs_list, torques, rewards, done = [obs], [], [], False
@@ -57,7 +57,7 @@ def train(algo_name: str, seed: int, episodes: int, steps: int) -> dict:
     from stable_baselines3.common.noise import NormalActionNoise
 
     from elbow_jax import agents
-    from elbow_jax.gym import ElbowGymEnv
+    from elbow_jax.env.gym import ElbowGymEnv
 
     learner = agents.get(algo_name)
     cfg = learner.config(n_episodes=episodes, steps_per_episode=steps)

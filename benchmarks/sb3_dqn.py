@@ -1,4 +1,4 @@
-"""Stable-Baselines3 DQN on :class:`elbow_jax.gym.ElbowGymEnv` with our DQN's settings.
+"""Stable-Baselines3 DQN on :class:`elbow_jax.env.gym.ElbowGymEnv` with our DQN's settings.
 
 Shared with ``elbow_jax.agents.dqn`` (from :func:`_common.peer_settings`): net_arch
 [64, 64] ReLU, Adam lr 1e-3, buffer 10,000, batch 64, γ 0.99, one gradient step
@@ -44,7 +44,7 @@ def train(seed: int, settings: PeerSettings, n_threads: int = 1) -> dict:
     import torch
     from stable_baselines3 import DQN
 
-    from elbow_jax.gym import ElbowGymEnv
+    from elbow_jax.env.gym import ElbowGymEnv
 
     torch.set_num_threads(n_threads)
     env = ElbowGymEnv(gym_env_params(settings))

@@ -4,9 +4,9 @@ One command measures, each part in its own process (each with its own XLA
 threading and host-device settings, set before jax is imported):
 
 1. one paper-config run (300 episodes x 300 steps): ``jax.jit(train)``, one
-   device, ``elbow_jax._cpu.configure_cpu(single_run=True)`` (what ``train.py`` uses);
+   device, ``elbow_jax.cli.cpu.configure_cpu(single_run=True)`` (what ``train.py`` uses);
 2. the README sweep, ``--alpha 1,10 --n-actions 11,21 --seeds 4`` (16 runs,
-   paper episode settings), as one call of :func:`elbow_jax.sweep.run_sweep`
+   paper episode settings), as one call of :func:`elbow_jax.cli.sweep.run_sweep`
    with the command line's default devices (one host device per usable core);
    also with ``PJRT_NPROC=1`` (one-thread XLA pools);
 3. the same 16 runs one after another with one compiled ``train`` (measured for
@@ -87,7 +87,7 @@ def _config(args, n_envs: int = 1):
 def worker_single(args) -> dict:
     """Compile ``train`` once and run the first ``args.runs`` runs of the README grid (or the paper config)."""
     try:
-        from elbow_jax._cpu import configure_cpu
+        from elbow_jax.cli.cpu import configure_cpu
 
         configure_cpu(single_run=True)
     except ImportError:
@@ -95,7 +95,8 @@ def worker_single(args) -> dict:
     import jax
 
     jax.config.update("jax_enable_compilation_cache", False)  # compile times must be real
-    from elbow_jax import evaluate, sweep
+    from elbow_jax.env import evaluate
+    from elbow_jax.cli import sweep
     from elbow_jax.agents.dqn import greedy_policy, make_hparams, make_train
 
     grid = json.loads(args.grid)
@@ -127,7 +128,7 @@ def worker_sweep(args) -> dict:
     jax.config.update("jax_enable_compilation_cache", False)
     import numpy as np
 
-    from elbow_jax import sweep
+    from elbow_jax.cli import sweep
 
     kw = {} if args.eps_decay is None else {"eps_decay": [args.eps_decay]}
     if args.learner == "dqn":
@@ -140,18 +141,18 @@ def worker_sweep(args) -> dict:
     rss_import = _rss_mb()
     plan_log = []
     if args.budget_mb is not None:  # a smaller memory budget than half the free RAM: memory-bounded batches
-        import elbow_jax.sweep.local as local
+        import elbow_jax.cli.sweep.local as local
 
         local.memory_budget = lambda devices: (int(args.budget_mb * 2**20), f"--budget-mb {args.budget_mb:g}")
     backend = None
     if args.processes:
-        from elbow_jax.sweep.processes import ProcessBackend
+        from elbow_jax.cli.sweep.processes import ProcessBackend
 
         backend = ProcessBackend()
     if args.ray:
         import ray
 
-        from elbow_jax.sweep.ray_backend import RayBackend
+        from elbow_jax.cli.sweep.ray_backend import RayBackend
 
         t0 = time.perf_counter()
         ray.init(num_cpus=len(os.sched_getaffinity(0)), include_dashboard=False, log_to_driver=False)
@@ -442,7 +443,7 @@ def _scaling(args, res, steps, learning_starts, episodes) -> None:
         res["scale"].append(_run_worker(["--worker", "sweep", "--grid", "{}", "--seeds", str(n), *size],
                                         _sweep_env()))
     from elbow_jax.agents.dqn import DQNConfig
-    from elbow_jax.sweep.plan import memory_per_run
+    from elbow_jax.cli.sweep.plan import memory_per_run
 
     per_run = memory_per_run(DQNConfig(n_episodes=eps, steps_per_episode=steps, **(
         {} if learning_starts is None else {"learning_starts": learning_starts})))["total"]

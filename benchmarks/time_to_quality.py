@@ -19,7 +19,7 @@ Env steps count every transition of every env, the stagger warm-up of PPO
 and PQN included (``n_envs · H / 2`` steps at rest, not learned from).
 
 Peers in the same run, at the same env steps as our PPO / PQN:
-Stable-Baselines3's PPO on ``elbow_jax.gym`` (``DummyVecEnv`` of ``n_envs``
+Stable-Baselines3's PPO on ``elbow_jax.env.gym`` (``DummyVecEnv`` of ``n_envs``
 envs, our PPO's settings, 1 torch thread; ``--sb3-seeds``, default 2, it is
 slow), and rejax's PPO and PQN through the gymnax-1.x adapter
 (``ttq_rejax.py``), our settings, its greedy MSTE measured in its own scan.
@@ -75,7 +75,7 @@ KEYS = {"dqn": "dqn", "ddpg": "ddpg", "td3": "td3", "sac": "sac", "ppo": "ppo", 
 # ----------------------------------------------------------------------------------------------- workers
 
 def _configure():
-    from elbow_jax._cpu import configure_cpu
+    from elbow_jax.cli.cpu import configure_cpu
 
     configure_cpu(single_run=True)
 
@@ -159,7 +159,9 @@ def ours_worker(label: str, seeds: int, quick: bool) -> dict:
 
 def yardstick_worker(quick: bool) -> dict:
     _configure()
-    from elbow_jax import compare, evaluate, trajopt
+    from elbow_jax.evaluation import compare
+    from elbow_jax.env import evaluate
+    from elbow_jax.controllers import trajopt
     from elbow_jax import controllers as ctl
     from elbow_jax.env import EnvParams
 
@@ -218,7 +220,7 @@ def sb3_worker(seed: int, quick: bool) -> dict:
 
     from _common import greedy_mste_gym
     from elbow_jax.env import EnvParams
-    from elbow_jax.gym import ElbowGymEnv
+    from elbow_jax.env.gym import ElbowGymEnv
 
     s = _peer_settings(quick)["ppo"]
     venv = DummyVecEnv([lambda: ElbowGymEnv(EnvParams()) for _ in range(s["n_envs"])])
@@ -472,7 +474,7 @@ def write_outputs(res, out: Path, figure: Path = FIGURE) -> None:
     write_text_atomic(out, report + "\n")
     write_text_atomic(out.with_suffix(".json"), json.dumps(res, indent=1) + "\n")
     try:
-        from elbow_jax.plots.time_to_quality import plot_time_to_quality
+        from elbow_jax.evaluation.plots.time_to_quality import plot_time_to_quality
 
         plot_time_to_quality(res, figure)
         log(f"wrote {figure}")

@@ -1,6 +1,6 @@
 """A plain PyTorch DQN in the paper's style: the hand-written peer of ``elbow_jax.agents.dqn``.
 
-A Python loop over episodes and steps on :class:`elbow_jax.gym.ElbowGymEnv`, a
+A Python loop over episodes and steps on :class:`elbow_jax.env.gym.ElbowGymEnv`, a
 NumPy circular replay buffer, the same network (3 -> 64 -> 64 -> n_actions,
 ReLU), Adam, MSE loss, one gradient step per env step once ``learning_starts``
 transitions are stored, a hard target copy every ``target_update_period`` env
@@ -62,7 +62,7 @@ def train(seed: int, settings: PeerSettings, n_threads: int = 1) -> dict:
     import torch
     import torch.nn.functional as F
 
-    from elbow_jax.gym import ElbowGymEnv
+    from elbow_jax.env.gym import ElbowGymEnv
 
     torch.set_num_threads(n_threads)
     torch.manual_seed(seed)

@@ -5,7 +5,7 @@ threading settings, set before jax or torch is imported):
 
 1. the paper config (300 episodes x 300 steps, 1 env) with ``elbow_jax.agents.dqn``:
    ``jax.jit(train).lower(...).compile()`` timed apart from the run, under
-   ``elbow_jax._cpu.configure_cpu(single_run=True)`` (what ``train.py`` uses);
+   ``elbow_jax.cli.cpu.configure_cpu(single_run=True)`` (what ``train.py`` uses);
 2. the plain PyTorch DQN (``torch_dqn.py``) and SB3's DQN (``sb3_dqn.py``) on
    the gymnasium wrapper with the same settings;
 3. the threading study: the paper config under XLA's default threading and
@@ -72,7 +72,7 @@ THREAD_VARIANTS = [
 def _apply_cpu_mode(mode: str) -> None:
     """Threading setup of a worker; must run before jax is imported."""
     if mode == "configure":
-        from elbow_jax._cpu import configure_cpu
+        from elbow_jax.cli.cpu import configure_cpu
 
         configure_cpu(single_run=True)
     elif mode == "pin":
@@ -85,7 +85,7 @@ def jax_worker(args) -> dict:
     import jax
 
     jax.config.update("jax_enable_compilation_cache", False)  # compile times must be real
-    from elbow_jax import evaluate
+    from elbow_jax.env import evaluate
     from elbow_jax.agents.dqn import DQNConfig, greedy_policy, make_hparams, make_train
 
     cfg = DQNConfig(n_envs=args.n_envs, n_episodes=args.episodes, steps_per_episode=args.steps)

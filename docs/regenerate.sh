@@ -8,12 +8,12 @@ PY=${PYTHON:-python}
 out=runs/docs
 rm -rf "$out" && mkdir -p "$out"
 $PY train.py --seed 0 --out "$out/train" --no-compare
-$PY -m elbow_jax.compare --run "$out/train" --out "$out/compare"
+$PY -m elbow_jax.cli.compare --run "$out/train" --out "$out/compare"
 $PY train.py --agent sac --seed 0 --out "$out/sac" --no-compare
-$PY -m elbow_jax.compare --run "$out/sac" --out "$out/compare_sac" --patients 200
+$PY -m elbow_jax.cli.compare --run "$out/sac" --out "$out/compare_sac" --patients 200
 $PY train.py --agent apg --task mixed --patients 0.3 --obs rates --integral 0.02:0.05 --alpha 10 --alpha-abs 10 \
     --episodes 3000 --seed 0 --out "$out/rehab_apg" --no-compare
-$PY -m elbow_jax.compare --run "$out/rehab_apg" --suite rehab --patients 1000 --which final --out "$out/rehab"
+$PY -m elbow_jax.cli.compare --run "$out/rehab_apg" --suite rehab --patients 1000 --which final --out "$out/rehab"
 cp "$out/train/learning_curve.png" docs/train_learning_curve.png
 cp "$out/train/angle_tracking.png" docs/train_tracking.png
 cp "$out/train/torque_signal.png" docs/train_torque.png

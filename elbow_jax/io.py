@@ -9,8 +9,8 @@ A run folder written by ``train.py`` holds:
 - ``checkpoint.msgpack``: the ``TrainState``, the number of episodes done and the history so far
   (flax msgpack), rewritten after every chunk of episodes;
 - ``params.msgpack`` and ``params_best.msgpack``: the final and the best-evaluated policy
-  parameters (the learner's ``params_to_save`` pytree, flax msgpack); :func:`load_run` and
-  :func:`load_policy` read them through the registry (``which="best"`` by default);
+  parameters (the learner's ``params_to_save`` pytree, flax msgpack); :func:`elbow_jax.agents.runs.load_run`
+  and :func:`~elbow_jax.agents.runs.load_policy` read them through the registry (``which="best"`` by default);
 - ``history.csv`` (one row per episode), ``metrics.json`` (strict JSON: ``null`` where a metric is
   undefined, such as the settling time of an episode that never settles) and the figures.
 
@@ -32,7 +32,6 @@ import os
 import tempfile
 from importlib import metadata
 from pathlib import Path
-from typing import NamedTuple
 
 import numpy as np
 
@@ -135,20 +134,7 @@ def config_to_dict(config) -> dict:
     return {f.name: to_jsonable(getattr(config, f.name)) for f in dataclasses.fields(config)}
 
 
-def config_from_dict(d: dict, learner: str = "dqn"):
-    """The ``Config`` of ``learner`` from :func:`config_to_dict` fields (tuples restored, unknown keys dropped)."""
-    from elbow_jax import agents
-
-    cls = agents.get(learner).Config
-    tupled = lambda v: tuple(tupled(x) for x in v) if isinstance(v, list) else v
-    return cls(**{f.name: tupled(d[f.name]) for f in dataclasses.fields(cls) if f.name in d})
-
-
 dqn_config_to_dict = config_to_dict  # the names before the learner registry
-
-
-def dqn_config_from_dict(d: dict):
-    return config_from_dict(d, "dqn")
 
 
 def learner_of(record: dict) -> str:
@@ -215,26 +201,6 @@ def read_config(run_dir) -> dict:
     return record
 
 
-def config_objects(record: dict):
-    """``(Config, HParams)`` of the record's learner, rebuilt from a ``config.json`` record."""
-    from elbow_jax import agents
-
-    learner = learner_of(record)
-    try:
-        agent = agents.get(learner)
-    except ValueError as exc:
-        raise ValueError(f"the run's learner: {exc}") from None
-    try:
-        config = config_from_dict(_learner_config(record), learner).validate()
-        hparams = unflatten_dataclass(_upgrade_hparams(record["hparams"]))
-    except (KeyError, TypeError, ImportError, AttributeError) as exc:
-        raise ValueError(f"cannot rebuild the run's config: {exc}") from None
-    if not isinstance(hparams, agent.HParams):
-        raise ValueError(f"hparams of the run are a {type(hparams).__name__}, not {learner}'s HParams")
-    hparams.env.validate()
-    return config, hparams
-
-
 def _upgrade_hparams(flat: dict) -> dict:
     """Class paths of folders written before the registry (``elbow_jax.dqn`` moved to ``elbow_jax.agents.dqn``)."""
     return {k: (v.replace("elbow_jax.dqn.", "elbow_jax.agents.dqn.") if k.endswith(_TYPE) and isinstance(v, str)
@@ -255,52 +221,6 @@ def load_params(path):
     from flax import serialization
 
     return serialization.msgpack_restore(Path(path).read_bytes())
-
-
-class Run(NamedTuple):
-    """A loaded run folder: ``agent`` (registry entry), ``config``, ``hparams``, policy ``params`` (pytree),
-    ``which`` params were loaded (``"best"`` or ``"final"``), the ``record`` (config.json) and its ``fingerprint``."""
-
-    agent: object
-    config: object
-    hparams: object
-    params: object
-    which: str
-    record: dict
-    fingerprint: str
-
-
-def load_run(run_dir, which: str = "best") -> Run:
-    """The run folder's learner, config and saved policy parameters, through the registry.
-
-    ``which="best"`` reads ``params_best.msgpack``; a folder written before best
-    tracking has none and gives its final parameters (``Run.which == "final"``).
-    ``ValueError`` (one line) if the folder is missing, foreign or unfinished.
-    """
-    from elbow_jax import agents
-
-    if which not in ("best", "final"):
-        raise ValueError(f"which must be 'best' or 'final', got {which!r}")
-    run_dir = Path(run_dir)
-    record = read_config(run_dir)
-    config, hparams = config_objects(record)
-    path, loaded = run_dir / (BEST_PARAMS_FILE if which == "best" else PARAMS_FILE), which
-    if which == "best" and not path.is_file() and (run_dir / PARAMS_FILE).is_file() and "learner" not in record:
-        path, loaded = run_dir / PARAMS_FILE, "final"
-    if not path.is_file():
-        raise ValueError(f"run folder {str(run_dir)!r} has no {path.name} (unfinished run? resume it)")
-    try:
-        params = load_params(path)
-    except Exception as exc:  # msgpack raises several types on corrupt input
-        raise ValueError(f"{str(path)!r} is unreadable: {exc}") from None
-    return Run(agents.get(learner_of(record)), config, hparams, params, loaded, record,
-               record.get("fingerprint") or fingerprint(record))
-
-
-def load_policy(run_dir, which: str = "best"):
-    """``(policy, env_params)``: the greedy (jittable) policy of a run folder and the MDP it was trained on."""
-    run = load_run(run_dir, which)
-    return run.agent.policy_from_saved(run.params, run.config), run.hparams.env
 
 
 def save_checkpoint(path, state, episodes_done: int, history: dict, fingerprint_: str,
@@ -392,8 +312,8 @@ def read_history_csv(path) -> dict:
 __all__ = [
     "RUN_FORMAT", "CONFIG_FILE", "METRICS_FILE", "HISTORY_FILE", "PARAMS_FILE", "CHECKPOINT_FILE",
     "write_bytes_atomic", "write_text_atomic", "write_json_atomic", "to_jsonable", "flatten_dataclass",
-    "unflatten_dataclass", "config_to_dict", "config_from_dict", "dqn_config_to_dict", "dqn_config_from_dict",
-    "learner_of", "fingerprint", "package_versions", "BEST_PARAMS_FILE", "Run", "load_run", "load_policy",
-    "config_record", "read_config", "config_objects", "save_params", "load_params", "save_checkpoint",
+    "unflatten_dataclass", "config_to_dict", "dqn_config_to_dict",
+    "learner_of", "fingerprint", "package_versions", "BEST_PARAMS_FILE",
+    "config_record", "read_config", "save_params", "load_params", "save_checkpoint",
     "checkpoint_header", "load_checkpoint", "write_history_csv", "read_history_csv",
 ]

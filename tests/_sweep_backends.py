@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from elbow_jax import sweep
+from elbow_jax.cli import sweep
 from elbow_jax.agents.dqn import DQNConfig
 
 CFG = DQNConfig(hidden=(16, 16), buffer_size=256, batch_size=16, n_episodes=4, steps_per_episode=40,

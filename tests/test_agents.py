@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import agents, evaluate
+from elbow_jax import agents
+from elbow_jax.env import evaluate
 from elbow_jax.agents import evaluation, replay, schedules
 from elbow_jax.env import ElbowEnv, EnvParams
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import anthropometry
+from elbow_jax.dynamics import anthropometry
 from elbow_jax.dynamics import ElbowParams
 
 

@@ -11,7 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import agents, deploy, evaluate, io, tasks
+from elbow_jax.agents import runs
+from elbow_jax.cli import task_flags
+from elbow_jax import agents, deploy, io
+from elbow_jax.env import evaluate
+from elbow_jax.env import tasks
 from elbow_jax.agents import apg, networks
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -39,7 +43,7 @@ def test_config_and_hparams_validation_name_the_field():
 def test_window_gradient_matches_central_differences_through_tasks_patients_and_integral(x64):
     """d cost / d params along a random direction, by reverse mode through 12 env steps (drawn movements,
     drawn patients, the rates and integral observations) against central differences, in float64."""
-    options, changes = tasks.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="0.05")
+    options, changes = task_flags.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="0.05")
     cfg = apg.APGConfig(hidden=(8,), env_options=tuple(sorted(options.items())))
     env = apg.make_env(cfg)
     net = apg.make_actor(cfg)
@@ -178,9 +182,9 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
     ma, mb = (json.loads((d / io.METRICS_FILE).read_text()) for d in (full, stopped))
     assert ma["mste"] == mb["mste"] and ma["episode_return"] == mb["episode_return"]
     assert json.loads((full / io.CONFIG_FILE).read_text())["learner"] == "apg"
-    run = io.load_run(full)
+    run = runs.load_run(full)
     assert run.agent.name == "apg" and run.config.env_options
-    from elbow_jax import train as train_cli  # bad input is refused before jax is needed: in process
+    from elbow_jax.cli import train as train_cli# bad input is refused before jax is needed: in process
 
     assert train_cli.main([*tiny[:-2], "--alpha-abs", "-1", "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
@@ -190,11 +194,12 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
 
 def test_a_population_run_ends_with_the_held_out_suite(tmp_path, monkeypatch, capsys):
     """What train.py prints after a run over movements or patients: the suite on the run's own population."""
-    from elbow_jax import rehab, training
+    from elbow_jax.evaluation import rehab
+    from elbow_jax.cli import training
 
     real = rehab.suite
     monkeypatch.setattr(rehab, "suite", lambda *a, **k: real(*a, **k, families=("steps", "paper"), builtins=("pid",)))
-    options, changes = tasks.env_options_from_flags(task="mixed", patients="0.2", obs="rates")
+    options, changes = task_flags.env_options_from_flags(task="mixed", patients="0.2", obs="rates")
     cfg = apg.APGConfig(hidden=(8,), env_options=tuple(sorted(options.items())))
     hp = apg.make_hparams(cfg, **changes)
     policy = apg.policy_from_saved(networks.init_flat(apg.make_actor(cfg), jax.random.PRNGKey(0), 6), cfg)

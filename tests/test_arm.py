@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from scipy.integrate import solve_ivp
 
-from elbow_jax import anthropometry, arm, dynamics
+from elbow_jax import arm, dynamics
+from elbow_jax.dynamics import anthropometry
 from elbow_jax.arm import ArmParams
 
 P = ArmParams()
@@ -113,7 +114,7 @@ def _hold_shoulder_derivative(x, tau2, p):
 def test_fixed_shoulder_reduces_to_the_1dof_elbow(x64, q1):
     """Elbow row with q̇1 = q̈1 = 0 is the 1-DOF model in the absolute forearm angle q1 + q2,
     with I = I2 + m2 lc2² (about the elbow), b = b2, m = m2, l = lc2."""
-    p = anthropometry.arm_subject(80.0, 1.8)
+    p = arm.arm_subject(80.0, 1.8)
     elbow = dynamics.ElbowParams(inertia=p.I2 + p.m2 * p.lc2**2, damping=p.b2, mass=p.m2,
                                  length=p.lc2, gravity=p.gravity)
     rng = np.random.default_rng(3)
@@ -191,11 +192,11 @@ def test_jit_and_vmap_agree_with_plain_calls():
     np.testing.assert_allclose(jax.jit(jax.vmap(arm.step, (0, 0, None)))(x, tau, P), plain, rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(arm.step(x, tau, P), plain, rtol=1e-6, atol=1e-6)
     # a batch of subjects through vmap over params
-    subjects = anthropometry.arm_subject(jnp.array([55.0, 90.0]), jnp.array([1.55, 1.9]))
+    subjects = arm.arm_subject(jnp.array([55.0, 90.0]), jnp.array([1.55, 1.9]))
     subjects = jax.tree.map(lambda v: jnp.broadcast_to(v, (2,)), subjects)
     out = jax.vmap(arm.step, (None, None, 0))(x[0], tau[0], subjects)
     for i, (m, h) in enumerate(((55.0, 1.55), (90.0, 1.9))):
-        np.testing.assert_allclose(out[i], arm.step(x[0], tau[0], anthropometry.arm_subject(m, h)), rtol=1e-5)
+        np.testing.assert_allclose(out[i], arm.step(x[0], tau[0], arm.arm_subject(m, h)), rtol=1e-5)
 
 
 def test_float32_tracks_float64():

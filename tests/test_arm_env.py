@@ -5,8 +5,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import arm, arm_env
-from elbow_jax.arm_env import ArmEnv, ArmEnvParams
+from elbow_jax import arm
+from elbow_jax.arm import env as arm_env
+from elbow_jax.arm.env import ArmEnv, ArmEnvParams
 
 ENV = ArmEnv()
 P = ENV.default_params
@@ -159,8 +160,8 @@ def test_bad_params_raise_naming_the_field(field, value):
 
 
 def test_controllers_reach_and_trajopt_is_the_oracle(tmp_path):
-    from elbow_jax.controllers import arm as ctrl
-    from elbow_jax.plots import arm as arm_plots
+    from elbow_jax.arm import baselines as ctrl
+    from elbow_jax.evaluation.plots import arm as arm_plots
 
     p = P.replace(max_steps_in_episode=80)
     key = jax.random.PRNGKey(0)

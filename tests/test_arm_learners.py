@@ -2,7 +2,7 @@
 
 For each learner a tiny jitted run (2 episodes x 30 steps, small nets) must give a finite history, and its
 ``policy(state, config)`` must act with (2,) torques inside the arm's bounds through
-``controllers.arm.arm_rollout``, and replay, step for step, the greedy evaluation episode the learner scored
+``arm.baselines.arm_rollout``, and replay, step for step, the greedy evaluation episode the learner scored
 inside its own scan (``best.eval_return``). One learner must also learn a short joint-space reach: its greedy
 policy's discounted cost on held-out episodes must be below half the zero-torque policy's.
 """
@@ -14,8 +14,8 @@ import pytest
 
 from elbow_jax import agents
 from elbow_jax.agents import evaluation
-from elbow_jax.arm_env import ArmEnv
-from elbow_jax.controllers import arm as arm_ctl
+from elbow_jax.arm.env import ArmEnv
+from elbow_jax.arm import baselines as arm_ctl
 
 N_EPISODES, STEPS = 2, 30
 N_PRODUCT = ArmEnv().num_actions  # the discrete learners' outputs: the env's product action set (5 x 5)

@@ -14,11 +14,13 @@ import pytest
 
 mujoco = pytest.importorskip("mujoco")
 
-from elbow_jax import anthropometry, arm, arm_mjcf  # noqa: E402
+from elbow_jax import arm
+from elbow_jax.dynamics import anthropometry
+from elbow_jax.arm import mjcf as arm_mjcf  # noqa: E402
 
 PARAMS = [
     arm.ArmParams(k1=1.0, k2=0.5, q1_rest=0.2, q2_rest=0.3),
-    anthropometry.arm_subject(95.0, 1.9),
+    arm.arm_subject(95.0, 1.9),
 ]
 
 

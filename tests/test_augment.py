@@ -1,4 +1,4 @@
-"""The ∫e dt observation and residual learning (elbow_jax.augment): semantics, suite equality, flags, export."""
+"""The ∫e dt observation and residual learning (elbow_jax.env.augment): semantics, suite equality, flags, export."""
 
 import subprocess
 import sys
@@ -9,7 +9,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import evaluate, export, rehab, tasks
+from elbow_jax.cli import export as export_cli
+from elbow_jax.cli import suite as suite_cli
+from elbow_jax.cli import task_flags
+from elbow_jax.controllers.residual import BASES
+from elbow_jax.env import evaluate
+from elbow_jax.deploy import export
+from elbow_jax.evaluation import rehab
+from elbow_jax.env import tasks
 from elbow_jax.env import ElbowEnv, EnvParams
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -51,7 +58,7 @@ def test_integral_band_freezes_the_integral_while_the_arm_is_far():
 
 @pytest.mark.parametrize("base, row", [("pid", "pid"), ("ct", "computed_torque")])
 def test_zero_residual_is_exactly_the_suites_classical_row(base, row):
-    env = ElbowEnv(11, continuous=True, obs="rates", integral_max_rad_s=0.1, residual=base)
+    env = ElbowEnv(11, continuous=True, obs="rates", integral_max_rad_s=0.1, residual=base, residual_base=BASES[base])
     zero = evaluate.stateless(lambda obs, state, params: jnp.zeros(()))
     details = {}
     rehab.suite({"zero": rehab.fixed(zero)}, 4, env=env, builtins=(row,), n_oracle=0, keep=4,
@@ -66,9 +73,9 @@ def test_zero_residual_is_exactly_the_suites_classical_row(base, row):
 
 def test_residual_action_ranges_add_to_the_base_and_clip_at_the_motor_limit():
     params = EnvParams()
-    discrete = ElbowEnv(11, residual="pid", residual_scale=0.2)
+    discrete = ElbowEnv(11, residual="pid", residual_base=BASES["pid"], residual_scale=0.2)
     assert float(discrete.action_to_torque(jnp.asarray(10), params)) == pytest.approx(1.0)
-    cont = ElbowEnv(11, continuous=True, residual="ct", residual_scale=0.5)
+    cont = ElbowEnv(11, continuous=True, residual="ct", residual_base=BASES["ct"], residual_scale=0.5)
     low, high = cont.torque_bounds(params)
     assert float(high[0]) == pytest.approx(2.5) and float(low[0]) == pytest.approx(-2.5)
     _, state = cont.reset(jax.random.key(0), params)
@@ -80,7 +87,7 @@ def test_residual_action_ranges_add_to_the_base_and_clip_at_the_motor_limit():
 
 
 def test_residual_trains_under_jit_with_traced_params():
-    env = ElbowEnv(11, residual="pid", integral_max_rad_s=0.1)
+    env = ElbowEnv(11, residual="pid", residual_base=BASES["pid"], integral_max_rad_s=0.1)
     params = EnvParams()
     _, state = env.reset(jax.random.key(0), params)
     step = jax.jit(lambda s, p: env.step(jax.random.key(1), s, jnp.asarray(5), p)[1])
@@ -89,11 +96,11 @@ def test_residual_trains_under_jit_with_traced_params():
 
 
 def test_flags_give_the_env_options_and_bad_values_name_their_flag():
-    env_kw, _ = tasks.env_options_from_flags(obs="preview", integral="0.1", residual="pid", residual_scale="0.5")
+    env_kw, _ = task_flags.env_options_from_flags(obs="preview", integral="0.1", residual="pid", residual_scale="0.5")
     assert env_kw == {"obs": "preview", "integral_max_rad_s": 0.1, "residual": "pid", "residual_scale": 0.5}
     assert ElbowEnv(**env_kw).obs_shape == (3 + 5 + 1,)
-    assert tasks.env_options_from_flags(integral="0", residual="none") == ({}, {})
-    assert tasks.env_options_from_flags(integral="0.02:0.05")[0] == {"integral_max_rad_s": 0.02,
+    assert task_flags.env_options_from_flags(integral="0", residual="none") == ({}, {})
+    assert task_flags.env_options_from_flags(integral="0.02:0.05")[0] == {"integral_max_rad_s": 0.02,
                                                                       "integral_band_rad": 0.05}
     for bad, flag in [(dict(integral="-1"), "--integral"), (dict(integral="x"), "--integral"),
                       (dict(integral="0:0.1"), "--integral"), (dict(integral="0.1:-1"), "--integral"),
@@ -101,7 +108,7 @@ def test_flags_give_the_env_options_and_bad_values_name_their_flag():
                                                              "--residual-scale"),
                       (dict(residual_scale="0.5"), "--residual-scale")]:
         with pytest.raises(ValueError, match=flag):
-            tasks.env_options_from_flags(**bad)
+            task_flags.env_options_from_flags(**bad)
     for kwargs in (dict(integral_max_rad_s=-1.0), dict(integral_band_rad=float("nan")), dict(residual="lqr"),
                    dict(residual="pid", residual_scale=1.5)):
         with pytest.raises(ValueError, match="ElbowEnv"):
@@ -113,7 +120,7 @@ def test_flags_give_the_env_options_and_bad_values_name_their_flag():
                                           (["--residual", "pid", "--residual-scale", "2"], "--residual-scale"),
                                           (["--env", "arm", "--residual", "pid"], "--residual")])
 def test_train_py_bad_values_exit_2_with_one_line(argv, needle, tmp_path, capsys):
-    from elbow_jax import train as train_cli
+    from elbow_jax.cli import train as train_cli
 
     out = tmp_path / "run"
     status = train_cli.main([*argv, "--out", str(out)])
@@ -129,9 +136,15 @@ def test_export_of_a_residual_run_is_refused_with_one_line(tmp_path, capsys):
                            "--residual", "pid", "--integral", "0.1", "--no-plots", "--no-compare", "--out", str(run)],
                           capture_output=True, text=True, cwd=ROOT, timeout=300)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    status = export.main([str(run), "--format", "numpy", "--out", str(tmp_path / "out")])
+    status = export_cli.main([str(run), "--format", "numpy", "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 2 and len(err) == 1 and "residual" in err[0] and "cannot be exported" in err[0]
     assert not (tmp_path / "out").exists()
-    env = rehab._load_run(run)[2]  # the suite rebuilds the run's env, base and integral included
+    env = suite_cli._load_run(run)[2]  # the suite rebuilds the run's env, base and integral included
     assert env.residual == "pid" and env.integral_max_rad_s == 0.1 and env.obs_shape == (4,)
+
+
+def test_a_residual_env_needs_its_base_handed_in():
+    with pytest.raises(ValueError, match="needs residual_base"):
+        ElbowEnv(11, residual="pid")
+    assert ElbowEnv(11, residual="pid", residual_base=BASES["pid"]).residual_base is BASES["pid"]

@@ -8,11 +8,11 @@ import scipy.linalg
 import scipy.optimize
 
 from elbow_jax import controllers as ctl
-from elbow_jax import evaluate
+from elbow_jax.env import evaluate
 from elbow_jax.controllers import optimum
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams, torque_levels
-from elbow_jax.references import Constant, MinimumJerk, Sinusoid
+from elbow_jax.env.references import Constant, MinimumJerk, Sinusoid
 
 
 @pytest.fixture
@@ -94,7 +94,7 @@ def test_optimum_return_is_at_least_every_controllers_on_the_same_mdp():
     """5 torque levels, 61 points per axis: the greedy VI policy beats every quantized controller.
 
     (On 11 levels the margin over quantized LQR is ~5e-4 and needs >= 121 points per axis;
-    the grid study in `python -m elbow_jax.compare --grid-study` shows it.)
+    the grid study in `elbow-jax compare --grid-study` shows it.)
     """
     params = EnvParams(n_actions=5)
     sol = ctl.value_iteration(params, ctl.Grid(61, 61))

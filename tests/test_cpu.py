@@ -7,8 +7,8 @@ import sys
 import jax
 import pytest
 
-from elbow_jax import _cpu
-from elbow_jax._cpu import configure_cpu, usable_cores
+from elbow_jax.cli import cpu as _cpu
+from elbow_jax.cli.cpu import configure_cpu, usable_cores
 
 
 @pytest.fixture
@@ -66,7 +66,7 @@ def test_raises_once_the_backend_exists():
 def test_jax_sees_the_settings_in_a_fresh_process():
     code = (
         "import json, os\n"
-        "from elbow_jax._cpu import configure_cpu, usable_cores\n"
+        "from elbow_jax.cli.cpu import configure_cpu, usable_cores\n"
         "changed = configure_cpu(single_run=False)\n"
         "import jax\n"
         "print(json.dumps({'changed': changed, 'devices': len(jax.devices()), 'cores': usable_cores()}))\n"

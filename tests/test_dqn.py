@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import evaluate
+from elbow_jax.env import evaluate
 from elbow_jax.agents import dqn
 from elbow_jax.env import ElbowEnv, EnvState, action_to_torque, torque_levels
 

@@ -10,7 +10,7 @@ from elbow_jax import dynamics
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import (ElbowEnv, EnvParams, EnvState, action_to_torque, torque_levels,
                            uniform_from_key, valid_action_mask)
-from elbow_jax.references import Constant, MinimumJerk, Sinusoid
+from elbow_jax.env.references import Constant, MinimumJerk, Sinusoid
 
 ENV = ElbowEnv()
 PATIENT = ElbowParams(inertia=0.8, damping=1.5, mass=1.3, length=0.25)
@@ -302,8 +302,8 @@ def test_discrete_mode_unchanged_by_action_to_torque_method():
 
 # --------------------------------------------------------------------------- rehabilitation options
 
-from elbow_jax import realism as realism_mod  # noqa: E402
-from elbow_jax import tasks as tasks_mod  # noqa: E402
+from elbow_jax.env import realism as realism_mod  # noqa: E402
+from elbow_jax.env import tasks as tasks_mod  # noqa: E402
 
 
 def _torques(env, params, commands):

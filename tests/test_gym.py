@@ -13,8 +13,8 @@ gymnasium = pytest.importorskip("gymnasium")
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState  # noqa: E402
-from elbow_jax.gym import ElbowGymEnv, _enable_x64, register  # noqa: E402
-from elbow_jax.references import Constant, Sinusoid  # noqa: E402
+from elbow_jax.env.gym import ElbowGymEnv, _enable_x64, register  # noqa: E402
+from elbow_jax.env.references import Constant, Sinusoid  # noqa: E402
 
 # check_env's warnings that are expected: the observation is unbounded (θ can
 # wind up past ±π under torques above m·g·l), and there is nothing to render.
@@ -144,7 +144,7 @@ def test_spaces_and_bad_input():
 
 
 def test_importing_elbow_jax_does_not_import_gymnasium():
-    code = ("import sys, elbow_jax, elbow_jax.env, elbow_jax.evaluate, elbow_jax.dynamics; "
+    code = ("import sys, elbow_jax, elbow_jax.env, elbow_jax.env.evaluate, elbow_jax.dynamics; "
             "assert 'gymnasium' not in sys.modules, 'gymnasium imported'")
     subprocess.run([sys.executable, "-c", code], check=True)
 

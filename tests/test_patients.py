@@ -1,4 +1,4 @@
-"""elbow_jax.patients: population draws, Winter's patient, passive stiffness, vmap == per-env loop."""
+"""elbow_jax.env.patients: population draws, Winter's patient, passive stiffness, vmap == per-env loop."""
 
 import jax
 import jax.numpy as jnp
@@ -7,10 +7,10 @@ import pytest
 from scipy import stats
 from scipy.integrate import solve_ivp
 
-from elbow_jax import patients
+from elbow_jax.env import patients
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState
-from elbow_jax.patients import Patient, Population
+from elbow_jax.env.patients import Patient, Population
 
 ENV = ElbowEnv()
 N = 3000

@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import agents, deploy, evaluate
+from elbow_jax import agents, deploy
+from elbow_jax.env import evaluate
 from elbow_jax.agents import ppo
 
 # One tiny config for the determinism, vmap and chunking tests (one compile of each function).

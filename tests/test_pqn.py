@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import agents, deploy, evaluate
+from elbow_jax import agents, deploy
+from elbow_jax.env import evaluate
 from elbow_jax.agents import pqn
 
 CFG = pqn.PQNConfig(n_envs=8, rollout_steps=8, n_epochs=2, n_minibatches=2, n_episodes=6, steps_per_episode=20,

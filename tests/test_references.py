@@ -1,11 +1,11 @@
-"""elbow_jax.references: closed forms, finite-difference derivatives, vmap over parameters."""
+"""elbow_jax.env.references: closed forms, finite-difference derivatives, vmap over parameters."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax.references import Constant, MinimumJerk, Sinusoid
+from elbow_jax.env.references import Constant, MinimumJerk, Sinusoid
 
 REFS = [Constant(0.7), Sinusoid(offset=1.0, amplitude=0.6, period=4.0),
         MinimumJerk(start=0.2, goal=1.4, duration=1.5)]
@@ -63,7 +63,7 @@ def test_vmap_over_parameters_and_jit(ref):
 
 
 def test_recorded_interpolates_smoothly_and_loads_csv(x64, tmp_path):
-    from elbow_jax.references import Recorded
+    from elbow_jax.env.references import Recorded
 
     t = np.array([0.0, 0.5, 1.2, 2.0, 3.0])
     a = np.array([0.2, 0.5, 1.3, 1.1, 0.9])

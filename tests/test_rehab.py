@@ -1,4 +1,4 @@
-"""elbow_jax.rehab: the suite's metrics on controllers with known error, outputs, CLI errors."""
+"""elbow_jax.evaluation.rehab: the suite's metrics on controllers with known error, outputs, CLI errors."""
 
 import csv
 
@@ -6,7 +6,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import evaluate, rehab
+from elbow_jax.cli import suite as suite_cli
+from elbow_jax.env import evaluate
+from elbow_jax.evaluation import rehab
 
 
 def test_episode_metrics_on_hand_made_errors():
@@ -71,6 +73,6 @@ def test_families_draw_what_they_say():
     (["--run", "/nonexistent/run"], "does not exist"),
 ])
 def test_cli_bad_input_is_one_line_and_exit_2(argv, needle, capsys, tmp_path):
-    assert rehab.main(argv + ["--out", str(tmp_path)]) == 2
+    assert suite_cli.main(argv + ["--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and needle in err and err.startswith("rehab:")

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from elbow_jax import deploy, evaluate
+from elbow_jax import deploy
+from elbow_jax.env import evaluate
 from elbow_jax.agents import evaluation, sac
 from elbow_jax.agents.networks import as_tree
 from elbow_jax.env import ElbowEnv

@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 from scipy import stats as sps
 
-from elbow_jax import evaluate, stats, sweep
+from elbow_jax.env import evaluate
+from elbow_jax.evaluation import stats
+from elbow_jax.cli import sweep
 from elbow_jax.agents.dqn import DQNConfig, greedy_policy, make_hparams, make_train
 
 REPO = Path(__file__).resolve().parents[1]
@@ -126,7 +128,7 @@ def test_each_run_equals_a_separate_train_call(swept):
 def test_rehabilitation_flags_reach_every_run_and_the_folder(tmp_path, capsys):
     """``--task/--patients/--obs/--integral`` go into Config.env_options and every run's EnvParams; a run equals the
     same run trained on its own, and ``--resume`` refuses them (they come from the folder)."""
-    from elbow_jax import task_flags
+    from elbow_jax.cli import task_flags
 
     out = tmp_path / "rehab"
     flags = ["--task", "mixed", "--patients", "0.3", "--obs", "preview", "--integral", "0.02:0.05"]
@@ -199,7 +201,7 @@ def test_two_cpu_devices_give_the_results_of_one(tmp_path):
     for n in (1, 2):
         env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "JAX_PLATFORMS": "cpu",
                "JAX_COMPILATION_CACHE_DIR": str(tmp_path / f"cache{n}")}
-        cmd = [sys.executable, "-m", "elbow_jax.sweep", "--alpha", "1,10,100", "--n-actions", "4", "--seeds", "1",
+        cmd = [sys.executable, "-m", "elbow_jax.cli.sweep", "--alpha", "1,10,100", "--n-actions", "4", "--seeds", "1",
                *CLI_TINY, "--no-progress", "--out", str(tmp_path / f"d{n}")]
         procs[n] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     outputs = {n: p.communicate(timeout=600) for n, p in procs.items()}

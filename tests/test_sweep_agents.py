@@ -8,7 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from elbow_jax import agents, sweep
+from elbow_jax import agents
+from elbow_jax.cli import sweep
 
 #: Shrinks tried in order; the first one the learner's Config accepts is used (fields it lacks are left out).
 _TINY = ({"hidden": (8, 8), "n_episodes": 2, "steps_per_episode": 20, "buffer_size": 128, "batch_size": 8,

@@ -7,8 +7,8 @@ import json
 
 import pytest
 
-from elbow_jax import sweep
-from elbow_jax.sweep.processes import ProcessBackend
+from elbow_jax.cli import sweep
+from elbow_jax.cli.sweep.processes import ProcessBackend
 from _sweep_backends import SPEC, assert_identical, quiet
 
 

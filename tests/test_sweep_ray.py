@@ -7,8 +7,8 @@ import os
 
 import pytest
 
-from elbow_jax import sweep
-from elbow_jax.sweep import ray_backend
+from elbow_jax.cli import sweep
+from elbow_jax.cli.sweep import ray_backend
 from _sweep_backends import SPEC, assert_identical, quiet
 
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import sysid
+from elbow_jax.controllers import sysid
 from elbow_jax.dynamics import ElbowParams
 
 DT = 0.02

@@ -1,4 +1,4 @@
-"""elbow_jax.tasks: per-episode reference draws (ranges, smoothness, derivatives), mixtures, one compile, flags."""
+"""elbow_jax.env.tasks: per-episode reference draws (ranges, smoothness, derivatives), mixtures, one compile, flags."""
 
 import jax
 import jax.numpy as jnp
@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from elbow_jax import tasks
+from elbow_jax.cli import task_flags
+from elbow_jax.env import tasks
 from elbow_jax.env import ElbowEnv, EnvParams
-from elbow_jax.tasks import FAMILIES, Task
+from elbow_jax.env.tasks import FAMILIES, Task
 
 ENV = ElbowEnv()
 N = 2000
@@ -140,15 +141,15 @@ def test_bad_task_values_raise_naming_the_field(change, field):
 
 
 def test_flags_to_env_options():
-    env_kw, changes = tasks.env_options_from_flags(task="mixed", targets="0.2:2.0", patients="0.3", obs="preview:4",
+    env_kw, changes = task_flags.env_options_from_flags(task="mixed", targets="0.2:2.0", patients="0.3", obs="preview:4",
                                                    delay_steps="2", lag="0.043", noise_theta="0.002")
     assert env_kw == {"obs": "preview", "preview_steps": 4, "delay_steps": 2}
     assert ElbowEnv(**env_kw).obs_shape == (3 + 4 + 2,)
     assert float(changes["task"].range_low_rad) == 0.2 and float(changes["population"].spread) == 0.3
     assert float(changes["realism"].lag_s) == 0.043 and float(changes["realism"].noise_theta_rad) == 0.002
     np.testing.assert_array_equal(changes["task"].weights, [1, 1, 1, 1, 1, 0])
-    assert tasks.env_options_from_flags() == ({}, {})
-    anthro = tasks.env_options_from_flags(patients="anthro:60-90:1.6-1.9")[1]["population"]
+    assert task_flags.env_options_from_flags() == ({}, {})
+    anthro = task_flags.env_options_from_flags(patients="anthro:60-90:1.6-1.9")[1]["population"]
     assert (anthro.anthropometric, anthro.body_mass_low_kg, anthro.height_high_m) == (1.0, 60.0, 1.9)
     for bad, flag in [(dict(task="walk"), "--task"), (dict(patients="x"), "--patients"),
                       (dict(patients="1.5"), "--patients"), (dict(obs="rates:2"), "--obs"),
@@ -156,4 +157,4 @@ def test_flags_to_env_options():
                       (dict(delay_steps="1.5"), "--delay-steps"), (dict(task="recorded"), "--task"),
                       (dict(start="upside"), "--start")]:
         with pytest.raises(ValueError, match=flag):
-            tasks.env_options_from_flags(**bad)
+            task_flags.env_options_from_flags(**bad)

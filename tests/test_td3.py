@@ -9,7 +9,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import deploy, evaluate
+from elbow_jax import deploy
+from elbow_jax.env import evaluate
 from elbow_jax.agents import evaluation, get, td3
 from elbow_jax.agents.networks import as_tree
 from elbow_jax.env import ElbowEnv

@@ -16,9 +16,11 @@ import jax  # imported first: the in-process main() then leaves the CPU settings
 import numpy as np
 import pytest
 
-from elbow_jax import evaluate, io
-from elbow_jax import train as train_cli
-from elbow_jax.plots.training import FIGURES
+from elbow_jax import io
+from elbow_jax.agents import runs
+from elbow_jax.env import evaluate
+from elbow_jax.cli import train as train_cli
+from elbow_jax.evaluation.plots.training import FIGURES
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--episodes", "4", "--steps", "20", "--buffer-size", "64", "--batch-size", "16", "--learning-starts", "16",
@@ -81,7 +83,7 @@ def test_cli_writes_every_file_of_the_run_folder(full_run):
 
 def test_load_policy_rebuilds_the_greedy_policy_of_the_run(full_run):
     out, _ = full_run
-    policy, params = io.load_policy(out)
+    policy, params = runs.load_policy(out)
     assert int(params.n_actions) == 3 and float(params.dt) == 0.05 and params.max_actions == 3
     traj, m = jax.jit(lambda k: evaluate.evaluate(policy, params, k))(jax.random.PRNGKey(3))
     metrics = json.loads((out / io.METRICS_FILE).read_text())
@@ -92,17 +94,17 @@ def test_load_policy_rebuilds_the_greedy_policy_of_the_run(full_run):
 
 def test_load_policy_refuses_missing_foreign_and_unfinished_folders(tmp_path, full_run):
     with pytest.raises(ValueError, match="does not exist"):
-        io.load_policy(tmp_path / "nope")
+        runs.load_policy(tmp_path / "nope")
     with pytest.raises(ValueError, match="not an elbow_jax run folder"):
-        io.load_policy(tmp_path)
+        runs.load_policy(tmp_path)
     (tmp_path / "config.json").write_text('{"hello": 1}')
     with pytest.raises(ValueError, match="not an elbow_jax run config"):
-        io.load_policy(tmp_path)
+        runs.load_policy(tmp_path)
     unfinished = tmp_path / "unfinished"
     unfinished.mkdir()
     (unfinished / io.CONFIG_FILE).write_bytes((full_run[0] / io.CONFIG_FILE).read_bytes())
     with pytest.raises(ValueError, match="no params_best.msgpack"):
-        io.load_policy(unfinished)
+        runs.load_policy(unfinished)
 
 
 # --------------------------------------------------------------------------- resume
@@ -225,7 +227,7 @@ def test_resume_with_a_checkpoint_of_another_run_exits_2(tmp_path, full_run, cap
 
 def test_the_real_command_exits_2_without_a_traceback(tmp_path, cli_env):
     for cmd in ([sys.executable, str(ROOT / "train.py"), "--lr", "abc"],
-                [sys.executable, "-m", "elbow_jax.train", "--n-actions", "1"]):
+                [sys.executable, "-m", "elbow_jax.cli.train", "--n-actions", "1"]):
         proc = subprocess.run([*cmd, "--out", str(tmp_path / "r")], env=cli_env, cwd=tmp_path,
                               capture_output=True, text=True, timeout=120)
         assert proc.returncode == 2 and proc.stdout == ""
@@ -298,9 +300,9 @@ def test_a_run_folder_from_before_the_registry_still_loads(tmp_path, full_run):
                       for k, v in cfg["hparams"].items()}
     (old / io.CONFIG_FILE).write_text(_json.dumps(cfg))
     (old / io.BEST_PARAMS_FILE).unlink()
-    run = io.load_run(old)
+    run = runs.load_run(old)
     assert run.which == "final" and run.agent.name == "dqn"
-    policy, params = io.load_policy(old)
+    policy, params = runs.load_policy(old)
     _, m = jax.jit(lambda k: evaluate.evaluate(policy, params, k))(jax.random.PRNGKey(3))
     final = _json.loads((full_run[0] / io.METRICS_FILE).read_text())["final"]
     np.testing.assert_allclose(float(m["mste"]), final["mste"], rtol=1e-5)
@@ -336,7 +338,7 @@ def test_a_continuous_learner_resumes_to_the_same_run_and_loads(tmp_path, cli_en
     assert proc.returncode == 0, proc.stderr[-2000:]
     _assert_same_result(full, stopped)
     assert json.loads((full / io.CONFIG_FILE).read_text())["learner"] == "sac"
-    policy, params = io.load_policy(full)
+    policy, params = runs.load_policy(full)
     traj, _ = jax.jit(lambda k: evaluate.evaluate(policy, params, k))(jax.random.PRNGKey(0))
     tau = np.asarray(traj["torque"])
     assert np.all(np.abs(tau) <= 5.0) and len(np.unique(np.round(tau, 4))) > 3  # not a few levels

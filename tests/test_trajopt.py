@@ -5,9 +5,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax import controllers, dynamics, evaluate, trajopt
+from elbow_jax import controllers, dynamics
+from elbow_jax.env import evaluate
+from elbow_jax.controllers import trajopt
 from elbow_jax.env import EnvParams
-from elbow_jax.references import Constant
+from elbow_jax.env.references import Constant
 
 GAMMA = 0.99
 

@@ -14,14 +14,16 @@ def make_env(name: str, continuous: bool, max_actions: int, options: tuple = ())
     """The env ``name`` (``"elbow"`` or ``"arm"``) in the learner's action mode.
 
     ``options``: static ``(keyword, value)`` pairs for the elbow's constructor (the
-    observation mode, preview length, control delay: everything that changes a shape).
+    observation mode, preview length, control delay: everything that changes a shape). A named residual
+    (``("residual", "pid")``) gets its base controller from :mod:`elbow_jax.controllers.residual`.
     """
     if name == "elbow":
+        from elbow_jax.controllers.residual import env_kwargs
         from elbow_jax.env import ElbowEnv
 
-        return ElbowEnv(max_actions, continuous=continuous, **dict(options))
+        return ElbowEnv(max_actions, continuous=continuous, **env_kwargs(dict(options)))
     if name == "arm":
-        from elbow_jax.arm_env import ArmEnv
+        from elbow_jax.arm.env import ArmEnv
 
         return ArmEnv(arm_levels(max_actions), continuous=continuous)
     raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENVS)}")
@@ -30,7 +32,7 @@ def make_env(name: str, continuous: bool, max_actions: int, options: tuple = ())
 def rollout_env(config):
     """The elbow env a learner's policy is evaluated on: its observation options, discrete levels of the config.
 
-    :func:`elbow_jax.evaluate.rollout` applies torques, so the action mode does not matter.
+    :func:`elbow_jax.env.evaluate.rollout` applies torques, so the action mode does not matter.
     """
     return make_env("elbow", False, getattr(config, "max_actions", 11), getattr(config, "env_options", ()))
 
@@ -59,10 +61,10 @@ def arm_levels(max_actions: int) -> int:
 def env_params(name: str, max_actions: int, horizon: int, flat: dict):
     """Validated env params from flat field names (``theta_desired`` sets a constant elbow target)."""
     if name == "arm":
-        from elbow_jax.arm_env import ArmEnvParams as cls
+        from elbow_jax.arm.env import ArmEnvParams as cls
     else:
         from elbow_jax.env import EnvParams as cls
-        from elbow_jax.references import Constant
+        from elbow_jax.env.references import Constant
 
         if "theta_desired" in flat:
             flat["reference"] = Constant(flat.pop("theta_desired"))

@@ -30,7 +30,7 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from elbow_jax import evaluate
+from elbow_jax.env import evaluate
 from elbow_jax.agents import common, evaluation, replay, schedules, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.replay import buffer_add, buffer_gather, buffer_sample

@@ -21,7 +21,7 @@ class MLP(nn.Module):
     """``hidden`` Dense layers with ``activation`` (LayerNorm before it when ``layernorm``), then a Dense head.
 
     The parameter tree is ``{"Dense_0", ..., "Dense_k"}`` (plus ``LayerNorm_i``):
-    the layout :mod:`elbow_jax.export` reads.
+    the layout :mod:`elbow_jax.deploy.export` reads.
     """
 
     hidden: Sequence[int]

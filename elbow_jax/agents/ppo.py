@@ -59,7 +59,7 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from elbow_jax import evaluate
+from elbow_jax.env import evaluate
 from elbow_jax.agents import common, evaluation, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.heads import (MASKED_LOGIT, categorical_logp_entropy, gaussian_logp_entropy,  # noqa: F401

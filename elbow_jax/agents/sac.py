@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from elbow_jax import evaluate
+from elbow_jax.env import evaluate
 from elbow_jax.agents import common, evaluation, replay, schedules, spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.networks import MLP, as_tree, flat_apply, init_flat

@@ -22,8 +22,6 @@ def layers(tree, activation: str, n_out: int | None = None) -> list:
 
     ``n_out`` keeps only the head's first ``n_out`` outputs (SAC's mean, without its log-std).
     """
-    from elbow_jax.export import mlp_layers
-
     out = mlp_layers(jax.device_get(tree), activation)
     if n_out is not None:
         out[-1] = {**out[-1], "W": out[-1]["W"][:, :n_out], "b": out[-1]["b"][:n_out]}
@@ -97,3 +95,25 @@ def spec(name: str, config, hparams, env, policy, layer_list: list, head: dict, 
         "metadata": {"learner_config": io.config_to_dict(config), "hparams": io.flatten_dataclass(hparams),
                      **(metadata or {})},
     }
+
+
+def mlp_layers(tree, activation: str = "relu", eps: float = 1e-6) -> list[dict]:
+    """The spec ``layers`` of a flax MLP parameter tree (``elbow_jax.agents.networks.MLP``'s layout).
+
+    ``tree``: ``{"Dense_0", ..., "Dense_k"}`` with ``kernel`` (in, out) and ``bias``, plus ``LayerNorm_i`` (``scale``,
+    ``bias``; epsilon ``eps``, flax's default) applied after ``Dense_i``; optionally under ``"params"``.
+    ``activation`` follows every layer but the last (the head, ``"none"``).
+    """
+    tree = tree.get("params", tree)
+    n = sum(1 for k in tree if k.startswith("Dense_"))
+    if n == 0 or any(f"Dense_{i}" not in tree for i in range(n)):
+        raise ValueError(f"not an MLP parameter tree (keys {sorted(tree)})")
+    layers = []
+    for i in range(n):
+        ln = tree.get(f"LayerNorm_{i}")
+        layers.append({"W": np.asarray(tree[f"Dense_{i}"]["kernel"], np.float32),
+                       "b": np.asarray(tree[f"Dense_{i}"]["bias"], np.float32),
+                       "layernorm": None if ln is None else {"scale": np.asarray(ln["scale"], np.float32),
+                                                             "bias": np.asarray(ln["bias"], np.float32), "eps": eps},
+                       "activation": "none" if i == n - 1 else activation})
+    return layers

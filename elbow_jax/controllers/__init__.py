@@ -1,4 +1,4 @@
-"""Reference controllers for the elbow MDP, each an :class:`elbow_jax.evaluate.Policy`.
+"""Reference controllers for the elbow MDP, each an :class:`elbow_jax.env.evaluate.Policy`.
 
 - :mod:`.classical`: :func:`pid`, :func:`computed_torque`, :func:`lqr` (with
   :func:`dare`, :func:`lqr_design`), and the wrappers :func:`saturated` and
@@ -7,6 +7,9 @@
   :func:`optimum_policy`, the exact optimum of the discretized MDP, and
   :func:`mste_floor` (with :func:`bang_bang_search`), the open-loop lower bound
   on any controller's MSTE.
+- :mod:`.residual`: the base controllers of residual learning, handed to the env.
+- :mod:`.trajopt`, :mod:`.sysid` (with :mod:`.optim`, L-BFGS): open-loop optimal torques, and the patient's
+  parameters identified from a recorded movement.
 """
 
 from elbow_jax.controllers.classical import (

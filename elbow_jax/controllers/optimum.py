@@ -7,7 +7,7 @@ joint limits) and reward ``r = -α e'² - β τ²`` where ``e' = θ' - θ_d`` is
 error *after* the step. ``V`` between grid points is bilinear; next states off
 the grid are clamped to its edge. The MDP is the one the DQN learns: infinite
 horizon (the time limit is a truncation the DQN bootstraps through) and
-stationary, which needs a :class:`~elbow_jax.references.Constant` reference;
+stationary, which needs a :class:`~elbow_jax.env.references.Constant` reference;
 a time-varying reference would need time in the state and is refused.
 
 :func:`optimum_policy` acts greedily with a one-step lookahead through
@@ -32,8 +32,8 @@ import numpy as np
 from elbow_jax import dynamics
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams, apply_joint_limits, torque_levels, valid_action_mask
-from elbow_jax.evaluate import Policy
-from elbow_jax.references import Constant
+from elbow_jax.env.evaluate import Policy
+from elbow_jax.env.references import Constant
 
 
 @dataclasses.dataclass(frozen=True)

@@ -7,7 +7,7 @@
 # function; here it runs in chunks for a progress line. We then look inside the trained network (its
 # value and greedy policy over $(\theta, \dot\theta)$), and put it next to the exact optimum of the same
 # MDP (value iteration, `elbow_jax.controllers`) and the continuous-torque optimum
-# (`elbow_jax.trajopt`).
+# (`elbow_jax.controllers.trajopt`).
 
 # %%
 import os
@@ -21,7 +21,9 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from elbow_jax import controllers, evaluate, trajopt
+from elbow_jax import controllers
+from elbow_jax.env import evaluate
+from elbow_jax.controllers import trajopt
 from elbow_jax.agents import dqn
 from elbow_jax.env import EnvState, action_to_torque
 

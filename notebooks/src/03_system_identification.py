@@ -4,7 +4,7 @@
 # A new patient straps into the exoskeleton. The controller knows only the nominal arm (the paper's);
 # the patient is heavier, with a longer forearm and less damping. We record 10 s of the patient's elbow
 # angle (0.5° sensor noise) under random torque steps, fit $I$, $b$ and $m\,l$ (plus a constant torque
-# bias) by gradient descent through `dynamics.rollout` with `elbow_jax.sysid`, and then track a
+# bias) by gradient descent through `dynamics.rollout` with `elbow_jax.controllers.sysid`, and then track a
 # flexion-extension cycle with computed torque using the nominal model and using the identified one.
 
 # %%
@@ -19,10 +19,12 @@ import jax.numpy as jnp
 import matplotlib.pyplot as plt
 import numpy as np
 
-from elbow_jax import controllers, evaluate, sysid
+from elbow_jax import controllers
+from elbow_jax.env import evaluate
+from elbow_jax.controllers import sysid
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams
-from elbow_jax.references import Sinusoid
+from elbow_jax.env.references import Sinusoid
 
 nominal = ElbowParams()  # what the controller is told: the paper's arm
 patient = ElbowParams(inertia=1.35, damping=1.3, mass=1.5, length=0.22)  # the truth, unknown to the fit

@@ -1,7 +1,7 @@
 # %% [markdown]
 # # 04 · A hyperparameter sweep from Python
 #
-# `elbow_jax.sweep` trains a whole grid of runs of one learner (settings × seeds) as one compiled, vmapped
+# `elbow_jax.cli.sweep` trains a whole grid of runs of one learner (settings × seeds) as one compiled, vmapped
 # call, with the run axis sharded over the devices. The learner is any name of `elbow_jax.agents.names()`
 # (`learner="dqn"` here, the default); its traced hyperparameters and env fields are the settings. This notebook runs a small grid (reward weight $\alpha$
 # × number of torque levels) from Python, then reads the results table it wrote: the same folder
@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import Image, display
 
-from elbow_jax import sweep
+from elbow_jax.cli import sweep
 from elbow_jax.agents.dqn import DQNConfig
 
 print("devices:", jax.devices())
@@ -78,7 +78,7 @@ for row in rows:
 
 # %%
 %matplotlib inline
-# (elbow_jax.plots.sweep selects matplotlib's Agg backend when write_outputs imports it; back to inline)
+# (elbow_jax.evaluation.plots.sweep selects matplotlib's Agg backend when write_outputs imports it; back to inline)
 labels = [", ".join(f"{k}={s[k]:g}" for k in varied) for s in outputs["summary"]]
 fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(12, 3.8))
 for i, s in enumerate(outputs["summary"]):
@@ -103,9 +103,9 @@ for name, path in outputs.get("figures", {}).items():
 
 # %% [markdown]
 # The same spec runs on a Ray cluster, one Ray task per batch of runs, with bit-identical results
-# (`pip install -e .[cluster]`; see `elbow_jax.sweep.ray_backend` for starting a cluster):
+# (`pip install -e .[cluster]`; see `elbow_jax.cli.sweep.ray_backend` for starting a cluster):
 #
 # ```python
-# from elbow_jax.sweep.ray_backend import RayBackend
+# from elbow_jax.cli.sweep.ray_backend import RayBackend
 # result = sweep.run_sweep(spec, out=out, backend=RayBackend("auto"))  # or RayBackend() for a local instance
 # ```

@@ -4,7 +4,7 @@
 # The paper's controller tracks one step (rest to π/4) for one patient. A therapist needs more: steps across
 # the range of motion, smooth reaches, cycles, a recorded movement, for patients who differ. This notebook
 # draws those tasks and patients per episode, trains one controller over them, and runs the held-out suite
-# (`elbow_jax.rehab`) against PID, computed torque, LQR and the trajectory-optimization oracle.
+# (`elbow_jax.evaluation.rehab`) against PID, computed torque, LQR and the trajectory-optimization oracle.
 
 # %%
 import os
@@ -20,7 +20,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import Image, Markdown, display
 
-from elbow_jax import agents, anthropometry, patients, rehab, tasks
+from elbow_jax.cli import task_flags
+from elbow_jax import agents
+from elbow_jax.dynamics import anthropometry
+from elbow_jax.env import patients
+from elbow_jax.evaluation import rehab
+from elbow_jax.env import tasks
 from elbow_jax.env import ElbowEnv, EnvParams
 
 # %% [markdown]
@@ -60,7 +65,7 @@ plt.show()
 # ## Train one controller over movements and patients
 #
 # The flags `--task mixed --patients 0.3 --obs rates --integral 0.02:0.05` become env options through
-# `tasks.env_options_from_flags`. The observation adds ė, θ̇_d and θ̈_d, so that a moving reference is Markov,
+# `task_flags.env_options_from_flags`. The observation adds ė, θ̇_d and θ̈_d, so that a moving reference is Markov,
 # and ∫e dt (clipped to ±0.02 rad·s, integrated only while |e| ≤ 0.05 rad), so that the policy can find the
 # torque a patient it cannot see needs to hold a target. The reward `-10 e² - 10 |e| - 0.001 τ²` asks for
 # accuracy: with the paper's α = 1 the reward-optimal hold sits ~1e-3 rad off.
@@ -74,7 +79,7 @@ later iterations buy is the hold accuracy the suite below measures (300 iteratio
 0.0031; 3,000: 0.00029 and 0.00049).
 
 # %%
-env_kw, changes = tasks.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="0.02:0.05")
+env_kw, changes = task_flags.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="0.02:0.05")
 learner = agents.get("apg")
 config = learner.config(n_episodes=20 if FAST else 3000, env_options=tuple(sorted(env_kw.items())))
 hp = learner.make_hparams(config, alpha=10.0, alpha_abs=10.0, **changes)
@@ -139,7 +144,7 @@ for fam in families:
 
 # %%
 anthro = patients.anthropometric_range()
-env_kw_a, changes_a = tasks.env_options_from_flags(task="mixed", patients="anthro", obs="rates", integral="0.02:0.05")
+env_kw_a, changes_a = task_flags.env_options_from_flags(task="mixed", patients="anthro", obs="rates", integral="0.02:0.05")
 config_a = learner.config(n_episodes=20 if FAST else 1000, steps_per_episode=1200, unroll_steps=100,
                           env_options=tuple(sorted(env_kw_a.items())))
 hp_a = learner.make_hparams(config_a, alpha=10.0, alpha_abs=10.0, dt=0.005, **changes_a)

@@ -8,8 +8,8 @@
 # $$M(q)\,\ddot q + C(q,\dot q)\,\dot q + G(q) + B\dot q + K(q - q_{rest}) = \tau .$$
 #
 # `elbow_jax.arm` holds it as pure JAX functions (jittable, vmappable, differentiable),
-# `elbow_jax.anthropometry` gives its segments from body mass and height (Winter's tables),
-# `elbow_jax.arm_env.ArmEnv` is the reaching MDP and `elbow_jax.controllers.arm` the classical
+# `elbow_jax.dynamics.anthropometry` gives its segments from body mass and height (Winter's tables),
+# `elbow_jax.arm.env.ArmEnv` is the reaching MDP and `elbow_jax.arm.baselines` the classical
 # baselines and the trajopt oracle. This notebook: step responses and an energy check, agreement with
 # scipy and MuJoCo, subjects, the baselines, a learned reach across subjects and a strobe figure.
 
@@ -27,11 +27,13 @@ import matplotlib.pyplot as plt
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from elbow_jax import agents, anthropometry, arm, arm_mjcf
+from elbow_jax import agents, arm
+from elbow_jax.dynamics import anthropometry
+from elbow_jax.arm import mjcf as arm_mjcf
 from elbow_jax.arm import ArmParams
-from elbow_jax.arm_env import ArmEnv, ArmEnvParams, physics_of
-from elbow_jax.controllers import arm as arm_ctl
-from elbow_jax.plots import arm as arm_plots
+from elbow_jax.arm.env import ArmEnv, ArmEnvParams, physics_of
+from elbow_jax.arm import baselines as arm_ctl
+from elbow_jax.evaluation.plots import arm as arm_plots
 
 p = ArmParams()
 print(p)
@@ -96,7 +98,7 @@ plt.show()
 # ## Validation: scipy's DOP853 and MuJoCo
 #
 # The same torques (random, zero-order hold over 0.01 s) through our RK4 at the env's dt, scipy's
-# DOP853 at tight tolerances, and MuJoCo's own rigid-body model of the same arm (`elbow_jax.arm_mjcf`,
+# DOP853 at tight tolerances, and MuJoCo's own rigid-body model of the same arm (`elbow_jax.arm.mjcf`,
 # RK4 at 1 ms). Our RK4's global error at dt = 0.01 s is O(dt⁴), a few 1e-6 rad over 1 s for these torques;
 # MuJoCo at 1 ms is 10⁴ times more accurate, so it should agree with DOP853 far more closely than with us. The MuJoCo part is
 # skipped when `mujoco` is not installed (it is in the test extra).
@@ -145,14 +147,14 @@ plt.show()
 # %%
 for mass, height in ((50.0, 1.5), (75.0, 1.75), (100.0, 1.95)):
     ua, fh = anthropometry.upper_arm(mass, height), anthropometry.forearm_hand(mass, height)
-    s = anthropometry.arm_subject(mass, height)
+    s = arm.arm_subject(mass, height)
     g = np.asarray(arm.gravity_torque(jnp.array([np.pi / 2, 0.0]), s))
     print(f"{mass:5.0f} kg {height:.2f} m: upper arm {float(ua.mass_kg):.2f} kg {float(ua.length_m):.3f} m, "
           f"forearm+hand {float(fh.mass_kg):.2f} kg {float(fh.length_m):.3f} m; horizontal-arm gravity "
           f"torque {g[0]:.1f} / {g[1]:.1f} N·m")
 masses, heights = np.meshgrid(np.linspace(50, 100, 21), np.linspace(1.5, 1.95, 21))
 horizontal = jnp.array([np.pi / 2, 0.0])
-load = jax.vmap(lambda m, h: arm.gravity_torque(horizontal, anthropometry.arm_subject(m, h))[0])(
+load = jax.vmap(lambda m, h: arm.gravity_torque(horizontal, arm.arm_subject(m, h))[0])(
     jnp.asarray(masses.ravel()), jnp.asarray(heights.ravel())).reshape(masses.shape)
 fig, ax = plt.subplots(figsize=(5, 3.5))
 cs = ax.contourf(masses, heights, np.asarray(load), levels=12)
@@ -235,7 +237,7 @@ plt.show()
 # %% [markdown]
 # ## A strobe figure of one reach
 #
-# The arm every 0.29 s of one held-out episode under each controller (`elbow_jax.plots.arm.strobe`).
+# The arm every 0.29 s of one held-out episode under each controller (`elbow_jax.evaluation.plots.arm.strobe`).
 
 # %%
 key = keys[0]

@@ -1,0 +1,12 @@
+"""``python -m elbow_jax.cli.sweep``: host devices are set before JAX starts its CPU backend, then :func:`cli.main`."""
+
+import sys
+
+from elbow_jax.cli.sweep import hostdev
+
+hostdev.configure_host_devices(hostdev.devices_from_argv(sys.argv[1:]))
+
+from elbow_jax.cli.sweep import cli  # noqa: E402
+
+cli.enable_compilation_cache()
+sys.exit(cli.main())

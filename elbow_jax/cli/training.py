@@ -1,0 +1,378 @@
+"""One training run of any learner, chunk by chunk, into a run folder (the job behind ``train.py``).
+
+:func:`execute` takes a spec from :func:`elbow_jax.cli.train.resolve`: it compiles
+``init`` and the chunked ``run`` of the learner (compile time measured apart),
+trains with a progress bar and an atomic checkpoint after every chunk,
+evaluates the best and the final greedy parameters, and writes the folder
+(:mod:`elbow_jax.io`), the figures and the comparison table.
+"""
+
+from __future__ import annotations
+
+import datetime
+import math
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+PROG = "train.py"
+DEFAULT_CACHE_DIR = Path.home() / ".cache" / "elbow_jax" / "jax_cache"
+EXIT_USAGE, EXIT_INTERRUPTED = 2, 130
+PROGRESS_KEYS = (("epsilon", "eps", ".3f"), ("episode_return", "return", ".2f"), ("loss", "loss", ".3g"),
+                 ("mste", "mste", ".4f"), ("eval_mste", "eval", ".4f"))
+
+# --------------------------------------------------------------------------- runtime setup
+
+def configure_runtime_before_jax() -> str:
+    """Pin a single run the fastest way (``elbow_jax.cli.cpu``) if jax is not imported yet."""
+    if "jax" in sys.modules:
+        return "jax already imported: CPU settings left as they are"
+    try:
+        from elbow_jax.cli.cpu import configure_cpu
+    except ImportError:
+        return "elbow_jax.cli.cpu not available: XLA default threading"
+    result = configure_cpu(single_run=True)
+    return f"configure_cpu(single_run=True): {result}" if result is not None else "configure_cpu(single_run=True)"
+
+
+def enable_compilation_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache (``$ELBOW_JAX_CACHE_DIR``, '' disables it)."""
+    import jax
+
+    path = os.environ.get("ELBOW_JAX_CACHE_DIR", str(DEFAULT_CACHE_DIR))
+    if not path:
+        return None
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    return path
+
+
+def chunk_sizes(first_episode: int, n_episodes: int, chunk: int) -> list[int]:
+    """Chunk lengths that cover episodes ``first_episode .. n_episodes-1`` on the grid of ``chunk``."""
+    sizes, ep = [], first_episode
+    while ep < n_episodes:
+        n = min(chunk - ep % chunk, n_episodes - ep)
+        sizes.append(n)
+        ep += n
+    return sizes
+
+
+# --------------------------------------------------------------------------- the run
+
+def execute(spec: dict, argv_for_record: list[str] | None = None, cpu_note: str = "") -> int:
+    """Train, evaluate and write the run folder of a resolved spec; return the exit status.
+
+    Ctrl-C at any point leaves the folder as the last completed write left it
+    (every write is atomic; the checkpoint is that of the last finished chunk).
+    """
+    try:
+        return _execute(spec, argv_for_record, cpu_note)
+    except KeyboardInterrupt:
+        print(f"\n{PROG}: interrupted; the folder is consistent. Continue with: "
+              f"python train.py --resume {spec['out']}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+
+
+def _start_record(spec, argv_for_record, cpu_note, cache_dir, io):
+    command = [PROG, *(argv_for_record if argv_for_record is not None else sys.argv[1:])]
+    record = dict(spec["record"])
+    record.update(status="running", chunk_episodes=spec["chunk_episodes"], versions=io.package_versions(),
+                  command=shlex.join(command), cpu_setting=cpu_note, compilation_cache=cache_dir,
+                  created=datetime.datetime.now().isoformat(timespec="seconds"))
+    if spec["stored"] is not None:
+        record["created"] = spec["stored"].get("created", record["created"])
+        record["resumed"] = [*spec["stored"].get("resumed", []), shlex.join(command)]
+    return record
+
+
+def _postfix(h: dict, done: int) -> dict:
+    import numpy as np
+
+    out = {"episode": done}
+    for key, label, fmt in PROGRESS_KEYS:
+        if key in h:
+            vals = np.asarray(h[key])
+            vals = vals[np.isfinite(vals)] if key == "eval_mste" else vals
+            if vals.size:
+                out[label] = format(float(vals[-1]), fmt)
+    return out
+
+
+def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> int:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from tqdm import tqdm
+
+    from elbow_jax import io
+
+    out: Path = spec["out"]
+    learner, config, hp = spec["learner"], spec["config"], spec["hparams"]
+    seed, chunk = int(spec["resolved"]["seed"]), spec["chunk_episodes"]
+    cache_dir = enable_compilation_cache()
+    out.mkdir(parents=True, exist_ok=True)
+    record = _start_record(spec, argv_for_record, cpu_note, cache_dir, io)
+    io.write_json_atomic(out / io.CONFIG_FILE, record)
+    learning_starts = getattr(config, "learning_starts", 0)
+    n_transitions = config.n_episodes * config.steps_per_episode * config.n_envs
+    if n_transitions < learning_starts:
+        print(f"{PROG}: warning: {n_transitions} transitions < --learning-starts {learning_starts}: "
+              "no gradient step will be taken", file=sys.stderr)
+
+    _, init, run = learner.make_train(config)
+    key = jax.random.PRNGKey(seed)
+    t_compile = time.perf_counter()
+    init_c = jax.jit(init).lower(key, hp).compile()
+    compile_s = time.perf_counter() - t_compile
+    state = init_c(key, hp)
+    done, history, prev_train_s = 0, None, 0.0
+    ckpt = out / io.CHECKPOINT_FILE
+    if spec["resume"] and ckpt.exists():
+        try:
+            state, done, history, prev_train_s = io.load_checkpoint(ckpt, state, record["fingerprint"])
+        except ValueError as exc:
+            print(f"{PROG}: error: --resume {out}: {exc}", file=sys.stderr)
+            return EXIT_USAGE
+        state = jax.device_put(state)
+
+    sizes = chunk_sizes(done, config.n_episodes, chunk)
+    run_jit = jax.jit(run, static_argnums=3)
+    compiled = {}
+    t_compile = time.perf_counter()
+    for n in sorted(set(sizes)):
+        compiled[n] = run_jit.lower(state, hp, jnp.int32(done), n).compile()
+    compile_s += time.perf_counter() - t_compile
+    print(f"{learner.name}: compiled in {compile_s:.1f} s (chunks of {sorted(set(sizes))} episodes; "
+          f"cache {cache_dir or 'off'})", file=sys.stderr)
+
+    train_s, budget = 0.0, spec.get("stop_after")
+    bar = tqdm(total=config.n_episodes, initial=done, desc=f"train {learner.name}", unit="ep", file=sys.stderr,
+               dynamic_ncols=True, mininterval=0.0)
+    try:
+        for n in sizes:
+            if budget is not None and budget <= 0:
+                bar.close()
+                print(f"{PROG}: stopped after {done}/{config.n_episodes} episodes (--stop-after). "
+                      f"Continue with: python train.py --resume {out}", file=sys.stderr)
+                return 0
+            t0 = time.perf_counter()
+            state, h = compiled[n](state, hp, jnp.int32(done))
+            h = jax.device_get(h)
+            jax.block_until_ready(state)
+            train_s += time.perf_counter() - t0
+            h = {k: np.asarray(v) for k, v in h.items()}
+            history = h if history is None else {k: np.concatenate([history[k], h[k]]) for k in h}
+            done += n
+            budget = None if budget is None else budget - n
+            io.save_checkpoint(ckpt, state, done, history, record["fingerprint"], prev_train_s + train_s)
+            bar.update(n)
+            bar.set_postfix(_postfix(h, done))
+    except KeyboardInterrupt:
+        bar.close()
+        print(f"\n{PROG}: interrupted after {done}/{config.n_episodes} episodes; the folder is consistent. "
+              f"Continue with: python train.py --resume {out}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    bar.close()
+    train_s += prev_train_s
+
+    t_eval = time.perf_counter()
+    params = {w: learner.select_params(state, w) for w in ("best", "final")}
+    trees = {w: jax.device_get(learner.params_to_save(p, config)) for w, p in params.items()}
+    results = _evaluate(learner, config, hp, trees, seed)
+    eval_s = time.perf_counter() - t_eval
+    traj, m = results["best"]
+    metrics = {k: float(v) for k, v in m.items()}
+    metrics["final"] = {k: float(v) for k, v in results["final"][1].items()}
+    best_episode = int(np.asarray(state.best.episode))
+    metrics.update(policy="best", best_episode=best_episode if best_episode >= 0 else None,
+                   train_time_s=train_s, compile_time_s=compile_s, eval_time_s=eval_s,
+                   env_steps=n_transitions, env_steps_per_s=n_transitions / train_s if train_s > 0 else None,
+                   final_train_episode_mste=float(history["mste"][-1]),
+                   final_train_episode_return=float(history["episode_return"][-1]))
+    if hasattr(config, "updates_per_step"):
+        metrics["gradient_steps"] = _gradient_steps(config)
+
+    io.save_params(out / io.PARAMS_FILE, trees["final"])
+    io.save_params(out / io.BEST_PARAMS_FILE, trees["best"])
+    io.write_history_csv(out / io.HISTORY_FILE, history)
+    figures = _figures(spec, learner, config, hp, history, traj, out) if spec["plots"] else {}
+    io.write_json_atomic(out / io.METRICS_FILE, metrics)
+    record.update(status="complete", figures=figures,
+                  timings={"compile_s": compile_s, "train_s": train_s, "eval_s": eval_s},
+                  finished=datetime.datetime.now().isoformat(timespec="seconds"))
+    io.write_json_atomic(out / io.CONFIG_FILE, record)
+    print(summary(out, metrics, learner.name) if config.env == "elbow" else _arm_summary(out, metrics, learner.name))
+    if spec["compare"] and config.env == "arm":
+        _print_arm_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp, seed)
+    elif spec["compare"] and (hp.env.task is not None or hp.env.population is not None):
+        _print_rehab_suite(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
+                           _rollout_env(config))
+    elif spec["compare"]:
+        _print_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
+                          float(hp.gamma), discrete=_is_discrete(learner, config), env=_rollout_env(config))
+    return 0
+
+
+def _evaluate(learner, config, hp, trees: dict, seed: int) -> dict:
+    """``{which: (trajectory, metrics)}`` of one greedy episode per saved parameter set."""
+    import jax
+
+    from elbow_jax.env import evaluate
+
+    key = jax.random.PRNGKey(seed)
+    if config.env == "arm":
+        from elbow_jax.arm import baselines as arm_ctl
+
+        fn = jax.jit(lambda t: _with_metrics(arm_ctl.arm_rollout(learner.policy_from_saved(t, config), hp.env, key),
+                                             arm_ctl.arm_metrics, hp.gamma))
+    else:
+        from elbow_jax.agents.common import rollout_env
+
+        env = rollout_env(config)
+        fn = jax.jit(lambda t: evaluate.evaluate(learner.policy_from_saved(t, config), hp.env, key, gamma=hp.gamma,
+                                                 env=env))
+    return {w: jax.device_get(fn(t)) for w, t in trees.items()}
+
+
+def _with_metrics(traj, metrics_fn, gamma):
+    return traj, metrics_fn(traj, gamma)
+
+
+def _figures(spec, learner, config, hp, history, traj, out) -> dict:
+    from elbow_jax.evaluation.plots import training as training_plots
+
+    if config.env == "arm":
+        from elbow_jax.evaluation.plots import arm as arm_plots
+
+        paths = {"learning_curve": training_plots.learning_curve(history, out / training_plots.FIGURES["learning_curve"],
+                                                                 learner=learner.name),
+                 "training_loss": training_plots.training_loss(history, out / training_plots.FIGURES["training_loss"]),
+                 "strobe": arm_plots.strobe({learner.name: traj}, out / "arm_strobe.png",
+                                            title=f"{learner.name}: greedy reach of the two-joint arm")}
+        return {k: p.name for k, p in paths.items()}
+    paths = training_plots.write_all(history, traj, out, float(hp.env.torque_max), learner.name)
+    return {k: p.name for k, p in paths.items()}
+
+
+def _arm_summary(out: Path, m: dict, learner: str) -> str:
+    return "\n".join([
+        f"run folder: {out}",
+        f"{learner} greedy policy on the arm (best evaluated, episode {m.get('best_episode')}): "
+        f"MSTE {m['mste']:.4f} rad² (summed over joints), discounted cost {m['discounted_cost']:.3f}, "
+        f"Σ|τ| {m['sum_abs_tau']:.1f} N·m",
+        f"time: compile {m['compile_time_s']:.1f} s, train {m['train_time_s']:.1f} s",
+    ])
+
+
+def _print_arm_comparison(out: Path, name: str, policy, hp, seed: int) -> None:
+    """The learner against the arm's classical controllers and the trajopt oracle on one episode."""
+    import jax
+
+    from elbow_jax.evaluation import compare as compare_mod
+    from elbow_jax import io
+    from elbow_jax.arm import baselines as arm_ctl
+
+    try:
+        key = jax.random.PRNGKey(seed)
+        plan = arm_ctl.arm_trajopt(hp.env, key, float(hp.gamma), n_steps=int(hp.env.max_steps_in_episode))
+        policies = {name: policy, "computed_torque": arm_ctl.computed_torque(), "pd_gravity": arm_ctl.pd_gravity(),
+                    "lqr": arm_ctl.lqr(float(hp.gamma)), "trajopt": arm_ctl.open_loop(_plan_torque(plan))}
+        rows = []
+        for k, pol in policies.items():
+            traj = jax.jit(lambda p=pol: arm_ctl.arm_rollout(p, hp.env, key))()
+            rows.append({"controller": k, **{m: float(v) for m, v in arm_ctl.arm_metrics(traj, float(hp.gamma)).items()}})
+        table = compare_mod.format_table(rows, tuple((c, c) for c in rows[0] if c != "controller"))
+    except Exception as exc:  # never fail a finished run over the comparison
+        print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return
+    io.write_text_atomic(out / "comparison.md", table + "\n")
+    print(f"\ncomparison on the training episode (also in {out / 'comparison.md'}):")
+    print(table)
+
+
+SUITE_PATIENTS = 200  # per family at the end of a train.py run; compare --suite rehab defaults to 1,000
+
+
+def _print_rehab_suite(out: Path, name: str, policy, env_params, env) -> None:
+    """A run trained over movements or patients: the held-out rehabilitation suite (:mod:`elbow_jax.evaluation.rehab`,
+    ``SUITE_PATIENTS`` per family of the run's population, ±30 % for a movements-only run; no oracle)."""
+    from elbow_jax.env import patients
+    from elbow_jax.evaluation import rehab
+
+    try:
+        t0 = time.perf_counter()
+        population = env_params.population if env_params.population is not None else patients.uniform(0.3)
+        rows = rehab.suite({name: rehab.fixed(policy)}, SUITE_PATIENTS, population=population,
+                           base=rehab.suite_base(env_params), env=env, n_oracle=0)
+        table = rehab.format_table(rows)
+        rehab.write_outputs(out / "rehab", rows, meta=f"Held-out suite at the end of training: {SUITE_PATIENTS} "
+                            f"episodes per family (seed {rehab.SUITE_SEED}), the run's best parameters.")
+    except Exception as exc:  # never fail a finished run over the comparison
+        print(f"{PROG}: rehabilitation suite skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return
+    print(f"\nheld-out rehabilitation suite, {SUITE_PATIENTS} patients per family ({time.perf_counter() - t0:.1f} s; "
+          f"also in {out / 'rehab'}; more: elbow-jax compare --run {out} --suite rehab):")
+    print(table)
+
+
+def _plan_torque(plan):
+    return plan.torque if hasattr(plan, "torque") else plan[0]
+
+
+def _gradient_steps(config) -> int:
+    total_steps = config.n_episodes * config.steps_per_episode
+    first = max(0, math.ceil(config.learning_starts / config.n_envs) - 1)
+    return max(0, total_steps - first) * config.updates_per_step
+
+
+def summary(out: Path, m: dict, learner: str = "dqn") -> str:
+    """A few lines: where the run is, the best greedy policy's metrics, the timings."""
+    settle = "never" if not math.isfinite(m["settling_time"]) else f"{m['settling_time']:.2f} s"
+    return "\n".join([
+        f"run folder: {out}",
+        f"{learner} greedy policy (best evaluated, episode {m.get('best_episode')}): MSTE {m['mste']:.4f} rad² (with initial state {m['mste_with_initial']:.4f}), "
+        f"steady-state MSE {m['steady_state_mse']:.2e} rad², settling {settle}, overshoot {m['overshoot']:.3f} rad, "
+        f"Σ|τ| {m['sum_abs_tau']:.1f} N·m, Σ|Δτ| {m['total_variation']:.1f} N·m, return {m['episode_return']:.2f}",
+        f"time: compile {m['compile_time_s']:.1f} s, train {m['train_time_s']:.1f} s "
+        f"({m['env_steps_per_s']:.0f} env steps/s)" if m["env_steps_per_s"] else
+        f"time: compile {m['compile_time_s']:.1f} s",
+    ])
+
+
+def _is_discrete(learner, config) -> bool:
+    return bool(getattr(learner.module, "is_discrete", lambda c: learner.DISCRETE)(config))
+
+
+def _rollout_env(config):
+    from elbow_jax.agents.common import rollout_env
+
+    return rollout_env(config)
+
+
+def _print_comparison(out: Path, name: str, policy, env_params, gamma: float, discrete: bool = True,
+                      env=None) -> None:
+    """The learner against the reference controllers (``elbow_jax.evaluation.compare``) on the training MDP.
+
+    Discrete learners meet classical control on their levels; continuous ones
+    meet it unquantized and beside the ``trajopt`` row, the continuous optimum.
+    """
+    from elbow_jax.evaluation import compare as compare_mod
+    from elbow_jax import io
+
+    try:
+        t0 = time.perf_counter()
+        refs = compare_mod.reference_policies(env_params, gamma, quantize=discrete, trajopt=not discrete)
+        rows = compare_mod.compare({name: policy, **refs}, env_params, gamma=gamma, envs={name: env})
+        table = compare_mod.format_table(rows)
+    except Exception as exc:  # never fail a finished run over the comparison
+        print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
+        return
+    io.write_text_atomic(out / "comparison.md", table + "\n")
+    print(f"\ncomparison on the training MDP ({time.perf_counter() - t0:.1f} s; also in {out / 'comparison.md'}):")
+    print(table)

@@ -1,0 +1,112 @@
+"""Robustness margins (evaluation.margins) against brute-force loops over the env's own delay and lag."""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import numpy as np
+import pytest
+
+from elbow_jax import controllers as ctl
+from elbow_jax.env import ElbowEnv, EnvParams
+from elbow_jax.env.realism import Realism
+from elbow_jax.evaluation import margins, rehab
+
+BASE = EnvParams(max_steps_in_episode=150)
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    from elbow_jax.env import patients
+
+    return rehab.draw_episodes("steps", 12, BASE, patients.uniform(0.3))
+
+
+def _pid():
+    return rehab.fixed(ctl.saturated(ctl.pid()))
+
+
+def test_extra_delay_equals_the_env_delay(episodes):
+    params, states = episodes
+    grid = (0, 2, 5)
+    got = margins.sweep_axis(_pid(), ElbowEnv(), params, states, "delay_steps", grid)
+    for i, k in enumerate(grid):
+        env = ElbowEnv(delay_steps=k)
+        _, s = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), states.x.shape[0]), params)
+        brute_states = states.replace(actuator=s.actuator)  # the same episodes with k pending torques at rest
+        m, _ = rehab.run_policy(env, _pid(), params, brute_states)
+        np.testing.assert_allclose(got["rms"][i], m["rms_after_2s"], rtol=1e-4, atol=1e-6)
+
+
+def _pd_on_obs():
+    """A PD with gravity feed-forward on the true state: an env with ``realism`` set observes through its sensor
+    model even at zero noise, so a policy reading the observation would not see the same signals in both runs."""
+    import jax.numpy as jnp
+
+    from elbow_jax.env import state_error
+    from elbow_jax.env.evaluate import stateless
+
+    def act(o, s, p):
+        e = state_error(s, p)
+        return 1.962 * jnp.sin(s.x[0] - e) - 40.0 * e - 8.0 * s.x[1]
+
+    return rehab.fixed(stateless(act))
+
+
+def test_extra_lag_equals_the_env_lag(episodes):
+    params, states = episodes
+    grid = (0.0, 0.05)
+    got = margins.sweep_axis(_pd_on_obs(), ElbowEnv(), params, states, "lag_s", grid)
+    for i, lag in enumerate(grid):
+        p = params.replace(realism=Realism(lag_s=lag))
+        env = ElbowEnv()
+        _, s = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), states.x.shape[0]), p)
+        m, _ = rehab.run_policy(env, _pd_on_obs(), p, s.replace(x=states.x, time=states.time, task=states.task,
+                                                          patient=states.patient))
+        np.testing.assert_allclose(got["rms"][i], m["rms_after_2s"], rtol=1e-4, atol=1e-6)
+    assert not np.allclose(got["rms"][0], got["rms"][1])
+
+
+def test_inertia_scaling_scales_the_patient(episodes):
+    params, states = episodes
+    got = margins.sweep_axis(_pid(), ElbowEnv(), params, states, "inertia_pct+", (0.0, 50.0))
+    heavy = states.replace(patient=states.patient.replace(
+        physics=states.patient.physics.replace(inertia=states.patient.physics.inertia * 1.5)))
+    m, _ = rehab.run_policy(ElbowEnv(), _pid(), params, heavy)
+    np.testing.assert_allclose(got["rms"][1], m["rms_after_2s"], rtol=1e-4, atol=1e-6)
+    assert not np.allclose(got["rms"][0], got["rms"][1])
+
+
+def test_margin_of_takes_the_last_value_before_the_first_failure():
+    grid = (0, 1, 2, 3, 4)
+    assert margins.margin_of(grid, [1, 1, 1, 0.5, 1], [1, 1, 1, 1, 1]) == (2.0, False)
+    assert margins.margin_of(grid, [1, 1, 1, 1, 1], [1, 1.5, 2.5, 1, 1]) == (1.0, False)
+    assert margins.margin_of(grid, [1] * 5, [1] * 5) == (4.0, True)
+    assert margins.margin_of(grid, [0.9] * 5, [1] * 5) == (0.0, False)
+
+
+def test_the_delay_margin_is_the_brute_force_one():
+    """The margin on a tiny subset equals the one from a loop over ElbowEnv(delay_steps=k), and a known
+    fact holds: the paper PID (kd 13, a 0.02 s step) fails well before 15 steps (0.3 s) of delay."""
+    from elbow_jax.env import patients
+
+    grid = tuple(range(0, 16, 3))
+    rows = margins.margins({"pid": _pid()}, base=BASE, n_per_family=6, families=("steps", "sinusoids"),
+                           axes=("delay_steps",), grids={"delay_steps": grid})
+    (row,) = rows
+    succ, med = [], []
+    drawn = [rehab.draw_episodes(f, 6, BASE, patients.uniform(0.3)) for f in ("steps", "sinusoids")]
+    for k in grid:
+        env = ElbowEnv(delay_steps=k)
+        rms, ok = [], []
+        for params, states in drawn:
+            _, s = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), states.x.shape[0]), params)
+            m, _ = rehab.run_policy(env, _pid(), params, states.replace(actuator=s.actuator))
+            rms.append(m["rms_after_2s"]), ok.append(m["success"])
+        succ.append(np.concatenate(ok).mean()), med.append(np.median(np.concatenate(rms)))
+    np.testing.assert_allclose(row["median_rms"], med, rtol=1e-4)
+    assert row["margin"] == margins.margin_of(grid, succ, med)[0]
+    assert 0 < row["margin"] < 15 and not row["censored"]
+    assert "delay_steps (steps)" in margins.format_table(rows)
+    assert math.isfinite(row["nominal_median_rms"])

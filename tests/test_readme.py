@@ -1,0 +1,71 @@
+"""The README's quick start runs: every command of its bash block (tiny sizes where a flag allows) and then every
+Python block, in order, in one folder, so the front page cannot rot."""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+TINY = ((r"--episodes \d+(?=\s|$)", "--episodes 2"), (r"--patients \d+(?=\s|$)", "--patients 2"),
+        (r"--seeds \d+(?=\s|$)", "--seeds 1"))
+
+
+def blocks(lang: str, section: str = "## Quick start") -> list[str]:
+    """The ``lang`` code blocks of README ``section`` (up to the next ``## `` heading)."""
+    text = README.read_text()
+    start = text.index(section)
+    end = text.find("\n## ", start + len(section))
+    body = text[start:end if end > 0 else None]
+    return re.findall(rf"```{lang}\n(.*?)```", body, flags=re.S)
+
+
+def commands() -> list[list[str]]:
+    out = []
+    for block in blocks("bash"):
+        for line in block.splitlines():
+            line = line.split("  #")[0].strip()
+            if not line:
+                continue
+            for pattern, tiny in TINY:
+                line = re.sub(pattern, tiny, line)
+            out.append(shlex.split(line))
+    return out
+
+
+def test_the_quick_start_lists_every_console_command():
+    names = {argv[1] for argv in commands() if argv[0] == "elbow-jax"}
+    assert names == {"train", "compare", "export", "suite", "sweep"}
+    assert len(blocks("python")) >= 4
+
+
+@pytest.mark.slow
+def test_every_quick_start_command_and_code_block_runs(tmp_path, monkeypatch, capsys):
+    from elbow_jax.cli import main, training
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(training, "SUITE_PATIENTS", 2)  # the end-of-training suite of the rehabilitation run
+    for argv in commands():
+        assert argv[0] == "elbow-jax", argv
+        status = main.run(argv[1:] + (["--oracle", "0"] if argv[1] == "suite" else []))
+        assert status == 0, (argv, capsys.readouterr().err[-2000:])
+    assert (tmp_path / "runs" / "dqn" / "params_best.msgpack").is_file()
+    assert (tmp_path / "runs" / "deploy" / "elbow_policy.npz").is_file()
+    scope: dict = {}
+    for code in blocks("python"):
+        exec(compile(code, str(README), "exec"), scope)  # noqa: S102 (the README's own code)
+    assert "MSTE" in capsys.readouterr().out
+    assert scope["metrics"]["mste"] > 0
+
+
+def test_the_console_command_refuses_an_unknown_job_with_one_line(capsys):
+    from elbow_jax.cli import main
+
+    assert main.run(["fly"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "unknown command 'fly'" in err[0]
+    assert main.run([]) == 2
+    assert main.run(["--help"]) == 0 and "commands:" in capsys.readouterr().out
