@@ -7,6 +7,7 @@ Command line::
     elbow-jax compare --grid-study                  # value-iteration grid refinement
     elbow-jax compare --paper-context               # the paper's 0.0021 rad² in context
     elbow-jax compare --run DIR --suite rehab       # the held-out rehabilitation suite (elbow-jax suite)
+    elbow-jax compare [--run DIR] --margins         # robustness margins (evaluation.margins): table + figure
 
 Without ``--run`` the paper-config DQN (``DQNConfig()``, ``make_hparams``) is trained first. With ``--run DIR``
 the policy (best parameters unless ``--which final``) and MDP of a run folder of any learner are loaded with
@@ -106,6 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grid-study", nargs="?", const=(51, 101, 201, 401), type=_sizes, metavar="SIZES",
                    help="run the value-iteration grid refinement study instead")
     p.add_argument("--paper-context", action="store_true", help="run the paper-context analysis instead")
+    p.add_argument("--margins", action="store_true", help="robustness margins instead (extra delay and lag, "
+                   "±inertia and ±mass error) of --run and the classical rows, on --margin-episodes per family")
+    p.add_argument("--margin-episodes", type=_positive_int, default=64,
+                   help="held-out episodes per task family of --margins (default 64)")
     return p
 
 
@@ -166,6 +171,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             rehab_argv = ["--run", args.run, "--out", args.out, "--patients", str(args.patients)]
             return rehab.main(rehab_argv + (["--which", args.which] if args.which != "best" else []))
+        if args.margins:
+            return _margins(args, log)
         if args.grid_study is not None or args.paper_context:
             from elbow_jax.evaluation.studies import grid_study, paper_context
 
@@ -217,6 +224,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (_Usage, ValueError) as err:  # ValueError: an invalid MDP, e.g. from a run folder
         print(f"compare: error: {err}", file=sys.stderr)
         return 2
+
+
+def _margins(args, log) -> int:
+    """``--margins``: :func:`elbow_jax.evaluation.margins.margins` of the run's policy (if any) and the suite's
+    classical rows on the run's MDP; ``margins.csv``, ``margins.md``, ``margins.png`` in ``--out``."""
+    from elbow_jax.env import ElbowEnv
+    from elbow_jax.evaluation import margins, rehab
+    from elbow_jax.evaluation.plots import margins as margin_plots
+
+    policies, base, env = {}, EnvParams(), None
+    if args.run is not None:
+        name, learned, params, _ = _load_learner(args, log)
+        base, env = rehab.suite_base(params), args.learner_env
+        policies[name] = rehab.fixed(learned)
+    classical = rehab.builtin_factories(base.physics)
+    policies.update({k: classical[k] for k in ("pid", "computed_torque", "lqr_ff")})
+    n = min(args.margin_episodes, 4) if args.quick else args.margin_episodes
+    grids = {"delay_steps": (0, 2, 5), "lag_s": (0.0, 0.05), "inertia_pct+": (0.0, 50.0), "inertia_pct-": (0.0, 50.0),
+             "mass_pct+": (0.0, 50.0), "mass_pct-": (0.0, 50.0)} if args.quick else None
+    os.makedirs(args.out, exist_ok=True)
+    rows = margins.margins(policies, base=base, env=env if env is not None else ElbowEnv(base.max_actions),
+                           n_per_family=n, grids=grids, log=log)
+    table = margins.format_table(rows)
+    flat = [{k: (";".join(map(str, v)) if isinstance(v, list) else v) for k, v in r.items()} for r in rows]
+    write_csv(flat, os.path.join(args.out, "margins.csv"))
+    write_text(table, os.path.join(args.out, "margins.md"))
+    margin_plots.write(rows, os.path.join(args.out, "margins.png"))
+    log(table)
+    log(f"wrote {args.out}/margins.csv, margins.md, margins.png")
+    return 0
 
 
 def _emit(rows, out, stem, columns, first, log, footer=""):
