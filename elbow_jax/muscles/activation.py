@@ -3,7 +3,7 @@
 Two forms, pure and elementwise (broadcast over muscles and patients, jit, vmap, grad):
 
 - :func:`degroote_derivative`: DeGroote et al. (2016, Ann. Biomed. Eng. 44:2922) smooth form,
-  as OpenSim's ``DeGrooteFregly2016Muscle`` computes it: with f = ½ tanh(b (u - a)), b = 10,
+  as OpenSim's ``DeGrooteFregly2016Muscle`` computes it: with f = ½ tanh(b (u - a)), b = 0.1,
   da/dt = [ (f + ½) / (τ_a (½ + 1.5 a)) + (½ - f)(½ + 1.5 a) / τ_d ] (u - a).
 - :func:`mujoco_derivative`: MuJoCo's ``mju_muscleDynamics`` (after Millard et al. 2013):
   τ = τ_act (½ + 1.5 a) when rising, τ_deact / (½ + 1.5 a) when falling, da/dt = (u - a)/τ,
@@ -18,14 +18,16 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-TANH_STEEPNESS = 10.0  # b in DeGroote's smooth switch between activation and deactivation
+# b in DeGroote's smooth switch between the time constants: OpenSim's value (its m_tanhSteepness),
+# so small that the switch is nearly linear in u - a; a sharp switch would take b ~ 10-100.
+TANH_STEEPNESS = 0.1
 
 
 def degroote_derivative(excitation, activation, activation_time_s=0.015,
-                        deactivation_time_s=0.060):
+                        deactivation_time_s=0.060, steepness=TANH_STEEPNESS):
     """da/dt (1/s) of DeGroote's smooth activation dynamics (OpenSim defaults 0.015 s, 0.060 s)."""
     factor = 0.5 + 1.5 * activation
-    f = 0.5 * jnp.tanh(TANH_STEEPNESS * (excitation - activation))
+    f = 0.5 * jnp.tanh(steepness * (excitation - activation))
     rate = (f + 0.5) / (activation_time_s * factor) + (0.5 - f) * factor / deactivation_time_s
     return rate * (excitation - activation)
 

@@ -27,14 +27,15 @@ import numpy as np
 
 from elbow_jax.muscles import elbow as me
 
-# Four excitation patterns (BIClong, BICshort, BRA, TRIlong, TRIlat, TRImed), from θ0 = 1 rad.
+# Four excitation patterns (BIClong, BICshort, BRA, TRIlong, TRIlat, TRImed); from θ0 = 1 rad
+# at activation 0.05 each keeps θ within 0.39-2.19 rad (inside MyoSuite's 0-2.27 rad range).
 _RAMP = 0.01  # s, the rise of a "step"
 PATTERNS = {
-    "constant": [("constant", 0.05)] * 3 + [("constant", 0.08)] * 3,
-    "steps": [("linear", (0.2, 0.2 + _RAMP, 0.6, 0.6 + _RAMP), (0.02, 0.3, 0.3, 0.02))] * 3
-    + [("linear", (0.4, 0.4 + _RAMP, 0.8, 0.8 + _RAMP), (0.05, 0.25, 0.25, 0.05))] * 3,
-    "cocontraction": [("linear", (0.1, 0.3), (0.02, 0.5))] * 3 + [("linear", (0.1, 0.3), (0.03, 0.5))] * 3,
-    "sine": [("sine", 0.1, 2.0, 0.0, 0.15)] * 3 + [("sine", 0.1, 2.0, math.pi, 0.15)] * 3,
+    "constant": [("constant", 0.08)] * 3 + [("constant", 0.05)] * 3,
+    "steps": [("linear", (0.2, 0.2 + _RAMP, 0.6, 0.6 + _RAMP), (0.07, 0.2, 0.2, 0.07))] * 3
+    + [("linear", (0.4, 0.4 + _RAMP, 0.8, 0.8 + _RAMP), (0.05, 0.2, 0.2, 0.05))] * 3,
+    "cocontraction": [("linear", (0.1, 0.3), (0.08, 0.4))] * 3 + [("linear", (0.1, 0.3), (0.05, 0.4))] * 3,
+    "sine": [("sine", 0.05, 2.0, 0.0, 0.1)] * 3 + [("sine", 0.05, 2.0, math.pi, 0.08)] * 3,
 }
 
 
@@ -69,8 +70,10 @@ def _osim_function(osim, spec):
     if kind == "constant":
         return osim.Constant(float(spec[1]))
     if kind == "linear":
-        f = osim.PiecewiseLinearFunction()
-        for t, v in zip(spec[1], spec[2]):
+        f = osim.PiecewiseLinearFunction()  # extrapolates its end segments: add flat ones
+        times = [spec[1][0] - 1e3, *spec[1], spec[1][-1] + 1e3]
+        values = [spec[2][0], *spec[2], spec[2][-1]]
+        for t, v in zip(times, values):
             f.addPoint(float(t), float(v))
         return f
     amp, freq, phase, offset = spec[1:]
@@ -214,7 +217,7 @@ def agreement(ref, ours):
             "max_activation_err": float(np.max(np.abs(ours["activation"] - ref["activation"])))}
 
 
-def compare(params=None, pattern="steps", theta0=1.0, activation0=0.02, duration_s=1.0, dt=1e-3,
+def compare(params=None, pattern="steps", theta0=1.0, activation0=0.05, duration_s=1.0, dt=1e-3,
             accuracy=1e-9, tau_spec=None):
     """Run OpenSim and JAX on one pattern (a name in :data:`PATTERNS` or a list of specs);
     returns (:func:`agreement` dict, OpenSim result, JAX result)."""
