@@ -9,6 +9,9 @@ Two geometries, both pytrees with traced fields (they vmap over patients):
 - :class:`PolynomialGeometry`: l_MT(θ) as a polynomial in the normalized angle
   (θ - centre)/scale per muscle, for wrapped paths measured elsewhere (MuJoCo's
   ``actuator_length``): see :func:`fit_polynomial`.
+- :class:`TabulatedGeometry`: l_MT(θ) as a C¹ cubic Hermite spline through tabulated lengths and
+  slopes on a uniform θ grid (wrapping makes the moment arm kink where a path meets or leaves a
+  surface, which a global polynomial smears over ~1 mm of moment arm; a table keeps it local).
 
 The moment arm is r(θ) = -d l_MT/dθ by forward-mode autodiff of the length (never written by
 hand), positive for a flexor; a muscle of tension F adds r F (N·m) to the flexion torque.
@@ -53,6 +56,20 @@ class PolynomialGeometry:
     scale_rad: jax.Array = 1.0
 
 
+@struct.dataclass
+class TabulatedGeometry:
+    """Cubic Hermite l_MT(θ) through ``lengths_m`` and slopes ``dlength_m_per_rad`` (= -r) at
+    θ_j = theta0_rad + j dtheta_rad, j = 0..J-1; clamped to the end cubics outside the grid.
+
+    Attributes: lengths_m, dlength_m_per_rad: (..., n, J); theta0_rad, dtheta_rad: scalars.
+    """
+
+    lengths_m: jax.Array
+    dlength_m_per_rad: jax.Array
+    theta0_rad: jax.Array = 0.0
+    dtheta_rad: jax.Array = 0.01
+
+
 def path_geometry(paths, elbow_m) -> PathGeometry:
     """A :class:`PathGeometry` from ``paths``: one list per muscle of (body, (x, y, z)) points,
     body ``"humerus"`` or ``"forearm"``, in path order; ``elbow_m`` in the humerus frame."""
@@ -95,6 +112,21 @@ def _poly_lengths(theta, geom: PolynomialGeometry):
     return out
 
 
+def _table_lengths(theta, geom: TabulatedGeometry):
+    """Hermite interpolation; tables (n, J) (vmap batched geometries), θ (...) -> (..., n)."""
+    n_knots = geom.lengths_m.shape[-1]
+    u = (theta - geom.theta0_rad) / geom.dtheta_rad
+    k = jnp.clip(jnp.floor(u), 0, n_knots - 2).astype(jnp.int32)
+    t = (u - k)[..., None]  # in [0, 1] inside the grid; beyond it, the end cubic continues
+    pick = lambda table, i: jnp.moveaxis(table[:, i], 0, -1)  # noqa: E731
+    l0, l1 = pick(geom.lengths_m, k), pick(geom.lengths_m, k + 1)
+    d0 = pick(geom.dlength_m_per_rad, k) * geom.dtheta_rad
+    d1 = pick(geom.dlength_m_per_rad, k + 1) * geom.dtheta_rad
+    t2, t3 = t * t, t * t * t
+    return ((2 * t3 - 3 * t2 + 1) * l0 + (t3 - 2 * t2 + t) * d0 + (-2 * t3 + 3 * t2) * l1
+            + (t3 - t2) * d1)
+
+
 def muscle_tendon_length(theta, geom):
     """l_MT (m) of every muscle at the elbow angle θ (rad, shape (...)): shape (..., n).
 
@@ -104,7 +136,9 @@ def muscle_tendon_length(theta, geom):
         return _path_lengths(theta, geom)
     if isinstance(geom, PolynomialGeometry):
         return _poly_lengths(theta, geom)
-    raise TypeError(f"geometry must be PathGeometry or PolynomialGeometry, got {type(geom).__name__}")
+    if isinstance(geom, TabulatedGeometry):
+        return _table_lengths(theta, geom)
+    raise TypeError(f"geometry must be a Path, Polynomial or Tabulated geometry, got {type(geom).__name__}")
 
 
 def length_and_moment_arm(theta, geom):
@@ -135,12 +169,25 @@ def fit_polynomial(theta_rad, lengths_m, degree: int = 6) -> PolynomialGeometry:
                               scale_rad=float(scale))
 
 
+def tabulate(theta0_rad, dtheta_rad, lengths_m, dlength_m_per_rad) -> TabulatedGeometry:
+    """A :class:`TabulatedGeometry` from samples on a uniform grid, arrays shaped (J, n)."""
+    lengths = np.asarray(lengths_m, dtype=np.float64)
+    slopes = np.asarray(dlength_m_per_rad, dtype=np.float64)
+    if lengths.ndim != 2 or lengths.shape != slopes.shape or lengths.shape[0] < 2:
+        raise ValueError(f"need (J >= 2, n) lengths and slopes, got {lengths.shape}, {slopes.shape}")
+    return TabulatedGeometry(lengths_m=jnp.asarray(lengths.T), dlength_m_per_rad=jnp.asarray(slopes.T),
+                             theta0_rad=float(theta0_rad), dtheta_rad=float(dtheta_rad))
+
+
 def scale_geometry(geom, length_scale):
     """The geometry of a limb ``length_scale`` times as long (every point and length scales)."""
     if isinstance(geom, PathGeometry):
         return geom.replace(points_m=geom.points_m * length_scale, elbow_m=geom.elbow_m * length_scale)
+    if isinstance(geom, TabulatedGeometry):
+        return geom.replace(lengths_m=geom.lengths_m * length_scale,
+                            dlength_m_per_rad=geom.dlength_m_per_rad * length_scale)
     return geom.replace(coeffs_m=geom.coeffs_m * length_scale)
 
 
-__all__ = ["PathGeometry", "PolynomialGeometry", "path_geometry", "muscle_tendon_length",
+__all__ = ["PathGeometry", "PolynomialGeometry", "TabulatedGeometry", "path_geometry", "tabulate", "muscle_tendon_length",
            "length_and_moment_arm", "moment_arm", "fit_polynomial", "scale_geometry"]
