@@ -37,7 +37,9 @@ window goes to Adam after clipping its global norm.
   through a saturated clip). ``|e|`` has the subgradient ``sign(e)``.
 - Every counter (learning-rate annealing, evaluation) comes from the scan's
   ``xs``, so chunked runs equal one long run. Every ``eval_every`` iterations
-  one greedy episode runs in the scan and the best parameters are kept.
+  a fixed batch of ``eval_episodes`` greedy episodes (16 on a drawn task or
+  patient, one on a fixed task; keys from ``EVAL_SEED``, never training's) runs
+  in the scan and the parameters of the best batch-mean return are kept.
 
 Continuous torque only (a discrete level has no derivative), on the elbow or
 the two-joint arm (:mod:`elbow_jax.arm` is differentiable too).
@@ -82,6 +84,8 @@ class APGConfig:
       anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
       stagger: start env i i*horizon/n_envs steps into its first episode (zero torque, not learned from).
       eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
+        (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: "elbow" or "arm" (both models are differentiable).
     """
 
@@ -94,6 +98,7 @@ class APGConfig:
     anneal_lr: bool = True
     stagger: bool = True
     eval_every: int = 10
+    eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay, integral)
 
@@ -194,8 +199,9 @@ def make_train(config: APGConfig = APGConfig()):
 
     ``history`` has one row per iteration: ``episode_return`` (mean reward per env step of
     the window × ``steps_per_episode``), ``mste`` (mean over the window's envs and steps of
-    Σ e², rad²), ``eval_mste``, ``eval_return`` (greedy episode; NaN on iterations without
-    one), ``loss`` (the window's mean cost), ``grad_norm`` (before clipping) and ``lr``.
+    Σ e², rad²), ``eval_mste``, ``eval_return`` (means over the ``eval_episodes`` greedy
+    episodes; NaN on iterations without one), ``loss`` (the window's mean cost), ``grad_norm``
+    (before clipping) and ``lr``.
     """
     config.validate()
     env = make_env(config)
@@ -240,7 +246,7 @@ def make_train(config: APGConfig = APGConfig()):
         return TrainState(params, opt_state, obs, env_state, key, best), row
 
     def evaluate_greedy(flat, hp: HParams):
-        return evaluation.greedy_episode(env, lambda obs: act(flat, obs, hp.env), hp.env, H)
+        return evaluation.greedy_batch(env, lambda obs: act(flat, obs, hp.env), hp.env, H, config.eval_episodes)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
         return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))

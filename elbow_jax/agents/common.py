@@ -104,6 +104,13 @@ def check_positive_ints(config, names, cls_name: str) -> None:
             raise ValueError(f"{cls_name}.{name} must be a positive integer, got {value!r}")
 
 
+def check_eval_episodes(config, cls_name: str) -> None:
+    """``ValueError`` unless ``config.eval_episodes`` (where it has one) is an int >= 0 (0: the env decides)."""
+    v = getattr(config, "eval_episodes", 0)
+    if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+        raise ValueError(f"{cls_name}.eval_episodes must be an integer >= 0, got {v!r}")
+
+
 def check_config(config, positive_ints, replay: bool = False) -> None:
     """The checks every learner's ``Config`` shares, named after its class: ``positive_ints`` are positive ints,
     ``env``/``env_options`` build an env (:func:`check_env`), ``hidden`` (and ``activation`` where it has one)
@@ -112,6 +119,7 @@ def check_config(config, positive_ints, replay: bool = False) -> None:
 
     name = type(config).__name__
     check_positive_ints(config, positive_ints, name)
+    check_eval_episodes(config, name)
     check_env(config, name)
     if replay and config.learning_starts < config.batch_size:
         raise ValueError(f"{name}.learning_starts must be >= batch_size ({config.batch_size}), "

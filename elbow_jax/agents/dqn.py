@@ -14,8 +14,9 @@ transitions are stored, takes ``updates_per_step`` gradient steps on uniform
 minibatches of the stored transitions. The global step counter comes from the
 scan's ``xs``, never from the carry, so under vmap it stays unbatched and the
 ``lax.cond``s it gates are real branches, not selects over both sides. Every
-``eval_every`` episodes one greedy episode runs inside the scan and the best
-greedy parameters are kept (:mod:`elbow_jax.agents.evaluation`).
+``eval_every`` episodes a fixed batch of ``eval_episodes`` greedy episodes (16
+on a drawn task or patient, one on a fixed task) runs inside the scan and the
+parameters of the best batch-mean return are kept (:mod:`elbow_jax.agents.evaluation`).
 """
 
 from __future__ import annotations
@@ -56,6 +57,8 @@ class DQNConfig:
       target_update_period: env steps between hard target copies (ignored with ``polyak``).
       polyak: soft target update ``θ⁻ ← τ θ + (1 - τ) θ⁻`` after every gradient step instead.
       eval_every: episodes between greedy evaluations inside the scan (and the last episode).
+      eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
+        (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: ``"elbow"`` or ``"arm"``.
       env_options: static ``(keyword, value)`` pairs of the elbow env (obs mode, preview, delay).
     """
@@ -72,6 +75,7 @@ class DQNConfig:
     target_update_period: int = 500
     polyak: bool = False
     eval_every: int = 10
+    eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()
 
@@ -240,8 +244,8 @@ def make_train(config: DQNConfig = DQNConfig()):
     ``history`` holds per-episode arrays: ``episode_return`` (mean over envs),
     ``loss`` (mean over the episode's gradient steps, NaN before learning
     starts), ``epsilon``, ``mste`` (mean e² over the states reached, rad²),
-    and ``eval_mste``, ``eval_return`` of the greedy evaluation (NaN on
-    episodes without one).
+    and ``eval_mste``, ``eval_return`` of the greedy evaluation (means over its
+    ``eval_episodes`` episodes; NaN on episodes without one).
     """
     config.validate()
     env = make_env(config)
@@ -343,7 +347,7 @@ def make_train(config: DQNConfig = DQNConfig()):
 
     def evaluate_greedy(q_params, hp: HParams):
         act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), env.valid_action_mask(hp.env)), -1)
-        return evaluation.greedy_episode(env, act, hp.env, steps)
+        return evaluation.greedy_batch(env, act, hp.env, steps, config.eval_episodes)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
         eps_idx = first_episode + jnp.arange(n_episodes)

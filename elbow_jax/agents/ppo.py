@@ -34,8 +34,10 @@ rollout_steps`` transitions), GAE(λ) over it, then ``n_epochs`` passes of
   statistics after the epochs. The statistics are part of the saved policy.
 - Every counter (learning-rate annealing, evaluation) comes from the scan's
   ``xs``, so chunked runs equal one long run and ``lax.cond``s stay real
-  branches under vmap. Every ``eval_every`` iterations one greedy episode
-  runs in the scan and the best greedy parameters are kept.
+  branches under vmap. Every ``eval_every`` iterations a fixed batch of
+  ``eval_episodes`` greedy episodes (16 on a drawn task or patient, one on a
+  fixed task) runs in the scan and the parameters of the best batch-mean
+  return are kept.
 
 Defaults (64 envs x 16 steps, 4 epochs x 4 minibatches, lr 3e-3 annealed to 0
 over 300 iterations = 307k env steps, entropy 0.01, λ 0.95, tanh 64-64, no
@@ -96,6 +98,8 @@ class PPOConfig:
       anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
       stagger: start env i i*horizon/n_envs steps into its first episode (at rest, not learned from).
       eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
+        (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: "elbow" or "arm".
     """
 
@@ -113,6 +117,7 @@ class PPOConfig:
     anneal_lr: bool = True
     stagger: bool = True
     eval_every: int = 10
+    eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
@@ -280,7 +285,8 @@ def make_train(config: PPOConfig = PPOConfig()):
     env step of the rollout × ``steps_per_episode``: with staggered envs, an
     estimate of the behaviour policy's episode return), ``mste`` (mean over
     the rollout's envs and steps of Σ e², rad²), ``eval_mste``, ``eval_return``
-    (greedy episode; NaN on iterations without one), ``loss``, ``pg_loss``,
+    (means over the ``eval_episodes`` greedy episodes; NaN on iterations
+    without one), ``loss``, ``pg_loss``,
     ``v_loss``, ``entropy``, ``approx_kl``, ``clip_frac`` (means over the
     iteration's minibatch steps) and ``lr``.
     """
@@ -430,7 +436,7 @@ def make_train(config: PPOConfig = PPOConfig()):
 
     def evaluate_greedy(a: Actor, hp: HParams):
         act = lambda obs: deterministic(a.params, a.obs_mean, a.obs_var, obs, hp.env)
-        return evaluation.greedy_episode(env, act, hp.env, H)
+        return evaluation.greedy_batch(env, act, hp.env, H, config.eval_episodes)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
         return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))

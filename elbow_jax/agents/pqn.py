@@ -30,8 +30,10 @@ over a fresh permutation.
 - **Staggered envs** (``stagger``), as in :mod:`.ppo`: env ``i`` starts
   ``i · H // n_envs`` steps into its first episode (middle torque level, at
   rest, not learned from), so every rollout covers every phase of the episode.
-- Every ``eval_every`` iterations one greedy episode runs inside the scan and
-  the best greedy parameters are kept (:mod:`elbow_jax.agents.evaluation`).
+- Every ``eval_every`` iterations a fixed batch of ``eval_episodes`` greedy
+  episodes (16 on a drawn task or patient, one on a fixed task) runs inside the
+  scan and the parameters of the best batch-mean return are kept
+  (:mod:`elbow_jax.agents.evaluation`).
 
 Defaults (64 envs x 16 steps, 4 epochs x 4 minibatches, LayerNorm ReLU
 128-128, lr 3e-3 annealed to 0 over 300 iterations = 307k env steps, λ 0.65,
@@ -76,6 +78,8 @@ class PQNConfig:
       anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
       stagger: start env i i*horizon/n_envs steps into its first episode (at rest, not learned from).
       eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
+        (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: "elbow" or "arm".
     """
 
@@ -90,6 +94,7 @@ class PQNConfig:
     anneal_lr: bool = True
     stagger: bool = True
     eval_every: int = 10
+    eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
@@ -237,7 +242,8 @@ def make_train(config: PQNConfig = PQNConfig()):
     env step of the rollout × ``steps_per_episode``: with staggered envs, an
     estimate of the ε-greedy policy's episode return), ``mste`` (mean over the
     rollout's envs and steps of Σ e², rad²), ``eval_mste``, ``eval_return``
-    (greedy episode; NaN on iterations without one), ``loss`` (mean over the
+    (means over the ``eval_episodes`` greedy episodes; NaN on iterations
+    without one), ``loss`` (mean over the
     iteration's minibatch steps), ``q_mean`` (mean Q(s, a) of the rollout),
     ``epsilon`` and ``lr``.
     """
@@ -332,7 +338,7 @@ def make_train(config: PQNConfig = PQNConfig()):
 
     def evaluate_greedy(q_params, hp: HParams):
         act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), env.valid_action_mask(hp.env)), -1)
-        return evaluation.greedy_episode(env, act, hp.env, H)
+        return evaluation.greedy_batch(env, act, hp.env, H, config.eval_episodes)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
         return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))

@@ -61,6 +61,8 @@ class SACConfig:
       learning_starts: transitions stored (with uniform random actions) before the first gradient step.
       updates_per_step: gradient steps per (vectorized) env step.
       eval_every: episodes between greedy evaluations inside the scan (and the last episode).
+      eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
+        (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: ``"elbow"`` or ``"arm"``.
     """
 
@@ -75,6 +77,7 @@ class SACConfig:
     learning_starts: int = 1_000
     updates_per_step: int = 1
     eval_every: int = 10
+    eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
@@ -234,8 +237,8 @@ def make_train(config: SACConfig = SACConfig()):
     ``critic_loss`` (summed critics' MSE), ``actor_loss`` and ``entropy``
     (``-log π`` of the actor's samples), each the mean over the episode's
     gradient steps (NaN before learning starts), ``alpha`` (α at the episode's
-    end), ``eval_mste``, ``eval_return`` (greedy evaluation; NaN on episodes
-    without one).
+    end), ``eval_mste``, ``eval_return`` (greedy evaluation, means over its
+    ``eval_episodes`` episodes; NaN on episodes without one).
     """
     config.validate()
     env = make_env(config)
@@ -332,8 +335,8 @@ def make_train(config: SACConfig = SACConfig()):
 
     def evaluate_greedy(actor, hp: HParams):
         low, high = env.torque_bounds(hp.env)
-        return evaluation.greedy_episode(env, lambda obs: scale_action(jnp.tanh(dist(actor, obs)[0]), low, high),
-                                         hp.env, steps)
+        return evaluation.greedy_batch(env, lambda obs: scale_action(jnp.tanh(dist(actor, obs)[0]), low, high),
+                                       hp.env, steps, config.eval_episodes)
 
     def episode(ts: TrainState, hp: HParams, ep):
         key, k_ep = jax.random.split(ts.key)

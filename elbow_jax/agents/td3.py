@@ -64,6 +64,8 @@ class TD3Config:
       learning_starts: transitions stored (with uniform random actions) before the first gradient step.
       updates_per_step: gradient steps per (vectorized) env step.
       eval_every: episodes between greedy evaluations inside the scan (and the last episode).
+      eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
+        (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: ``"elbow"`` or ``"arm"``.
     """
 
@@ -80,6 +82,7 @@ class TD3Config:
     learning_starts: int = 1_000
     updates_per_step: int = 1
     eval_every: int = 10
+    eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
 
@@ -252,7 +255,7 @@ def make_train(config: TD3Config = TD3Config()):
     critics' MSE; NaN before learning starts), ``actor_loss`` (mean of
     ``-Q₁(s, μ(s))`` plus the leash over its actor updates; NaN without one), ``expl_noise``
     (the episode's exploration std), ``eval_mste``, ``eval_return`` (greedy
-    evaluation; NaN on episodes without one).
+    evaluation, means over its ``eval_episodes`` episodes; NaN on episodes without one).
     """
     config.validate()
     env = make_env(config)
@@ -370,7 +373,8 @@ def make_train(config: TD3Config = TD3Config()):
 
     def evaluate_greedy(actor, hp: HParams):
         low, high = env.torque_bounds(hp.env)
-        return evaluation.greedy_episode(env, lambda obs: scale_action(mu(actor, obs), low, high), hp.env, steps)
+        return evaluation.greedy_batch(env, lambda obs: scale_action(mu(actor, obs), low, high), hp.env, steps,
+                                       config.eval_episodes)
 
     def episode(ts: TrainState, hp: HParams, ep):
         sigma = expl_noise(hp, ep)

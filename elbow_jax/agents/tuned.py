@@ -8,8 +8,9 @@ entry) and its torque is ``clip(law, ±torque_max)``. The gains start at the pap
 (:data:`~elbow_jax.controllers.tuned_laws.INITIAL`) and are trained exactly as :mod:`.apg` trains its network:
 ``n_envs`` envs on the training distribution (the same movements, patients, realism and reward as any learner)
 play ``unroll_steps``-step windows; the window's discounted mean cost is differentiated through the simulator and
-Adam (global-norm clip, lr annealed) moves the log-gains; every ``eval_every`` iterations a greedy episode keeps the
-best gains. What a history row is and the truncated-window semantics are :mod:`.apg`'s.
+Adam (global-norm clip, lr annealed) moves the log-gains; every ``eval_every`` iterations a fixed batch of
+``eval_episodes`` greedy episodes (16 on a drawn task or patient, one on a fixed task) keeps the gains of the best
+batch-mean return. What a history row is and the truncated-window semantics are :mod:`.apg`'s.
 
 **Torque rate** (``beta_rate``, 1/(N·m/s)²): each step's cost adds ``beta_rate · (Δτ/dt)²`` of the commanded torque
 (Δτ from the previous step's command; 0 at an episode's start, where the actuator rests at 0 N·m). With the
@@ -65,6 +66,8 @@ class TunedConfig:
       anneal_lr: learning rate linear from lr to 0 over the n_episodes iterations.
       stagger: start env i i*horizon/n_envs steps into its first episode (zero torque, not learned from).
       eval_every: iterations between greedy evaluations inside the scan (and the last one).
+      eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
+        (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: "elbow" (the laws are the elbow's).
     """
 
@@ -77,6 +80,7 @@ class TunedConfig:
     anneal_lr: bool = True
     stagger: bool = True
     eval_every: int = 10
+    eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = (("integral_max_rad_s", INTEGRAL_MAX_RAD_S), ("obs", "rates"))
 
@@ -84,6 +88,7 @@ class TunedConfig:
         """``ValueError`` naming the first invalid field; the config, with the integral option added if needed."""
         common.check_positive_ints(self, ("n_envs", "unroll_steps", "n_episodes", "steps_per_episode", "eval_every"),
                                    type(self).__name__)
+        common.check_eval_episodes(self, type(self).__name__)
         common.check_env(self, type(self).__name__)
         if self.env != "elbow":
             raise ValueError(f"TunedConfig.env must be 'elbow' (the laws are the elbow's), got {self.env!r}")
@@ -219,7 +224,7 @@ def make_train(config: TunedConfig = TunedConfig()):
         opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
         updates, opt_state = tx.update(grads, opt_state, ts.params)
         params = optax.apply_updates(ts.params, updates)
-        greedy = lambda p: evaluation.greedy_episode(env, lambda o: act(p, o, hp.env), hp.env, H)
+        greedy = lambda p: evaluation.greedy_batch(env, lambda o: act(p, o, hp.env), hp.env, H, config.eval_episodes)
         best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, params, it, config.eval_every,
                                                                  config.n_episodes, greedy)
         row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,

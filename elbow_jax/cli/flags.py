@@ -15,7 +15,8 @@ import math
 import re
 
 RENAMED = {"n_episodes": "episodes", "steps_per_episode": "steps", "target_update_period": "target_update"}
-COMMON = ("n_episodes", "steps_per_episode", "n_envs", "hidden", "eval_every")  # every learner has them
+COMMON = ("n_episodes", "steps_per_episode", "n_envs", "hidden", "eval_every",
+          "eval_episodes")  # every learner has them
 SKIP = {"env", "env_options", "polyak", "target_tau", "max_actions"}  # set through other flags (--polyak TAU, --max-actions)
 
 
