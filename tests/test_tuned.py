@@ -145,3 +145,77 @@ def test_smoothness_metrics_on_hand_made_torques():
     row = rehab.summarize("x", "paper", {k: np.asarray(v)[None] for k, v in m.items()})
     assert "power_above_5hz_median" in row and "peak_dtau_dt_p95" in row
     assert "τ power > 5 Hz" in rehab.format_table([row])
+
+
+# --------------------------------------------------------------------------- the torque-rate lever (APG and tuned)
+
+def test_apg_rate_gradient_matches_central_differences_with_beta_rate(x64):
+    """d(window cost with beta_rate > 0)/d params along a random direction against central differences (float64),
+    through a delay and an actuator lag (the exo preset's smooth parts: its encoder rounds, which has no
+    derivative); the rate term is not vacuous."""
+    from elbow_jax.agents import apg, networks
+    from elbow_jax.cli import task_flags
+
+    options, changes = task_flags.env_options_from_flags(task="mixed", patients="0.3", obs="rates", delay_steps=1,
+                                                         lag=0.043)
+    cfg = apg.APGConfig(hidden=(8,), env_options=tuple(sorted(options.items())))
+    env, net = apg.make_env(cfg), apg.make_actor(cfg)
+    hp = apg.make_hparams(cfg, alpha=10.0, beta_rate=1e-3, **changes)
+    flat = networks.init_flat(net, jax.random.PRNGKey(1), env.obs_shape[0]).astype(jnp.float64) * 30.0
+    apply = networks.flat_apply(net, env.obs_shape[0])
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(2), 5), hp.env)
+    keys = jax.random.split(jax.random.PRNGKey(3), (10, 5))
+    prev = jnp.full((5, 1), 0.3, jnp.float64)
+
+    def cost(p, beta_rate=hp.beta_rate):
+        act = lambda o: apg.squash(apply(p, o), *env.torque_bounds(hp.env))
+        return apg.rate_window_cost(env, act, obs, state, prev, keys, hp.env, 0.99, beta_rate)[0]
+
+    v = jax.random.normal(jax.random.PRNGKey(4), flat.shape, jnp.float64)
+    grad = jax.jit(jax.grad(cost))(flat)
+    eps = 1e-6
+    fd = (jax.jit(cost)(flat + eps * v) - jax.jit(cost)(flat - eps * v)) / (2 * eps)
+    np.testing.assert_allclose(float(jnp.vdot(grad, v)), float(fd), rtol=1e-5)
+    g0 = jax.grad(lambda p: cost(p, 0.0))(flat)
+    assert abs(float(jnp.vdot(grad - g0, v))) > 1e-3 * abs(float(jnp.vdot(grad, v)))  # the rate term matters
+
+
+def test_rate_cost_by_hand_and_one_definition():
+    """The window's rate cost is beta_rate·((τ_t - τ_{t-1})/dt)² of the commands played, from prev_tau, in APG and
+    tuned alike (tuned.window_cost is apg.rate_window_cost)."""
+    from elbow_jax.agents import apg
+
+    assert tuned.window_cost is apg.rate_window_cost
+    cfg = apg.APGConfig(hidden=(4,), n_envs=2)
+    env, hp = apg.make_env(cfg), apg.make_hparams(cfg)
+    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2), hp.env)
+    keys = jax.random.split(jax.random.PRNGKey(1), (4, 2))
+    beta, prev = 1e-3, jnp.array([[0.1], [0.0]])
+    _, (_, _, end_prev, reward, _, rate) = apg.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state,
+                                                               prev, keys, hp.env, 1.0, beta)
+    cost = apg.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state, prev, keys, hp.env, 1.0, beta)[0]
+    # a constant 0.5 N·m: the first step pays (0.5 - prev)²/dt², the rest 0; the cost adds it to the -reward
+    want0 = beta * ((0.5 - np.array([0.1, 0.0])) / hp.env.dt) ** 2
+    np.testing.assert_allclose(np.asarray(rate[0]), want0, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(rate[1:]), 0.0, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(end_prev), 0.5, rtol=1e-6)
+    np.testing.assert_allclose(float(cost), float(jnp.mean(rate - reward)), rtol=1e-6)
+    got = float(apg.torque_rate_cost(jnp.array([[1.0]]), jnp.array([[0.9]]), 0.02, 4e-5)[0])
+    assert got == pytest.approx(4e-5 * 25.0, rel=1e-5)  # the docstring's scaling example
+
+
+def test_beta_rate_lowers_the_torque_variation_of_a_tiny_apg_run():
+    """Same seed and tiny config, beta_rate 0 vs 1e-3: the greedy episode's Σ|Δτ| falls (direction only)."""
+    from elbow_jax.agents import apg
+    from elbow_jax.env import evaluate
+
+    cfg = apg.APGConfig(hidden=(16,), n_envs=8, unroll_steps=20, n_episodes=60, steps_per_episode=100,
+                        eval_every=20)
+    train = jax.jit(apg.make_train(cfg)[0])
+    out = {}
+    for b in (0.0, 1e-3):
+        hp = apg.make_hparams(cfg, lr=1e-2, beta_rate=b)
+        ts, _ = train(jax.random.PRNGKey(0), hp)
+        traj, _ = evaluate.evaluate(apg.policy(ts, cfg, "final"), hp.env)
+        out[b] = float(np.sum(np.abs(np.diff(np.asarray(traj["torque"]).reshape(-1)))))
+    assert out[1e-3] < out[0.0], out

@@ -120,15 +120,18 @@ class HParams:
       lr: Adam learning rate (annealed linearly to 0 with anneal_lr).
       gamma: discount of the step costs within a window (and of the discounted cost the run reports).
       max_grad_norm: global-norm clip of each iteration's gradient.
+      beta_rate: training cost on the commanded torque rate, beta_rate·(Δτ/dt)² per step (1/(N·m/s)²;
+        :func:`torque_rate_cost`).
     """
 
     env: EnvParams = EnvParams()
     lr: float = 3e-3
     gamma: float = 0.99
     max_grad_norm: float = 1.0
+    beta_rate: float = 0.0
 
 
-_AGENT_FIELDS = ("lr", "gamma", "max_grad_norm")
+_AGENT_FIELDS = ("lr", "gamma", "max_grad_norm", "beta_rate")
 
 
 def make_hparams(config: APGConfig = APGConfig(), **flat: Any) -> HParams:
@@ -137,13 +140,14 @@ def make_hparams(config: APGConfig = APGConfig(), **flat: Any) -> HParams:
     env = common.env_params(config.env, N_LEVELS, config.steps_per_episode, rest)
     hp = HParams(env=env, **agent)
     common.check_ranges(hp, {"lr": lambda v: v > 0, "gamma": lambda v: (v > 0) & (v < 1),
-                             "max_grad_norm": lambda v: v > 0}, "HParams")
+                             "max_grad_norm": lambda v: v > 0, "beta_rate": lambda v: v >= 0}, "HParams")
     return hp
 
 
 @struct.dataclass
 class TrainState:
-    """The scan carry: flat policy parameters, Adam state, the envs where the last window left them, key, best."""
+    """The scan carry: flat policy parameters, Adam state, the envs where the last window left them, key, best,
+    and each env's last commanded torque (N·m, ``(n_envs, action_dim)``; 0 after a reset) for ``beta_rate``."""
 
     params: jax.Array
     opt_state: Any
@@ -151,6 +155,7 @@ class TrainState:
     env_state: EnvState
     key: jax.Array
     best: Best
+    prev_tau: Any = None
 
 
 N_LEVELS = 11  # unused by the continuous env, but EnvParams carries a level count
@@ -164,21 +169,47 @@ def make_actor(config: APGConfig, action_dim: int = 1) -> networks.MLP:
     return networks.MLP(tuple(config.hidden), action_dim, config.activation, head_scale=0.01)
 
 
+def torque_rate_cost(tau, prev_tau, dt, beta_rate):
+    """``beta_rate · Σ_j ((τ_j - τ_prev,j)/dt)²`` over the last axis (``beta_rate`` 1/(N·m/s)², τ N·m, ``dt`` s).
+
+    The torque-rate training cost shared by :mod:`.apg` and :mod:`.tuned`: Δτ is the commanded torque's change
+    from the previous step's command (0 N·m after a reset, where the actuator rests). Scaling: at dt 0.02 s a
+    0.1 N·m step costs ``beta_rate · 25``, so ``beta_rate = 4e-5`` prices it as the env's ``β = 1e-3`` prices a
+    1 N·m hold for one step, and a ±0.5 N·m sign flip every step (25 Hz chatter, |Δτ|/dt = 50 N·m/s) costs
+    ``beta_rate · 2500`` per step. It is a training cost only: the greedy evaluations keep the env's reward."""
+    return beta_rate * jnp.sum(((tau - prev_tau) / dt) ** 2, -1)
+
+
+def rate_window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma=1.0, beta_rate=0.0):
+    """``(cost, (obs, env_state, prev_tau, reward, err2, rate_cost))``: :func:`window_cost` plus
+    :func:`torque_rate_cost` per step, from each env's last command ``prev_tau`` (N·m, ``(n_envs, action_dim)``);
+    also the last commands where the window ends (0 where an episode ended) and the per-step rate costs."""
+    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
+
+    def step(carry, k):
+        obs, s, prev = carry
+        tau = act(obs)
+        rate = torque_rate_cost(tau, prev, env_params.dt, beta_rate)
+        obs, s, reward, term, trunc, info = step_all(k, s, tau, env_params)
+        prev = jnp.where((term | trunc)[:, None], jnp.zeros_like(tau), tau)
+        return (obs, s, prev), (reward, jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1), rate)
+
+    (obs, env_state, prev), (reward, err2, rate_cost) = jax.lax.scan(step, (obs, env_state, prev_tau), keys)
+    weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
+    cost = jnp.sum(weight * jnp.mean(rate_cost - reward, 1)) / jnp.sum(weight)
+    return cost, (obs, env_state, prev, reward, err2, rate_cost)
+
+
 def window_cost(env, act, obs, env_state, keys, env_params, gamma=1.0):
     """``(cost, (obs, env_state, reward, err2))``: the discounted mean negated reward
     ``Σ_t γ^t mean_envs(-r_t) / Σ_t γ^t`` of ``keys.shape[0]`` steps of ``act(obs) -> action`` on a batch of
     envs from ``(obs, env_state)`` (``keys``: (steps, n_envs)), where they end, and the per-step rewards and
-    squared errors (rad²). Differentiable in whatever ``act`` closes over."""
-    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-
-    def step(carry, k):
-        obs, s = carry
-        obs, s, reward, _, _, info = step_all(k, s, act(obs), env_params)
-        return (obs, s), (reward, jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1))
-
-    (obs, env_state), (reward, err2) = jax.lax.scan(step, (obs, env_state), keys)
-    weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
-    return -jnp.sum(weight * jnp.mean(reward, 1)) / jnp.sum(weight), (obs, env_state, reward, err2)
+    squared errors (rad²). Differentiable in whatever ``act`` closes over (:func:`rate_window_cost` without
+    the rate cost)."""
+    prev = jnp.zeros((obs.shape[0], env.action_dim), obs.dtype)
+    cost, (obs, env_state, _, reward, err2, _) = rate_window_cost(env, act, obs, env_state, prev, keys, env_params,
+                                                                  gamma, 0.0)
+    return cost, (obs, env_state, reward, err2)
 
 
 def make_optimizer():
@@ -200,8 +231,9 @@ def make_train(config: APGConfig = APGConfig()):
     ``history`` has one row per iteration: ``episode_return`` (mean reward per env step of
     the window × ``steps_per_episode``), ``mste`` (mean over the window's envs and steps of
     Σ e², rad²), ``eval_mste``, ``eval_return`` (means over the ``eval_episodes`` greedy
-    episodes; NaN on iterations without one), ``loss`` (the window's mean cost), ``grad_norm``
-    (before clipping) and ``lr``.
+    episodes; NaN on iterations without one), ``loss`` (the window's mean cost, the rate cost
+    included), ``grad_norm`` (before clipping),
+    ``rate_cost`` (the window's mean :func:`torque_rate_cost`) and ``lr``.
     """
     config.validate()
     env = make_env(config)
@@ -225,14 +257,17 @@ def make_train(config: APGConfig = APGConfig()):
         if config.stagger:
             zero = jnp.zeros((n_envs, action_dim), jnp.float32)
             obs, env_state = common.stagger(env, obs, env_state, hp.env, zero, k_warm, H)
-        return TrainState(params, opt_state, obs, env_state, key, evaluation.init_best(params))
+        prev_tau = jnp.zeros((n_envs, action_dim), jnp.float32)  # after the zero-torque stagger too
+        return TrainState(params, opt_state, obs, env_state, key, evaluation.init_best(params), prev_tau)
 
     def iteration(ts: TrainState, hp: HParams, it):
         key, k_steps = jax.random.split(ts.key)
         keys = jax.random.split(k_steps, (T, n_envs))
-        start = jax.lax.stop_gradient((ts.obs, ts.env_state))
-        cost = lambda flat: window_cost(env, lambda o: act(flat, o, hp.env), *start, keys, hp.env, hp.gamma)
-        (loss, (obs, env_state, reward, err2)), grads = jax.value_and_grad(cost, has_aux=True)(ts.params)
+        start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
+        cost = lambda flat: rate_window_cost(env, lambda o: act(flat, o, hp.env), *start, keys, hp.env, hp.gamma,
+                                             hp.beta_rate)
+        (loss, (obs, env_state, prev_tau, reward, err2, rate_cost)), grads = jax.value_and_grad(
+            cost, has_aux=True)(ts.params)
         lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
         opt_state = ts.opt_state
         opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
@@ -242,8 +277,8 @@ def make_train(config: APGConfig = APGConfig()):
             ts.best, params, it, config.eval_every, config.n_episodes, lambda p: evaluate_greedy(p, hp))
         row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,
                "eval_return": eval_return, "loss": loss, "grad_norm": optax.tree.norm(grads),
-               "lr": jnp.asarray(lr, jnp.float32)}
-        return TrainState(params, opt_state, obs, env_state, key, best), row
+               "rate_cost": jnp.mean(rate_cost), "lr": jnp.asarray(lr, jnp.float32)}
+        return TrainState(params, opt_state, obs, env_state, key, best, prev_tau), row
 
     def evaluate_greedy(flat, hp: HParams):
         return evaluation.greedy_batch(env, lambda obs: act(flat, obs, hp.env), hp.env, H, config.eval_episodes)

@@ -13,7 +13,8 @@ Adam (global-norm clip, lr annealed) moves the log-gains; every ``eval_every`` i
 batch-mean return. What a history row is and the truncated-window semantics are :mod:`.apg`'s.
 
 **Torque rate** (``beta_rate``, 1/(N·m/s)²): each step's cost adds ``beta_rate · (Δτ/dt)²`` of the commanded torque
-(Δτ from the previous step's command; 0 at an episode's start, where the actuator rests at 0 N·m). With the
+(Δτ from the previous step's command; 0 at an episode's start, where the actuator rests at 0 N·m), the same
+:func:`elbow_jax.agents.apg.torque_rate_cost` as APG's ``--beta-rate``. With the
 default dt 0.02 s a 0.1 N·m step costs ``beta_rate · 25``: ``beta_rate = 4e-5`` prices it as ``β = 1e-3`` prices a
 1 N·m hold. It is a training cost only: the greedy evaluation and the in-scan best keep the env's reward.
 
@@ -42,7 +43,7 @@ import optax
 from flax import struct
 
 from elbow_jax.agents import common, evaluation, spec
-from elbow_jax.agents.apg import make_optimizer
+from elbow_jax.agents.apg import make_optimizer, rate_window_cost
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.controllers import tuned_laws as laws
 from elbow_jax.env import EnvParams, EnvState, evaluate
@@ -171,24 +172,8 @@ def make_act(config: TunedConfig, env=None):
     return act
 
 
-def window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma, beta_rate):
-    """``(cost, (obs, env_state, prev_tau, reward, err2, rate_cost))``: APG's discounted mean negated reward of a
-    window (:func:`elbow_jax.agents.apg.window_cost`) plus ``beta_rate · (Δτ/dt)²`` per step of the commands."""
-    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-
-    def step(carry, k):
-        obs, s, prev = carry
-        tau = act(obs)
-        rate = jnp.sum(((tau - prev) / env_params.dt) ** 2, -1)
-        obs, s, reward, term, trunc, info = step_all(k, s, tau, env_params)
-        prev = jnp.where((term | trunc)[:, None], 0.0, tau)
-        return (obs, s, prev), (reward, jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1),
-                                beta_rate * rate)
-
-    (obs, env_state, prev), (reward, err2, rate_cost) = jax.lax.scan(step, (obs, env_state, prev_tau), keys)
-    weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
-    cost = jnp.sum(weight * jnp.mean(rate_cost - reward, 1)) / jnp.sum(weight)
-    return cost, (obs, env_state, prev, reward, err2, rate_cost)
+#: APG's window cost with the torque-rate term (one definition: :func:`elbow_jax.agents.apg.torque_rate_cost`).
+window_cost = rate_window_cost
 
 
 def make_train(config: TunedConfig = TunedConfig()):
