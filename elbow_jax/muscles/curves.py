@@ -6,8 +6,8 @@ problem formulations for solving the muscle redundancy problem", Ann. Biomed. En
 l̃ = l_M / l_opt, fiber velocity ṽ = v_M / (v_max l_opt) (negative when shortening) and
 tendon length l̃_T = l_T / l_slack. The constants are those of the paper as carried (to
 more digits) by OpenSim's ``DeGrooteFregly2016Muscle``; where OpenSim departs from the
-paper (passive and tendon curves) we follow OpenSim and say so, since OpenSim is what we
-validate against.
+paper (the passive curve's offset, the tendon's kT from e0) we follow OpenSim and say so,
+since OpenSim is what we validate against.
 
 MuJoCo's curves (``mju_muscleGainLength``, ``mju_muscleGain``, ``mju_muscleBias`` in
 ``engine_util_misc.c``): piecewise quadratics in the normalized length L and velocity V
@@ -34,8 +34,8 @@ FORCE_VELOCITY = (-0.3211346127989808, -8.149, -0.374, 0.8825327733249912)
 PASSIVE_KPE = 4.0
 MIN_NORM_FIBER_LENGTH = 0.2
 MAX_NORM_FIBER_LENGTH = 1.8
-# Tendon force-length c1 exp(kT (l̃_T - c2)) - c3 (OpenSim's constants; the paper has c2 = 1, c3 = 0.2).
-TENDON_C = (0.200, 0.995, 0.250)
+# Tendon force-length c1 exp(kT (l̃_T - c2)) - c3: the paper's c1, c2, c3 (as OpenSim 4.6 computes it).
+TENDON_C = (0.2, 1.0, 0.2)
 
 
 def active_force_length(norm_fiber_length, width_scale=1.0):
@@ -76,8 +76,8 @@ def passive_force_length(norm_fiber_length, strain_at_one=0.6):
 def tendon_force_length(norm_tendon_length, strain_at_one=0.049):
     """Tendon force multiplier f_T(l̃_T) = c1 exp(kT (l̃_T - c2)) - c3, 1 at l̃_T = 1 + ``strain_at_one``.
 
-    kT = ln((1 + c3)/c1) / (1 + e0_T - c2) (35 in the paper's rounding at e0_T = 0.049 with its
-    c2 = 1, c3 = 0.2; 33.9 with OpenSim's c2 = 0.995, c3 = 0.25, used here).
+    c1 = 0.2, c2 = 1, c3 = 0.2 (zero at slack length) and kT = ln((1 + c3)/c1) / (1 + e0_T - c2)
+    = ln 6 / e0_T, 36.6 at e0_T = 0.049 (the paper rounds it to 35), as OpenSim 4.6 has it.
     """
     c1, c2, c3 = TENDON_C
     k_t = jnp.log((1.0 + c3) / c1) / (1.0 + strain_at_one - c2)

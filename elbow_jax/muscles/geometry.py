@@ -95,7 +95,7 @@ def _path_lengths(theta, geom: PathGeometry):
     """l_MT (m) of every muscle at θ (shape (...)): shape (..., n)."""
     c, s = jnp.cos(theta)[..., None, None], jnp.sin(theta)[..., None, None]
     p = geom.points_m
-    rotated = jnp.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1], p[..., 2]], -1)
+    rotated = jnp.stack([c * p[..., 0] - s * p[..., 1], s * p[..., 0] + c * p[..., 1], p[..., 2] + 0.0 * c], -1)
     world = jnp.where(geom.on_forearm[..., None] > 0.5, geom.elbow_m + rotated, p)
     d2 = jnp.sum((world[..., 1:, :] - world[..., :-1, :]) ** 2, axis=-1)
     mask = geom.segment_mask
