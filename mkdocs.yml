@@ -15,6 +15,7 @@ nav:
       - Train, sweep, compare: guide/train.md
       - Sweeps and Ray: guide/sweeps.md
       - Rehabilitation: guide/rehabilitation.md
+      - The exoskeleton: guide/exoskeleton.md
       - The two-joint arm: guide/arm.md
       - Deploy: guide/deploy.md
       - Notebooks: guide/notebooks.md

@@ -12,7 +12,7 @@ import pytest
 from elbow_jax.cli import export as export_cli
 from elbow_jax.cli import suite as suite_cli
 from elbow_jax.cli import task_flags
-from elbow_jax.controllers.residual import BASES
+from elbow_jax.controllers.residual import BASES, env_kwargs
 from elbow_jax.env import evaluate
 from elbow_jax.deploy import export
 from elbow_jax.evaluation import rehab
@@ -98,7 +98,7 @@ def test_residual_trains_under_jit_with_traced_params():
 def test_flags_give_the_env_options_and_bad_values_name_their_flag():
     env_kw, _ = task_flags.env_options_from_flags(obs="preview", integral="0.1", residual="pid", residual_scale="0.5")
     assert env_kw == {"obs": "preview", "integral_max_rad_s": 0.1, "residual": "pid", "residual_scale": 0.5}
-    assert ElbowEnv(**env_kw).obs_shape == (3 + 5 + 1,)
+    assert ElbowEnv(**env_kwargs(env_kw)).obs_shape == (3 + 5 + 1,)
     assert task_flags.env_options_from_flags(integral="0", residual="none") == ({}, {})
     assert task_flags.env_options_from_flags(integral="0.02:0.05")[0] == {"integral_max_rad_s": 0.02,
                                                                       "integral_band_rad": 0.05}
