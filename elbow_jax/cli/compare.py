@@ -7,6 +7,7 @@ Command line::
     elbow-jax compare --grid-study                  # value-iteration grid refinement
     elbow-jax compare --paper-context               # the paper's 0.0021 rad² in context
     elbow-jax compare --run DIR --suite rehab       # the held-out rehabilitation suite (elbow-jax suite)
+    elbow-jax compare --run DIR --suite exo [--margins]   # the same under the exo preset (elbow-jax suite --exo)
     elbow-jax compare [--run DIR] --margins         # robustness margins (evaluation.margins): table + figure
 
 Without ``--run`` the paper-config DQN (``DQNConfig()``, ``make_hparams``) is trained first. With ``--run DIR``
@@ -88,8 +89,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "learner (default: train the paper DQN)")
     p.add_argument("--which", choices=("best", "final"), default="best",
                    help="the run's best-evaluated or final parameters (default best)")
-    p.add_argument("--suite", choices=("rehab",), help="run the held-out rehabilitation suite on --run instead "
-                   "(elbow-jax suite)")
+    p.add_argument("--suite", choices=("rehab", "exo"), help="run the held-out rehabilitation suite on --run "
+                   "instead (elbow-jax suite; exo: under the exoskeleton preset, elbow-jax suite --exo, with "
+                   "--margins the margins too)")
     p.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of DQN training and the patient draw")
     p.add_argument("--episodes", type=_positive_int, default=300, help="DQN training episodes without --run")
@@ -167,10 +169,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.suite is not None:
             if args.run is None:
                 raise _Usage("--suite needs --run DIR (the learned policy to test)")
-            from elbow_jax.evaluation import rehab
+            from elbow_jax.cli import suite as suite_cli
 
             rehab_argv = ["--run", args.run, "--out", args.out, "--patients", str(args.patients)]
-            return rehab.main(rehab_argv + (["--which", args.which] if args.which != "best" else []))
+            if args.suite == "exo":
+                rehab_argv += ["--exo"] + (["--margins", "--margin-episodes", str(args.margin_episodes)]
+                                           if args.margins else [])
+            return suite_cli.main(rehab_argv + (["--which", args.which] if args.which != "best" else []))
         if args.margins:
             return _margins(args, log)
         if args.grid_study is not None or args.paper_context:

@@ -206,7 +206,8 @@ def summarize(name: str, family: str, m: dict) -> dict:
 def suite(policies: Mapping[str, Factory] | None = None, n_patients: int = 1000, seed: int = SUITE_SEED,
           population=None, base: EnvParams | None = None, env: ElbowEnv | None = None,
           families=SUITE_FAMILIES, builtins=BUILTIN, n_oracle: int = 32, oracle_iter: int = 150,
-          quantize: bool = False, keep: int = 3, log=None, details: dict | None = None) -> list[dict]:
+          quantize: bool = False, keep: int = 3, log=None, details: dict | None = None,
+          envs: Mapping[str, ElbowEnv] | None = None, labels: Mapping[str, str] | None = None) -> list[dict]:
     """Rows (dicts) of every controller on every family; see the module docstring.
 
     ``policies``: ``{name: factory}`` (wrap a plain :class:`Policy` with :func:`fixed`);
@@ -214,6 +215,10 @@ def suite(policies: Mapping[str, Factory] | None = None, n_patients: int = 1000,
     default; a learned policy's own training MDP); ``env``: the observation and delay
     options the learned policies need. ``details`` (a dict), if given, receives the
     per-episode metrics and the first ``keep`` trajectories per (controller, family).
+    ``envs``: ``{name: env}`` for policies that read another observation than ``env``'s (a tuned classical law's
+    rates and integral); give them the same ``delay_steps`` as ``env``, so every row sees the same sensor and
+    actuator (the realism is ``base``'s, shared by all). ``labels``: ``{name: row name}`` (e.g. the builtin
+    ``pid`` as ``pid_paper``); the ``details`` keys use the row names too.
     """
     base = EnvParams() if base is None else base
     env = ElbowEnv(base.max_actions) if env is None else env
@@ -229,25 +234,31 @@ def suite(policies: Mapping[str, Factory] | None = None, n_patients: int = 1000,
     factories.update(classical)
     # The classical rows drive the motor themselves: on a residual env they run without its base.
     plain = ElbowEnv(**{**env.options(), "residual": "none", "residual_base": None}) if env.residual != "none" else env
+    envs, labels = dict(envs or {}), dict(labels or {})
+    label = lambda name: labels.get(name, name)
     rows = []
     for fam in families:
         params, states = draw_episodes(fam, n_patients, base, population, seed, env)
+        drawn = {id(env): states}  # the same draws; an env with other augmentations (∫e) gets its own aux state
         for name, factory in factories.items():
             t0 = time.perf_counter()
-            m, traj = run_policy(plain if name in classical else env, factory, params, states, seed, keep)
-            rows.append(summarize(name, fam, m))
+            own = envs.get(name) or (plain if name in classical else env)
+            if id(own) not in drawn:
+                drawn[id(own)] = draw_episodes(fam, n_patients, base, population, seed, own)[1]
+            m, traj = run_policy(own, factory, params, drawn[id(own)], seed, keep)
+            rows.append(summarize(label(name), fam, m))
             if details is not None:
-                details[(name, fam)] = (m, traj)
+                details[(label(name), fam)] = (m, traj)
             if log:
-                log(f"{fam:15s} {name:22s} median RMS {rows[-1]['rms_after_2s_median']:.4g} rad, "
+                log(f"{fam:15s} {label(name):22s} median RMS {rows[-1]['rms_after_2s_median']:.4g} rad, "
                     f"success {rows[-1]['success_rate']:.3f} ({time.perf_counter() - t0:.1f} s)")
         if "oracle" in builtins and n_oracle > 0:
             t0 = time.perf_counter()
             sub = jax.tree.map(lambda v: v[:min(n_oracle, n_patients)], states)
             m = oracle(plain, params, sub, oracle_iter)
-            rows.append(summarize("oracle", fam, m))
+            rows.append(summarize(label("oracle"), fam, m))
             if details is not None:
-                details[("oracle", fam)] = (m, {})
+                details[(label("oracle"), fam)] = (m, {})
             if log:
                 log(f"{fam:15s} oracle (N={m['rms_after_2s'].shape[0]}) median RMS "
                     f"{rows[-1]['rms_after_2s_median']:.4g} rad ({time.perf_counter() - t0:.1f} s)")
