@@ -236,6 +236,7 @@ def main(argv=None):
     fd, tmp = tempfile.mkstemp(dir=args.out.parent, prefix=".muscles_validation.", suffix=".md")
     with os.fdopen(fd, "w") as f:
         f.write(text)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, args.out)
 
 

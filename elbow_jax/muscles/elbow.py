@@ -10,8 +10,8 @@ Rigid tendons (the muscle-tendon length fixes the fiber length); F_i is the tend
 float32 and float64; params are pytrees with traced fields, so patients are a vmap axis.
 
 Time step (RK4, against OpenSim at accuracy 1e-9 on 1 s of stepped excitations, arm26):
-dt = 0.002 s gives 5e-8 rad RMS, 0.005 s 2e-6 rad, 0.01 s 4e-5 rad (0.15 % of peak force),
-0.02 s 3e-3 rad (6 %): the activation time constant (½ τ_a = 7.5 ms at a = 0) sets the limit,
+dt = 0.002 s gives 7e-8 rad RMS, 0.005 s 3e-6 rad, 0.01 s 6e-5 rad (0.2 % of peak force),
+0.02 s 7e-3 rad (7 %): the activation time constant (½ τ_a = 7.5 ms at a = 0) sets the limit,
 so a 0.02 s control period should take ``n_substeps`` ≥ 2.
 """
 
