@@ -77,23 +77,26 @@ def test_learner_runs_on_the_arm_with_sizes_from_the_env(case):
     low, high = (np.asarray(b) for b in env.torque_bounds(hp.env))
     np.testing.assert_allclose(high, [30.0, 15.0])
     policy = learner.policy(ts, config)
-    k_reset, _ = jax.random.split(jax.random.PRNGKey(evaluation.EVAL_SEED))
+    eval_keys = evaluation.eval_keys(evaluation.n_eval_episodes(config.eval_episodes, hp.env))  # 16: drawn targets
+    k_resets = jax.vmap(lambda k: jax.random.split(k)[0])(eval_keys)
+    k_reset = k_resets[0]
 
     @jax.jit
     def replay_eval():
         traj = arm_ctl.arm_rollout(policy, hp.env, k_reset, STEPS)
         obs0, state0 = env.reset(k_reset, hp.env)
         raw, _ = policy.act(policy.init(hp.env), obs0, state0, hp.env)  # before arm_rollout's clip
-        return traj, raw
+        returns = jax.vmap(lambda k: arm_ctl.arm_rollout(policy, hp.env, k, STEPS)["reward"].sum())(k_resets)
+        return traj, raw, returns
 
-    traj, raw = jax.device_get(replay_eval())
+    traj, raw, returns = jax.device_get(replay_eval())
     assert raw.shape == (2,) and np.all(raw >= low - 1e-4) and np.all(raw <= high + 1e-4), raw
     assert traj["torque"].shape == (STEPS, 2) and np.all(np.isfinite(traj["torque"]))
     np.testing.assert_allclose(traj["torque"][0], raw, rtol=1e-6, atol=1e-6)
-    # The policy is the learner's greedy one: it replays the episode that scored best.eval_return.
+    # The policy is the learner's greedy one: it replays the evaluation batch whose mean scored best.eval_return.
     best = jax.device_get(ts.best)
-    assert int(best.episode) in range(N_EPISODES)
-    np.testing.assert_allclose(traj["reward"].sum(), float(best.eval_return), rtol=2e-4)
+    assert int(best.episode) in range(N_EPISODES) and len(returns) == 16
+    np.testing.assert_allclose(np.mean(returns), float(best.eval_return), rtol=2e-4)
     np.testing.assert_allclose(float(best.eval_return), np.nanmax(hist["eval_return"]), rtol=1e-6)
 
 

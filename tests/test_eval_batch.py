@@ -26,11 +26,16 @@ def _act(config, hp):
     return env, lambda flat: (lambda obs: apg.squash(apply(flat, obs), *env.torque_bounds(hp.env)))
 
 
+_EPISODE = {}
+
+
 def _loop_score(config, hp, flat, n):
-    """Mean (mste, return) of ``n`` separately jitted greedy episodes, one per evaluation key."""
-    env, act = _act(config, hp)
-    one = jax.jit(lambda k: evaluation.greedy_episode(env, act(flat), hp.env, config.steps_per_episode, k))
-    scores = np.array([[float(v) for v in one(k)] for k in evaluation.eval_keys(n)])
+    """Mean (mste, return) of ``n`` greedy episodes evaluated one by one, one per evaluation key."""
+    if config not in _EPISODE:
+        env, act = _act(config, hp)
+        _EPISODE[config] = jax.jit(lambda f, k: evaluation.greedy_episode(env, act(f), hp.env,
+                                                                          config.steps_per_episode, k))
+    scores = np.array([[float(v) for v in _EPISODE[config](flat, k)] for k in evaluation.eval_keys(n)])
     return scores.mean(0), scores
 
 
@@ -59,17 +64,22 @@ def test_batch_score_is_the_mean_of_separately_evaluated_episodes():
                                   np.asarray(jax.random.PRNGKey(evaluation.EVAL_SEED)))
 
 
+_RUN = {}
+
+
 def _chunked_params(config, hp, seed):
     """The run one iteration per chunk: per-iteration parameters, the final state and the history."""
-    train, init, run = apg.make_train(config)
-    run1 = jax.jit(run, static_argnums=3)
-    ts, params, rows = jax.jit(init)(jax.random.PRNGKey(seed), hp), [], []
+    if config not in _RUN:
+        train, init, run = apg.make_train(config)
+        _RUN[config] = jax.jit(train), jax.jit(init), jax.jit(run, static_argnums=3)
+    train, init, run1 = _RUN[config]
+    ts, params, rows = init(jax.random.PRNGKey(seed), hp), [], []
     for it in range(config.n_episodes):
         ts, h = run1(ts, hp, it, 1)
         params.append(ts.params)
         rows.append(jax.device_get(h))
     hist = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
-    return params, ts, hist, jax.jit(train)
+    return params, ts, hist, train
 
 
 @pytest.mark.parametrize("seed", [0, 5])
