@@ -5,13 +5,15 @@ Agreement: for each excitation pattern (constant, steps, co-contraction, sine; 1
 difference as % of its peak, JAX (float64 RK4) against OpenSim (DeGrooteFregly2016Muscle,
 rigid tendon, Runge-Kutta-Merson at accuracy 1e-9) and against MuJoCo on MyoSuite's
 ``myoelbow_1dof6muscles.xml`` (RK4, the JAX model with MuJoCo's curves and paths).
-Speed: N patients (strength 0.5-1.5, forearm mass and COM ±20 %) vmapped for T s in JAX
-(float32, RK4) against one OpenSim patient simulated serially and against MuJoCo's own
-elbow (as shipped: Euler, 2 ms) for N patients with ``mujoco.rollout`` (C loop of mj_step,
-one thread) and a Python loop of ``mj_step`` (a few patients, scaled), in patient-seconds
-simulated per wall-second; compile time apart.
+Speed: N patients (strength 0.5-1.5, forearm mass and COM ±20 %) for T s in JAX (float32,
+RK4, ``rollout_patients`` on hinge paths at ``--dt`` and at 2 ms, and the first formulation, a
+vmap of a scan over via-point paths, at 2 ms) against one OpenSim patient simulated serially
+and against MuJoCo's own elbow (as shipped: its integrator and time step) for N patients with
+``mujoco.rollout`` (1 and 2 threads) and a Python loop of ``mj_step`` (a few patients,
+scaled), in patient-seconds simulated per wall-second; medians of ``--repeats``, compile time
+apart, the load average printed.
 
-    python benchmarks/muscles_validation.py [--patients 1000] [--seconds 6] [--dt 0.002]
+    python benchmarks/muscles_validation.py [--patients 1000] [--seconds 6] [--dt 0.005] [--repeats 5]
 """
 
 from __future__ import annotations
@@ -48,7 +50,10 @@ def parse_args(argv=None):
     p = Parser(description=__doc__.splitlines()[0])
     p.add_argument("--patients", type=_positive(int), default=1000, help="JAX and MuJoCo batch (1000)")
     p.add_argument("--seconds", type=_positive(float), default=6.0, help="simulated time per patient, s (6)")
-    p.add_argument("--dt", type=_positive(float), default=0.002, help="JAX RK4 step of the speed run, s")
+    p.add_argument("--dt", type=_positive(float), default=0.005,
+                   help="JAX RK4 step of the headline speed row, s (0.005: 3e-6 rad RMS against OpenSim)")
+    p.add_argument("--repeats", type=_positive(int), default=5, help="timed repeats per row, median (5)")
+    p.add_argument("--skip-baseline", action="store_true", help="leave out the first (slow) JAX formulation")
     p.add_argument("--validate-seconds", type=_positive(float), default=1.0, help="agreement runs, s (1)")
     p.add_argument("--loop-patients", type=_positive(int), default=5, help="Python mj_step loop patients")
     p.add_argument("--skip-opensim", action="store_true")
@@ -134,6 +139,18 @@ def _patients(n, base):
     return jax.vmap(one)(*(jnp.asarray(v, jnp.float32) for v in (mass, com, strength)))
 
 
+def _median_time(fn, repeats):
+    """Median wall time (s) of ``repeats`` calls of ``fn`` (each call's result discarded)."""
+    import statistics
+
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
 def speed(args, lines, names):
     import jax
     import jax.numpy as jnp
@@ -142,36 +159,54 @@ def speed(args, lines, names):
     from elbow_jax.muscles import elbow as me
     from elbow_jax.muscles import opensim_model as om
 
-    n_steps = int(round(args.seconds / args.dt))
+    load_before = os.getloadavg()
     base = me.cast(me.arm26(), jnp.float32)
     params = _patients(args.patients, base)
-    u = jax.vmap(om.excitation_fn(om.PATTERNS["sine"]))(jnp.arange(n_steps, dtype=jnp.float32) * args.dt)
+    fast_params = me.prepare(params)  # the via-point paths as exact hinge coefficients
     x0 = me.initial_state(1.0, 0.0, 0.05, dtype=jnp.float32)
-
-    def run(p):
-        def body(x, ut):
-            return me.step(x, 0.0, ut, p, args.dt), None
-        return jax.lax.scan(body, x0, u)[0]
-
-    fn = jax.jit(jax.vmap(run))
-    t0 = time.perf_counter()
-    compiled = fn.lower(params).compile()
-    compile_s = time.perf_counter() - t0
-    jax.block_until_ready(compiled(params))
-    t0 = time.perf_counter()
-    final = jax.block_until_ready(compiled(params))
-    jax_s = time.perf_counter() - t0
-    assert np.all(np.isfinite(np.asarray(final)))
     sim = args.patients * args.seconds
-    rows = [("JAX, vmapped, float32 RK4", args.patients, f"dt {args.dt:g} s", jax_s, sim / jax_s)]
-    print(f"jax: compile {compile_s:.1f} s, run {jax_s:.2f} s", flush=True)
+    rows, compile_s, finals = [], {}, {}
+
+    def inputs(dt):
+        n_steps = int(round(args.seconds / dt))
+        return n_steps, jax.vmap(om.excitation_fn(om.PATTERNS["sine"]))(jnp.arange(n_steps, dtype=jnp.float32) * dt)
+
+    def time_jax(label, fn, p, dt, note):
+        t0 = time.perf_counter()
+        compiled = jax.jit(fn).lower(p).compile()
+        compile_s[label] = time.perf_counter() - t0
+        finals[label] = np.asarray(jax.block_until_ready(compiled(p)))
+        assert np.all(np.isfinite(finals[label]))
+        wall = _median_time(lambda: jax.block_until_ready(compiled(p)), args.repeats)
+        rows.append((label, args.patients, f"RK4, dt {dt:g} s{note}", wall, sim / wall))
+        print(f"{label}: compile {compile_s[label]:.1f} s, run {wall:.3f} s (median of {args.repeats})", flush=True)
+
+    for dt in sorted({args.dt, 0.002}, reverse=True):
+        n_steps, u = inputs(dt)
+        time_jax(f"JAX rollout_patients, float32 (dt {dt:g})",
+                 lambda p, u=u, dt=dt, n=n_steps: me.rollout_patients(x0, jnp.zeros(n), u, p, dt, final_only=True),
+                 fast_params, dt, ", hinge paths, patients innermost")
+    if not args.skip_baseline:  # the first formulation: vmap over patients of a scan, via-point paths
+        n_steps, u = inputs(0.002)
+
+        def old(p, u=u):
+            def run(q):
+                return jax.lax.scan(lambda x, ut: (me.step(x, 0.0, ut, q, 0.002), None), x0, u)[0]
+            return jax.vmap(run)(p)
+
+        time_jax("JAX before (vmap of scan, via-point paths, dt 0.002)", old, params, 0.002, "")
+        new = finals["JAX rollout_patients, float32 (dt 0.002)"]
+        print(f"before vs after at dt 0.002, final state: max |Δθ| {np.abs(new[:, 0] - finals[rows[-1][0]][:, 0]).max():.1e} rad",
+              flush=True)
+    jax_rate = rows[0][4]
 
     if not args.skip_opensim:
         x0n = [1.0, 0.0] + [0.05] * len(names)
-        ref = om.simulate(me.arm26(), om.PATTERNS["sine"], x0n, args.seconds, 0.01, accuracy=1e-5)
-        rows.append(("OpenSim 4.6, one patient, serial", 1, "RK-Merson, accuracy 1e-5", ref["wall_s"],
-                     args.seconds / ref["wall_s"]))
-        print(f"opensim: {ref['wall_s']:.2f} s", flush=True)
+        walls = [om.simulate(me.arm26(), om.PATTERNS["sine"], x0n, args.seconds, 0.01, accuracy=1e-5)["wall_s"]
+                 for _ in range(args.repeats)]
+        wall = sorted(walls)[len(walls) // 2]
+        rows.append(("OpenSim 4.6, one patient, serial", 1, "RK-Merson, accuracy 1e-5", wall, args.seconds / wall))
+        print(f"opensim: {wall:.2f} s", flush=True)
     if not args.skip_mujoco:
         import mujoco
         from mujoco import rollout
@@ -190,11 +225,15 @@ def speed(args, lines, names):
         state0 = np.zeros((1, mujoco.mj_stateSize(model, spec)))
         mujoco.mj_getState(model, data, state0[0], spec)
         states = np.repeat(state0, args.patients, axis=0)
-        t0 = time.perf_counter()
-        rollout.rollout(model, data, states, ctrl)
-        mj_s = time.perf_counter() - t0
-        rows.append(("MuJoCo 3 rollout (C loop of mj_step), 1 thread", args.patients,
-                     f"Euler, dt {model.opt.timestep:g} s", mj_s, sim / mj_s))
+        out = np.zeros((args.patients, steps, state0.shape[1]))  # preallocated, as a fair caller would
+        integ = f"{mujoco.mjtIntegrator(model.opt.integrator).name[6:]}, dt {model.opt.timestep:g} s (its own)"
+        for threads in (1, 2):
+            datas = [mujoco.MjData(model) for _ in range(threads)]
+            rollout.rollout(model, datas, states, ctrl, state=out)  # warm-up (thread pool, pages)
+            wall = _median_time(lambda d=datas: rollout.rollout(model, d, states, ctrl, state=out), args.repeats)
+            rows.append((f"MuJoCo {mujoco.__version__} rollout, {threads} thread{'s' * (threads > 1)}", args.patients,
+                         integ, wall, sim / wall))
+            print(f"mujoco rollout {threads} thread(s): {wall:.2f} s", flush=True)
         t0 = time.perf_counter()
         for _ in range(args.loop_patients):
             mujoco.mj_setState(model, data, state0[0], spec)
@@ -203,16 +242,21 @@ def speed(args, lines, names):
                 mujoco.mj_step(model, data)
         loop_s = (time.perf_counter() - t0) / args.loop_patients * args.patients
         rows.append((f"MuJoCo Python loop of mj_step ({args.loop_patients} patients, scaled)", args.patients,
-                     f"Euler, dt {model.opt.timestep:g} s", loop_s, sim / loop_s))
-        print(f"mujoco: rollout {mj_s:.2f} s, loop {loop_s:.1f} s (scaled)", flush=True)
+                     integ, loop_s, sim / loop_s))
+        print(f"mujoco: loop {loop_s:.1f} s (scaled)", flush=True)
 
+    load_after = os.getloadavg()
+    fmt = lambda la: ", ".join(f"{v:.1f}" for v in la)  # noqa: E731
     lines += [f"## Speed: {args.patients} patients x {args.seconds:g} s", "",
-              f"Patient-seconds simulated per wall-second; JAX compile {compile_s:.1f} s measured apart "
-              f"(devices: {', '.join(str(d) for d in jax.devices())}; CPU cores: {os.cpu_count()}). "
-              "Preliminary: measured on a shared machine.", "",
-              "| simulator | patients | integrator | wall (s) | patient-s / s | JAX / this |", "|---|---|---|---|---|---|"]
+              f"Patient-seconds simulated per wall-second, wall = median of {args.repeats} repeats, compile apart "
+              f"({'; '.join(f'{k}: {v:.1f} s' for k, v in compile_s.items())}). JAX devices: "
+              f"{', '.join(str(d) for d in jax.devices())}; CPU cores: {os.cpu_count()}; load average (1, 5, 15 min) "
+              f"{fmt(load_before)} before, {fmt(load_after)} after. JAX returns the final states, MuJoCo's rollout "
+              "writes every state. The first JAX row is the headline (its dt's agreement with OpenSim is in the "
+              "time-step table above). Preliminary: a shared machine; only ratios within one run count.", "",
+              "| simulator | patients | integrator | wall (s) | patient-s / s | first row / this |", "|---|---|---|---|---|---|"]
     for name, n, integ, wall, rate in rows:
-        lines.append(f"| {name} | {n} | {integ} | {wall:.3g} | {rate:.3g} | {rows[0][4] / rate:.3g} |")
+        lines.append(f"| {name} | {n} | {integ} | {wall:.3g} | {rate:.3g} | {jax_rate / rate:.3g} |")
     lines.append("")
 
 

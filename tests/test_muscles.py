@@ -87,11 +87,11 @@ def test_moment_arms_are_minus_the_finite_difference_of_path_length(x64):
     g = me.cast(me.arm26(), jnp.float64).geometry
     h = 1e-6
     theta = jnp.asarray([0.2, 1.0, 1.9])
-    r = np.asarray(jax.jit(geo.moment_arm)(theta, g))
-    length = jax.jit(geo.muscle_tendon_length)
+    r = np.asarray(geo.moment_arm(theta, g))
+    length = geo.muscle_tendon_length
     fd = -(np.asarray(length(theta + h, g)) - np.asarray(length(theta - h, g))) / (2 * h)
     np.testing.assert_allclose(r, fd, atol=1e-9)
-    r = np.asarray(jax.jit(geo.moment_arm)(jnp.asarray(1.57), g))
+    r = np.asarray(geo.moment_arm(jnp.asarray(1.57), g))
     assert np.all(r[:3] > 0.015) and np.all(r[3:] < -0.01)  # flexors flex, extensors extend
     # batched angles against one angle at a time
     np.testing.assert_allclose(np.asarray(geo.moment_arm(theta, g))[1], np.asarray(geo.moment_arm(theta[1], g)))
@@ -116,7 +116,7 @@ def test_polynomial_and_table_reproduce_a_path(x64):
         geo.path_geometry([[("humerus", (0, 0, 0))]], (0, 0, 0))
 
 
-def _final_theta(strength, excitation, params, n_steps=50, dt=0.004):
+def _final_theta(strength, excitation, params, n_steps=25, dt=0.008):
     p = me.weaken(params, strength)
     dtype = params.muscles.max_isometric_force_n.dtype
     x0 = me.initial_state(1.0, 0.0, 0.05, dtype=dtype)
@@ -126,7 +126,7 @@ def _final_theta(strength, excitation, params, n_steps=50, dt=0.004):
 
 
 def test_gradients_through_a_rollout_match_central_differences(x64):
-    params = me.cast(me.arm26(), jnp.float64)
+    params = me.prepare(me.cast(me.arm26(), jnp.float64))  # the exact hinge form of the paths: light to compile
     u = jnp.asarray([0.2, 0.2, 0.2, 0.1, 0.1, 0.1])
     f = jax.jit(_final_theta)
     g_strength, g_u = jax.grad(f, argnums=(0, 1))(1.0, u, params)
@@ -141,7 +141,7 @@ def test_gradients_through_a_rollout_match_central_differences(x64):
 
 
 def test_vmap_over_patients_equals_a_loop_and_float32_tracks_float64(x64):
-    base = me.cast(me.arm26(), jnp.float64)
+    base = me.prepare(me.cast(me.arm26(), jnp.float64))
     masses, coms, strengths = jnp.asarray([1.2, 1.6, 2.0]), jnp.asarray([0.16, 0.18, 0.2]), jnp.asarray([0.5, 1.0, 1.5])
 
     def patient(mass, com, strength):
@@ -149,7 +149,7 @@ def test_vmap_over_patients_equals_a_loop_and_float32_tracks_float64(x64):
         return me.scale_to_segment(base, body, mass, com, strength=strength)
 
     u = jnp.asarray([0.15, 0.15, 0.15, 0.1, 0.1, 0.1])
-    run = jax.jit(lambda p: _final_theta(1.0, u, p, n_steps=25))
+    run = jax.jit(lambda p: _final_theta(1.0, u, p, n_steps=10))
     batched = jax.jit(jax.vmap(lambda m, c, s: run(patient(m, c, s))))(masses, coms, strengths)
     looped = [run(patient(m, c, s)) for m, c, s in zip(masses, coms, strengths)]
     np.testing.assert_allclose(np.asarray(batched), np.asarray(looped), rtol=1e-12)
@@ -173,3 +173,21 @@ def test_scaling_to_a_segment_follows_cross_section(x64):
     # geometric similarity: lengths x1.1 at the same angle, moment arms too
     np.testing.assert_allclose(np.asarray(geo.moment_arm(jnp.asarray(1.0), long.geometry)),
                                1.1 * np.asarray(geo.moment_arm(jnp.asarray(1.0), base.geometry)), rtol=1e-12)
+
+
+def test_hinge_geometry_and_patient_major_rollout_equal_the_plain_ones(x64):
+    base = me.cast(me.arm26(), jnp.float64)
+    theta = jnp.linspace(-0.3, 2.5, 29)
+    hinge = geo.hinge_geometry(base.geometry)
+    for a, b in zip(geo.length_and_moment_arm(theta, base.geometry), geo.length_and_moment_arm(theta, hinge)):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-14)
+    strengths = jnp.asarray([0.6, 1.0, 1.4])
+    batch = jax.vmap(lambda s: me.scale_to_segment(base, base.body, me.ARM26_FOREARM_MASS_KG, 0.17, strength=s))(strengths)
+    batch = me.prepare(batch)
+    n, dt = 12, 0.01
+    u = 0.1 + 0.05 * jnp.sin(jnp.arange(n)[:, None] * dt * 12.0 + jnp.arange(6.0))
+    x0 = me.initial_state(1.0, 0.0, 0.05)
+    ref = jax.jit(jax.vmap(lambda p: me.rollout(x0, jnp.zeros(n), u, p, dt), out_axes=1))(batch)
+    out = jax.jit(lambda p: me.rollout_patients(x0, jnp.zeros(n), u, p, dt))(batch)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-12)
+    assert float(jnp.ptp(ref[-1, :, 0])) > 1e-3  # the patients differ: the test can fail

@@ -9,12 +9,13 @@ their simulators and are not imported here.
 from elbow_jax.muscles import activation, curves, geometry
 from elbow_jax.muscles.elbow import (MUSCLE_NAMES, MuscleElbowParams, MujocoMuscleParams,
                                      MuscleParams, arm26, derivative, initial_state, muscle_forces,
-                                     muscle_torque, rollout, scale_to_segment, simulate, step, weaken)
-from elbow_jax.muscles.geometry import (PathGeometry, PolynomialGeometry, TabulatedGeometry,
+                                     muscle_torque, prepare, rollout, rollout_patients,
+                                     scale_to_segment, simulate, step, weaken)
+from elbow_jax.muscles.geometry import (HingeGeometry, PathGeometry, PolynomialGeometry, TabulatedGeometry,
                                         length_and_moment_arm, moment_arm, muscle_tendon_length)
 
 __all__ = ["activation", "curves", "geometry", "MUSCLE_NAMES", "MuscleElbowParams",
            "MujocoMuscleParams", "MuscleParams", "arm26", "derivative", "initial_state",
-           "muscle_forces", "muscle_torque", "rollout", "scale_to_segment", "simulate", "step",
-           "weaken", "PathGeometry", "PolynomialGeometry", "TabulatedGeometry", "length_and_moment_arm", "moment_arm",
+           "muscle_forces", "muscle_torque", "prepare", "rollout", "rollout_patients", "scale_to_segment", "simulate", "step",
+           "weaken", "HingeGeometry", "PathGeometry", "PolynomialGeometry", "TabulatedGeometry", "length_and_moment_arm", "moment_arm",
            "muscle_tendon_length"]

@@ -9,6 +9,11 @@ Two geometries, both pytrees with traced fields (they vmap over patients):
 - :class:`PolynomialGeometry`: l_MT(θ) as a polynomial in the normalized angle
   (θ - centre)/scale per muscle, for wrapped paths measured elsewhere (MuJoCo's
   ``actuator_length``): see :func:`fit_polynomial`.
+- :class:`HingeGeometry`: the same straight-segment paths precomputed for a hinge
+  (:func:`hinge_geometry`): a segment with both ends on one body has a constant length, and
+  one from a humerus point h to a forearm point f has |e + R(θ) f - h|² = A + B cos θ + C sin θ
+  exactly, so l_MT(θ) = fixed + Σ_k sqrt(A_k + B_k cos θ + C_k sin θ) over the few segments
+  that cross the joint (one per muscle in arm26): the fast form for simulation.
 - :class:`TabulatedGeometry`: l_MT(θ) as a C¹ cubic Hermite spline through tabulated lengths and
   slopes on a uniform θ grid (wrapping makes the moment arm kink where a path meets or leaves a
   surface, which a global polynomial smears over ~1 mm of moment arm; a table keeps it local).
@@ -40,6 +45,24 @@ class PathGeometry:
     on_forearm: jax.Array
     segment_mask: jax.Array
     elbow_m: jax.Array
+
+
+@struct.dataclass
+class HingeGeometry:
+    """l_MT(θ) = fixed_m + Σ_k weight_k sqrt(sq_const_k + sq_cos_k cos θ + sq_sin_k sin θ), per muscle.
+
+    Attributes:
+      fixed_m: (..., n) summed length of the segments that do not cross the joint, m.
+      sq_const_m2, sq_cos_m2, sq_sin_m2: (..., n, M) squared-length coefficients of the M
+        segments per muscle that cross the joint (padding: 1, 0, 0), m².
+      weight: (..., n, M) 1.0 for a real crossing segment, 0.0 for padding.
+    """
+
+    fixed_m: jax.Array
+    sq_const_m2: jax.Array
+    sq_cos_m2: jax.Array
+    sq_sin_m2: jax.Array
+    weight: jax.Array
 
 
 @struct.dataclass
@@ -103,6 +126,53 @@ def _path_lengths(theta, geom: PathGeometry):
     return jnp.sum(seg, axis=-1)
 
 
+def hinge_geometry(geom: PathGeometry, dtype=None) -> HingeGeometry:
+    """The :class:`HingeGeometry` of a :class:`PathGeometry` with concrete (not traced) arrays,
+    batched or not; computed in float64 and cast to ``dtype`` (default: the points' dtype).
+
+    Exact up to rounding: with d = e - h (e the elbow centre, h the humerus point) and f the
+    forearm point in its frame, |d + R(θ) f|² = |d|² + |f|² + 2 d_z f_z
+    + 2 (d_x f_x + d_y f_y) cos θ + 2 (d_y f_x - d_x f_y) sin θ.
+    """
+    if isinstance(geom, HingeGeometry):
+        return geom
+    if not isinstance(geom, PathGeometry):
+        raise TypeError(f"hinge_geometry needs a PathGeometry, got {type(geom).__name__}")
+    dtype = dtype or jnp.asarray(geom.points_m).dtype
+    p = np.asarray(geom.points_m, dtype=np.float64)  # (..., n, P, 3)
+    fore = np.asarray(geom.on_forearm) > 0.5  # (..., n, P)
+    mask = np.asarray(geom.segment_mask) > 0.5  # (..., n, P - 1)
+    elbow = np.asarray(geom.elbow_m, dtype=np.float64)[..., None, None, :]  # (..., 1, 1, 3)
+    a, b = p[..., :-1, :], p[..., 1:, :]
+    fa, fb = fore[..., :-1], fore[..., 1:]
+    crossing = mask & (fa != fb)
+    fixed = np.sum(np.where(mask & ~crossing, np.linalg.norm(b - a, axis=-1), 0.0), axis=-1)
+    h = np.where(fa[..., None], b, a)  # the humerus end of a crossing segment
+    f = np.where(fa[..., None], a, b)  # its forearm end
+    d = np.broadcast_to(elbow, h.shape) - h
+    const = np.sum(d * d, -1) + np.sum(f * f, -1) + 2.0 * d[..., 2] * f[..., 2]
+    cos = 2.0 * (d[..., 0] * f[..., 0] + d[..., 1] * f[..., 1])
+    sin = 2.0 * (d[..., 1] * f[..., 0] - d[..., 0] * f[..., 1])
+    n_cross = max(int(crossing.sum(-1).max()) if crossing.size else 0, 1)
+    # move each muscle's crossing segments to the front (a stable sort keeps their order)
+    order = np.argsort(~crossing, axis=-1, kind="stable")[..., :n_cross]
+    take = lambda v: np.take_along_axis(v, order, axis=-1)  # noqa: E731
+    weight = take(crossing).astype(np.float64)
+    pad = weight < 0.5
+    arr = lambda v: jnp.asarray(v, dtype=dtype)  # noqa: E731
+    return HingeGeometry(fixed_m=arr(fixed), sq_const_m2=arr(np.where(pad, 1.0, take(const))),
+                         sq_cos_m2=arr(np.where(pad, 0.0, take(cos))), sq_sin_m2=arr(np.where(pad, 0.0, take(sin))),
+                         weight=arr(weight))
+
+
+def _hinge_lengths(theta, geom: HingeGeometry):
+    c, s = jnp.cos(theta)[..., None, None], jnp.sin(theta)[..., None, None]
+    seg = jnp.sqrt(geom.sq_const_m2 + geom.sq_cos_m2 * c + geom.sq_sin_m2 * s)
+    if seg.shape[-1] == 1:
+        return geom.fixed_m + geom.weight[..., 0] * seg[..., 0]
+    return geom.fixed_m + jnp.sum(geom.weight * seg, axis=-1)
+
+
 def _poly_lengths(theta, geom: PolynomialGeometry):
     x = ((theta - geom.centre_rad) / geom.scale_rad)[..., None]
     coeffs = geom.coeffs_m
@@ -134,11 +204,13 @@ def muscle_tendon_length(theta, geom):
     """
     if isinstance(geom, PathGeometry):
         return _path_lengths(theta, geom)
+    if isinstance(geom, HingeGeometry):
+        return _hinge_lengths(theta, geom)
     if isinstance(geom, PolynomialGeometry):
         return _poly_lengths(theta, geom)
     if isinstance(geom, TabulatedGeometry):
         return _table_lengths(theta, geom)
-    raise TypeError(f"geometry must be a Path, Polynomial or Tabulated geometry, got {type(geom).__name__}")
+    raise TypeError(f"geometry must be a Path, Hinge, Polynomial or Tabulated geometry, got {type(geom).__name__}")
 
 
 def length_and_moment_arm(theta, geom):
@@ -183,11 +255,16 @@ def scale_geometry(geom, length_scale):
     """The geometry of a limb ``length_scale`` times as long (every point and length scales)."""
     if isinstance(geom, PathGeometry):
         return geom.replace(points_m=geom.points_m * length_scale, elbow_m=geom.elbow_m * length_scale)
+    if isinstance(geom, HingeGeometry):
+        s2 = length_scale * length_scale
+        return geom.replace(fixed_m=geom.fixed_m * length_scale, sq_const_m2=geom.sq_const_m2 * s2,
+                            sq_cos_m2=geom.sq_cos_m2 * s2, sq_sin_m2=geom.sq_sin_m2 * s2)
     if isinstance(geom, TabulatedGeometry):
         return geom.replace(lengths_m=geom.lengths_m * length_scale,
                             dlength_m_per_rad=geom.dlength_m_per_rad * length_scale)
     return geom.replace(coeffs_m=geom.coeffs_m * length_scale)
 
 
-__all__ = ["PathGeometry", "PolynomialGeometry", "TabulatedGeometry", "path_geometry", "tabulate", "muscle_tendon_length",
+__all__ = ["PathGeometry", "HingeGeometry", "PolynomialGeometry", "TabulatedGeometry", "path_geometry",
+           "hinge_geometry", "tabulate", "muscle_tendon_length",
            "length_and_moment_arm", "moment_arm", "fit_polynomial", "scale_geometry"]
