@@ -16,6 +16,7 @@ nav:
       - Sweeps and Ray: guide/sweeps.md
       - Rehabilitation: guide/rehabilitation.md
       - The exoskeleton: guide/exoskeleton.md
+      - The patient's muscles: guide/muscles.md
       - The two-joint arm: guide/arm.md
       - Deploy: guide/deploy.md
       - Notebooks: guide/notebooks.md
@@ -33,6 +34,7 @@ nav:
       - SAC comparison: comparison_sac.md
   - API reference:
       - elbow_jax.dynamics: api/dynamics.md
+      - elbow_jax.muscles: api/muscles.md
       - elbow_jax.env: api/env.md
       - elbow_jax.arm: api/arm.md
       - elbow_jax.agents: api/agents.md

@@ -40,6 +40,7 @@ def test_schedules():
     assert float(schedules.linear(1.0, 0.0, 10, 50)) == 0.0
 
 
+@pytest.mark.slow
 def test_greedy_episode_matches_evaluate_rollout():
     env, params = ElbowEnv(11), EnvParams(max_steps_in_episode=50)
     act = lambda obs: jnp.int32(7)  # 2 N·m

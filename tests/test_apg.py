@@ -40,6 +40,7 @@ def test_config_and_hparams_validation_name_the_field():
 
 # --------------------------------------------------------------------------- the gradient through the env
 
+@pytest.mark.slow
 def test_window_gradient_matches_central_differences_through_tasks_patients_and_integral(x64):
     """d cost / d params along a random direction, by reverse mode through 12 env steps (drawn movements,
     drawn patients, the rates and integral observations) against central differences, in float64."""
@@ -67,6 +68,7 @@ def test_window_gradient_matches_central_differences_through_tasks_patients_and_
     np.testing.assert_allclose(float(jnp.vdot(grad, v)), float(fd), rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_window_cost_is_the_mean_negated_reward_of_the_steps_played():
     env = apg.make_env(CFG)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 3), HP.env)
@@ -90,6 +92,7 @@ def trained():
     return TRAIN_JIT(jax.random.PRNGKey(0), HP)
 
 
+@pytest.mark.slow
 def test_history_has_one_row_per_iteration_and_evaluates_on_the_cadence(trained):
     state, hist = trained
     for k in ("episode_return", "mste", "eval_mste", "eval_return", "loss", "grad_norm", "lr"):
@@ -101,6 +104,7 @@ def test_history_has_one_row_per_iteration_and_evaluates_on_the_cadence(trained)
     np.testing.assert_array_equal(np.asarray(state.env_state.time), [10, 16, 22, 3])  # leads 0, 6, 12, 18, then 60 steps mod 25
 
 
+@pytest.mark.slow
 def test_same_seed_same_run_and_chunked_run_equals_one_shot(trained):
     again = TRAIN_JIT(jax.random.PRNGKey(0), HP)
     np.testing.assert_array_equal(np.asarray(again[0].params), np.asarray(trained[0].params))
@@ -115,6 +119,7 @@ def test_same_seed_same_run_and_chunked_run_equals_one_shot(trained):
         np.testing.assert_array_equal(np.concatenate([h1[k], h2[k]]), np.asarray(ref_hist[k]))
 
 
+@pytest.mark.slow
 def test_vmap_over_two_seeds_and_two_learning_rates_equals_separate_runs():
     hps = [apg.make_hparams(CFG, lr=lr) for lr in (1e-2, 3e-3) for _ in range(2)]
     keys = jnp.stack([jax.random.PRNGKey(s) for _ in range(2) for s in (0, 1)])
@@ -129,6 +134,7 @@ def test_vmap_over_two_seeds_and_two_learning_rates_equals_separate_runs():
 
 # --------------------------------------------------------------------------- learning and the saved policy
 
+@pytest.mark.slow
 def test_learns_the_paper_step_close_to_the_optimum():
     """The paper MDP (π/4 from rest, 300 steps): 16 envs x 50-step windows x 150 iterations. The optimum is
     0.03442 rad² and zero torque gives (π/4)² = 0.617 rad²."""
@@ -140,6 +146,7 @@ def test_learns_the_paper_step_close_to_the_optimum():
     assert float(hist["loss"][-10:].mean()) < 0.5 * float(hist["loss"][:10].mean())
 
 
+@pytest.mark.slow
 def test_saved_policy_and_deploy_spec_act_like_the_trained_policy(trained):
     state, _ = trained
     tree = apg.params_to_save(apg.select_params(state, "best"), CFG)
@@ -167,6 +174,7 @@ def _train(args, env, cwd):
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loads(tmp_path, cli_env, capsys):
     tiny = ["--agent", "apg", "--episodes", "6", "--steps", "30", "--hidden", "16", "--n-envs", "4",
             "--unroll-steps", "10", "--chunk-episodes", "2", "--eval-every", "2", "--seed", "3", "--no-compare",
@@ -192,6 +200,7 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
     assert not (tmp_path / "bad").exists()
 
 
+@pytest.mark.slow
 def test_a_population_run_ends_with_the_held_out_suite(tmp_path, monkeypatch, capsys):
     """What train.py prints after a run over movements or patients: the suite on the run's own population."""
     from elbow_jax.evaluation import rehab

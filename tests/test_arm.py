@@ -160,6 +160,7 @@ def test_forward_kinematics_and_jacobian(x64):
     np.testing.assert_allclose(arm.inverse_kinematics(arm.forward_kinematics(q, P)[1], P), q, atol=1e-10)
 
 
+@pytest.mark.slow
 def test_gradients_wrt_every_param_match_finite_differences(x64):
     p = ArmParams(k1=1.0, k2=0.5, q1_rest=0.1, q2_rest=0.2)
     x0, taus = jnp.array([0.4, 0.9, 0.5, -0.3]), jnp.tile(jnp.array([2.0, 1.0]), (20, 1))

@@ -81,6 +81,7 @@ def test_continuous_actions_clip_and_nan_to_zero():
     assert np.all(np.isfinite(obs))
 
 
+@pytest.mark.slow
 def test_vmapped_envs_match_a_loop():
     p = P.replace(task=-1, random_subject=True)
     keys = jax.random.split(jax.random.PRNGKey(2), 1024)
@@ -101,6 +102,7 @@ def test_vmapped_envs_match_a_loop():
     assert subjects[:, 1].min() >= 1.5 and subjects[:, 1].max() <= 1.95
 
 
+@pytest.mark.slow
 def test_tasks_targets_and_minimum_jerk_path():
     key = jax.random.PRNGKey(3)
     keys = jax.random.split(key, 512)
@@ -159,6 +161,7 @@ def test_bad_params_raise_naming_the_field(field, value):
     assert isinstance(P.validate(), ArmEnvParams)
 
 
+@pytest.mark.slow
 def test_controllers_reach_and_trajopt_is_the_oracle(tmp_path):
     from elbow_jax.arm import baselines as ctrl
     from elbow_jax.evaluation.plots import arm as arm_plots

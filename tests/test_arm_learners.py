@@ -47,8 +47,19 @@ def _cases():
     return out
 
 
+# The tuned classical laws (agents/tuned.py) are 1-DOF elbow laws (gravity sin θ, one gain set): the arm has its
+# own baselines (elbow_jax.arm.baselines), and their Config refuses env="arm" (checked below).
+ELBOW_ONLY = {"pid", "ct_integral", "impedance"}
+
+
 def test_every_registered_learner_has_an_arm_case():
-    assert set(agents.names()) <= set(TINY), sorted(set(agents.names()) - set(TINY))
+    assert set(agents.names()) - ELBOW_ONLY <= set(TINY), sorted(set(agents.names()) - ELBOW_ONLY - set(TINY))
+
+
+@pytest.mark.parametrize("name", sorted(ELBOW_ONLY))
+def test_the_elbow_only_learners_refuse_the_arm(name):
+    with pytest.raises(ValueError, match="elbow only"):
+        agents.get(name).config(env="arm")
 
 
 def _tiny(case):
@@ -57,6 +68,7 @@ def _tiny(case):
     return learner, config, learner.make_hparams(config)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", _cases())
 def test_learner_runs_on_the_arm_with_sizes_from_the_env(case):
     learner, config, hp = _tiny(case)
@@ -110,6 +122,7 @@ LEARN_HP = dict(lr=3e-3, gamma=0.95, ent_coef=0.0, init_log_std=1.0)
 HELD_OUT = 16
 
 
+@pytest.mark.slow
 def test_a_learner_beats_zero_torque_on_a_short_joint_reach():
     learner = agents.get(LEARN_NAME)
     config = learner.config(env="arm", **LEARN_CONFIG)

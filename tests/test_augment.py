@@ -56,6 +56,7 @@ def test_integral_band_freezes_the_integral_while_the_arm_is_far():
     assert z != 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("base, row", [("pid", "pid"), ("ct", "computed_torque")])
 def test_zero_residual_is_exactly_the_suites_classical_row(base, row):
     env = ElbowEnv(11, continuous=True, obs="rates", integral_max_rad_s=0.1, residual=base, residual_base=BASES[base])
@@ -129,6 +130,7 @@ def test_train_py_bad_values_exit_2_with_one_line(argv, needle, tmp_path, capsys
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_export_of_a_residual_run_is_refused_with_one_line(tmp_path, capsys):
     run = tmp_path / "run"
     proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--hidden",

@@ -26,6 +26,7 @@ def _stub_dqn():
     return ctl.quantized(ctl.pid(ctl.PIDGains(30.0, 0.0, 8.0)))
 
 
+@pytest.mark.slow
 def test_compare_rows_match_evaluate_and_format_table():
     params = EnvParams()
     policies = {"pd": _stub_dqn(), "lqr": ctl.quantized(ctl.lqr(params))}
@@ -50,6 +51,7 @@ def test_sample_patients_stay_within_the_spread():
     assert np.all(np.asarray(pats.gravity) == nominal.gravity)
 
 
+@pytest.mark.slow
 def test_robustness_rows_and_disturbance_rejection():
     params = EnvParams()
     policies = {"pid": ctl.pid(), "lqr": ctl.lqr(params)}
@@ -74,6 +76,7 @@ def test_crossing_interpolates_in_log_log():
     assert np.isnan(studies._crossing(xs, ys, 1e-4))
 
 
+@pytest.mark.slow
 def test_cli_writes_every_file(tmp_path, monkeypatch, capsys):
     calls = []
     monkeypatch.setattr(compare_cli, "train_dqn", lambda *a, **k: calls.append(a) or (_stub_dqn(), EnvParams()))

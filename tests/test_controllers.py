@@ -90,6 +90,7 @@ def test_value_iteration_approaches_lqr_cost_on_a_near_linear_case(x64):
 
 # --------------------------------------------------------------------------- the optimum
 
+@pytest.mark.slow
 def test_optimum_return_is_at_least_every_controllers_on_the_same_mdp():
     """5 torque levels, 61 points per axis: the greedy VI policy beats every quantized controller.
 
@@ -118,6 +119,7 @@ def test_value_iteration_refuses_a_time_varying_reference():
         ctl.value_iteration(EnvParams(reference=Sinusoid()), ctl.Grid(5, 5))
 
 
+@pytest.mark.slow
 def test_mste_floor_is_below_every_controller_and_zero_at_the_target():
     params = EnvParams(max_steps_in_episode=100)
     floor, taus = ctl.mste_floor(params)

@@ -22,7 +22,7 @@ def test_every_api_page_names_a_package_of_the_library():
         importlib.import_module(f"elbow_jax.{page.stem}")
         assert f"::: elbow_jax.{page.stem}" in page.read_text()
     packages = {p.name for p in (ROOT / "elbow_jax").iterdir() if (p / "__init__.py").is_file()} | {"io"}
-    assert packages - {"muscles"} <= {p.stem for p in pages}
+    assert packages <= {p.stem for p in pages}
 
 
 @pytest.mark.slow

@@ -65,6 +65,7 @@ def _resimulate(rows, params):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_training_buffer_holds_the_last_transitions_wrapped_and_truncation_bootstraps(trained_a):
     state, _ = trained_a
     buf = np.asarray(state.buffer)
@@ -149,6 +150,7 @@ def test_same_key_same_parameters_other_key_other_parameters(trained_a, fns_a):
     assert not np.allclose(np.asarray(other.q_params), np.asarray(state.q_params))
 
 
+@pytest.mark.slow
 def test_vmapped_train_over_seeds_and_learning_rates_equals_separate_runs(fns_a):
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(7)])
     hps = jax.tree.map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), HP_A, HP_A.replace(lr=3e-3))
@@ -240,6 +242,7 @@ def _random_policy(key):
     return evaluate.Policy(init=lambda params: key, act=act)
 
 
+@pytest.mark.slow
 def test_trained_greedy_return_is_clearly_above_a_random_policy():
     hp = dqn.make_hparams(CFG_L, dt=0.05, gamma=0.9, lr=3e-3, eps_decay=0.8)
     train = jax.jit(dqn.make_train(CFG_L)[0])
@@ -252,6 +255,7 @@ def test_trained_greedy_return_is_clearly_above_a_random_policy():
     assert np.min(trained) > np.mean(rand), (trained, np.mean(rand))
 
 
+@pytest.mark.slow
 def test_moved_dqn_reproduces_the_pre_registry_dqn():
     """Golden numbers from ``elbow_jax.dqn`` before it moved to ``elbow_jax.agents.dqn`` (same config, same key).
 

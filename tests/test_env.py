@@ -175,6 +175,7 @@ def test_joint_limits_are_inelastic_stops(limit, start, tau):
     assert not 0.0 <= float(free.x[0]) <= 2.6  # without limits the same push goes past
 
 
+@pytest.mark.slow
 def test_1024_vmapped_envs_equal_per_env_loop():
     n, n_steps = 1024, 25
     p = RANDOM_START.replace(max_steps_in_episode=10, reference=Sinusoid())
@@ -240,6 +241,7 @@ def test_default_params_validate_and_none_params():
     assert out[0].shape == (3,) and float(out[1].x[1]) > 0  # +5 N·m lifts the arm
 
 
+@pytest.mark.slow
 def test_gymnax_wrappers_accept_the_env():
     from gymnax.environments import spaces
     from gymnax.wrappers.purerl import FlattenObservationWrapper, LogWrapper
@@ -375,6 +377,7 @@ def test_volitional_torque_moves_the_arm_unseen():
     assert float(info["torque"]) == 0.0  # the motor's torque, not the patient's
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("obs, width", [("rates", 6), ("preview", 8)])
 def test_observation_options(obs, width):
     env = ElbowEnv(obs=obs, preview_steps=5, preview_dt_s=0.1)

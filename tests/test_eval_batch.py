@@ -82,6 +82,7 @@ def _chunked_params(config, hp, seed):
     return params, ts, hist, train
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 5])
 def test_mixture_best_is_chosen_by_the_batch_on_keys_independent_of_training(seed):
     params, ts, hist, train = _chunked_params(MIX, HP_MIX, seed)
@@ -98,6 +99,7 @@ def test_mixture_best_is_chosen_by_the_batch_on_keys_independent_of_training(see
     np.testing.assert_array_equal(np.asarray(apg.select_params(ts, "best")), np.asarray(params[int(best.episode)]))
 
 
+@pytest.mark.slow
 def test_paper_task_score_is_the_single_episode_of_before():
     """On the fixed task the evaluation is one unvmapped episode from PRNGKey(EVAL_SEED): bit-identical.
     A batch of 16 there plays 16 identical episodes: the same score to float rounding."""

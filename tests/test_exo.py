@@ -62,6 +62,7 @@ def test_friction_closed_form_and_sign(x64):
     assert exo.friction_torque_nm(1.0, None) == 0.0
 
 
+@pytest.mark.slow
 def test_friction_acts_on_the_plant_and_is_not_charged(x64):
     env = ElbowEnv(delay_steps=1)
     params = EnvParams(theta_dot0_low=1.0, theta_dot0_high=1.0, realism=realism.Realism(exo=exo.EXO_PRESET))
@@ -73,6 +74,7 @@ def test_friction_acts_on_the_plant_and_is_not_charged(x64):
     assert float(info["torque"]) == 0.0 and float(reward) == pytest.approx(-float(info["error"]) ** 2)
 
 
+@pytest.mark.slow
 def test_device_draws_under_vmap_lie_in_the_spread_and_match_plain_calls():
     env = ElbowEnv(delay_steps=1)
     s = 0.3
@@ -97,6 +99,7 @@ def test_device_draws_under_vmap_lie_in_the_spread_and_match_plain_calls():
     assert not np.allclose(dev.lag_s / nominal["lag_s"], dev.coulomb_nm / nominal["coulomb_nm"])
 
 
+@pytest.mark.slow
 def test_vmapped_params_over_spreads():
     env = ElbowEnv(delay_steps=1)
     base = EnvParams(realism=realism.Realism(exo=exo.EXO_PRESET))

@@ -11,6 +11,7 @@ from elbow_jax.cli import tuned_rows
 from elbow_jax.evaluation import exo_suite, rehab
 
 
+@pytest.mark.slow
 def test_rows_see_the_device_and_tuned_rows_appear():
     params = exo_suite.exo_params(spread=0.2)
     extra, envs, info = tuned_rows.trained_rows(params.replace(task=rehab.family_distribution("paper")), 1,

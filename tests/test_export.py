@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 needs_cc = pytest.mark.skipif(find_c_compiler() is None, reason="no C compiler (cc, gcc, clang or $CC) on this machine")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kw", [dict(layernorm=True), dict(activation="tanh", normalize=False)])
 def test_reference_is_the_flax_network(kw):
     spec, module, params = synth.make(kind="argmax", **kw)
@@ -38,6 +39,7 @@ def test_reference_is_the_flax_network(kw):
     np.testing.assert_array_equal(tau, levels[want[:, :9].argmax(1)])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("layernorm, activation", [(True, "relu"), (False, "tanh")])
 def test_mlp_layers_of_the_learners_network(layernorm, activation):
     from elbow_jax.agents.networks import MLP
@@ -75,6 +77,7 @@ ONNX_CASES = {"argmax_layernorm": dict(kind="argmax", layernorm=True),
               "clip_1d": dict(kind="clip", seed=4, out_scale=6.0, normalize=False)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", sorted(ONNX_CASES))
 def test_onnx_matches_reference(case, tmp_path):
     pytest.importorskip("jax2onnx")
@@ -103,6 +106,7 @@ C_CASES = {"argmax_layernorm": dict(kind="argmax", layernorm=True),
            "clip_2d_layernorm": dict(kind="clip", action_dim=2, layernorm=True, seed=5, out_scale=6.0)}
 
 
+@pytest.mark.slow
 @needs_cc
 @pytest.mark.parametrize("case", sorted(C_CASES))
 def test_c_matches_reference(case, tmp_path):
@@ -242,17 +246,7 @@ def test_cli_bad_flags_are_one_line_exit_2(args, message, tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def _registry_ready() -> bool:
-    try:
-        from elbow_jax import agents
-
-        return hasattr(io, "load_run") and hasattr(agents.get("dqn"), "deploy_spec")
-    except (ImportError, AttributeError, KeyError, ValueError):
-        return False
-
-
-@pytest.mark.skipif(not _registry_ready(), reason="needs elbow_jax.agents.runs.load_run and the learners' deploy_spec "
-                                                  "(coordinator's registry, not there yet)")
+@pytest.mark.slow
 def test_cli_on_a_trained_run(tmp_path, capsys):
     run = tmp_path / "run"
     subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--no-plots",
@@ -275,6 +269,7 @@ def test_cli_on_a_trained_run(tmp_path, capsys):
     assert mste_np == pytest.approx(mste_jax, rel=1e-6, abs=0)
 
 
+@pytest.mark.slow
 def test_onnx_export_leaves_jax_as_it_found_it(tmp_path):
     """jax2onnx patches jnp functions while tracing; after the export, plain JAX code must run unchanged."""
     pytest.importorskip("jax2onnx")

@@ -27,6 +27,7 @@ def _pid():
     return rehab.fixed(ctl.saturated(ctl.pid()))
 
 
+@pytest.mark.slow
 def test_extra_delay_equals_the_env_delay(episodes):
     params, states = episodes
     grid = (0, 2, 5)
@@ -54,6 +55,7 @@ def _pd_on_obs():
     return rehab.fixed(stateless(act))
 
 
+@pytest.mark.slow
 def test_extra_lag_equals_the_env_lag(episodes):
     params, states = episodes
     grid = (0.0, 0.05)
@@ -68,6 +70,7 @@ def test_extra_lag_equals_the_env_lag(episodes):
     assert not np.allclose(got["rms"][0], got["rms"][1])
 
 
+@pytest.mark.slow
 def test_inertia_scaling_scales_the_patient(episodes):
     params, states = episodes
     got = margins.sweep_axis(_pid(), ElbowEnv(), params, states, "inertia_pct+", (0.0, 50.0))
@@ -86,6 +89,7 @@ def test_margin_of_takes_the_last_value_before_the_first_failure():
     assert margins.margin_of(grid, [0.9] * 5, [1] * 5) == (0.0, False)
 
 
+@pytest.mark.slow
 def test_the_delay_margin_is_the_brute_force_one():
     """The margin on a tiny subset equals the one from a loop over ElbowEnv(delay_steps=k), and a known
     fact holds: the paper PID (kd 13, a 0.02 s step) fails well before 15 steps (0.3 s) of delay."""

@@ -175,6 +175,7 @@ def test_scaling_to_a_segment_follows_cross_section(x64):
                                1.1 * np.asarray(geo.moment_arm(jnp.asarray(1.0), base.geometry)), rtol=1e-12)
 
 
+@pytest.mark.slow
 def test_hinge_geometry_and_patient_major_rollout_equal_the_plain_ones(x64):
     base = me.cast(me.arm26(), jnp.float64)
     theta = jnp.linspace(-0.3, 2.5, 29)

@@ -46,6 +46,7 @@ def test_notebooks_are_stored_without_outputs_and_match_their_sources():
         assert target.read_text() == _build.build(source), f"{target.name} is stale: run python notebooks/_build.py"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_notebook_runs_top_to_bottom(path, jupyter_path, monkeypatch):
     monkeypatch.setenv("JUPYTER_PATH", str(jupyter_path))

@@ -70,6 +70,7 @@ def test_passive_stiffness_matches_scipy(x64):
     assert 0.5 <= float(k.rest_angle_rad.min()) and float(k.rest_angle_rad.max()) <= 1.0
 
 
+@pytest.mark.slow
 def test_per_episode_patients_under_vmap_equal_a_per_env_loop():
     p = EnvParams(population=patients.uniform(0.3), max_steps_in_episode=7, theta0_high=0.5).validate()
     n, n_steps = 64, 17

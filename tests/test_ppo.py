@@ -63,6 +63,7 @@ def test_clipped_objective_on_a_hand_made_batch():
     np.testing.assert_allclose(grad, [-0.2, 0.2, 0.0, 0.2, 0.0], atol=1e-7)
 
 
+@pytest.mark.slow
 def test_masked_levels_are_never_sampled_and_carry_no_probability():
     n_valid, width = 3, 11
     logits = jnp.zeros((4000, width)).at[:, n_valid:].set(1e6)  # the masked levels would win every draw
@@ -116,6 +117,7 @@ def trained():
     return TRAIN_JIT(jax.random.PRNGKey(0), HP)
 
 
+@pytest.mark.slow
 def test_history_has_one_row_per_iteration_and_evaluates_on_the_cadence(trained):
     state, hist = trained
     for k in ("episode_return", "mste", "eval_mste", "eval_return", "loss", "entropy", "approx_kl", "lr"):
@@ -128,6 +130,7 @@ def test_history_has_one_row_per_iteration_and_evaluates_on_the_cadence(trained)
     assert np.asarray(hist["eval_return"])[best] == float(state.best.eval_return)
 
 
+@pytest.mark.slow
 def test_vmap_over_two_seeds_and_two_learning_rates_equals_separate_runs():
     train = TRAIN
     hps = [ppo.make_hparams(CFG, lr=lr, n_actions=5) for lr in (1e-3, 3e-3) for _ in range(2)]
@@ -144,6 +147,7 @@ def test_vmap_over_two_seeds_and_two_learning_rates_equals_separate_runs():
     assert not np.allclose(np.asarray(vstate.params[0]), np.asarray(vstate.params[2]))
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_one_shot(trained):
     run = jax.jit(RUN, static_argnums=3)
     state = jax.jit(INIT)(jax.random.PRNGKey(0), HP)
@@ -156,6 +160,7 @@ def test_chunked_run_equals_one_shot(trained):
         np.testing.assert_array_equal(np.concatenate([h1[k], h2[k]]), np.asarray(ref_hist[k]))
 
 
+@pytest.mark.slow
 def test_stagger_spreads_the_episode_clocks_over_the_horizon():
     cfg = ppo.PPOConfig(n_envs=4, rollout_steps=2, n_minibatches=1, n_episodes=1, steps_per_episode=20)
     state = ppo.make_train(cfg)[1](jax.random.PRNGKey(0), ppo.make_hparams(cfg))
@@ -163,6 +168,7 @@ def test_stagger_spreads_the_episode_clocks_over_the_horizon():
     np.testing.assert_allclose(np.asarray(state.obs), np.tile([0.0, 0.0, -np.pi / 4], (4, 1)), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_saved_policy_and_deploy_spec_act_like_the_trained_policy(trained):
     state, _ = trained
     tree = ppo.params_to_save(ppo.select_params(state, "best"), CFG)
@@ -195,6 +201,7 @@ def _random_return(hp, continuous):
     return np.asarray(jax.jit(jax.vmap(lambda k: evaluate.evaluate(pol(k), hp.env)[1]["episode_return"]))(keys))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("discrete", [True, False])
 def test_each_head_learns_well_above_a_random_policy(discrete):
     """The paper MDP (300 steps, π/4 from rest), 64 envs x 16 steps x 100 iterations (102k env steps).

@@ -63,6 +63,7 @@ def test_q_lambda_targets_match_a_python_loop_with_truncation_and_termination():
     np.testing.assert_allclose(g0, r + 0.9 * (~term) * qn, rtol=1e-6, atol=1e-6)
 
 
+@pytest.mark.slow
 def test_epsilon_greedy_uses_only_the_valid_levels():
     q = jnp.zeros((5000, 11)).at[:, 4:].set(100.0)  # the masked levels look best
     u = jax.random.uniform(jax.random.PRNGKey(0), (2, 5000))
@@ -92,6 +93,7 @@ def trained():
     return TRAIN_JIT(jax.random.PRNGKey(0), HP)
 
 
+@pytest.mark.slow
 def test_history_rows_epsilon_and_best(trained):
     state, hist = trained
     assert hist["loss"].shape == (CFG.n_episodes,)
@@ -100,6 +102,7 @@ def test_history_rows_epsilon_and_best(trained):
     assert float(state.best.eval_return) == np.nanmax(np.asarray(hist["eval_return"]))
 
 
+@pytest.mark.slow
 def test_vmap_over_two_seeds_and_two_learning_rates_equals_separate_runs():
     train = TRAIN
     hps = [pqn.make_hparams(CFG, lr=lr, n_actions=5) for lr in (1e-3, 3e-3) for _ in range(2)]
@@ -115,6 +118,7 @@ def test_vmap_over_two_seeds_and_two_learning_rates_equals_separate_runs():
     assert not np.allclose(np.asarray(vstate.q_params[0]), np.asarray(vstate.q_params[2]))
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_one_shot(trained):
     run = jax.jit(RUN, static_argnums=3)
     state = jax.jit(INIT)(jax.random.PRNGKey(0), HP)
@@ -127,6 +131,7 @@ def test_chunked_run_equals_one_shot(trained):
         np.testing.assert_array_equal(np.concatenate([h1[k], h2[k]]), np.asarray(ref_hist[k]))
 
 
+@pytest.mark.slow
 def test_saved_policy_and_deploy_spec_act_like_the_trained_policy(trained):
     state, _ = trained
     tree = jax.tree.map(np.asarray, pqn.params_to_save(pqn.select_params(state), CFG))
@@ -140,6 +145,7 @@ def test_saved_policy_and_deploy_spec_act_like_the_trained_policy(trained):
     np.testing.assert_allclose(tc, ta, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_learns_well_above_a_random_policy():
     """The paper MDP (300 steps, π/4 from rest), 64 envs x 16 steps x 100 iterations (102k env steps).
 

@@ -50,7 +50,7 @@ def test_every_quick_start_command_and_code_block_runs(tmp_path, monkeypatch, ca
     monkeypatch.setattr(training, "SUITE_PATIENTS", 2)  # the end-of-training suite of the rehabilitation run
     for argv in commands():
         assert argv[0] == "elbow-jax", argv
-        status = main.run(argv[1:] + (["--oracle", "0"] if argv[1] == "suite" else []))
+        status = main.run(argv[1:] + (["--oracle", "0", "--no-tuned"] if argv[1] == "suite" else []))
         assert status == 0, (argv, capsys.readouterr().err[-2000:])
     assert (tmp_path / "runs" / "dqn" / "params_best.msgpack").is_file()
     assert (tmp_path / "runs" / "deploy" / "elbow_policy.npz").is_file()

@@ -62,6 +62,7 @@ def test_vmap_over_parameters_and_jit(ref):
     assert len(set(np.round(np.asarray(got_theta), 6))) == 3
 
 
+@pytest.mark.slow
 def test_recorded_interpolates_smoothly_and_loads_csv(x64, tmp_path):
     from elbow_jax.env.references import Recorded
 

@@ -26,6 +26,7 @@ def test_episode_metrics_on_hand_made_errors():
     assert not bool(rehab.episode_metrics(jnp.asarray(err + 0.08), jnp.asarray(tau), 0.02)["success"])
 
 
+@pytest.mark.slow
 def test_suite_rows_for_controllers_with_known_error(tmp_path):
     # Zero torque from rest at θ = 0 keeps the arm hanging: e = -π/4 for every patient.
     zero = evaluate.stateless(lambda obs, state, params: jnp.zeros(()))
@@ -57,6 +58,7 @@ def test_suite_rows_for_controllers_with_known_error(tmp_path):
     assert (tmp_path / "rehab_tracking_paper.png").stat().st_size > 1000
 
 
+@pytest.mark.slow
 def test_families_draw_what_they_say():
     params, states = rehab.draw_episodes("steps", 64, rehab.EnvParams(), rehab.patients.uniform(0.3))
     theta_d = np.asarray(states.task.start)

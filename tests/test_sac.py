@@ -66,6 +66,7 @@ def test_log_std_is_squashed_into_its_bounds():
 
 # --------------------------------------------------------------------------- the soft target
 
+@pytest.mark.slow
 def test_soft_target_bootstraps_through_truncation_only_and_subtracts_the_entropy_term():
     cfg = dataclasses.replace(CFG_A, hidden=(8,))
     state = jax.jit(sac.make_train(cfg)[1])(jax.random.PRNGKey(3), sac.make_hparams(cfg))
@@ -95,6 +96,7 @@ def test_soft_target_bootstraps_through_truncation_only_and_subtracts_the_entrop
 
 # --------------------------------------------------------------------------- temperature
 
+@pytest.mark.slow
 def test_temperature_moves_toward_the_target_entropy():
     cfg = dataclasses.replace(CFG_A, n_episodes=6, eval_every=6)
     # targets far below and above the reachable entropy (at most log 2 = 0.69 nats on [-1, 1])
@@ -114,6 +116,7 @@ def test_temperature_moves_toward_the_target_entropy():
 
 # --------------------------------------------------------------------------- determinism, vmap, chunking
 
+@pytest.mark.slow
 def test_vmapped_train_over_seeds_and_learning_rates_equals_separate_runs(fns_a):
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(7)])
     hp2 = HP_A.replace(lr_actor=3e-3, lr_critic=3e-3)
@@ -129,6 +132,7 @@ def test_vmapped_train_over_seeds_and_learning_rates_equals_separate_runs(fns_a)
     assert not np.allclose(np.asarray(vstate.actor[0]), np.asarray(vstate.actor[1]))
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_one_shot_train(trained_a, fns_a):
     _, init, run = fns_a
     state = init(jax.random.PRNGKey(0), HP_A)
@@ -194,6 +198,7 @@ def _random_policy(key):
     return evaluate.Policy(init=lambda params: key, act=act)
 
 
+@pytest.mark.slow
 def test_trained_greedy_return_is_clearly_above_a_random_policy():
     hp = sac.make_hparams(CFG_L, dt=0.05, gamma=0.9, lr=3e-3, lr_final_frac=1.0)
     train = jax.jit(sac.make_train(CFG_L)[0])

@@ -246,6 +246,7 @@ def test_cli_safety_flags(tmp_path, monkeypatch, capsys):
     assert runtime.Controller.load(out / "elbow_policy.npz").envelope is None
 
 
+@pytest.mark.slow
 def test_verify_passes_every_format_with_an_envelope(tmp_path):
     pytest.importorskip("jax2onnx")
     from elbow_jax.deploy import verify

@@ -39,6 +39,7 @@ def test_without_realism_the_truth_is_the_measurement():
     assert state.measured is None and ctl.measured_x(state) is state.x
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["pid", "ct", "lqr"])
 def test_sensed_baselines_are_bit_identical_with_an_ideal_sensor(name):
     """Realism() (all off) engages the measured path; it must give today's trajectory to the bit."""

@@ -96,6 +96,7 @@ def test_batch_plan_and_memory_estimate():
 
 # ---------------------------------------------------------------------------------------- the sweep
 
+@pytest.mark.slow
 def test_mixed_n_actions_grid_compiles_the_training_chunk_once(swept):
     result, counter, chunks = swept
     assert sorted({r["n_actions"] for r in result.rows}) == [3, 5]
@@ -105,6 +106,7 @@ def test_mixed_n_actions_grid_compiles_the_training_chunk_once(swept):
     assert counter.lowerings("sweep_evaluate") == 1 and counter.lowerings("jit(init)") == 1
 
 
+@pytest.mark.slow
 def test_each_run_equals_a_separate_train_call(swept):
     result, _, _ = swept
     config = result.spec.config
@@ -125,6 +127,7 @@ def test_each_run_equals_a_separate_train_call(swept):
     assert np.max(np.abs(result.q_params[0] - np.asarray(init.q_params))) > 1e-3
 
 
+@pytest.mark.slow
 def test_rehabilitation_flags_reach_every_run_and_the_folder(tmp_path, capsys):
     """``--task/--patients/--obs/--integral`` go into Config.env_options and every run's EnvParams; a run equals the
     same run trained on its own, and ``--resume`` refuses them (they come from the folder)."""
@@ -195,6 +198,7 @@ def test_resume_after_interruption_gives_the_uninterrupted_results(swept, tmp_pa
 
 # ---------------------------------------------------------------------------------------- devices
 
+@pytest.mark.slow
 def test_two_cpu_devices_give_the_results_of_one(tmp_path):
     """The CLI in two processes, 1 and 2 host devices; 3 runs, so 2 devices pad to 4."""
     procs = {}

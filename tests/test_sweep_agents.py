@@ -28,6 +28,7 @@ def _tiny_config(agent):
     return agent.config()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(agents._MODULES))
 def test_every_learner_sweeps_in_one_compile(name):
     if name not in agents.names():

@@ -26,6 +26,7 @@ def test_plan_gives_every_worker_a_batch():
         ProcessBackend(0)
 
 
+@pytest.mark.slow
 def test_a_killed_worker_is_restarted_and_its_batch_resumes_from_its_checkpoint(local, tmp_path):
     marker = tmp_path / "killed"
     logs = []
@@ -38,6 +39,7 @@ def test_a_killed_worker_is_restarted_and_its_batch_resumes_from_its_checkpoint(
     assert_identical(res, local)  # bit-identical to the in-process backend, the retried batch included
 
 
+@pytest.mark.slow
 def test_resume_from_the_in_process_backend(local, tmp_path):
     out = tmp_path / "mixed"
 
@@ -57,6 +59,7 @@ TINY = ["--episodes", "4", "--steps", "40", "--buffer-size", "256", "--batch-siz
         "32", "--target-update", "20", "--hidden", "16,16", "--chunk", "2", "--no-progress", "--no-figures"]
 
 
+@pytest.mark.slow
 def test_the_command_line_trains_on_worker_processes(local, tmp_path):
     out = tmp_path / "cli"
     assert sweep.main(["--alpha", "1,10", "--n-actions", "3,5", "--seeds", "1", "--workers", "2", *TINY,

@@ -13,6 +13,9 @@ from _sweep_backends import SPEC, assert_identical, quiet
 
 
 @pytest.fixture(scope="module")
+pytestmark = pytest.mark.slow  # Ray starts a cluster per test
+
+
 def ray_instance(tmp_path_factory):
     ray = pytest.importorskip("ray")
     old = os.environ.get("JAX_COMPILATION_CACHE_DIR")
@@ -32,6 +35,7 @@ def local():
     return sweep.run_sweep(SPEC, batch_size=4, **quiet)
 
 
+@pytest.mark.slow
 def test_ray_backend_is_bit_identical_to_the_local_backend(ray_instance, local, tmp_path):
     out = tmp_path / "ray"
     res = sweep.run_sweep(SPEC, out=out, batch_size=2, backend=ray_backend.RayBackend(), **quiet)
@@ -72,6 +76,7 @@ def test_ray_flag_without_ray_says_how_to_install(monkeypatch, tmp_path, capsys)
     assert not (tmp_path / "never").exists()
 
 
+@pytest.mark.slow
 def test_the_command_line_runs_the_grid_on_ray(ray_instance, local, tmp_path, capsys):
     tiny = ["--episodes", "4", "--steps", "40", "--buffer-size", "256", "--batch-size", "16", "--learning-starts",
             "32", "--target-update", "20", "--hidden", "16,16", "--chunk", "2"]

@@ -24,6 +24,7 @@ def _vec(d, names=sysid.NAMES[:3]):
     return np.array([float(d[k]) for k in names])
 
 
+@pytest.mark.slow
 def test_recovers_parameters_and_bias_within_2_percent_from_a_guess_50_percent_off():
     rec = _recording(seed=3, bias=0.3)
     init = ElbowParams(inertia=0.65, damping=2.25, mass=0.7, length=0.22)  # I, m·l 50 % low, b 50 % high
@@ -42,6 +43,7 @@ def test_recovers_parameters_and_bias_within_2_percent_from_a_guess_50_percent_o
     assert res.loss_history[-1] < 0.05 * res.loss_history[0]
 
 
+@pytest.mark.slow
 def test_stderr_matches_the_spread_over_noise_realisations():
     """Gauss-Newton standard errors against the empirical std of 24 independent fits."""
     estimates, stderrs = [], []

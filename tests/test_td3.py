@@ -93,6 +93,7 @@ def _resimulate(rows, params):
     return np.array(out)
 
 
+@pytest.mark.slow
 def test_buffer_holds_the_transitions_in_newton_metres_and_the_final_observation_at_truncation(trained_a):
     state, _ = trained_a
     buf = np.asarray(state.buffer)
@@ -161,6 +162,7 @@ def test_ddpg_is_one_critic_no_smoothing_no_delay():
 
 # --------------------------------------------------------------------------- determinism, vmap, chunking
 
+@pytest.mark.slow
 def test_vmapped_train_over_seeds_and_learning_rates_equals_separate_runs(fns_a):
     keys = jnp.stack([jax.random.PRNGKey(0), jax.random.PRNGKey(7)])
     hp2 = HP_A.replace(lr_actor=3e-3, lr_critic=3e-3)
@@ -256,6 +258,7 @@ def _random_policy(key):
     return evaluate.Policy(init=lambda params: key, act=act)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", ["td3", "ddpg"])
 def test_trained_greedy_return_is_clearly_above_a_random_policy(name):
     learner = get(name)

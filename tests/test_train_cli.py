@@ -117,6 +117,7 @@ def _assert_same_result(a: Path, b: Path):
     assert ma["mste"] == mb["mste"] and ma["episode_return"] == mb["episode_return"]
 
 
+@pytest.mark.slow
 def test_resume_after_a_stop_equals_the_uninterrupted_run(tmp_path, full_run, cli_env):
     out = tmp_path / "stopped"
     proc = _train([*TINY, "--out", str(out), "--stop-after", "2", "--no-plots"], cli_env, tmp_path)
@@ -131,6 +132,7 @@ def test_resume_after_a_stop_equals_the_uninterrupted_run(tmp_path, full_run, cl
     _assert_same_result(full_run[0], out)
 
 
+@pytest.mark.slow
 def test_ctrl_c_leaves_a_consistent_folder_that_resumes_to_the_same_result(tmp_path, full_run, cli_env):
     out = tmp_path / "interrupted"
     proc = subprocess.Popen([sys.executable, str(ROOT / "train.py"), *TINY, "--out", str(out), "--no-plots"],
@@ -326,6 +328,7 @@ def _tiny_for(agent):
     return flags
 
 
+@pytest.mark.slow
 def test_a_continuous_learner_resumes_to_the_same_run_and_loads(tmp_path, cli_env):
     """SAC through the same front end: run folder, resume equality, load_policy, a continuous torque."""
     tiny = _tiny_for("sac")
@@ -344,6 +347,7 @@ def test_a_continuous_learner_resumes_to_the_same_run_and_loads(tmp_path, cli_en
     assert np.all(np.abs(tau) <= 5.0) and len(np.unique(np.round(tau, 4))) > 3  # not a few levels
 
 
+@pytest.mark.slow
 def test_the_arm_trains_through_train_py(tmp_path, cli_env):
     out = tmp_path / "arm"
     tiny = [a for a in _tiny_for("dqn") if a not in ("--dt", "0.05")]

@@ -32,6 +32,7 @@ def _lq_optimum(params: EnvParams, n_steps: int, gamma: float):
     return np.linalg.solve(params.alpha * g.T @ w @ g + params.beta * w, params.alpha * g.T @ w @ target)
 
 
+@pytest.mark.slow
 def test_small_move_matches_the_closed_form_linear_quadratic_optimum():
     with jax.enable_x64(True):
         params = EnvParams(reference=Constant(0.02), max_steps_in_episode=150)
@@ -45,6 +46,7 @@ def test_small_move_matches_the_closed_form_linear_quadratic_optimum():
         assert res.cost_history[-1] < 0.2 * res.cost_history[0]
 
 
+@pytest.mark.slow
 def test_cost_matches_evaluate_and_its_gradient_finite_differences():
     with jax.enable_x64(True):
         params = EnvParams(max_steps_in_episode=40)
@@ -63,6 +65,7 @@ def test_cost_matches_evaluate_and_its_gradient_finite_differences():
             np.testing.assert_allclose(float(grad[k]), float(fd), rtol=1e-6)
 
 
+@pytest.mark.slow
 def test_paper_task_beats_every_controller_and_the_discrete_optimum():
     params = EnvParams()  # rest at 0 -> pi/4, ±5 N·m, 300 steps, alpha 1, beta 1e-3
     res = trajopt.optimize(params, GAMMA, n_iter=300)
@@ -102,6 +105,7 @@ def test_bad_input_is_refused():
         trajopt.optimize(EnvParams(dt=-0.1))
 
 
+@pytest.mark.slow
 def test_a_planning_tail_removes_the_end_of_episode_relaxation():
     params = EnvParams(max_steps_in_episode=100)
     exact = trajopt.optimize(params, GAMMA, n_iter=200)

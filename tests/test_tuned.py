@@ -91,6 +91,7 @@ def test_the_saved_gains_are_the_trained_policy(pid_run):
     assert tuned.gains(saved, config)["kp"] == pytest.approx(math.exp(float(saved["kp"])))
 
 
+@pytest.mark.slow
 def test_chunked_runs_equal_one_long_run():
     config = tuned.TunedConfig(**{**TINY, "n_episodes": 4, "eval_every": 2})
     hp = tuned.make_hparams(config, beta_rate=1e-4)
@@ -149,6 +150,7 @@ def test_smoothness_metrics_on_hand_made_torques():
 
 # --------------------------------------------------------------------------- the torque-rate lever (APG and tuned)
 
+@pytest.mark.slow
 def test_apg_rate_gradient_matches_central_differences_with_beta_rate(x64):
     """d(window cost with beta_rate > 0)/d params along a random direction against central differences (float64),
     through a delay and an actuator lag (the exo preset's smooth parts: its encoder rounds, which has no
@@ -204,6 +206,7 @@ def test_rate_cost_by_hand_and_one_definition():
     assert got == pytest.approx(4e-5 * 25.0, rel=1e-5)  # the docstring's scaling example
 
 
+@pytest.mark.slow
 def test_beta_rate_lowers_the_torque_variation_of_a_tiny_apg_run():
     """Same seed and tiny config, beta_rate 0 vs 1e-3: the greedy episode's Σ|Δτ| falls (direction only)."""
     from elbow_jax.agents import apg
