@@ -12,10 +12,10 @@ from elbow_jax.cli.sweep import ray_backend
 from _sweep_backends import SPEC, assert_identical, quiet
 
 
+pytestmark = pytest.mark.slow  # Ray starts a cluster per module and a worker per task
+
+
 @pytest.fixture(scope="module")
-pytestmark = pytest.mark.slow  # Ray starts a cluster per test
-
-
 def ray_instance(tmp_path_factory):
     ray = pytest.importorskip("ray")
     old = os.environ.get("JAX_COMPILATION_CACHE_DIR")
