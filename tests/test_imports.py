@@ -1,8 +1,9 @@
 """The package's import graph: no circles, every import downward (read with ``ast``, nothing is imported).
 
 An edge ``a -> b`` is any ``import`` or ``from ... import`` in module ``a`` (at any depth: a function-level import
-is a dependency too; one under ``if TYPE_CHECKING:`` is not) that names module ``b``. ``from P import name`` is an edge to ``P.name`` when that is a
-module of the package, else to ``P`` itself (its ``__init__``).
+is a dependency too; one under ``if TYPE_CHECKING:`` is not) that names module ``b``. ``from P import name`` is an
+edge to ``P`` itself (its ``__init__``, which it runs and reads) and also to ``P.name`` when that is a module;
+``import P.sub as s`` is an edge to ``P.sub``. So a package's own modules import their siblings by full path.
 """
 
 from __future__ import annotations
@@ -63,9 +64,11 @@ def edges(known: dict[str, Path]) -> dict[str, set[str]]:
                     origin = ".".join(base + ([node.module] if node.module else []))
                 else:
                     origin = node.module or ""
+                targets.append(origin)  # ``from P import x`` runs P's __init__ and reads it
                 for alias in node.names:
                     full = f"{origin}.{alias.name}"
-                    targets.append(full if full in known else origin)
+                    if full in known:
+                        targets.append(full)
             for t in targets:
                 if t.startswith("elbow_jax"):
                     r = _resolve(t, known)
@@ -158,7 +161,7 @@ def test_the_numpy_runtime_imports_numpy_the_standard_library_and_its_envelope_o
     names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     names = {n if n.startswith("elbow_jax") else n.split(".")[0] for n in names}
     assert names <= {"numpy", "io", "json", "math", "os", "tempfile", "pathlib", "typing", "__future__",
-                     "dataclasses", "zipfile", "sys", "elbow_jax.deploy", "safety"}, names
+                     "dataclasses", "zipfile", "sys", "elbow_jax.deploy.safety", "safety"}, names
 
 
 def test_top_level_has_at_most_twelve_entries():

@@ -61,8 +61,11 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from elbow_jax.env import evaluate
-from elbow_jax.agents import common, evaluation, networks, spec
+import elbow_jax.env.evaluate as evaluate
+import elbow_jax.agents.common as common
+import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.networks as networks
+import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.heads import squash
 from elbow_jax.env import EnvParams, EnvState

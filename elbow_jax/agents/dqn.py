@@ -31,8 +31,12 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from elbow_jax.env import evaluate
-from elbow_jax.agents import common, evaluation, replay, schedules, spec
+import elbow_jax.env.evaluate as evaluate
+import elbow_jax.agents.common as common
+import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.replay as replay
+import elbow_jax.agents.schedules as schedules
+import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.replay import buffer_add, buffer_gather, buffer_sample
 from elbow_jax.env import EnvParams, EnvState

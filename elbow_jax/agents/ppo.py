@@ -61,8 +61,10 @@ import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
-from elbow_jax.env import evaluate
-from elbow_jax.agents import common, evaluation, spec
+import elbow_jax.env.evaluate as evaluate
+import elbow_jax.agents.common as common
+import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.heads import (MASKED_LOGIT, categorical_logp_entropy, gaussian_logp_entropy,  # noqa: F401
                                     masked_logits, sample_discrete, squash)

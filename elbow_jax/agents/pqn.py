@@ -54,8 +54,12 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from elbow_jax.env import evaluate
-from elbow_jax.agents import common, evaluation, networks, schedules, spec
+import elbow_jax.env.evaluate as evaluate
+import elbow_jax.agents.common as common
+import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.networks as networks
+import elbow_jax.agents.schedules as schedules
+import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.env import EnvParams, EnvState
 

@@ -10,7 +10,7 @@ import dataclasses
 from pathlib import Path
 from typing import NamedTuple
 
-from elbow_jax import agents
+import elbow_jax.agents as agents
 from elbow_jax.agents.common import rollout_env
 from elbow_jax.io import (BEST_PARAMS_FILE, PARAMS_FILE, _learner_config, _upgrade_hparams, fingerprint, learner_of,
                           load_params, read_config, unflatten_dataclass)

@@ -78,7 +78,7 @@ def obs_names(env) -> list:
 def spec(name: str, config, hparams, env, policy, layer_list: list, head: dict, obs_mean=None, obs_std=None,
          metadata: dict | None = None) -> dict:
     """The whole spec: the learner's layers and head, the env's torque range, the policy's observation box."""
-    from elbow_jax import io
+    import elbow_jax.io as io
 
     residual = getattr(env, "residual", "none")
     if residual != "none":

@@ -42,11 +42,14 @@ import numpy as np
 import optax
 from flax import struct
 
-from elbow_jax.agents import common, evaluation, spec
+import elbow_jax.agents.common as common
+import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.spec as spec
 from elbow_jax.agents.apg import make_optimizer, rate_window_cost
 from elbow_jax.agents.evaluation import Best
-from elbow_jax.controllers import tuned_laws as laws
-from elbow_jax.env import EnvParams, EnvState, evaluate
+import elbow_jax.controllers.tuned_laws as laws
+from elbow_jax.env import EnvParams, EnvState
+import elbow_jax.env.evaluate as evaluate
 
 NAME, DISCRETE = "tuned", False
 N_LEVELS = 11  # unused by the continuous env, but EnvParams carries a level count

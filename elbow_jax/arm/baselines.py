@@ -20,8 +20,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
-from elbow_jax.arm import model as arm
-from elbow_jax.arm import env as arm_env
+import elbow_jax.arm.model as arm
+import elbow_jax.arm.env as arm_env
 from elbow_jax.arm.env import ArmEnv, ArmEnvParams
 from elbow_jax.controllers.classical import dare
 from elbow_jax.env.evaluate import Policy

@@ -41,9 +41,9 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from elbow_jax import dynamics
-from elbow_jax.dynamics import anthropometry
-from elbow_jax.arm import model as arm
+import elbow_jax.dynamics as dynamics
+import elbow_jax.dynamics.anthropometry as anthropometry
+import elbow_jax.arm.model as arm
 from elbow_jax.arm.model import ArmParams
 from elbow_jax.env import Box, Discrete, _spaces_module, uniform_from_key
 

@@ -26,7 +26,7 @@ from typing import Sequence
 
 import jax
 
-from elbow_jax import controllers as ctl
+import elbow_jax.controllers as ctl
 from elbow_jax.env import EnvParams
 from elbow_jax.env.references import Constant
 from elbow_jax.evaluation.compare import (ROBUST_COLUMNS, TABLE_COLUMNS, evaluate_policies, format_table, learner_gap,
@@ -39,7 +39,7 @@ from elbow_jax.evaluation.compare import (ROBUST_COLUMNS, TABLE_COLUMNS, evaluat
 
 def train_dqn(episodes: int = 300, seed: int = 0, gamma: float = 0.99, log=print):
     """Train the paper-config DQN (``DQNConfig(n_episodes=episodes)``, ``make_hparams``); ``(Policy, EnvParams)``."""
-    from elbow_jax.agents import dqn
+    import elbow_jax.agents.dqn as dqn
 
     config = dqn.DQNConfig(n_episodes=episodes)
     hp = dqn.make_hparams(config, gamma=gamma)
@@ -138,8 +138,8 @@ def _load_learner(args, log):
     if args.no_dqn:
         return None, None, EnvParams(), True
     if args.run is not None:
-        from elbow_jax import io
-        from elbow_jax.agents import runs
+        import elbow_jax.io as io
+        import elbow_jax.agents.runs as runs
 
         try:
             run = runs.load_run(args.run, args.which)
@@ -169,7 +169,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.suite is not None:
             if args.run is None:
                 raise _Usage("--suite needs --run DIR (the learned policy to test)")
-            from elbow_jax.cli import suite as suite_cli
+            import elbow_jax.cli.suite as suite_cli
 
             rehab_argv = ["--run", args.run, "--out", args.out, "--patients", str(args.patients)]
             if args.suite == "exo":
@@ -210,7 +210,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rows = [{"controller": k, **m} for k, (_, m) in results.items()]
         gap = learner_gap(results, name, None if discrete else "trajopt")
         _emit(rows, args.out, "comparison", TABLE_COLUMNS, "controller", log, footer=gap)
-        from elbow_jax.evaluation.plots import comparison as plots
+        import elbow_jax.evaluation.plots.comparison as plots
 
         plots.tracking({k: t for k, (t, _) in results.items()}, os.path.join(args.out, "tracking.png"))
         from elbow_jax.evaluation.studies import Disturbance, robustness
@@ -235,8 +235,9 @@ def _margins(args, log) -> int:
     """``--margins``: :func:`elbow_jax.evaluation.margins.margins` of the run's policy (if any) and the suite's
     classical rows on the run's MDP; ``margins.csv``, ``margins.md``, ``margins.png`` in ``--out``."""
     from elbow_jax.env import ElbowEnv
-    from elbow_jax.evaluation import margins, rehab
-    from elbow_jax.evaluation.plots import margins as margin_plots
+    import elbow_jax.evaluation.margins as margins
+    import elbow_jax.evaluation.rehab as rehab
+    import elbow_jax.evaluation.plots.margins as margin_plots
 
     policies, base, env = {}, EnvParams(), None
     if args.run is not None:

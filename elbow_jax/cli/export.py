@@ -16,10 +16,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from elbow_jax import io
-from elbow_jax.agents import runs
-from elbow_jax.deploy import runtime as deploy
-from elbow_jax.deploy import safety
+import elbow_jax.io as io
+import elbow_jax.agents.runs as runs
+import elbow_jax.deploy.runtime as deploy
+import elbow_jax.deploy.safety as safety
 from elbow_jax.deploy.c import find_c_compiler
 from elbow_jax.deploy.export import FORMATS, export
 

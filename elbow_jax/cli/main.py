@@ -33,10 +33,10 @@ def _usage() -> str:
 
 
 def _sweep(argv: list[str]) -> int:
-    from elbow_jax.cli.sweep import hostdev
+    import elbow_jax.cli.sweep.hostdev as hostdev
 
     hostdev.configure_host_devices(hostdev.devices_from_argv(argv))
-    from elbow_jax.cli.sweep import cli
+    import elbow_jax.cli.sweep.cli as cli
 
     cli.enable_compilation_cache()
     return cli.main(argv)

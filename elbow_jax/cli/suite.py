@@ -22,11 +22,12 @@ from __future__ import annotations
 import argparse
 import sys
 
-from elbow_jax.agents import runs
+import elbow_jax.agents.runs as runs
 from elbow_jax.agents.common import rollout_env
-from elbow_jax.cli import task_flags, tuned_rows
+import elbow_jax.cli.task_flags as task_flags
+import elbow_jax.cli.tuned_rows as tuned_rows
 from elbow_jax.env import ElbowEnv, EnvParams
-from elbow_jax.evaluation import exo_suite
+import elbow_jax.evaluation.exo_suite as exo_suite
 from elbow_jax.evaluation.rehab import (SUITE_FAMILIES, SUITE_SEED, fixed, format_table, suite, suite_base,
                                         write_outputs)
 
@@ -127,7 +128,7 @@ def main(argv=None) -> int:
     paths = write_outputs(out, rows, details, meta)
     report = exo_suite.format_report(rows, margin_rows)
     if margin_rows:
-        from elbow_jax import io
+        import elbow_jax.io as io
 
         paths["margins"] = io.write_text_atomic(f"{out}/margins.md", _margins_md(margin_rows))
     print(report)
@@ -136,7 +137,7 @@ def main(argv=None) -> int:
 
 
 def _margins_md(margin_rows) -> str:
-    from elbow_jax.evaluation import margins
+    import elbow_jax.evaluation.margins as margins
 
     return margins.format_table(margin_rows)
 

@@ -71,7 +71,7 @@ def _switch(flag: str, text) -> bool:
 
 def population_from_flag(text: str, stiffness=None, rest_angle=None):
     """``--patients`` as a :class:`~elbow_jax.env.patients.Population` (None for the paper's patient)."""
-    from elbow_jax.env import patients
+    import elbow_jax.env.patients as patients
 
     extra = {}
     if stiffness is not None:
@@ -112,7 +112,7 @@ def env_options_from_flags(task: str = "paper", targets=None, start=None, record
     The defaults give ``({}, {})``-equivalent options: the paper's MDP. ``ValueError``
     names the flag on a bad value (the front end prints it and exits 2).
     """
-    from elbow_jax.env import realism
+    import elbow_jax.env.realism as realism
     from elbow_jax.env.references import Recorded
 
     env_kwargs: dict = {}

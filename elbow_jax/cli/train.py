@@ -30,7 +30,7 @@ import re
 import sys
 from pathlib import Path
 
-from elbow_jax.cli import flags as F
+import elbow_jax.cli.flags as F
 from elbow_jax.cli.flags import UsageError
 
 PROG = "train.py"
@@ -65,7 +65,7 @@ def _polyak(text):
 
 
 def _learners():
-    from elbow_jax import agents
+    import elbow_jax.agents as agents
 
     return [agents.get(n) for n in agents.names()]
 
@@ -130,7 +130,7 @@ def result_flags(parser: argparse.ArgumentParser) -> tuple[str, ...]:
 
 def library_defaults(agent: str = "dqn", env_name: str = "elbow") -> dict:
     """The default of every result flag of ``agent`` on ``env_name`` (the learner's ``Config``/``HParams``, the env's)."""
-    from elbow_jax import agents
+    import elbow_jax.agents as agents
     from elbow_jax.env import EnvParams
 
     learner = agents.get(agent)
@@ -186,7 +186,7 @@ def build_objects(resolved: dict):
     """``(learner, Config, HParams)`` of resolved flags; ``ValueError`` on an inconsistent combination."""
     import dataclasses
 
-    from elbow_jax import agents
+    import elbow_jax.agents as agents
 
     learner = agents.get(resolved["agent"])
     cfg_kw = {f: _config_value(resolved[F.dest(f)]) for f in _config_names(learner) if F.dest(f) in resolved}
@@ -270,8 +270,8 @@ def _check_applicable(agent: str, explicit: dict, owners: dict, learner) -> None
 
 def resolve(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> dict:
     """Everything a run needs, checked, without writing anything; ``UsageError`` on bad input."""
-    from elbow_jax import io
-    from elbow_jax.agents import runs
+    import elbow_jax.io as io
+    import elbow_jax.agents.runs as runs
 
     parser = parser or build_parser()
     owners, names = parser._owners, result_flags(parser)
@@ -302,7 +302,7 @@ def resolve(args: argparse.Namespace, parser: argparse.ArgumentParser | None = N
         chunk = args.chunk_episodes or stored.get("chunk_episodes") or DEFAULT_CHUNK_EPISODES
     else:
         agent = explicit.get("agent", "dqn")
-        from elbow_jax import agents
+        import elbow_jax.agents as agents
 
         _check_applicable(agent, explicit, owners, agents.get(agent))
         resolved = {k: _normalize(v) for k, v in library_defaults(agent, explicit.get("env", "elbow")).items()}
@@ -340,7 +340,7 @@ def _show(v) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Command-line entry point; returns the exit status (0, 2 bad input, 130 interrupted)."""
-    from elbow_jax.cli import training
+    import elbow_jax.cli.training as training
 
     argv = sys.argv[1:] if argv is None else list(argv)
     try:

@@ -110,7 +110,7 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     import numpy as np
     from tqdm import tqdm
 
-    from elbow_jax import io
+    import elbow_jax.io as io
 
     out: Path = spec["out"]
     learner, config, hp = spec["learner"], spec["config"], spec["hparams"]
@@ -223,11 +223,11 @@ def _evaluate(learner, config, hp, trees: dict, seed: int) -> dict:
     """``{which: (trajectory, metrics)}`` of one greedy episode per saved parameter set."""
     import jax
 
-    from elbow_jax.env import evaluate
+    import elbow_jax.env.evaluate as evaluate
 
     key = jax.random.PRNGKey(seed)
     if config.env == "arm":
-        from elbow_jax.arm import baselines as arm_ctl
+        import elbow_jax.arm.baselines as arm_ctl
 
         fn = jax.jit(lambda t: _with_metrics(arm_ctl.arm_rollout(learner.policy_from_saved(t, config), hp.env, key),
                                              arm_ctl.arm_metrics, hp.gamma))
@@ -245,10 +245,10 @@ def _with_metrics(traj, metrics_fn, gamma):
 
 
 def _figures(spec, learner, config, hp, history, traj, out) -> dict:
-    from elbow_jax.evaluation.plots import training as training_plots
+    import elbow_jax.evaluation.plots.training as training_plots
 
     if config.env == "arm":
-        from elbow_jax.evaluation.plots import arm as arm_plots
+        import elbow_jax.evaluation.plots.arm as arm_plots
 
         paths = {"learning_curve": training_plots.learning_curve(history, out / training_plots.FIGURES["learning_curve"],
                                                                  learner=learner.name),
@@ -274,9 +274,9 @@ def _print_arm_comparison(out: Path, name: str, policy, hp, seed: int) -> None:
     """The learner against the arm's classical controllers and the trajopt oracle on one episode."""
     import jax
 
-    from elbow_jax.evaluation import compare as compare_mod
-    from elbow_jax import io
-    from elbow_jax.arm import baselines as arm_ctl
+    import elbow_jax.evaluation.compare as compare_mod
+    import elbow_jax.io as io
+    import elbow_jax.arm.baselines as arm_ctl
 
     try:
         key = jax.random.PRNGKey(seed)
@@ -302,8 +302,8 @@ SUITE_PATIENTS = 200  # per family at the end of a train.py run; compare --suite
 def _print_rehab_suite(out: Path, name: str, policy, env_params, env) -> None:
     """A run trained over movements or patients: the held-out rehabilitation suite (:mod:`elbow_jax.evaluation.rehab`,
     ``SUITE_PATIENTS`` per family of the run's population, ±30 % for a movements-only run; no oracle)."""
-    from elbow_jax.env import patients
-    from elbow_jax.evaluation import rehab
+    import elbow_jax.env.patients as patients
+    import elbow_jax.evaluation.rehab as rehab
 
     try:
         t0 = time.perf_counter()
@@ -362,8 +362,8 @@ def _print_comparison(out: Path, name: str, policy, env_params, gamma: float, di
     Discrete learners meet classical control on their levels; continuous ones
     meet it unquantized and beside the ``trajopt`` row, the continuous optimum.
     """
-    from elbow_jax.evaluation import compare as compare_mod
-    from elbow_jax import io
+    import elbow_jax.evaluation.compare as compare_mod
+    import elbow_jax.io as io
 
     try:
         t0 = time.perf_counter()

@@ -18,7 +18,8 @@ import time
 
 import jax
 
-from elbow_jax.agents import runs, tuned
+import elbow_jax.agents.runs as runs
+import elbow_jax.agents.tuned as tuned
 from elbow_jax.env import ElbowEnv, EnvParams
 from elbow_jax.evaluation.rehab import fixed
 

@@ -21,7 +21,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from elbow_jax import dynamics
+import elbow_jax.dynamics as dynamics
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams, action_to_torque
 from elbow_jax.env.evaluate import Policy

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from elbow_jax import dynamics
+import elbow_jax.dynamics as dynamics
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams, apply_joint_limits, torque_levels, valid_action_mask
 from elbow_jax.env.evaluate import Policy

@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics
+import elbow_jax.dynamics as dynamics
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.controllers.optim import lbfgs_minimize
 

@@ -24,7 +24,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from elbow_jax.env import evaluate
+import elbow_jax.env.evaluate as evaluate
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState
 from elbow_jax.controllers.optim import lbfgs_minimize
 

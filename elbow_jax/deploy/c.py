@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from elbow_jax.deploy import safety as _safety
+import elbow_jax.deploy.safety as _safety
 from elbow_jax.deploy.runtime import validate_spec
 
 C_FLAGS = ("-std=c99", "-O2", "-Wall", "-Wextra", "-pedantic")

@@ -28,9 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from elbow_jax import io
-from elbow_jax.agents import runs
-from elbow_jax.deploy import runtime as deploy
+import elbow_jax.io as io
+import elbow_jax.agents.runs as runs
+import elbow_jax.deploy.runtime as deploy
 from elbow_jax.deploy.c import c_sources, find_c_compiler
 
 FORMATS = ("numpy", "onnx", "c")

@@ -49,7 +49,7 @@ from pathlib import Path
 import numpy as np
 
 try:
-    from elbow_jax.deploy import safety as _safety
+    import elbow_jax.deploy.safety as _safety
 except ImportError:  # runtime.py and safety.py copied alone
     import safety as _safety
 

@@ -18,8 +18,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from elbow_jax.deploy import runtime as deploy
-from elbow_jax.deploy import safety as _safety
+import elbow_jax.deploy.runtime as deploy
+import elbow_jax.deploy.safety as _safety
 from elbow_jax.deploy.export import CONTINUOUS_TOL_NM, TIE_REL, jax_outputs_from_spec, jax_policy_from_spec
 from elbow_jax.deploy.c import compile_c
 

@@ -15,7 +15,7 @@ from typing import NamedTuple
 
 import jax
 
-from elbow_jax.dynamics import elbow as dynamics
+import elbow_jax.dynamics.elbow as dynamics
 from elbow_jax.dynamics.elbow import ElbowParams
 
 # Winter Table 4.1: (mass / M, length / H, COM from the proximal joint / length,

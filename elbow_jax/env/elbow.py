@@ -22,14 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics
-from elbow_jax.env import augment
-from elbow_jax.env import exo
-from elbow_jax.env import observations
-from elbow_jax.env import patients
-from elbow_jax.env import realism
-from elbow_jax.env import tasks
-from elbow_jax.env import spaces as _own_spaces
+import elbow_jax.dynamics as dynamics
+import elbow_jax.env.augment as augment
+import elbow_jax.env.exo as exo
+import elbow_jax.env.observations as observations
+import elbow_jax.env.patients as patients
+import elbow_jax.env.realism as realism
+import elbow_jax.env.tasks as tasks
+import elbow_jax.env.spaces as _own_spaces
 from elbow_jax.env.hashing import _fmix32, hash_uniforms, uniform_from_key  # noqa: F401 (public here too)
 from elbow_jax.env.observations import (observation, reference_of, reference_terms, state_error,  # noqa: F401
                                     tracking_error)  # (public here too)

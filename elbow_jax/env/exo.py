@@ -38,8 +38,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics
-from elbow_jax.env import realism as _realism
+import elbow_jax.dynamics as dynamics
+import elbow_jax.env.realism as _realism
 from elbow_jax.env.hashing import hash_uniforms
 
 N_UNIFORMS = 6

@@ -13,9 +13,9 @@ from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 
-from elbow_jax.env import augment
-from elbow_jax.env import realism
-from elbow_jax.env import tasks
+import elbow_jax.env.augment as augment
+import elbow_jax.env.realism as realism
+import elbow_jax.env.tasks as tasks
 from elbow_jax.env.hashing import hash_uniforms
 
 if TYPE_CHECKING:

@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics
-from elbow_jax.dynamics import anthropometry
+import elbow_jax.dynamics as dynamics
+import elbow_jax.dynamics.anthropometry as anthropometry
 from elbow_jax.dynamics import ElbowParams
 
 N_UNIFORMS = 12

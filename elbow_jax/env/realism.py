@@ -33,7 +33,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics
+import elbow_jax.dynamics as dynamics
 from elbow_jax.dynamics.elbow import sin as _sin  # the fused-kernel sine (not re-exported by every dynamics layout)
 
 N_UNIFORMS = 4

@@ -44,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax import dynamics
+import elbow_jax.dynamics as dynamics
 from elbow_jax.env.references import Recorded
 
 FAMILIES = ("paper", "steps", "reaches", "sinusoids", "submovements", "recorded")

@@ -43,8 +43,8 @@ from typing import Mapping, Sequence
 import jax
 import numpy as np
 
-from elbow_jax import controllers as ctl
-from elbow_jax.env import evaluate
+import elbow_jax.controllers as ctl
+import elbow_jax.env.evaluate as evaluate
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams
 from elbow_jax.env.evaluate import DEFAULT_BAND_RAD, Policy
@@ -105,7 +105,7 @@ def reference_policies(params: EnvParams, gamma: float = 0.99, grid: ctl.Grid = 
     out["pid"] = wrap(ctl.pid(ctl.pid_gains(ctl.PID_POLE, target_angle(params), model), model))
     out["computed_torque"] = wrap(ctl.computed_torque(model=model))
     if trajopt:
-        from elbow_jax.controllers import trajopt as trajopt_mod
+        import elbow_jax.controllers.trajopt as trajopt_mod
 
         plan = trajopt_mod.optimize(params.replace(physics=model), gamma, tail_steps=TRAJOPT_TAIL_STEPS)
         out["trajopt"] = trajopt_mod.open_loop(plan.torque)

@@ -32,10 +32,11 @@ from __future__ import annotations
 
 from typing import Mapping
 
-from elbow_jax.env import ElbowEnv, EnvParams, realism
+from elbow_jax.env import ElbowEnv, EnvParams
+import elbow_jax.env.realism as realism
 from elbow_jax.env.exo import EXO_PRESET
-from elbow_jax.evaluation import margins as _margins
-from elbow_jax.evaluation import rehab
+import elbow_jax.evaluation.margins as _margins
+import elbow_jax.evaluation.rehab as rehab
 
 EXO_SUITE_SEED = 911_2031  # held out: no training, sweep or other suite in elbow_jax uses it
 DEFAULT_SPREAD = 0.2

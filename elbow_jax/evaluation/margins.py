@@ -37,7 +37,7 @@ import numpy as np
 
 from elbow_jax.env import ElbowEnv, EnvParams
 from elbow_jax.env.evaluate import Policy
-from elbow_jax.evaluation import rehab
+import elbow_jax.evaluation.rehab as rehab
 
 FAMILIES = ("steps", "reaches", "sinusoids", "recorded_style")
 SUCCESS_MIN, RMS_FACTOR = 0.99, 2.0
@@ -132,7 +132,7 @@ def margins(policies: Mapping[str, rehab.Factory], base: EnvParams | None = None
     """One row per (controller, axis): ``margin``, ``censored``, the grid and the pooled ``success`` and
     ``median_rms`` (rad) at every value; see the module docstring. ``policies``: ``{name: factory}``
     (:func:`.rehab.fixed` for a plain policy); ``base``/``env``/``population`` as in :func:`.rehab.suite`."""
-    from elbow_jax.env import patients
+    import elbow_jax.env.patients as patients
 
     base = (EnvParams() if base is None else base).replace(task=None, population=None)
     env = ElbowEnv(base.max_actions) if env is None else env

@@ -44,12 +44,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from elbow_jax import controllers as ctl
-from elbow_jax.controllers import residual
-from elbow_jax import dynamics
-from elbow_jax.env import augment
-from elbow_jax.env import patients
-from elbow_jax.env import tasks
+import elbow_jax.controllers as ctl
+import elbow_jax.controllers.residual as residual
+import elbow_jax.dynamics as dynamics
+import elbow_jax.env.augment as augment
+import elbow_jax.env.patients as patients
+import elbow_jax.env.tasks as tasks
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState, reference_of, reference_terms, state_error
 from elbow_jax.env.evaluate import Policy
 from elbow_jax.controllers.optim import lbfgs_minimize
@@ -296,7 +296,7 @@ def write_outputs(out, rows: list[dict], details: dict | None = None, meta: str 
     import csv
     import io as _stdio
 
-    from elbow_jax import io
+    import elbow_jax.io as io
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -307,7 +307,7 @@ def write_outputs(out, rows: list[dict], details: dict | None = None, meta: str 
     paths = {"csv": io.write_text_atomic(out / "rehab.csv", buf.getvalue()),
              "md": io.write_text_atomic(out / "rehab.md", (meta + "\n\n" if meta else "") + format_table(rows))}
     if details:
-        from elbow_jax.evaluation.plots import rehab as rehab_plots
+        import elbow_jax.evaluation.plots.rehab as rehab_plots
 
         paths.update(rehab_plots.write_all(out, details))
     return paths

@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from elbow_jax import controllers as ctl
-from elbow_jax.env import evaluate
+import elbow_jax.controllers as ctl
+import elbow_jax.env.evaluate as evaluate
 from elbow_jax.evaluation.compare import PAPER_MSTE, evaluate_policies
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env import EnvParams

@@ -6,7 +6,9 @@ The validation against OpenSim (``opensim_model``) and MuJoCo (``mujoco_model``)
 their simulators and are not imported here.
 """
 
-from elbow_jax.muscles import activation, curves, geometry
+import elbow_jax.muscles.activation as activation
+import elbow_jax.muscles.curves as curves
+import elbow_jax.muscles.geometry as geometry
 from elbow_jax.muscles.elbow import (MUSCLE_NAMES, MuscleElbowParams, MujocoMuscleParams,
                                      MuscleParams, arm26, derivative, initial_state, muscle_forces,
                                      muscle_torque, prepare, rollout, rollout_patients,

@@ -25,9 +25,9 @@ import numpy as np
 from flax import struct
 
 from elbow_jax.dynamics import ElbowParams
-from elbow_jax.muscles import activation as act
-from elbow_jax.muscles import curves
-from elbow_jax.muscles import geometry as geo
+import elbow_jax.muscles.activation as act
+import elbow_jax.muscles.curves as curves
+import elbow_jax.muscles.geometry as geo
 
 MUSCLE_NAMES = ("BIClong", "BICshort", "BRA", "TRIlong", "TRIlat", "TRImed")
 

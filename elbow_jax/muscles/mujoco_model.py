@@ -26,8 +26,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from elbow_jax.dynamics import ElbowParams
-from elbow_jax.muscles import elbow as me
-from elbow_jax.muscles import geometry as geo
+import elbow_jax.muscles.elbow as me
+import elbow_jax.muscles.geometry as geo
 from elbow_jax.muscles.opensim_model import PATTERNS, excitation_fn
 
 MODEL_FILE = "myoelbow_1dof6muscles.xml"

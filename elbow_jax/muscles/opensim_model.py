@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from elbow_jax.muscles import elbow as me
+import elbow_jax.muscles.elbow as me
 
 # Four excitation patterns (BIClong, BICshort, BRA, TRIlong, TRIlat, TRImed); from θ0 = 1 rad
 # at activation 0.05 each keeps θ within 0.39-2.19 rad (inside MyoSuite's 0-2.27 rad range).

@@ -2,11 +2,11 @@
 
 import sys
 
-from elbow_jax.cli.sweep import hostdev
+import elbow_jax.cli.sweep.hostdev as hostdev
 
 hostdev.configure_host_devices(hostdev.devices_from_argv(sys.argv[1:]))
 
-from elbow_jax.cli.sweep import cli  # noqa: E402
+import elbow_jax.cli.sweep.cli as cli  # noqa: E402
 
 cli.enable_compilation_cache()
 sys.exit(cli.main())

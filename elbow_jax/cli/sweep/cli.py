@@ -97,7 +97,7 @@ from typing import Sequence
 
 import jax
 
-from elbow_jax import agents
+import elbow_jax.agents as agents
 from elbow_jax.io import package_versions, write_json_atomic, write_text_atomic
 from elbow_jax.cli.sweep.flags import (UsageError, _config_fields, _flag, _FLAG_OF, _learner_from_argv, _Parser,  # noqa: F401
                                    build_parser, spec_from_args)
@@ -188,7 +188,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.max_batch is not None and args.max_batch < 1:
             raise UsageError(f"--max-batch must be a positive integer, got {args.max_batch}")
         if args.ray is not None:
-            from elbow_jax.cli.sweep import ray_backend
+            import elbow_jax.cli.sweep.ray_backend as ray_backend
 
             if not ray_backend.available():
                 print(f"sweep.py: error: {ray_backend.INSTALL_HINT}", file=sys.stderr)
@@ -208,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     backend = None
     if args.ray is not None:
-        from elbow_jax.cli.sweep import ray_backend
+        import elbow_jax.cli.sweep.ray_backend as ray_backend
 
         backend = ray_backend.RayBackend(None if args.ray == "local" else args.ray, args.ray_cpus_per_task)
     elif args.workers is not None and args.workers > 1:

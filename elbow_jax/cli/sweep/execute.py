@@ -24,8 +24,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from elbow_jax import agents
-from elbow_jax.env import evaluate
+import elbow_jax.agents as agents
+import elbow_jax.env.evaluate as evaluate
 from elbow_jax.cli.sweep.grid import SweepSpec, grid_points, stack_hparams
 from elbow_jax.cli.sweep.results import (_BEST_EVAL_NAMES, _EVAL_NAMES, _batch_path, _load_npz, _log_stderr,
                                      _save_npz)

@@ -13,7 +13,7 @@ import dataclasses
 import math
 from typing import Any, Sequence
 
-from elbow_jax import agents
+import elbow_jax.agents as agents
 from elbow_jax.cli.sweep.grid import DEFAULT_LEARNER, SETTINGS, SweepSpec, default_settings, settings
 
 

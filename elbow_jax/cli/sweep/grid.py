@@ -20,7 +20,7 @@ from typing import Any, Mapping, Sequence
 import jax
 import numpy as np
 
-from elbow_jax import agents
+import elbow_jax.agents as agents
 from elbow_jax.agents.runs import config_from_dict
 from elbow_jax.io import config_to_dict
 from elbow_jax.env.references import Constant

@@ -17,7 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from elbow_jax import agents
+import elbow_jax.agents as agents
 from elbow_jax.cli.sweep.grid import DEFAULT_LEARNER
 
 

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Mapping, Sequence
 import jax
 import numpy as np
 
-from elbow_jax.evaluation import stats
+import elbow_jax.evaluation.stats as stats
 from elbow_jax.io import write_bytes_atomic, write_text_atomic
 
 if TYPE_CHECKING:
@@ -258,7 +258,7 @@ def write_outputs(out: Path, result: SweepResult) -> dict:
     varied = result.spec.varied()
     figures = {}
     try:
-        from elbow_jax.evaluation.plots import sweep as sweep_plots
+        import elbow_jax.evaluation.plots.sweep as sweep_plots
 
         figures = sweep_plots.all_figures(out, result.rows, summary, result.histories, varied)
     except Exception as exc:  # a figure must never cost the results

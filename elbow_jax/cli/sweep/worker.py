@@ -43,13 +43,13 @@ def train_batch(spec_json: dict, b: int, batch_runs: list, padded: int, fingerpr
     folder). ``out``: the run folder, where a worker on the driver's machine
     checkpoints the batch after every chunk (and resumes from its checkpoint).
     """
-    from elbow_jax.cli.sweep import hostdev
+    import elbow_jax.cli.sweep.hostdev as hostdev
 
     hostdev.configure_host_devices(n_devices)  # a no-op where the environment already set it
     import jax
     from jax.sharding import Mesh
 
-    from elbow_jax.cli.sweep import execute
+    import elbow_jax.cli.sweep.execute as execute
     from elbow_jax.cli.sweep.grid import SweepSpec
 
     if jax.config.jax_compilation_cache_dir is None and os.environ.get("JAX_COMPILATION_CACHE_DIR"):
