@@ -138,7 +138,6 @@ def _load_learner(args, log):
     if args.no_dqn:
         return None, None, EnvParams(), True
     if args.run is not None:
-        import elbow_jax.io as io
         import elbow_jax.agents.runs as runs
 
         try:

@@ -28,7 +28,7 @@ import elbow_jax.cli.task_flags as task_flags
 import elbow_jax.cli.tuned_rows as tuned_rows
 from elbow_jax.env import ElbowEnv, EnvParams
 import elbow_jax.evaluation.exo_suite as exo_suite
-from elbow_jax.evaluation.rehab import (SUITE_FAMILIES, SUITE_SEED, fixed, format_table, suite, suite_base,
+from elbow_jax.evaluation.rehab import (SUITE_FAMILIES, SUITE_SEED, fixed, suite, suite_base,
                                         write_outputs)
 
 

@@ -271,7 +271,6 @@ def _check_applicable(agent: str, explicit: dict, owners: dict, learner) -> None
 def resolve(args: argparse.Namespace, parser: argparse.ArgumentParser | None = None) -> dict:
     """Everything a run needs, checked, without writing anything; ``UsageError`` on bad input."""
     import elbow_jax.io as io
-    import elbow_jax.agents.runs as runs
 
     parser = parser or build_parser()
     owners, names = parser._owners, result_flags(parser)

@@ -19,19 +19,15 @@ from __future__ import annotations
 
 import contextlib
 
-import argparse
 import json
-import sys
 from pathlib import Path
 
 import jax.numpy as jnp
-import numpy as np
 from jax import lax
 
 import elbow_jax.io as io
-import elbow_jax.agents.runs as runs
 import elbow_jax.deploy.runtime as deploy
-from elbow_jax.deploy.c import c_sources, find_c_compiler
+from elbow_jax.deploy.c import c_sources
 
 FORMATS = ("numpy", "onnx", "c")
 CONTINUOUS_TOL_NM = 1e-5

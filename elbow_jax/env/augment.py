@@ -42,7 +42,6 @@ export) refuses residual runs.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import jax.numpy as jnp

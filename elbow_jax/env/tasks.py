@@ -45,7 +45,6 @@ import numpy as np
 from flax import struct
 
 import elbow_jax.dynamics as dynamics
-from elbow_jax.env.references import Recorded
 
 FAMILIES = ("paper", "steps", "reaches", "sinusoids", "submovements", "recorded")
 START_MODES = ("rest", "range", "reference")

@@ -32,12 +32,9 @@ nominal arm; in the robustness study the patient differs from it.
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
 import os
-import sys
-import time
 from typing import Mapping, Sequence
 
 import jax

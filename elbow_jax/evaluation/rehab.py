@@ -34,8 +34,6 @@ patient's model; on ``n_oracle`` episodes only, as it costs L-BFGS per episode).
 
 from __future__ import annotations
 
-import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Callable, Mapping
@@ -47,7 +45,6 @@ import numpy as np
 import elbow_jax.controllers as ctl
 import elbow_jax.controllers.residual as residual
 import elbow_jax.dynamics as dynamics
-import elbow_jax.env.augment as augment
 import elbow_jax.env.patients as patients
 import elbow_jax.env.tasks as tasks
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState, reference_of, reference_terms, state_error
