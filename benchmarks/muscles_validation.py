@@ -156,6 +156,7 @@ def speed(args, lines, names):
     import jax.numpy as jnp
     import numpy as np
 
+    from elbow_jax.muscles import batch as muscles_batch
     from elbow_jax.muscles import elbow as me
     from elbow_jax.muscles import opensim_model as om
 
@@ -184,7 +185,7 @@ def speed(args, lines, names):
     for dt in sorted({args.dt, 0.002}, reverse=True):
         n_steps, u = inputs(dt)
         time_jax(f"JAX rollout_patients, float32 (dt {dt:g})",
-                 lambda p, u=u, dt=dt, n=n_steps: me.rollout_patients(x0, jnp.zeros(n), u, p, dt, final_only=True),
+                 lambda p, u=u, dt=dt, n=n_steps: muscles_batch.rollout_patients(x0, jnp.zeros(n), u, p, dt, final_only=True),
                  fast_params, dt, ", hinge paths, patients innermost")
     if not args.skip_baseline:  # the first formulation: vmap over patients of a scan, via-point paths
         n_steps, u = inputs(0.002)

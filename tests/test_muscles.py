@@ -10,6 +10,7 @@ import pytest
 
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.muscles import activation as act
+from elbow_jax.muscles import batch as mbatch
 from elbow_jax.muscles import curves
 from elbow_jax.muscles import elbow as me
 from elbow_jax.muscles import geometry as geo
@@ -189,6 +190,6 @@ def test_hinge_geometry_and_patient_major_rollout_equal_the_plain_ones(x64):
     u = 0.1 + 0.05 * jnp.sin(jnp.arange(n)[:, None] * dt * 12.0 + jnp.arange(6.0))
     x0 = me.initial_state(1.0, 0.0, 0.05)
     ref = jax.jit(jax.vmap(lambda p: me.rollout(x0, jnp.zeros(n), u, p, dt), out_axes=1))(batch)
-    out = jax.jit(lambda p: me.rollout_patients(x0, jnp.zeros(n), u, p, dt))(batch)
+    out = jax.jit(lambda p: mbatch.rollout_patients(x0, jnp.zeros(n), u, p, dt))(batch)
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-12)
     assert float(jnp.ptp(ref[-1, :, 0])) > 1e-3  # the patients differ: the test can fail
