@@ -29,15 +29,16 @@ import jax
 import jax.numpy as jnp
 import optax
 from flax import struct
-from jax.flatten_util import ravel_pytree
 
 import elbow_jax.env.evaluate as evaluate
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.networks as networks
+import elbow_jax.agents.qlearning as qlearning
 import elbow_jax.agents.replay as replay
 import elbow_jax.agents.schedules as schedules
-import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.qlearning import masked_q, random_valid_action
 from elbow_jax.agents.replay import buffer_add, buffer_gather, buffer_sample
 from elbow_jax.env import EnvParams, EnvState
 
@@ -156,24 +157,6 @@ class QNetwork(nn.Module):
         return nn.Dense(self.n_outputs)(x)
 
 
-def masked_q(q, valid):
-    """Q-values with the invalid actions set to -inf (last axis).
-
-    ``valid`` is a count ``n`` (indices ``< n`` are valid) or a boolean mask of the last axis.
-    """
-    valid = jnp.asarray(valid)
-    if valid.dtype != jnp.bool_:
-        valid = jnp.arange(q.shape[-1]) < valid
-    return jnp.where(valid, q, -jnp.inf)
-
-
-def random_valid_action(u, mask):
-    """A uniform draw over the True entries of ``mask`` from uniforms ``u`` in [0, 1) (the k-th valid index)."""
-    n = jnp.sum(mask, -1)
-    k = jnp.minimum((u * n).astype(jnp.int32), n - 1)
-    return jnp.argmax(jnp.cumsum(mask, axis=-1) > k[..., None], axis=-1)
-
-
 def epsilon(hp: HParams, episode):
     """ε of (0-based) ``episode``: ``max(eps_min, eps_start · eps_decay**episode)``."""
     return schedules.exponential(hp.eps_start, hp.eps_decay, hp.eps_min, episode)
@@ -218,17 +201,9 @@ def make_env(config: DQNConfig):
     return common.make_env(config.env, False, config.max_actions, config.env_options)
 
 
-def _unraveler(config: DQNConfig):
-    """``flat -> flax params`` for the network of ``config`` (shapes only, no compute)."""
-    obs_dim = make_env(config).obs_shape[0]
-    shapes = jax.eval_shape(make_network(config).init, jax.random.PRNGKey(0), jnp.zeros((obs_dim,)))
-    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes)
-    return ravel_pytree(zeros)[1]
-
-
 def params_tree(flat_params, config: DQNConfig):
     """The flax parameter pytree of a flat ``TrainState.q_params`` vector."""
-    return _unraveler(config)(flat_params)
+    return networks.unraveler(make_network(config), make_env(config).obs_shape[0])(flat_params)
 
 
 def make_optimizer():
@@ -256,16 +231,13 @@ def make_train(config: DQNConfig = DQNConfig()):
     obs_dim = env.obs_shape[0]
     net = make_network(config)
     tx = make_optimizer()
-    unravel = _unraveler(config)
+    q_apply = networks.flat_apply(net, obs_dim)
     lay = replay.layout(obs_dim, 1)
     n_envs, steps, n_upd, batch_size = config.n_envs, config.steps_per_episode, config.updates_per_step, config.batch_size
 
-    def q_apply(flat, obs):
-        return net.apply(unravel(flat), obs)
-
     def init(key, hp: HParams) -> TrainState:
         key, k_net, k_env = jax.random.split(key, 3)
-        q_params = ravel_pytree(net.init(k_net, jnp.zeros((obs_dim,))))[0]
+        q_params = networks.init_flat(net, k_net, obs_dim)
         opt_state = tx.init(q_params)
         opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
@@ -303,11 +275,8 @@ def make_train(config: DQNConfig = DQNConfig()):
 
     def env_step(ts: TrainState, hp: HParams, eps, global_step, noise):
         u_explore, u_action, step_keys, u_batch = noise
-        mask = env.valid_action_mask(hp.env)
-        q = masked_q(q_apply(ts.q_params, ts.obs), mask)
-        greedy = jnp.argmax(q, -1)
-        random = random_valid_action(u_action, mask)
-        action = jnp.where(u_explore < eps, random, greedy)
+        action = qlearning.explore(q_apply(ts.q_params, ts.obs), env.valid_action_mask(hp.env), eps, u_explore,
+                                   u_action)
         obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
             step_keys, ts.env_state, action, hp.env)
         rows = replay.rows(lay, ts.obs, action, reward, info["final_observation"], terminated)
@@ -350,8 +319,7 @@ def make_train(config: DQNConfig = DQNConfig()):
                     "mste": jnp.mean(err2), "eval_mste": eval_mste, "eval_return": eval_return}
 
     def evaluate_greedy(q_params, hp: HParams):
-        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), env.valid_action_mask(hp.env)), -1)
-        return evaluation.greedy_batch(env, act, hp.env, steps, config.eval_episodes)
+        return qlearning.evaluate_greedy(env, q_apply, q_params, hp.env, steps, config.eval_episodes)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
         eps_idx = first_episode + jnp.arange(n_episodes)
@@ -368,23 +336,12 @@ def q_values(q_params, obs, config: DQNConfig):
 
     ``q_params`` is a flat ``TrainState.q_params`` vector or the flax pytree.
     """
-    if getattr(q_params, "ndim", None) == 1:
-        q_params = params_tree(q_params, config)
-    return make_network(config).apply(q_params, obs)
+    return qlearning.q_values(q_params, obs, make_network(config), make_env(config).obs_shape[0])
 
 
 def greedy_policy(q_params, config: DQNConfig) -> evaluate.Policy:
-    """The greedy (masked argmax) policy of ``q_params`` as a torque controller."""
-    net = make_network(config)
-    env = make_env(config)
-    if getattr(q_params, "ndim", None) == 1:
-        q_params = params_tree(q_params, config)
-
-    def act(obs, state, params):
-        a = jnp.argmax(masked_q(net.apply(q_params, obs), env.valid_action_mask(params)), -1)
-        return env.action_to_torque(a, params)
-
-    return evaluate.stateless(act)
+    """The greedy (masked argmax) policy of ``q_params`` (flat or pytree) as a torque controller."""
+    return qlearning.greedy_policy(q_params, make_network(config), make_env(config))
 
 
 def policy(ts: TrainState, config: DQNConfig, which: str = "best") -> evaluate.Policy:
@@ -407,14 +364,12 @@ def policy_from_saved(tree, config: DQNConfig) -> evaluate.Policy:
     return greedy_policy(tree, config)
 
 
+def deploy_spec(tree, config: DQNConfig, hparams: HParams) -> dict:
+    """The greedy policy of a saved Q-network as an export spec: argmax over the valid levels."""
+    return qlearning.deploy_spec(NAME, tree, config, hparams, make_network(config), make_env(config))
+
+
 __all__ = ["NAME", "DISCRETE", "Config", "DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy",
            "deploy_spec", "params_to_save", "policy_from_saved",
            "policy", "select_params", "q_values", "QNetwork", "TrainState", "params_tree", "epsilon", "td_target",
            "masked_q", "random_valid_action", "buffer_add", "buffer_sample", "buffer_gather"]
-
-
-def deploy_spec(tree, config: DQNConfig, hparams: HParams) -> dict:
-    """The greedy policy of a saved Q-network as an export spec: argmax over the valid levels."""
-    env = make_env(config)
-    return spec.spec(NAME, config, hparams, env, greedy_policy(tree, config), spec.layers(tree, "relu"),
-                     spec.argmax_head(env, hparams.env))

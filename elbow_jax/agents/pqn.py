@@ -58,9 +58,10 @@ import elbow_jax.env.evaluate as evaluate
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.networks as networks
+import elbow_jax.agents.qlearning as qlearning
 import elbow_jax.agents.schedules as schedules
-import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
+from elbow_jax.agents.qlearning import explore, masked_q
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "pqn", True
@@ -155,31 +156,9 @@ def make_hparams(config: PQNConfig = PQNConfig(), **flat: Any) -> HParams:
     return hp
 
 
-def _valid(valid, n: int):
-    """A boolean mask of ``n`` actions from a count (indices ``< count`` valid) or a mask."""
-    valid = jnp.asarray(valid)
-    return valid if valid.dtype == jnp.bool_ else jnp.arange(n) < valid
-
-
-def masked_q(q, valid):
-    """Q-values with the invalid actions (a count ``n``: indices ``>= n``; or a boolean mask) set to -inf."""
-    return jnp.where(_valid(valid, q.shape[-1]), q, -jnp.inf)
-
-
 def epsilon(hp: HParams, iteration, n_iterations: int):
     """ε of (0-based) ``iteration``: linear from ``eps_start`` to ``eps_end`` over ``eps_decay · n_iterations``."""
     return schedules.linear(hp.eps_start, hp.eps_end, hp.eps_decay * n_iterations, iteration)
-
-
-def explore(q, valid, eps, u_explore, u_action):
-    """ε-greedy action indices: where ``u_explore < eps`` the ``floor(u_action · n)``-th of the ``n`` valid
-    actions (``valid``: a count or a boolean mask), else the masked argmax."""
-    mask = _valid(valid, q.shape[-1])
-    greedy = jnp.argmax(masked_q(q, mask), -1)
-    n = jnp.sum(mask)
-    k = jnp.minimum((u_action * n).astype(jnp.int32), n - 1)
-    random = jnp.argmax(jnp.cumsum(mask.astype(jnp.int32), axis=-1) > k[..., None], axis=-1)
-    return jnp.where(u_explore < eps, random, greedy)
 
 
 def q_lambda_targets(reward, terminated, done, q_next_max, gamma, lam):
@@ -341,8 +320,7 @@ def make_train(config: PQNConfig = PQNConfig()):
                     "lr": jnp.asarray(lr, jnp.float32)}
 
     def evaluate_greedy(q_params, hp: HParams):
-        act = lambda obs: jnp.argmax(masked_q(q_apply(q_params, obs), env.valid_action_mask(hp.env)), -1)
-        return evaluation.greedy_batch(env, act, hp.env, H, config.eval_episodes)
+        return qlearning.evaluate_greedy(env, q_apply, q_params, hp.env, H, config.eval_episodes)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
         return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
@@ -357,19 +335,12 @@ def make_train(config: PQNConfig = PQNConfig()):
 
 def q_values(q_params, obs, config: PQNConfig):
     """Q-values ``(*batch, max_actions)`` of ``obs``; ``q_params`` flat or the flax pytree."""
-    net = make_network(config)
-    return net.apply(networks.as_tree(q_params, net, make_env(config).obs_shape[0]), obs)
+    return qlearning.q_values(q_params, obs, make_network(config), make_env(config).obs_shape[0])
 
 
 def greedy_policy(q_params, config: PQNConfig) -> evaluate.Policy:
     """The greedy (masked argmax) policy of ``q_params`` (flat or pytree) as a torque controller."""
-    env = make_env(config)
-
-    def act(obs, state, params):
-        return env.action_to_torque(jnp.argmax(masked_q(q_values(q_params, obs, config), env.valid_action_mask(params)), -1),
-                                    params)
-
-    return evaluate.stateless(act)
+    return qlearning.greedy_policy(q_params, make_network(config), make_env(config))
 
 
 def select_params(ts: TrainState, which: str = "best"):
@@ -394,9 +365,7 @@ def policy_from_saved(tree, config: PQNConfig) -> evaluate.Policy:
 
 def deploy_spec(tree, config: PQNConfig, hparams: HParams) -> dict:
     """The export spec of a saved LayerNorm Q-network: argmax over the valid levels."""
-    env = make_env(config)
-    return spec.spec(NAME, config, hparams, env, policy_from_saved(tree, config),
-                     spec.layers(tree, "relu"), spec.argmax_head(env, hparams.env))
+    return qlearning.deploy_spec(NAME, tree, config, hparams, make_network(config), make_env(config))
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "PQNConfig", "HParams", "make_hparams", "make_train", "TrainState",
