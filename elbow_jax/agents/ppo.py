@@ -8,9 +8,10 @@ row of ``history`` (one step of the outer scan, what ``n_episodes``,
 ``first_episode`` and ``eval_every`` count) is one **iteration**: a rollout of
 ``rollout_steps`` steps of each of the ``n_envs`` envs (``n_envs ·
 rollout_steps`` transitions), GAE(λ) over it, then ``n_epochs`` passes of
-``n_minibatches`` clipped-surrogate Adam steps over a fresh permutation.
+``n_minibatches`` clipped-surrogate Adam steps over a fresh permutation
+(:mod:`.ppo_update`). This module holds the settings, the loop and the trained policy.
 
-- **Heads.** ``discrete=True``: a categorical over the masked torque levels
+- **Heads** (:mod:`.ppo_heads`, with the networks). ``discrete=True``: a categorical over the masked torque levels
   (logits at indices ``>= n_actions``, traced, set to -1e9, so they are never
   sampled and carry no entropy). ``discrete=False``: a Gaussian in an
   unbounded space squashed by ``tanh`` onto ``env.torque_bounds``; the ratio
@@ -57,19 +58,18 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
-from jax.flatten_util import ravel_pytree
 
 import elbow_jax.env.evaluate as evaluate
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
-from elbow_jax.agents.heads import (MASKED_LOGIT, categorical_logp_entropy, gaussian_logp_entropy,  # noqa: F401
-                                    masked_logits, sample_discrete, squash)
-from elbow_jax.agents.networks import MLP
+from elbow_jax.agents.heads import (categorical_logp_entropy, gaussian_logp_entropy, masked_logits,
+                                    sample_discrete, squash)  # only in __all__: ppo's public surface
 from elbow_jax.agents.obs_stats import ObsStats, init_stats, normalize, update_stats
+from elbow_jax.agents.ppo_heads import Actor, greedy_action, make_env, make_heads, make_optimizer, networks, unraveler
+from elbow_jax.agents.ppo_update import clipped_surrogate, gae, make_update
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "ppo", True  # the default head; ``is_discrete(config)`` says per config
@@ -180,40 +180,7 @@ def make_hparams(config: PPOConfig = PPOConfig(), **flat: Any) -> HParams:
     return hp
 
 
-# --------------------------------------------------------------------------- pieces with tests of their own
-
-def gae(reward, value, next_value, terminated, done, gamma, lam):
-    """``(advantages, value_targets)`` by a reverse scan over the leading (time) axis.
-
-    ``δ_t = r_t + γ (1 - terminated_t) V(s'_t) - V(s_t)`` with ``s'_t`` the true
-    successor (``final_observation``), ``A_t = δ_t + γ λ (1 - done_t) A_{t+1}``
-    (``done`` = terminated or truncated cuts the trace), ``A_T = 0``.
-    """
-    def body(adv_next, x):
-        r, v, nv, term, d = x
-        delta = r + gamma * (1.0 - term) * nv - v
-        adv = delta + gamma * lam * (1.0 - d) * adv_next
-        return adv, adv
-
-    xs = (reward, value, next_value, terminated.astype(reward.dtype), done.astype(reward.dtype))
-    _, adv = jax.lax.scan(body, jnp.zeros_like(reward[0]), xs, reverse=True)
-    return adv, adv + value
-
-
-def clipped_surrogate(ratio, advantage, clip_eps):
-    """PPO's loss ``-mean(min(ρ A, clip(ρ, 1 - ε, 1 + ε) A))``."""
-    return -jnp.mean(jnp.minimum(ratio * advantage, jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps) * advantage))
-
-
-# --------------------------------------------------------------------------- networks and state
-
-class Actor(NamedTuple):
-    """What the deterministic policy needs: all flat parameters and the observation statistics."""
-
-    params: jax.Array
-    obs_mean: jax.Array
-    obs_var: jax.Array
-
+# --------------------------------------------------------------------------- the loop
 
 @struct.dataclass
 class TrainState:
@@ -241,39 +208,6 @@ class Transition(NamedTuple):
     err2: jax.Array
 
 
-def make_env(config: PPOConfig):
-    return common.make_env(config.env, not config.discrete, config.max_actions, config.env_options)
-
-
-def networks(config: PPOConfig):
-    """``(actor, critic, obs_dim, action_dim)``: the two MLPs and the widths they work on."""
-    env = make_env(config)
-    n_out = config.max_actions if config.discrete else env.action_dim
-    actor = MLP(tuple(config.hidden), n_out, config.activation, head_scale=0.01)
-    critic = MLP(tuple(config.hidden), 1, config.activation)
-    return actor, critic, env.obs_shape[0], env.action_dim
-
-
-def _init_tree(config: PPOConfig, key):
-    actor, critic, obs_dim, action_dim = networks(config)
-    k_a, k_c = jax.random.split(key)
-    x = jnp.zeros((obs_dim,))
-    tree = {"actor": actor.init(k_a, x), "critic": critic.init(k_c, x)}
-    if not config.discrete:
-        tree["log_std"] = jnp.zeros((action_dim,), jnp.float32)
-    return tree
-
-
-def unraveler(config: PPOConfig):
-    """``flat -> {"actor", "critic"[, "log_std"]}`` (shapes only, no compute)."""
-    shapes = jax.eval_shape(lambda: _init_tree(config, jax.random.PRNGKey(0)))
-    return ravel_pytree(jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))[1]
-
-
-def make_optimizer():
-    return optax.inject_hyperparams(optax.adam)(learning_rate=3e-4, eps=1e-5)
-
-
 def make_train(config: PPOConfig = PPOConfig()):
     """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
 
@@ -294,79 +228,38 @@ def make_train(config: PPOConfig = PPOConfig()):
     """
     config.validate()
     env = make_env(config)
-    actor_net, critic_net, obs_dim, action_dim = networks(config)
-    unravel = unraveler(config)
+    heads = make_heads(config)
+    obs_dim = networks(config)[2]
     tx = make_optimizer()
+    update = make_update(config, heads, unraveler(config), tx)
     n_envs, T, H = config.n_envs, config.rollout_steps, config.steps_per_episode
     batch_n = n_envs * T
-    mb_size = batch_n // config.n_minibatches
-    discrete = config.discrete
-
-    def heads(flat, obs_n):
-        tree = unravel(flat)
-        out = actor_net.apply(tree["actor"], obs_n)
-        value = critic_net.apply(tree["critic"], obs_n)[..., 0]
-        log_std = tree["log_std"] if not discrete else None
-        return out, value, log_std
-
-    def value_of(flat, obs_n):
-        return critic_net.apply(unravel(flat)["critic"], obs_n)[..., 0]
 
     def prep(stats, obs):
         return normalize(stats, obs) if config.normalize_obs else obs
 
-    def deterministic(flat, stats_mean, stats_var, obs, env_params):
-        """The greedy action of the env's action mode (index, or torque vector in N·m)."""
-        obs_n = prep(ObsStats(stats_mean, stats_var, jnp.float32(1.0)), obs)
-        out = actor_net.apply(unravel(flat)["actor"], obs_n)
-        if discrete:
-            return jnp.argmax(masked_logits(out, env.valid_action_mask(env_params)), -1)
-        low, high = env.torque_bounds(env_params)
-        return squash(out, low, high)
-
-    def neutral_action(env_params):
-        if discrete:
-            if hasattr(env_params, "n_actions"):
-                return jnp.full((n_envs,), (jnp.asarray(env_params.n_actions) - 1) // 2, jnp.int32)
-            n = jnp.asarray(env_params.n_levels)  # the arm: each joint's middle level
-            return jnp.full((n_envs,), ((n[0] - 1) // 2) * env.levels_per_joint + (n[1] - 1) // 2, jnp.int32)
-        return jnp.zeros((n_envs, action_dim), jnp.float32)
-
     def init(key, hp: HParams) -> TrainState:
         key, k_net, k_env, k_warm = jax.random.split(key, 4)
-        tree = _init_tree(config, k_net)
-        if not discrete:
-            tree["log_std"] = jnp.full((action_dim,), hp.init_log_std, jnp.float32)
-        params = ravel_pytree(tree)[0]
+        params = heads.init(k_net, hp.init_log_std)
         opt_state = tx.init(params)
         opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
         if config.stagger:
-            obs, env_state = common.stagger(env, obs, env_state, hp.env, neutral_action(hp.env), k_warm, H)
+            obs, env_state = common.stagger(env, obs, env_state, hp.env, heads.neutral(hp.env, n_envs), k_warm, H)
         return TrainState(params, opt_state, init_stats(obs_dim), obs, env_state, key,
                           evaluation.init_best(Actor(params, init_stats(obs_dim).mean, init_stats(obs_dim).var)))
 
     def rollout(ts: TrainState, hp: HParams, key):
         k_noise, k_step = jax.random.split(key)
-        if discrete:
-            u = jax.random.uniform(k_noise, (T, n_envs, config.max_actions), minval=1e-10, maxval=1.0)
-            noise = -jnp.log(-jnp.log(u))  # Gumbel: argmax(logits + g) samples the categorical
-        else:
-            noise = jax.random.normal(k_noise, (T, n_envs, action_dim))
+        noise = heads.noise(k_noise, (T, n_envs))
         low, high = env.torque_bounds(hp.env)
 
         def step(carry, xs):
             obs, env_state = carry
             g, keys = xs
             obs_n = prep(ts.stats, obs)
-            out, value, log_std = heads(ts.params, obs_n)
-            if discrete:
-                action, logp = sample_discrete(out, env.valid_action_mask(hp.env), g)
-                env_action = action
-            else:
-                action = out + jnp.exp(log_std) * g
-                logp = gaussian_logp_entropy(out, log_std, action)[0]
-                env_action = squash(action, low, high)
+            out, value, log_std = heads.apply(ts.params, obs_n)
+            action, logp, env_action = heads.sample(out, log_std, g, hp.env, low, high)
             obs2, env_state, reward, term, trunc, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
                 keys, env_state, env_action, hp.env)
             err2 = jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1)
@@ -377,54 +270,17 @@ def make_train(config: PPOConfig = PPOConfig()):
                                               (noise, jax.random.split(k_step, (T, n_envs))))
         return obs, env_state, traj
 
-    def loss_fn(params, mb, hp: HParams):
-        out, value, log_std = heads(params, mb["obs"])
-        if discrete:
-            logp, ent = categorical_logp_entropy(out, mb["action"], env.valid_action_mask(hp.env))
-        else:
-            logp, ent = gaussian_logp_entropy(out, log_std, mb["action"])
-        log_ratio = logp - mb["logp"]
-        ratio = jnp.exp(log_ratio)
-        adv = (mb["adv"] - jnp.mean(mb["adv"])) / (jnp.std(mb["adv"]) + 1e-8)
-        pg = clipped_surrogate(ratio, adv, hp.clip_eps)
-        v_loss = 0.5 * jnp.mean((value - mb["target"]) ** 2)
-        entropy = jnp.mean(ent)
-        total = pg + hp.vf_coef * v_loss - hp.ent_coef * entropy
-        kl = jnp.mean((ratio - 1.0) - log_ratio)
-        clip_frac = jnp.mean((jnp.abs(ratio - 1.0) > hp.clip_eps).astype(jnp.float32))
-        return total, (pg, v_loss, entropy, kl, clip_frac)
-
-    def sgd_step(carry, mb, hp: HParams):
-        params, opt_state = carry
-        (loss, aux), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, mb, hp)
-        # Actor and critic gradients clipped apart: a burst of value error (an arm that
-        # spun over the top) must not shrink the policy's step to nothing.
-        g = unravel(grads)
-        clip = lambda t: jax.tree.map(lambda x: x * jnp.minimum(1.0, hp.max_grad_norm / jnp.maximum(
-            optax.tree.norm(t), 1e-12)), t)
-        g = {**g, "critic": clip(g["critic"]), **clip({k: v for k, v in g.items() if k != "critic"})}
-        grads = ravel_pytree(g)[0]
-        updates, opt_state = tx.update(grads, opt_state, params)
-        return (optax.apply_updates(params, updates), opt_state), (loss,) + aux
-
     def iteration(ts: TrainState, hp: HParams, it):
         key, k_roll, k_perm = jax.random.split(ts.key, 3)
         obs, env_state, traj = rollout(ts, hp, k_roll)
-        next_value = value_of(ts.params, prep(ts.stats, traj.final_obs))
+        next_value = heads.value(ts.params, prep(ts.stats, traj.final_obs))
         adv, target = gae(traj.reward, traj.value, next_value, traj.terminated, traj.done, hp.gamma, hp.gae_lambda)
         batch = {"obs": traj.obs, "action": traj.action, "logp": traj.logp, "adv": adv, "target": target}
         batch = jax.tree.map(lambda x: x.reshape((batch_n,) + x.shape[2:]), batch)
         lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
         opt_state = ts.opt_state
         opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
-
-        def epoch(carry, k):
-            perm = jax.random.permutation(k, batch_n)
-            mbs = jax.tree.map(lambda x: x[perm].reshape((config.n_minibatches, mb_size) + x.shape[1:]), batch)
-            return jax.lax.scan(lambda c, mb: sgd_step(c, mb, hp), carry, mbs)
-
-        (params, opt_state), stats_out = jax.lax.scan(epoch, (ts.params, opt_state),
-                                                      jax.random.split(k_perm, config.n_epochs))
+        (params, opt_state), stats_out = update(ts.params, opt_state, batch, k_perm, hp)
         loss, pg, v_loss, entropy, kl, clip_frac = (jnp.mean(s) for s in stats_out)
         stats = update_stats(ts.stats, traj.raw_obs.reshape(batch_n, obs_dim)) if config.normalize_obs else ts.stats
         actor = Actor(params, stats.mean, stats.var)
@@ -437,7 +293,9 @@ def make_train(config: PPOConfig = PPOConfig()):
                     "lr": jnp.asarray(lr, jnp.float32)}
 
     def evaluate_greedy(a: Actor, hp: HParams):
-        act = lambda obs: deterministic(a.params, a.obs_mean, a.obs_var, obs, hp.env)
+        """``(mste_rad2, return)`` of the fixed batch of greedy episodes of ``a``."""
+        stats = ObsStats(a.obs_mean, a.obs_var, jnp.float32(1.0))
+        act = lambda obs: heads.greedy(a.params, prep(stats, obs), hp.env)
         return evaluation.greedy_batch(env, act, hp.env, H, config.eval_episodes)
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
@@ -472,12 +330,10 @@ def policy_from_saved(tree, config: PPOConfig) -> evaluate.Policy:
     mean, std = jnp.asarray(tree["obs_mean"]), jnp.asarray(tree["obs_std"])
 
     def act(obs, state, env_params):
-        out = actor_net.apply(params, (obs - mean) / std)
+        action = greedy_action(actor_net.apply(params, (obs - mean) / std), env, env_params, config.discrete)
         if config.discrete:
-            return env.action_to_torque(jnp.argmax(masked_logits(out, env.valid_action_mask(env_params)), -1), env_params)
-        low, high = env.torque_bounds(env_params)
-        torque = squash(out, low, high)
-        return torque[0] if config.env == "elbow" else torque
+            return env.action_to_torque(action, env_params)
+        return action[0] if config.env == "elbow" else action
 
     return evaluate.stateless(act)
 
