@@ -11,7 +11,7 @@ from scipy import stats
 
 from elbow_jax import deploy
 from elbow_jax.env import evaluate
-from elbow_jax.agents import evaluation, sac
+from elbow_jax.agents import actor_critic, evaluation, sac
 from elbow_jax.agents.networks import as_tree
 from elbow_jax.env import ElbowEnv
 
@@ -80,7 +80,7 @@ def test_soft_target_bootstraps_through_truncation_only_and_subtracts_the_entrop
     log_alpha = jnp.log(0.3)
     y = np.asarray(sac.make_target(cfg)(state.actor, state.critics, log_alpha, jnp.asarray(batch, jnp.float32),
                                         jnp.asarray(eps, jnp.float32), hp), np.float64)
-    a_net, c_net = sac.make_actor(cfg, 1), sac.make_critic(cfg)
+    a_net, c_net = sac.make_actor(cfg, 1), actor_critic.make_critic(cfg)
     out = np.asarray(a_net.apply(as_tree(state.actor, a_net, 3), jnp.asarray(next_obs, jnp.float32)), np.float64)
     m, ls = out[:, :1], np.asarray(sac.squash_log_std(out[:, 1:]), np.float64)
     u = m + np.exp(ls) * eps

@@ -11,7 +11,7 @@ import pytest
 
 from elbow_jax import deploy
 from elbow_jax.env import evaluate
-from elbow_jax.agents import evaluation, get, td3
+from elbow_jax.agents import actor_critic, evaluation, get, td3
 from elbow_jax.agents.networks import as_tree
 from elbow_jax.env import ElbowEnv
 
@@ -60,7 +60,7 @@ def test_target_smooths_clips_takes_the_min_and_bootstraps_through_truncation_on
     y = np.asarray(jax.jit(td3.make_target(cfg))(actor, critics, jnp.asarray(batch), jnp.asarray(noise, jnp.float32),
                                                  hp), np.float64)
     # Independent reference: flax apply on the pytrees, NumPy smoothing and min.
-    a_net, c_net = td3.make_actor(cfg, 1), td3.make_critic(cfg)
+    a_net, c_net = td3.make_actor(cfg, 1), actor_critic.make_critic(cfg)
     u = np.tanh(_apply(actor, a_net, 3, next_obs))
     u = np.clip(u + np.clip(0.2 * noise, -0.3, 0.3), -1, 1)
     q = np.stack([_apply(c, c_net, 4, np.concatenate([next_obs, u], 1))[:, 0] for c in np.asarray(critics)])

@@ -5,7 +5,8 @@ squashed by tanh onto the torque range ``env.torque_bounds``, two Q-networks
 (the min of the two in the targets and in the actor loss), Polyak-averaged
 target critics, and a temperature α tuned so that the policy's entropy moves
 toward a target. Loop structure, random warm-up, counters and truncation
-handling as in :mod:`.td3`.
+handling as in :mod:`.td3`
+(the pieces both share: :mod:`.actor_critic`).
 
 Each gradient step, in this order (as CleanRL and SB3):
 
@@ -34,15 +35,15 @@ import optax
 from flax import struct
 
 import elbow_jax.env.evaluate as evaluate
+import elbow_jax.agents.actor_critic as ac
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.replay as replay
-import elbow_jax.agents.schedules as schedules
 import elbow_jax.agents.spec as spec
+from elbow_jax.agents.actor_critic import (ENV_MAX_ACTIONS, make_env, nanmean, scale_action, select_params,
+                                           unscale_action, with_lr)
 from elbow_jax.agents.evaluation import Best
-from elbow_jax.agents.networks import MLP, as_tree, flat_apply, init_flat
-from elbow_jax.agents.replay import buffer_add, buffer_gather
-from elbow_jax.agents.td3 import ENV_MAX_ACTIONS, _nanmean, scale_action, unscale_action
+from elbow_jax.agents.networks import MLP
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "sac", False
@@ -191,38 +192,22 @@ class TrainState:
     best: Best
 
 
-def make_env(config: SACConfig):
-    return common.make_env(config.env, True, ENV_MAX_ACTIONS, config.env_options)
-
-
 def make_actor(config: SACConfig, action_dim: int) -> MLP:
     """Outputs ``[mean (action_dim), raw log-std (action_dim)]``."""
     return MLP(tuple(config.hidden), 2 * action_dim, config.activation)
 
 
-def make_critic(config: SACConfig) -> MLP:
-    return MLP(tuple(config.hidden), 1, config.activation, config.critic_layernorm)
-
-
-def make_optimizer():
-    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
-
-
 def make_target(config: SACConfig):
     """``target(actor, target_critics, log_alpha, batch, eps, hp) -> y``: the critics' soft regression target of
     packed buffer rows, ``a' = tanh(m + σ eps)`` (``eps``: standard normals ``(batch, action_dim)``)."""
-    env = make_env(config)
-    obs_dim, act_dim = env.obs_shape[0], env.action_dim
-    actor_apply = flat_apply(make_actor(config, act_dim), obs_dim)
-    critic_apply = flat_apply(make_critic(config), obs_dim + act_dim)
-    lay = replay.layout(obs_dim, act_dim)
+    nets = ac.make_nets(config, make_actor)
+    act_dim = nets.act_dim
 
     def target(actor, target_critics, log_alpha, batch, eps, hp: HParams):
-        _, _, reward, next_obs, terminated = replay.unpack(lay, batch)
-        out = actor_apply(actor, next_obs)
+        _, _, reward, next_obs, terminated = replay.unpack(nets.lay, batch)
+        out = nets.actor_apply(actor, next_obs)
         u_next, logp_next = sample_action(out[..., :act_dim], squash_log_std(out[..., act_dim:]), eps)
-        x = jnp.concatenate([next_obs, u_next], -1)
-        q_next = jax.vmap(lambda c: critic_apply(c, x)[..., 0])(target_critics)
+        q_next = nets.q_all(target_critics, next_obs, u_next)
         return td_target(reward, terminated, hp.gamma, q_next, jnp.exp(log_alpha), logp_next)
 
     return target
@@ -245,34 +230,19 @@ def make_train(config: SACConfig = SACConfig()):
     ``eval_episodes`` episodes; NaN on episodes without one).
     """
     config.validate()
-    env = make_env(config)
-    obs_dim, act_dim = env.obs_shape[0], env.action_dim
-    actor_net, critic_net = make_actor(config, act_dim), make_critic(config)
-    actor_apply = flat_apply(actor_net, obs_dim)
-    critic_apply = flat_apply(critic_net, obs_dim + act_dim)
-    tx = make_optimizer()
-    lay = replay.layout(obs_dim, act_dim)
-    n_envs, steps, n_upd, batch_size = config.n_envs, config.steps_per_episode, config.updates_per_step, config.batch_size
+    nets = ac.make_nets(config, make_actor)
+    env, lay, q_all, act_dim = nets.env, nets.lay, nets.q_all, nets.act_dim
+    tx = ac.make_optimizer()
+    store = ac.make_store(config, nets)
+    steps = config.steps_per_episode
 
     def dist(actor, obs):
-        out = actor_apply(actor, obs)
+        out = nets.actor_apply(actor, obs)
         return out[..., :act_dim], squash_log_std(out[..., act_dim:])
 
-    def q_all(critics, obs, u):
-        x = jnp.concatenate([obs, u], -1)
-        return jax.vmap(lambda c: critic_apply(c, x)[..., 0])(critics)
-
-    def with_lr(opt_state, lr):
-        return opt_state._replace(hyperparams={**opt_state.hyperparams,
-                                               "learning_rate": jnp.asarray(lr, jnp.float32)})
-
     def init(key, hp: HParams) -> TrainState:
-        key, k_actor, k_critic, k_env = jax.random.split(key, 4)
-        actor = init_flat(actor_net, k_actor, obs_dim)
-        critics = jax.vmap(lambda k: init_flat(critic_net, k, obs_dim + act_dim))(jax.random.split(k_critic, 2))
+        key, actor, critics, obs, env_state, buffer = ac.init_nets(nets, config, key, 2, hp.env)
         log_alpha = jnp.log(jnp.asarray(hp.init_alpha, jnp.float32))
-        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
-        buffer = jnp.zeros((config.buffer_size, lay.width), jnp.float32)
         return TrainState(actor, critics, critics, log_alpha, with_lr(tx.init(actor), hp.lr_actor),
                           with_lr(tx.init(critics), hp.lr_critic), with_lr(tx.init(log_alpha), hp.lr_alpha),
                           buffer, obs, env_state, key, evaluation.init_best(actor))
@@ -309,33 +279,15 @@ def make_train(config: SACConfig = SACConfig()):
         nets, out = jax.lax.scan(lambda n, xs: gradient_step(n, xs[0], xs[1], hp), nets, (batches, eps))
         return nets, tuple(jnp.mean(v) for v in out)
 
-    def env_step(ts: TrainState, hp: HParams, global_step, noise):
-        step_keys, u_random, eps_act, u_batch, eps_upd = noise
-        low, high = env.torque_bounds(hp.env)
-        u, _ = sample_action(*dist(ts.actor, ts.obs), eps_act)
-        u = jnp.where(global_step * n_envs < config.learning_starts, 2.0 * u_random - 1.0, u)
-        action = scale_action(u, low, high)
-        obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-            step_keys, ts.env_state, action, hp.env)
-        rows = replay.rows(lay, ts.obs, action, reward, info["final_observation"], terminated)
-        buffer = buffer_add(ts.buffer, rows, global_step * n_envs)
-
-        n_stored = (global_step + 1) * n_envs
-        learn = n_stored >= config.learning_starts
-        batches = buffer_gather(buffer, u_batch, jnp.minimum(n_stored, config.buffer_size))
+    def env_step(ts: TrainState, hp: HParams, global_step, noise: ac.EpisodeNoise):
+        u, _ = sample_action(*dist(ts.actor, ts.obs), noise.eps_act)
+        s = store(ts.obs, ts.env_state, ts.buffer, u, noise, global_step, hp.env)
         nets = (ts.actor, ts.critics, ts.target_critics, ts.log_alpha, ts.actor_opt, ts.critic_opt, ts.alpha_opt)
         nan = jnp.float32(jnp.nan)
-        nets, losses = jax.lax.cond(learn, lambda n: update(n, batches, eps_upd, hp),
+        nets, losses = jax.lax.cond(s.learn, lambda n: update(n, s.batches, noise.eps_update, hp),
                                     lambda n: (n, (nan, nan, nan)), nets)
-        ts = TrainState(*nets, buffer, obs, env_state, ts.key, ts.best)
-        err2 = jnp.mean(jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1))
-        return ts, (jnp.mean(reward), err2) + losses
-
-    def episode_noise(key):
-        k1, k2, k3, k4, k5 = jax.random.split(key, 5)
-        return (jax.random.split(k1, (steps, n_envs)), jax.random.uniform(k2, (steps, n_envs, act_dim)),
-                jax.random.normal(k3, (steps, n_envs, act_dim)), jax.random.uniform(k4, (steps, n_upd, batch_size)),
-                jax.random.normal(k5, (steps, n_upd, 2, batch_size, act_dim)))
+        ts = TrainState(*nets, s.buffer, s.obs, s.env_state, ts.key, ts.best)
+        return ts, (jnp.mean(s.reward), s.err2) + losses
 
     def evaluate_greedy(actor, hp: HParams):
         low, high = env.torque_bounds(hp.env)
@@ -344,17 +296,18 @@ def make_train(config: SACConfig = SACConfig()):
 
     def episode(ts: TrainState, hp: HParams, ep):
         key, k_ep = jax.random.split(ts.key)
-        frac = schedules.linear(1.0, hp.lr_final_frac, max(config.n_episodes - 1, 1), ep)
+        frac = ac.lr_fraction(config, hp, ep)
         ts = ts.replace(key=key, actor_opt=with_lr(ts.actor_opt, hp.lr_actor * frac),
                         critic_opt=with_lr(ts.critic_opt, hp.lr_critic * frac),
                         alpha_opt=with_lr(ts.alpha_opt, hp.lr_alpha * frac))
+        noise = ac.episode_noise(k_ep, config, act_dim, (2, config.batch_size, act_dim))  # critic and actor
         ts, (reward, err2, c_loss, a_loss, entropy) = jax.lax.scan(
-            lambda t, xs: env_step(t, hp, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), episode_noise(k_ep)))
+            lambda t, xs: env_step(t, hp, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), noise))
         best, eval_mste, eval_return = evaluation.maybe_evaluate(
             ts.best, ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
         ts = ts.replace(best=best)
-        return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": _nanmean(c_loss),
-                    "actor_loss": _nanmean(a_loss), "entropy": _nanmean(entropy), "alpha": jnp.exp(ts.log_alpha),
+        return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": nanmean(c_loss),
+                    "actor_loss": nanmean(a_loss), "entropy": nanmean(entropy), "alpha": jnp.exp(ts.log_alpha),
                     "eval_mste": eval_mste, "eval_return": eval_return}
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
@@ -370,21 +323,7 @@ def make_train(config: SACConfig = SACConfig()):
 
 def greedy_policy(actor_params, config: SACConfig) -> evaluate.Policy:
     """The deterministic policy ``tanh(mean)`` of an actor (flat vector or flax pytree) as a torque controller."""
-    env = make_env(config)
-    net = make_actor(config, env.action_dim)
-    tree = as_tree(actor_params, net, env.obs_shape[0])
-
-    def act(obs, state, params):
-        low, high = env.torque_bounds(params)
-        mean = net.apply(tree, obs)[..., :env.action_dim]
-        return env.action_to_torque(scale_action(jnp.tanh(mean), low, high), params)
-
-    return evaluate.stateless(act)
-
-
-def select_params(ts: TrainState, which: str = "best"):
-    """The actor of ``ts.best`` (``"best"``; the final one if never evaluated) or ``ts.actor`` (``"final"``)."""
-    return evaluation.select(ts.best, ts.actor, which)
+    return ac.greedy_policy(actor_params, config, make_actor)
 
 
 def policy(ts: TrainState, config: SACConfig, which: str = "best") -> evaluate.Policy:
@@ -394,8 +333,7 @@ def policy(ts: TrainState, config: SACConfig, which: str = "best") -> evaluate.P
 
 def params_to_save(params, config: SACConfig):
     """The actor's flax pytree (what a run folder stores)."""
-    env = make_env(config)
-    return as_tree(params, make_actor(config, env.action_dim), env.obs_shape[0])
+    return ac.actor_tree(params, config, make_actor)
 
 
 def policy_from_saved(tree, config: SACConfig) -> evaluate.Policy:

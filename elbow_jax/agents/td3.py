@@ -22,7 +22,8 @@ comes from the scan's ``xs``, so under vmap the ``lax.cond``s stay branches.
 
 Targets bootstrap through truncation: the buffer's ``next_obs`` is
 ``info["final_observation"]`` and only ``terminated`` stops the bootstrap.
-Actions are stored in N·m; the critics see them normalised to [-1, 1].
+Actions are stored in N·m; the critics see them normalised to [-1, 1]. The pieces SAC shares
+(critics, replay step, tanh policy) are in :mod:`.actor_critic`.
 """
 
 from __future__ import annotations
@@ -36,18 +37,19 @@ import optax
 from flax import struct
 
 import elbow_jax.env.evaluate as evaluate
+import elbow_jax.agents.actor_critic as ac
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.replay as replay
 import elbow_jax.agents.schedules as schedules
 import elbow_jax.agents.spec as spec
+from elbow_jax.agents.actor_critic import (ENV_MAX_ACTIONS, make_env, nanmean, scale_action, select_params,
+                                           unscale_action, with_lr)
 from elbow_jax.agents.evaluation import Best
-from elbow_jax.agents.networks import MLP, as_tree, flat_apply, init_flat
-from elbow_jax.agents.replay import buffer_add, buffer_gather
+from elbow_jax.agents.networks import MLP
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "td3", False
-ENV_MAX_ACTIONS = 11  # unused by a continuous learner; the EnvParams default, so hp.env equals the DQN's MDP
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,16 +184,6 @@ def smoothed_target_action(a_next, noise, policy_noise, noise_clip):
     return jnp.clip(a_next + jnp.clip(policy_noise * noise, -noise_clip, noise_clip), -1.0, 1.0)
 
 
-def scale_action(u, low, high):
-    """[-1, 1] -> N·m."""
-    return low + (u + 1.0) * 0.5 * (high - low)
-
-
-def unscale_action(a, low, high):
-    """N·m -> [-1, 1]."""
-    return 2.0 * (a - low) / (high - low) - 1.0
-
-
 @struct.dataclass
 class TrainState:
     """The training carry. Parameters are flat float32 vectors; the critics' are stacked ``(n_critics, P)``."""
@@ -209,38 +201,21 @@ class TrainState:
     best: Best
 
 
-def make_env(config: TD3Config):
-    return common.make_env(config.env, True, ENV_MAX_ACTIONS, config.env_options)
-
-
 def make_actor(config: TD3Config, action_dim: int) -> MLP:
+    """The deterministic actor: ``action_dim`` pre-tanh outputs."""
     return MLP(tuple(config.hidden), action_dim, config.activation)
-
-
-def make_critic(config: TD3Config) -> MLP:
-    return MLP(tuple(config.hidden), 1, config.activation, config.critic_layernorm)
-
-
-def make_optimizer():
-    return optax.inject_hyperparams(optax.adam)(learning_rate=1e-3)
 
 
 def make_target(config: TD3Config):
     """``target(target_actor, target_critics, batch, noise, hp) -> y``: the critics' regression target of packed
     buffer rows, with target policy smoothing (``noise``: standard normals ``(batch, action_dim)``)."""
-    env = make_env(config)
-    obs_dim, act_dim = env.obs_shape[0], env.action_dim
-    actor_apply = flat_apply(make_actor(config, act_dim), obs_dim)
-    critic_apply = flat_apply(make_critic(config), obs_dim + act_dim)
-    lay = replay.layout(obs_dim, act_dim)
+    nets = ac.make_nets(config, make_actor)
 
     def target(target_actor, target_critics, batch, noise, hp: HParams):
-        _, _, reward, next_obs, terminated = replay.unpack(lay, batch)
-        u_next = smoothed_target_action(jnp.tanh(actor_apply(target_actor, next_obs)), noise, hp.policy_noise,
+        _, _, reward, next_obs, terminated = replay.unpack(nets.lay, batch)
+        u_next = smoothed_target_action(jnp.tanh(nets.actor_apply(target_actor, next_obs)), noise, hp.policy_noise,
                                         hp.noise_clip)
-        x = jnp.concatenate([next_obs, u_next], -1)
-        q_next = jax.vmap(lambda c: critic_apply(c, x)[..., 0])(target_critics)
-        return td_target(reward, terminated, hp.gamma, q_next)
+        return td_target(reward, terminated, hp.gamma, nets.q_all(target_critics, next_obs, u_next))
 
     return target
 
@@ -262,37 +237,20 @@ def make_train(config: TD3Config = TD3Config()):
     evaluation, means over its ``eval_episodes`` episodes; NaN on episodes without one).
     """
     config.validate()
-    env = make_env(config)
-    obs_dim, act_dim = env.obs_shape[0], env.action_dim
-    actor_net, critic_net = make_actor(config, act_dim), make_critic(config)
-    actor_apply = flat_apply(actor_net, obs_dim)
-    critic_apply = flat_apply(critic_net, obs_dim + act_dim)
-    tx = make_optimizer()
-    lay = replay.layout(obs_dim, act_dim)
-    n_envs, steps, n_upd, batch_size = config.n_envs, config.steps_per_episode, config.updates_per_step, config.batch_size
+    nets = ac.make_nets(config, make_actor)
+    env, lay, q_all = nets.env, nets.lay, nets.q_all
+    tx = ac.make_optimizer()
+    store = ac.make_store(config, nets)
+    steps, n_upd = config.steps_per_episode, config.updates_per_step
     delay = config.policy_delay
-    first_learn_step = -(-config.learning_starts // n_envs) - 1  # the global step that stores learning_starts
+    first_learn_step = -(-config.learning_starts // config.n_envs) - 1  # the global step that stores learning_starts
 
     def mu(actor, obs):
         """The deterministic action in [-1, 1]."""
-        return jnp.tanh(actor_apply(actor, obs))
-
-    def q_all(critics, obs, u):
-        """``(n_critics, batch)`` Q-values of normalised actions ``u``."""
-        x = jnp.concatenate([obs, u], -1)
-        return jax.vmap(lambda c: critic_apply(c, x)[..., 0])(critics)
-
-    def with_lr(opt_state, lr):
-        return opt_state._replace(hyperparams={**opt_state.hyperparams,
-                                               "learning_rate": jnp.asarray(lr, jnp.float32)})
+        return jnp.tanh(nets.actor_apply(actor, obs))
 
     def init(key, hp: HParams) -> TrainState:
-        key, k_actor, k_critic, k_env = jax.random.split(key, 4)
-        actor = init_flat(actor_net, k_actor, obs_dim)
-        critics = jax.vmap(lambda k: init_flat(critic_net, k, obs_dim + act_dim))(
-            jax.random.split(k_critic, config.n_critics))
-        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
-        buffer = jnp.zeros((config.buffer_size, lay.width), jnp.float32)
+        key, actor, critics, obs, env_state, buffer = ac.init_nets(nets, config, key, config.n_critics, hp.env)
         return TrainState(actor, critics, actor, critics, with_lr(tx.init(actor), hp.lr_actor),
                           with_lr(tx.init(critics), hp.lr_critic), buffer, obs, env_state, key,
                           evaluation.init_best(actor))
@@ -307,7 +265,7 @@ def make_train(config: TD3Config = TD3Config()):
         return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
 
     def actor_loss(actor, critics, obs, hp: HParams):
-        y = actor_apply(actor, obs)
+        y = nets.actor_apply(actor, obs)
         leash = jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(y) - SATURATION_LIMIT) ** 2, -1))
         return -jnp.mean(q_all(critics[:1], obs, jnp.tanh(y))[0]) + hp.saturation_penalty * leash
 
@@ -342,38 +300,19 @@ def make_train(config: TD3Config = TD3Config()):
         counts = first_count + jnp.arange(n_upd)
         nets, (c_loss, a_loss) = jax.lax.scan(
             lambda n, xs: gradient_step(n, xs[0], xs[1], xs[2], hp), nets, (batches, noises, counts))
-        return nets, (jnp.mean(c_loss), _nanmean(a_loss))
+        return nets, (jnp.mean(c_loss), nanmean(a_loss))
 
-    def env_step(ts: TrainState, hp: HParams, sigma, global_step, noise):
-        step_keys, u_random, eps_expl, u_batch, eps_smooth = noise
-        low, high = env.torque_bounds(hp.env)
-        u = jnp.clip(mu(ts.actor, ts.obs) + sigma * eps_expl, -1.0, 1.0)
-        u = jnp.where(global_step * n_envs < config.learning_starts, 2.0 * u_random - 1.0, u)
-        action = scale_action(u, low, high)
-        obs, env_state, reward, terminated, _, info = jax.vmap(env.step, in_axes=(0, 0, 0, None))(
-            step_keys, ts.env_state, action, hp.env)
-        rows = replay.rows(lay, ts.obs, action, reward, info["final_observation"], terminated)
-        buffer = buffer_add(ts.buffer, rows, global_step * n_envs)
-
-        n_stored = (global_step + 1) * n_envs
-        learn = n_stored >= config.learning_starts
-        # Sample outside the cond: the buffer never enters a branch, so it is never copied.
-        batches = buffer_gather(buffer, u_batch, jnp.minimum(n_stored, config.buffer_size))
+    def env_step(ts: TrainState, hp: HParams, sigma, global_step, noise: ac.EpisodeNoise):
+        u = jnp.clip(mu(ts.actor, ts.obs) + sigma * noise.eps_act, -1.0, 1.0)
+        s = store(ts.obs, ts.env_state, ts.buffer, u, noise, global_step, hp.env)
         first_count = (global_step - first_learn_step) * n_upd + 1
         nets = (ts.actor, ts.critics, ts.target_actor, ts.target_critics, ts.actor_opt, ts.critic_opt)
         nan = jnp.float32(jnp.nan)
-        nets, (c_loss, a_loss) = jax.lax.cond(learn, lambda n: update(n, batches, eps_smooth, first_count, hp),
-                                              lambda n: (n, (nan, nan)), nets)
-        ts = TrainState(*nets, buffer, obs, env_state, ts.key, ts.best)
-        err2 = jnp.mean(jnp.sum(jnp.reshape(info["error"] ** 2, (n_envs, -1)), -1))
-        return ts, (jnp.mean(reward), c_loss, a_loss, err2)
-
-    def episode_noise(key):
-        """All of an episode's random numbers, drawn at once."""
-        k1, k2, k3, k4, k5 = jax.random.split(key, 5)
-        return (jax.random.split(k1, (steps, n_envs)), jax.random.uniform(k2, (steps, n_envs, act_dim)),
-                jax.random.normal(k3, (steps, n_envs, act_dim)), jax.random.uniform(k4, (steps, n_upd, batch_size)),
-                jax.random.normal(k5, (steps, n_upd, batch_size, act_dim)))
+        nets, (c_loss, a_loss) = jax.lax.cond(
+            s.learn, lambda n: update(n, s.batches, noise.eps_update, first_count, hp), lambda n: (n, (nan, nan)),
+            nets)
+        ts = TrainState(*nets, s.buffer, s.obs, s.env_state, ts.key, ts.best)
+        return ts, (jnp.mean(s.reward), c_loss, a_loss, s.err2)
 
     def evaluate_greedy(actor, hp: HParams):
         low, high = env.torque_bounds(hp.env)
@@ -383,17 +322,17 @@ def make_train(config: TD3Config = TD3Config()):
     def episode(ts: TrainState, hp: HParams, ep):
         sigma = expl_noise(hp, ep)
         key, k_ep = jax.random.split(ts.key)
-        frac = schedules.linear(1.0, hp.lr_final_frac, max(config.n_episodes - 1, 1), ep)
+        frac = ac.lr_fraction(config, hp, ep)
         ts = ts.replace(key=key, actor_opt=with_lr(ts.actor_opt, hp.lr_actor * frac),
                         critic_opt=with_lr(ts.critic_opt, hp.lr_critic * frac))
+        noise = ac.episode_noise(k_ep, config, nets.act_dim, (config.batch_size, nets.act_dim))
         ts, (reward, c_loss, a_loss, err2) = jax.lax.scan(
-            lambda t, xs: env_step(t, hp, sigma, ep * steps + xs[0], xs[1]), ts,
-            (jnp.arange(steps), episode_noise(k_ep)))
+            lambda t, xs: env_step(t, hp, sigma, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), noise))
         best, eval_mste, eval_return = evaluation.maybe_evaluate(
             ts.best, ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
         ts = ts.replace(best=best)
-        return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": _nanmean(c_loss),
-                    "actor_loss": _nanmean(a_loss), "expl_noise": sigma, "eval_mste": eval_mste,
+        return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": nanmean(c_loss),
+                    "actor_loss": nanmean(a_loss), "expl_noise": sigma, "eval_mste": eval_mste,
                     "eval_return": eval_return}
 
     def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
@@ -405,30 +344,11 @@ def make_train(config: TD3Config = TD3Config()):
     return train, init, run
 
 
-def _nanmean(x):
-    """Mean of the non-NaN entries; NaN if there are none."""
-    n = jnp.sum(~jnp.isnan(x))
-    return jnp.where(n > 0, jnp.nansum(x) / jnp.maximum(n, 1), jnp.nan).astype(jnp.float32)
-
-
 # --------------------------------------------------------------------------- policy, saving, export
 
 def greedy_policy(actor_params, config: TD3Config) -> evaluate.Policy:
     """The deterministic actor ``μ`` (flat vector or flax pytree) as a torque controller."""
-    env = make_env(config)
-    net = make_actor(config, env.action_dim)
-    tree = as_tree(actor_params, net, env.obs_shape[0])
-
-    def act(obs, state, params):
-        low, high = env.torque_bounds(params)
-        return env.action_to_torque(scale_action(jnp.tanh(net.apply(tree, obs)), low, high), params)
-
-    return evaluate.stateless(act)
-
-
-def select_params(ts: TrainState, which: str = "best"):
-    """The actor of ``ts.best`` (``"best"``; the final one if never evaluated) or ``ts.actor`` (``"final"``)."""
-    return evaluation.select(ts.best, ts.actor, which)
+    return ac.greedy_policy(actor_params, config, make_actor)
 
 
 def policy(ts: TrainState, config: TD3Config, which: str = "best") -> evaluate.Policy:
@@ -438,8 +358,7 @@ def policy(ts: TrainState, config: TD3Config, which: str = "best") -> evaluate.P
 
 def params_to_save(params, config: TD3Config):
     """The actor's flax pytree (what a run folder stores)."""
-    env = make_env(config)
-    return as_tree(params, make_actor(config, env.action_dim), env.obs_shape[0])
+    return ac.actor_tree(params, config, make_actor)
 
 
 def policy_from_saved(tree, config: TD3Config) -> evaluate.Policy:
