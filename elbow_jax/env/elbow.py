@@ -5,7 +5,8 @@ levels evenly spaced over ``[-torque_max, torque_max]`` (the paper's) or, with
 ``ElbowEnv(continuous=True)``, as a real number in that range; reward
 ``-α e² - β τ²``. Written
 without importing gymnax, but with the same methods and return values, so
-gymnax wrappers and PureJaxRL-style agents run on it unchanged.
+gymnax wrappers and PureJaxRL-style agents run on it unchanged. The action mapping
+(levels, continuous torque) is :mod:`elbow_jax.env.actions`.
 
 Timing convention: a step applies τ for ``dt`` seconds from time ``t = time·dt``;
 the observation, the error ``e`` and the reward are those of the state reached
@@ -14,7 +15,6 @@ the observation, the error ``e`` and the reward are those of the state reached
 
 from __future__ import annotations
 
-import sys
 from typing import Any
 
 import jax
@@ -29,11 +29,11 @@ import elbow_jax.env.observations as observations
 import elbow_jax.env.patients as patients
 import elbow_jax.env.realism as realism
 import elbow_jax.env.tasks as tasks
-import elbow_jax.env.spaces as _own_spaces
 from elbow_jax.env.hashing import _fmix32, hash_uniforms, uniform_from_key  # noqa: F401 (public here too)
 from elbow_jax.env.observations import (observation, reference_of, reference_terms, state_error,  # noqa: F401
                                     tracking_error)  # (public here too)
-from elbow_jax.env.spaces import Box, Discrete  # noqa: F401 (public here too)
+from elbow_jax.env.spaces import Box, Discrete, _spaces_module  # noqa: F401 (Box, Discrete public here too)
+from elbow_jax.env.actions import action_to_torque, continuous_torque, valid_action_mask
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.env.references import Constant
 
@@ -143,23 +143,6 @@ class EnvParams:
         return self
 
 
-def action_to_torque(action, params: EnvParams):
-    """Torque in N·m of action index ``action``; indices are clipped to the valid levels."""
-    n = jnp.asarray(params.n_actions)
-    a = jnp.clip(action, 0, n - 1)
-    return params.torque_max * (2.0 * a / (n - 1) - 1.0)
-
-
-def valid_action_mask(params: EnvParams):
-    """Boolean mask of shape ``(max_actions,)``: True for indices below ``n_actions``."""
-    return jnp.arange(params.max_actions) < params.n_actions
-
-
-def torque_levels(params: EnvParams):
-    """All ``max_actions`` torque levels in N·m (entries at invalid indices repeat the top level)."""
-    return action_to_torque(jnp.arange(params.max_actions), params)
-
-
 def physics_of(state: EnvState, params: EnvParams) -> ElbowParams:
     """The arm of the episode of ``state``: its drawn patient, else ``params.physics``."""
     return params.physics if state.patient is None else state.patient.physics
@@ -175,16 +158,6 @@ def apply_joint_limits(x, params: EnvParams):
     on = params.use_joint_limits
     # Per component, then stacked: a select of the stacked state fuses badly under vmap.
     return jnp.stack([jnp.where(on, clipped, theta), jnp.where(on & into_limit, 0.0, theta_dot)])
-
-
-def continuous_torque(action, params: EnvParams):
-    """Torque in N·m of a continuous action (shape ``()`` or ``(1,)``, N·m).
-
-    Out-of-range values are clipped to ±torque_max; NaN maps to 0 N·m (a safe
-    zero, never a NaN state).
-    """
-    a = jnp.reshape(jnp.asarray(action, jnp.result_type(float)), ())
-    return jnp.where(jnp.isnan(a), 0.0, jnp.clip(a, -params.torque_max, params.torque_max))
 
 
 class ElbowEnv:
@@ -393,14 +366,3 @@ def _select(pred, on_true, on_false):
     if jnp.ndim(on_false) != 1:
         return jax.lax.select(pred, on_true, on_false)
     return jnp.stack([jax.lax.select(pred, on_true[i], on_false[i]) for i in range(on_false.shape[0])])
-
-
-def _spaces_module():
-    """gymnax's spaces if the caller has imported gymnax, else this module.
-
-    gymnax wrappers check ``isinstance(space, gymnax.environments.spaces.Box)``;
-    returning gymnax's classes when gymnax is already loaded satisfies them
-    without making gymnax a dependency (or paying its import time).
-    """
-    spaces = sys.modules.get("gymnax.environments.spaces")
-    return spaces if spaces is not None else _own_spaces

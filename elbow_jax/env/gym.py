@@ -2,7 +2,7 @@
 
 Same MDP as :class:`elbow_jax.env.elbow.ElbowEnv` with the same :class:`EnvParams`:
 the same dynamics (:func:`elbow_jax.dynamics.step`, every integrator), torque
-levels (:func:`elbow_jax.env.elbow.action_to_torque`), reference, joint limits, reward
+levels (:func:`elbow_jax.env.actions.action_to_torque`), reference, joint limits, reward
 ``-α e² - β τ²``, initial-state distribution, and the horizon as a truncation
 (``terminated`` is always False). Only the discrete action space differs in width: it is
 ``Discrete(n_actions)``, the levels in use, instead of ``max_actions``.
@@ -10,7 +10,7 @@ levels (:func:`elbow_jax.env.elbow.action_to_torque`), reference, joint limits, 
 ``ElbowGymEnv(params, continuous=True)`` is :class:`ElbowEnv` ``(continuous=True)``:
 the action is the torque itself, ``Box(-torque_max, torque_max, (1,), float32)`` in
 N·m; out-of-range values are clipped and NaN maps to 0 N·m (as
-:func:`elbow_jax.env.elbow.continuous_torque`). For Stable-Baselines3's TD3, SAC and PPO.
+:func:`elbow_jax.env.actions.continuous_torque`). For Stable-Baselines3's TD3, SAC and PPO.
 
 The step runs on the host in plain Python float64 arithmetic: about 5 µs per
 step with its RK4, against about 120 µs for a call of the jitted

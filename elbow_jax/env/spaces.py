@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import jax
 import jax.numpy as jnp
 
@@ -30,3 +32,14 @@ class Box:
 
     def contains(self, x):
         return jnp.all((x >= self.low) & (x <= self.high))
+
+
+def _spaces_module():
+    """gymnax's spaces if the caller has imported gymnax, else this module.
+
+    gymnax wrappers check ``isinstance(space, gymnax.environments.spaces.Box)``;
+    returning gymnax's classes when gymnax is already loaded satisfies them
+    without making gymnax a dependency (or paying its import time).
+    """
+    spaces = sys.modules.get("gymnax.environments.spaces")
+    return spaces if spaces is not None else sys.modules[__name__]
