@@ -7,11 +7,12 @@ from typing import Any
 
 import numpy as np
 
-ENVS = ("elbow", "arm")
+ENVS = ("elbow", "arm", "patient")
 
 
 def make_env(name: str, continuous: bool, max_actions: int, options: tuple = ()):
-    """The env ``name`` (``"elbow"`` or ``"arm"``) in the learner's action mode.
+    """The env ``name`` (``"elbow"``, ``"arm"`` or ``"patient"``, the muscle-driven patient in an exoskeleton,
+    :class:`~elbow_jax.env.human_exo.HumanExoEnv`) in the learner's action mode.
 
     ``options``: static ``(keyword, value)`` pairs for the elbow's constructor (the
     observation mode, preview length, control delay: everything that changes a shape). A named residual
@@ -26,6 +27,10 @@ def make_env(name: str, continuous: bool, max_actions: int, options: tuple = ())
         from elbow_jax.arm.env import ArmEnv
 
         return ArmEnv(arm_levels(max_actions), continuous=continuous)
+    if name == "patient":
+        from elbow_jax.env.human_exo import HumanExoEnv
+
+        return HumanExoEnv(max_actions, continuous=continuous)
     raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENVS)}")
 
 
@@ -62,6 +67,8 @@ def env_params(name: str, max_actions: int, horizon: int, flat: dict):
     """Validated env params from flat field names (``theta_desired`` sets a constant elbow target)."""
     if name == "arm":
         from elbow_jax.arm.env import ArmEnvParams as cls
+    elif name == "patient":
+        from elbow_jax.env.human_exo import HumanExoParams as cls
     else:
         from elbow_jax.env import EnvParams as cls
         from elbow_jax.env.references import Constant
@@ -72,7 +79,7 @@ def env_params(name: str, max_actions: int, horizon: int, flat: dict):
     unknown = sorted(set(flat) - fields)
     if unknown:
         raise ValueError(f"unknown hyperparameter(s): {', '.join(unknown)}")
-    if name == "elbow":
+    if name in ("elbow", "patient"):
         flat.setdefault("n_actions", max_actions)
         flat["max_actions"] = max_actions
     else:

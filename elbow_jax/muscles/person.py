@@ -5,7 +5,7 @@ A :class:`Person` (every field traced: drawn per episode, a vmap axis) turns the
 muscle i is ::
 
     u_i = clip( tone + reflex_i + intent_i , 0, 1 )
-    reflex_i = reflex_gain · max(0, v_i(t - d_r) - reflex_threshold)          (stretch reflex)
+    reflex_i = min(reflex_max, reflex_gain · max(0, v_i(t - d_r) - reflex_threshold))   (stretch reflex)
     intent_i = intent_gain · max(0, ±(kp (θ_goal - θ(t - d_v)) - kd θ̇(t - d_v)))  (+ flexors, - extensors)
 
 with v_i the fiber *lengthening* velocity in optimal fiber lengths per second (the fiber shortening
@@ -27,7 +27,7 @@ source gives numbers for this model's gain and threshold: :data:`MAS_TABLE` is *
 so that** a passive extension at a constant 1 rad/s from 2.2 to 0.2 rad (the grade's test movement) of the
 arm26 patient (:func:`passive_stretch`) draws a mean reflex excitation of the long biceps of 0 at MAS 0,
 0.008 at MAS 1 (a catch where the stretch is fastest, near mid-range), 0.035 at 1+, 0.08 at MAS 2 (biceps
-and brachialis through most of the range) and 0.28 at MAS 3 (all three flexors, strongly); a
+and brachialis through most of the range) and 0.25 at MAS 3 (all three flexors, strongly; near the ceiling ``reflex_max``); a
 grade between two rows (MAS 1+ as 1.5) is linearly interpolated. Reflex delay 30 ms (our choice: the
 short-latency biceps stretch reflex arrives after about 20-40 ms); the volitional delay 120 ms
 (our choice: a visuomotor reaction within the 100-200 ms of the literature).
@@ -64,6 +64,8 @@ class Person:
       reflex_gain: excitation per optimal fiber length/s of lengthening velocity above the threshold.
       reflex_threshold: lengthening velocity (optimal fiber lengths/s) at which the reflex starts.
       reflex_delay_s: the reflex's delay (s), rounded to control steps, at most the buffer's length.
+      reflex_max: the largest reflex excitation (our choice, 0.3: a stretch reflex recruits part of the
+        pool, and without a ceiling a delayed reflex in agonist and antagonist locks into co-contraction).
       intent_gain: 0 a passive patient; 1 the patient's own controller at full gain.
       intent_kp_per_rad, intent_kd_s_per_rad: its PD gains in excitation per rad and per rad/s.
       intent_offset_rad: its goal minus the therapy target (0: cooperative; else conflicting).
@@ -75,6 +77,7 @@ class Person:
     reflex_gain: Any = 0.0
     reflex_threshold: Any = 0.4
     reflex_delay_s: Any = REFLEX_DELAY_S
+    reflex_max: Any = 0.3
     intent_gain: Any = 0.0
     intent_kp_per_rad: Any = 0.3
     intent_kd_s_per_rad: Any = 0.03
@@ -154,8 +157,8 @@ def delayed(state: PersonState, delay_s, dt):
 
 
 def reflex_excitation(velocity, person: Person):
-    """``reflex_gain · max(0, v - reflex_threshold)`` (..., n) of lengthening velocities ``velocity``."""
-    return person.reflex_gain * jax.nn.relu(velocity - person.reflex_threshold)
+    """``min(reflex_max, reflex_gain · max(0, v - reflex_threshold))`` (..., n) of lengthening velocities ``velocity``."""
+    return jnp.minimum(person.reflex_max, person.reflex_gain * jax.nn.relu(velocity - person.reflex_threshold))
 
 
 def intent_excitation(theta, theta_dot, theta_goal_rad, person: Person, n_muscles: int):
