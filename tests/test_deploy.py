@@ -28,7 +28,7 @@ def test_import_does_not_load_jax():
     code = ("import sys, elbow_jax.deploy; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax', 'optax')"
             " or (m.startswith('elbow_jax') and m not in ('elbow_jax', 'elbow_jax.deploy', 'elbow_jax.deploy.runtime',"
-            " 'elbow_jax.deploy.safety'))))")
+            " 'elbow_jax.deploy.spec_io', 'elbow_jax.deploy.safety'))))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

@@ -154,14 +154,15 @@ def test_named_rules(low, forbidden):
     assert bad == []
 
 
-@pytest.mark.parametrize("name", ["runtime.py", "safety.py"])
+@pytest.mark.parametrize("name", ["runtime.py", "spec_io.py", "safety.py"])
 def test_the_numpy_runtime_imports_numpy_the_standard_library_and_its_envelope_only(name):
     tree = ast.parse((ROOT / "deploy" / name).read_text())
     names = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
     names |= {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom) and n.module}
     names = {n if n.startswith("elbow_jax") else n.split(".")[0] for n in names}
     assert names <= {"numpy", "io", "json", "math", "os", "tempfile", "pathlib", "typing", "__future__",
-                     "dataclasses", "zipfile", "sys", "elbow_jax.deploy.safety", "safety"}, names
+                     "dataclasses", "zipfile", "sys", "elbow_jax.deploy.safety", "safety",
+                     "elbow_jax.deploy.spec_io", "spec_io"}, names
 
 
 def test_top_level_has_at_most_twelve_entries():

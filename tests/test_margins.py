@@ -114,3 +114,19 @@ def test_the_delay_margin_is_the_brute_force_one():
     assert 0 < row["margin"] < 15 and not row["censored"]
     assert "delay_steps (steps)" in margins.format_table(rows)
     assert math.isfinite(row["nominal_median_rms"])
+
+
+@pytest.mark.slow
+def test_one_compiled_program_serves_every_axis_and_family():
+    grids = {"delay_steps": (0, 3), "lag_s": (0.0, 0.05), "mass_pct-": (0.0, 50.0)}
+    factory, env = _pid(), ElbowEnv()
+    before = margins.program.cache_info().misses
+    rows = margins.margins({"pid": factory}, base=BASE, env=env, n_per_family=3, families=("steps", "sinusoids"),
+                           axes=tuple(grids), grids=grids)
+    assert margins.program.cache_info().misses == before + 1
+    run = margins.program(env, factory, 3, 150)
+    assert run._cache_size() == 1  # two families, three axes: one trace, one compile
+    assert [r["axis"] for r in rows] == list(grids) and all(r["n"] == 6 for r in rows)
+    alone = margins.margins({"pid": factory}, base=BASE, n_per_family=3, families=("steps", "sinusoids"),
+                            axes=("lag_s",), grids=grids)  # the axis alone (max_delay 0): the same numbers
+    np.testing.assert_allclose(alone[0]["median_rms"], rows[1]["median_rms"], rtol=1e-5)

@@ -203,12 +203,14 @@ def test_verify_catches_a_c_envelope_that_disagrees(tmp_path):
     assert r["mismatches"] == 0 and r["envelope_mismatches"] > 0 and not r["ok"]
 
 
-def test_runtime_and_safety_copied_alone_run_the_envelope(tmp_path):
+def test_runtime_spec_io_and_safety_copied_alone_run_the_envelope(tmp_path):
     import shutil
     import subprocess
     import sys
 
-    for mod in (runtime, safety):
+    from elbow_jax.deploy import spec_io
+
+    for mod in (runtime, spec_io, safety):
         shutil.copy(mod.__file__, tmp_path)
     runtime.spec_to_npz(bad_spec("push_up"), tmp_path / "bad.npz")
     code = ("import sys; sys.path.insert(0, '.'); sys.modules['elbow_jax'] = None; "  # no package to fall back on

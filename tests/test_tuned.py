@@ -106,14 +106,14 @@ def test_chunked_runs_equal_one_long_run():
     assert np.all(np.asarray(h_full["rate_cost"]) > 0)
 
 
-def test_the_linear_law_exports_as_itself_and_gravity_refuses():
+def test_the_linear_law_exports_as_itself():
     from elbow_jax.deploy.runtime import Controller
 
     config = tuned.TunedConfig(law="impedance", gravity=False, **TINY)
     hp = tuned.make_hparams(config)
     log_gains = jnp.asarray(tuned_laws.initial_log_gains("impedance", tuned.names(config))) + 0.1
     spec = tuned.deploy_spec(log_gains, config, hp)
-    assert spec["head"]["kind"] == "clip" and len(spec["layers"]) == 1
+    assert spec["head"]["kind"] == "clip" and spec["layers"] == [] and spec["feedforward"]["gravity"] is None
     assert spec["metadata"]["gains"]["stiffness"] == pytest.approx(64.0 * math.exp(0.1), rel=1e-6)
     ctl = Controller.from_spec(spec)
     env = tuned.make_env(config)
@@ -122,9 +122,6 @@ def test_the_linear_law_exports_as_itself_and_gravity_refuses():
     _, state = env.reset(jax.random.PRNGKey(0), hp.env)
     want = np.stack([np.asarray(pol.act((), jnp.asarray(o), state, hp.env)[0]).reshape(-1) for o in obs])
     np.testing.assert_allclose(ctl.policy(obs).reshape(want.shape), want, rtol=1e-4, atol=1e-4)
-    with pytest.raises(ValueError, match="not linear"):
-        pid = tuned.TunedConfig(law="pid", **TINY)
-        tuned.deploy_spec(tuned_laws.initial_log_gains("pid", tuned.names(pid)), pid, tuned.make_hparams(pid))
 
 
 # --------------------------------------------------------------------------- smoothness metrics (rehab)

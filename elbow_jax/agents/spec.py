@@ -70,9 +70,13 @@ def observation_box(env, policy, env_params, n_rollouts: int = 8, margin: float 
 
 
 def obs_names(env) -> list:
-    """Names with units of the observation entries (the elbow's paper observation; ``obs_i`` otherwise)."""
+    """Names with units of the observation entries: the elbow's ``[θ, θ̇, e]`` first (every elbow observation starts
+    with them, :mod:`elbow_jax.env.observations`; what the safety envelope finds θ and θ̇ by), ``obs_i`` otherwise."""
     n = env.obs_shape[0]
-    return list(ELBOW_OBS_NAMES) if n == 3 and env.action_dim == 1 else [f"obs_{i}" for i in range(n)]
+    names = [f"obs_{i}" for i in range(n)]
+    if n >= 3 and env.action_dim == 1 and hasattr(env, "obs"):  # the elbow env (the arm has 2 joints)
+        names[:3] = ELBOW_OBS_NAMES
+    return names
 
 
 def spec(name: str, config, hparams, env, policy, layer_list: list, head: dict, obs_mean=None, obs_std=None,

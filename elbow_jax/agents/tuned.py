@@ -22,11 +22,10 @@ default dt 0.02 s a 0.1 N·m step costs ``beta_rate · 25``: ``beta_rate = 4e-5`
 ``integral_max_rad_s = 1.0`` (rad·s, the clip of the integral) when the options lack it, so a run's observation
 carries it and the exported controller reads it as an input.
 
-**Export.** Without gravity compensation (``gravity=False``, ``--no-gravity``) each law is linear in the
-observation and :func:`deploy_spec` writes it as one linear layer (the gains over the observation entries) with the
-``clip`` head: the exported NumPy/C controller *is* the tuned law. With it (the default), ``mgl·sin θ`` is not a
-layer of the spec format (:mod:`elbow_jax.deploy.runtime`), so :func:`deploy_spec` raises ``ValueError``; the gains
-are still read with :func:`gains`.
+**Export.** :func:`deploy_spec` writes each law as a spec with no layers and only the ``feedforward`` of
+:mod:`elbow_jax.deploy.spec_io` before the ``clip`` head: the law's linear part ``w·obs + b`` (its gains over the
+observation entries) and its gravity compensation ``mgl·sin(a·obs)`` (``a`` picks θ, or θ_d = θ - e for ``pid``;
+none with ``gravity=False``): the exported NumPy, ONNX and C controller *is* the tuned law.
 
 Registry names: ``pid``, ``ct_integral``, ``impedance`` (this module with ``law`` set).
 """
@@ -62,7 +61,7 @@ class TunedConfig:
 
     Attributes:
       law: the classical law, "pid", "ct_integral" or "impedance" (tuned_laws.LAWS).
-      gravity: tune a gravity compensation mgl·sin θ (not exportable; off: the law is linear in the observation).
+      gravity: tune a gravity compensation mgl·sin θ (off: the law is linear in the observation).
       n_envs: envs stepped together (the batch of movements and patients of one gradient).
       unroll_steps: env steps per env in one iteration: the backpropagation window.
       n_episodes: iterations (history rows), each a window then one Adam step.
@@ -267,19 +266,25 @@ def policy(ts: TrainState, config: TunedConfig, which: str = "best") -> evaluate
 
 
 def deploy_spec(tree, config: TunedConfig, hparams: HParams) -> dict:
-    """The export spec: one linear layer (the law's gains over the observation entries) and the ``clip`` head.
-
-    ``ValueError`` with gravity compensation (not linear in the observation; see the module docstring)."""
+    """The export spec: no layers, the law as the ``feedforward`` (its linear part and its gravity term), the
+    ``clip`` head."""
     config = config.validate()
     env = make_env(config)
-    g = gains(tree, config)
-    w, b = laws.linear_weights(config.law, g, laws.obs_layout(env), env.obs_shape[0])
+    g, layout, obs_dim = gains(tree, config), laws.obs_layout(env), env.obs_shape[0]
+    w, b = laws.linear_weights(config.law, {k: v for k, v in g.items() if k != "mgl"}, layout, obs_dim)
+    gravity = None
+    if "mgl" in g:  # the angle tuned_laws.torque takes the sine of: θ_d = θ - e for pid, the measured θ otherwise
+        angle = np.zeros(obs_dim, np.float32)
+        angle[layout["theta"]] = 1.0
+        if config.law == "pid":
+            angle[layout["e"]] = -1.0
+        gravity = {"angle_weights": angle, "mgl_Nm": np.array([g["mgl"]], np.float32)}
     low, high = (np.asarray(v, np.float32).reshape(-1) for v in env.torque_bounds(hparams.env))
-    layer = {"W": w.astype(np.float32)[:, None], "b": np.array([b], np.float32), "layernorm": None,
-             "activation": "none"}
     meta = {"law": config.law, "gains": g, "gain_units": {k: laws.units(config.law, k) for k in g}}
-    return spec.spec(config.law, config, hparams, env, policy_from_saved(tree, config), [layer],
-                     {"kind": "clip", "low_Nm": low, "high_Nm": high}, metadata=meta)
+    out = spec.spec(config.law, config, hparams, env, policy_from_saved(tree, config), [],
+                    {"kind": "clip", "low_Nm": low, "high_Nm": high}, metadata=meta)
+    return out | {"feedforward": {"W": w.astype(np.float32)[:, None], "b": np.array([b], np.float32),
+                                  "gravity": gravity}}
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "TunedConfig", "HParams", "make_hparams", "make_train", "TrainState",

@@ -1,4 +1,5 @@
-"""Deployment: the NumPy runtime (:mod:`~elbow_jax.deploy.runtime`, re-exported here; NumPy alone), the exporters
+"""Deployment: the NumPy runtime (:mod:`~elbow_jax.deploy.runtime`, re-exported here; NumPy alone) and the spec it
+runs (:mod:`~elbow_jax.deploy.spec_io`: format, validation, ``.npz``; the envelope in :mod:`~elbow_jax.deploy.safety`), the exporters
 to NumPy, ONNX and C (:mod:`~elbow_jax.deploy.export`, :mod:`~elbow_jax.deploy.c`) and their verification
 (:mod:`~elbow_jax.deploy.verify`).
 

@@ -40,13 +40,15 @@ TIE_REL = 1e-6
 # --------------------------------------------------------------------------- the JAX reference
 
 def jax_outputs_from_spec(spec: dict):
-    """The network of ``spec`` as a ``jnp`` function ``obs (..., obs_dim) -> y (..., n_outputs)`` (no guards)."""
+    """The network of ``spec``, feed-forward included, as a ``jnp`` function ``obs (..., obs_dim) -> y (...,
+    n_outputs)`` (no guards)."""
     s = deploy.validate_spec(spec)
+    ff, n_out = s["feedforward"], s["action_dim"]
     mean, std = (None, None) if s["obs_mean"] is None else (jnp.asarray(s["obs_mean"]), jnp.asarray(s["obs_std"]))
     layers = [(jnp.asarray(la["W"]), jnp.asarray(la["b"]), la["layernorm"], la["activation"]) for la in s["layers"]]
 
     def outputs(obs):
-        x = jnp.asarray(obs, jnp.float32)
+        x = raw = jnp.asarray(obs, jnp.float32)
         if mean is not None:
             x = (x - mean) / std
         for W, b, ln, act in layers:
@@ -59,7 +61,11 @@ def jax_outputs_from_spec(spec: dict):
                 x = jnp.maximum(x, 0.0)
             elif act == "tanh":
                 x = jnp.tanh(x)
-        return x
+        if ff is None:
+            return x
+        y = (x if layers else jnp.zeros(raw.shape[:-1] + (n_out,), jnp.float32)) + raw @ ff["W"] + ff["b"]
+        g = ff["gravity"]
+        return y if g is None else y + g["mgl_Nm"] * jnp.sin(raw @ g["angle_weights"])[..., None]
 
     return outputs
 

@@ -41,6 +41,12 @@ def float64_torque(spec: dict, obs) -> np.ndarray:
             x = np.maximum(x, 0.0)
         elif la["activation"] == "tanh":
             x = np.tanh(x)
+    ff, raw = s["feedforward"], np.asarray(obs, np.float64)
+    if ff is not None:
+        x = (x if s["layers"] else 0.0) + raw @ ff["W"].astype(np.float64) + ff["b"]
+        g = ff["gravity"]
+        if g is not None:
+            x = x + g["mgl_Nm"].astype(np.float64) * np.sin(raw @ g["angle_weights"].astype(np.float64))[:, None]
     head = s["head"]
     lo, hi = head["low_Nm"].astype(np.float64), head["high_Nm"].astype(np.float64)
     t = lo + (np.tanh(x) + 1.0) / 2.0 * (hi - lo) if head["kind"] == "tanh" else np.clip(x, lo, hi)

@@ -20,7 +20,8 @@ hold (0 when the nominal itself fails; the grid's largest value when none fails,
 - ``inertia_pct`` / ``mass_pct``, ``+`` and ``-``: each patient's true inertia (mass) scaled by ``1 ± p/100`` while
   the controller keeps its own model.
 
-Every grid value of one axis is one vmapped batch (one compile per axis). Library::
+Every grid value of every axis is one vmapped batch, and a family's params are a traced argument: one compile per
+controller and env (:func:`program`, cached) serves all axes and families. Library::
 
     from elbow_jax.evaluation import margins
     table = margins.margins({"pid": rehab.fixed(pid)}, base=EnvParams())
@@ -29,6 +30,7 @@ Every grid value of one axis is one vmapped batch (one compile per axis). Librar
 
 from __future__ import annotations
 
+import functools
 from typing import Mapping
 
 import jax
@@ -94,24 +96,45 @@ def axis_values(axis: str, grid) -> dict:
             "mass": 1.0 + sign * g / 100.0 if axis.startswith("mass") else one}
 
 
-def sweep_axis(factory, env, params: EnvParams, states, axis: str, grid, seed: int = rehab.SUITE_SEED) -> dict:
-    """``{"success": (n_grid,), "median_rms": (n_grid,)}`` of ``factory`` on the episodes ``states`` (one family's
-    ``params``) at every value of ``grid`` on ``axis``; also the raw per-episode ``rms`` and ``succ`` arrays."""
-    vals = {k: jnp.asarray(v) for k, v in axis_values(axis, grid).items()}
-    max_delay = int(np.max(np.asarray(vals["delay"]))) if axis == "delay_steps" else 0
-    n = states.x.shape[0]
-    keys = jax.random.split(jax.random.key(seed + 1), n)
+@functools.lru_cache(maxsize=64)
+def program(env, factory, max_delay: int, n_steps: int):
+    """The one jitted program of ``factory`` on ``env``: ``(delay, lag, inertia, mass) (n_values,), params, states
+    (n,), keys (n,) -> (rms, success) (n_values, n)``, every axis's grid values in one batch and a family's
+    :class:`EnvParams` a traced argument, so every family and axis of the same shapes reuses one compile.
+    Cached per ``(env, factory, max_delay, n_steps)`` (a factory made anew each call, such as :func:`.rehab.fixed`'s,
+    compiles anew)."""
 
-    def one(delay, lag, inertia, mass, state0, key):
+    def one(delay, lag, inertia, mass, params, state0, key):
+        params = params.replace(max_steps_in_episode=n_steps)  # the scan's length stays static
         s0, p = _scaled(state0, params, inertia, mass)
         pol = perturbed(factory(params, state0), delay, lag, max_delay)
         traj = rehab.rollout_from(env, pol, p, s0, key, key if p.realism is not None else None)
         m = rehab.episode_metrics(traj["error"], traj["torque"], p.dt)
         return m["rms_after_2s"], m["success"]
 
-    per_value = jax.vmap(jax.vmap(one, (None, None, None, None, 0, 0)), (0, 0, 0, 0, None, None))
-    rms, succ = jax.jit(per_value)(vals["delay"], vals["lag"], vals["inertia"], vals["mass"], states, keys)
-    return {"rms": np.asarray(rms), "succ": np.asarray(succ)}
+    over_episodes = jax.vmap(one, (None, None, None, None, None, 0, 0))
+    return jax.jit(jax.vmap(over_episodes, (0, 0, 0, 0, None, None, None)))
+
+
+def sweep(factory, env, params: EnvParams, states, grids: Mapping, seed: int = rehab.SUITE_SEED) -> dict:
+    """``{axis: {"rms": (n_grid, n), "succ": (n_grid, n)}}``: the per-episode RMS after 2 s (rad) and success of
+    ``factory`` on the episodes ``states`` (one family's ``params``) at every value of every axis of ``grids``
+    (``{axis: grid}``), all in one call of :func:`program`."""
+    axes = list(grids)
+    parts = [axis_values(axis, grids[axis]) for axis in axes]
+    vals = {k: jnp.asarray(np.concatenate([part[k] for part in parts])) for k in ("delay", "lag", "inertia", "mass")}
+    max_delay = max((max(grids[a]) for a in axes if a == "delay_steps"), default=0)
+    keys = jax.random.split(jax.random.key(seed + 1), states.x.shape[0])
+    run = program(env, factory, int(max_delay), int(params.max_steps_in_episode))
+    rms, succ = (np.asarray(v) for v in run(vals["delay"], vals["lag"], vals["inertia"], vals["mass"], params, states,
+                                           keys))
+    ends = np.cumsum([len(grids[a]) for a in axes])
+    return {a: {"rms": rms[e - len(grids[a]):e], "succ": succ[e - len(grids[a]):e]} for a, e in zip(axes, ends)}
+
+
+def sweep_axis(factory, env, params: EnvParams, states, axis: str, grid, seed: int = rehab.SUITE_SEED) -> dict:
+    """``{"rms": (n_grid, n), "succ": (n_grid, n)}`` of one axis (:func:`sweep` with that axis alone)."""
+    return sweep(factory, env, params, states, {axis: tuple(grid)}, seed)[axis]
 
 
 def margin_of(grid, success, median_rms, success_min: float = SUCCESS_MIN, rms_factor: float = RMS_FACTOR):
@@ -139,11 +162,12 @@ def margins(policies: Mapping[str, rehab.Factory], base: EnvParams | None = None
     population = patients.uniform(0.3) if population is None else population
     grids = {**GRIDS, **dict(grids or {})}
     drawn = [rehab.draw_episodes(fam, n_per_family, base, population, seed, env) for fam in families]
+    grids = {axis: tuple(grids[axis]) for axis in axes}
     rows = []
     for name, factory in policies.items():
-        for axis in axes:
-            grid = tuple(grids[axis])
-            parts = [sweep_axis(factory, env, params, states, axis, grid, seed) for params, states in drawn]
+        swept = [sweep(factory, env, params, states, grids, seed) for params, states in drawn]
+        for axis, grid in grids.items():
+            parts = [by_axis[axis] for by_axis in swept]
             rms = np.concatenate([p["rms"] for p in parts], axis=1)
             succ = np.concatenate([p["succ"] for p in parts], axis=1)
             success, median = succ.mean(1), np.median(rms, 1)
