@@ -166,7 +166,9 @@ def test_saved_policy_and_deploy_spec_act_like_the_trained_policy(trained):
 
 @pytest.fixture(scope="module")
 def cli_env(tmp_path_factory):
-    return {**os.environ, "ELBOW_JAX_CACHE_DIR": str(tmp_path_factory.mktemp("jax_cache"))}
+    env = dict(os.environ)  # the session's compilation cache (conftest.py), else a fresh one
+    env.setdefault("ELBOW_JAX_CACHE_DIR", str(tmp_path_factory.mktemp("jax_cache")))
+    return env
 
 
 def _train(args, env, cwd):

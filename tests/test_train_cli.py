@@ -31,8 +31,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 @pytest.fixture(scope="module")
 def cli_env(tmp_path_factory):
-    env = dict(os.environ)
-    env["ELBOW_JAX_CACHE_DIR"] = str(tmp_path_factory.mktemp("jax_cache"))
+    env = dict(os.environ)  # the session's compilation cache (conftest.py), else a fresh one
+    env.setdefault("ELBOW_JAX_CACHE_DIR", str(tmp_path_factory.mktemp("jax_cache")))
     return env
 
 
