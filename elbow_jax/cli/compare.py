@@ -8,6 +8,7 @@ Command line::
     elbow-jax compare --paper-context               # the paper's 0.0021 rad² in context
     elbow-jax compare --run DIR --suite rehab       # the held-out rehabilitation suite (elbow-jax suite)
     elbow-jax compare --run DIR --suite exo [--margins]   # the same under the exo preset (elbow-jax suite --exo)
+    elbow-jax compare [--run DIR] --suite patient     # muscle-driven patients (elbow_jax.cli.patient_suite)
     elbow-jax compare [--run DIR] --margins         # robustness margins (evaluation.margins): table + figure
 
 Without ``--run`` the paper-config DQN (``DQNConfig()``, ``make_hparams``) is trained first. With ``--run DIR``
@@ -89,9 +90,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "learner (default: train the paper DQN)")
     p.add_argument("--which", choices=("best", "final"), default="best",
                    help="the run's best-evaluated or final parameters (default best)")
-    p.add_argument("--suite", choices=("rehab", "exo"), help="run the held-out rehabilitation suite on --run "
-                   "instead (elbow-jax suite; exo: under the exoskeleton preset, elbow-jax suite --exo, with "
-                   "--margins the margins too)")
+    p.add_argument("--suite", choices=("rehab", "exo", "patient"), help="run the held-out rehabilitation suite on "
+                   "--run instead (elbow-jax suite; exo: under the exoskeleton preset, elbow-jax suite --exo, with "
+                   "--margins the margins too; patient: muscle-driven patients, elbow_jax.cli.patient_suite)")
     p.add_argument("--out", default="runs/compare", help="output folder (default runs/compare)")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of DQN training and the patient draw")
     p.add_argument("--episodes", type=_positive_int, default=300, help="DQN training episodes without --run")
@@ -165,6 +166,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.run is None and args.gamma is None:
             args.gamma = 0.99
         grid = ctl.Grid(n_theta=31 if args.quick else args.grid, n_theta_dot=31 if args.quick else args.grid)
+        if args.suite == "patient":
+            import elbow_jax.cli.patient_suite as patient_cli
+
+            return patient_cli.main((["--run", args.run, "--which", args.which] if args.run else [])
+                                    + ["--out", args.out, "--patients", str(args.patients)]
+                                    + (["--quick"] if args.quick else []))
         if args.suite is not None:
             if args.run is None:
                 raise _Usage("--suite needs --run DIR (the learned policy to test)")

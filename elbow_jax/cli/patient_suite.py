@@ -1,0 +1,131 @@
+"""``elbow-jax compare --suite patient``: the held-out patient suite (:mod:`elbow_jax.evaluation.patient_suite`).
+
+Rows: the impedance, PID and assist-as-needed baselines (:mod:`elbow_jax.controllers.assist`) at their default
+gains, the same tuned by gradient through the patients on the training distribution (``--tune-iters`` > 0:
+``*_tuned``), a run folder's learned policy (``--run DIR``, trained with ``--env patient``), or, without
+``--run``, APG trained here for ``--train-iters`` iterations (0: none).
+
+Command line::
+
+    elbow-jax compare --suite patient [--run DIR] [--patients N] [--out DIR] [--quick]
+    python -m elbow_jax.cli.patient_suite [--run DIR] [--patients N] [--horizon T] [--tune-iters N]
+                                          [--train-iters N] [--out DIR] [--quick]
+
+``--patients``: held-out episodes in all (spread evenly over the 24 cells, at least one each). ``--quick``: tiny
+sizes. Bad input: one line on stderr, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import jax
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):
+        raise ValueError(message)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = _Parser(prog="elbow-jax compare --suite patient", description=__doc__.splitlines()[0])
+    ap.add_argument("--run", default=None, help="a run folder trained on the patient env (its learned row)")
+    ap.add_argument("--which", choices=("best", "final"), default="best")
+    ap.add_argument("--patients", type=int, default=480, help="held-out episodes in all [480]")
+    ap.add_argument("--horizon", type=int, default=200, help="steps per episode (10 ms each) [200]")
+    ap.add_argument("--tune-iters", type=int, default=30, help="gradient iterations per tuned baseline (0: none)")
+    ap.add_argument("--train-iters", type=int, default=150, help="APG iterations without --run (0: none)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the tuning and the training (never the suite's)")
+    ap.add_argument("--out", default="runs/patient_suite")
+    ap.add_argument("--quick", action="store_true", help="tiny sizes for a smoke test")
+    return ap
+
+
+def _check(args):
+    for name in ("patients", "horizon"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name} must be a positive integer, got {getattr(args, name)}")
+    for name in ("tune_iters", "train_iters"):
+        if getattr(args, name) < 0:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    if args.run is not None and not os.path.isdir(args.run):
+        raise ValueError(f"--run {args.run!r} is not a directory")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise ValueError(f"--out {args.out!r} exists and is not a directory")
+    if args.quick:
+        args.patients, args.horizon = min(args.patients, 24), min(args.horizon, 60)
+        args.tune_iters, args.train_iters = min(args.tune_iters, 2), min(args.train_iters, 4)
+
+
+def _learned(args, base, log):
+    """``{name: policy}`` of ``--run`` or of APG trained here."""
+    from elbow_jax import agents
+
+    if args.run is not None:
+        import elbow_jax.agents.runs as runs
+
+        try:
+            run = runs.load_run(args.run, args.which)
+        except (OSError, ValueError, KeyError) as err:
+            raise ValueError(f"cannot load a policy from {args.run!r}: {err}") from None
+        if getattr(run.config, "env", None) != "patient":
+            raise ValueError(f"--run {args.run!r} was trained on env {getattr(run.config, 'env', '?')!r}, "
+                             "not 'patient' (elbow-jax train --env patient)")
+        return {run.agent.name: run.agent.policy_from_saved(run.params, run.config)}
+    if args.train_iters == 0:
+        return {}
+    learner = agents.get("apg")
+    config = learner.config(env="patient", hidden=(32, 32), n_envs=8, unroll_steps=20, n_episodes=args.train_iters,
+                            steps_per_episode=args.horizon, eval_every=max(1, args.train_iters // 5), eval_episodes=8)
+    hp = learner.make_hparams(config, lr=3e-3, torque_max=float(base.torque_max))
+    t0 = time.perf_counter()
+    state, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(args.seed), hp)
+    log(f"apg: {args.train_iters} iterations in {time.perf_counter() - t0:.1f} s (compile included), "
+        f"last train MSTE {float(hist['mste'][-1]):.4g} rad²")
+    return {"apg": learner.policy(state, config)}
+
+
+def main(argv=None) -> int:
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    try:
+        args = build_parser().parse_args(argv)
+        _check(args)
+    except ValueError as err:
+        print(f"elbow-jax compare --suite patient: {err}", file=sys.stderr)
+        return 2
+    from elbow_jax.controllers import assist
+    from elbow_jax.env.human_exo import HumanExoParams
+    import elbow_jax.evaluation.patient_suite as ps
+
+    base = HumanExoParams(max_steps_in_episode=args.horizon).validate()
+    policies = {law: assist.make(law) for law in assist.LAWS}
+    for law in assist.LAWS if args.tune_iters else ():
+        t0 = time.perf_counter()
+        gains, costs = jax.jit(lambda k, law=law: assist.tune(law, base, k, args.tune_iters, n_episodes=8))(
+            jax.random.PRNGKey(args.seed + 1))
+        log(f"{law}_tuned: cost {float(costs[0]):.4g} -> {float(costs[-1]):.4g} in {time.perf_counter() - t0:.1f} s; "
+            + ", ".join(f"{k} {float(v):.4g}" for k, v in vars(gains).items()))
+        policies[f"{law}_tuned"] = assist.make(law, gains)
+    try:
+        policies.update(_learned(args, base, log))
+    except ValueError as err:
+        print(f"elbow-jax compare --suite patient: {err}", file=sys.stderr)
+        return 2
+    n_per_cell = max(1, args.patients // len(ps.cells()))
+    t0 = time.perf_counter()
+    rows, episodes = ps.run(policies, base, n_per_cell)
+    traces = ps.example({k: v for k, v in policies.items() if not k.endswith("_tuned")}, base)
+    meta = (f"{n_per_cell} held-out episodes per cell x {len(ps.cells())} cells, {args.horizon} steps of "
+            f"{float(base.dt) * 1e3:g} ms; seed {ps.PATIENT_SUITE_SEED}; suite wall {time.perf_counter() - t0:.0f} s "
+            f"(load average {os.getloadavg()[0]:.1f})")
+    paths = ps.write_outputs(args.out, rows, episodes, traces, float(base.dt), meta)
+    log(ps.format_table(ps.summary(rows)))
+    log("wrote " + ", ".join(paths.values()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,63 @@
+"""The patient suite (issue 21, item 6): metrics by hand, every controller on the same episodes, outputs, and
+``compare --suite patient``'s bad flags."""
+
+import os
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from elbow_jax.cli import compare
+from elbow_jax.cli import patient_suite as cli
+from elbow_jax.controllers import assist
+from elbow_jax.env.human_exo import HumanExoParams
+from elbow_jax.evaluation import patient_suite as ps
+
+
+def test_episode_metrics_by_hand():
+    infos = {"error": jnp.asarray([0.1, -0.1, 0.1, -0.1]), "interaction_nm": jnp.asarray([1.0, -3.0, 0.0, 2.0]),
+             "device_power_w": jnp.asarray([2.0, -1.0, 2.0, 0.0]), "muscle_power_w": jnp.asarray([0.0, 4.0, -2.0, 0.0]),
+             "activation": jnp.full((4, 6), 0.5)}
+    m = {k: float(v) for k, v in ps.episode_metrics(infos, 0.5).items()}
+    np.testing.assert_allclose(m["tracking_rms_rad"], 0.1, rtol=1e-6)
+    assert m["peak_interaction_nm"] == 3.0
+    np.testing.assert_allclose(m["rms_interaction_nm"], np.sqrt(14 / 4), rtol=1e-6)
+    np.testing.assert_allclose(m["device_work_j"], 2.0, rtol=1e-6)
+    np.testing.assert_allclose(m["muscle_effort_s"], 4 * 6 * 0.25 * 0.5, rtol=1e-6)
+    np.testing.assert_allclose(m["patient_share"], 2.0 / 4.0, rtol=1e-6)
+
+
+def test_the_grid_covers_every_grade_strength_and_intent():
+    grid = ps.cells()
+    assert len(grid) == 4 * 2 * 3
+    params = ps.cell_params(HumanExoParams(), 2.0, 0.5, "conflicting")
+    assert params.population.mas_low == params.population.mas_high == 2.0
+    assert params.population.intent_offset_low_rad == ps.CONFLICT_OFFSET_RAD
+
+
+@pytest.mark.slow
+def test_run_plays_the_same_episodes_for_two_copies_of_a_controller(tmp_path):
+    base = HumanExoParams(max_steps_in_episode=15)
+    policies = {"impedance": assist.impedance(), "same": assist.impedance(), "aan": assist.assist_as_needed()}
+    rows, episodes = ps.run(policies, base, n_per_cell=1)
+    assert len(rows) == 3 * len(ps.cells())
+    for metric in ps.METRICS:
+        np.testing.assert_array_equal(episodes["impedance"][metric], episodes["same"][metric])
+    assert not np.array_equal(episodes["impedance"]["device_work_j"], episodes["aan"]["device_work_j"])
+    traces = ps.example({"impedance": policies["impedance"]}, base)
+    paths = ps.write_outputs(tmp_path, rows, episodes, traces, float(base.dt), "test")
+    assert all(os.path.getsize(p) > 0 for p in paths.values())
+    assert "| impedance |" in open(paths["md"]).read()
+
+
+@pytest.mark.parametrize("argv", [["--patients", "0"], ["--tune-iters", "-1"], ["--run", "/nonexistent/dir"],
+                                  ["--horizon", "x"]])
+def test_bad_flags_exit_2_with_one_line(argv, capsys):
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("elbow-jax compare --suite patient:")
+
+
+def test_compare_offers_the_patient_suite():
+    action = next(a for a in compare.build_parser()._actions if a.dest == "suite")
+    assert "patient" in action.choices
