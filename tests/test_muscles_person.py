@@ -29,7 +29,7 @@ def _buffer_run(velocities, person, max_delay_steps=8):
 
 
 def test_reflex_fires_after_its_delay_and_only_above_threshold():
-    person = pe.Person(reflex_gain=2.0, reflex_threshold=0.3, reflex_delay_s=0.03)
+    person = pe.Person(reflex_gain=2.0, reflex_threshold=0.3, reflex_delay_s=0.03, reflex_max=1.0)
     v = np.zeros((10, 2))
     v[4:, 0] = 0.5    # above threshold from step 4
     v[4:, 1] = 0.25   # below threshold throughout
@@ -40,6 +40,8 @@ def test_reflex_fires_after_its_delay_and_only_above_threshold():
     zero_delay = _buffer_run(jnp.asarray(v), person.replace(reflex_delay_s=0.0))
     np.testing.assert_allclose(zero_delay[4:, 0], 0.4, rtol=1e-6)
     np.testing.assert_array_equal(zero_delay[:4], 0.0)
+    capped = _buffer_run(jnp.asarray(v), person.replace(reflex_max=0.25))
+    np.testing.assert_allclose(capped[7:, 0], 0.25, rtol=1e-6)  # the ceiling
 
 
 def test_delay_beyond_the_buffer_is_clipped_to_its_oldest_row():

@@ -73,7 +73,7 @@ def _learned(args, base, log):
             raise ValueError(f"cannot load a policy from {args.run!r}: {err}") from None
         if getattr(run.config, "env", None) != "patient":
             raise ValueError(f"--run {args.run!r} was trained on env {getattr(run.config, 'env', '?')!r}, "
-                             "not 'patient' (elbow-jax train --env patient)")
+                             "not 'patient' (a learner's Config with env='patient')")
         return {run.agent.name: run.agent.policy_from_saved(run.params, run.config)}
     if args.train_iters == 0:
         return {}
