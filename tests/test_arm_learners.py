@@ -47,9 +47,10 @@ def _cases():
     return out
 
 
-# The tuned classical laws (agents/tuned.py) are 1-DOF elbow laws (gravity sin θ, one gain set): the arm has its
-# own baselines (elbow_jax.arm.baselines), and their Config refuses env="arm" (checked below).
-ELBOW_ONLY = {"pid", "ct_integral", "impedance"}
+# The tuned classical laws (agents/tuned.py) and the law + MLP hybrid (agents/hybrid.py) are 1-DOF elbow laws
+# (gravity sin θ, one gain set): the arm has its own baselines (elbow_jax.arm.baselines), and their Config refuses
+# env="arm" (checked below).
+ELBOW_ONLY = {"pid", "ct_integral", "impedance", "pid_mlp"}
 
 
 def test_every_registered_learner_has_an_arm_case():

@@ -35,7 +35,9 @@ def test_registry_names_the_three_laws_and_validate_adds_the_integral():
         plain = agents.get(law).config(env_options=(("obs", "paper"),))
         assert ("integral_max_rad_s" in dict(plain.env_options)) == (law != "impedance")  # only laws with ki
     config = agents.get("pid").config(env_options=(("obs", "paper"),))
-    assert dict(config.env_options) == {"obs": "paper", "integral_max_rad_s": tuned.INTEGRAL_MAX_RAD_S}
+    assert dict(config.env_options) == {"obs": "paper", "integral_max_rad_s": tuned.INTEGRAL_MAX_RAD_S,
+                                        "integral_band_rad": tuned.INTEGRAL_BAND_RAD}
+    assert dict(agents.get("pid").config(env_options=(("delay_steps", 1),)).env_options)["obs"] == "rates"
     assert config.validate() == config
     with pytest.raises(ValueError, match="law must be one of"):
         tuned.TunedConfig(law="lqr").validate()

@@ -18,6 +18,8 @@ Names and what they give:
 - ``apg``: :mod:`.apg`, analytic policy gradients through the differentiable elbow (continuous torque).
 - ``pid``, ``ct_integral``, ``impedance``: :mod:`.tuned`, classical laws whose few gains APG's loop tunes
   through the differentiable elbow.
+- ``pid_mlp``: :mod:`.hybrid`, the tuned PID law plus a small MLP residual (zero-initialized head), trained
+  jointly by APG's loop.
 """
 
 from __future__ import annotations
@@ -50,7 +52,7 @@ class Learner:
 
 
 _MODULES = {"dqn": "dqn", "td3": "td3", "ddpg": "td3", "sac": "sac", "ppo": "ppo", "pqn": "pqn", "apg": "apg",
-            "pid": "tuned", "ct_integral": "tuned", "impedance": "tuned"}
+            "pid": "tuned", "ct_integral": "tuned", "impedance": "tuned", "pid_mlp": "hybrid"}
 _SETTINGS = {"ddpg": ((("n_critics", 1), ("policy_delay", 1)), (("policy_noise", 0.0),)),
              **{law: ((("law", law),), ()) for law in ("pid", "ct_integral", "impedance")}}
 

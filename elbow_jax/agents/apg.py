@@ -54,7 +54,7 @@ windows were no better per second; 300 iterations already beat PID there,
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -134,17 +134,24 @@ class HParams:
     beta_rate: float = 0.0
 
 
-_AGENT_FIELDS = ("lr", "gamma", "max_grad_norm", "beta_rate")
+_RANGES = {"lr": lambda v: v > 0, "gamma": lambda v: (v > 0) & (v < 1), "max_grad_norm": lambda v: v > 0,
+           "beta_rate": lambda v: v >= 0}
+
+
+def build_hparams(cls, config, flat: dict, ranges: dict | None = None):
+    """Validated ``cls`` (:class:`HParams` or a subclass) from flat names: agent fields (``cls``'s own, the env
+    aside), ``theta_desired`` and :class:`EnvParams` fields; ``ranges`` adds ``{field: check}`` to APG's."""
+    names = tuple(f.name for f in dataclasses.fields(cls) if f.name != "env")
+    agent, rest = common.split_agent_fields(flat, names)
+    env = common.env_params(config.env, N_LEVELS, config.steps_per_episode, rest)
+    hp = cls(env=env, **agent)
+    common.check_ranges(hp, {**_RANGES, **(ranges or {})}, cls.__name__)
+    return hp
 
 
 def make_hparams(config: APGConfig = APGConfig(), **flat: Any) -> HParams:
     """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields)."""
-    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
-    env = common.env_params(config.env, N_LEVELS, config.steps_per_episode, rest)
-    hp = HParams(env=env, **agent)
-    common.check_ranges(hp, {"lr": lambda v: v > 0, "gamma": lambda v: (v > 0) & (v < 1),
-                             "max_grad_norm": lambda v: v > 0, "beta_rate": lambda v: v >= 0}, "HParams")
-    return hp
+    return build_hparams(HParams, config, flat)
 
 
 @struct.dataclass
@@ -222,6 +229,88 @@ def make_optimizer():
         learning_rate=3e-3, max_grad_norm=1.0)
 
 
+@dataclasses.dataclass(frozen=True)
+class Family:
+    """A policy family that APG's loop (:func:`make_loop`) trains: its parameters and how they act.
+
+    Attributes:
+      init: ``init(keys) -> params``, the initial parameters (a pytree) from ``n_init_keys`` PRNG keys.
+      act: ``act(params, obs, hparams) -> τ`` (N·m, within the env's torque bounds; ``obs`` batched).
+      n_init_keys: keys ``init`` takes, split off the run's key between its carry key and the env keys
+        (1 for a network, 0 for a law that starts at fixed gains).
+    """
+
+    init: Callable
+    act: Callable
+    n_init_keys: int = 1
+
+
+def mlp_family(config: APGConfig, env) -> Family:
+    """APG's own family: the policy MLP on the flat parameter vector, ``τ = squash(μ(obs))`` onto the bounds."""
+    obs_dim = env.obs_shape[0]
+    net = make_actor(config, env.action_dim)
+    apply = networks.flat_apply(net, obs_dim)
+
+    def act(flat, obs, hp):
+        low, high = env.torque_bounds(hp.env)
+        return squash(apply(flat, obs), low, high)
+
+    return Family(init=lambda keys: networks.init_flat(net, keys[0], obs_dim), act=act, n_init_keys=1)
+
+
+def make_loop(config, env, family: Family, tx=None):
+    """``(train, init, run)`` of APG's loop on ``env`` for any policy ``family`` (:func:`make_train`'s contract).
+
+    ``config`` needs the loop fields of :class:`APGConfig` (``n_envs``, ``unroll_steps``, ``n_episodes``,
+    ``steps_per_episode``, ``anneal_lr``, ``stagger``, ``eval_every``, ``eval_episodes``); the hyperparameters
+    those of :class:`HParams`; ``tx`` defaults to :func:`make_optimizer`."""
+    tx = make_optimizer() if tx is None else tx
+    n_envs, T, H, action_dim = config.n_envs, config.unroll_steps, config.steps_per_episode, env.action_dim
+
+    def init(key, hp) -> TrainState:
+        keys = jax.random.split(key, 3 + family.n_init_keys)
+        key, k_env, k_warm = keys[0], keys[-2], keys[-1]
+        params = family.init(keys[1:1 + family.n_init_keys])
+        opt_state = tx.init(params)
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
+        opt_state.hyperparams["max_grad_norm"] = jnp.asarray(hp.max_grad_norm, jnp.float32)
+        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
+        zero = jnp.zeros((n_envs, action_dim), jnp.float32)
+        if config.stagger:
+            obs, env_state = common.stagger(env, obs, env_state, hp.env, zero, k_warm, H)
+        return TrainState(params, opt_state, obs, env_state, key, evaluation.init_best(params), zero)
+
+    def iteration(ts: TrainState, hp, it):
+        key, k_steps = jax.random.split(ts.key)
+        keys = jax.random.split(k_steps, (T, n_envs))
+        start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
+        cost = lambda p: rate_window_cost(env, lambda o: family.act(p, o, hp), *start, keys, hp.env, hp.gamma,
+                                          hp.beta_rate)
+        (loss, (obs, env_state, prev_tau, reward, err2, rate_cost)), grads = jax.value_and_grad(
+            cost, has_aux=True)(ts.params)
+        lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
+        opt_state = ts.opt_state
+        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
+        updates, opt_state = tx.update(grads, opt_state, ts.params)
+        params = optax.apply_updates(ts.params, updates)
+        greedy = lambda p: evaluation.greedy_batch(env, lambda o: family.act(p, o, hp), hp.env, H,
+                                                   config.eval_episodes)
+        best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, params, it, config.eval_every,
+                                                                 config.n_episodes, greedy)
+        row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,
+               "eval_return": eval_return, "loss": loss, "grad_norm": optax.tree.norm(grads),
+               "rate_cost": jnp.mean(rate_cost), "lr": jnp.asarray(lr, jnp.float32)}
+        return TrainState(params, opt_state, obs, env_state, key, best, prev_tau), row
+
+    def run(ts: TrainState, hp, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
 def make_train(config: APGConfig = APGConfig()):
     """Return ``(train, init, run)`` closures for ``config``; see the module docstring.
 
@@ -240,59 +329,7 @@ def make_train(config: APGConfig = APGConfig()):
     """
     config.validate()
     env = make_env(config)
-    obs_dim, action_dim = env.obs_shape[0], env.action_dim
-    net = make_actor(config, action_dim)
-    apply = networks.flat_apply(net, obs_dim)
-    tx = make_optimizer()
-    n_envs, T, H = config.n_envs, config.unroll_steps, config.steps_per_episode
-
-    def act(flat, obs, env_params):
-        low, high = env.torque_bounds(env_params)
-        return squash(apply(flat, obs), low, high)
-
-    def init(key, hp: HParams) -> TrainState:
-        key, k_net, k_env, k_warm = jax.random.split(key, 4)
-        params = networks.init_flat(net, k_net, obs_dim)
-        opt_state = tx.init(params)
-        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
-        opt_state.hyperparams["max_grad_norm"] = jnp.asarray(hp.max_grad_norm, jnp.float32)
-        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
-        if config.stagger:
-            zero = jnp.zeros((n_envs, action_dim), jnp.float32)
-            obs, env_state = common.stagger(env, obs, env_state, hp.env, zero, k_warm, H)
-        prev_tau = jnp.zeros((n_envs, action_dim), jnp.float32)  # after the zero-torque stagger too
-        return TrainState(params, opt_state, obs, env_state, key, evaluation.init_best(params), prev_tau)
-
-    def iteration(ts: TrainState, hp: HParams, it):
-        key, k_steps = jax.random.split(ts.key)
-        keys = jax.random.split(k_steps, (T, n_envs))
-        start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
-        cost = lambda flat: rate_window_cost(env, lambda o: act(flat, o, hp.env), *start, keys, hp.env, hp.gamma,
-                                             hp.beta_rate)
-        (loss, (obs, env_state, prev_tau, reward, err2, rate_cost)), grads = jax.value_and_grad(
-            cost, has_aux=True)(ts.params)
-        lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
-        opt_state = ts.opt_state
-        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
-        updates, opt_state = tx.update(grads, opt_state, ts.params)
-        params = optax.apply_updates(ts.params, updates)
-        best, eval_mste, eval_return = evaluation.maybe_evaluate(
-            ts.best, params, it, config.eval_every, config.n_episodes, lambda p: evaluate_greedy(p, hp))
-        row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,
-               "eval_return": eval_return, "loss": loss, "grad_norm": optax.tree.norm(grads),
-               "rate_cost": jnp.mean(rate_cost), "lr": jnp.asarray(lr, jnp.float32)}
-        return TrainState(params, opt_state, obs, env_state, key, best, prev_tau), row
-
-    def evaluate_greedy(flat, hp: HParams):
-        return evaluation.greedy_batch(env, lambda obs: act(flat, obs, hp.env), hp.env, H, config.eval_episodes)
-
-    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
-        return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
-
-    def train(key, hp: HParams):
-        return run(init(key, hp), hp, 0, config.n_episodes)
-
-    return train, init, run
+    return make_loop(config, env, mlp_family(config, env))
 
 
 # --------------------------------------------------------------------------- the trained policy
@@ -334,4 +371,5 @@ def deploy_spec(tree, config: APGConfig, hparams: HParams) -> dict:
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "APGConfig", "HParams", "make_hparams", "make_train", "TrainState",
+           "Family", "mlp_family", "make_loop", "build_hparams",
            "squash", "policy", "select_params", "params_to_save", "policy_from_saved", "deploy_spec"]

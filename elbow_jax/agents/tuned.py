@@ -18,9 +18,15 @@ batch-mean return. What a history row is and the truncated-window semantics are 
 default dt 0.02 s a 0.1 N·m step costs ``beta_rate · 25``: ``beta_rate = 4e-5`` prices it as ``β = 1e-3`` prices a
 1 N·m hold. It is a training cost only: the greedy evaluation and the in-scan best keep the env's reward.
 
-**Integral action.** ``pid`` and ``ct_integral`` need ``∫e dt``: :meth:`TunedConfig.validate` adds the env option
-``integral_max_rad_s = 1.0`` (rad·s, the clip of the integral) when the options lack it, so a run's observation
-carries it and the exported controller reads it as an input.
+**Observation and integral action.** The laws' reference feed-forward reads ``θ̇_d, θ̈_d``: :meth:`TunedConfig.validate`
+sets ``obs="rates"`` when the env options name no ``obs``. ``pid`` and ``ct_integral`` need ``∫e dt``: when the
+options lack it, ``validate`` adds ``integral_max_rad_s`` = :data:`INTEGRAL_MAX_RAD_S` (0.05 rad·s, the integral's
+clip) and ``integral_band_rad`` = :data:`INTEGRAL_BAND_RAD` (0.1 rad: integrate only while ``|e| <= 0.1 rad``), so a
+run's observation carries it and the exported controller reads it as an input. Both bounds are anti-windup: with
+the clip at 1 rad·s a step of a radian or two saturates the motor for most of a second, the integral winds up to
+``ki·z`` ≈ 100 N·m and the joint overshoots for seconds (the tuned PID failed 30 % of the exo suite's steps); at
+0.05 rad·s ``ki·z`` is bounded by about the torque bound (ki ≈ 130 N·m/(rad·s)), which still covers the ±30 %
+patients' gravity mismatch (≈ 0.6 N·m) and the device's friction, and the band keeps the transient out of it.
 
 **Export.** :func:`deploy_spec` writes each law as a spec with no layers and only the ``feedforward`` of
 :mod:`elbow_jax.deploy.spec_io` before the ``clip`` head: the law's linear part ``w·obs + b`` (its gains over the
@@ -38,21 +44,19 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 from flax import struct
 
+import elbow_jax.agents.apg as apg
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.spec as spec
-from elbow_jax.agents.apg import make_optimizer, rate_window_cost
-from elbow_jax.agents.evaluation import Best
 import elbow_jax.controllers.tuned_laws as laws
-from elbow_jax.env import EnvParams, EnvState
 import elbow_jax.env.evaluate as evaluate
 
 NAME, DISCRETE = "tuned", False
 N_LEVELS = 11  # unused by the continuous env, but EnvParams carries a level count
-INTEGRAL_MAX_RAD_S = 1.0
+INTEGRAL_MAX_RAD_S = 0.05  # rad·s: the integral's clip (anti-windup; module docstring)
+INTEGRAL_BAND_RAD = 0.1  # rad: integrate only within this error
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,10 +89,11 @@ class TunedConfig:
     eval_every: int = 10
     eval_episodes: int = 0
     env: str = "elbow"
-    env_options: tuple = (("integral_max_rad_s", INTEGRAL_MAX_RAD_S), ("obs", "rates"))
+    env_options: tuple = (("integral_band_rad", INTEGRAL_BAND_RAD), ("integral_max_rad_s", INTEGRAL_MAX_RAD_S),
+                          ("obs", "rates"))
 
     def validate(self) -> "TunedConfig":
-        """``ValueError`` naming the first invalid field; the config, with the integral option added if needed."""
+        """``ValueError`` naming the first invalid field; the config, with ``obs`` and the integral added if needed."""
         common.check_positive_ints(self, ("n_envs", "unroll_steps", "n_episodes", "steps_per_episode", "eval_every"),
                                    type(self).__name__)
         common.check_eval_episodes(self, type(self).__name__)
@@ -97,9 +102,11 @@ class TunedConfig:
             raise ValueError(f"TunedConfig.env must be 'elbow' (the laws are the elbow's), got {self.env!r}")
         laws.gain_names(self.law)  # ValueError for an unknown law
         options = dict(self.env_options)
+        added = {} if "obs" in options else {"obs": "rates"}
         if "ki" in laws.INITIAL[self.law] and not options.get("integral_max_rad_s"):
-            options["integral_max_rad_s"] = INTEGRAL_MAX_RAD_S
-            return dataclasses.replace(self, env_options=tuple(sorted(options.items())))
+            added.update(integral_max_rad_s=INTEGRAL_MAX_RAD_S, integral_band_rad=INTEGRAL_BAND_RAD)
+        if added:
+            return dataclasses.replace(self, env_options=tuple(sorted({**options, **added}.items())))
         return self
 
 
@@ -107,48 +114,22 @@ Config = TunedConfig
 
 
 @struct.dataclass
-class HParams:
-    """Traced hyperparameters (each leaf may carry a batch axis under vmap).
+class HParams(apg.HParams):
+    """Traced hyperparameters: :class:`elbow_jax.agents.apg.HParams` with the log-gains' learning rate.
 
     Attributes:
-      env: the MDP, :class:`~elbow_jax.env.EnvParams`.
       lr: Adam learning rate of the log-gains (annealed linearly to 0 with anneal_lr).
-      gamma: discount of the step costs within a window.
-      max_grad_norm: global-norm clip of each iteration's gradient.
-      beta_rate: training cost on the commanded torque rate, beta_rate·(Δτ/dt)² per step (1/(N·m/s)²).
     """
 
-    env: EnvParams = EnvParams()
     lr: float = 1e-2
-    gamma: float = 0.99
-    max_grad_norm: float = 1.0
-    beta_rate: float = 0.0
-
-
-_AGENT_FIELDS = ("lr", "gamma", "max_grad_norm", "beta_rate")
 
 
 def make_hparams(config: TunedConfig = TunedConfig(), **flat: Any) -> HParams:
     """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields)."""
-    agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
-    env = common.env_params(config.env, N_LEVELS, config.steps_per_episode, rest)
-    hp = HParams(env=env, **agent)
-    common.check_ranges(hp, {"lr": lambda v: v > 0, "gamma": lambda v: (v > 0) & (v < 1),
-                             "max_grad_norm": lambda v: v > 0, "beta_rate": lambda v: v >= 0}, "HParams")
-    return hp
+    return apg.build_hparams(HParams, config, flat)
 
 
-@struct.dataclass
-class TrainState:
-    """The scan carry: log-gains, Adam state, the envs and their last commanded torques (N·m), key, best."""
-
-    params: jax.Array
-    opt_state: Any
-    obs: jax.Array
-    env_state: EnvState
-    prev_tau: jax.Array
-    key: jax.Array
-    best: Best
+TrainState = apg.TrainState  # the scan carry: log-gains, Adam state, the envs, key, best, last commands (N·m)
 
 
 def make_env(config: TunedConfig):
@@ -161,21 +142,28 @@ def names(config: TunedConfig) -> tuple[str, ...]:
     return laws.gain_names(config.law, config.gravity, "integral_max_rad_s" in dict(config.env_options))
 
 
-def make_act(config: TunedConfig, env=None):
-    """``act(log_gains, obs, env_params) -> τ`` (N·m, clipped to the env's bounds, shape ``(..., 1)``)."""
+def make_act(config: TunedConfig, env=None, clip: bool = True):
+    """``act(log_gains, obs, env_params) -> τ`` (N·m, shape ``(..., 1)``; clipped to the env's bounds with ``clip``)."""
     env = make_env(config) if env is None else env
     layout, keys = laws.obs_layout(env), names(config)
 
     def act(log_gains, obs, env_params):
         gains = {k: jnp.exp(log_gains[..., i]) for i, k in enumerate(keys)}
-        low, high = env.torque_bounds(env_params)
-        return jnp.clip(laws.torque(config.law, gains, obs, layout)[..., None], low, high)
+        tau = laws.torque(config.law, gains, obs, layout)[..., None]
+        return jnp.clip(tau, *env.torque_bounds(env_params)) if clip else tau
 
     return act
 
 
 #: APG's window cost with the torque-rate term (one definition: :func:`elbow_jax.agents.apg.torque_rate_cost`).
-window_cost = rate_window_cost
+window_cost = apg.rate_window_cost
+
+
+def family(config: TunedConfig, env=None) -> apg.Family:
+    """The law as a policy family of APG's loop: its log-gains, from :data:`~elbow_jax.controllers.tuned_laws.INITIAL`."""
+    config = config.validate()
+    act, start = make_act(config, env), jnp.asarray(laws.initial_log_gains(config.law, names(config)))
+    return apg.Family(init=lambda keys: start, act=lambda p, obs, hp: act(p, obs, hp.env), n_init_keys=0)
 
 
 def make_train(config: TunedConfig = TunedConfig()):
@@ -183,49 +171,7 @@ def make_train(config: TunedConfig = TunedConfig()):
     history (plus ``rate_cost``, the window's mean ``beta_rate·(Δτ/dt)²``), with the law's log-gains as parameters."""
     config = config.validate()
     env = make_env(config)
-    act = make_act(config, env)
-    tx = make_optimizer()
-    n_envs, T, H = config.n_envs, config.unroll_steps, config.steps_per_episode
-    start_params = jnp.asarray(laws.initial_log_gains(config.law, names(config)))
-
-    def init(key, hp: HParams) -> TrainState:
-        key, k_env, k_warm = jax.random.split(key, 3)
-        opt_state = tx.init(start_params)
-        opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr, jnp.float32)
-        opt_state.hyperparams["max_grad_norm"] = jnp.asarray(hp.max_grad_norm, jnp.float32)
-        obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
-        zero = jnp.zeros((n_envs, env.action_dim), jnp.float32)
-        if config.stagger:
-            obs, env_state = common.stagger(env, obs, env_state, hp.env, zero, k_warm, H)
-        return TrainState(start_params, opt_state, obs, env_state, zero, key, evaluation.init_best(start_params))
-
-    def iteration(ts: TrainState, hp: HParams, it):
-        key, k_steps = jax.random.split(ts.key)
-        keys = jax.random.split(k_steps, (T, n_envs))
-        start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
-        cost = lambda p: window_cost(env, lambda o: act(p, o, hp.env), *start, keys, hp.env, hp.gamma, hp.beta_rate)
-        (loss, (obs, env_state, prev, reward, err2, rate_cost)), grads = jax.value_and_grad(cost, has_aux=True)(
-            ts.params)
-        lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
-        opt_state = ts.opt_state
-        opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
-        updates, opt_state = tx.update(grads, opt_state, ts.params)
-        params = optax.apply_updates(ts.params, updates)
-        greedy = lambda p: evaluation.greedy_batch(env, lambda o: act(p, o, hp.env), hp.env, H, config.eval_episodes)
-        best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, params, it, config.eval_every,
-                                                                 config.n_episodes, greedy)
-        row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,
-               "eval_return": eval_return, "loss": loss, "grad_norm": optax.tree.norm(grads),
-               "rate_cost": jnp.mean(rate_cost), "lr": jnp.asarray(lr, jnp.float32)}
-        return TrainState(params, opt_state, obs, env_state, prev, key, best), row
-
-    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
-        return jax.lax.scan(lambda t, it: iteration(t, hp, it), ts, first_episode + jnp.arange(n_episodes))
-
-    def train(key, hp: HParams):
-        return run(init(key, hp), hp, 0, config.n_episodes)
-
-    return train, init, run
+    return apg.make_loop(config, env, family(config, env))
 
 
 # --------------------------------------------------------------------------- the trained controller

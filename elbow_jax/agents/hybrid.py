@@ -1,0 +1,193 @@
+"""A tuned classical law plus a small MLP residual, trained jointly through the simulator by APG's loop.
+
+The policy is ``τ = clip(law(obs; exp(g)) + net(obs), ±torque_max)``: ``law`` one of
+:mod:`elbow_jax.controllers.tuned_laws` (``pid`` by default: PID with gravity and reference feed-forward) with its
+log-gains ``g`` starting at the paper-tuned design (:data:`~elbow_jax.controllers.tuned_laws.INITIAL`), and ``net``
+an MLP (``hidden``, ``activation``) on the same observation whose **last layer starts at zero**, so the run starts
+as the law itself. Both parts are one flat parameter vector ``[g, net]`` trained by
+:func:`elbow_jax.agents.apg.make_loop` (truncated windows, Adam with a global-norm clip, ``beta_rate``, the in-scan
+greedy batch keeping the best parameters): the best can only keep what improves on the law's first evaluation.
+
+Why a hybrid: under the exoskeleton preset (sensor, delay, lag, friction) a plain MLP trained from scratch by APG
+rings or lags on moving references where a PID with feed-forward is already good; the law carries the
+structure (integral action, gravity and the reference's inverse dynamics) and the residual learns what it lacks.
+
+The observation is the tuned law's (``obs="rates"`` and the ``∫e dt`` entry, :class:`~elbow_jax.agents.tuned.TunedConfig`'s
+env options). Export: the MLP's layers plus the law as the spec's ``feedforward`` (its linear part and its gravity
+term, :func:`elbow_jax.agents.tuned.deploy_spec`) before the ``clip`` head, so the NumPy, ONNX and C controllers are
+the trained policy.
+
+Registry name: ``pid_mlp`` (``--law`` picks another law under the residual).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from jax.flatten_util import ravel_pytree
+
+import elbow_jax.agents.apg as apg
+import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.networks as networks
+import elbow_jax.agents.spec as spec
+import elbow_jax.agents.tuned as tuned
+import elbow_jax.controllers.tuned_laws as laws
+import elbow_jax.env.evaluate as evaluate
+
+NAME, DISCRETE = "pid_mlp", False
+N_LEVELS = tuned.N_LEVELS
+_LOOP_FIELDS = ("n_envs", "unroll_steps", "n_episodes", "steps_per_episode", "anneal_lr", "stagger", "eval_every",
+                "eval_episodes", "env", "env_options")
+
+
+@dataclasses.dataclass(frozen=True)
+class HybridConfig(apg.APGConfig):
+    """Static settings (changing one recompiles): :class:`~elbow_jax.agents.apg.APGConfig`'s loop, and the law.
+
+    Attributes:
+      hidden, activation: the residual MLP's hidden widths and activation (its last layer starts at zero).
+      law, gravity: the classical law under the residual and its gravity term mgl·sin θ (as
+        :class:`~elbow_jax.agents.tuned.TunedConfig`'s, tuned with the residual).
+    """
+
+    hidden: tuple[int, ...] = (32, 32)
+    env_options: tuple = tuned.TunedConfig().env_options
+    law: str = "pid"
+    gravity: bool = True
+
+    def validate(self) -> "HybridConfig":
+        """``ValueError`` naming the first invalid field (APG's checks, the law's); the config, with the env options
+        the law adds (``obs="rates"``, the integral)."""
+        super().validate()
+        return dataclasses.replace(self, env_options=law_config(self).env_options)
+
+
+Config = HybridConfig
+HParams = apg.HParams  # lr (3e-3, both parts), gamma, max_grad_norm, beta_rate: APG's
+
+
+def make_hparams(config: HybridConfig = HybridConfig(), **flat: Any) -> apg.HParams:
+    """Validated :class:`~elbow_jax.agents.apg.HParams` from flat names (agent and :class:`EnvParams` fields)."""
+    return apg.build_hparams(HParams, config, flat)
+
+
+TrainState = apg.TrainState
+
+
+def law_config(config: HybridConfig) -> tuned.TunedConfig:
+    """The validated :class:`~elbow_jax.agents.tuned.TunedConfig` of the law under the residual."""
+    return tuned.TunedConfig(law=config.law, gravity=config.gravity,
+                             **{k: getattr(config, k) for k in _LOOP_FIELDS}).validate()
+
+
+def make_env(config: HybridConfig):
+    return tuned.make_env(law_config(config))
+
+
+def make_residual(config: HybridConfig) -> networks.MLP:
+    """The residual MLP (one output, N·m)."""
+    return networks.MLP(tuple(config.hidden), 1, config.activation)
+
+
+def n_gains(config: HybridConfig) -> int:
+    return len(tuned.names(law_config(config)))
+
+
+def initial_params(config: HybridConfig, key, env=None):
+    """``[log-gains, net]`` (flat float32): the law's initial log-gains, the MLP from ``key`` with a zero head."""
+    env = make_env(config) if env is None else env
+    net = make_residual(config)
+    tree = net.init(key, jnp.zeros((env.obs_shape[0],)))
+    head = f"Dense_{len(config.hidden)}"
+    tree = {**tree, "params": {**tree["params"], head: jax.tree.map(jnp.zeros_like, tree["params"][head])}}
+    start = laws.initial_log_gains(config.law, tuned.names(law_config(config)))
+    return jnp.concatenate([jnp.asarray(start), ravel_pytree(tree)[0]])
+
+
+def make_act(config: HybridConfig, env=None):
+    """``act(flat, obs, env_params) -> τ``: ``clip(law + net)`` (N·m, shape ``(..., 1)``) of ``[log-gains, net]``."""
+    env = make_env(config) if env is None else env
+    law = tuned.make_act(law_config(config), env, clip=False)
+    apply, k = networks.flat_apply(make_residual(config), env.obs_shape[0]), n_gains(config)
+
+    def act(flat, obs, env_params):
+        return jnp.clip(law(flat[:k], obs, env_params) + apply(flat[k:], obs), *env.torque_bounds(env_params))
+
+    return act
+
+
+def family(config: HybridConfig, env=None) -> apg.Family:
+    """The hybrid as a policy family of APG's loop (one key: the residual's hidden layers)."""
+    env = make_env(config) if env is None else env
+    act = make_act(config, env)
+    return apg.Family(init=lambda keys: initial_params(config, keys[0], env),
+                      act=lambda flat, obs, hp: act(flat, obs, hp.env), n_init_keys=1)
+
+
+def make_train(config: HybridConfig = HybridConfig()):
+    """Return ``(train, init, run)``: :func:`elbow_jax.agents.apg.make_train`'s contract and history, with
+    ``[log-gains, net]`` as the parameters."""
+    config = config.validate()
+    env = make_env(config)
+    return apg.make_loop(config, env, family(config, env))
+
+
+# --------------------------------------------------------------------------- the trained controller
+
+def select_params(ts: TrainState, which: str = "best"):
+    """The ``"best"`` evaluated ``[log-gains, net]`` (the final ones if never evaluated) or the ``"final"`` ones."""
+    return evaluation.select(ts.best, ts.params, which)
+
+
+def params_to_save(params, config: HybridConfig) -> dict:
+    """``{"log_gains": {gain name: log gain}, "net": the residual's flax pytree}``."""
+    flat, k, env = jnp.asarray(params, jnp.float32), n_gains(config), make_env(config)
+    return {"log_gains": tuned.params_to_save(flat[:k], law_config(config)),
+            "net": networks.as_tree(flat[k:], make_residual(config), env.obs_shape[0])}
+
+
+def _flat(tree, config: HybridConfig):
+    if isinstance(tree, dict):
+        law = tuned._flat(tree["log_gains"], law_config(config))
+        return jnp.concatenate([law, ravel_pytree(tree["net"])[0].astype(jnp.float32)])
+    return jnp.asarray(tree, jnp.float32)
+
+
+def gains(tree, config: HybridConfig) -> dict:
+    """``{gain name: value}`` of the law (physical units, :func:`elbow_jax.controllers.tuned_laws.units`)."""
+    return tuned.gains(_flat(tree, config)[:n_gains(config)], law_config(config))
+
+
+def policy_from_saved(tree, config: HybridConfig) -> evaluate.Policy:
+    """The policy ``clip(law + net)`` (N·m) of saved parameters (the :func:`params_to_save` dict or the flat vector)."""
+    env = make_env(config)
+    act, flat = make_act(config, env), _flat(tree, config)
+    return evaluate.stateless(lambda obs, state, p: env.action_to_torque(act(flat, obs, p), p))
+
+
+def policy(ts: TrainState, config: HybridConfig, which: str = "best") -> evaluate.Policy:
+    """The hybrid with the ``"best"`` evaluated or the ``"final"`` parameters of ``ts``."""
+    return policy_from_saved(select_params(ts, which), config)
+
+
+def deploy_spec(tree, config: HybridConfig, hparams: apg.HParams) -> dict:
+    """The export spec: the residual's layers, the law as the ``feedforward`` (:func:`elbow_jax.agents.tuned.deploy_spec`'s),
+    the ``clip`` head."""
+    config = config.validate()
+    env, flat, k = make_env(config), _flat(tree, config), n_gains(config)
+    law_spec = tuned.deploy_spec(flat[:k], law_config(config), tuned.HParams(env=hparams.env))
+    if law_spec.get("feedforward") is None:
+        raise ValueError("this export format has no feedforward term: the hybrid's law cannot be exported")
+    net = networks.as_tree(flat[k:], make_residual(config), env.obs_shape[0])
+    meta = {**law_spec["metadata"], "residual_hidden": list(config.hidden)}
+    out = spec.spec(NAME, config, hparams, env, policy_from_saved(tree, config), spec.layers(net, config.activation),
+                    law_spec["head"], metadata=meta)
+    return out | {"feedforward": law_spec["feedforward"]}
+
+
+__all__ = ["NAME", "DISCRETE", "Config", "HybridConfig", "HParams", "make_hparams", "make_train", "TrainState",
+           "law_config", "initial_params", "gains", "policy", "select_params", "params_to_save", "policy_from_saved",
+           "deploy_spec"]
