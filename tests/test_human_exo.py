@@ -127,3 +127,15 @@ def test_apg_trains_through_the_muscles_on_the_patient_env():
     _, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(0), hp)
     mste = np.asarray(hist["mste"])
     assert np.all(np.isfinite(mste)) and mste[-3:].mean() < 0.5 * mste[:3].mean()
+
+
+@pytest.mark.slow
+def test_tuning_a_baseline_through_the_patient_lowers_its_cost():
+    params = hx.HumanExoParams(max_steps_in_episode=40)
+    gains, costs = jax.jit(lambda k: assist.tune("impedance", params, k, iterations=8, n_episodes=4, lr=0.1))(
+        jax.random.PRNGKey(0))
+    keys = jax.random.split(jax.random.PRNGKey(9), 8)
+    env = hx.HumanExoEnv(continuous=True)
+    before = float(assist.mean_cost(env, assist.impedance, assist.ImpedanceGains(), params, keys, 40))
+    after = float(assist.mean_cost(env, assist.impedance, gains, params, keys, 40))
+    assert np.all(np.isfinite(np.asarray(costs))) and after < before
