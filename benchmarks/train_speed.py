@@ -136,7 +136,29 @@ def jax_worker(args) -> dict:
         out.update(chunk=args.chunk, checkpoints=checkpoints, learning_starts=cfg.learning_starts,
                    updates_per_step=cfg.updates_per_step)
     out["threads_after_import"] = len(os.listdir("/proc/self/task"))
+    out.update(_flop_rate(cfg))
     return out
+
+
+def _flop_rate(cfg) -> dict:
+    """The run's FLOPs (``sweep_speed.step_flops``) and the 64x64x64 float32 product's GFLOP/s, timed here.
+
+    The product runs in the worker's own process after training, under the same threading, so the achieved
+    fraction compares like with like on whatever CPU this is (issue 22: one run at >= 70 % of the 1-thread rate).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from sweep_speed import _timeit, step_flops
+
+    f = step_flops(cfg.hidden, cfg.max_actions, cfg.batch_size, cfg.n_envs, cfg.updates_per_step)
+    total_steps = cfg.n_episodes * cfg.steps_per_episode
+    first_learning = max(0, math.ceil(cfg.learning_starts / cfg.n_envs) - 1)  # n_stored = (step + 1) * n_envs
+    flop = total_steps * f["act"] + max(0, total_steps - first_learning) * cfg.updates_per_step * f["update"]
+    a = jax.random.normal(jax.random.PRNGKey(0), (64, 64), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (64, 64), jnp.float32)
+    matmul_gflops = 2 * 64**3 / _timeit(jax.jit(lambda x, y: x @ y), a, b) / 1e9
+    return {"run_gflop": flop / 1e9, "matmul64_gflops": matmul_gflops}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -260,6 +282,12 @@ def render(res: dict, tolerance: float) -> str:
     if tch is not None:
         ours, theirs = _mean_std(j["mste"])[0], _mean_std([r["mste"] for r in res["torch"]])[0]
         checks.append(f"MSTE {ours:.4f} vs PyTorch {theirs:.4f}: {'no worse' if ours <= theirs else 'worse'}")
+    if "run_gflop" in j:
+        achieved = j["run_gflop"] / min(j["wall_s"])
+        checks.append(f"{j['run_gflop']:.0f} GFLOP per run at {achieved:.1f} GFLOP/s (fastest seed) = "
+                      f"{100 * achieved / j['matmul64_gflops']:.0f}% of the 64x64x64 float32 product's "
+                      f"{j['matmul64_gflops']:.1f} GFLOP/s in the same process on {m['cpu']} (target >= 70%): "
+                      f"{'met' if achieved >= 0.7 * j['matmul64_gflops'] else 'NOT met'}")
     lines += ["Targets: " + "; ".join(checks) + ".", ""]
 
     if res.get("threads"):
