@@ -13,7 +13,7 @@ from elbow_jax import deploy
 from elbow_jax.agents import tuned
 from elbow_jax.controllers import tuned_laws
 from elbow_jax.deploy import export, verify
-from elbow_jax.deploy.c import find_c_compiler
+from elbow_jax.deploy.c import C_FLAGS, compile_c, find_c_compiler
 
 TINY = dict(n_envs=8, unroll_steps=20, n_episodes=12, steps_per_episode=100, eval_every=4)
 needs_cc = pytest.mark.skipif(find_c_compiler() is None, reason="no C compiler")
@@ -154,6 +154,8 @@ def test_each_tuned_law_with_gravity_round_trips_through_numpy_onnx_and_c(law_sp
     spec = dict(spec, safety={})  # the envelope's defaults (θ, θ̇ found by name): verify checks it too
     files = [*export.export(spec, "numpy", tmp_path), *export.export(spec, "onnx", tmp_path),
              *export.export(spec, "c", tmp_path)]
+    c_path = next(p for p in files if p.suffix == ".c")
+    compile_c([c_path], tmp_path / "strict.o", shared=False, flags=(*C_FLAGS, "-Werror", "-c"))  # no warnings
     for path in files:
         if path.suffix == ".h":
             continue

@@ -163,11 +163,12 @@ int {name}_in_distribution(const float *obs);
         else:
             parts.append(_array("HEAD_HI", head["high_Nm"]))
     parts += [_array("T_LO", s["torque_low_Nm"]), _array("T_HI", s["torque_high_Nm"]),
-              _array("OBS_LO", s["obs_low"]), _array("OBS_HI", s["obs_high"]), "\n", _DENSE]
+              _array("OBS_LO", s["obs_low"]), _array("OBS_HI", s["obs_high"]), "\n", _DENSE if s["layers"] else ""]
     used = {la["activation"] for la in s["layers"]} | {"ln" if la["layernorm"] else None for la in s["layers"]}
     parts += [text for key, text in (("ln", _LAYERNORM), ("relu", _RELU), ("tanh", _TANH)) if key in used] + ["\n"]
     body = [f"int {name}_checked(const float *obs, float *tau_Nm)", "{",
-            "    float a[MAXW], b[MAXW];", "    float *x = a, *y = b, *t;", "    int i, j, ok = 1;",
+            *(["    float a[MAXW], b[MAXW];", "    float *x = a, *y = b, *t;"] if s["layers"] else  # a pure law
+              ["    float a[MAXW];", "    float *x = a;"]), "    int i, j, ok = 1;",
             f"    for (i = 0; i < {od}; ++i) if (!isfinite(obs[i])) ok = 0;", "    if (ok) {",
             f"        for (i = 0; i < {od}; ++i) x[i] = " + ("(obs[i] - OBS_MEAN[i]) / OBS_STD[i];" if norm else "obs[i];")]
     n_in = od

@@ -1,7 +1,7 @@
 """The safety envelope of a deployed 1-DOF controller: the spec's ``safety`` field, and :class:`Envelope`.
 
 Like :mod:`elbow_jax.deploy.runtime`, this module imports only NumPy and the standard library; copy it beside
-``runtime.py`` onto the control computer.
+``runtime.py`` and ``spec_io.py`` onto the control computer.
 
 The spec's ``safety`` is ``None`` (no envelope: the bare policy, what every spec written before the envelope
 existed loads as) or a dict of these fields (missing ones take :data:`DEFAULTS`):
