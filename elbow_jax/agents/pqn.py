@@ -35,13 +35,16 @@ over a fresh permutation.
   scan and the parameters of the best batch-mean return are kept
   (:mod:`elbow_jax.agents.evaluation`).
 
-Defaults (64 envs x 16 steps, 4 epochs x 4 minibatches, LayerNorm ReLU
-128-128, lr 3e-3 annealed to 0 over 300 iterations = 307k env steps, λ 0.65,
-ε 1 -> 0.01 over the first quarter) come from vmapped grids on the paper
-scenario (2 seeds each): 64-wide networks and 2 epochs level off 3-5 % above
-the value-iteration optimum; λ 0.8-0.95 learns the ε-greedy behaviour's
-values (Peng's Q(λ) is on-policy-biased) and stays 4-9 % above; ε floor 0.05
-likewise.
+Defaults (64 envs x 16 steps, 4 epochs x 8 minibatches of 128, LayerNorm ReLU 64-64, lr 3e-3 annealed
+to 0 over 300 iterations = 307k env steps, λ 0.65, ε 1 -> 0.01 over the first quarter). λ, ε and lr come
+from vmapped grids on the paper scenario (2 seeds each): λ 0.8-0.95 learns the ε-greedy behaviour's values
+(Peng's Q(λ) is on-policy-biased) and stays 4-9 % above the value-iteration optimum; ε floor 0.05 likewise.
+Width and minibatches (issue 22, item 5): ``sweep.py --agent pqn --alpha 1,10 --n-actions 11,21 --seeds 5``
+with ``--hidden``, ``--n-epochs``, ``--n-minibatches`` varied; worst setting's median best-parameter MSTE
+over its value-iteration optimum (0.03478, 0.03476, 0.03446, 0.03446 rad²), seeds within 5 %: 128-128 x 4
+minibatches (the former default, 4 seeds) +3.0 %, 15/16; 64-64 x 4 +22 %, 14/20; 64-64 x 2 epochs +83 %;
+128-128 x 2 epochs x 150 iterations +209 %; 64-64 x 6 epochs +2.9 %, 18/20; **64-64 x 8 minibatches
++1.8 %, 20/20 (15/20 within 2 %)** at 29 % of the former FLOPs. Preliminary (2 loaded cores, load 13-16).
 """
 
 from __future__ import annotations
@@ -88,12 +91,12 @@ class PQNConfig:
       env: "elbow" or "arm".
     """
 
-    hidden: tuple[int, ...] = (128, 128)
+    hidden: tuple[int, ...] = (64, 64)
     max_actions: int = 11
     n_envs: int = 64
     rollout_steps: int = 16
     n_epochs: int = 4
-    n_minibatches: int = 4
+    n_minibatches: int = 8
     n_episodes: int = 300
     steps_per_episode: int = 300
     anneal_lr: bool = True
