@@ -123,7 +123,7 @@ def test_vmap_over_patients_equals_a_loop(arm):
 
 def test_gradients_flow_through_the_reflex(x64):
     arm = me.cast(me.prepare(me.arm26()), jnp.float64)
-    f = jax.jit(lambda g: _episode(pe.Person(reflex_gain=g, reflex_threshold=0.1, reflex_delay_s=0.02), arm)[-1])
+    f = jax.jit(lambda g: _episode(pe.Person(reflex_gain=g, reflex_threshold=0.1, reflex_delay_s=0.02), arm, 12)[-1])
     grad = float(jax.grad(f)(1.0))
     h = 1e-4
     fd = (float(f(1.0 + h)) - float(f(1.0 - h))) / (2 * h)

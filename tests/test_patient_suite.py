@@ -51,7 +51,7 @@ def test_run_plays_the_same_episodes_for_two_copies_of_a_controller(tmp_path):
 
 
 @pytest.mark.parametrize("argv", [["--patients", "0"], ["--tune-iters", "-1"], ["--run", "/nonexistent/dir"],
-                                  ["--horizon", "x"]])
+                                  ["--horizon", "x"], ["--tune-reward", "fun"]])
 def test_bad_flags_exit_2_with_one_line(argv, capsys):
     assert cli.main(argv) == 2
     err = capsys.readouterr().err.strip().splitlines()

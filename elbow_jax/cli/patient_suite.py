@@ -2,14 +2,15 @@
 
 Rows: the impedance, PID and assist-as-needed baselines (:mod:`elbow_jax.controllers.assist`) at their default
 gains, the same tuned by gradient through the patients on the training distribution (``--tune-iters`` > 0:
-``*_tuned``), a run folder's learned policy (``--run DIR``, trained with ``--env patient``), or, without
+``*_tuned``, on the ``--tune-reward`` option), a run folder's learned policy (``--run DIR``, trained with ``--env patient``), or, without
 ``--run``, APG trained here for ``--train-iters`` iterations (0: none).
 
 Command line::
 
     elbow-jax compare --suite patient [--run DIR] [--patients N] [--out DIR] [--quick]
     python -m elbow_jax.cli.patient_suite [--run DIR] [--patients N] [--horizon T] [--tune-iters N]
-                                          [--train-iters N] [--out DIR] [--quick]
+                                          [--tune-reward tracking|interaction|assist] [--train-iters N]
+                                          [--out DIR] [--quick]
 
 ``--patients``: held-out episodes in all (spread evenly over the 24 cells, at least one each). ``--quick``: tiny
 sizes. Bad input: one line on stderr, exit status 2.
@@ -37,6 +38,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--patients", type=int, default=480, help="held-out episodes in all [480]")
     ap.add_argument("--horizon", type=int, default=200, help="steps per episode (10 ms each) [200]")
     ap.add_argument("--tune-iters", type=int, default=30, help="gradient iterations per tuned baseline (0: none)")
+    ap.add_argument("--tune-reward", default="tracking", help="the reward the tuned rows and APG optimize: "
+                    "tracking, interaction or assist (assist-as-needed) [tracking]")
     ap.add_argument("--train-iters", type=int, default=150, help="APG iterations without --run (0: none)")
     ap.add_argument("--seed", type=int, default=0, help="seed of the tuning and the training (never the suite's)")
     ap.add_argument("--out", default="runs/patient_suite")
@@ -51,6 +54,10 @@ def _check(args):
     for name in ("tune_iters", "train_iters"):
         if getattr(args, name) < 0:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
+    from elbow_jax.env.human_exo import REWARDS
+
+    if args.tune_reward not in REWARDS:
+        raise ValueError(f"--tune-reward must be one of {', '.join(REWARDS)}, got {args.tune_reward!r}")
     if args.run is not None and not os.path.isdir(args.run):
         raise ValueError(f"--run {args.run!r} is not a directory")
     if os.path.exists(args.out) and not os.path.isdir(args.out):
@@ -63,6 +70,7 @@ def _check(args):
 def _learned(args, base, log):
     """``{name: policy}`` of ``--run`` or of APG trained here."""
     from elbow_jax import agents
+    from elbow_jax.env.human_exo import reward_weights
 
     if args.run is not None:
         import elbow_jax.agents.runs as runs
@@ -80,7 +88,7 @@ def _learned(args, base, log):
     learner = agents.get("apg")
     config = learner.config(env="patient", hidden=(32, 32), n_envs=8, unroll_steps=20, n_episodes=args.train_iters,
                             steps_per_episode=args.horizon, eval_every=max(1, args.train_iters // 5), eval_episodes=8)
-    hp = learner.make_hparams(config, lr=3e-3, torque_max=float(base.torque_max))
+    hp = learner.make_hparams(config, lr=3e-3, torque_max=float(base.torque_max), **reward_weights(args.tune_reward))
     t0 = time.perf_counter()
     state, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(args.seed), hp)
     log(f"apg: {args.train_iters} iterations in {time.perf_counter() - t0:.1f} s (compile included), "
@@ -100,11 +108,14 @@ def main(argv=None) -> int:
     from elbow_jax.env.human_exo import HumanExoParams
     import elbow_jax.evaluation.patient_suite as ps
 
+    from elbow_jax.env.human_exo import reward_weights
+
     base = HumanExoParams(max_steps_in_episode=args.horizon).validate()
+    objective = base.replace(**reward_weights(args.tune_reward))
     policies = {law: assist.make(law) for law in assist.LAWS}
     for law in assist.LAWS if args.tune_iters else ():
         t0 = time.perf_counter()
-        gains, costs = jax.jit(lambda k, law=law: assist.tune(law, base, k, args.tune_iters, n_episodes=8))(
+        gains, costs = jax.jit(lambda k, law=law: assist.tune(law, objective, k, args.tune_iters, n_episodes=8))(
             jax.random.PRNGKey(args.seed + 1))
         log(f"{law}_tuned: cost {float(costs[0]):.4g} -> {float(costs[-1]):.4g} in {time.perf_counter() - t0:.1f} s; "
             + ", ".join(f"{k} {float(v):.4g}" for k, v in vars(gains).items()))
