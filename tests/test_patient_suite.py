@@ -61,3 +61,9 @@ def test_bad_flags_exit_2_with_one_line(argv, capsys):
 def test_compare_offers_the_patient_suite():
     action = next(a for a in compare.build_parser()._actions if a.dest == "suite")
     assert "patient" in action.choices
+
+
+def test_a_folder_that_is_no_run_exits_2_before_any_tuning(tmp_path, capsys):
+    assert compare.main(["--suite", "patient", "--run", str(tmp_path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot load a policy" in err[0]

@@ -105,13 +105,16 @@ def main(argv=None) -> int:
         print(f"elbow-jax compare --suite patient: {err}", file=sys.stderr)
         return 2
     from elbow_jax.controllers import assist
-    from elbow_jax.env.human_exo import HumanExoParams
+    from elbow_jax.env.human_exo import HumanExoParams, reward_weights
     import elbow_jax.evaluation.patient_suite as ps
-
-    from elbow_jax.env.human_exo import reward_weights
 
     base = HumanExoParams(max_steps_in_episode=args.horizon).validate()
     objective = base.replace(**reward_weights(args.tune_reward))
+    try:  # a run folder first: a bad one fails before any tuning
+        learned = _learned(args, base, log) if args.run is not None else {}
+    except ValueError as err:
+        print(f"elbow-jax compare --suite patient: {err}", file=sys.stderr)
+        return 2
     policies = {law: assist.make(law) for law in assist.LAWS}
     for law in assist.LAWS if args.tune_iters else ():
         t0 = time.perf_counter()
@@ -120,11 +123,7 @@ def main(argv=None) -> int:
         log(f"{law}_tuned: cost {float(costs[0]):.4g} -> {float(costs[-1]):.4g} in {time.perf_counter() - t0:.1f} s; "
             + ", ".join(f"{k} {float(v):.4g}" for k, v in vars(gains).items()))
         policies[f"{law}_tuned"] = assist.make(law, gains)
-    try:
-        policies.update(_learned(args, base, log))
-    except ValueError as err:
-        print(f"elbow-jax compare --suite patient: {err}", file=sys.stderr)
-        return 2
+    policies.update(learned if args.run is not None else _learned(args, base, log))
     n_per_cell = max(1, args.patients // len(ps.cells()))
     t0 = time.perf_counter()
     rows, episodes = ps.run(policies, base, n_per_cell)
