@@ -47,7 +47,7 @@ def test_run_plays_the_same_episodes_for_two_copies_of_a_controller(tmp_path):
     traces = ps.example({"impedance": policies["impedance"]}, base)
     paths = ps.write_outputs(tmp_path, rows, episodes, traces, float(base.dt), "test")
     assert all(os.path.getsize(p) > 0 for p in paths.values())
-    assert "| impedance |" in open(paths["md"]).read()
+    assert "| impedance |" in (tmp_path / "patient_suite.md").read_text()
 
 
 @pytest.mark.parametrize("argv", [["--patients", "0"], ["--tune-iters", "-1"], ["--run", "/nonexistent/dir"],
