@@ -1,15 +1,25 @@
-"""Issue 20's benchmark: APG under the exoskeleton preset against the tuned and paper-tuned classical laws.
+"""Issue 20's benchmark: the learned controllers under the exoskeleton preset against the tuned and paper-tuned laws.
 
-(a) APG trained with ``--exo --exo-spread S`` (task ``mixed``, patients ±30 %, ``--obs rates`` with the
-``∫e dt`` entry ``--integral 1.0``, reward α = 1, β = 1e-3, ``beta_rate`` = :data:`BETA_RATE` = 4e-5, which prices a
-0.1 N·m step per 0.02 s like a 1 N·m hold, :func:`elbow_jax.agents.apg.torque_rate_cost`) for ``--seeds`` seeds;
-(b) the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution;
-then the exo suite (:mod:`elbow_jax.evaluation.exo_suite`, seed 911_2031) with ``--patients`` per family and the
-margins on ``--margin-episodes`` per family. Prints the table and checks every issue-20 target; writes
-``benchmarks/results/exo.md`` atomically. Compile times are measured apart from run times.
+The recipe (:data:`RECIPE`), the same for every learner and for the tuned laws: task ``mixed``, patients ±30 %,
+``--exo --exo-spread S``, observation ``--obs rates`` with the ``∫e dt`` entry ``--integral 0.05:0.1`` (clip 0.05
+rad·s, integrating within 0.1 rad: the tuned laws' anti-windup, :mod:`elbow_jax.agents.tuned`), reward
+(:data:`REWARD`) α = 1 on e² and α_abs = 1 on |e| (without it the e² of the large steps' saturated transients
+outweighs the small errors that the RMS after 2 s measures), β = 1e-3, training cost ``beta_rate`` =
+:data:`BETA_RATE` = 4e-5 (prices a 0.1 N·m step per 0.02 s like a 1 N·m hold,
+:func:`elbow_jax.agents.apg.torque_rate_cost`). Learners (``--learners``; ``--seeds`` seeds of the first,
+``--other-seeds`` of the others), one compile per learner:
 
-    python benchmarks/exo.py                       # the full benchmark (coordinator: on a quiet machine)
-    python benchmarks/exo.py --seeds 1 --patients 20 --iterations 300 --tuned-iters 50 --margin-episodes 4   # smoke
+- ``pid_mlp`` (:mod:`elbow_jax.agents.hybrid`), the candidate: the PID law with gravity and reference
+  feed-forward plus a 32-32 tanh MLP residual whose head starts at zero, trained jointly by APG's loop;
+- ``apg``: plain APG (a 64-64 MLP from scratch), kept as the row to beat.
+
+Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
+the exo suite (:mod:`elbow_jax.evaluation.exo_suite`, seed 911_2031) with ``--patients`` per family, and the margins
+on ``--margin-episodes`` per family. Prints the table and checks every issue-20 target for each learned row;
+writes ``benchmarks/results/exo.md`` atomically. Compile times are measured apart from run times.
+
+    python benchmarks/exo.py              # the full benchmark (coordinator: on a quiet machine; ~15 min on 2 cores)
+    python benchmarks/exo.py --seeds 2 --other-seeds 1 --patients 50 --iterations 600 --margin-episodes 8  # smoke
 """
 
 from __future__ import annotations
@@ -22,49 +32,68 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-import numpy as np  # noqa: E402
 from _common import RESULTS_DIR, machine_info, write_atomic  # noqa: E402
 
 BETA_RATE = 4e-5
+RECIPE = {"task": "mixed", "patients": "0.3", "obs": "rates", "integral": "0.05:0.1", "exo": "on"}
+REWARD = {"alpha": 1.0, "alpha_abs": 1.0}  # 1/rad², 1/rad; β stays the env's 1e-3 (1/(N·m)²)
+LEARNERS = ("pid_mlp", "apg")
 FAMILIES = ("steps", "reaches", "sinusoids", "recorded_style")
 
 
 def parse_args(argv):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--seeds", type=int, default=5)
+    p = _Parser(description=__doc__.splitlines()[0])
+    p.add_argument("--learners", default=",".join(LEARNERS), help="comma-separated learners (first: the candidate)")
+    p.add_argument("--seeds", type=int, default=5, help="training seeds of the candidate (the first learner)")
+    p.add_argument("--other-seeds", type=int, default=2, help="training seeds of the other learners")
     p.add_argument("--patients", type=int, default=1000, help="episodes per family of the suite")
     p.add_argument("--spread", type=float, default=0.2, help="--exo-spread of training and suite")
-    p.add_argument("--iterations", type=int, default=3000, help="APG iterations")
+    p.add_argument("--iterations", type=int, default=3000, help="iterations of each learner")
     p.add_argument("--tuned-iters", type=int, default=200, help="iterations of each tuned law")
     p.add_argument("--beta-rate", type=float, default=BETA_RATE)
     p.add_argument("--margin-episodes", type=int, default=16)
     p.add_argument("--out", default=str(RESULTS_DIR / "exo.md"))
     a = p.parse_args(argv)
-    if min(a.seeds, a.patients, a.iterations, a.tuned_iters, a.margin_episodes) < 1 or not 0 <= a.spread < 1:
-        p.error("counts must be >= 1 and 0 <= --spread < 1")
+    learners = tuple(x for x in a.learners.split(",") if x)
+    counts = (a.seeds, a.other_seeds, a.patients, a.iterations, a.tuned_iters, a.margin_episodes)
+    if min(counts) < 1 or not 0 <= a.spread < 1:
+        _usage("counts must be >= 1 and 0 <= --spread < 1")
+    if not learners or any(x not in LEARNERS for x in learners) or a.beta_rate < 0:
+        _usage(f"--learners takes some of {','.join(LEARNERS)}; --beta-rate must be >= 0")
+    a.learners = learners
     return a
 
 
-def train_apg(args, seed):
-    """``(policy, env, env_params, train_s, compile_s)`` of one APG run under the exo device."""
+def _usage(message: str):
+    print(f"exo.py: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and status 2, not usage + message
+        _usage(message)
+
+
+def train_learner(args, name: str, n_seeds: int):
+    """``{seed: (policy, train_s)}``, the env, the training MDP and the compile time of ``name`` under the device."""
     import jax
 
     from elbow_jax import agents
     from elbow_jax.agents.common import rollout_env
     from elbow_jax.cli import task_flags
 
-    agent = agents.get("apg")
-    env_kw, changes = task_flags.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="1.0",
-                                                        exo="on", exo_spread=args.spread)
+    agent = agents.get(name)
+    env_kw, changes = task_flags.env_options_from_flags(**RECIPE, exo_spread=args.spread)
     config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations)
-    hp = agent.make_hparams(config, beta_rate=args.beta_rate, **changes)
-    key = jax.random.key(seed)
+    hp = agent.make_hparams(config, beta_rate=args.beta_rate, **REWARD, **changes)
     t0 = time.perf_counter()
-    compiled = jax.jit(agent.make_train(config)[0]).lower(key, hp).compile()
-    t1 = time.perf_counter()
-    state, _ = jax.block_until_ready(compiled(key, hp))
-    t2 = time.perf_counter()
-    return agent.policy(state, config), rollout_env(config), hp.env, t2 - t1, t1 - t0
+    compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
+    compile_s, out = time.perf_counter() - t0, {}
+    for seed in range(n_seeds):
+        t1 = time.perf_counter()
+        state, _ = jax.block_until_ready(compiled(jax.random.key(seed), hp))
+        out[seed] = (agent.policy(state, config), time.perf_counter() - t1)
+    return out, rollout_env(config), hp.env, compile_s
 
 
 def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
@@ -98,20 +127,25 @@ def main(argv=None) -> int:
     from elbow_jax.evaluation import exo_suite, rehab
 
     t_start = time.perf_counter()
-    policies, envs, timing, base = {}, {}, {}, None
-    for seed in range(args.seeds):
-        policy, env, params, train_s, compile_s = train_apg(args, seed)
-        name = f"apg_s{seed}"
-        policies[name], envs[name], base = rehab.fixed(policy), env, params
-        timing[name] = (train_s, compile_s)
-        print(f"{name}: trained in {train_s:.1f} s (+{compile_s:.1f} s compile)", flush=True)
+    policies, envs, timing, base, first = {}, {}, {}, None, None
+    for learner in args.learners:
+        runs, env, params, compile_s = train_learner(args, learner, args.seeds if first is None else args.other_seeds)
+        base = params if base is None else base  # every learner trains on the same MDP (RECIPE)
+        for seed, (policy, train_s) in runs.items():
+            name = f"{learner}_s{seed}"
+            first = first or name
+            policies[name], envs[name], timing[name] = rehab.fixed(policy), env, (train_s, compile_s)
+            print(f"{name}: trained in {train_s:.1f} s (+{compile_s:.1f} s compile, once per learner)", flush=True)
+    t_learned = time.perf_counter()
     extra, extra_envs, info = tuned_rows.trained_rows(base, 1, args.tuned_iters, log=print)
     policies.update(extra)
     envs.update(extra_envs)
     population = task_flags.env_options_from_flags(patients="0.3")[1]["population"]
-    rows, margin_rows = exo_suite.run(policies, envs, args.patients, args.spread, base=base, env=envs["apg_s0"],
+    t_tuned = time.perf_counter()
+    rows, margin_rows = exo_suite.run(policies, envs, args.patients, args.spread, base=base, env=envs[first],
                                       population=population, families=FAMILIES, n_oracle=0,
                                       margin_episodes=args.margin_episodes, log=print)
+    t_suite = time.perf_counter()
     cols = ("rms_after_2s_median", "success_rate", "sum_abs_dtau_median", "peak_dtau_dt_median",
             "power_above_5hz_median")
     delay = {r["controller"]: r["margin"] for r in margin_rows if r["axis"] == "delay_steps"}
@@ -120,8 +154,10 @@ def main(argv=None) -> int:
     lines += [f"| {r['family']} | {r['controller']} | " + " | ".join(f"{r[c]:.3g}" for c in cols)
               + f" | {delay.get(r['controller'], '')} |" for r in rows]
     targets = {k: check(rows, margin_rows, k, timing[k][0], info["pid_tuned"]["train_s"]) for k in timing}
-    md = [f"# Issue 20: APG under the exo preset (spread ±{args.spread:g})", "",
-          f"{args.seeds} APG seeds x {args.iterations} iterations (beta_rate {args.beta_rate:g}); tuned laws "
+    md = [f"# Issue 20: learned controllers under the exo preset (spread ±{args.spread:g})", "",
+          f"Recipe: {RECIPE}, reward {REWARD}, beta_rate {args.beta_rate:g}. {args.seeds} seeds of {args.learners[0]}, "
+          f"{args.other_seeds} of each other learner ({', '.join(args.learners[1:]) or 'none'}), "
+          f"{args.iterations} iterations each; tuned laws "
           f"{args.tuned_iters} iterations; {args.patients} held-out episodes per family (seed "
           f"{exo_suite.EXO_SUITE_SEED}); margins on {args.margin_episodes} per family. Machine: {machine_info()}", "",
           "Training (run / compile, s): " + ", ".join(f"{k} {a:.1f}/{c:.1f}" for k, (a, c) in timing.items())
@@ -130,7 +166,13 @@ def main(argv=None) -> int:
     for k, t in targets.items():
         met = sum(v.startswith("met") for v in t.values())
         md += [f"### {k}: {met}/{len(t)} met", ""] + [f"- {name}: {v}" for name, v in t.items()] + [""]
-    md.append(f"Total wall time {time.perf_counter() - t_start:.0f} s.")
+    for learner in args.learners:
+        mine = [t for k, t in targets.items() if k.startswith(f"{learner}_s")]
+        every = sum(all(v.startswith("met") for v in t.values()) for t in mine)
+        md.append(f"{learner}: {every}/{len(mine)} seeds meet every target.")
+    md.append("")
+    md.append(f"Wall time {time.perf_counter() - t_start:.0f} s: learners {t_learned - t_start:.0f}, tuned laws "
+              f"{t_tuned - t_learned:.0f}, suite and margins {t_suite - t_tuned:.0f}.")
     text = "\n".join(md) + "\n"
     print(text)
     write_atomic(Path(args.out), text)

@@ -12,8 +12,8 @@ Why a hybrid: under the exoskeleton preset (sensor, delay, lag, friction) a plai
 rings or lags on moving references where a PID with feed-forward is already good; the law carries the
 structure (integral action, gravity and the reference's inverse dynamics) and the residual learns what it lacks.
 
-The observation is the tuned law's (``obs="rates"`` and the ``∫e dt`` entry, :class:`~elbow_jax.agents.tuned.TunedConfig`'s
-env options). Export: the MLP's layers plus the law as the spec's ``feedforward`` (its linear part and its gravity
+The observation is the tuned law's (``obs="rates"`` and the ``∫e dt`` entry,
+:class:`~elbow_jax.agents.tuned.TunedConfig`'s env options). Export: the MLP's layers plus the law as the spec's ``feedforward`` (its linear part and its gravity
 term, :func:`elbow_jax.agents.tuned.deploy_spec`) before the ``clip`` head, so the NumPy, ONNX and C controllers are
 the trained policy.
 
@@ -70,7 +70,8 @@ HParams = apg.HParams  # lr (3e-3, both parts), gamma, max_grad_norm, beta_rate:
 
 
 def make_hparams(config: HybridConfig = HybridConfig(), **flat: Any) -> apg.HParams:
-    """Validated :class:`~elbow_jax.agents.apg.HParams` from flat names (agent and :class:`EnvParams` fields)."""
+    """Validated :class:`~elbow_jax.agents.apg.HParams` from flat names (agent fields and
+    :class:`~elbow_jax.env.EnvParams` fields)."""
     return apg.build_hparams(HParams, config, flat)
 
 
@@ -174,8 +175,8 @@ def policy(ts: TrainState, config: HybridConfig, which: str = "best") -> evaluat
 
 
 def deploy_spec(tree, config: HybridConfig, hparams: apg.HParams) -> dict:
-    """The export spec: the residual's layers, the law as the ``feedforward`` (:func:`elbow_jax.agents.tuned.deploy_spec`'s),
-    the ``clip`` head."""
+    """The export spec: the residual's layers, the law as the ``feedforward``
+    (:func:`elbow_jax.agents.tuned.deploy_spec`'s), the ``clip`` head."""
     config = config.validate()
     env, flat, k = make_env(config), _flat(tree, config), n_gains(config)
     law_spec = tuned.deploy_spec(flat[:k], law_config(config), tuned.HParams(env=hparams.env))

@@ -160,7 +160,8 @@ window_cost = apg.rate_window_cost
 
 
 def family(config: TunedConfig, env=None) -> apg.Family:
-    """The law as a policy family of APG's loop: its log-gains, from :data:`~elbow_jax.controllers.tuned_laws.INITIAL`."""
+    """The law as a policy family of APG's loop: its log-gains, starting at
+    :data:`~elbow_jax.controllers.tuned_laws.INITIAL`."""
     config = config.validate()
     act, start = make_act(config, env), jnp.asarray(laws.initial_log_gains(config.law, names(config)))
     return apg.Family(init=lambda keys: start, act=lambda p, obs, hp: act(p, obs, hp.env), n_init_keys=0)
