@@ -14,6 +14,7 @@ outweighs the small errors that the RMS after 2 s measures), β = 1e-3, training
 - ``apg``: plain APG (a 64-64 MLP from scratch), kept as the row to beat.
 
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
+with the same ``beta_rate`` (without it the tuned PID's derivative gain grows and it lost to the paper PID on steps),
 the exo suite (:mod:`elbow_jax.evaluation.exo_suite`, seed 911_2031) with ``--patients`` per family, and the margins
 on ``--margin-episodes`` per family. Prints the table and checks every issue-20 target for each learned row;
 writes ``benchmarks/results/exo.md`` atomically. Compile times are measured apart from run times.
@@ -137,9 +138,14 @@ def main(argv=None) -> int:
             policies[name], envs[name], timing[name] = rehab.fixed(policy), env, (train_s, compile_s)
             print(f"{name}: trained in {train_s:.1f} s (+{compile_s:.1f} s compile, once per learner)", flush=True)
     t_learned = time.perf_counter()
-    extra, extra_envs, info = tuned_rows.trained_rows(base, 1, args.tuned_iters, log=print)
-    policies.update(extra)
-    envs.update(extra_envs)
+    info = {}
+    for law in tuned_rows.LAWS:  # tuned_rows.trained_rows, with the learners' torque-rate training cost
+        out = tuned_rows.train_law(law, base, 1, args.tuned_iters, 0, args.beta_rate)
+        name = f"{law}_tuned"
+        policies[name], envs[name] = rehab.fixed(out["policy"]), out["env"]
+        info[name] = {k: out[k] for k in ("gains", "compile_s", "train_s")}
+        print(f"{name}: tuned in {out['train_s']:.1f} s (+{out['compile_s']:.1f} s compile), gains "
+              + ", ".join(f"{k} {v:.3g}" for k, v in out["gains"].items()), flush=True)
     population = task_flags.env_options_from_flags(patients="0.3")[1]["population"]
     t_tuned = time.perf_counter()
     rows, margin_rows = exo_suite.run(policies, envs, args.patients, args.spread, base=base, env=envs[first],
