@@ -57,6 +57,10 @@ markdown_extensions:
       check_paths: true
 plugins:
   - search
+  # The learner pages render their learner's main objects again beside the API reference: a cross-reference
+  # resolves to the rendering closest to the page that makes it, instead of failing as ambiguous.
+  - autorefs:
+      resolve_closest: true
   - mkdocstrings:
       handlers:
         python:
