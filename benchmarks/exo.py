@@ -10,7 +10,7 @@ outweighs the small errors that the RMS after 2 s measures), β = 1e-3, training
 ``--other-seeds`` of the others), one compile per learner:
 
 - ``pid_mlp`` (:mod:`elbow_jax.agents.hybrid`), the candidate: the PID law with gravity and reference
-  feed-forward plus a 32-32 tanh MLP residual whose head starts at zero, trained jointly by APG's loop;
+  feed-forward plus a 32-32 tanh MLP residual whose head starts at zero, trained jointly by APG's loop (lr 1e-3);
 - ``apg``: plain APG (a 64-64 MLP from scratch), kept as the row to beat.
 
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
@@ -49,7 +49,7 @@ def parse_args(argv):
     p.add_argument("--other-seeds", type=int, default=2, help="training seeds of the other learners")
     p.add_argument("--patients", type=int, default=1000, help="episodes per family of the suite")
     p.add_argument("--spread", type=float, default=0.2, help="--exo-spread of training and suite")
-    p.add_argument("--iterations", type=int, default=3000, help="iterations of each learner")
+    p.add_argument("--iterations", type=int, default=1000, help="iterations of each learner")
     p.add_argument("--tuned-iters", type=int, default=200, help="iterations of each tuned law")
     p.add_argument("--beta-rate", type=float, default=BETA_RATE)
     p.add_argument("--margin-episodes", type=int, default=16)

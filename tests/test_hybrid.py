@@ -22,7 +22,7 @@ def _batch(config, hp, n=6):
 
 def test_registry_and_config():
     agent = agents.get("pid_mlp")
-    assert agent.module is hybrid and agent.HParams is apg.HParams
+    assert agent.module is hybrid and issubclass(agent.HParams, apg.HParams)
     config = agent.config(env_options=(("obs", "paper"),))
     assert dict(config.env_options)["integral_max_rad_s"] == tuned.INTEGRAL_MAX_RAD_S  # the law's ki needs it
     assert hybrid.law_config(config).law == "pid"

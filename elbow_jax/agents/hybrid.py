@@ -27,6 +27,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+from flax import struct
 from jax.flatten_util import ravel_pytree
 
 import elbow_jax.agents.apg as apg
@@ -66,11 +67,19 @@ class HybridConfig(apg.APGConfig):
 
 
 Config = HybridConfig
-HParams = apg.HParams  # lr (3e-3, both parts), gamma, max_grad_norm, beta_rate: APG's
+@struct.dataclass
+class HParams(apg.HParams):
+    """Traced hyperparameters: :class:`elbow_jax.agents.apg.HParams` with the hybrid's learning rate.
+
+    Attributes:
+      lr: Adam learning rate of the log-gains and the residual (annealed linearly to 0 with anneal_lr).
+    """
+
+    lr: float = 1e-3  # 3e-3 (APG's) moved the gains off the law and lost accuracy; 3e-4 and 1e-3 were alike
 
 
-def make_hparams(config: HybridConfig = HybridConfig(), **flat: Any) -> apg.HParams:
-    """Validated :class:`~elbow_jax.agents.apg.HParams` from flat names (agent fields and
+def make_hparams(config: HybridConfig = HybridConfig(), **flat: Any) -> HParams:
+    """Validated :class:`HParams` from flat names (agent fields and
     :class:`~elbow_jax.env.EnvParams` fields)."""
     return apg.build_hparams(HParams, config, flat)
 
