@@ -1,7 +1,7 @@
 """The package's import graph: no circles, every import downward (read with ``ast``, nothing is imported).
 
 An edge ``a -> b`` is any ``import`` or ``from ... import`` in module ``a`` (at any depth: a function-level import
-is a dependency too; one under ``if TYPE_CHECKING:`` is not) that names module ``b``. ``from P import name`` is an
+is a dependency too, and so is one under ``if TYPE_CHECKING:``: an annotation is read too) that names module ``b``. ``from P import name`` is an
 edge to ``P`` itself (its ``__init__``, which it runs and reads) and also to ``P.name`` when that is a module;
 ``import P.sub as s`` is an edge to ``P.sub``. So a package's own modules import their siblings by full path.
 """
@@ -50,11 +50,7 @@ def edges(known: dict[str, Path]) -> dict[str, set[str]]:
     for mod, path in known.items():
         package = mod if path.name == "__init__.py" else mod.rpartition(".")[0]
         tree = ast.parse(path.read_text(), str(path))
-        typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If)
-                       and ast.unparse(block.test).endswith("TYPE_CHECKING") for s in block.body for n in ast.walk(s)}
         for node in ast.walk(tree):
-            if id(node) in typing_only:
-                continue
             targets = []
             if isinstance(node, ast.Import):
                 targets = [a.name for a in node.names]

@@ -4,12 +4,12 @@
 for j = 1..preview_steps; then the pending torques of a control delay; then ``∫e dt / integral_max_rad_s``
 when that option is on (:mod:`elbow_jax.env.augment`). With realism the observed θ and θ̇ are the sensor's,
 ``EnvState.measured`` (noise, :mod:`elbow_jax.env.realism`; encoder and velocity estimate, :mod:`elbow_jax.env.exo`),
-the very values the classical controllers read; the reward charges the true error.
+the very values the classical controllers read; the reward charges the true error. ``params`` is an
+:class:`~elbow_jax.env.elbow.EnvParams` and ``state`` an :class:`~elbow_jax.env.elbow.EnvState` (not imported:
+:mod:`elbow_jax.env.elbow` imports this module).
 """
 
 from __future__ import annotations
-
-from typing import TYPE_CHECKING
 
 import jax.numpy as jnp
 
@@ -18,17 +18,14 @@ import elbow_jax.env.realism as realism
 import elbow_jax.env.tasks as tasks
 from elbow_jax.env.hashing import hash_uniforms
 
-if TYPE_CHECKING:
-    from elbow_jax.env.elbow import EnvParams, EnvState
 
-
-def tracking_error(x, time, params: EnvParams):
+def tracking_error(x, time, params):
     """``e = θ - θ_d(time·dt)`` in rad."""
     theta_d, _ = params.reference(time * params.dt)
     return x[..., 0] - theta_d
 
 
-def reference_of(state: EnvState, params: EnvParams):
+def reference_of(state, params):
     """The reference the episode of ``state`` tracks: its drawn task, else ``params.reference``."""
     if state.task is None:
         return params.reference
@@ -37,14 +34,14 @@ def reference_of(state: EnvState, params: EnvParams):
     return state.task
 
 
-def state_error(state: EnvState, params: EnvParams):
+def state_error(state, params):
     """True tracking error ``θ - θ_d`` (rad) of ``state`` against its episode's reference."""
     if state.task is None:
         return tracking_error(state.x, state.time, params)
     return state.x[0] - reference_terms(reference_of(state, params), state.time * params.dt)[0]
 
 
-def measured_error(state: EnvState, params: EnvParams):
+def measured_error(state, params):
     """Tracking error of the measured angle, ``θ_measured - θ_d`` (rad); the true error without a sensor."""
     if state.measured is None:
         return state_error(state, params)
@@ -60,7 +57,7 @@ def reference_terms(reference, t):
     return theta_d, theta_d_dot, reference.acceleration(t)
 
 
-def observation(x, time, params: EnvParams):
+def observation(x, time, params):
     """``[θ, θ̇, e]`` as a float array of shape ``(3,)``."""
     return jnp.stack([x[0], x[1], tracking_error(x, time, params)])
 
