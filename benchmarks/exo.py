@@ -138,14 +138,10 @@ def main(argv=None) -> int:
             policies[name], envs[name], timing[name] = rehab.fixed(policy), env, (train_s, compile_s)
             print(f"{name}: trained in {train_s:.1f} s (+{compile_s:.1f} s compile, once per learner)", flush=True)
     t_learned = time.perf_counter()
-    info = {}
-    for law in tuned_rows.LAWS:  # tuned_rows.trained_rows, with the learners' torque-rate training cost
-        out = tuned_rows.train_law(law, base, 1, args.tuned_iters, 0, args.beta_rate)
-        name = f"{law}_tuned"
-        policies[name], envs[name] = rehab.fixed(out["policy"]), out["env"]
-        info[name] = {k: out[k] for k in ("gains", "compile_s", "train_s")}
-        print(f"{name}: tuned in {out['train_s']:.1f} s (+{out['compile_s']:.1f} s compile), gains "
-              + ", ".join(f"{k} {v:.3g}" for k, v in out["gains"].items()), flush=True)
+    tuned_factories, tuned_envs, info = tuned_rows.trained_rows(base, 1, args.tuned_iters, 0, log=print,
+                                                                beta_rate=args.beta_rate)  # the learners' cost
+    policies.update(tuned_factories)
+    envs.update(tuned_envs)
     population = task_flags.env_options_from_flags(patients="0.3")[1]["population"]
     t_tuned = time.perf_counter()
     rows, margin_rows = exo_suite.run(policies, envs, args.patients, args.spread, base=base, env=envs[first],

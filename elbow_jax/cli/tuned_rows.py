@@ -60,11 +60,12 @@ def train_law(law: str, train_params: EnvParams, delay_steps: int = 0, iteration
 
 
 def trained_rows(train_params: EnvParams, delay_steps: int = 0, iterations: int = DEFAULT_ITERATIONS,
-                 seed: int = 0, laws=LAWS, log=None) -> tuple[dict, dict, dict]:
-    """``(factories, envs, info)`` keyed ``<law>_tuned``; ``info[name]``: gains and seconds (compile, train)."""
+                 seed: int = 0, laws=LAWS, log=None, beta_rate: float = 0.0) -> tuple[dict, dict, dict]:
+    """``(factories, envs, info)`` keyed ``<law>_tuned``; ``info[name]``: gains and seconds (compile, train).
+    ``beta_rate`` (1/(N·m/s)²) is the torque-rate training cost, as a learner's ``--beta-rate``."""
     factories, envs, info = {}, {}, {}
     for law in laws:
-        out = train_law(law, train_params, delay_steps, iterations, seed)
+        out = train_law(law, train_params, delay_steps, iterations, seed, beta_rate)
         name = f"{law}_tuned"
         factories[name], envs[name] = fixed(out["policy"]), out["env"]
         info[name] = {"gains": out["gains"], "compile_s": out["compile_s"], "train_s": out["train_s"]}
