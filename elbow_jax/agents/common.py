@@ -7,12 +7,13 @@ from typing import Any
 
 import numpy as np
 
-ENVS = ("elbow", "arm", "patient")
+ENVS = ("elbow", "arm", "patient", "muscle_pose")
 
 
 def make_env(name: str, continuous: bool, max_actions: int, options: tuple = ()):
-    """The env ``name`` (``"elbow"``, ``"arm"`` or ``"patient"``, the muscle-driven patient in an exoskeleton,
-    :class:`~elbow_jax.env.human_exo.HumanExoEnv`) in the learner's action mode.
+    """The env ``name`` (``"elbow"``, ``"arm"``, ``"patient"``, the muscle-driven patient in an exoskeleton,
+    :class:`~elbow_jax.env.human_exo.HumanExoEnv`, or ``"muscle_pose"``, MyoSuite's elbow pose task on six muscle
+    excitations, :class:`~elbow_jax.env.muscle_pose.MusclePoseEnv`, continuous only) in the learner's action mode.
 
     ``options``: static ``(keyword, value)`` pairs for the elbow's constructor (the
     observation mode, preview length, control delay: everything that changes a shape). A named residual
@@ -31,6 +32,10 @@ def make_env(name: str, continuous: bool, max_actions: int, options: tuple = ())
         from elbow_jax.env.human_exo import HumanExoEnv
 
         return HumanExoEnv(max_actions, continuous=continuous)
+    if name == "muscle_pose":
+        from elbow_jax.env.muscle_pose import MusclePoseEnv
+
+        return MusclePoseEnv(max_actions, continuous=continuous)
     raise ValueError(f"unknown env {name!r}; choose one of {', '.join(ENVS)}")
 
 
@@ -69,6 +74,10 @@ def env_params(name: str, max_actions: int, horizon: int, flat: dict):
         from elbow_jax.arm.env import ArmEnvParams as cls
     elif name == "patient":
         from elbow_jax.env.human_exo import HumanExoParams as cls
+    elif name == "muscle_pose":
+        from elbow_jax.env.muscle_pose import MusclePoseEnv, MusclePoseParams as cls
+
+        flat.setdefault("muscles", MusclePoseEnv().default_params.muscles)
     else:
         from elbow_jax.env import EnvParams as cls
         from elbow_jax.env.references import Constant
@@ -82,7 +91,7 @@ def env_params(name: str, max_actions: int, horizon: int, flat: dict):
     if name in ("elbow", "patient"):
         flat.setdefault("n_actions", max_actions)
         flat["max_actions"] = max_actions
-    else:
+    elif name == "arm":
         levels = arm_levels(max_actions)
         flat.setdefault("n_levels", (levels, levels))
         flat["levels_per_joint"] = levels
