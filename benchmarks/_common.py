@@ -191,3 +191,49 @@ def finish(orchestrate, render, args) -> int:
     write_atomic(args.out.with_suffix(".json"), json.dumps(res, indent=1) + "\n")
     log(f"wrote {args.out} and {args.out.with_suffix('.json')}")
     return 0
+
+
+# ----------------------------------------------------------------------------------------------- seeds to quality
+
+def family(learner, config) -> str:
+    """``"discrete"`` or ``"continuous"``: which yardstick a learner's greedy MSTE is measured against."""
+    disc = learner.is_discrete(config) if hasattr(learner, "is_discrete") else learner.DISCRETE
+    return "discrete" if disc else "continuous"
+
+
+def median(xs) -> float:
+    """The median of the non-None, non-NaN entries of ``xs`` (NaN if none); ``inf`` entries count."""
+    import math
+
+    xs = sorted(x for x in xs if x is not None and not math.isnan(x))
+    if not xs:
+        return float("nan")
+    n = len(xs)
+    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+
+
+def reach_and_keep(rows, mstes, target) -> int | None:
+    """Index into ``rows`` of the first evaluation from which every evaluation is <= ``target`` (None: never)."""
+    for j in range(len(mstes)):
+        if all(m <= target for m in mstes[j:]):
+            return j
+    return None
+
+
+def yardstick_mste(env_params, fam: str, quick: bool = False, gamma: float = 0.99) -> float:
+    """The greedy MSTE (rad², from the env's reset) of a learner family's yardstick on ``env_params``.
+
+    ``"discrete"``: value iteration on the env's torque levels (``Grid(101, 101)`` when ``quick``);
+    ``"continuous"``: trajectory optimisation with the comparison's tail (``n_iter`` 50 when ``quick``).
+    """
+    from elbow_jax import controllers as ctl
+    from elbow_jax.controllers import trajopt
+    from elbow_jax.env import evaluate
+    from elbow_jax.evaluation import compare
+
+    if fam == "discrete":
+        grid = ctl.Grid(101, 101) if quick else ctl.Grid()
+        pol = ctl.optimum_policy(ctl.value_iteration(env_params, grid, gamma))
+        return float(evaluate.evaluate(pol, env_params)[1]["mste"])
+    res = trajopt.optimize(env_params, gamma, tail_steps=compare.TRAJOPT_TAIL_STEPS, **({"n_iter": 50} if quick else {}))
+    return float(res.mste)

@@ -53,7 +53,9 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(ROOT))
 
-from _common import RESULTS_DIR, OneLineParser, emit_json, log, machine_info, package_versions  # noqa: E402
+from _common import (RESULTS_DIR, OneLineParser, emit_json, family, log, machine_info, package_versions,  # noqa: E402
+                     reach_and_keep, yardstick_mste)
+from _common import median as _median  # noqa: E402
 
 FIGURE = ROOT / "docs" / "time_to_quality.png"
 
@@ -78,11 +80,6 @@ def _configure():
     from elbow_jax.cli.cpu import configure_cpu
 
     configure_cpu(single_run=True)
-
-
-def family(learner, config) -> str:
-    disc = learner.is_discrete(config) if hasattr(learner, "is_discrete") else learner.DISCRETE
-    return "discrete" if disc else "continuous"
 
 
 def rows_env_steps(config) -> tuple[int, int]:
@@ -159,22 +156,16 @@ def ours_worker(label: str, seeds: int, quick: bool) -> dict:
 
 def yardstick_worker(quick: bool) -> dict:
     _configure()
-    from elbow_jax.evaluation import compare
-    from elbow_jax.env import evaluate
-    from elbow_jax.controllers import trajopt
-    from elbow_jax import controllers as ctl
     from elbow_jax.env import EnvParams
 
     out = {"vi": {}, "trajopt": None}
-    grid = ctl.Grid(101, 101) if quick else ctl.Grid()
     for alpha in (1.0, 10.0):
         for n in (11, 21):
             p = EnvParams(alpha=alpha, n_actions=n, max_actions=max(n, 11))
-            pol = ctl.optimum_policy(ctl.value_iteration(p, grid, 0.99))
-            out["vi"][f"{alpha:g},{n}"] = float(evaluate.evaluate(pol, p)[1]["mste"])
+            out["vi"][f"{alpha:g},{n}"] = yardstick_mste(p, "discrete", quick)
             log(f"value iteration alpha={alpha:g} n_actions={n}: MSTE {out['vi'][f'{alpha:g},{n}']:.5f}")
-    res = trajopt.optimize(EnvParams(), 0.99, tail_steps=compare.TRAJOPT_TAIL_STEPS)
-    out["trajopt"] = float(res.mste)
+    # the full trajopt even when quick: its yardstick is the same one in every table
+    out["trajopt"] = yardstick_mste(EnvParams(), "continuous")
     log(f"trajopt: MSTE {out['trajopt']:.5f}")
     return out
 
@@ -286,22 +277,6 @@ def _worker(args_list: list[str]) -> dict:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-6:]
         raise RuntimeError(f"worker {' '.join(args_list)} failed (exit {proc.returncode}): " + " | ".join(tail))
     return json.loads(results[-1])
-
-
-def reach_and_keep(rows, mstes, target) -> int | None:
-    """Index into ``rows`` of the first evaluation from which every evaluation is <= ``target`` (None: never)."""
-    for j in range(len(mstes)):
-        if all(m <= target for m in mstes[j:]):
-            return j
-    return None
-
-
-def _median(xs):
-    xs = sorted(x for x in xs if x is not None and not math.isnan(x))
-    if not xs:
-        return float("nan")
-    n = len(xs)
-    return xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
 
 
 def _finite(x):
