@@ -151,9 +151,9 @@ def excitation(action):
     return jax.nn.sigmoid(5.0 * (a - 0.5))
 
 
-def _impedance(violation_m, params: MusclePoseParams):
+def _impedance(violation_rad, params: MusclePoseParams):
     """MuJoCo's constraint impedance d(r) (``solimp`` d0, dmax, width, midpoint 0.5, power 2) at depth r."""
-    x = jnp.clip(violation_m / params.limit_width_rad, 0.0, 1.0)
+    x = jnp.clip(violation_rad / params.limit_width_rad, 0.0, 1.0)
     y = jnp.where(x <= 0.5, 2.0 * x ** 2, 1.0 - 2.0 * (1.0 - x) ** 2)
     return params.limit_d0 + y * (params.limit_dmax - params.limit_d0)
 
