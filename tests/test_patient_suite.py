@@ -25,6 +25,20 @@ def test_episode_metrics_by_hand():
     np.testing.assert_allclose(m["device_work_j"], 2.0, rtol=1e-6)
     np.testing.assert_allclose(m["muscle_effort_s"], 4 * 6 * 0.25 * 0.5, rtol=1e-6)
     np.testing.assert_allclose(m["patient_share"], 2.0 / 4.0, rtol=1e-6)
+    np.testing.assert_allclose(m["max_error_rad"], 0.1, rtol=1e-6)
+    assert m["in_band"] == 0.0  # 0.1 rad > 0.05 rad
+
+
+def test_in_band_counts_an_episode_whose_worst_error_is_inside_the_band():
+    base = {"interaction_nm": jnp.zeros(3), "device_power_w": jnp.zeros(3), "muscle_power_w": jnp.zeros(3),
+            "activation": jnp.zeros((3, 6))}
+    inside = ps.episode_metrics({**base, "error": jnp.asarray([0.01, -0.05, 0.02])}, 0.01)
+    outside = ps.episode_metrics({**base, "error": jnp.asarray([0.01, -0.0501, 0.02])}, 0.01)
+    assert float(inside["in_band"]) == 1.0 and float(outside["in_band"]) == 0.0
+    assert float(ps.episode_metrics({**base, "error": jnp.asarray([0.08, 0.0, 0.0])}, 0.01, band_rad=0.1)["in_band"]) == 1.0
+    rows = [{"controller": "c", "mas": 0.0, "strength": 1.0, "intent": "passive",
+             **{k: float(v) for k, v in m.items()}} for m in (inside, outside, inside, inside)]
+    assert ps.summary(rows)[0]["in_band"] == 0.75  # the fraction of episodes in band
 
 
 def test_the_grid_covers_every_grade_strength_and_intent():

@@ -45,6 +45,24 @@ def number(kind, check=None, what=""):
     return parse
 
 
+def span(low: float, high: float, what: str):
+    """An argparse type: ``LOW[:HIGH]``, a number or a range of numbers within ``[low, high]`` (``what`` names
+    them in the error), parsed to ``(lo, hi)`` (one number: ``lo == hi``)."""
+    def parse(text):
+        parts = text.split(":")
+        try:
+            values = tuple(float(v) for v in parts)
+        except ValueError:
+            values = ()
+        if len(values) not in (1, 2) or not all(math.isfinite(v) and low <= v <= high for v in values) \
+                or values[0] > values[-1]:
+            raise argparse.ArgumentTypeError(f"expected {what} as LOW[:HIGH] within [{low:g}, {high:g}] with "
+                                             f"LOW <= HIGH, got {text!r}")
+        return (values[0], values[-1])
+
+    return parse
+
+
 def widths(text):
     """Comma-separated positive layer widths, such as ``64,64``."""
     try:

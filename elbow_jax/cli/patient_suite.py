@@ -96,6 +96,82 @@ def _learned(args, base, log):
     return {"apg": learner.policy(state, config)}
 
 
+def env_fields(resolved: dict) -> dict:
+    """``train --env patient``'s flags (``patient_mas``, ``patient_strength``, ``patient_intent``, ``reward``,
+    ``reward_band``) as :class:`~elbow_jax.env.human_exo.HumanExoParams` fields: the reward preset's weights
+    and the training population."""
+    from elbow_jax.env.human_exo import PatientDistribution, reward_weights
+    import elbow_jax.evaluation.patient_suite as ps
+
+    mas = resolved.get("patient_mas", (0.0, 3.0))
+    strength = resolved.get("patient_strength", (0.5, 1.0))
+    gain, offset = ps.INTENTS[resolved.get("patient_intent", "passive")]
+    population = PatientDistribution(mas_low=float(mas[0]), mas_high=float(mas[1]), strength_low=float(strength[0]),
+                                     strength_high=float(strength[1]), intent_low=gain, intent_high=gain,
+                                     intent_offset_low_rad=offset, intent_offset_high_rad=offset)
+    return {**reward_weights(resolved.get("reward", "tracking"), float(resolved.get("reward_band", 0.05))),
+            "population": population}
+
+
+TRAIN_EVAL_EPISODES = 32  # held-out episodes of the run's own distribution scored at the end of train --env patient
+
+
+def evaluate_run(policies: dict, env_params, seed: int = 0) -> dict:
+    """``{which: metrics}`` of each policy over :data:`TRAIN_EVAL_EPISODES` episodes of the training distribution
+    ``env_params`` (keys from the patient suite's seed + ``seed``, never training's): the means of
+    :func:`~elbow_jax.evaluation.patient_suite.episode_metrics`, and ``mste`` (mean e², rad²) and
+    ``episode_return``."""
+    import jax.numpy as jnp
+
+    from elbow_jax.controllers import assist
+    from elbow_jax.env.human_exo import HumanExoEnv
+    import elbow_jax.evaluation.patient_suite as ps
+
+    env = HumanExoEnv(continuous=True)
+    keys = jax.random.split(jax.random.PRNGKey(ps.PATIENT_SUITE_SEED + 7 + seed), TRAIN_EVAL_EPISODES)
+    n_steps = int(env_params.max_steps_in_episode)
+
+    def one(policy, key):
+        rewards, infos = assist.episode(env, policy, env_params, key, n_steps)
+        return {**ps.episode_metrics(infos, env_params.dt), "mste": jnp.mean(infos["error"] ** 2),
+                "episode_return": jnp.sum(rewards)}
+
+    out = {}
+    for which, policy in policies.items():
+        m = jax.jit(jax.vmap(lambda k, p=policy: one(p, k)))(keys)
+        out[which] = {k: float(jnp.mean(v)) for k, v in m.items()}
+    return out
+
+
+def run_summary(out, m: dict, learner: str) -> str:
+    """The lines ``train --env patient`` prints: where the run is, the best policy's metrics, the timings."""
+    return "\n".join([
+        f"run folder: {out}",
+        f"{learner} greedy policy on {TRAIN_EVAL_EPISODES} patients of the training distribution (best evaluated, "
+        f"episode {m.get('best_episode')}): tracking RMS {m['tracking_rms_rad']:.4f} rad, peak |τ_int| "
+        f"{m['peak_interaction_nm']:.3g} N·m, device work {m['device_work_j']:.3g} J, patient's share "
+        f"{m['patient_share']:.2f}, in band (<= 0.05 rad) {100 * m['in_band']:.0f} %",
+        f"time: compile {m['compile_time_s']:.1f} s, train {m['train_time_s']:.1f} s",
+    ])
+
+
+def print_suite(out, name: str, policy, env_params, n_per_cell: int = 2) -> None:
+    """The held-out patient suite (``n_per_cell`` episodes per cell) of the run's policy beside the baselines at
+    their default gains, into ``out/comparison.md``; tuned rows: ``elbow-jax compare --suite patient --run``."""
+    from elbow_jax.controllers import assist
+    import elbow_jax.evaluation.patient_suite as ps
+    import elbow_jax.io as io
+
+    t0 = time.perf_counter()
+    policies = {name: policy, **{law: assist.make(law) for law in assist.LAWS}}
+    rows, _ = ps.run(policies, env_params, n_per_cell)
+    table = ps.format_table(ps.summary(rows))
+    io.write_text_atomic(os.path.join(out, "comparison.md"), table + "\n")
+    print(f"\nheld-out patient suite, {n_per_cell} episodes per cell ({time.perf_counter() - t0:.1f} s; also in "
+          f"{os.path.join(out, 'comparison.md')}; tuned baselines: elbow-jax compare --suite patient --run {out}):")
+    print(table)
+
+
 def main(argv=None) -> int:
     log = lambda s: print(s, flush=True)  # noqa: E731
     try:
@@ -130,9 +206,11 @@ def main(argv=None) -> int:
     traces = ps.example({k: v for k, v in policies.items() if not k.endswith("_tuned")}, base)
     meta = (f"{n_per_cell} held-out episodes per cell x {len(ps.cells())} cells, {args.horizon} steps of "
             f"{float(base.dt) * 1e3:g} ms; seed {ps.PATIENT_SUITE_SEED}; suite wall {time.perf_counter() - t0:.0f} s "
-            f"(load average {os.getloadavg()[0]:.1f})")
+            f"(load average {os.getloadavg()[0]:.1f}); in_band: the fraction of episodes with max |θ − θ_d| <= "
+            f"{ps.IN_BAND_RAD:g} rad over the whole episode")
     paths = ps.write_outputs(args.out, rows, episodes, traces, float(base.dt), meta)
     log(ps.format_table(ps.summary(rows)))
+    log(f"in_band: the fraction of episodes with max |θ − θ_d| <= {ps.IN_BAND_RAD:g} rad over the whole episode")
     log("wrote " + ", ".join(paths.values()))
     return 0
 

@@ -45,6 +45,8 @@ TASK_FLAGS = ("task", "targets", "start", "recorded", "patients", "stiffness", "
               "residual_scale", "exo", "exo_spread")
 ARM_FLAGS = ("arm_task", "subjects", "arm_levels")
 ARM_TASKS = ("joint", "hand", "min_jerk", "mixed")
+PATIENT_FLAGS = ("patient_mas", "patient_strength", "patient_intent", "reward", "reward_band")
+NOT_PATIENT = ("theta_desired", "alpha_abs", "integrator")  # elbow fields HumanExoParams does not have
 
 _pos_float = F.number(float, lambda v: v > 0, "> 0")
 _nonneg_float = F.number(float, lambda v: v >= 0, ">= 0")
@@ -75,7 +77,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = F.Parser(prog=PROG, description="Train a torque controller for the 1-DOF elbow (paper defaults; "
                  "[brackets] give each default, per learner where they differ).", allow_abbrev=False)
     p.add_argument("--agent", choices=[lr.name for lr in learners], help="the learner [dqn]")
-    p.add_argument("--env", choices=("elbow", "arm"), help="the 1-DOF elbow or the two-joint shoulder-elbow arm [elbow]")
+    p.add_argument("--env", choices=("elbow", "arm", "patient"), help="the 1-DOF elbow, the two-joint "
+                   "shoulder-elbow arm, or the muscle-driven patient in an exoskeleton [elbow]")
     g = p.add_argument_group("MDP (env)")
     g.add_argument("--alpha", type=_nonneg_float, help="reward weight on e² (1/rad²) [1.0]")
     g.add_argument("--beta", type=_nonneg_float, help="reward weight on τ² (1/(N·m)²) [0.001]")
@@ -97,6 +100,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--subjects", action=argparse.BooleanOptionalAction,
                    help="a subject per episode from body mass 50-100 kg and height 1.5-1.95 m [off]")
     g.add_argument("--arm-levels", type=_n_actions, help="discrete levels per joint (product action set) [5]")
+    g = p.add_argument_group("muscle-driven patient (--env patient; elbow_jax.env.human_exo)")
+    g.add_argument("--patient-mas", type=F.span(0.0, 3.0, "Ashworth grades"), metavar="LOW[:HIGH]",
+                   help="Modified Ashworth grade of the patients, uniform per episode [0:3]")
+    g.add_argument("--patient-strength", type=F.span(0.0, 10.0, "strength factors"), metavar="LOW[:HIGH]",
+                   help="maximal-force factor of the patients, uniform per episode [0.5:1]")
+    g.add_argument("--patient-intent", choices=("passive", "cooperative", "conflicting"),
+                   help="the patient's own controller: none, following the target, or aiming 0.3 rad below [passive]")
+    g.add_argument("--reward", choices=("tracking", "interaction", "assist"),
+                   help="reward preset (elbow_jax.env.human_exo.reward_weights; --alpha/--beta override) [tracking]")
+    g.add_argument("--reward-band", type=_pos_float, help="the assist preset's error band (rad) [0.05]")
     p.add_argument("--seed", type=F.number(int, lambda v: v >= 0, "an integer >= 0"), help="PRNG seed [0]")
     p._owners = F.add_learner_groups(p, learners)
     g = p.add_argument_group("dqn extras")
@@ -123,7 +136,7 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def result_flags(parser: argparse.ArgumentParser) -> tuple[str, ...]:
     """Every flag that defines a run's result (stored under ``args`` and checked on ``--resume``)."""
-    return (*RUN_FLAGS, *ENV_FLAGS, *TASK_FLAGS, *ARM_FLAGS, *parser._owners)
+    return (*RUN_FLAGS, *ENV_FLAGS, *TASK_FLAGS, *ARM_FLAGS, *PATIENT_FLAGS, *parser._owners)
 
 
 # --------------------------------------------------------------------------- resolution
@@ -147,6 +160,14 @@ def library_defaults(agent: str = "dqn", env_name: str = "elbow") -> dict:
             out.pop(k)
         out.update(alpha=arm.alpha, beta=arm.beta, dt=arm.dt, arm_task="joint", subjects=False,
                    arm_levels=arm.levels_per_joint)
+    elif env_name == "patient":
+        from elbow_jax.env.human_exo import HumanExoParams
+
+        patient = HumanExoParams()
+        for k in (*NOT_PATIENT, "alpha", "beta"):  # α and β come from --reward unless given
+            out.pop(k)
+        out.update(dt=patient.dt, torque_max=patient.torque_max, patient_mas=[0.0, 3.0], patient_strength=[0.5, 1.0],
+                   patient_intent="passive", reward="tracking", reward_band=patient.band_rad)
     else:
         out.update(task="paper", patients="0", obs="paper", delay_steps=0, integral=0.0, residual="none",
                    residual_scale=1.0)
@@ -195,7 +216,11 @@ def build_objects(resolved: dict):
     env_kw = {k: resolved[k] for k in ENV_FLAGS if k in resolved}
     env_name = resolved.get("env", "elbow")
     cfg_kw["env"] = env_name
-    if env_name == "arm":
+    if env_name == "patient":
+        from elbow_jax.cli.patient_suite import env_fields
+
+        env_kw = {**env_fields(resolved), **env_kw}
+    elif env_name == "arm":
         env_kw.update(_arm_env_kwargs(resolved))
         if "arm_levels" in resolved:
             cfg_kw["max_actions"] = int(resolved["arm_levels"]) ** 2
@@ -263,7 +288,9 @@ def _check_applicable(agent: str, explicit: dict, owners: dict, learner) -> None
                 why = "an elbow flag"
             raise UsageError(f"{F.flag(k)} does not apply to --agent {agent} ({why})")
     wrong = [k for k in explicit if (env_name == "arm" and (k in ELBOW_ONLY or k in TASK_FLAGS))
-             or (env_name == "elbow" and k in ARM_FLAGS)]
+             or (env_name == "elbow" and k in ARM_FLAGS)
+             or (env_name == "patient" and k in (*NOT_PATIENT, *TASK_FLAGS, *ARM_FLAGS))
+             or (env_name != "patient" and k in PATIENT_FLAGS)]
     if wrong:
         raise UsageError(f"{F.flag(wrong[0])} does not apply to --env {env_name}")
 

@@ -207,8 +207,11 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
                   timings={"compile_s": compile_s, "train_s": train_s, "eval_s": eval_s},
                   finished=datetime.datetime.now().isoformat(timespec="seconds"))
     io.write_json_atomic(out / io.CONFIG_FILE, record)
-    print(summary(out, metrics, learner.name) if config.env == "elbow" else _arm_summary(out, metrics, learner.name))
-    if spec["compare"] and config.env == "arm":
+    print(summary(out, metrics, learner.name) if config.env == "elbow" else _arm_summary(out, metrics, learner.name)
+          if config.env == "arm" else _patient_cli().run_summary(out, metrics, learner.name))
+    if spec["compare"] and config.env == "patient":
+        _patient_cli().print_suite(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env)
+    elif spec["compare"] and config.env == "arm":
         _print_arm_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp, seed)
     elif spec["compare"] and (hp.env.task is not None or hp.env.population is not None):
         _print_rehab_suite(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
@@ -226,6 +229,10 @@ def _evaluate(learner, config, hp, trees: dict, seed: int) -> dict:
     import elbow_jax.env.evaluate as evaluate
 
     key = jax.random.PRNGKey(seed)
+    if config.env == "patient":  # no single trajectory: the means over patients of the training distribution
+        scores = _patient_cli().evaluate_run({w: learner.policy_from_saved(t, config) for w, t in trees.items()},
+                                             hp.env, seed)
+        return {w: (None, m) for w, m in scores.items()}
     if config.env == "arm":
         import elbow_jax.arm.baselines as arm_ctl
 
@@ -240,6 +247,12 @@ def _evaluate(learner, config, hp, trees: dict, seed: int) -> dict:
     return {w: jax.device_get(fn(t)) for w, t in trees.items()}
 
 
+def _patient_cli():
+    import elbow_jax.cli.patient_suite as patient_suite
+
+    return patient_suite
+
+
 def _with_metrics(traj, metrics_fn, gamma):
     return traj, metrics_fn(traj, gamma)
 
@@ -247,6 +260,11 @@ def _with_metrics(traj, metrics_fn, gamma):
 def _figures(spec, learner, config, hp, history, traj, out) -> dict:
     import elbow_jax.evaluation.plots.training as training_plots
 
+    if config.env == "patient":
+        paths = {k: fn(history, out / training_plots.FIGURES[k], **kw) for k, fn, kw in (
+            ("learning_curve", training_plots.learning_curve, {"learner": learner.name}),
+            ("training_loss", training_plots.training_loss, {}))}
+        return {k: p.name for k, p in paths.items()}
     if config.env == "arm":
         import elbow_jax.evaluation.plots.arm as arm_plots
 

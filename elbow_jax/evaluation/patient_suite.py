@@ -11,7 +11,11 @@ Per episode (T steps of dt; P_dev = τ φ̇ the device's power, P_mus = Σ r F �
 - ``peak_interaction_nm``, ``rms_interaction_nm``: max |τ_int| and √mean τ_int² of the cuff;
 - ``device_work_j``: Σ max(0, P_dev) dt, the device's positive work;
 - ``muscle_effort_s``: Σ_t Σ_i a_i² dt, the patient's muscle effort;
-- ``patient_share``: W_mus / (W_mus + W_dev) of the positive works (0: the device did all of it).
+- ``patient_share``: W_mus / (W_mus + W_dev) of the positive works (0: the device did all of it);
+- ``max_error_rad``: max |θ − θ_d| over the scored window;
+- ``in_band``: 1 when ``max_error_rad`` <= :data:`IN_BAND_RAD` (0.05 rad), else 0; its mean over episodes is the
+  **in-band fraction** of the assist-as-needed target. The scored window is the whole episode, every control
+  step's new state from the first (each episode starts at rest on the reference, so no transient is excused).
 
 Library::
 
@@ -41,8 +45,9 @@ MAS_LEVELS = (0.0, 1.0, 2.0, 3.0)
 STRENGTHS = (1.0, 0.5)
 CONFLICT_OFFSET_RAD = -0.3
 INTENTS = {"passive": (0.0, 0.0), "cooperative": (1.0, 0.0), "conflicting": (1.0, CONFLICT_OFFSET_RAD)}
+IN_BAND_RAD = 0.05
 METRICS = ("tracking_rms_rad", "peak_interaction_nm", "rms_interaction_nm", "device_work_j", "muscle_effort_s",
-           "patient_share")
+           "patient_share", "max_error_rad", "in_band")
 
 
 def cells():
@@ -59,8 +64,10 @@ def cell_params(base: HumanExoParams, mas: float, strength: float, intent: str) 
     return base.replace(population=pop)
 
 
-def episode_metrics(infos: dict, dt) -> dict:
-    """The metrics (module docstring) of one episode's step infos (each (T, ...))."""
+def episode_metrics(infos: dict, dt, band_rad: float = IN_BAND_RAD) -> dict:
+    """The metrics (module docstring) of one episode's step infos (each (T, ...)); ``band_rad`` the in-band
+    tolerance (rad)."""
+    max_error_rad = jnp.max(jnp.abs(infos["error"]))
     device_j = jnp.sum(jax.nn.relu(infos["device_power_w"])) * dt
     muscle_j = jnp.sum(jax.nn.relu(infos["muscle_power_w"])) * dt
     return {"tracking_rms_rad": jnp.sqrt(jnp.mean(infos["error"] ** 2)),
@@ -68,7 +75,9 @@ def episode_metrics(infos: dict, dt) -> dict:
             "rms_interaction_nm": jnp.sqrt(jnp.mean(infos["interaction_nm"] ** 2)),
             "device_work_j": device_j,
             "muscle_effort_s": jnp.sum(infos["activation"] ** 2) * dt,
-            "patient_share": muscle_j / jnp.maximum(muscle_j + device_j, 1e-9)}
+            "patient_share": muscle_j / jnp.maximum(muscle_j + device_j, 1e-9),
+            "max_error_rad": max_error_rad,
+            "in_band": (max_error_rad <= band_rad).astype(max_error_rad.dtype)}
 
 
 def _cell_runner(env: HumanExoEnv, policy: Policy, n_steps: int):
@@ -215,6 +224,6 @@ def write_outputs(out, rows: list[dict], episodes: dict, traces: dict, dt: float
     return paths
 
 
-__all__ = ["PATIENT_SUITE_SEED", "MAS_LEVELS", "STRENGTHS", "INTENTS", "CONFLICT_OFFSET_RAD", "METRICS", "cells",
+__all__ = ["PATIENT_SUITE_SEED", "IN_BAND_RAD", "MAS_LEVELS", "STRENGTHS", "INTENTS", "CONFLICT_OFFSET_RAD", "METRICS", "cells",
            "cell_params", "episode_metrics", "run", "summary", "format_table", "example", "plot_box", "plot_example",
            "write_outputs"]

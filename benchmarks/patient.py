@@ -1,0 +1,313 @@
+"""Issue 21's learned-control targets: a learned exoskeleton controller against the tuned baselines on muscle patients.
+
+Two target cells of :class:`~elbow_jax.env.human_exo.HumanExoEnv` (:data:`CELLS`), each with its own training
+distribution and reward, and its held-out patients from the patient suite's grid and seed
+(:data:`~elbow_jax.evaluation.patient_suite.PATIENT_SUITE_SEED`, never a training seed):
+
+- ``spasticity``: passive patients of Ashworth grade 2-3, strength 0.5-1; reward tracking plus the cuff's
+  interaction torque (α e² + β τ² + γ τ_int², γ = ``--gamma-int``); held out: MAS 2 and 3 × strength 1 and 0.5.
+  Target: the learned controller's mean peak |τ_int| at least 10.6 % below the tuned impedance's, at no worse
+  tracking RMS (the RMS change is reported).
+- ``assist``: cooperative (volitional) patients at half strength, MAS 0-3; the ``assist`` reward preset
+  (α_band on the error outside ``--band`` rad, β_power on the device's positive power, α = ``--alpha-assist``
+  on e²); held out: MAS 0, 1, 2, 3 × strength 0.5 × cooperative. Target: in-band fraction (max |e| over the whole
+  episode <= 0.05 rad, :data:`~elbow_jax.evaluation.patient_suite.IN_BAND_RAD`) >= 99 % with less positive
+  device work than the tuned impedance; the patient's share of the work is reported.
+
+The learned controller (:func:`hybrid_family`): impedance plus feed-forward plus an MLP residual,
+``τ = clip(−K e − B ė + c_a θ̈_d + c_i τ_int + net(obs), ±τ_max)``, the log-gains starting at the same seed's tuned
+impedance, the feed-forward at 0 and the net's head near 0, all trained jointly by APG's loop
+(:func:`elbow_jax.agents.apg.make_loop`: gradients through the muscles, truncated windows, the best greedy batch
+kept). The baselines (:mod:`elbow_jax.controllers.assist`: impedance, PID, Emken AAN) are tuned per seed on the
+cell's distribution and reward by :func:`~elbow_jax.controllers.assist.tune` with about the learner's env-step
+budget (iterations × episodes × horizon ≈ learner iterations × envs × window); ``impedance_tracking`` (tuned on
+the tracking preset) is shown beside them. Every seed is vmapped: one compile per controller and cell.
+
+    python benchmarks/patient.py            # the full benchmark: 5 seeds, 200 held-out episodes per cell
+    python benchmarks/patient.py --quick    # a smoke run (tiny sizes)
+
+Prints one table per cell (median [min-max] over seeds) and each target as met / not met with its margin; writes
+``benchmarks/results/patient.json`` atomically. Bad flags: one line, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from _common import RESULTS_DIR, machine_info, write_atomic  # noqa: E402
+
+PEAK_DROP_TARGET = 0.106
+IN_BAND_TARGET = 0.99
+OBS_SCALE = (1.0, 0.3, 10.0, 2.0, 0.25, 0.2)  # [φ, φ̇, e, ė, θ̈_d, τ_int] to order one for the residual net
+CELLS = {
+    "spasticity": {"train": dict(mas_low=2.0, mas_high=3.0, strength_low=0.5, strength_high=1.0),
+                   "held_out": [(2.0, 1.0, "passive"), (2.0, 0.5, "passive"), (3.0, 1.0, "passive"),
+                                (3.0, 0.5, "passive")]},
+    "assist": {"train": dict(mas_low=0.0, mas_high=3.0, strength_low=0.5, strength_high=0.5, intent_low=1.0,
+                             intent_high=1.0),
+               "held_out": [(m, 0.5, "cooperative") for m in (0.0, 1.0, 2.0, 3.0)]},
+}
+METRICS = ("tracking_rms_rad", "peak_interaction_nm", "rms_interaction_nm", "device_work_j", "patient_share",
+           "max_error_rad", "in_band")
+
+
+def _usage(message: str):
+    print(f"patient.py: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line and status 2, not usage + message
+        _usage(message)
+
+
+def parse_args(argv):
+    p = _Parser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=5, help="training seeds (every controller) [5]")
+    p.add_argument("--iterations", type=int, default=300, help="learner iterations [300]")
+    p.add_argument("--n-envs", type=int, default=32, help="learner envs per iteration [32]")
+    p.add_argument("--window", type=int, default=20, help="learner backpropagation window (steps) [20]")
+    p.add_argument("--horizon", type=int, default=200, help="steps per episode (10 ms each) [200]")
+    p.add_argument("--episodes", type=int, default=200, help="held-out episodes per target cell [200]")
+    p.add_argument("--lr", type=float, default=1e-3, help="learner Adam rate [1e-3]")
+    p.add_argument("--gamma-int", type=float, default=2e-3, help="spasticity reward weight on τ_int² [2e-3]")
+    p.add_argument("--band", type=float, default=0.04, help="assist reward band (rad) [0.04]")
+    p.add_argument("--alpha-assist", type=float, default=1.0, help="assist reward weight on e² [1]")
+    p.add_argument("--cells", default="spasticity,assist", help="comma-separated cells [spasticity,assist]")
+    p.add_argument("--quick", action="store_true", help="tiny sizes for a smoke run")
+    p.add_argument("--out", default=str(RESULTS_DIR / "patient.json"))
+    a = p.parse_args(argv)
+    if min(a.seeds, a.iterations, a.n_envs, a.window, a.horizon, a.episodes) < 1:
+        _usage("--seeds, --iterations, --n-envs, --window, --horizon and --episodes must be >= 1")
+    if not (a.lr > 0 and a.gamma_int >= 0 and a.band > 0 and a.alpha_assist >= 0):
+        _usage("--lr and --band must be > 0, --gamma-int and --alpha-assist >= 0")
+    a.cells = tuple(c for c in a.cells.split(",") if c)
+    if not a.cells or any(c not in CELLS for c in a.cells):
+        _usage(f"--cells takes some of {','.join(CELLS)}, got {','.join(a.cells) or 'none'}")
+    if os.path.isdir(a.out):
+        _usage(f"--out {a.out!r} is a directory (a file path is expected)")
+    if a.quick:
+        a.seeds, a.iterations, a.n_envs, a.horizon, a.episodes = min(a.seeds, 2), min(a.iterations, 4), \
+            min(a.n_envs, 4), min(a.horizon, 40), min(a.episodes, 8)
+    return a
+
+
+def cell_reward(cell: str, args) -> dict:
+    """The reward of ``cell`` as :class:`~elbow_jax.env.human_exo.HumanExoParams` fields."""
+    from elbow_jax.env.human_exo import reward_weights
+
+    if cell == "spasticity":
+        return {**reward_weights("tracking"), "gamma_interaction": args.gamma_int}
+    return {**reward_weights("assist", band_rad=args.band), "alpha": args.alpha_assist}
+
+
+def hybrid_family(config, env):
+    """The learned controller's :class:`~elbow_jax.agents.apg.Family` (module docstring) on a flat vector
+    ``[log K, log B, c_a, c_i, net...]``."""
+    import jax.numpy as jnp
+
+    import elbow_jax.agents.apg as apg
+    import elbow_jax.agents.networks as networks
+
+    net = networks.MLP(tuple(config.hidden), 1, config.activation, head_scale=0.01)
+    apply = networks.flat_apply(net, env.obs_shape[0])
+    scale = jnp.asarray(OBS_SCALE)
+
+    def act(flat, obs, hp):
+        e, e_dot, acc, tau_int = obs[..., 2], obs[..., 3], obs[..., 4], obs[..., 5]
+        law = -jnp.exp(flat[0]) * e - jnp.exp(flat[1]) * e_dot + flat[2] * acc + flat[3] * tau_int
+        tau = law + apply(flat[4:], obs * scale)[..., 0]
+        return jnp.clip(tau, -hp.env.torque_max, hp.env.torque_max)[..., None]
+
+    def init(keys):
+        return jnp.concatenate([jnp.log(jnp.asarray([30.0, 2.0])), jnp.zeros(2),
+                                networks.init_flat(net, keys[0], env.obs_shape[0])])
+
+    return apg.Family(init=init, act=act, n_init_keys=1), act
+
+
+def train_hybrid(args, params, log_gains):
+    """``(flat params (S, P), act, train_s, compile_s)``: the learner on every seed, from each seed's tuned
+    impedance log-gains ``log_gains`` (S, 2)."""
+    import jax
+    import jax.numpy as jnp
+
+    import elbow_jax.agents.apg as apg
+
+    config = apg.APGConfig(hidden=(32, 32), n_envs=args.n_envs, unroll_steps=args.window,
+                           n_episodes=args.iterations, steps_per_episode=args.horizon,
+                           eval_every=max(1, args.iterations // 10), eval_episodes=16, env="patient").validate()
+    env = apg.make_env(config)
+    family, act = hybrid_family(config, env)
+    _, init, run = apg.make_loop(config, env, family)
+    hp = apg.HParams(env=params, lr=args.lr)
+
+    def train(key, g):
+        ts = init(key, hp)
+        flat = ts.params.at[:2].set(g)
+        ts = ts.replace(params=flat, best=ts.best.replace(params=flat))
+        ts, _ = run(ts, hp, 0, config.n_episodes)
+        return apg.select_params(ts, "best")
+
+    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seeds))
+    t0 = time.perf_counter()
+    compiled = jax.jit(jax.vmap(train)).lower(keys, log_gains).compile()
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    flat = jax.block_until_ready(compiled(keys, log_gains))
+    return flat, act, time.perf_counter() - t0, compile_s
+
+
+def tune_law(args, law: str, objective):
+    """``(gains batched over seeds, tune_s)``: :func:`~elbow_jax.controllers.assist.tune` per seed, with about
+    the learner's env-step budget."""
+    import jax
+    import jax.numpy as jnp
+
+    from elbow_jax.controllers import assist
+
+    n_episodes = 16
+    iters = max(1, round(args.iterations * args.n_envs * args.window / (n_episodes * args.horizon)))
+    keys = jax.vmap(jax.random.PRNGKey)(1000 + jnp.arange(args.seeds))
+    t0 = time.perf_counter()
+    gains, _ = jax.block_until_ready(jax.jit(jax.vmap(
+        lambda k: assist.tune(law, objective, k, iters, n_episodes=n_episodes)))(keys))
+    return gains, time.perf_counter() - t0
+
+
+def evaluate_cell(args, cell: str, base, make_policy, batched):
+    """``{metric: (S,)}``: the means over the cell's held-out episodes of ``make_policy(one seed's leaf)``,
+    for every seed of ``batched`` (a pytree with a leading seed axis)."""
+    import jax
+    import numpy as np
+
+    from elbow_jax.controllers import assist
+    from elbow_jax.env.human_exo import HumanExoEnv
+    import elbow_jax.evaluation.patient_suite as ps
+
+    env = HumanExoEnv(continuous=True)
+    held = CELLS[cell]["held_out"]
+    n = max(1, -(-args.episodes // len(held)))
+    keys = jax.random.split(jax.random.PRNGKey(ps.PATIENT_SUITE_SEED), (len(held), n))
+
+    def one(leaf, p, k):
+        _, infos = assist.episode(env, make_policy(leaf), p, k, args.horizon)
+        return ps.episode_metrics(infos, p.dt)
+
+    fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, None, None)))
+    per = [fn(batched, ps.cell_params(base, *c), keys[i]) for i, c in enumerate(held)]
+    return {m: np.mean(np.concatenate([np.asarray(x[m]) for x in per], axis=1), axis=1) for m in METRICS}
+
+
+def run_cell(args, cell: str, log):
+    """``(rows {controller: {metric: per-seed list}}, timings)`` of one target cell."""
+    import jax
+    import jax.numpy as jnp
+
+    from elbow_jax.controllers import assist
+    from elbow_jax.env.human_exo import HumanExoParams, reward_weights
+    import elbow_jax.env.evaluate as evaluate
+
+    base = HumanExoParams(max_steps_in_episode=args.horizon).validate()
+    train = base.replace(population=base.population.replace(**CELLS[cell]["train"]), **cell_reward(cell, args))
+    rows, timings = {}, {}
+    laws = [(law, law, train) for law in assist.LAWS] + [("impedance_tracking", "impedance",
+                                                          train.replace(**reward_weights("tracking")))]
+    gains = {}
+    for name, law, objective in laws:
+        gains[name], timings[f"tune {name} s"] = tune_law(args, law, objective)
+        rows[name] = evaluate_cell(args, cell, base, lambda g, law=law: assist.make(law, g), gains[name])
+        log(f"{cell}: {name} tuned in {timings[f'tune {name} s']:.1f} s (compile included): " + ", ".join(
+            f"{k} {float(jnp.median(v)):.3g}" for k, v in vars(gains[name]).items()))
+    log_gains = jnp.log(jnp.stack([gains["impedance"].stiffness_nm_rad, gains["impedance"].damping_nms_rad], -1))
+    flat, act, train_s, compile_s = train_hybrid(args, train, log_gains)
+    timings.update({"learner train s": train_s, "learner compile s": compile_s})
+    log(f"{cell}: learner ({args.seeds} seeds vmapped) trained in {train_s:.1f} s after a {compile_s:.1f} s compile")
+    hp_like = type("HP", (), {"env": base})
+
+    def learned(leaf):
+        return evaluate.stateless(lambda obs, state, p: act(leaf, obs, hp_like)[..., 0])
+
+    rows["learned"] = evaluate_cell(args, cell, base, learned, flat)
+    return {k: {m: [float(x) for x in v] for m, v in r.items()} for k, r in rows.items()}, timings, \
+        {"learned_gains": jax.device_get(flat[:, :4]).tolist()}
+
+
+def _stat(values) -> str:
+    import numpy as np
+
+    v = np.asarray(values)
+    return f"{np.median(v):.4g} [{v.min():.4g}-{v.max():.4g}]"
+
+
+def format_table(cell: str, rows: dict) -> str:
+    cols = ("controller",) + METRICS
+    lines = [f"### {cell}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    for name, r in rows.items():
+        lines.append("| " + " | ".join([name] + [_stat(r[m]) for m in METRICS]) + " |")
+    return "\n".join(lines)
+
+
+def targets(results: dict) -> dict:
+    """Each target as ``"met ..."`` / ``"not met ..."`` on the seeds' medians, with its margin and the seeds that
+    meet it alone."""
+    import numpy as np
+
+    out, med = {}, lambda r, m: float(np.median(r[m]))
+    if "spasticity" in results:
+        r = results["spasticity"]["rows"]
+        me, imp = r["learned"], r["impedance"]
+        drop = 1 - np.asarray(me["peak_interaction_nm"]) / np.asarray(imp["peak_interaction_nm"])
+        rms = np.asarray(me["tracking_rms_rad"]) / np.asarray(imp["tracking_rms_rad"]) - 1
+        ok = (drop >= PEAK_DROP_TARGET) & (rms <= 0)
+        d, c = float(np.median(drop)), float(np.median(rms))
+        out["spasticity: peak τ_int -10.6 % vs tuned impedance at no worse RMS"] = (
+            f"{'met' if d >= PEAK_DROP_TARGET and c <= 0 else 'not met'} (peak {-100 * d:+.1f} %, margin "
+            f"{100 * (d - PEAK_DROP_TARGET):+.1f} points; RMS {100 * c:+.1f} %; {int(ok.sum())}/{ok.size} seeds)")
+    if "assist" in results:
+        r = results["assist"]["rows"]
+        me, imp = r["learned"], r["impedance"]
+        band, work, work_imp = med(me, "in_band"), med(me, "device_work_j"), med(imp, "device_work_j")
+        ok = (np.asarray(me["in_band"]) >= IN_BAND_TARGET) & (np.asarray(me["device_work_j"])
+                                                              < np.asarray(imp["device_work_j"]))
+        out["assist: in band on >= 99 % with less work than tuned impedance"] = (
+            f"{'met' if band >= IN_BAND_TARGET and work < work_imp else 'not met'} (in band {100 * band:.1f} %, "
+            f"margin {100 * (band - IN_BAND_TARGET):+.1f} points; device work {work:.3g} J vs {work_imp:.3g} J "
+            f"({100 * (work / work_imp - 1):+.1f} %); patient's share {med(me, 'patient_share'):.2f} vs "
+            f"{med(imp, 'patient_share'):.2f}; {int(ok.sum())}/{ok.size} seeds)")
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    log = lambda s: print(s, flush=True)  # noqa: E731
+    t_start = time.perf_counter()
+    results = {}
+    for cell in args.cells:
+        t0 = time.perf_counter()
+        rows, timings, extra = run_cell(args, cell, log)
+        timings["cell wall s"] = time.perf_counter() - t0
+        results[cell] = {"rows": rows, "timings": timings, **extra}
+        log(format_table(cell, rows))
+    verdicts = targets(results)
+    wall_s = time.perf_counter() - t_start
+    for k, v in verdicts.items():
+        log(f"{k}: {v}")
+    log(f"wall {wall_s:.0f} s (load average {os.getloadavg()[0]:.1f})")
+    record = {"args": {k: v for k, v in vars(args).items()}, "results": results, "targets": verdicts,
+              "wall_s": wall_s, "load_average": os.getloadavg()[0], "machine": machine_info()}
+    write_atomic(Path(args.out), json.dumps(record, indent=2) + "\n")
+    log(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
