@@ -6,8 +6,10 @@ difference as % of its peak, JAX (float64 RK4) against OpenSim (DeGrooteFregly20
 rigid tendon, Runge-Kutta-Merson at accuracy 1e-9) and against MuJoCo on MyoSuite's
 ``myoelbow_1dof6muscles.xml`` (RK4, the JAX model with MuJoCo's curves and paths).
 Speed: N patients (strength 0.5-1.5, forearm mass and COM ±20 %) for T s in JAX (float32,
-RK4, ``rollout_patients`` on hinge paths at ``--dt`` and at 2 ms, and the first formulation, a
-vmap of a scan over via-point paths, at 2 ms) against one OpenSim patient simulated serially
+RK4, ``rollout_patients`` on hinge paths on one device and ``rollout_patients_sharded`` over two
+host devices, one per core, at ``--dt`` and at ``--coarse-dt``, each dt's agreement with OpenSim
+printed beside it, and the first formulation, a vmap of a scan over via-point paths, at ``--dt``)
+against one OpenSim patient simulated serially
 and against MuJoCo's own elbow (as shipped: its integrator and time step) for N patients with
 ``mujoco.rollout`` (1 and 2 threads) and a Python loop of ``mj_step`` (a few patients,
 scaled), in patient-seconds simulated per wall-second; medians of ``--repeats``, compile time
@@ -52,6 +54,8 @@ def parse_args(argv=None):
     p.add_argument("--seconds", type=_positive(float), default=6.0, help="simulated time per patient, s (6)")
     p.add_argument("--dt", type=_positive(float), default=0.005,
                    help="JAX RK4 step of the headline speed row, s (0.005: 3e-6 rad RMS against OpenSim)")
+    p.add_argument("--coarse-dt", type=_positive(float), default=0.01,
+                   help="JAX RK4 step of the second pair of speed rows, s (0.01: 6e-5 rad RMS against OpenSim)")
     p.add_argument("--repeats", type=_positive(int), default=5, help="timed repeats per row, median (5)")
     p.add_argument("--skip-baseline", action="store_true", help="leave out the first (slow) JAX formulation")
     p.add_argument("--validate-seconds", type=_positive(float), default=1.0, help="agreement runs, s (1)")
@@ -151,6 +155,23 @@ def _median_time(fn, repeats):
     return statistics.median(times)
 
 
+def _dt_agreement(dts, seconds, names):
+    """{dt: (RMS Δθ (rad), max ΔF (% of peak))} of the float64 JAX model against OpenSim (accuracy 1e-9),
+    pattern ``steps``, sampled every 1 ms: the agreement of each speed row's step."""
+    from elbow_jax.muscles import elbow as me
+    from elbow_jax.muscles import opensim_model as om
+
+    x0 = [1.0, 0.0] + [0.05] * len(names)
+    ref = om.simulate(me.arm26(), om.PATTERNS["steps"], x0, seconds, 1e-3, 1e-9)
+    out = {}
+    for dt in dts:
+        stride = int(round(dt / 1e-3))
+        a = om.agreement({k: v[::stride] for k, v in ref.items() if k != "wall_s"},
+                         om.jax_simulate(me.arm26(), om.PATTERNS["steps"], x0, seconds, dt))
+        out[dt] = (a["rms_theta_rad"], max(a["force_err_pct"]))
+    return out
+
+
 def speed(args, lines, names):
     import jax
     import jax.numpy as jnp
@@ -167,6 +188,7 @@ def speed(args, lines, names):
     x0 = me.initial_state(1.0, 0.0, 0.05, dtype=jnp.float32)
     sim = args.patients * args.seconds
     rows, compile_s, finals = [], {}, {}
+    n_dev = len(jax.devices())
 
     def inputs(dt):
         n_steps = int(round(args.seconds / dt))
@@ -182,26 +204,33 @@ def speed(args, lines, names):
         rows.append((label, args.patients, f"RK4, dt {dt:g} s{note}", wall, sim / wall))
         print(f"{label}: compile {compile_s[label]:.1f} s, run {wall:.3f} s (median of {args.repeats})", flush=True)
 
-    for dt in sorted({args.dt, 0.002}, reverse=True):
+    for dt in (args.dt, args.coarse_dt):
         n_steps, u = inputs(dt)
-        time_jax(f"JAX rollout_patients, float32 (dt {dt:g})",
-                 lambda p, u=u, dt=dt, n=n_steps: muscles_batch.rollout_patients(x0, jnp.zeros(n), u, p, dt, final_only=True),
-                 fast_params, dt, ", hinge paths, patients innermost")
+        one = lambda p, u=u, dt=dt, n=n_steps: muscles_batch.rollout_patients(x0, jnp.zeros(n), u, p, dt, final_only=True)  # noqa: E731
+        split = lambda p, u=u, dt=dt, n=n_steps: muscles_batch.rollout_patients_sharded(  # noqa: E731
+            x0, jnp.zeros(n), u, p, dt, final_only=True)
+        time_jax(f"JAX rollout_patients, float32, 1 device (dt {dt:g})", one, fast_params, dt,
+                 ", hinge paths, patients innermost")
+        time_jax(f"JAX rollout_patients_sharded, float32, {n_dev} devices (dt {dt:g})", split, fast_params, dt,
+                 f", {args.patients // n_dev} patients per device")
+        same = np.abs(finals[rows[-1][0]] - finals[rows[-2][0]]).max()
+        print(f"dt {dt:g}: {n_dev} devices vs 1, final state max |Δ| {same:.1e}", flush=True)
     if not args.skip_baseline:  # the first formulation: vmap over patients of a scan, via-point paths
-        n_steps, u = inputs(0.002)
+        n_steps, u = inputs(args.dt)
 
         def old(p, u=u):
             def run(q):
-                return jax.lax.scan(lambda x, ut: (me.step(x, 0.0, ut, q, 0.002), None), x0, u)[0]
+                return jax.lax.scan(lambda x, ut: (me.step(x, 0.0, ut, q, args.dt), None), x0, u)[0]
             return jax.vmap(run)(p)
 
-        time_jax("JAX before (vmap of scan, via-point paths, dt 0.002)", old, params, 0.002, "")
-        new = finals["JAX rollout_patients, float32 (dt 0.002)"]
-        print(f"before vs after at dt 0.002, final state: max |Δθ| {np.abs(new[:, 0] - finals[rows[-1][0]][:, 0]).max():.1e} rad",
-              flush=True)
-    jax_rate = rows[0][4]
+        time_jax(f"JAX before (vmap of scan, via-point paths, dt {args.dt:g})", old, params, args.dt, "")
+        new = finals[rows[0][0]]
+        print(f"before vs after at dt {args.dt:g}, final state: max |Δθ| "
+              f"{np.abs(new[:, 0] - finals[rows[-1][0]][:, 0]).max():.1e} rad", flush=True)
 
+    agree = {}
     if not args.skip_opensim:
+        agree = _dt_agreement((args.dt, args.coarse_dt), args.validate_seconds, names)
         x0n = [1.0, 0.0] + [0.05] * len(names)
         walls = [om.simulate(me.arm26(), om.PATTERNS["sine"], x0n, args.seconds, 0.01, accuracy=1e-5)["wall_s"]
                  for _ in range(args.repeats)]
@@ -209,60 +238,85 @@ def speed(args, lines, names):
         rows.append(("OpenSim 4.6, one patient, serial", 1, "RK-Merson, accuracy 1e-5", wall, args.seconds / wall))
         print(f"opensim: {wall:.2f} s", flush=True)
     if not args.skip_mujoco:
-        import mujoco
-        from mujoco import rollout
-
-        from elbow_jax.muscles import mujoco_model as mm
-
-        model = mm.load(integrator=None, contacts=True, limits=True)  # as MyoSuite ships it
-        data = mujoco.MjData(model)
-        steps = int(round(args.seconds / model.opt.timestep))
-        ids = np.array([model.actuator(n).id for n in names])
-        ctrl = np.zeros((1, steps, model.nu))
-        uu = np.asarray(jax.vmap(om.excitation_fn(om.PATTERNS["sine"]))(jnp.arange(steps) * model.opt.timestep))
-        ctrl[0][:, ids] = uu
-        data.qpos[0] = 1.0
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        state0 = np.zeros((1, mujoco.mj_stateSize(model, spec)))
-        mujoco.mj_getState(model, data, state0[0], spec)
-        states = np.repeat(state0, args.patients, axis=0)
-        out = np.zeros((args.patients, steps, state0.shape[1]))  # preallocated, as a fair caller would
-        integ = f"{mujoco.mjtIntegrator(model.opt.integrator).name[6:]}, dt {model.opt.timestep:g} s (its own)"
-        for threads in (1, 2):
-            datas = [mujoco.MjData(model) for _ in range(threads)]
-            rollout.rollout(model, datas, states, ctrl, state=out)  # warm-up (thread pool, pages)
-            wall = _median_time(lambda d=datas: rollout.rollout(model, d, states, ctrl, state=out), args.repeats)
-            rows.append((f"MuJoCo {mujoco.__version__} rollout, {threads} thread{'s' * (threads > 1)}", args.patients,
-                         integ, wall, sim / wall))
-            print(f"mujoco rollout {threads} thread(s): {wall:.2f} s", flush=True)
-        t0 = time.perf_counter()
-        for _ in range(args.loop_patients):
-            mujoco.mj_setState(model, data, state0[0], spec)
-            for k in range(steps):
-                data.ctrl[:] = ctrl[0, k]
-                mujoco.mj_step(model, data)
-        loop_s = (time.perf_counter() - t0) / args.loop_patients * args.patients
-        rows.append((f"MuJoCo Python loop of mj_step ({args.loop_patients} patients, scaled)", args.patients,
-                     integ, loop_s, sim / loop_s))
-        print(f"mujoco: loop {loop_s:.1f} s (scaled)", flush=True)
+        rows += _mujoco_rows(args, names, sim)
 
     load_after = os.getloadavg()
     fmt = lambda la: ", ".join(f"{v:.1f}" for v in la)  # noqa: E731
+    rate = {name: r for name, _, _, _, r in rows}
+    opensim = next((r for name, r in rate.items() if name.startswith("OpenSim")), None)
+    mujoco2 = next((r for name, r in rate.items() if name.startswith("MuJoCo") and "2 threads" in name), None)
+    ratio = lambda r, ref: f"{r / ref:.3g}" if ref else "-"  # noqa: E731
     lines += [f"## Speed: {args.patients} patients x {args.seconds:g} s", "",
               f"Patient-seconds simulated per wall-second, wall = median of {args.repeats} repeats, compile apart "
               f"({'; '.join(f'{k}: {v:.1f} s' for k, v in compile_s.items())}). JAX devices: "
-              f"{', '.join(str(d) for d in jax.devices())}; CPU cores: {os.cpu_count()}; load average (1, 5, 15 min) "
+              f"{', '.join(str(d) for d in jax.devices())}; CPU cores: {os.cpu_count()}; XLA_FLAGS "
+              f"`{os.environ.get('XLA_FLAGS', '')}`; load average (1, 5, 15 min) "
               f"{fmt(load_before)} before, {fmt(load_after)} after. JAX returns the final states, MuJoCo's rollout "
-              "writes every state. The first JAX row is the headline (its dt's agreement with OpenSim is in the "
-              "time-step table above). Preliminary: a shared machine; only ratios within one run count.", "",
-              "| simulator | patients | integrator | wall (s) | patient-s / s | first row / this |", "|---|---|---|---|---|---|"]
-    for name, n, integ, wall, rate in rows:
-        lines.append(f"| {name} | {n} | {integ} | {wall:.3g} | {rate:.3g} | {jax_rate / rate:.3g} |")
+              "writes every state. The first JAX row is the headline. Preliminary: a shared machine; only ratios "
+              "within one run count.", ""]
+    if agree:
+        lines += ["Agreement of each JAX row's step with OpenSim (float64 RK4 against RK-Merson at accuracy 1e-9, "
+                  f"pattern `steps`, {args.validate_seconds:g} s; targets 1e-3 rad RMS, 2 % of peak force): "
+                  + "; ".join(f"dt {dt:g} s: {rms:.1e} rad RMS, {force:.2g} % of peak force"
+                              for dt, (rms, force) in agree.items()) + ".", ""]
+    lines += ["| simulator | patients | integrator | wall (s) | patient-s / s | x OpenSim | x MuJoCo 2 threads |",
+              "|---|---|---|---|---|---|---|"]
+    for name, n, integ, wall, r in rows:
+        lines.append(f"| {name} | {n} | {integ} | {wall:.3g} | {r:.3g} | {ratio(r, opensim)} | {ratio(r, mujoco2)} |")
     lines.append("")
+
+
+def _mujoco_rows(args, names, sim):
+    """MuJoCo's own elbow (as MyoSuite ships it) for ``args.patients``: ``mujoco.rollout`` with 1 and 2 threads
+    and a Python loop of ``mj_step`` (``args.loop_patients``, scaled); rows as in :func:`speed`."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    import numpy as np
+    from mujoco import rollout
+
+    from elbow_jax.muscles import mujoco_model as mm
+    from elbow_jax.muscles import opensim_model as om
+
+    model = mm.load(integrator=None, contacts=True, limits=True)  # as MyoSuite ships it
+    data = mujoco.MjData(model)
+    steps = int(round(args.seconds / model.opt.timestep))
+    ids = np.array([model.actuator(n).id for n in names])
+    ctrl = np.zeros((1, steps, model.nu))
+    uu = np.asarray(jax.vmap(om.excitation_fn(om.PATTERNS["sine"]))(jnp.arange(steps) * model.opt.timestep))
+    ctrl[0][:, ids] = uu
+    data.qpos[0] = 1.0
+    spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+    state0 = np.zeros((1, mujoco.mj_stateSize(model, spec)))
+    mujoco.mj_getState(model, data, state0[0], spec)
+    states = np.repeat(state0, args.patients, axis=0)
+    out = np.zeros((args.patients, steps, state0.shape[1]))  # preallocated, as a fair caller would
+    integ = f"{mujoco.mjtIntegrator(model.opt.integrator).name[6:]}, dt {model.opt.timestep:g} s (its own)"
+    rows = []
+    for threads in (1, 2):
+        datas = [mujoco.MjData(model) for _ in range(threads)]
+        rollout.rollout(model, datas, states, ctrl, state=out)  # warm-up (thread pool, pages)
+        wall = _median_time(lambda d=datas: rollout.rollout(model, d, states, ctrl, state=out), args.repeats)
+        rows.append((f"MuJoCo {mujoco.__version__} rollout, {threads} thread{'s' * (threads > 1)}", args.patients,
+                     integ, wall, sim / wall))
+        print(f"mujoco rollout {threads} thread(s): {wall:.2f} s", flush=True)
+    t0 = time.perf_counter()
+    for _ in range(args.loop_patients):
+        mujoco.mj_setState(model, data, state0[0], spec)
+        for k in range(steps):
+            data.ctrl[:] = ctrl[0, k]
+            mujoco.mj_step(model, data)
+    loop_s = (time.perf_counter() - t0) / args.loop_patients * args.patients
+    rows.append((f"MuJoCo Python loop of mj_step ({args.loop_patients} patients, scaled)", args.patients,
+                 integ, loop_s, sim / loop_s))
+    print(f"mujoco: loop {loop_s:.1f} s (scaled)", flush=True)
+    return rows
 
 
 def main(argv=None):
     args = parse_args(argv)
+    if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):  # before JAX starts
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
     import jax
 
     from elbow_jax.muscles import elbow as me

@@ -10,7 +10,6 @@ import pytest
 
 from elbow_jax.dynamics import ElbowParams
 from elbow_jax.muscles import activation as act
-from elbow_jax.muscles import batch as mbatch
 from elbow_jax.muscles import curves
 from elbow_jax.muscles import elbow as me
 from elbow_jax.muscles import geometry as geo
@@ -176,20 +175,10 @@ def test_scaling_to_a_segment_follows_cross_section(x64):
                                1.1 * np.asarray(geo.moment_arm(jnp.asarray(1.0), base.geometry)), rtol=1e-12)
 
 
-@pytest.mark.slow
-def test_hinge_geometry_and_patient_major_rollout_equal_the_plain_ones(x64):
+def test_hinge_geometry_equals_the_via_point_paths(x64):
+    """(rollout_patients on it against the plain rollout: tests/test_muscles_batch.py)"""
     base = me.cast(me.arm26(), jnp.float64)
     theta = jnp.linspace(-0.3, 2.5, 29)
     hinge = geo.hinge_geometry(base.geometry)
     for a, b in zip(geo.length_and_moment_arm(theta, base.geometry), geo.length_and_moment_arm(theta, hinge)):
         np.testing.assert_allclose(np.asarray(b), np.asarray(a), atol=1e-14)
-    strengths = jnp.asarray([0.6, 1.0, 1.4])
-    batch = jax.vmap(lambda s: me.scale_to_segment(base, base.body, me.ARM26_FOREARM_MASS_KG, 0.17, strength=s))(strengths)
-    batch = me.prepare(batch)
-    n, dt = 12, 0.01
-    u = 0.1 + 0.05 * jnp.sin(jnp.arange(n)[:, None] * dt * 12.0 + jnp.arange(6.0))
-    x0 = me.initial_state(1.0, 0.0, 0.05)
-    ref = jax.jit(jax.vmap(lambda p: me.rollout(x0, jnp.zeros(n), u, p, dt), out_axes=1))(batch)
-    out = jax.jit(lambda p: mbatch.rollout_patients(x0, jnp.zeros(n), u, p, dt))(batch)
-    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-12)
-    assert float(jnp.ptp(ref[-1, :, 0])) > 1e-3  # the patients differ: the test can fail
