@@ -4,7 +4,9 @@ Agreement: for each excitation pattern (constant, steps, co-contraction, sine; 1
 θ0 = 1 rad) the RMS and max joint-angle difference (rad) and each muscle's max force
 difference as % of its peak, JAX (float64 RK4) against OpenSim (DeGrooteFregly2016Muscle,
 rigid tendon, Runge-Kutta-Merson at accuracy 1e-9) and against MuJoCo on MyoSuite's
-``myoelbow_1dof6muscles.xml`` (RK4, the JAX model with MuJoCo's curves and paths).
+``myoelbow_1dof6muscles.xml`` (RK4, the JAX model with MuJoCo's curves and paths); the same
+four patterns with compliant tendons (OpenSim's explicit ``normalized_tendon_force`` state, both
+sides from fiber-tendon equilibrium) and a table of the JAX step there.
 Speed: N patients (strength 0.5-1.5, forearm mass and COM ±20 %) for T s in JAX (float32,
 RK4, ``rollout_patients`` on hinge paths on one device and ``rollout_patients_sharded`` over two
 host devices, one per core, at ``--dt`` and at ``--coarse-dt``, each dt's agreement with OpenSim
@@ -16,6 +18,7 @@ scaled), in patient-seconds simulated per wall-second; medians of ``--repeats``,
 apart, the load average printed.
 
     python benchmarks/muscles_validation.py [--patients 1000] [--seconds 6] [--dt 0.005] [--repeats 5]
+        [--skip-compliant] [--only-validation]
 """
 
 from __future__ import annotations
@@ -62,6 +65,8 @@ def parse_args(argv=None):
     p.add_argument("--loop-patients", type=_positive(int), default=5, help="Python mj_step loop patients")
     p.add_argument("--skip-opensim", action="store_true")
     p.add_argument("--skip-mujoco", action="store_true")
+    p.add_argument("--skip-compliant", action="store_true", help="leave out the compliant-tendon agreement")
+    p.add_argument("--only-validation", action="store_true", help="agreement tables only, no speed rows")
     p.add_argument("--out", type=Path, default=OUT)
     return p.parse_args(argv)
 
@@ -96,6 +101,47 @@ def validate_opensim(args, lines, names):
         stride = int(round(dt / 1e-3))
         sub = {k: v[::stride] for k, v in ref.items() if k != "wall_s"}
         a = om.agreement(sub, ours)
+        lines.append(f"| {dt:g} | {a['rms_theta_rad']:.2e} | {max(a['force_err_pct']):.2g} |")
+        print(lines[-1], flush=True)
+    lines.append("")
+
+
+def _subsampled(ref, ours, dt, sample_dt=1e-3):
+    """``ref`` (every ``sample_dt``) and ``ours`` (every ``dt``) on their common sample times."""
+    if dt <= sample_dt:
+        stride = int(round(sample_dt / dt))
+        return ref, {k: v[::stride] for k, v in ours.items()}
+    stride = int(round(dt / sample_dt))
+    return {k: v[::stride] for k, v in ref.items() if k != "wall_s"}, ours
+
+
+def validate_compliant(args, lines, names):
+    import numpy as np
+
+    from elbow_jax.muscles import elbow as me
+    from elbow_jax.muscles import opensim_model as om
+
+    base = me.arm26()
+    params = base.replace(muscles=base.muscles.replace(compliant_tendon=True))
+    x0 = np.asarray([1.0, 0.0] + [0.05] * len(names))
+    lines += ["## JAX vs OpenSim 4.6 with compliant tendons (explicit tendon-force state)", "",
+              f"{args.validate_seconds:g} s from θ0 = 1 rad, activations 0.05, tendon forces in fiber-tendon "
+              "equilibrium on both sides (OpenSim `equilibrateMuscles`, JAX bisection); tendon strain 0.049 at one "
+              "norm force; OpenSim RK-Merson accuracy 1e-9, sampled every 1 ms; JAX float64 RK4 at dt = 0.5 ms. "
+              "Targets: 1e-3 rad RMS, 2 % of peak force.", "",
+              "| pattern | RMS Δθ (rad) | max Δθ (rad) | " + " | ".join(f"ΔF {n} (%)" for n in names) + " |",
+              "|---" * (3 + len(names)) + "|"]
+    refs = {}
+    for name in om.PATTERNS:
+        refs[name] = ref = om.simulate(params, om.PATTERNS[name], x0, args.validate_seconds, 1e-3, 1e-9)
+        ours = om.jax_simulate(params, om.PATTERNS[name], x0, args.validate_seconds, 5e-4)
+        lines.append(_row(name, om.agreement(*_subsampled(ref, ours, 5e-4)), names))
+        print(lines[-1], flush=True)
+    lines += ["", "JAX time step, compliant tendons, pattern `steps` (RK4 is unstable from dt = 2 ms: the brachialis' "
+              "short tendon at low activation):", "", "| dt (s) | RMS Δθ (rad) | max ΔF (% of peak) |", "|---|---|---|"]
+    for dt in (0.00025, 0.0005, 0.001, 0.002):
+        ours = om.jax_simulate(params, om.PATTERNS["steps"], x0, args.validate_seconds, dt)
+        a = om.agreement(*_subsampled(refs["steps"], ours, dt))
         lines.append(f"| {dt:g} | {a['rms_theta_rad']:.2e} | {max(a['force_err_pct']):.2g} |")
         print(lines[-1], flush=True)
     lines.append("")
@@ -326,9 +372,12 @@ def main(argv=None):
              f"`python benchmarks/muscles_validation.py` (jax {jax.__version__}).", ""]
     if not args.skip_opensim:
         validate_opensim(args, lines, names)
+        if not args.skip_compliant:
+            validate_compliant(args, lines, names)
     if not args.skip_mujoco:
         validate_mujoco(args, lines, names)
-    speed(args, lines, names)
+    if not args.only_validation:
+        speed(args, lines, names)
     text = "\n".join(lines) + "\n"
     print(text)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -84,6 +84,25 @@ def tendon_force_length(norm_tendon_length, strain_at_one=0.049):
     return c1 * jnp.exp(k_t * (norm_tendon_length - c2)) - c3
 
 
+def _tendon_kt(strain_at_one):
+    c1, c2, c3 = TENDON_C
+    return jnp.log((1.0 + c3) / c1) / (1.0 + strain_at_one - c2)
+
+
+def tendon_force_length_inverse(norm_tendon_force, strain_at_one=0.049):
+    """l̃_T with f_T(l̃_T) = ``norm_tendon_force``: ln((f̃_T + c3)/c1)/kT + c2 (OpenSim's
+    ``calcTendonForceLengthInverseCurve``); defined for f̃_T > -c3 = -0.2."""
+    c1, c2, c3 = TENDON_C
+    return jnp.log((norm_tendon_force + c3) / c1) / _tendon_kt(strain_at_one) + c2
+
+
+def tendon_force_length_slope(norm_tendon_length, strain_at_one=0.049):
+    """d f_T / d l̃_T = c1 kT exp(kT (l̃_T - c2)), the normalized tendon stiffness."""
+    c1, c2, _ = TENDON_C
+    k_t = _tendon_kt(strain_at_one)
+    return c1 * k_t * jnp.exp(k_t * (norm_tendon_length - c2))
+
+
 def degroote_fiber_force(activation, norm_fiber_length, norm_fiber_velocity,
                          width_scale=1.0, passive_strain=0.6, damping=0.0):
     """Normalized fiber force a f_L f_V + f_P + β ṽ (OpenSim's ``fiber_damping`` β)."""
@@ -154,5 +173,6 @@ def mujoco_normalize(length_m, velocity_mps, lengthrange_m, operating_range):
 __all__ = ["ACTIVE_FL", "FORCE_VELOCITY", "PASSIVE_KPE", "TENDON_C", "MIN_NORM_FIBER_LENGTH",
            "MAX_NORM_FIBER_LENGTH", "active_force_length", "force_velocity",
            "force_velocity_inverse", "passive_force_length", "tendon_force_length",
+           "tendon_force_length_inverse", "tendon_force_length_slope",
            "degroote_fiber_force", "mujoco_force_length", "mujoco_force_velocity",
            "mujoco_passive_force", "mujoco_normalize"]

@@ -2,7 +2,9 @@
 
 State ``x = [θ (rad), θ̇ (rad/s), a_1..a_n]`` (n = 6 activations in [0, 1]); inputs: the
 exoskeleton torque ``tau`` (N·m) and the neural excitations ``excitation`` (..., n) in [0, 1].
-Rigid tendons (the muscle-tendon length fixes the fiber length); F_i is the tendon force
+Rigid tendons by default (the muscle-tendon length fixes the fiber length); with
+``MuscleParams(compliant_tendon=True)`` each muscle gains a normalized tendon-force state,
+``x = [θ, θ̇, a_1..a_n, f̃_T1..f̃_Tn]`` (:mod:`elbow_jax.muscles.tendon`). F_i is the tendon force
 (N) and r_i the moment arm (m) from :mod:`elbow_jax.muscles.geometry`. Two muscle models:
 :class:`MuscleParams` (DeGroote-Fregly 2016 curves and activation, as OpenSim's
 ``DeGrooteFregly2016Muscle`` with ``ignore_tendon_compliance``) and :class:`MujocoMuscleParams`
@@ -12,7 +14,9 @@ float32 and float64; params are pytrees with traced fields, so patients are a vm
 Time step (RK4, against OpenSim at accuracy 1e-9 on 1 s of stepped excitations, arm26):
 dt = 0.002 s gives 7e-8 rad RMS, 0.005 s 3e-6 rad, 0.01 s 6e-5 rad (0.2 % of peak force),
 0.02 s 7e-3 rad (7 %): the activation time constant (½ τ_a = 7.5 ms at a = 0) sets the limit,
-so a 0.02 s control period should take ``n_substeps`` ≥ 2.
+so a 0.02 s control period should take ``n_substeps`` ≥ 2. Compliant tendons are stiffer
+(brachialis' short tendon): against OpenSim with compliant tendons (1 s, ``steps``), RK4 at
+dt = 0.5 ms gives the figures in ``benchmarks/results/muscles_validation.md``; take dt ≤ 0.5 ms.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ from elbow_jax.dynamics import ElbowParams
 import elbow_jax.muscles.activation as act
 import elbow_jax.muscles.curves as curves
 import elbow_jax.muscles.geometry as geo
+import elbow_jax.muscles.tendon as tendon
 
 MUSCLE_NAMES = ("BIClong", "BICshort", "BRA", "TRIlong", "TRIlat", "TRImed")
 
@@ -75,13 +80,15 @@ ARM26_FOREARM_INERTIA_COM_KGM2 = (0.019281, 0.001571, 0.020062)
 
 @struct.dataclass
 class MuscleParams:
-    """DeGroote-Fregly 2016 muscles with rigid tendons; each field shape (..., n).
+    """DeGroote-Fregly 2016 muscles, rigid tendons unless ``compliant_tendon``; each field (..., n).
 
     Attributes: max_isometric_force_n (N); optimal_fiber_length_m (m); tendon_slack_length_m
     (m); pennation_angle_rad (at optimal fiber length; constant-height fibers);
     max_contraction_velocity (optimal lengths/s); activation_time_s, deactivation_time_s (s);
     passive_strain (fiber strain at one passive force); fiber_damping (β, normalized);
-    width_scale (active force-length width).
+    width_scale (active force-length width); tendon_strain (tendon strain at one norm force,
+    used when compliant); compliant_tendon (static bool: the tendon-force states of
+    :mod:`elbow_jax.muscles.tendon`).
     """
 
     max_isometric_force_n: jax.Array
@@ -94,6 +101,8 @@ class MuscleParams:
     passive_strain: jax.Array = 0.6
     fiber_damping: jax.Array = 0.0
     width_scale: jax.Array = 1.0
+    tendon_strain: jax.Array = 0.049
+    compliant_tendon: bool = struct.field(pytree_node=False, default=False)
 
 
 @struct.dataclass
@@ -211,6 +220,20 @@ def muscle_forces(theta, theta_dot, activation, params: MuscleElbowParams):
     return force, arm
 
 
+def is_compliant(params: MuscleElbowParams) -> bool:
+    """Whether ``params`` has compliant tendons (a static property: the state's length)."""
+    return bool(getattr(params.muscles, "compliant_tendon", False))
+
+
+def state_forces(x, params: MuscleElbowParams):
+    """(tendon forces F (N), moment arms r (m)) at a full state ``x``, rigid or compliant."""
+    theta, theta_dot, rest = x[..., 0], x[..., 1], x[..., 2:]
+    if not is_compliant(params):
+        return muscle_forces(theta, theta_dot, rest, params)
+    _, norm_tendon_force = jnp.split(rest, 2, axis=-1)
+    return params.muscles.max_isometric_force_n * norm_tendon_force, geo.moment_arm(theta, params.geometry)
+
+
 def muscle_torque(theta, theta_dot, activation, params: MuscleElbowParams):
     """Σ r_i F_i (N·m): the muscles' flexion torque."""
     force, arm = muscle_forces(theta, theta_dot, activation, params)
@@ -227,14 +250,24 @@ def activation_derivative(excitation, activation, muscles: Muscles):
 
 
 def derivative(x, tau, excitation, params: MuscleElbowParams):
-    """dx/dt = [θ̇, θ̈, da/dt] of ``x = [θ, θ̇, a]`` under torque ``tau`` and ``excitation``."""
+    """dx/dt = [θ̇, θ̈, da/dt] of ``x = [θ, θ̇, a]`` under torque ``tau`` and ``excitation``
+    (with compliant tendons ``x = [θ, θ̇, a, f̃_T]`` and dx/dt gains d f̃_T/dt)."""
     theta, theta_dot, a = x[..., 0], x[..., 1], x[..., 2:]
     body = params.body
     gravity = body.mass * body.gravity * body.length * jnp.sin(theta + params.gravity_offset_rad)
-    net = tau + muscle_torque(theta, theta_dot, a, params) - body.damping * theta_dot - gravity
+    extra = []
+    if is_compliant(params):
+        a, norm_tendon_force = jnp.split(a, 2, axis=-1)
+        length, arm = geo.length_and_moment_arm(theta, params.geometry)
+        force, rate = tendon.compliant_forces(length, -arm * theta_dot[..., None], a, norm_tendon_force,
+                                              params.muscles)
+        muscles, extra = jnp.sum(force * arm, axis=-1), [rate]
+    else:
+        muscles = muscle_torque(theta, theta_dot, a, params)
+    net = tau + muscles - body.damping * theta_dot - gravity
     theta_ddot = net / body.inertia
     da = activation_derivative(excitation, a, params.muscles)
-    return jnp.concatenate([theta_dot[..., None], theta_ddot[..., None], da], axis=-1)
+    return jnp.concatenate([theta_dot[..., None], theta_ddot[..., None], da, *extra], axis=-1)
 
 
 def _rk4(f, x, dt):
@@ -285,10 +318,17 @@ def simulate(x0, excitation_fn, params: MuscleElbowParams, dt, n_steps: int, tau
     return jnp.concatenate([x0[None], xs], axis=0)
 
 
-def initial_state(theta=0.0, theta_dot=0.0, activation=0.0, n_muscles: int = len(MUSCLE_NAMES), dtype=None):
-    """``[θ, θ̇, a, ..., a]`` (shape (2 + n,)) at rest with every activation ``activation``."""
-    return jnp.concatenate([jnp.asarray([theta, theta_dot], dtype=dtype),
-                            jnp.full((n_muscles,), activation, dtype=dtype)])
+def initial_state(theta=0.0, theta_dot=0.0, activation=0.0, n_muscles: int = len(MUSCLE_NAMES), dtype=None,
+                  params: MuscleElbowParams | None = None):
+    """``[θ, θ̇, a, ..., a]`` (shape (2 + n,)) at rest with every activation ``activation``; given
+    compliant-tendon ``params``, followed by the tendon forces in fiber-tendon equilibrium
+    (:func:`~elbow_jax.muscles.tendon.equilibrium_tendon_force`, shape (2 + 2n,))."""
+    x = jnp.concatenate([jnp.asarray([theta, theta_dot], dtype=dtype),
+                         jnp.full((n_muscles,), activation, dtype=dtype)])
+    if params is None or not is_compliant(params):
+        return x
+    f_t = tendon.equilibrium_tendon_force(x[0], x[1], x[2:], params.muscles, params.geometry)
+    return jnp.concatenate([x, f_t.astype(x.dtype)])
 
 
 # ------------------------------------------------------------------ patients
@@ -335,6 +375,6 @@ def cast(params: MuscleElbowParams, dtype) -> MuscleElbowParams:
 
 
 __all__ = ["MUSCLE_NAMES", "ARM26_MUSCLES", "ARM26_PATHS", "ARM26_ELBOW_M", "MuscleParams",
-           "MujocoMuscleParams", "MuscleElbowParams", "arm26", "prepare", "muscle_forces", "muscle_torque",
+           "MujocoMuscleParams", "MuscleElbowParams", "arm26", "prepare", "muscle_forces", "muscle_torque", "is_compliant", "state_forces",
            "activation_derivative", "derivative", "step", "rollout", "simulate", "initial_state",
            "weaken", "scale_to_segment", "cast"]

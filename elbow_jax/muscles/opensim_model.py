@@ -4,8 +4,9 @@
 describes: a humerus welded to ground, a forearm on a ``PinJoint`` about the humerus z axis
 (the forearm's mass, COM and inertia about the elbow from ``params.body``), gravity along -y,
 viscous joint damping (``SpringGeneralizedForce`` with zero stiffness), the exoskeleton torque
-as a ``CoordinateActuator``, and six ``DeGrooteFregly2016Muscle`` with rigid tendons through
-the same via points, driven by a ``PrescribedController``. :func:`simulate` integrates it with
+as a ``CoordinateActuator``, and six ``DeGrooteFregly2016Muscle`` through the same via points
+(rigid tendons, or compliant with the explicit ``normalized_tendon_force`` state when
+``params.muscles.compliant_tendon``; then both sides start in fiber-tendon equilibrium), driven by a ``PrescribedController``. :func:`simulate` integrates it with
 OpenSim's ``Manager`` (Runge-Kutta-Merson, error-controlled) and samples joint angle, velocity,
 activations and tendon forces; :func:`compare` runs the JAX model (float64, RK4 with the
 excitations evaluated at each stage) on the same pattern and reports the differences.
@@ -26,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import elbow_jax.muscles.elbow as me
+import elbow_jax.muscles.tendon as tendon
 
 # Four excitation patterns (BIClong, BICshort, BRA, TRIlong, TRIlat, TRImed); from θ0 = 1 rad
 # at activation 0.05 each keeps θ within 0.39-2.19 rad (inside MyoSuite's 0-2.27 rad range).
@@ -131,9 +133,11 @@ def build(params: me.MuscleElbowParams, pattern, tau_spec=None, names=me.MUSCLE_
                               ("set_deactivation_time_constant", m.deactivation_time_s),
                               ("set_passive_fiber_strain_at_one_norm_force", m.passive_strain),
                               ("set_fiber_damping", m.fiber_damping),
-                              ("set_active_force_width_scale", m.width_scale)):
+                              ("set_active_force_width_scale", m.width_scale),
+                              ("set_tendon_strain_at_one_norm_force", m.tendon_strain)):
             getattr(mus, setter)(float(np.broadcast_to(value, (len(names),))[i]))
-        mus.set_ignore_tendon_compliance(True)
+        mus.set_ignore_tendon_compliance(not params.muscles.compliant_tendon)
+        mus.set_tendon_compliance_dynamics_mode("explicit")
         mus.set_ignore_activation_dynamics(False)
         n_pts = int(g.segment_mask[i].sum()) + 1
         for k in range(n_pts):
@@ -170,6 +174,8 @@ def simulate(params, pattern, x0, duration_s=1.0, sample_dt=1e-3, accuracy=1e-9,
     coord.setSpeedValue(state, float(x0[1]))
     for mus, a in zip(muscles, x0[2:]):
         mus.setActivation(state, float(a))
+    if me.is_compliant(params):
+        model.equilibrateMuscles(state)
     manager = osim.Manager(model)
     manager.setIntegratorMethod(osim.Manager.IntegratorMethod_RungeKuttaMerson)
     manager.setIntegratorAccuracy(accuracy)
@@ -196,15 +202,20 @@ def simulate(params, pattern, x0, duration_s=1.0, sample_dt=1e-3, accuracy=1e-9,
 
 def jax_simulate(params, pattern, x0, duration_s=1.0, dt=1e-3, tau_spec=None):
     """The JAX model on ``pattern`` in float64 (RK4, excitations at every stage): the same dict
-    keys as :func:`simulate` (without ``wall_s``)."""
+    keys as :func:`simulate` (without ``wall_s``). ``x0`` is [θ, θ̇, a] (2 + n); compliant
+    tendons start in equilibrium."""
     with jax.enable_x64(True):
         p = me.cast(params, jnp.float64)
         n = int(round(duration_s / dt))
         tau_fn = None if tau_spec is None else (lambda t: excitation_fn([tau_spec])(t)[..., 0])
-        xs = me.simulate(jnp.asarray(x0, dtype=jnp.float64), excitation_fn(pattern), p, dt, n, tau_fn)
-        force, _ = jax.vmap(lambda x: me.muscle_forces(x[0], x[1], x[2:], p))(xs)
+        x0 = jnp.asarray(x0, dtype=jnp.float64)
+        n_mus = x0.shape[0] - 2
+        if me.is_compliant(p):  # the tendon forces in equilibrium, as OpenSim starts
+            x0 = jnp.concatenate([x0, tendon.equilibrium_tendon_force(x0[0], x0[1], x0[2:], p.muscles, p.geometry)])
+        xs = me.simulate(x0, excitation_fn(pattern), p, dt, n, tau_fn)
+        force, _ = jax.vmap(lambda x: me.state_forces(x, p))(xs)
         return {"t": np.arange(n + 1) * dt, "theta": np.asarray(xs[:, 0]), "theta_dot": np.asarray(xs[:, 1]),
-                "activation": np.asarray(xs[:, 2:]), "force": np.asarray(force)}
+                "activation": np.asarray(xs[:, 2:2 + n_mus]), "force": np.asarray(force)}
 
 
 def agreement(ref, ours):
