@@ -16,7 +16,7 @@ dt = 0.002 s gives 7e-8 rad RMS, 0.005 s 3e-6 rad, 0.01 s 6e-5 rad (0.2 % of pea
 0.02 s 7e-3 rad (7 %): the activation time constant (½ τ_a = 7.5 ms at a = 0) sets the limit,
 so a 0.02 s control period should take ``n_substeps`` ≥ 2. Compliant tendons are stiffer
 (brachialis' short tendon): against OpenSim with compliant tendons (1 s, ``steps``), RK4 at
-dt = 0.5 ms gives the figures in ``benchmarks/results/muscles_validation.md``; take dt ≤ 0.5 ms.
+dt = 0.5 ms gives 2e-9 rad RMS, 1 ms 3e-8 rad (0.012 % of peak force), 2 ms diverges: take dt ≤ 1 ms.
 """
 
 from __future__ import annotations
