@@ -149,7 +149,8 @@ class HParams:
       gae_lambda: GAE λ.
       clip_eps: PPO ratio clip ε.
       vf_coef: weight of the value loss.
-      ent_coef: weight of the entropy bonus.
+      ent_coef: weight of the entropy bonus. :func:`make_hparams` gives the continuous head
+        :data:`CONTINUOUS_ENT_COEF` (1e-3) unless ``ent_coef`` is passed; the field's 0.01 is the discrete head's.
       max_grad_norm: gradient-norm clip, applied to the actor (with log σ) and the critic apart.
       init_log_std: initial log standard deviation of the continuous head (pre-tanh).
     """
@@ -167,10 +168,22 @@ class HParams:
 
 _AGENT_FIELDS = ("lr", "gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef", "max_grad_norm", "init_log_std")
 
+#: The continuous head's entropy weight (issue 22, item 3). At the discrete head's 0.01 the Gaussian's entropy
+#: bonus keeps σ wide and the greedy mean drifts around the hold: 0/5 seeds reached and kept 2 % of trajopt
+#: (median final MSTE +22 %); at 1e-3, 4/5 (median +1.0 %; the fifth seed diverged late, final 22.5 rad²);
+#: at 0, 1/5 (+10 %); init_log_std -1 did worse at every weight (1/5). Preliminary, loaded machine (load ~20):
+#: ``python benchmarks/tune.py --agent ppo --discrete 0 --ent-coef 0.01,0.001,0 --init-log-std 0,-1`` (5 seeds).
+CONTINUOUS_ENT_COEF = 1e-3
+
 
 def make_hparams(config: PPOConfig = PPOConfig(), **flat: Any) -> HParams:
-    """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields)."""
+    """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields).
+
+    The continuous head's ``ent_coef`` defaults to :data:`CONTINUOUS_ENT_COEF`.
+    """
     agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
+    if not is_discrete(config):
+        agent.setdefault("ent_coef", CONTINUOUS_ENT_COEF)
     env = common.env_params(config.env, config.max_actions, config.steps_per_episode, rest)
     hp = HParams(env=env, **agent)
     unit = lambda v: (v >= 0) & (v <= 1)
