@@ -4,7 +4,8 @@ The task is ``myoElbowPose1D6MRandom-v0`` (MyoSuite 3.0) and its twin :class:`el
 (MuJoCo's curves, paths, inertia and joint limits read from the same XML; see that module for the definition).
 
 1. **Env throughput.** MyoSuite's env with uniform random actions on one core (steps/s, resets included) against the
-   JAX env vmapped over ``--n-envs`` envs in one ``lax.scan`` (steps/s after compilation; compile time apart).
+   JAX env vmapped over ``--n-envs`` envs in one ``lax.scan`` (steps/s after compilation, on every core XLA
+   takes; compile time apart).
 2. **Wall time to the same success rate.** SB3's PPO with its default hyperparameters (``PPO("MlpPolicy", env)``:
    2048 steps per rollout, batch 64, 10 epochs, lr 3e-4, 64-64 tanh; MyoSuite publishes no SB3 settings for
    this task) trains for ``--sb3-steps`` env steps per seed; every ``--eval-every`` steps its deterministic policy
