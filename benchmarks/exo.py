@@ -6,7 +6,11 @@ rad·s, integrating within 0.1 rad: the tuned laws' anti-windup, :mod:`elbow_jax
 (:data:`REWARD`) α = 1 on e² and α_abs = 1 on |e| (without it the e² of the large steps' saturated transients
 outweighs the small errors that the RMS after 2 s measures), β = 1e-3, training cost ``beta_rate`` =
 :data:`BETA_RATE` = 4e-5 (prices a 0.1 N·m step per 0.02 s like a 1 N·m hold,
-:func:`elbow_jax.agents.apg.torque_rate_cost`). Learners (``--learners``; ``--seeds`` seeds of the first,
+:func:`elbow_jax.agents.apg.torque_rate_cost`). The learners' objective window (``--reward-window-s``,
+``--early-weight``: the rewards before the window weighted by the early weight, in the training cost and the in-scan
+best, :func:`elbow_jax.agents.apg.reward_weight`) and pid_mlp's ``--gain-lr-scale`` default to off (:data:`WINDOW`,
+:data:`GAIN_LR_SCALE`: preliminary 3-seed runs found no setting that meets every target, see
+``docs/guide/exoskeleton.md``); the tuned laws never get the window. Learners (``--learners``; ``--seeds`` seeds of the first,
 ``--other-seeds`` of the others), one compile per learner:
 
 - ``pid_mlp`` (:mod:`elbow_jax.agents.hybrid`), the candidate: the PID law with gravity and reference
@@ -38,6 +42,8 @@ from _common import RESULTS_DIR, machine_info, write_atomic  # noqa: E402
 BETA_RATE = 4e-5
 RECIPE = {"task": "mixed", "patients": "0.3", "obs": "rates", "integral": "0.05:0.1", "exo": "on"}
 REWARD = {"alpha": 1.0, "alpha_abs": 1.0}  # 1/rad², 1/rad; β stays the env's 1e-3 (1/(N·m)²)
+WINDOW = {"reward_window_s": 0.0, "early_weight": 1.0}  # the learners' objective window (module docstring)
+GAIN_LR_SCALE = 1.0  # pid_mlp's log-gains' step as a multiple of the residual's
 LEARNERS = ("pid_mlp", "apg")
 FAMILIES = ("steps", "reaches", "sinusoids", "recorded_style")
 
@@ -52,6 +58,12 @@ def parse_args(argv):
     p.add_argument("--iterations", type=int, default=1000, help="iterations of each learner")
     p.add_argument("--tuned-iters", type=int, default=200, help="iterations of each tuned law")
     p.add_argument("--beta-rate", type=float, default=BETA_RATE)
+    p.add_argument("--reward-window-s", type=float, default=WINDOW["reward_window_s"],
+                   help="the learners' objective window start, s (elbow_jax.agents.apg.reward_weight)")
+    p.add_argument("--early-weight", type=float, default=WINDOW["early_weight"],
+                   help="the learners' weight of the rewards before the window")
+    p.add_argument("--gain-lr-scale", type=float, default=GAIN_LR_SCALE,
+                   help="pid_mlp: the log-gains' Adam step as a multiple of the residual's")
     p.add_argument("--margin-episodes", type=int, default=16)
     p.add_argument("--out", default=str(RESULTS_DIR / "exo.md"))
     a = p.parse_args(argv)
@@ -61,6 +73,8 @@ def parse_args(argv):
         _usage("counts must be >= 1 and 0 <= --spread < 1")
     if not learners or any(x not in LEARNERS for x in learners) or a.beta_rate < 0:
         _usage(f"--learners takes some of {','.join(LEARNERS)}; --beta-rate must be >= 0")
+    if min(a.reward_window_s, a.early_weight) < 0 or not a.gain_lr_scale > 0:
+        _usage("--reward-window-s and --early-weight must be >= 0, --gain-lr-scale > 0")
     a.learners = learners
     return a
 
@@ -85,8 +99,10 @@ def train_learner(args, name: str, n_seeds: int):
 
     agent = agents.get(name)
     env_kw, changes = task_flags.env_options_from_flags(**RECIPE, exo_spread=args.spread)
-    config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations)
-    hp = agent.make_hparams(config, beta_rate=args.beta_rate, **REWARD, **changes)
+    own = {"gain_lr_scale": args.gain_lr_scale} if name == "pid_mlp" else {}
+    config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations, **own)
+    hp = agent.make_hparams(config, beta_rate=args.beta_rate, reward_window_s=args.reward_window_s,
+                            early_weight=args.early_weight, **REWARD, **changes)
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
     compile_s, out = time.perf_counter() - t0, {}
@@ -157,7 +173,9 @@ def main(argv=None) -> int:
               + f" | {delay.get(r['controller'], '')} |" for r in rows]
     targets = {k: check(rows, margin_rows, k, timing[k][0], info["pid_tuned"]["train_s"]) for k in timing}
     md = [f"# Issue 20: learned controllers under the exo preset (spread ±{args.spread:g})", "",
-          f"Recipe: {RECIPE}, reward {REWARD}, beta_rate {args.beta_rate:g}. {args.seeds} seeds of {args.learners[0]}, "
+          f"Recipe: {RECIPE}, reward {REWARD}, beta_rate {args.beta_rate:g}; learners' objective window from "
+          f"{args.reward_window_s:g} s (early weight {args.early_weight:g}), pid_mlp gain_lr_scale "
+          f"{args.gain_lr_scale:g}. {args.seeds} seeds of {args.learners[0]}, "
           f"{args.other_seeds} of each other learner ({', '.join(args.learners[1:]) or 'none'}), "
           f"{args.iterations} iterations each; tuned laws "
           f"{args.tuned_iters} iterations; {args.patients} held-out episodes per family (seed "

@@ -125,6 +125,11 @@ class HParams:
       max_grad_norm: global-norm clip of each iteration's gradient.
       beta_rate: training cost on the commanded torque rate, beta_rate·(Δτ/dt)² per step (1/(N·m/s)²;
         :func:`torque_rate_cost`).
+      reward_window_s: start of the objective's window (s into the episode): a step whose state is reached before
+        it has its reward weighted by ``early_weight`` in the training cost and in the in-scan greedy evaluations'
+        return that picks the best parameters (:func:`reward_weight`; 0: every step counts alike).
+      early_weight: the weight of the rewards before ``reward_window_s`` (1: unweighted; 0: only the window counts,
+        as the suites' RMS after 2 s). The torque-rate cost is never weighted.
     """
 
     env: EnvParams = EnvParams()
@@ -132,10 +137,13 @@ class HParams:
     gamma: float = 0.99
     max_grad_norm: float = 1.0
     beta_rate: float = 0.0
+    reward_window_s: float = 0.0
+    early_weight: float = 1.0
 
 
 _RANGES = {"lr": lambda v: v > 0, "gamma": lambda v: (v > 0) & (v < 1), "max_grad_norm": lambda v: v > 0,
-           "beta_rate": lambda v: v >= 0}
+           "beta_rate": lambda v: v >= 0, "reward_window_s": lambda v: v >= 0,
+           "early_weight": lambda v: v >= 0}
 
 
 def build_hparams(cls, config, flat: dict, ranges: dict | None = None):
@@ -190,23 +198,41 @@ def torque_rate_cost(tau, prev_tau, dt, beta_rate):
     return beta_rate * jnp.sum(((tau - prev_tau) / dt) ** 2, -1)
 
 
-def rate_window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma=1.0, beta_rate=0.0):
+def reward_weight(time, dt, window_s, early_weight):
+    """The training cost's weight of a step's reward: 1 where the state it reaches, at ``(time + 1)·dt`` s into
+    the episode (``time`` the step counter before the step), is at or after ``window_s`` s, else ``early_weight``.
+
+    With ``window_s = 0`` every weight is exactly 1 (the plain cost, bit-identical). Where it is 2 s and
+    ``early_weight`` small, the cost is the suites' metric window (RMS after 2 s,
+    :data:`elbow_jax.evaluation.rehab.WINDOW_S`) rather than the whole episode, whose large steps' saturated
+    transients otherwise dominate it; the actions before the window still pay for the errors they cause in it."""
+    reached_steps = time + 1  # compared in steps, to a thousandth of one: float32 rounds 5 · 0.02 below 0.1
+    return jnp.where(reached_steps >= window_s / dt - 1e-3, 1.0, early_weight)
+
+
+def rate_window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma=1.0, beta_rate=0.0,
+                     window_s=0.0, early_weight=1.0):
     """``(cost, (obs, env_state, prev_tau, reward, err2, rate_cost))``: :func:`window_cost` plus
     :func:`torque_rate_cost` per step, from each env's last command ``prev_tau`` (N·m, ``(n_envs, action_dim)``);
-    also the last commands where the window ends (0 where an episode ended) and the per-step rate costs."""
+    also the last commands where the window ends (0 where an episode ended) and the per-step rate costs.
+    Each step's reward is weighted by :func:`reward_weight` (``window_s`` s, ``early_weight``) in the cost;
+    the returned rewards are not."""
     step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     def step(carry, k):
         obs, s, prev = carry
         tau = act(obs)
         rate = torque_rate_cost(tau, prev, env_params.dt, beta_rate)
+        w = reward_weight(s.time, env_params.dt, window_s, early_weight)
         obs, s, reward, term, trunc, info = step_all(k, s, tau, env_params)
         prev = jnp.where((term | trunc)[:, None], jnp.zeros_like(tau), tau)
-        return (obs, s, prev), (reward, jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1), rate)
+        err2 = jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1)
+        return (obs, s, prev), (reward, err2, rate, w.astype(reward.dtype) * reward)
 
-    (obs, env_state, prev), (reward, err2, rate_cost) = jax.lax.scan(step, (obs, env_state, prev_tau), keys)
+    (obs, env_state, prev), (reward, err2, rate_cost, weighted) = jax.lax.scan(step, (obs, env_state, prev_tau),
+                                                                               keys)
     weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
-    cost = jnp.sum(weight * jnp.mean(rate_cost - reward, 1)) / jnp.sum(weight)
+    cost = jnp.sum(weight * jnp.mean(rate_cost - weighted, 1)) / jnp.sum(weight)
     return cost, (obs, env_state, prev, reward, err2, rate_cost)
 
 
@@ -285,7 +311,7 @@ def make_loop(config, env, family: Family, tx=None):
         keys = jax.random.split(k_steps, (T, n_envs))
         start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
         cost = lambda p: rate_window_cost(env, lambda o: family.act(p, o, hp), *start, keys, hp.env, hp.gamma,
-                                          hp.beta_rate)
+                                          hp.beta_rate, hp.reward_window_s, hp.early_weight)
         (loss, (obs, env_state, prev_tau, reward, err2, rate_cost)), grads = jax.value_and_grad(
             cost, has_aux=True)(ts.params)
         lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
@@ -293,8 +319,9 @@ def make_loop(config, env, family: Family, tx=None):
         opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
         updates, opt_state = tx.update(grads, opt_state, ts.params)
         params = optax.apply_updates(ts.params, updates)
+        weight = lambda time: reward_weight(time, hp.env.dt, hp.reward_window_s, hp.early_weight)
         greedy = lambda p: evaluation.greedy_batch(env, lambda o: family.act(p, o, hp), hp.env, H,
-                                                   config.eval_episodes)
+                                                   config.eval_episodes, weight)
         best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, params, it, config.eval_every,
                                                                  config.n_episodes, greedy)
         row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,

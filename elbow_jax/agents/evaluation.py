@@ -43,10 +43,12 @@ def init_best(params) -> Best:
     return Best(params, jnp.float32(-jnp.inf), jnp.float32(jnp.nan), jnp.int32(-1))
 
 
-def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None):
+def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Callable | None = None):
     """``(mste_rad2, return)`` of one episode of ``act(obs) -> action`` from ``env.reset`` (no auto-reset).
 
-    MSTE is the mean over the ``n_steps`` states reached of Σ e² over the error's entries.
+    MSTE is the mean over the ``n_steps`` states reached of Σ e² over the error's entries. ``weight(time)``, if
+    given, weights each step's reward in the return by the step counter before it (a learner's reward window,
+    :func:`elbow_jax.agents.apg.reward_weight`); None: the plain sum.
     """
     key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
     k_reset, k_steps = jax.random.split(key)
@@ -54,7 +56,9 @@ def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None):
 
     def body(carry, k):
         obs, state = carry
+        w = None if weight is None else weight(state.time)
         obs, state, reward, _, info = env.step_env(k, state, act(obs), env_params)
+        reward = reward if w is None else w * reward
         return (obs, state), (reward, jnp.sum(jnp.reshape(info["error"], (-1,)) ** 2))
 
     _, (reward, err2) = jax.lax.scan(body, (obs, state), jax.random.split(k_steps, n_steps))
@@ -77,16 +81,18 @@ def eval_keys(n: int):
     return key[None] if n == 1 else jax.random.split(key, n)
 
 
-def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: int = 0):
-    """``(mste_rad2, return)``: the means over the :func:`eval_keys` batch of :func:`greedy_episode`.
+def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: int = 0,
+                 weight: Callable | None = None):
+    """``(mste_rad2, return)``: the means over the :func:`eval_keys` batch of :func:`greedy_episode` (``weight``
+    its reward weights).
 
     ``eval_episodes`` resolves by :func:`n_eval_episodes`. One episode is :func:`greedy_episode` with
     ``PRNGKey(EVAL_SEED)``, not vmapped (bit-identical to the single-episode evaluation).
     """
     n = n_eval_episodes(eval_episodes, env_params)
     if n == 1:
-        return greedy_episode(env, act, env_params, n_steps, jax.random.PRNGKey(EVAL_SEED))
-    mste, ret = jax.vmap(lambda k: greedy_episode(env, act, env_params, n_steps, k))(eval_keys(n))
+        return greedy_episode(env, act, env_params, n_steps, jax.random.PRNGKey(EVAL_SEED), weight)
+    mste, ret = jax.vmap(lambda k: greedy_episode(env, act, env_params, n_steps, k, weight))(eval_keys(n))
     return jnp.mean(mste), jnp.mean(ret)
 
 

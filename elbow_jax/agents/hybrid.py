@@ -27,6 +27,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
 
@@ -52,17 +53,28 @@ class HybridConfig(apg.APGConfig):
       hidden, activation: the residual MLP's hidden widths and activation (its last layer starts at zero).
       law, gravity: the classical law under the residual and its gravity term mgl·sin θ (as
         :class:`~elbow_jax.agents.tuned.TunedConfig`'s, tuned with the residual).
+      gain_lr_scale: the log-gains' Adam step as a multiple of the residual's (> 0; 1: one learning rate).
+      initial_log_gains: the law's starting log-gains in :func:`~elbow_jax.agents.tuned.names` order, e.g. a tuned
+        law's (:func:`elbow_jax.agents.tuned.select_params`); empty: the paper design.
     """
 
     hidden: tuple[int, ...] = (32, 32)
     env_options: tuple = tuned.TunedConfig().env_options
     law: str = "pid"
     gravity: bool = True
+    gain_lr_scale: float = 1.0
+    initial_log_gains: tuple[float, ...] = ()
 
     def validate(self) -> "HybridConfig":
         """``ValueError`` naming the first invalid field (APG's checks, the law's); the config, with the env options
         the law adds (``obs="rates"``, the integral)."""
         super().validate()
+        if not self.gain_lr_scale > 0:
+            raise ValueError(f"HybridConfig.gain_lr_scale must be > 0, got {self.gain_lr_scale!r}")
+        n = len(tuned.names(law_config(self)))
+        if self.initial_log_gains and len(self.initial_log_gains) != n:
+            raise ValueError(f"HybridConfig.initial_log_gains must hold the law's {n} log-gains, got "
+                             f"{len(self.initial_log_gains)}")
         return dataclasses.replace(self, env_options=law_config(self).env_options)
 
 
@@ -107,14 +119,15 @@ def n_gains(config: HybridConfig) -> int:
 
 
 def initial_params(config: HybridConfig, key, env=None):
-    """``[log-gains, net]`` (flat float32): the law's initial log-gains, the MLP from ``key`` with a zero head."""
+    """``[log-gains, net]`` (flat float32): the law's initial log-gains (``initial_log_gains`` or the paper
+    design's), the MLP from ``key`` with a zero head."""
     env = make_env(config) if env is None else env
     net = make_residual(config)
     tree = net.init(key, jnp.zeros((env.obs_shape[0],)))
     head = f"Dense_{len(config.hidden)}"
     tree = {**tree, "params": {**tree["params"], head: jax.tree.map(jnp.zeros_like, tree["params"][head])}}
-    start = laws.initial_log_gains(config.law, tuned.names(law_config(config)))
-    return jnp.concatenate([jnp.asarray(start), ravel_pytree(tree)[0]])
+    start = config.initial_log_gains or laws.initial_log_gains(config.law, tuned.names(law_config(config)))
+    return jnp.concatenate([jnp.asarray(start, jnp.float32), ravel_pytree(tree)[0]])
 
 
 def make_act(config: HybridConfig, env=None):
@@ -137,12 +150,26 @@ def family(config: HybridConfig, env=None) -> apg.Family:
                       act=lambda flat, obs, hp: act(flat, obs, hp.env), n_init_keys=1)
 
 
+def make_optimizer(config: HybridConfig, n_params: int):
+    """APG's optimizer (:func:`elbow_jax.agents.apg.make_optimizer`), its Adam steps on the log-gains scaled by
+    ``gain_lr_scale`` (APG's own optimizer itself when it is 1)."""
+    if config.gain_lr_scale == 1.0:
+        return apg.make_optimizer()
+    scale = jnp.ones((n_params,), jnp.float32).at[:n_gains(config)].set(config.gain_lr_scale)
+    per_entry = optax.stateless(lambda updates, params=None: updates * scale)
+    return optax.inject_hyperparams(
+        lambda learning_rate, max_grad_norm: optax.chain(optax.clip_by_global_norm(max_grad_norm),
+                                                         optax.adam(learning_rate), per_entry))(
+        learning_rate=3e-3, max_grad_norm=1.0)
+
+
 def make_train(config: HybridConfig = HybridConfig()):
     """Return ``(train, init, run)``: :func:`elbow_jax.agents.apg.make_train`'s contract and history, with
     ``[log-gains, net]`` as the parameters."""
     config = config.validate()
     env = make_env(config)
-    return apg.make_loop(config, env, family(config, env))
+    n_params = initial_params(config, jax.random.PRNGKey(0), env).shape[0]
+    return apg.make_loop(config, env, family(config, env), make_optimizer(config, n_params))
 
 
 # --------------------------------------------------------------------------- the trained controller

@@ -17,7 +17,7 @@ import re
 RENAMED = {"n_episodes": "episodes", "steps_per_episode": "steps", "target_update_period": "target_update"}
 COMMON = ("n_episodes", "steps_per_episode", "n_envs", "hidden", "eval_every",
           "eval_episodes")  # every learner has them
-SKIP = {"env", "env_options", "polyak", "target_tau", "max_actions"}  # set through other flags (--polyak TAU, --max-actions)
+SKIP = {"env", "env_options", "polyak", "target_tau", "max_actions", "initial_log_gains"}  # set through other flags (--polyak TAU, --max-actions)
 
 
 class UsageError(Exception):
