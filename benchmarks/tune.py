@@ -78,7 +78,8 @@ def static_variants(agent: str, argv: list[str]) -> list[list[str]]:
             choices.append([(flag, a) for a in alts])
         else:
             choices.append([(flag, value)])
-    return [[t for f, v in combo for t in (f, *(() if v is None else (v,)))] for combo in itertools.product(*choices)]
+    # flag=value keeps a negative value (--target-entropy=-3,-6) a value for argparse
+    return [[f if v is None else f"{f}={v}" for f, v in combo] for combo in itertools.product(*choices)]
 
 
 def _spec(agent: str, argv: list[str], quick: bool):

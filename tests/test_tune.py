@@ -32,12 +32,14 @@ def test_bad_flags_exit_2(argv, capsys):
 def test_static_alternatives_expand_to_one_argv_each():
     variants = tune.static_variants("td3", ["--critic-layernorm", "0,1", "--hidden", "64,64/32", "--tau", "0.005,0.01"])
     assert len(variants) == 4
-    assert ["--critic-layernorm", "1", "--hidden", "32", "--tau", "0.005,0.01"] in variants
+    assert ["--critic-layernorm=1", "--hidden=32", "--tau=0.005,0.01"] in variants
     specs = [tune._spec("td3", v, quick=True)[0] for v in variants]
     assert {(s.config.critic_layernorm, s.config.hidden) for s in specs} == {
         (False, (64, 64)), (True, (64, 64)), (False, (32,)), (True, (32,))}
     assert all(s.seeds == 2 and s.config.n_episodes == 20 for s in specs)
     assert tune._spec("td3", [], quick=False)[0].seeds == 5
+    sac = tune._spec("sac", *tune.static_variants("sac", ["--target-entropy=-3,-6"]), quick=True)[0]
+    assert sac.grid["target_entropy"] == (-3.0, -6.0)
 
 
 def test_reach_and_keep_needs_every_later_evaluation():
