@@ -45,6 +45,12 @@ over its value-iteration optimum (0.03478, 0.03476, 0.03446, 0.03446 rad²), see
 minibatches (the former default, 4 seeds) +3.0 %, 15/16; 64-64 x 4 +22 %, 14/20; 64-64 x 2 epochs +83 %;
 128-128 x 2 epochs x 150 iterations +209 %; 64-64 x 6 epochs +2.9 %, 18/20; **64-64 x 8 minibatches
 +1.8 %, 20/20 (15/20 within 2 %)** at 29 % of the former FLOPs. Preliminary (2 loaded cores, load 13-16).
+Seeds to quality (issue 22, item 3; reach and keep 2 % of value iteration, the paper task, 5 seeds):
+``python benchmarks/tune.py --agent pqn`` 3/5 (median final +1.3 %); ``--lam 0.65,0.8 --lr 3e-3,1e-3``:
+λ 0.65 lr 3e-3 (the defaults) 3/5, lr 1e-3 2/5, λ 0.8 1/5 and 0/5. The defaults' seeds ended
+0.0361 0.0352 0.0351 0.0355 0.0352 rad² in the first sweep and 0.0369 0.0354 0.0354 0.0355 0.0351 in the
+second: λ and lr traced instead of compile-time constants round differently, and the misses sit at 2-6 %
+over the optimum. Preliminary (load 15-20); defaults unchanged.
 """
 
 from __future__ import annotations

@@ -24,6 +24,26 @@ Targets bootstrap through truncation: the buffer's ``next_obs`` is
 ``info["final_observation"]`` and only ``terminated`` stops the bootstrap.
 Actions are stored in N·m; the critics see them normalised to [-1, 1]. The pieces SAC shares
 (critics, replay step, tanh policy) are in :mod:`.actor_critic`.
+
+Seeds and reproducibility (issue 22, item 3). A run is deterministic: the same seed and program give the same
+bits (seed 0 ended at the same final greedy MSTE, 0.04333 rad², in a 10-run and in a 3-run vmapped sweep). But
+its outcome is chaotic in the program's rounding: three runs of seed 0 at ``lr_actor`` 1e-3 and 1e-3 · (1 ± 1.2e-6)
+(about ten float32 ulps) ended at 0.0433, 0.0592 and 0.4615 rad² (``python benchmarks/tune.py --agent td3
+--lr-actor 0.001,0.0010000012,0.0009999988 --seeds 1``, preliminary). That is why the time-to-quality
+benchmark's TD3 row changed between its two runs (1/5 seeds at 03:08, 0/5 at 08:31): the first ran an
+uncommitted work-in-progress td3.py, and by the second the export spec, the shared config checks and the
+env's ``alpha_abs`` reward term had changed the traced program (not the defaults, not the seeds, not the XLA
+thread settings, which are ``configure_cpu(single_run=True)`` in both); any such change reshuffles which seeds
+settle. For the same reason ``train.py --agent td3`` (one unbatched program) and a sweep's run of the same
+seed need not end alike. Only a count over seeds means anything.
+
+Defaults not changed yet: no setting tried reaches and keeps 2 % of trajopt on 4 of 5 seeds (``python
+benchmarks/tune.py --agent td3 ...``, 5 seeds each, preliminary at load 15-27; final greedy MSTE per seed, rad²):
+the defaults (relu, 1e-3) ended 0.043 0.149 0.043 0.665 0.076 (0/5 within 2 %); ``--lr-actor 3e-4``:
+0.058 0.035 0.060 0.038 0.309 (1/5 within 2 % at the end); ``--activation tanh`` at ``lr_actor`` 1e-3 / 3e-4:
+0/5 and 0/5 (medians 0.135 and 0.597, worse than relu). The greedy evaluations wander between 0.04 and 0.3
+rad² to the last episode, with some seeds leaving the set point for a saturated torque (MSTE 20-40) for tens of
+episodes: the actor never settles on the hold's small torque, whatever its learning rate.
 """
 
 from __future__ import annotations
