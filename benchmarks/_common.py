@@ -235,5 +235,5 @@ def yardstick_mste(env_params, fam: str, quick: bool = False, gamma: float = 0.9
         grid = ctl.Grid(101, 101) if quick else ctl.Grid()
         pol = ctl.optimum_policy(ctl.value_iteration(env_params, grid, gamma))
         return float(evaluate.evaluate(pol, env_params)[1]["mste"])
-    res = trajopt.optimize(env_params, gamma, tail_steps=compare.TRAJOPT_TAIL_STEPS, **({"n_iter": 50} if quick else {}))
-    return float(res.mste)
+    n_iter = {"n_iter": 50} if quick else {}
+    return float(trajopt.optimize(env_params, gamma, tail_steps=compare.TRAJOPT_TAIL_STEPS, **n_iter).mste)
