@@ -252,7 +252,8 @@ def speed(args, lines, names):
 
     for dt in (args.dt, args.coarse_dt):
         n_steps, u = inputs(dt)
-        one = lambda p, u=u, dt=dt, n=n_steps: muscles_batch.rollout_patients(x0, jnp.zeros(n), u, p, dt, final_only=True)  # noqa: E731
+        one = lambda p, u=u, dt=dt, n=n_steps: muscles_batch.rollout_patients(  # noqa: E731
+            x0, jnp.zeros(n), u, p, dt, final_only=True)
         split = lambda p, u=u, dt=dt, n=n_steps: muscles_batch.rollout_patients_sharded(  # noqa: E731
             x0, jnp.zeros(n), u, p, dt, final_only=True)
         time_jax(f"JAX rollout_patients, float32, 1 device (dt {dt:g})", one, fast_params, dt,
@@ -362,7 +363,8 @@ def _mujoco_rows(args, names, sim):
 def main(argv=None):
     args = parse_args(argv)
     if "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):  # before JAX starts
-        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
+        flags = os.environ.get("XLA_FLAGS", "")
+        os.environ["XLA_FLAGS"] = (flags + " --xla_force_host_platform_device_count=2").strip()
     import jax
 
     from elbow_jax.muscles import elbow as me

@@ -62,9 +62,11 @@ def test_mujoco_muscles_take_their_own_curves(x64):
     forces = hinge.muscles.max_isometric_force_n
     lengths = jnp.stack([geo.muscle_tendon_length(jnp.asarray(t), me.arm26().geometry) for t in (0.0, 2.3)])
     mj = me.MujocoMuscleParams(force_n=forces, lengthrange_lo_m=lengths.min(0), lengthrange_hi_m=lengths.max(0))
-    mujoco = hinge.replace(muscles=jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), forces.shape), mj))
+    mj = jax.tree.map(lambda v: jnp.broadcast_to(jnp.asarray(v, jnp.float64), forces.shape), mj)
+    mujoco = hinge.replace(muscles=mj)
     ref = _plain(x0, taus, u, mujoco, dt)
-    np.testing.assert_allclose(np.asarray(mbatch.rollout_patients(x0, taus, u, mujoco, dt)), np.asarray(ref), atol=1e-12)
+    out = mbatch.rollout_patients(x0, taus, u, mujoco, dt)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-12)
     assert float(jnp.abs(ref[-1, :, 2:] - ref[0, :, 2:]).max()) > 1e-3  # the activations moved
 
 
@@ -73,7 +75,8 @@ def _kernels_per_step(compiled):
     hf = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(hf)
     comps = hf.parse_computations(compiled.as_text())
-    bodies = [c for c in comps if any(f"body=%{c}" in ln or f"body={c}" in ln for lines in comps.values() for ln in lines)]
+    entry = next(c for c in comps if c.startswith("main"))
+    bodies = [name for how, name in hf.children(comps[entry]) if how == "while body"]
     assert len(bodies) == 1
     return sum(hf.kernels(comps[bodies[0]]).values())
 
@@ -107,5 +110,6 @@ def test_two_host_devices_with_padding_equal_one():
     )
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"),
                JAX_PLATFORMS="cpu")
-    result = subprocess.run([sys.executable, "-c", code], check=False, env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run([sys.executable, "-c", code], check=False, env=env, capture_output=True, text=True,
+                            timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
