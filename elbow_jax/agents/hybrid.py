@@ -6,7 +6,9 @@ log-gains ``g`` starting at the paper-tuned design (:data:`~elbow_jax.controller
 an MLP (``hidden``, ``activation``) on the same observation whose **last layer starts at zero**, so the run starts
 as the law itself. Both parts are one flat parameter vector ``[g, net]`` trained by
 :func:`elbow_jax.agents.apg.make_loop` (truncated windows, Adam with a global-norm clip, ``beta_rate``, the in-scan
-greedy batch keeping the best parameters): the best can only keep what improves on the law's first evaluation.
+greedy batch keeping the best evaluated parameters, the first after ``eval_every`` Adam steps: the law itself is not
+evaluated). ``gain_lr_scale`` scales the log-gains' steps; ``initial_log_gains`` starts the law at a tuned law's
+gains; the loop's objective window (``reward_window_s``, ``early_weight``) applies as for APG.
 
 Why a hybrid: under the exoskeleton preset (sensor, delay, lag, friction) a plain MLP trained from scratch by APG
 rings or lags on moving references where a PID with feed-forward is already good; the law carries the
