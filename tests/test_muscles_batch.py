@@ -70,6 +70,13 @@ def test_mujoco_muscles_take_their_own_curves(x64):
     assert float(jnp.abs(ref[-1, :, 2:] - ref[0, :, 2:]).max()) > 1e-3  # the activations moved
 
 
+def test_compliant_tendons_are_refused_in_one_line(x64):
+    batch = _patients([1.0])
+    compliant = batch.replace(muscles=batch.muscles.replace(compliant_tendon=True))
+    with pytest.raises(ValueError, match="rigid tendons"):
+        mbatch.rollout_patients(me.initial_state(1.0), jnp.zeros(2), jnp.zeros((2, 6)), compliant)
+
+
 def _kernels_per_step(compiled):
     spec = importlib.util.spec_from_file_location("hlo_fusions", ROOT / "benchmarks" / "hlo_fusions.py")
     hf = importlib.util.module_from_spec(spec)
