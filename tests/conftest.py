@@ -5,8 +5,15 @@ XLA:CPU compilation is most of their time. The session shares one JAX persistent
 with every subprocess (``JAX_COMPILATION_CACHE_DIR`` and the command lines' ``ELBOW_JAX_CACHE_DIR``): it starts
 empty at every session, so a run measures a fresh machine, and the controller process removes it at the end.
 Set ``ELBOW_JAX_TEST_CACHE=0`` to run without it.
+
+The tests compile with LLVM's optimizations off (``--xla_backend_optimization_level=0`` in ``XLA_FLAGS``, in-process
+and for every subprocess): the tests' programs run for milliseconds and compile for seconds, and at -O0 XLA:CPU
+compiles them in about half the CPU time (PPO's test file: 102 → 60 CPU s; the margins', run-bound, 64 → 62). The
+HLO and its semantics are the same; only the machine code is less optimized. ``ELBOW_JAX_TEST_XLA_OPT=default``
+keeps XLA's default level. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last.
 """
 
+import collections
 import os
 import shutil
 import tempfile
@@ -16,9 +23,25 @@ import pytest
 
 
 _SESSION_VAR = "ELBOW_JAX_TEST_SESSION_CACHE"
+_FAST_COMPILE = "--xla_backend_optimization_level=0"
+
+
+def _compile_fast():
+    """Append :data:`_FAST_COMPILE` to ``XLA_FLAGS`` (before any backend starts) unless opted out or present."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if os.environ.get("ELBOW_JAX_TEST_XLA_OPT") != "default" and "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} {_FAST_COMPILE}".strip()
+
+
+def pytest_collection_modifyitems(config, items):
+    """Modules with the most slow tests first, each module's tests kept together and in order (so a module-scoped
+    fixture is built once per worker); a stable sort, the same order on every xdist worker."""
+    slow = collections.Counter(item.module.__name__ for item in items if item.get_closest_marker("slow"))
+    items.sort(key=lambda item: -slow[item.module.__name__])
 
 
 def pytest_configure(config):
+    _compile_fast()
     if os.environ.get("ELBOW_JAX_TEST_CACHE", "1") == "0":
         return
     if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller (or a run without xdist) makes the folder

@@ -1,5 +1,6 @@
-"""The README's quick start runs: every command of its bash block (tiny sizes where a flag allows) and then every
-Python block, in order, in one folder, so the front page cannot rot."""
+"""The README's quick start runs: every command of its bash block (tiny sizes where a flag allows) and every Python
+block, so the front page cannot rot; cut into independent chains (a run and the commands that read it) that run in
+parallel under xdist."""
 
 from __future__ import annotations
 
@@ -42,23 +43,52 @@ def test_the_quick_start_lists_every_console_command():
     assert len(blocks("python")) >= 4
 
 
+def _run_folder(text: str) -> str:
+    """The first ``runs/NAME`` a command or code block names: the run it makes or reads (``"python"`` if none)."""
+    found = re.search(r"runs/([\w.-]+)", text)
+    return found.group(1) if found else "python"
+
+
+def groups() -> dict[str, tuple[list[list[str]], list[str]]]:
+    """The quick start cut into independent chains, in README order within each: a command joins the first run
+    folder it names (``compare --run runs/dqn`` and ``export runs/dqn`` the ``dqn`` chain), a code block the run
+    folder it reads, else the ``python`` chain of the self-contained blocks."""
+    out: dict[str, tuple[list, list]] = {}
+    for argv in commands():
+        out.setdefault(_run_folder(" ".join(argv)), ([], []))[0].append(argv)
+    for code in blocks("python"):
+        out.setdefault(_run_folder(code), ([], []))[1].append(code)
+    return out
+
+
+def test_the_chains_hold_every_command_and_block_once():
+    chains = groups()
+    assert sum(len(c) for c, _ in chains.values()) == len(commands())
+    assert sum(len(b) for _, b in chains.values()) == len(blocks("python"))
+    assert {"dqn", "rehab", "python"} <= set(chains), sorted(chains)
+
+
 @pytest.mark.slow
-def test_every_quick_start_command_and_code_block_runs(tmp_path, monkeypatch, capsys):
+@pytest.mark.parametrize("chain", sorted(groups()))
+def test_every_quick_start_command_and_code_block_runs(chain, tmp_path, monkeypatch, capsys):
     from elbow_jax.cli import main, training
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.setattr(training, "SUITE_PATIENTS", 2)  # the end-of-training suite of the rehabilitation run
-    for argv in commands():
+    argvs, codes = groups()[chain]
+    for argv in argvs:
         assert argv[0] == "elbow-jax", argv
         status = main.run(argv[1:] + (["--oracle", "0", "--no-tuned"] if argv[1] == "suite" else []))
         assert status == 0, (argv, capsys.readouterr().err[-2000:])
-    assert (tmp_path / "runs" / "dqn" / "params_best.msgpack").is_file()
-    assert (tmp_path / "runs" / "deploy" / "elbow_policy.npz").is_file()
+    if chain == "dqn":
+        assert (tmp_path / "runs" / "dqn" / "params_best.msgpack").is_file()
+        assert (tmp_path / "runs" / "deploy" / "elbow_policy.npz").is_file()
     scope: dict = {}
-    for code in blocks("python"):
+    for code in codes:
         exec(compile(code, str(README), "exec"), scope)  # noqa: S102 (the README's own code)
-    assert "MSTE" in capsys.readouterr().out
-    assert scope["metrics"]["mste"] > 0
+    if chain == "dqn":
+        assert "MSTE" in capsys.readouterr().out
+        assert scope["metrics"]["mste"] > 0
 
 
 def test_the_console_command_refuses_an_unknown_job_with_one_line(capsys):
