@@ -33,7 +33,10 @@ def commands() -> list[list[str]]:
                 continue
             for pattern, tiny in TINY:
                 line = re.sub(pattern, tiny, line)
-            out.append(shlex.split(line))
+            argv = shlex.split(line)
+            if argv[1:2] in (["train"], ["sweep"]) and "--episodes" not in argv:
+                argv += ["--episodes", "2"]  # the default budget trains for real: tiny here too
+            out.append(argv)
     return out
 
 
