@@ -19,8 +19,15 @@ Each gradient step, in this order (as CleanRL and SB3):
 Log-probabilities are those of the action in the tanh's [-1, 1] space (SB3's
 convention): ``log N(u; m, σ) - Σ log(1 - tanh(u)²)`` with ``a = tanh(u)``, the
 last term computed as ``2 (log 2 - u - softplus(-2u))``. The target entropy is
-``H̄ = target_entropy · action_dim`` with the usual ``target_entropy = -1`` per
-dimension. The log-std is squashed smoothly into [LOG_STD_MIN, LOG_STD_MAX].
+``H̄ = target_entropy · action_dim``, by default 0 per dimension (not the usual -1, see below).
+The log-std is squashed smoothly into [LOG_STD_MIN, LOG_STD_MAX].
+
+The temperature target (issue 22, item 3; seeds whose in-scan greedy MSTE reaches and keeps 2 % of trajopt,
+5 seeds each): ``python benchmarks/tune.py --agent sac --target-entropy=-1,0``: **0: 5/5** (final greedy MSTE
+0.0353 0.0353 0.0353 0.0352 0.0354 rad², median +1.6 %), -1 (the former default): 4/5 (0.0354 0.0348 0.0352
+0.0358 0.0350; 2-3/5 in the earlier time-to-quality runs); ``--target-entropy=-3,-6``: 1/5, 0/5 (median +14 %,
++24 %). A lower target makes the policy near-deterministic before the critics have resolved the hold's small
+torques. Preliminary (2 cores, load 2-15).
 """
 
 from __future__ import annotations
@@ -118,7 +125,7 @@ class HParams:
     gamma: float = 0.99
     tau: float = 0.005
     init_alpha: float = 0.1
-    target_entropy: float = -1.0
+    target_entropy: float = 0.0
     lr_final_frac: float = 0.1
 
 

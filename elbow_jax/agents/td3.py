@@ -42,7 +42,8 @@ benchmarks/tune.py --agent td3 ...``, 5 seeds each, preliminary at load 15-27; f
 the defaults (relu, 1e-3) ended 0.043 0.149 0.043 0.665 0.076 (0/5 within 2 %); ``--lr-actor 3e-4``:
 0.058 0.035 0.060 0.038 0.309 (1/5 within 2 % at the end); ``--activation tanh`` at ``lr_actor`` 1e-3 / 3e-4:
 0/5 and 0/5 (medians 0.135 and 0.597, worse than relu); tanh with ``--critic-layernorm 1 --lr-actor 3e-4
---lr-final-frac 0.1,0.01``: 0/5 and 0/5 (medians 0.127 and 0.202). The greedy evaluations wander between 0.04 and 0.3
+--lr-final-frac 0.1,0.01``: 0/5 and 0/5 (medians 0.127 and 0.202); relu with ``--critic-layernorm 1
+--lr-actor 1e-3,3e-4``: 0/5 and 0/5 (medians 0.190 and 0.225). The greedy evaluations wander between 0.04 and 0.3
 rad² to the last episode, with some seeds leaving the set point for a saturated torque (MSTE 20-40) for tens of
 episodes: the actor never settles on the hold's small torque, whatever its learning rate.
 """
