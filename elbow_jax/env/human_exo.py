@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+import elbow_jax.env.autoreset as autoreset
 import elbow_jax.dynamics.anthropometry as anthropometry
 import elbow_jax.env.tasks as tasks
 import elbow_jax.muscles.elbow as me
@@ -337,16 +338,9 @@ class HumanExoEnv:
         return self.step_torque(key, state, self.action_to_torque(action, params), params)
 
     def step(self, key, state: HumanExoState, action, params: HumanExoParams | None = None):
-        """gymnax 1.x step with auto-reset: ``(obs, state, reward, terminated, truncated, info)``."""
-        params = self.default_params if params is None else params
-        obs_st, state_st, reward, terminated, info = self.step_env(key, state, action, params)
-        truncated = state_st.time >= params.max_steps_in_episode
-        done = terminated | truncated
-        obs_re, state_re = self.reset_env(key, params)
-        state = jax.tree.map(lambda r, s: jax.lax.select(done, r, s), state_re, state_st)
-        obs = jax.lax.select(done, obs_re, obs_st)
-        info = {**info, "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
-        return obs, state, reward, terminated, truncated, info
+        """gymnax 1.x step with auto-reset: ``(obs, state, reward, terminated, truncated, info)``
+        (:func:`~elbow_jax.env.autoreset.auto_reset_step`)."""
+        return autoreset.auto_reset_step(self, key, state, action, self.default_params if params is None else params)
 
     def reset(self, key, params: HumanExoParams | None = None):
         return self.reset_env(key, self.default_params if params is None else params)

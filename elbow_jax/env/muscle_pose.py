@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+import elbow_jax.env.autoreset as autoreset
 import elbow_jax.env.spaces as own_spaces
 import elbow_jax.muscles.elbow as me
 
@@ -273,16 +274,9 @@ class MusclePoseEnv:
         return self.observe(new, params), new, terms["dense"], terms["done"], info
 
     def step(self, key, state: MusclePoseState, action, params: MusclePoseParams | None = None):
-        """gymnax 1.x step with auto-reset: ``(obs, state, reward, terminated, truncated, info)``."""
-        params = self.default_params if params is None else params
-        obs_st, state_st, reward, terminated, info = self.step_env(key, state, action, params)
-        truncated = state_st.time >= params.max_steps_in_episode
-        done = terminated | truncated
-        obs_re, state_re = self.reset_env(key, params)
-        state = jax.tree.map(lambda r, s: jax.lax.select(done, r, s), state_re, state_st)
-        obs = jax.lax.select(done, obs_re, obs_st)
-        info = {**info, "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
-        return obs, state, reward, terminated, truncated, info
+        """gymnax 1.x step with auto-reset: ``(obs, state, reward, terminated, truncated, info)``
+        (:func:`~elbow_jax.env.autoreset.auto_reset_step`)."""
+        return autoreset.auto_reset_step(self, key, state, action, self.default_params if params is None else params)
 
     def reset(self, key, params: MusclePoseParams | None = None):
         return self.reset_env(key, self.default_params if params is None else params)
