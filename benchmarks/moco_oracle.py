@@ -25,7 +25,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import RESULTS_DIR, machine_info
+from _common import RESULTS_DIR, OneLineParser, machine_info
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT_JSON = RESULTS_DIR / "moco_oracle.json"
@@ -46,12 +46,7 @@ def _number(kind, positive=True):
 
 
 def parse_args(argv=None):
-    class Parser(argparse.ArgumentParser):
-        def error(self, message):  # one line, exit 2
-            sys.stderr.write(f"moco_oracle: {message}\n")
-            sys.exit(2)
-
-    p = Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="moco_oracle", description=__doc__.splitlines()[0])
     p.add_argument("--theta0", type=_number(float, positive=False), default=0.2, help="start angle, rad (0.2)")
     p.add_argument("--target", type=_number(float, positive=False), default=1.4, help="end angle, rad (1.4)")
     p.add_argument("--duration", type=_number(float), default=0.6, help="movement time, s (0.6)")
