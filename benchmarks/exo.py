@@ -29,7 +29,6 @@ writes ``benchmarks/results/exo.md`` atomically. Compile times are measured apar
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -37,7 +36,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _common import RESULTS_DIR, machine_info, write_atomic  # noqa: E402
+from _common import RESULTS_DIR, OneLineParser, machine_info, write_atomic  # noqa: E402
 
 BETA_RATE = 4e-5
 RECIPE = {"task": "mixed", "patients": "0.3", "obs": "rates", "integral": "0.05:0.1", "exo": "on"}
@@ -49,7 +48,7 @@ FAMILIES = ("steps", "reaches", "sinusoids", "recorded_style")
 
 
 def parse_args(argv):
-    p = _Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="exo.py", description=__doc__.splitlines()[0])
     p.add_argument("--learners", default=",".join(LEARNERS), help="comma-separated learners (first: the candidate)")
     p.add_argument("--seeds", type=int, default=5, help="training seeds of the candidate (the first learner)")
     p.add_argument("--other-seeds", type=int, default=2, help="training seeds of the other learners")
@@ -82,11 +81,6 @@ def parse_args(argv):
 def _usage(message: str):
     print(f"exo.py: error: {message}", file=sys.stderr)
     raise SystemExit(2)
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line and status 2, not usage + message
-        _usage(message)
 
 
 def train_learner(args, name: str, n_seeds: int):

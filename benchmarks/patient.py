@@ -32,7 +32,6 @@ Prints one table per cell (median [min-max] over seeds) and each target as met /
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import sys
@@ -42,7 +41,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _common import RESULTS_DIR, machine_info, write_atomic  # noqa: E402
+from _common import RESULTS_DIR, OneLineParser, machine_info, write_atomic  # noqa: E402
 
 PEAK_DROP_TARGET = 0.106
 IN_BAND_TARGET = 0.99
@@ -64,13 +63,8 @@ def _usage(message: str):
     raise SystemExit(2)
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line and status 2, not usage + message
-        _usage(message)
-
-
 def parse_args(argv):
-    p = _Parser(description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="patient.py", description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=5, help="training seeds (every controller) [5]")
     p.add_argument("--iterations", type=int, default=300, help="learner iterations [300]")
     p.add_argument("--n-envs", type=int, default=32, help="learner envs per iteration [32]")
