@@ -6,9 +6,9 @@ rad·s, integrating within 0.1 rad: the tuned laws' anti-windup, :mod:`elbow_jax
 (:data:`REWARD`) α = 1 on e² and α_abs = 1 on |e| (without it the e² of the large steps' saturated transients
 outweighs the small errors that the RMS after 2 s measures), β = 1e-3, training cost ``beta_rate`` =
 :data:`BETA_RATE` = 4e-5 (prices a 0.1 N·m step per 0.02 s like a 1 N·m hold,
-:func:`elbow_jax.agents.apg.torque_rate_cost`). The learners' objective window (``--reward-window-s``,
+:func:`elbow_jax.agents.objective.torque_rate_cost`). The learners' objective window (``--reward-window-s``,
 ``--early-weight``: the rewards before the window weighted by the early weight, in the training cost and the in-scan
-best, :func:`elbow_jax.agents.apg.reward_weight`) and pid_mlp's ``--gain-lr-scale`` default to off (:data:`WINDOW`,
+best, :func:`elbow_jax.agents.objective.reward_weight`) and pid_mlp's ``--gain-lr-scale`` default to off (:data:`WINDOW`,
 :data:`GAIN_LR_SCALE`: preliminary 3-seed runs found no setting that meets every target, see
 ``docs/guide/exoskeleton.md``); the tuned laws never get the window. Learners (``--learners``; ``--seeds`` seeds of the first,
 ``--other-seeds`` of the others), one compile per learner:
@@ -58,7 +58,7 @@ def parse_args(argv):
     p.add_argument("--tuned-iters", type=int, default=200, help="iterations of each tuned law")
     p.add_argument("--beta-rate", type=float, default=BETA_RATE)
     p.add_argument("--reward-window-s", type=float, default=WINDOW["reward_window_s"],
-                   help="the learners' objective window start, s (elbow_jax.agents.apg.reward_weight)")
+                   help="the learners' objective window start, s (elbow_jax.agents.objective.reward_weight)")
     p.add_argument("--early-weight", type=float, default=WINDOW["early_weight"],
                    help="the learners' weight of the rewards before the window")
     p.add_argument("--gain-lr-scale", type=float, default=GAIN_LR_SCALE,

@@ -16,7 +16,7 @@ from elbow_jax.cli import task_flags
 from elbow_jax import agents, deploy, io
 from elbow_jax.env import evaluate
 from elbow_jax.env import tasks
-from elbow_jax.agents import apg, networks
+from elbow_jax.agents import apg, networks, objective
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,7 +58,7 @@ def test_window_gradient_matches_central_differences_through_tasks_patients_and_
 
     def cost(p):
         act = lambda o: apg.squash(apply(p, o), *env.torque_bounds(hp.env))
-        return apg.window_cost(env, act, obs, state, step_keys, hp.env)[0]
+        return objective.window_cost(env, act, obs, state, step_keys, hp.env)[0]
 
     v = jax.random.normal(jax.random.PRNGKey(4), flat.shape, jnp.float64)
     grad = jax.jit(jax.grad(cost))(flat)
@@ -73,13 +73,13 @@ def test_window_cost_is_the_mean_negated_reward_of_the_steps_played():
     env = apg.make_env(CFG)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 3), HP.env)
     keys = jax.random.split(jax.random.PRNGKey(1), (7, 3))
-    cost, (_, end, reward, err2) = apg.window_cost(env, lambda o: jnp.full((3, 1), 2.0), obs, state, keys, HP.env)
+    cost, (_, end, reward, err2) = objective.window_cost(env, lambda o: jnp.full((3, 1), 2.0), obs, state, keys, HP.env)
     # constant 2 N·m from rest towards π/4: reward by hand from the env's own error
     traj, _ = evaluate.evaluate(evaluate.stateless(lambda o, s, p: 2.0), HP.env.replace(max_steps_in_episode=7))
     np.testing.assert_allclose(np.asarray(reward[:, 0]), np.asarray(traj["reward"]), rtol=1e-6)
     np.testing.assert_allclose(float(cost), -float(jnp.mean(reward)), rtol=1e-6)  # γ = 1: the plain mean
     w = 0.9 ** np.arange(7)
-    disc = apg.window_cost(env, lambda o: jnp.full((3, 1), 2.0), obs, state, keys, HP.env, 0.9)[0]
+    disc = objective.window_cost(env, lambda o: jnp.full((3, 1), 2.0), obs, state, keys, HP.env, 0.9)[0]
     np.testing.assert_allclose(float(disc), -np.sum(w * np.asarray(reward).mean(1)) / w.sum(), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(err2[:, 1]), np.asarray(traj["error"][1:]) ** 2, rtol=1e-5, atol=1e-9)  # after each step
     np.testing.assert_array_equal(np.asarray(end.time), [7, 7, 7])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from elbow_jax import agents
-from elbow_jax.agents import apg, hybrid, tuned
+from elbow_jax.agents import apg, hybrid, objective, tuned
 from elbow_jax.controllers import tuned_laws
 
 TINY = dict(hidden=(8,), n_envs=4, unroll_steps=10, n_episodes=4, steps_per_episode=60, eval_every=2)
@@ -57,7 +57,7 @@ def test_gradient_reaches_both_parts():
     act = hybrid.make_act(config, env)
     keys = jax.random.split(jax.random.PRNGKey(5), (10, 4))
     prev = jnp.zeros((4, 1))
-    cost = lambda p: apg.rate_window_cost(env, lambda o: act(p, o, hp.env), obs, state, prev, keys, hp.env)[0]
+    cost = lambda p: objective.rate_window_cost(env, lambda o: act(p, o, hp.env), obs, state, prev, keys, hp.env)[0]
     grad = jax.grad(cost)(flat)
     assert np.all(np.isfinite(np.asarray(grad)))
     assert np.any(np.asarray(grad[:k]) != 0)

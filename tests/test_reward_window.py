@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax.agents import apg
+from elbow_jax.agents import apg, objective
 
 CFG = apg.APGConfig(hidden=(4,), n_envs=2)
 ENV, HP = apg.make_env(CFG), apg.make_hparams(CFG)
@@ -17,9 +17,9 @@ def test_reward_weight_on_a_hand_made_clock():
     """At dt 0.02 s and a 0.1 s window the states reached at 0.02..0.08 s (counters 0-3) weigh ``early_weight``,
     from 0.1 s (counter 4) on 1; a 0 s window weighs every step exactly 1."""
     time = jnp.arange(8)
-    np.testing.assert_array_equal(np.asarray(apg.reward_weight(time, 0.02, 0.1, 0.25)),
+    np.testing.assert_array_equal(np.asarray(objective.reward_weight(time, 0.02, 0.1, 0.25)),
                                   [0.25] * 4 + [1.0] * 4)
-    np.testing.assert_array_equal(np.asarray(apg.reward_weight(time, 0.02, 0.0, 0.25)), np.ones(8))
+    np.testing.assert_array_equal(np.asarray(objective.reward_weight(time, 0.02, 0.0, 0.25)), np.ones(8))
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +28,7 @@ def window():
     state = state.replace(time=jnp.array([0, 2], jnp.int32))  # env 1 two steps further into its episode
     keys = jax.random.split(jax.random.PRNGKey(1), (4, 2))
     prev = jnp.zeros((2, 1))
-    run = lambda *extra: apg.rate_window_cost(ENV, lambda o: jnp.full((2, 1), 0.5), obs, state, prev, keys, HP.env,
+    run = lambda *extra: objective.rate_window_cost(ENV, lambda o: jnp.full((2, 1), 0.5), obs, state, prev, keys, HP.env,
                                               1.0, 1e-3, *extra)
     return run
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from elbow_jax import agents
-from elbow_jax.agents import tuned
+from elbow_jax.agents import objective, tuned
 from elbow_jax.controllers import classical, tuned_laws
 from elbow_jax.env import EnvParams, ElbowEnv
 from elbow_jax.evaluation import rehab
@@ -170,7 +170,7 @@ def test_apg_rate_gradient_matches_central_differences_with_beta_rate(x64):
 
     def cost(p, beta_rate=hp.beta_rate):
         act = lambda o: apg.squash(apply(p, o), *env.torque_bounds(hp.env))
-        return apg.rate_window_cost(env, act, obs, state, prev, keys, hp.env, 0.99, beta_rate)[0]
+        return objective.rate_window_cost(env, act, obs, state, prev, keys, hp.env, 0.99, beta_rate)[0]
 
     v = jax.random.normal(jax.random.PRNGKey(4), flat.shape, jnp.float64)
     grad = jax.jit(jax.grad(cost))(flat)
@@ -182,26 +182,25 @@ def test_apg_rate_gradient_matches_central_differences_with_beta_rate(x64):
 
 
 def test_rate_cost_by_hand_and_one_definition():
-    """The window's rate cost is beta_rate·((τ_t - τ_{t-1})/dt)² of the commands played, from prev_tau, in APG and
-    tuned alike (tuned.window_cost is apg.rate_window_cost)."""
+    """The window's rate cost is beta_rate·((τ_t - τ_{t-1})/dt)² of the commands played, from prev_tau (one
+    definition, agents/objective.py, for APG's loop and so for every family it trains)."""
     from elbow_jax.agents import apg
 
-    assert tuned.window_cost is apg.rate_window_cost
     cfg = apg.APGConfig(hidden=(4,), n_envs=2)
     env, hp = apg.make_env(cfg), apg.make_hparams(cfg)
     obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2), hp.env)
     keys = jax.random.split(jax.random.PRNGKey(1), (4, 2))
     beta, prev = 1e-3, jnp.array([[0.1], [0.0]])
-    _, (_, _, end_prev, reward, _, rate) = apg.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state,
+    _, (_, _, end_prev, reward, _, rate) = objective.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state,
                                                                prev, keys, hp.env, 1.0, beta)
-    cost = apg.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state, prev, keys, hp.env, 1.0, beta)[0]
+    cost = objective.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state, prev, keys, hp.env, 1.0, beta)[0]
     # a constant 0.5 N·m: the first step pays (0.5 - prev)²/dt², the rest 0; the cost adds it to the -reward
     want0 = beta * ((0.5 - np.array([0.1, 0.0])) / hp.env.dt) ** 2
     np.testing.assert_allclose(np.asarray(rate[0]), want0, rtol=1e-5)
     np.testing.assert_allclose(np.asarray(rate[1:]), 0.0, atol=1e-9)
     np.testing.assert_allclose(np.asarray(end_prev), 0.5, rtol=1e-6)
     np.testing.assert_allclose(float(cost), float(jnp.mean(rate - reward)), rtol=1e-6)
-    got = float(apg.torque_rate_cost(jnp.array([[1.0]]), jnp.array([[0.9]]), 0.02, 4e-5)[0])
+    got = float(objective.torque_rate_cost(jnp.array([[1.0]]), jnp.array([[0.9]]), 0.02, 4e-5)[0])
     assert got == pytest.approx(4e-5 * 25.0, rel=1e-5)  # the docstring's scaling example
 
 

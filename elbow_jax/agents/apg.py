@@ -65,6 +65,7 @@ import elbow_jax.env.evaluate as evaluate
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.networks as networks
+import elbow_jax.agents.objective as objective
 import elbow_jax.agents.spec as spec
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.heads import squash
@@ -124,10 +125,11 @@ class HParams:
       gamma: discount of the step costs within a window (and of the discounted cost the run reports).
       max_grad_norm: global-norm clip of each iteration's gradient.
       beta_rate: training cost on the commanded torque rate, beta_rate·(Δτ/dt)² per step (1/(N·m/s)²;
-        :func:`torque_rate_cost`).
+        :func:`~elbow_jax.agents.objective.torque_rate_cost`).
       reward_window_s: start of the objective's window (s into the episode): a step whose state is reached before
         it has its reward weighted by ``early_weight`` in the training cost and in the in-scan greedy evaluations'
-        return that picks the best parameters (:func:`reward_weight`; 0: every step counts alike).
+        return that picks the best parameters (:func:`~elbow_jax.agents.objective.reward_weight`; 0: every step
+        counts alike).
       early_weight: the weight of the rewards before ``reward_window_s`` (1: unweighted; 0: only the window counts,
         as the suites' RMS after 2 s). The torque-rate cost is never weighted.
     """
@@ -185,67 +187,6 @@ def make_env(config: APGConfig):
 
 def make_actor(config: APGConfig, action_dim: int = 1) -> networks.MLP:
     return networks.MLP(tuple(config.hidden), action_dim, config.activation, head_scale=0.01)
-
-
-def torque_rate_cost(tau, prev_tau, dt, beta_rate):
-    """``beta_rate · Σ_j ((τ_j - τ_prev,j)/dt)²`` over the last axis (``beta_rate`` 1/(N·m/s)², τ N·m, ``dt`` s).
-
-    The torque-rate training cost shared by :mod:`.apg` and :mod:`.tuned`: Δτ is the commanded torque's change
-    from the previous step's command (0 N·m after a reset, where the actuator rests). Scaling: at dt 0.02 s a
-    0.1 N·m step costs ``beta_rate · 25``, so ``beta_rate = 4e-5`` prices it as the env's ``β = 1e-3`` prices a
-    1 N·m hold for one step, and a ±0.5 N·m sign flip every step (25 Hz chatter, |Δτ|/dt = 50 N·m/s) costs
-    ``beta_rate · 2500`` per step. It is a training cost only: the greedy evaluations keep the env's reward."""
-    return beta_rate * jnp.sum(((tau - prev_tau) / dt) ** 2, -1)
-
-
-def reward_weight(time, dt, window_s, early_weight):
-    """The training cost's weight of a step's reward: 1 where the state it reaches, at ``(time + 1)·dt`` s into
-    the episode (``time`` the step counter before the step), is at or after ``window_s`` s, else ``early_weight``.
-
-    With ``window_s = 0`` every weight is exactly 1 (the plain cost, bit-identical). Where it is 2 s and
-    ``early_weight`` small, the cost is the suites' metric window (RMS after 2 s,
-    :data:`elbow_jax.evaluation.rehab.WINDOW_S`) rather than the whole episode, whose large steps' saturated
-    transients otherwise dominate it; the actions before the window still pay for the errors they cause in it."""
-    reached_steps = time + 1  # compared in steps, to a thousandth of one: float32 rounds 5 · 0.02 below 0.1
-    return jnp.where(reached_steps >= window_s / dt - 1e-3, 1.0, early_weight)
-
-
-def rate_window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma=1.0, beta_rate=0.0,
-                     window_s=0.0, early_weight=1.0):
-    """``(cost, (obs, env_state, prev_tau, reward, err2, rate_cost))``: :func:`window_cost` plus
-    :func:`torque_rate_cost` per step, from each env's last command ``prev_tau`` (N·m, ``(n_envs, action_dim)``);
-    also the last commands where the window ends (0 where an episode ended) and the per-step rate costs.
-    Each step's reward is weighted by :func:`reward_weight` (``window_s`` s, ``early_weight``) in the cost;
-    the returned rewards are not."""
-    step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-
-    def step(carry, k):
-        obs, s, prev = carry
-        tau = act(obs)
-        rate = torque_rate_cost(tau, prev, env_params.dt, beta_rate)
-        w = reward_weight(s.time, env_params.dt, window_s, early_weight)
-        obs, s, reward, term, trunc, info = step_all(k, s, tau, env_params)
-        prev = jnp.where((term | trunc)[:, None], jnp.zeros_like(tau), tau)
-        err2 = jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1)
-        return (obs, s, prev), (reward, err2, rate, w.astype(reward.dtype) * reward)
-
-    (obs, env_state, prev), (reward, err2, rate_cost, weighted) = jax.lax.scan(step, (obs, env_state, prev_tau),
-                                                                               keys)
-    weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
-    cost = jnp.sum(weight * jnp.mean(rate_cost - weighted, 1)) / jnp.sum(weight)
-    return cost, (obs, env_state, prev, reward, err2, rate_cost)
-
-
-def window_cost(env, act, obs, env_state, keys, env_params, gamma=1.0):
-    """``(cost, (obs, env_state, reward, err2))``: the discounted mean negated reward
-    ``Σ_t γ^t mean_envs(-r_t) / Σ_t γ^t`` of ``keys.shape[0]`` steps of ``act(obs) -> action`` on a batch of
-    envs from ``(obs, env_state)`` (``keys``: (steps, n_envs)), where they end, and the per-step rewards and
-    squared errors (rad²). Differentiable in whatever ``act`` closes over (:func:`rate_window_cost` without
-    the rate cost)."""
-    prev = jnp.zeros((obs.shape[0], env.action_dim), obs.dtype)
-    cost, (obs, env_state, _, reward, err2, _) = rate_window_cost(env, act, obs, env_state, prev, keys, env_params,
-                                                                  gamma, 0.0)
-    return cost, (obs, env_state, reward, err2)
 
 
 def make_optimizer():
@@ -310,7 +251,7 @@ def make_loop(config, env, family: Family, tx=None):
         key, k_steps = jax.random.split(ts.key)
         keys = jax.random.split(k_steps, (T, n_envs))
         start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
-        cost = lambda p: rate_window_cost(env, lambda o: family.act(p, o, hp), *start, keys, hp.env, hp.gamma,
+        cost = lambda p: objective.rate_window_cost(env, lambda o: family.act(p, o, hp), *start, keys, hp.env, hp.gamma,
                                           hp.beta_rate, hp.reward_window_s, hp.early_weight)
         (loss, (obs, env_state, prev_tau, reward, err2, rate_cost)), grads = jax.value_and_grad(
             cost, has_aux=True)(ts.params)
@@ -319,7 +260,7 @@ def make_loop(config, env, family: Family, tx=None):
         opt_state.hyperparams["learning_rate"] = jnp.asarray(lr, jnp.float32)
         updates, opt_state = tx.update(grads, opt_state, ts.params)
         params = optax.apply_updates(ts.params, updates)
-        weight = lambda time: reward_weight(time, hp.env.dt, hp.reward_window_s, hp.early_weight)
+        weight = lambda time: objective.reward_weight(time, hp.env.dt, hp.reward_window_s, hp.early_weight)
         greedy = lambda p: evaluation.greedy_batch(env, lambda o: family.act(p, o, hp), hp.env, H,
                                                    config.eval_episodes, weight)
         best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, params, it, config.eval_every,
@@ -352,7 +293,7 @@ def make_train(config: APGConfig = APGConfig()):
     Σ e², rad²), ``eval_mste``, ``eval_return`` (means over the ``eval_episodes`` greedy
     episodes; NaN on iterations without one), ``loss`` (the window's mean cost, the rate cost
     included), ``grad_norm`` (before clipping),
-    ``rate_cost`` (the window's mean :func:`torque_rate_cost`) and ``lr``.
+    ``rate_cost`` (the window's mean :func:`~elbow_jax.agents.objective.torque_rate_cost`) and ``lr``.
     """
     config.validate()
     env = make_env(config)

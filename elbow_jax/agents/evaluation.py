@@ -48,7 +48,7 @@ def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weigh
 
     MSTE is the mean over the ``n_steps`` states reached of Σ e² over the error's entries. ``weight(time)``, if
     given, weights each step's reward in the return by the step counter before it (a learner's reward window,
-    :func:`elbow_jax.agents.apg.reward_weight`); None: the plain sum.
+    :func:`elbow_jax.agents.objective.reward_weight`); None: the plain sum.
     """
     key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
     k_reset, k_steps = jax.random.split(key)

@@ -14,7 +14,7 @@ batch-mean return. What a history row is and the truncated-window semantics are 
 
 **Torque rate** (``beta_rate``, 1/(N·m/s)²): each step's cost adds ``beta_rate · (Δτ/dt)²`` of the commanded torque
 (Δτ from the previous step's command; 0 at an episode's start, where the actuator rests at 0 N·m), the same
-:func:`elbow_jax.agents.apg.torque_rate_cost` as APG's ``--beta-rate``. With the
+:func:`elbow_jax.agents.objective.torque_rate_cost` as APG's ``--beta-rate``. With the
 default dt 0.02 s a 0.1 N·m step costs ``beta_rate · 25``: ``beta_rate = 4e-5`` prices it as ``β = 1e-3`` prices a
 1 N·m hold. It is a training cost only: the greedy evaluation and the in-scan best keep the env's reward.
 
@@ -153,10 +153,6 @@ def make_act(config: TunedConfig, env=None, clip: bool = True):
         return jnp.clip(tau, *env.torque_bounds(env_params)) if clip else tau
 
     return act
-
-
-#: APG's window cost with the torque-rate term (one definition: :func:`elbow_jax.agents.apg.torque_rate_cost`).
-window_cost = apg.rate_window_cost
 
 
 def family(config: TunedConfig, env=None) -> apg.Family:
