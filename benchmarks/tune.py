@@ -143,9 +143,10 @@ def score_sweep(spec, result, tolerance: float, cache: dict, quick: bool) -> lis
         runs = [r for r in result.rows if r["point"] == p]
         ys = _yardstick(spec, point, cache, quick)
         target = ys * (1 + tolerance)
-        kept = []
+        kept, curves = [], []
         for r in runs:
             curve = ev[r["run"], rows_of_eval].tolist()
+            curves.append(curve)
             j = reach_and_keep(rows_of_eval.tolist(), curve, target)
             kept.append(None if j is None else int(rows_of_eval[j]))
         finals = [float(ev[r["run"], rows_of_eval[-1]]) for r in runs]
@@ -154,7 +155,9 @@ def score_sweep(spec, result, tolerance: float, cache: dict, quick: bool) -> lis
                     "reached": sum(k is not None for k in kept), "reach_episode": kept,
                     "final_mste": finals, "median_final_mste": median(finals),
                     "best_mste": [r.get("best_mste") for r in runs],
-                    "median_best_mste": median([r.get("best_mste") for r in runs])})
+                    "median_best_mste": median([r.get("best_mste") for r in runs]),
+                    # per-seed in-scan greedy MSTE at each evaluation: reach-then-lose vs never-reach
+                    "eval_rows": rows_of_eval.tolist(), "eval_mste": curves})
     return out
 
 
