@@ -45,6 +45,7 @@ from _common import RESULTS_DIR, OneLineParser, machine_info, write_atomic  # no
 
 PEAK_DROP_TARGET = 0.106
 IN_BAND_TARGET = 0.99
+N_LAW = 7  # the learner's structured parameters ahead of the net's: log K, log B, c_a, c_i, g_s, g_c, g_0
 OBS_SCALE = (1.0, 0.3, 10.0, 2.0, 0.25, 0.2)  # [φ, φ̇, e, ė, θ̈_d, τ_int] to order one for the residual net
 CELLS = {
     "spasticity": {"train": dict(mas_low=2.0, mas_high=3.0, strength_low=0.5, strength_high=1.0),
@@ -73,16 +74,24 @@ def parse_args(argv):
     p.add_argument("--episodes", type=int, default=200, help="held-out episodes per target cell [200]")
     p.add_argument("--lr", type=float, default=1e-3, help="learner Adam rate [1e-3]")
     p.add_argument("--gamma-int", type=float, default=2e-3, help="spasticity reward weight on τ_int² [2e-3]")
+    p.add_argument("--gamma-peak", type=float, default=0.0,
+                   help="spasticity reward weight on max(0, |τ_int| - --peak-threshold)² [0]")
+    p.add_argument("--peak-threshold", type=float, default=3.0, help="spasticity hinge threshold (N·m) [3]")
     p.add_argument("--band", type=float, default=0.04, help="assist reward band (rad) [0.04]")
+    p.add_argument("--alpha-band", type=float, default=100.0,
+                   help="assist reward weight on max(0, |e| - --band)² [100, the preset's]")
     p.add_argument("--alpha-assist", type=float, default=1.0, help="assist reward weight on e² [1]")
+    p.add_argument("--gravity-ff", type=int, choices=(0, 1), default=1,
+                   help="start the learner's gravity feed-forward at the average patient's (1) or at 0 [1]")
     p.add_argument("--cells", default="spasticity,assist", help="comma-separated cells [spasticity,assist]")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a smoke run")
     p.add_argument("--out", default=str(RESULTS_DIR / "patient.json"))
     a = p.parse_args(argv)
     if min(a.seeds, a.iterations, a.n_envs, a.window, a.horizon, a.episodes) < 1:
         _usage("--seeds, --iterations, --n-envs, --window, --horizon and --episodes must be >= 1")
-    if not (a.lr > 0 and a.gamma_int >= 0 and a.band > 0 and a.alpha_assist >= 0):
-        _usage("--lr and --band must be > 0, --gamma-int and --alpha-assist >= 0")
+    if not (a.lr > 0 and a.gamma_int >= 0 and a.band > 0 and a.alpha_assist >= 0 and a.alpha_band >= 0 and a.gamma_peak >= 0
+            and a.peak_threshold >= 0):
+        _usage("--lr and --band must be > 0, --gamma-int, --gamma-peak, --peak-threshold, --alpha-band and --alpha-assist >= 0")
     a.cells = tuple(c for c in a.cells.split(",") if c)
     if not a.cells or any(c not in CELLS for c in a.cells):
         _usage(f"--cells takes some of {','.join(CELLS)}, got {','.join(a.cells) or 'none'}")
@@ -99,13 +108,41 @@ def cell_reward(cell: str, args) -> dict:
     from elbow_jax.env.human_exo import reward_weights
 
     if cell == "spasticity":
-        return {**reward_weights("tracking"), "gamma_interaction": args.gamma_int}
-    return {**reward_weights("assist", band_rad=args.band), "alpha": args.alpha_assist}
+        return {**reward_weights("tracking"), "gamma_interaction": args.gamma_int, "gamma_peak": args.gamma_peak,
+                "peak_threshold_nm": args.peak_threshold}
+    return {**reward_weights("assist", band_rad=args.band), "alpha": args.alpha_assist, "alpha_band": args.alpha_band}
+
+
+def holding_torque_fit(params, n_patients: int = 256, key=None):
+    """``(3,)`` N·m: the least-squares ``[g_s, g_c, g_0]`` of ``g_s sin θ + g_c cos θ + g_0`` to the mean static
+    holding torque (gravity less the muscles' torque at rest at the tone) of ``n_patients`` drawn from
+    ``params.population`` over θ in 0-2.2 rad: the average patient's gravity compensation, the learner's start."""
+    import jax
+    import jax.numpy as jnp
+
+    import elbow_jax.muscles.elbow as me
+    from elbow_jax.env.hashing import hash_uniforms
+    from elbow_jax.env.human_exo import N_UNIFORMS, draw_patient
+
+    keys = jax.random.split(jax.random.PRNGKey(7) if key is None else key, n_patients)
+    theta = jnp.linspace(0.0, 2.2, 45)
+
+    def hold(k):
+        body, person = draw_patient(hash_uniforms(k, N_UNIFORMS, salt=2), params.population, params.muscles)
+        b = body.body
+        n = jnp.shape(body.muscles.max_isometric_force_n)[-1]
+        muscles = jax.vmap(lambda t: me.muscle_torque(t, 0.0, jnp.full((n,), person.tone), body))(theta)
+        return b.mass * b.gravity * b.length * jnp.sin(theta + body.gravity_offset_rad) - muscles
+
+    mean = jnp.mean(jax.vmap(hold)(keys), axis=0)
+    basis = jnp.stack([jnp.sin(theta), jnp.cos(theta), jnp.ones_like(theta)], -1)
+    return jnp.linalg.lstsq(basis, mean)[0]
 
 
 def hybrid_family(config, env):
     """The learned controller's :class:`~elbow_jax.agents.apg.Family` (module docstring) on a flat vector
-    ``[log K, log B, c_a, c_i, net...]``."""
+    ``[log K, log B, c_a, c_i, g_s, g_c, g_0, net...]``: the gravity feed-forward ``g_s sin φ + g_c cos φ + g_0``
+    on the device's angle starts at :func:`holding_torque_fit` (set by :func:`train_hybrid`)."""
     import jax.numpy as jnp
 
     import elbow_jax.agents.apg as apg
@@ -116,13 +153,14 @@ def hybrid_family(config, env):
     scale = jnp.asarray(OBS_SCALE)
 
     def act(flat, obs, hp):
-        e, e_dot, acc, tau_int = obs[..., 2], obs[..., 3], obs[..., 4], obs[..., 5]
+        phi, e, e_dot, acc, tau_int = obs[..., 0], obs[..., 2], obs[..., 3], obs[..., 4], obs[..., 5]
         law = -jnp.exp(flat[0]) * e - jnp.exp(flat[1]) * e_dot + flat[2] * acc + flat[3] * tau_int
-        tau = law + apply(flat[4:], obs * scale)[..., 0]
+        gravity = flat[4] * jnp.sin(phi) + flat[5] * jnp.cos(phi) + flat[6]
+        tau = law + gravity + apply(flat[N_LAW:], obs * scale)[..., 0]
         return jnp.clip(tau, -hp.env.torque_max, hp.env.torque_max)[..., None]
 
     def init(keys):
-        return jnp.concatenate([jnp.log(jnp.asarray([30.0, 2.0])), jnp.zeros(2),
+        return jnp.concatenate([jnp.log(jnp.asarray([30.0, 2.0])), jnp.zeros(N_LAW - 2),
                                 networks.init_flat(net, keys[0], env.obs_shape[0])])
 
     return apg.Family(init=init, act=act, n_init_keys=1), act
@@ -144,9 +182,11 @@ def train_hybrid(args, params, log_gains):
     _, init, run = apg.make_loop(config, env, family)
     hp = apg.HParams(env=params, lr=args.lr)
 
+    gravity = holding_torque_fit(params) * (1.0 if args.gravity_ff else 0.0)
+
     def train(key, g):
         ts = init(key, hp)
-        flat = ts.params.at[:2].set(g)
+        flat = ts.params.at[:2].set(g).at[4:7].set(gravity)
         ts = ts.replace(params=flat, best=ts.best.replace(params=flat))
         ts, _ = run(ts, hp, 0, config.n_episodes)
         return apg.select_params(ts, "best")
@@ -232,7 +272,7 @@ def run_cell(args, cell: str, log):
 
     rows["learned"] = evaluate_cell(args, cell, base, learned, flat)
     return {k: {m: [float(x) for x in v] for m, v in r.items()} for k, r in rows.items()}, timings, \
-        {"learned_gains": jax.device_get(flat[:, :4]).tolist()}
+        {"learned_gains": jax.device_get(flat[:, :N_LAW]).tolist()}
 
 
 def _stat(values) -> str:

@@ -18,7 +18,9 @@ Coupling (``HumanExoEnv(coupling=...)``, static):
 The device sees what it can measure: ``[φ, φ̇, φ − θ_d, φ̇ − θ̇_d, θ̈_d, τ_int]`` (rad, rad/s, rad/s², N·m)
 with Gaussian sensor noise of ``noise_*`` (per step, from the step's key; 0: ideal). The reward charges the
 true forearm error e = θ − θ_d:
-``−α e² − β τ² − γ τ_int² − α_band max(0, |e| − band)² − β_power max(0, τ φ̇)`` (presets in
+``−α e² − β τ² − γ τ_int² − α_band max(0, |e| − band)² − β_power max(0, τ φ̇) − γ_peak max(0, |τ_int| − τ_peak)²``
+(the last a hinge on the cuff's torque above ``peak_threshold_nm``: a charge on its peaks, not its RMS; off by
+default; presets in
 :func:`reward_weights`: ``tracking``, ``interaction``, ``assist``; assist-as-needed keeps |e| inside the band
 while doing as little positive work as possible). Every weight is traced: the options share one compile.
 
@@ -103,7 +105,8 @@ class HumanExoParams:
     """Everything that defines one human-exoskeleton MDP; traced unless marked static.
 
     Attributes: dt (s); torque_max (N·m); n_actions (levels in use); alpha (1/rad²), beta (1/(N·m)²),
-    gamma_interaction (1/(N·m)²), alpha_band (1/rad²), band_rad (rad), beta_power (1/W): reward weights;
+    gamma_interaction (1/(N·m)²), alpha_band (1/rad²), band_rad (rad), beta_power (1/W), gamma_peak (1/(N·m)²),
+    peak_threshold_nm (N·m): reward weights;
     max_steps_in_episode; device_inertia_kgm2, device_damping_nms; cuff_stiffness_nm_rad,
     cuff_damping_nms_rad; noise_theta_rad, noise_theta_dot_rad_s, noise_torque_nm (sensor noise stds);
     task (:class:`~elbow_jax.env.tasks.TaskDistribution`); population (:class:`PatientDistribution`);
@@ -119,6 +122,8 @@ class HumanExoParams:
     alpha_band: float = 0.0
     band_rad: float = 0.05
     beta_power: float = 0.0
+    gamma_peak: float = 0.0
+    peak_threshold_nm: float = 0.0
     max_steps_in_episode: int = 200
     device_inertia_kgm2: float = 0.02
     device_damping_nms: float = 0.05
@@ -140,7 +145,8 @@ class HumanExoParams:
             v = np.asarray(getattr(self, name), float)
             if not np.all(np.isfinite(v)) or np.any(v <= 0):
                 raise ValueError(f"HumanExoParams.{name} must be positive, got {getattr(self, name)!r}")
-        for name in ("alpha", "beta", "gamma_interaction", "alpha_band", "beta_power", "device_damping_nms",
+        for name in ("alpha", "beta", "gamma_interaction", "alpha_band", "beta_power", "gamma_peak",
+                     "peak_threshold_nm", "device_damping_nms",
                      "cuff_stiffness_nm_rad", "cuff_damping_nms_rad", "noise_theta_rad", "noise_theta_dot_rad_s",
                      "noise_torque_nm"):
             v = np.asarray(getattr(self, name), float)
@@ -236,8 +242,10 @@ def physics_step(limb, device, tau, u, body, params: HumanExoParams, coupling: s
 def step_reward(e, tau, tau_int, device_power_w, params: HumanExoParams):
     """The reward of a step (see the module docstring)."""
     outside = jax.nn.relu(jnp.abs(e) - params.band_rad)
+    above = jax.nn.relu(jnp.abs(tau_int) - params.peak_threshold_nm)
     return -(params.alpha * e ** 2 + params.beta * tau ** 2 + params.gamma_interaction * tau_int ** 2
-             + params.alpha_band * outside ** 2 + params.beta_power * jax.nn.relu(device_power_w))
+             + params.alpha_band * outside ** 2 + params.beta_power * jax.nn.relu(device_power_w)
+             + params.gamma_peak * above ** 2)
 
 
 class HumanExoEnv:

@@ -1,0 +1,71 @@
+"""Issue 21's learned-control levers: the hinge on the cuff's peak torque (off by default, the reward unchanged),
+the average patient's holding-torque fit and the learner's gravity feed-forward in ``benchmarks/patient.py``."""
+
+import importlib.util
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import elbow_jax.env.human_exo as hx
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _benchmark():
+    spec = importlib.util.spec_from_file_location("patient_benchmark_levers", ROOT / "benchmarks" / "patient.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_peak_hinge_charges_only_the_torque_above_its_threshold():
+    params = hx.HumanExoParams(alpha=0.0, beta=0.0, gamma_peak=2.0, peak_threshold_nm=3.0)
+    np.testing.assert_allclose(hx.step_reward(0.0, 0.0, -4.5, 0.0, params), -2.0 * 1.5 ** 2, rtol=1e-6)
+    assert float(hx.step_reward(0.0, 0.0, 2.9, 0.0, params)) == 0.0
+
+
+def test_the_default_reward_is_the_formula_without_the_hinge():
+    rng = np.random.default_rng(0)
+    e, tau, tau_int, power = (jnp.asarray(rng.normal(size=64), jnp.float32) for _ in range(4))
+    params = hx.HumanExoParams(**{**hx.reward_weights("assist"), "gamma_interaction": 0.05})
+    outside = jax.nn.relu(jnp.abs(e) - params.band_rad)
+    by_hand = -(params.alpha * e ** 2 + params.beta * tau ** 2 + params.gamma_interaction * tau_int ** 2
+                + params.alpha_band * outside ** 2 + params.beta_power * jax.nn.relu(power))
+    np.testing.assert_array_equal(hx.step_reward(e, tau, tau_int, power, params), by_hand)
+
+
+def test_bad_hinge_fields_raise():
+    with pytest.raises(ValueError, match="gamma_peak"):
+        hx.HumanExoParams(gamma_peak=-1.0).validate()
+    with pytest.raises(ValueError, match="peak_threshold_nm"):
+        hx.HumanExoParams(peak_threshold_nm=float("nan")).validate()
+
+
+def test_the_holding_fit_is_the_average_patients_gravity_less_its_muscles():
+    pb = _benchmark()
+    base = hx.HumanExoParams()
+    fit = np.asarray(pb.holding_torque_fit(base, n_patients=8))
+    assert fit.shape == (3,) and np.all(np.isfinite(fit))
+    # a 50-100 kg Winter forearm-hand: m g l of about 1.5-3 N·m; the fit's torque at θ = π/2 lies near it
+    hold_at_horizontal = fit[0] + fit[2]
+    assert 1.0 < hold_at_horizontal < 4.0
+
+
+def test_the_learner_adds_its_gravity_feed_forward_to_the_impedance_law():
+    pb = _benchmark()
+    import elbow_jax.agents.apg as apg
+
+    config = apg.APGConfig(hidden=(4,), n_envs=2, unroll_steps=2, n_episodes=1, steps_per_episode=4,
+                           env="patient").validate()
+    env = apg.make_env(config)
+    family, act = pb.hybrid_family(config, env)
+    flat = family.init([jax.random.PRNGKey(0)])
+    flat = flat.at[4:pb.N_LAW].set(jnp.asarray([2.0, -1.0, 0.5]))
+    flat = flat.at[pb.N_LAW:].set(0.0)  # the residual net's output 0
+    hp = type("HP", (), {"env": hx.HumanExoParams()})
+    obs = jnp.asarray([1.0, 0.0, 0.01, -0.1, 0.0, 0.0])
+    want = -30.0 * 0.01 - 2.0 * -0.1 + 2.0 * np.sin(1.0) - np.cos(1.0) + 0.5
+    np.testing.assert_allclose(float(act(flat, obs, hp)[0]), want, rtol=1e-5)
