@@ -102,7 +102,8 @@ def worker(agent: str, variant: str, cache_dir: str | None) -> dict:
     return {"agent": agent, "variant": variant, "lower_s": span(t0, t1) + span(t3, t4),
             "lower_cpu_s": span(t0, t1, 1) + span(t3, t4, 1),
             "compile_s": span(t1, t2) + span(t4, t5), "compile_cpu_s": span(t1, t2, 1) + span(t4, t5, 1),
-            "run_lower_s": span(t3, t4), "run_compile_s": span(t4, t5), "stablehlo_chars": len(lowered_run.as_text()),
+            "run_lower_s": span(t3, t4), "run_compile_s": span(t4, t5), "init_compile_cpu_s": span(t1, t2, 1),
+            "run_compile_cpu_s": span(t4, t5, 1), "stablehlo_chars": len(lowered_run.as_text()),
             "optimized_hlo_instructions": hlo_ops}
 
 
@@ -151,10 +152,11 @@ def render(res: dict) -> str:
              "Each row: `train.py --agent NAME --episodes 2 [options]` built by `elbow_jax.cli.train.resolve`, "
              "`init` and one `run` chunk lowered (`lower`: tracing + StableHLO) and compiled (`compile`: XLA), "
              "nothing run; wall seconds (`compile CPU`: process CPU seconds of XLA's compile, steadier on a loaded "
-             "machine). `HLO`: instructions in the optimized `run` module.",
+             "machine; `init`/`run`: its two executables). `HLO`: instructions in the optimized `run` module.",
              "",
-             "| learner | options | cold lower | cold compile | cold total | cold compile CPU | warm lower | warm compile "
-             "| warm total | HLO |",
+             "| learner | options | cold lower | cold compile | cold total | cold compile CPU (init + run) "
+             "| warm lower "
+             "| warm compile | warm total | HLO |",
              "|---|---|---|---|---|---|---|---|---|---|"]
     for row in res["rows"]:
         c, w = row["cold"], row.get("warm")
@@ -163,11 +165,19 @@ def render(res: dict) -> str:
             continue
         total = lambda r: r["lower_s"] + r["compile_s"]  # noqa: E731
         lines.append(f"| {row['agent']} | {row['variant']} | {c['lower_s']:.2f} | {c['compile_s']:.2f} | "
-                     f"{total(c):.2f} | {c['compile_cpu_s']:.2f} | {w['lower_s']:.2f} | {w['compile_s']:.2f} | {total(w):.2f} | "
+                     f"{total(c):.2f} | {c['compile_cpu_s']:.2f} ({_parts(c)}) | {w['lower_s']:.2f} | "
+                     f"{w['compile_s']:.2f} | {total(w):.2f} | "
                      f"{c['optimized_hlo_instructions']} |")
     lines += ["", "Options: " + "; ".join(f"`{k}`: `{' '.join(v) or '(defaults)'}`" for k, v in VARIANTS.items())
               + ".", "", f"Command: `python benchmarks/compile_time.py {' '.join(res['argv'])}`"]
     return "\n".join(lines)
+
+
+def _parts(r: dict) -> str:
+    """``init + run`` compile CPU seconds of a worker result (``?`` in a result written before they were kept)."""
+    if "init_compile_cpu_s" not in r:
+        return "?"
+    return f"{r['init_compile_cpu_s']:.1f} + {r['run_compile_cpu_s']:.1f}"
 
 
 def parse(argv=None):

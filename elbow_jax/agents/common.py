@@ -150,20 +150,38 @@ def check_hidden(hidden, cls_name: str, field: str = "hidden") -> None:
         raise ValueError(f"{cls_name}.{field} must be positive integers, got {hidden!r}")
 
 
+# Envs whose ``step_env`` never terminates (its ``terminated`` is a constant False): an episode ends by
+# truncation only. Exact types: a subclass may terminate.
+NEVER_TERMINATE = {("elbow_jax.env.elbow", "ElbowEnv"), ("elbow_jax.arm.env", "ArmEnv"),
+                   ("elbow_jax.env.human_exo", "HumanExoEnv")}
+
+
+def warm_up_step(env):
+    """The step :func:`stagger` plays: ``env.step_env`` (no auto-reset) where the env never terminates, since
+    the warm-up ends before any episode is truncated; else ``env.step``. Same values, and the warm-up
+    compiles without the reset draw (a third of APG's rehabilitation ``init`` program)."""
+    kind = (type(env).__module__, type(env).__name__)
+    return env.step_env if kind in NEVER_TERMINATE else (lambda *a: env.step(*a)[:5])
+
+
 def stagger(env, obs, env_state, env_params, action, key, horizon: int):
     """Envs spread over the episode's phases: env ``i`` of ``n`` plays ``action`` (one per env, not learned
     from) for ``i · max_steps_in_episode // n`` steps, so a many-env learner's rollouts do not all see the
-    same slice of the episode. ``horizon`` (static) bounds the warm-up scan at ``horizon - 1`` steps."""
+    same slice of the episode. ``horizon`` (static) bounds the warm-up scan at ``horizon - 1`` steps.
+
+    Env ``i`` is kept only while its step counter is below ``i · M // n < M`` (``M`` the horizon), so no kept
+    step reaches truncation and the auto-reset never fires: :func:`warm_up_step` leaves it out."""
     import jax
     import jax.numpy as jnp
 
     n_envs = action.shape[0]
     lead = (jnp.arange(n_envs) * jnp.asarray(env_params.max_steps_in_episode)) // n_envs
+    step = warm_up_step(env)
 
     def warm(carry, xs):
         t, keys = xs
         o, s = carry
-        o2, s2, *_ = jax.vmap(env.step, in_axes=(0, 0, 0, None))(keys, s, action, env_params)
+        o2, s2, *_ = jax.vmap(step, in_axes=(0, 0, 0, None))(keys, s, action, env_params)
         pick = lambda new, old: jnp.where((t < lead).reshape((-1,) + (1,) * (new.ndim - 1)), new, old)
         return (pick(o2, o), jax.tree.map(pick, s2, s)), None
 
