@@ -170,9 +170,16 @@ _AGENT_FIELDS = ("lr", "gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef",
 
 #: The continuous head's entropy weight (issue 22, item 3). At the discrete head's 0.01 the Gaussian's entropy
 #: bonus keeps σ wide and the greedy mean drifts around the hold: 0/5 seeds reached and kept 2 % of trajopt
-#: (median final MSTE +22 %); at 1e-3, 4/5 (median +1.0 %; the fifth seed diverged late, final 22.5 rad²);
-#: at 0, 1/5 (+10 %); init_log_std -1 did worse at every weight (1/5). Preliminary, loaded machine (load ~20):
-#: ``python benchmarks/tune.py --agent ppo --discrete 0 --ent-coef 0.01,0.001,0 --init-log-std 0,-1`` (5 seeds).
+#: (median final MSTE +22 %); at 1e-3, 4/5 (median +1.0 %; the fifth seed never left a spin, MSTE 14-25 rad² at
+#: every evaluation); at 0, 1/5 (+10 %); init_log_std -1 did worse at every weight (1/5). Preliminary, loaded
+#: machine (load ~20): ``python benchmarks/tune.py --agent ppo --discrete 0 --ent-coef 0.01,0.001,0
+#: --init-log-std 0,-1`` (5 seeds). That 4/5 is one program's rounding, not a rate: the same setting scored 1/5
+#: when clip_eps, max_grad_norm and gae_lambda were traced beside it (``--clip-eps 0.2,0.1 --max-grad-norm 0.5,2.0
+#: --gae-lambda 0.95,0.9``; misses plateau at +2-6 % from iteration ~150 on, or never leave the spin), and 2/5 in
+#: time_to_quality's one process per seed. No neighbour did better (issue 22, H5, load 20-30, 5 seeds each):
+#: ent_coef 3e-4 / 3e-3: 1/5, 2/5 at 4 epochs, 1/5, 3/5 at 8 (1e-3: 4/5 at 4 epochs, 1/5 at 8); lr 2e-3
+#: 1/5 and 0/5 (ent 1e-3, 2e-3); ent 5e-4 at lr 3e-3: 2/5; lr 4e-3 / 5e-3 at ent 1e-3 and 5e-4: 1, 1, 2, 0 of 5;
+#: clip_eps 0.1, max_grad_norm 2, gae_lambda 0.9 in every combination: 0-2/5.
 CONTINUOUS_ENT_COEF = 1e-3
 
 
