@@ -102,6 +102,38 @@ def suite_rms(learner, config, env_params, states, n_episodes: int, families) ->
     return {w: {f: np.asarray(v[i]) for i, f in enumerate(families)} for w, v in (("best", best), ("final", final))}
 
 
+def batch_scores(learner, config, hp, states) -> dict:
+    """``{which: (n_seeds, 2)}``: per seed, the mean return and the mean RMS after 2 s (rad) of best and final on
+    the in-scan evaluation's own batch (:func:`evaluation.eval_keys`: the training distribution, keys from
+    ``EVAL_SEED``), through the suite's rollout. Tells a pick on the wrong metric (best's return higher, its RMS
+    worse here too) from a batch that does not carry over to the suite (best better here, worse there)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    import elbow_jax.agents.evaluation as evaluation
+    from elbow_jax.agents.common import rollout_env
+    from elbow_jax.evaluation import rehab
+
+    env, params = rollout_env(config), hp.env
+    keys = evaluation.eval_keys(evaluation.n_eval_episodes(getattr(config, "eval_episodes", 0), params))
+
+    def scores(policy, key):
+        k_reset, k_steps = jax.random.split(key)
+        _, state0 = env.reset(k_reset, params)
+        traj = rehab.rollout_from(env, policy, params, state0, k_steps, k_steps if params.realism is not None else None)
+        e, tau = traj["error"][1:], traj["torque"]
+        ret = jnp.sum(-params.alpha * e**2 - params.alpha_abs * jnp.abs(e) - params.beta * tau**2)
+        return ret, rehab.episode_metrics(traj["error"], tau, params.dt)["rms_after_2s"]
+
+    def per_seed(ts):
+        means = lambda w: [jnp.mean(v) for v in jax.vmap(lambda k: scores(learner.policy(ts, config, w), k))(keys)]
+        return tuple(jnp.stack(means(w)) for w in ("best", "final"))
+
+    best, final = jax.jit(jax.vmap(per_seed))(jax.tree.map(lambda *xs: jnp.stack(xs), *states))
+    return {"best": np.asarray(best).tolist(), "final": np.asarray(final).tolist()}
+
+
 def measure(name: str, args) -> dict:
     """One learner's row: per family and seed, the median RMS after 2 s of best and of final."""
     import numpy as np
@@ -114,12 +146,13 @@ def measure(name: str, args) -> dict:
     t0 = time.perf_counter()
     rms = suite_rms(learner, config, hp.env, states, args.suite_patients, rehab.SUITE_FAMILIES)
     per_seed = {w: {f: np.median(v, axis=1).tolist() for f, v in rms[w].items()} for w in rms}
+    batch = batch_scores(learner, config, hp, states)
     best_episode = [int(ts.best.episode) for ts in states]
     log(f"{name}: compile {compile_s:.1f} s, train {train_s:.1f} s, suite {time.perf_counter() - t0:.1f} s; "
         f"best episodes {best_episode}")
     return {"learner": name, "episodes": episodes, "seeds": list(args.seed_list), "compile_s": compile_s,
             "train_s": train_s, "suite_s": time.perf_counter() - t0, "best_episode": best_episode,
-            "eval_every": int(getattr(config, "eval_every", 0)), "median_rms": per_seed}
+            "eval_every": int(getattr(config, "eval_every", 0)), "median_rms": per_seed, "in_scan_batch": batch}
 
 
 def verdict(row: dict) -> tuple[bool, dict]:
@@ -163,18 +196,34 @@ def render(res: dict) -> str:
              f"at the end {res['load_at_end']}. {res['suite_patients']} held-out episodes per family.", "",
              "Each cell: median over seeds of each seed's median RMS error after 2 s (rad), best / final, and the "
              "seeds with best ≤ final. Flags: `" + " ".join(REHAB_FLAGS) + "`.", "",
-             "| learner | episodes | seeds | " + " | ".join(fams) + " | best ≥ final | best picked at |",
-             "|---|---:|---:|" + "---|" * len(fams) + "---|---|"]
+             "`in-scan batch`: the in-scan evaluation's own episodes (training distribution), medians over seeds of "
+             "the batch-mean return and RMS after 2 s, best / final, and the seeds whose best has the lower RMS.", "",
+             "| learner | episodes | seeds | " + " | ".join(fams) + " | best ≥ final | best picked at | "
+             "in-scan batch return | in-scan batch RMS |",
+             "|---|---:|---:|" + "---|" * len(fams) + "---|---|---|---|"]
     for row in rows:
         met, cells = verdict(row)
         n = len(row["seeds"])
         text = [f"{b:.3g} / {f:.3g} ({k}/{n})" for b, f, k in cells.values()]
         lines.append(f"| {row['learner']} | {row['episodes']} | {n} | " + " | ".join(text) +
-                     f" | {'met' if met else 'not met'} | {', '.join(map(str, row['best_episode']))} |")
+                     f" | {'met' if met else 'not met'} | {', '.join(map(str, row['best_episode']))} | "
+                     + _batch_cells(row) + " |")
     lines += ["", "Seconds (compile, train all seeds, suite): " + "; ".join(
         f"{r['learner']} {r['compile_s']:.0f}, {r['train_s']:.0f}, {r['suite_s']:.0f}" for r in rows) + ".", "",
         f"Command: `python benchmarks/best_vs_final.py {' '.join(res['argv'])}`"]
     return "\n".join(lines)
+
+
+def _batch_cells(row: dict) -> str:
+    """``return best / final | RMS best / final (k/n)`` of the in-scan batch (medians over seeds)."""
+    import numpy as np
+
+    if "in_scan_batch" not in row:
+        return " | "
+    b, f = (np.asarray(row["in_scan_batch"][w]) for w in ("best", "final"))
+    k = int(np.sum(b[:, 1] <= f[:, 1]))
+    return (f"{np.median(b[:, 0]):.4g} / {np.median(f[:, 0]):.4g} | "
+            f"{np.median(b[:, 1]):.3g} / {np.median(f[:, 1]):.3g} ({k}/{len(b)})")
 
 
 def parse(argv=None):
