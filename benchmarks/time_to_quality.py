@@ -59,10 +59,11 @@ from _common import median as _median  # noqa: E402
 
 FIGURE = ROOT / "docs" / "time_to_quality.png"
 
-# label -> (registry name, Config overrides, HParams overrides); quick budgets replace n_episodes.
+# label -> (registry name, Config overrides, HParams overrides) or (name, "PRESET_CONFIG", "PRESET_HPARAMS"): the
+# names of two dicts in the learner's module (DQN's fast mode); quick budgets replace n_episodes.
 LEARNERS = {
     "DQN paper config": ("dqn", {}, {}),
-    "DQN fast mode (8 envs)": ("dqn", {"n_envs": 8, "n_episodes": 72}, {"eps_decay": 0.995 ** 8}),
+    "DQN fast mode (8 envs)": ("dqn", "FAST_CONFIG", "FAST_HPARAMS"),  # elbow_jax.agents.dqn's, read in the worker
     "DDPG": ("ddpg", {}, {}),
     "TD3": ("td3", {}, {}),
     "SAC": ("sac", {}, {}),
@@ -101,6 +102,11 @@ def ours_worker(label: str, seeds: int, quick: bool) -> dict:
 
     name, cfg_over, hp_over = LEARNERS[label]
     learner = agents.get(name)
+    if isinstance(cfg_over, str):  # a preset the learner's module owns (DQN's fast mode)
+        import importlib
+
+        module = importlib.import_module(f"elbow_jax.agents.{name}")
+        cfg_over, hp_over = getattr(module, cfg_over), getattr(module, hp_over)
     cfg_over = dict(cfg_over)
     if quick:
         cfg_over["n_episodes"] = 20 if name == "dqn" else 40

@@ -274,3 +274,32 @@ def test_moved_dqn_reproduces_the_pre_registry_dqn():
                                 -23.068069458007812], rtol=1e-5)
     np.testing.assert_allclose(np.asarray(hist["loss"])[1:], [0.13176721334457397, 0.13565875589847565,
                                                               0.18685618042945862, 0.1983974277973175], rtol=1e-4)
+
+
+# --------------------------------------------------------------------------- learning-rate decay, fast mode
+
+def test_lr_final_frac_decays_the_rate_linearly_per_episode_and_chunks_equal_one_run(trained_a):
+    config = dataclasses.replace(CFG_A, lr_final_frac=0.25)
+    _, init, run = dqn.make_train(config)
+    run1 = jax.jit(run, static_argnums=3)
+    state = jax.jit(init)(jax.random.PRNGKey(0), HP_A)
+    rates = []
+    for k in range(config.n_episodes):
+        state, _ = run1(state, HP_A, k, 1)
+        rates.append(float(state.opt_state.hyperparams["learning_rate"]))
+    np.testing.assert_allclose(rates, [1e-3 * (1 - 0.75 * k / 3) for k in range(4)], rtol=1e-6)
+    one, _ = jax.jit(dqn.make_train(config)[0])(jax.random.PRNGKey(0), HP_A)
+    np.testing.assert_array_equal(np.asarray(one.q_params), np.asarray(state.q_params))
+    const = trained_a[0]  # the same run at the constant rate (lr_final_frac 1, the default)
+    assert float(const.opt_state.hyperparams["learning_rate"]) == pytest.approx(1e-3)
+    assert not np.allclose(np.asarray(const.q_params), np.asarray(one.q_params))
+
+
+def test_lr_final_frac_is_checked_and_the_fast_mode_preset_is_valid():
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="lr_final_frac"):
+            dqn.DQNConfig(lr_final_frac=bad).validate()
+    config = dqn.DQNConfig(**dqn.FAST_CONFIG).validate()
+    hp = dqn.make_hparams(config, **dqn.FAST_HPARAMS)
+    assert config.n_envs == 8 and config.lr_final_frac < 1 and dqn.DQNConfig().lr_final_frac == 1.0
+    assert float(dqn.epsilon(hp, config.n_episodes - 1)) <= 0.02  # ε at its floor well before the end

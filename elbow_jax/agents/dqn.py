@@ -66,6 +66,8 @@ class DQNConfig:
         (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: ``"elbow"`` or ``"arm"``.
       env_options: static ``(keyword, value)`` pairs of the elbow env (obs mode, preview, delay).
+      lr_final_frac: the learning rate decays linearly per episode from ``lr`` to ``lr · lr_final_frac`` at the
+        last episode; 1 keeps it constant (the paper's) and compiles no schedule at all.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -83,6 +85,7 @@ class DQNConfig:
     eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()
+    lr_final_frac: float = 1.0
 
     def validate(self) -> "DQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -91,6 +94,8 @@ class DQNConfig:
                             replay=True)
         if self.max_actions < 2:
             raise ValueError(f"DQNConfig.max_actions must be >= 2, got {self.max_actions}")
+        if not 0 < self.lr_final_frac <= 1:
+            raise ValueError(f"DQNConfig.lr_final_frac must be in (0, 1], got {self.lr_final_frac}")
         return self
 
 
@@ -123,6 +128,22 @@ class HParams:
 
 
 _AGENT_FIELDS = ("lr", "gamma", "eps_start", "eps_decay", "eps_min", "double_dqn", "huber", "target_tau")
+
+
+#: DQN's fast mode: 8 envs per gradient step (8 transitions per update), 72 episodes (172,800 transitions,
+#: 21,600 updates), as ``benchmarks/time_to_quality.py`` runs it (``train.py --n-envs 8 --episodes 72
+#: --lr-final-frac 0.1 --eps-decay 0.92296 --eps-min 0.01``). The paper's defaults stay the paper's. Issue 22,
+#: item 3 (reach and keep 2 % of value iteration, 5 seeds): with ε decay 0.995^8 per episode (ε per transition
+#: as the paper's), a constant lr and ε floor 0.05, 2/5 seeds (quiet table of the last stop; 2/5 again here) and
+#: 2/8 in a vmapped sweep: at 72 episodes ε is still 0.056 at the end and the greedy policy jumps 2-10 % around
+#: the line from one evaluation to the next. Faster ε (≈ 0.995^16 per episode, floor 0.01, reached at episode 57)
+#: 4/8; with the learning rate decaying linearly to 0.1·lr at the last episode as well, 5/8 (floor 0.001: 6/8;
+#: lr 2e-3 or a final fraction 0.02: 4/8 each): ``python benchmarks/tune.py --agent dqn --n-envs 8 --episodes 72
+#: --eps-decay 0.92296 --eps-min 0.01,0.001 --lr 1e-3,2e-3 --lr-final-frac 0.1,0.02 --seeds 8``. One process per
+#: seed, as time_to_quality runs it: **4/5** (seed 3 misses, final +7.7 %; floor 0.001 also 4/5). Preliminary
+#: (2 shared cores, load 20-30).
+FAST_CONFIG = {"n_envs": 8, "n_episodes": 72, "lr_final_frac": 0.1}
+FAST_HPARAMS = {"eps_decay": 0.92296, "eps_min": 0.01}
 
 
 def make_hparams(config: DQNConfig = DQNConfig(), **flat: Any) -> HParams:
@@ -307,6 +328,9 @@ def make_train(config: DQNConfig = DQNConfig()):
         eps = epsilon(hp, ep)
         key, k_ep = jax.random.split(ts.key)
         ts = ts.replace(key=key)
+        if config.lr_final_frac != 1.0:  # the paper's constant rate keeps its program unchanged
+            frac = schedules.linear(1.0, config.lr_final_frac, max(config.n_episodes - 1, 1), ep)
+            ts.opt_state.hyperparams["learning_rate"] = jnp.asarray(hp.lr * frac, jnp.float32)
         ts, (reward, loss, err2) = jax.lax.scan(
             lambda t, xs: env_step(t, hp, eps, ep * steps + xs[0], xs[1]), ts,
             (jnp.arange(steps), episode_noise(k_ep)))
@@ -369,7 +393,8 @@ def deploy_spec(tree, config: DQNConfig, hparams: HParams) -> dict:
     return qlearning.deploy_spec(NAME, tree, config, hparams, make_network(config), make_env(config))
 
 
-__all__ = ["NAME", "DISCRETE", "Config", "DQNConfig", "HParams", "make_hparams", "make_train", "greedy_policy",
+__all__ = ["NAME", "DISCRETE", "Config", "DQNConfig", "HParams", "make_hparams", "FAST_CONFIG", "FAST_HPARAMS",
+           "make_train", "greedy_policy",
            "deploy_spec", "params_to_save", "policy_from_saved",
            "policy", "select_params", "q_values", "QNetwork", "TrainState", "params_tree", "epsilon", "td_target",
            "masked_q", "random_valid_action", "buffer_add", "buffer_sample", "buffer_gather"]
