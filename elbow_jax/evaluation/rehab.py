@@ -34,6 +34,7 @@ patient's model; on ``n_oracle`` episodes only, as it costs L-BFGS per episode).
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 from typing import Callable, Mapping
@@ -103,8 +104,15 @@ def draw_episodes(name: str, n: int, base: EnvParams, population, seed: int = SU
     params = base.replace(task=family_distribution(name), population=population)
     params.validate()
     key = jax.random.fold_in(jax.random.key(seed), SUITE_FAMILIES.index(name))
-    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(key, n), params)
+    _, states = _reset_batch(env)(jax.random.split(key, n), params)
     return params, states
+
+
+@functools.lru_cache(maxsize=64)
+def _reset_batch(env: ElbowEnv):
+    """``env.reset`` jitted and vmapped over keys, once per env (the params an argument: one compile serves every
+    family, where an eager vmap compiled each primitive apart)."""
+    return jax.jit(jax.vmap(env.reset, (0, None)))
 
 
 def rollout_from(env: ElbowEnv, policy: Policy, params: EnvParams, state0: EnvState, key, obs_key=None,
