@@ -103,7 +103,8 @@ def suite_rms(learner, config, env_params, states, n_episodes: int, families) ->
 
 
 def batch_scores(learner, config, hp, states) -> dict:
-    """``{which: (n_seeds, 2)}``: per seed, the mean return and the mean RMS after 2 s (rad) of best and final on
+    """``{which: (n_seeds, 3)}``: per seed, the mean return, the mean RMS after 2 s (rad) and the geometric mean of
+    the RMS after 2 s (rad) of best and final on
     the in-scan evaluation's own batch (:func:`evaluation.eval_keys`: the training distribution, keys from
     ``EVAL_SEED``), through the suite's rollout. Tells a pick on the wrong metric (best's return higher, its RMS
     worse here too) from a batch that does not carry over to the suite (best better here, worse there)."""
@@ -127,8 +128,11 @@ def batch_scores(learner, config, hp, states) -> dict:
         return ret, rehab.episode_metrics(traj["error"], tau, params.dt)["rms_after_2s"]
 
     def per_seed(ts):
-        means = lambda w: [jnp.mean(v) for v in jax.vmap(lambda k: scores(learner.policy(ts, config, w), k))(keys)]
-        return tuple(jnp.stack(means(w)) for w in ("best", "final"))
+        def means(w):
+            ret, rms = jax.vmap(lambda k: scores(learner.policy(ts, config, w), k))(keys)
+            return jnp.stack([jnp.mean(ret), jnp.mean(rms), jnp.exp(jnp.mean(jnp.log(rms)))])
+
+        return tuple(means(w) for w in ("best", "final"))
 
     best, final = jax.jit(jax.vmap(per_seed))(jax.tree.map(lambda *xs: jnp.stack(xs), *states))
     return {"best": np.asarray(best).tolist(), "final": np.asarray(final).tolist()}
@@ -197,10 +201,11 @@ def render(res: dict) -> str:
              "Each cell: median over seeds of each seed's median RMS error after 2 s (rad), best / final, and the "
              "seeds with best ≤ final. Flags: `" + " ".join(REHAB_FLAGS) + "`.", "",
              "`in-scan batch`: the in-scan evaluation's own episodes (training distribution), medians over seeds of "
-             "the batch-mean return and RMS after 2 s, best / final, and the seeds whose best has the lower RMS.", "",
+             "the batch-mean return, mean RMS after 2 s and its geometric mean, best / final, and the seeds whose "
+             "best has the lower one.", "",
              "| learner | episodes | seeds | " + " | ".join(fams) + " | best ≥ final | best picked at | "
-             "in-scan batch return | in-scan batch RMS |",
-             "|---|---:|---:|" + "---|" * len(fams) + "---|---|---|---|"]
+             "in-scan batch return | in-scan batch RMS | in-scan batch RMS, geometric mean |",
+             "|---|---:|---:|" + "---|" * len(fams) + "---|---|---|---|---|"]
     for row in rows:
         met, cells = verdict(row)
         n = len(row["seeds"])
@@ -219,11 +224,12 @@ def _batch_cells(row: dict) -> str:
     import numpy as np
 
     if "in_scan_batch" not in row:
-        return " | "
+        return " | | "
     b, f = (np.asarray(row["in_scan_batch"][w]) for w in ("best", "final"))
-    k = int(np.sum(b[:, 1] <= f[:, 1]))
-    return (f"{np.median(b[:, 0]):.4g} / {np.median(f[:, 0]):.4g} | "
-            f"{np.median(b[:, 1]):.3g} / {np.median(f[:, 1]):.3g} ({k}/{len(b)})")
+    cell = lambda i: (f"{np.median(b[:, i]):.3g} / {np.median(f[:, i]):.3g} "  # noqa: E731
+                      f"({int(np.sum(b[:, i] <= f[:, i]))}/{len(b)})")
+    geo = cell(2) if b.shape[1] > 2 else ""
+    return f"{np.median(b[:, 0]):.4g} / {np.median(f[:, 0]):.4g} | {cell(1)} | {geo}"
 
 
 def parse(argv=None):
