@@ -41,7 +41,7 @@ rollout_steps`` transitions), GAE(λ) over it, then ``n_epochs`` passes of
   return are kept.
 
 Defaults (64 envs x 16 steps, 4 epochs x 4 minibatches, lr 3e-3 annealed to 0
-over 300 iterations = 307k env steps, entropy 0.01, λ 0.95, tanh 64-64, no
+over 300 iterations = 307k env steps, entropy 0.03 (discrete head), λ 0.95, tanh 64-64, no
 observation normalisation) come from vmapped grids on the paper scenario
 (2-3 seeds each, ``benchmarks/time_to_quality.py`` for the 5-seed numbers):
 lr 1e-3 learns too slowly, 1e-2 diverges on some seeds; λ 0.8 stays ~10 %
@@ -49,6 +49,15 @@ above the optimum; running-statistics normalisation collapsed every run (the
 first rollouts at rest have a tiny variance). The actor's and the critic's
 gradients are clipped apart: with one global norm, the value error of an arm
 spinning over the top starved the policy gradient for the rest of the run.
+
+The discrete head's entropy weight 0.03 (issue 22, item 3: reach and keep 2 % of value iteration, the paper
+task, 5 seeds one process per seed as ``benchmarks/time_to_quality.py`` runs them): at the former 0.01, 3/5
+(seed 2's policy learns to spin the arm over the top by iteration ~75, training MSTE ~17 rad², its critic's
+loss ~1e4, and never leaves; seed 0 reaches only at the end); at 0.03, **4/5** (seed 0 stuck at +58-127 %; no
+seed spins); at 0.05, 2/5 (no spin, but the misses sit at +2-3 %: a wider policy, a less precise argmax). In
+vmapped sweeps of 8 seeds (``python benchmarks/tune.py --agent ppo --lr 3e-3,1.5e-3 --ent-coef 0.003,0.01,0.03
+--seeds 8``, then ``--ent-coef 0.03,0.05,0.1``): 0.03 6/8 and 5/8, 0.01 5/8 (seed 2 spins there too), 0.003
+6/8 (two spins), 0.05 5/8, 0.1 5/8; lr 1.5e-3 1-3/8 at every weight. Preliminary (2 shared cores, load 20-30).
 """
 
 from __future__ import annotations
@@ -150,7 +159,8 @@ class HParams:
       clip_eps: PPO ratio clip ε.
       vf_coef: weight of the value loss.
       ent_coef: weight of the entropy bonus. :func:`make_hparams` gives the continuous head
-        :data:`CONTINUOUS_ENT_COEF` (1e-3) unless ``ent_coef`` is passed; the field's 0.01 is the discrete head's.
+        :data:`CONTINUOUS_ENT_COEF` (1e-3) unless ``ent_coef`` is passed; the field's 0.03 is the discrete head's
+        (issue 22, item 3; provenance in the module docstring).
       max_grad_norm: gradient-norm clip, applied to the actor (with log σ) and the critic apart.
       init_log_std: initial log standard deviation of the continuous head (pre-tanh).
     """
@@ -161,7 +171,7 @@ class HParams:
     gae_lambda: float = 0.95
     clip_eps: float = 0.2
     vf_coef: float = 0.5
-    ent_coef: float = 0.01
+    ent_coef: float = 0.03
     max_grad_norm: float = 0.5
     init_log_std: float = 0.0
 
