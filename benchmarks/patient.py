@@ -5,7 +5,10 @@ distribution and reward, and its held-out patients from the patient suite's grid
 (:data:`~elbow_jax.evaluation.patient_suite.PATIENT_SUITE_SEED`, never a training seed):
 
 - ``spasticity``: passive patients of Ashworth grade 2-3, strength 0.5-1; reward tracking plus the cuff's
-  interaction torque (α e² + β τ² + γ τ_int², γ = ``--gamma-int``); held out: MAS 2 and 3 × strength 1 and 0.5.
+  interaction torque (α e² + β τ² + γ τ_int² + γ_peak max(0, |τ_int| − τ_peak)², γ = ``--gamma-int``, γ_peak =
+  ``--gamma-peak`` 0.1 over τ_peak = ``--peak-threshold`` 3 N·m: the hinge charges the peaks that the target
+  measures, which τ_int² (an RMS charge) does not single out; without it the learner lowered the RMS, not the peak);
+  held out: MAS 2 and 3 × strength 1 and 0.5.
   Target: the learned controller's mean peak |τ_int| at least 10.6 % below the tuned impedance's, at no worse
   tracking RMS (the RMS change is reported).
 - ``assist``: cooperative (volitional) patients at half strength, MAS 0-3; the ``assist`` reward preset
@@ -15,8 +18,10 @@ distribution and reward, and its held-out patients from the patient suite's grid
   device work than the tuned impedance; the patient's share of the work is reported.
 
 The learned controller (:func:`hybrid_family`): impedance plus feed-forward plus an MLP residual,
-``τ = clip(−K e − B ė + c_a θ̈_d + c_i τ_int + net(obs), ±τ_max)``, the log-gains starting at the same seed's tuned
-impedance, the feed-forward at 0 and the net's head near 0, all trained jointly by APG's loop
+``τ = clip(−K e − B ė + c_a θ̈_d + c_i τ_int + c_v θ̇_d + g_s sin φ + g_c cos φ + g_0 + net(obs), ±τ_max)``, the
+log-gains starting at the same seed's tuned impedance, the gravity feed-forward at the average training patient's
+holding torque (:func:`holding_torque_fit`; ``--gravity-ff 0`` starts it at 0), the other feed-forward at 0 and the
+net's head near 0, all trained jointly by APG's loop
 (:func:`elbow_jax.agents.apg.make_loop`: gradients through the muscles, truncated windows, the best greedy batch
 kept). The baselines (:mod:`elbow_jax.controllers.assist`: impedance, PID, Emken AAN) are tuned per seed on the
 cell's distribution and reward by :func:`~elbow_jax.controllers.assist.tune` with about the learner's env-step
@@ -45,7 +50,10 @@ from _common import RESULTS_DIR, OneLineParser, machine_info, write_atomic  # no
 
 PEAK_DROP_TARGET = 0.106
 IN_BAND_TARGET = 0.99
-N_LAW = 7  # the learner's structured parameters ahead of the net's: log K, log B, c_a, c_i, g_s, g_c, g_0
+N_LAW = 8  # the learner's structured parameters ahead of the net's: log K, log B, c_a, c_i, c_v, g_s, g_c, g_0
+# Each structured parameter is LAW_SCALE × its flat entry, so that Adam's steps (about lr per iteration, whatever
+# the gradient's size) move the feed-forward gains (N·m per unit) as fast as the log-gains move K and B.
+LAW_SCALE = (1.0, 1.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0)
 OBS_SCALE = (1.0, 0.3, 10.0, 2.0, 0.25, 0.2)  # [φ, φ̇, e, ė, θ̈_d, τ_int] to order one for the residual net
 CELLS = {
     "spasticity": {"train": dict(mas_low=2.0, mas_high=3.0, strength_low=0.5, strength_high=1.0),
@@ -74,8 +82,8 @@ def parse_args(argv):
     p.add_argument("--episodes", type=int, default=200, help="held-out episodes per target cell [200]")
     p.add_argument("--lr", type=float, default=1e-3, help="learner Adam rate [1e-3]")
     p.add_argument("--gamma-int", type=float, default=2e-3, help="spasticity reward weight on τ_int² [2e-3]")
-    p.add_argument("--gamma-peak", type=float, default=0.0,
-                   help="spasticity reward weight on max(0, |τ_int| - --peak-threshold)² [0]")
+    p.add_argument("--gamma-peak", type=float, default=0.1,
+                   help="spasticity reward weight on max(0, |τ_int| - --peak-threshold)² [0.1]")
     p.add_argument("--peak-threshold", type=float, default=3.0, help="spasticity hinge threshold (N·m) [3]")
     p.add_argument("--band", type=float, default=0.04, help="assist reward band (rad) [0.04]")
     p.add_argument("--alpha-band", type=float, default=100.0,
@@ -141,8 +149,9 @@ def holding_torque_fit(params, n_patients: int = 256, key=None):
 
 def hybrid_family(config, env):
     """The learned controller's :class:`~elbow_jax.agents.apg.Family` (module docstring) on a flat vector
-    ``[log K, log B, c_a, c_i, g_s, g_c, g_0, net...]``: the gravity feed-forward ``g_s sin φ + g_c cos φ + g_0``
-    on the device's angle starts at :func:`holding_torque_fit` (set by :func:`train_hybrid`)."""
+    ``[log K, log B, c_a, c_i, c_v, g_s, g_c, g_0, net...]`` (each × :data:`LAW_SCALE`): the law adds the reference's
+    velocity feed-forward ``c_v θ̇_d`` (θ̇_d = φ̇ − ė) and the gravity feed-forward ``g_s sin φ + g_c cos φ + g_0`` on the
+    device's angle, which starts at :func:`holding_torque_fit` (set by :func:`train_hybrid`)."""
     import jax.numpy as jnp
 
     import elbow_jax.agents.apg as apg
@@ -152,10 +161,14 @@ def hybrid_family(config, env):
     apply = networks.flat_apply(net, env.obs_shape[0])
     scale = jnp.asarray(OBS_SCALE)
 
+    law_scale = jnp.asarray(LAW_SCALE)
+
     def act(flat, obs, hp):
-        phi, e, e_dot, acc, tau_int = obs[..., 0], obs[..., 2], obs[..., 3], obs[..., 4], obs[..., 5]
-        law = -jnp.exp(flat[0]) * e - jnp.exp(flat[1]) * e_dot + flat[2] * acc + flat[3] * tau_int
-        gravity = flat[4] * jnp.sin(phi) + flat[5] * jnp.cos(phi) + flat[6]
+        phi, phi_dot, e, e_dot, acc, tau_int = (obs[..., i] for i in range(6))
+        c = flat[:N_LAW] * law_scale
+        law = (-jnp.exp(c[0]) * e - jnp.exp(c[1]) * e_dot + c[2] * acc + c[3] * tau_int
+               + c[4] * (phi_dot - e_dot))
+        gravity = c[5] * jnp.sin(phi) + c[6] * jnp.cos(phi) + c[7]
         tau = law + gravity + apply(flat[N_LAW:], obs * scale)[..., 0]
         return jnp.clip(tau, -hp.env.torque_max, hp.env.torque_max)[..., None]
 
@@ -186,7 +199,7 @@ def train_hybrid(args, params, log_gains):
 
     def train(key, g):
         ts = init(key, hp)
-        flat = ts.params.at[:2].set(g).at[4:7].set(gravity)
+        flat = ts.params.at[:2].set(g).at[5:8].set(gravity / jnp.asarray(LAW_SCALE[5:8]))
         ts = ts.replace(params=flat, best=ts.best.replace(params=flat))
         ts, _ = run(ts, hp, 0, config.n_episodes)
         return apg.select_params(ts, "best")
@@ -272,7 +285,7 @@ def run_cell(args, cell: str, log):
 
     rows["learned"] = evaluate_cell(args, cell, base, learned, flat)
     return {k: {m: [float(x) for x in v] for m, v in r.items()} for k, r in rows.items()}, timings, \
-        {"learned_gains": jax.device_get(flat[:, :N_LAW]).tolist()}
+        {"learned_gains": (jax.device_get(flat[:, :N_LAW]) * jnp.asarray(LAW_SCALE)).tolist()}
 
 
 def _stat(values) -> str:

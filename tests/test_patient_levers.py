@@ -44,6 +44,7 @@ def test_bad_hinge_fields_raise():
         hx.HumanExoParams(peak_threshold_nm=float("nan")).validate()
 
 
+@pytest.mark.slow
 def test_the_holding_fit_is_the_average_patients_gravity_less_its_muscles():
     pb = _benchmark()
     base = hx.HumanExoParams()
@@ -54,6 +55,7 @@ def test_the_holding_fit_is_the_average_patients_gravity_less_its_muscles():
     assert 1.0 < hold_at_horizontal < 4.0
 
 
+@pytest.mark.slow
 def test_the_learner_adds_its_gravity_feed_forward_to_the_impedance_law():
     pb = _benchmark()
     import elbow_jax.agents.apg as apg
@@ -63,9 +65,10 @@ def test_the_learner_adds_its_gravity_feed_forward_to_the_impedance_law():
     env = apg.make_env(config)
     family, act = pb.hybrid_family(config, env)
     flat = family.init([jax.random.PRNGKey(0)])
-    flat = flat.at[4:pb.N_LAW].set(jnp.asarray([2.0, -1.0, 0.5]))
-    flat = flat.at[pb.N_LAW:].set(0.0)  # the residual net's output 0
+    law = jnp.asarray([np.log(30.0), np.log(2.0), 0.1, 0.2, 0.3, 2.0, -1.0, 0.5])  # K, B, c_a, c_i, c_v, g_s, g_c, g_0
+    flat = flat.at[:pb.N_LAW].set(law / jnp.asarray(pb.LAW_SCALE)).at[pb.N_LAW:].set(0.0)  # the net's output 0
     hp = type("HP", (), {"env": hx.HumanExoParams()})
-    obs = jnp.asarray([1.0, 0.0, 0.01, -0.1, 0.0, 0.0])
-    want = -30.0 * 0.01 - 2.0 * -0.1 + 2.0 * np.sin(1.0) - np.cos(1.0) + 0.5
+    obs = jnp.asarray([1.0, 0.5, 0.01, -0.1, 2.0, 1.5])  # φ, φ̇, e, ė, θ̈_d, τ_int: θ̇_d = φ̇ − ė = 0.6
+    want = (-30.0 * 0.01 - 2.0 * -0.1 + 0.1 * 2.0 + 0.2 * 1.5 + 0.3 * 0.6
+            + 2.0 * np.sin(1.0) - np.cos(1.0) + 0.5)
     np.testing.assert_allclose(float(act(flat, obs, hp)[0]), want, rtol=1e-5)
