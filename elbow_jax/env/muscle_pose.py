@@ -195,12 +195,12 @@ def physics_step(x, u, params: MusclePoseParams):
 
 def reward_terms(x, target_rad, params: MusclePoseParams) -> dict:
     """MyoSuite's reward components of state ``x`` (``pose``, ``bonus``, ``penalty``, ``act_reg``), ``solved``,
-    ``done`` and the weighted ``dense`` reward (see the module docstring)."""
-    dist = jnp.abs(target_rad - x[0])
+    ``done`` and the weighted ``dense`` reward (see the module docstring); ``x`` (..., 2 + n), ``target_rad`` (...)."""
+    dist = jnp.abs(target_rad - x[..., 0])
     thd = params.pose_threshold_rad
     terms = {"pose": -dist, "bonus": (dist < thd).astype(dist.dtype) + (dist < 1.5 * thd).astype(dist.dtype),
              "penalty": -(dist > params.far_threshold_rad).astype(dist.dtype),
-             "act_reg": -jnp.linalg.norm(x[2:]) / x[2:].shape[-1]}
+             "act_reg": -jnp.linalg.norm(x[..., 2:], axis=-1) / (x.shape[-1] - 2)}
     dense = (params.w_pose * terms["pose"] + params.w_bonus * terms["bonus"]
              + params.w_penalty * terms["penalty"] + params.w_act_reg * terms["act_reg"])
     return {**terms, "dense": dense, "solved": dist < thd, "done": dist > params.far_threshold_rad}
@@ -247,10 +247,11 @@ class MusclePoseEnv:
         return -jnp.ones((N_MUSCLES,)), jnp.ones((N_MUSCLES,))
 
     def observe(self, state: MusclePoseState, params: MusclePoseParams):
-        """``[θ, θ̇·dt, θ* − θ, a_1..a_6]`` (activations in :data:`ACTION_ORDER`)."""
+        """``[θ, θ̇·dt, θ* − θ, a_1..a_6]`` (activations in :data:`ACTION_ORDER`); a batch of states (``x``
+        (..., 2 + n)) gives (..., 9)."""
         x = state.x
-        head = jnp.stack([x[0], x[1] * params.dt, state.target_rad - x[0]])
-        return jnp.concatenate([head, x[2:][_MODEL_TO_ACTION]])
+        head = jnp.stack([x[..., 0], x[..., 1] * params.dt, state.target_rad - x[..., 0]], axis=-1)
+        return jnp.concatenate([head, x[..., 2:][..., _MODEL_TO_ACTION]], axis=-1)
 
     def reset_env(self, key, params: MusclePoseParams):
         """A target, then a start angle (MyoSuite's order), at rest with zero activations."""

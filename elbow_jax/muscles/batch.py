@@ -99,21 +99,32 @@ def _lengths(theta, cos_t, sin_t, geom, batched_geom):
     return length_m.T, -arm.T
 
 
-def _derivative(x, tau, u, major, batched_geom, constants):
-    """dx/dt (2 + n, P) at the state ``x`` (2 + n, P): :func:`~elbow_jax.muscles.elbow.derivative`'s equations."""
+def _muscle_rates(x, tau, u, major, lengths, tension):
+    """(θ̈ (P,), da/dt (n, P)) at the state ``x`` (2 + n, P): :func:`~elbow_jax.muscles.elbow.derivative`'s
+    equations with ``lengths(θ) -> (l_MT, d l_MT/dθ)`` and ``tension(l_MT, v_MT, a) -> F``, each (n, P), and
+    ``major`` the muscle-major params (body and gravity offset (1, P) or scalars, muscles (n, P) or (n, 1))."""
     theta, theta_dot, a = x[0], x[1], x[2:]
-    cos_t, sin_t = jnp.cos(theta), jnp.sin(theta)
-    length_m, slope = _lengths(theta, cos_t, sin_t, major.geometry, batched_geom)
+    length_m, slope = lengths(theta)
     velocity = slope * theta_dot  # -r θ̇ with r = -d l_MT/dθ
-    if constants is not None:
-        force = _degroote_tension(length_m, velocity, a, constants)
-    else:
-        force = me._mujoco_muscle(length_m, velocity, a, major.muscles)
+    force = tension(length_m, velocity, a)
     body = major.body
     gravity = _row(body.mass) * _row(body.gravity) * _row(body.length) * jnp.sin(theta + _row(major.gravity_offset_rad))
     net = tau - _row_sum(force * slope) - _row(body.damping) * theta_dot - gravity
-    da = me.activation_derivative(u, a, major.muscles)
-    return jnp.concatenate([theta_dot[None], (net / _row(body.inertia))[None], da], axis=0)
+    return net / _row(body.inertia), me.activation_derivative(u, a, major.muscles)
+
+
+def _derivative(x, tau, u, major, batched_geom, constants):
+    """dx/dt (2 + n, P) at the state ``x`` (2 + n, P): :func:`~elbow_jax.muscles.elbow.derivative`'s equations."""
+    def lengths(theta):
+        return _lengths(theta, jnp.cos(theta), jnp.sin(theta), major.geometry, batched_geom)
+
+    def tension(length_m, velocity, a):
+        if constants is not None:
+            return _degroote_tension(length_m, velocity, a, constants)
+        return me._mujoco_muscle(length_m, velocity, a, major.muscles)
+
+    theta_ddot, da = _muscle_rates(x, tau, u, major, lengths, tension)
+    return jnp.concatenate([x[1][None], theta_ddot[None], da], axis=0)
 
 
 def _check_rigid(params):

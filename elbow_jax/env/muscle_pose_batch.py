@@ -1,0 +1,193 @@
+"""MyoSuite's elbow pose task for ``N`` envs at once, laid out for XLA:CPU (issue 21, item 7's throughput).
+
+:class:`MusclePoseBatch` steps a batch of :class:`~elbow_jax.env.muscle_pose.MusclePoseEnv` envs as one program
+in the muscle-major layout of :mod:`elbow_jax.muscles.batch`: the physics state is one (2 + n, N) array, every
+muscle quantity an (n, N) array (envs innermost), the muscle sum explicit row adds, the tabulated paths' length
+and slope in closed form (no jvp) and the per-muscle constants computed once per step, so an RK4 stage compiles
+to a few fused loops over envs instead of dozens of small kernels. The auto-reset draws the new episodes only
+on the steps where an episode ended (``lax.cond``; every env of a batch started together ends together), and
+selects them as :func:`~elbow_jax.env.autoreset.auto_reset_step` does.
+
+Its ``step(key, state, action, params)`` equals ``jax.vmap(env.step, in_axes=(0, 0, 0, None))(
+jax.random.split(key, N), state, action, params)`` (the same states, observations, rewards, flags and info) to
+float rounding: the state and observation layouts are the vmapped ones ((N, 2 + n), (N, 9)). With ``devices``
+(two or more), the envs are split over them by ``jax.shard_map``; on CPU start JAX with one host device per core
+(``XLA_FLAGS=--xla_force_host_platform_device_count=2``).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, PartitionSpec
+
+import elbow_jax.env.muscle_pose as mp
+import elbow_jax.muscles.batch as mbatch
+import elbow_jax.muscles.elbow as me
+import elbow_jax.muscles.geometry as geo
+
+
+def _shared_major(tree):
+    """Params shared by every env with each muscle a row of one: (n,) -> (n, 1), (n, M) -> (M, n, 1)."""
+    return jax.tree.map(lambda v: mbatch._muscle_major(jnp.asarray(v)[None], 1) if jnp.ndim(v) else jnp.asarray(v),
+                        tree)
+
+
+def _table_lengths(geom: geo.TabulatedGeometry):
+    """``lengths(θ) -> (l_MT, d l_MT/dθ)``, each (n, N), of a shared cubic Hermite table (tables (n, J)) in closed
+    form: :func:`~elbow_jax.muscles.geometry.muscle_tendon_length`'s interpolation and its θ-derivative."""
+    n_muscles, n_knots = geom.lengths_m.shape
+    inv_step = 1.0 / geom.dtheta_rad
+    slopes = geom.dlength_m_per_rad * geom.dtheta_rad
+    # one row per knot interval: every muscle's (l_j, d_j, l_j+1, d_j+1), so a lookup gathers one row per env
+    rows = jnp.concatenate([geom.lengths_m[:, :-1], slopes[:, :-1], geom.lengths_m[:, 1:], slopes[:, 1:]]).T
+
+    def lengths_fn(theta):
+        u = (theta - geom.theta0_rad) * inv_step
+        k = jnp.clip(jnp.floor(u), 0, n_knots - 2).astype(jnp.int32)
+        t = u - k
+        coeffs = rows[k].T  # (4 n, N)
+        l0, d0, l1, d1 = (coeffs[j * n_muscles:(j + 1) * n_muscles] for j in range(4))
+        t2 = t * t
+        t3 = t2 * t
+        length = (2 * t3 - 3 * t2 + 1) * l0 + (t3 - 2 * t2 + t) * d0 + (3 * t2 - 2 * t3) * l1 + (t3 - t2) * d1
+        rate = (6 * t2 - 6 * t) * l0 + (3 * t2 - 4 * t + 1) * d0 + (6 * t - 6 * t2) * l1 + (3 * t2 - 2 * t) * d1
+        return length, rate * inv_step
+
+    return lengths_fn
+
+
+def _mujoco_tension(m: me.MujocoMuscleParams):
+    """``tension(l_MT, v_MT, a) -> F`` (N), (n, N): ``muscles.elbow._mujoco_muscle``'s curves (MuJoCo's
+    normalization, force-length, force-velocity and passive curves) with each muscle's divisions done once."""
+    den = lambda v: jnp.maximum(1e-15, v)  # noqa: E731  (MuJoCo's mjMINVAL guard)
+    inv_l0 = 1.0 / den((m.lengthrange_hi_m - m.lengthrange_lo_m) / den(m.range_hi - m.range_lo))
+    inv_vel = inv_l0 / den(m.vmax)
+    a_mid, b_mid = 0.5 * (m.lmin + 1.0), 0.5 * (1.0 + m.lmax)
+    inv1, inv2 = 1.0 / den(a_mid - m.lmin), 1.0 / den(1.0 - a_mid)
+    inv3, inv4 = 1.0 / den(b_mid - 1.0), 1.0 / den(m.lmax - b_mid)
+    y = m.fvmax - 1.0
+    inv_y = 1.0 / den(y)
+
+    def tension(length_m, velocity_mps, a):
+        norm_length = m.range_lo + (length_m - m.lengthrange_lo_m) * inv_l0
+        norm_vel = velocity_mps * inv_vel
+        x1, x2 = (norm_length - m.lmin) * inv1, (1.0 - norm_length) * inv2
+        x3, x4 = (norm_length - 1.0) * inv3, (m.lmax - norm_length) * inv4
+        fl = jnp.where(norm_length <= a_mid, 0.5 * x1 * x1,
+                       jnp.where(norm_length <= 1.0, 1.0 - 0.5 * x2 * x2,
+                                 jnp.where(norm_length <= b_mid, 1.0 - 0.5 * x3 * x3, 0.5 * x4 * x4)))
+        fl = jnp.where((norm_length < m.lmin) | (norm_length > m.lmax), 0.0, fl)
+        lengthen = m.fvmax - (y - norm_vel) ** 2 * inv_y
+        fv = jnp.where(norm_vel <= -1.0, 0.0, jnp.where(norm_vel <= 0.0, (norm_vel + 1.0) ** 2,
+                                                         jnp.where(norm_vel <= y, lengthen, m.fvmax)))
+        fp = jnp.where(norm_length <= 1.0, 0.0, jnp.where(norm_length <= b_mid, m.fpmax * 0.5 * x3 * x3,
+                                                          m.fpmax * (0.5 + (norm_length - b_mid) * inv3)))
+        return m.force_n * (a * fl * fv + fp)
+
+    return tension
+
+
+def _model(muscles: me.MuscleElbowParams):
+    """(muscle-major params, ``lengths``, ``tension``) of the shared elbow for
+    :func:`~elbow_jax.muscles.batch._muscle_rates`."""
+    geom = muscles.geometry
+    major = _shared_major(muscles.replace(geometry=None) if isinstance(geom, geo.TabulatedGeometry) else muscles)
+    if isinstance(geom, geo.TabulatedGeometry):
+        lengths = _table_lengths(geom)
+    elif isinstance(geom, geo.HingeGeometry):
+        lengths = lambda theta: mbatch._hinge_length_and_slope(jnp.cos(theta), jnp.sin(theta), major.geometry)  # noqa: E731
+    else:
+        raise ValueError(f"MusclePoseBatch needs a hinge or tabulated geometry, got {type(geom).__name__}")
+    if isinstance(major.muscles, me.MujocoMuscleParams):
+        tension = _mujoco_tension(major.muscles)
+    else:
+        if major.muscles.compliant_tendon:
+            raise ValueError("MusclePoseBatch models rigid tendons")
+        constants = mbatch._degroote_constants(major.muscles)
+        tension = lambda length, velocity, a: mbatch._degroote_tension(length, velocity, a, constants)  # noqa: E731
+    return major, lengths, tension
+
+
+def physics_step(x, u, params: mp.MusclePoseParams):
+    """:func:`~elbow_jax.env.muscle_pose.physics_step` of ``N`` envs in the muscle-major layout: ``x`` (2 + n, N)
+    (muscles in the model's order), ``u`` excitations (n, N), held; RK4 in ``params.n_substeps``."""
+    major, lengths, tension = _model(params.muscles)
+    h = params.dt / params.n_substeps
+
+    def f(y):
+        theta_ddot, da = mbatch._muscle_rates(y, 0.0, u, major, lengths, tension)
+        theta_ddot = mp.limited_acceleration(y[0], y[1], theta_ddot, params)
+        return jnp.concatenate([y[1][None], theta_ddot[None], da], axis=0)
+
+    for _ in range(params.n_substeps):
+        k1 = f(x)
+        k2 = f(x + (0.5 * h) * k1)
+        k3 = f(x + (0.5 * h) * k2)
+        k4 = f(x + h * k3)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+class MusclePoseBatch:
+    """``n_envs`` :class:`~elbow_jax.env.muscle_pose.MusclePoseEnv` envs stepped as one (see the module docstring).
+
+    ``env``: the env (its muscles); ``devices``: split the envs over these (``None``: one program on the default
+    device). ``reset(key, params)`` and ``step(key, state, action, params)`` take one key for the batch and return
+    what the vmapped env returns under ``jax.random.split(key, n_envs)``.
+    """
+
+    def __init__(self, env: mp.MusclePoseEnv, n_envs: int, devices=None):
+        if not isinstance(n_envs, int) or n_envs < 1:
+            raise ValueError(f"MusclePoseBatch.n_envs must be an int >= 1, got {n_envs!r}")
+        self.env, self.n_envs = env, n_envs
+        self.devices = None if devices is None else list(devices)
+        if self.devices is not None and n_envs % len(self.devices):
+            raise ValueError(f"MusclePoseBatch.n_envs ({n_envs}) must divide over {len(self.devices)} devices")
+
+    def reset(self, key, params: mp.MusclePoseParams | None = None):
+        """``(obs (N, 9), state)``: the vmapped ``reset`` of ``jax.random.split(key, N)``."""
+        params = self.env.default_params if params is None else params
+        return jax.vmap(self.env.reset_env, in_axes=(0, None))(jax.random.split(key, self.n_envs), params)
+
+    def step(self, key, state: mp.MusclePoseState, action, params: mp.MusclePoseParams | None = None):
+        """``(obs, state, reward, terminated, truncated, info)`` of the vmapped auto-reset step (``action``
+        (N, 6) in :data:`~elbow_jax.env.muscle_pose.ACTION_ORDER`)."""
+        params = self.env.default_params if params is None else params
+        if self.devices is None or len(self.devices) == 1:
+            return self._step(key, state, action, params, 0)
+        split, whole = PartitionSpec("envs"), PartitionSpec()
+        specs = lambda tree: jax.tree.map(lambda _: split, tree)  # noqa: E731
+        out_shapes = jax.eval_shape(lambda: self._step(key, state, action, params, 0))
+        run = jax.shard_map(
+            lambda k, s, a, p: self._step(k, s, a, p, jax.lax.axis_index("envs") * (self.n_envs // len(self.devices))),
+            mesh=Mesh(np.asarray(self.devices), ("envs",)),
+            in_specs=(whole, specs(state), split, jax.tree.map(lambda _: whole, params)), out_specs=specs(out_shapes))
+        return run(key, state, action, params)
+
+    def _step(self, key, state, action, params, first_env):
+        """The step of the envs ``first_env .. first_env + len(action)`` of the batch (one device's share)."""
+        dtype = state.x.dtype
+        u = mp.excitation(jnp.asarray(action, dtype))  # (N, n), MyoSuite's order
+        x = physics_step(state.x.T, u.T[mp._ACTION_TO_MODEL], params).T
+        new = state.replace(x=x, time=state.time + 1)
+        terms = mp.reward_terms(x, state.target_rad, params)
+        obs_st = self.env.observe(new, params)
+        terminated, truncated = terms["done"], self.env.is_truncated(new, params)
+        done = terminated | truncated
+
+        def fresh(_):
+            keys = jax.lax.dynamic_slice_in_dim(jax.random.split(key, self.n_envs), first_env, len(u))
+            obs_re, state_re = jax.vmap(self.env.reset_env, in_axes=(0, None))(keys, params)
+            pick = lambda r, s: jnp.where(jnp.reshape(done, done.shape + (1,) * (s.ndim - 1)), r, s)  # noqa: E731
+            return pick(obs_re, obs_st), jax.tree.map(pick, state_re, new)
+
+        obs, out = jax.lax.cond(jnp.any(done), fresh, lambda _: (obs_st, new), None)
+        info = {"error": x[:, 0] - state.target_rad, "solved": terms["solved"], "excitation": u,
+                "activation": x[:, 2:], **{k: terms[k] for k in ("pose", "bonus", "penalty", "act_reg")},
+                "terminated": terminated, "truncated": truncated, "final_observation": obs_st}
+        return obs, out, terms["dense"], terminated, truncated, info
+
+
+__all__ = ["physics_step", "MusclePoseBatch"]
