@@ -190,24 +190,31 @@ def oracle(env, params: EnvParams, states: EnvState, n_iter: int = 150, beta: fl
 
     Minimises ``Σ_k e_{k+1}² + beta·τ_k²`` (undiscounted: the error bound, not the MDP's
     reward optimum) over ``τ = torque_max·tanh(u)`` with L-BFGS, from each initial state.
+    One compile per ``(env, horizon, n_iter, beta)``: ``params`` is an argument, so every family shares it.
     """
-    def play(torque, state0):
+    run = _oracle_program(env, int(params.max_steps_in_episode), n_iter, beta)
+    return {k: np.asarray(v) for k, v in run(states, params).items()}
+
+
+@functools.lru_cache(maxsize=16)
+def _oracle_program(env: ElbowEnv, n_steps: int, n_iter: int, beta: float):
+    """:func:`oracle`'s jitted program ``(states, params) -> metrics``, vmapped over the episodes."""
+    def play(torque, state0, params):
         def body(state, tau):
             _, state, _, _, info = env.step_torque(None, state, tau, params)
             return state, (info["error"], info["torque"])
         _, (err, tau) = jax.lax.scan(body, state0, torque)
         return err, tau
 
-    def one(state0):
-        n = int(params.max_steps_in_episode)
-        cost = lambda u: jnp.sum(play(params.torque_max * jnp.tanh(u), state0)[0] ** 2) + beta * jnp.sum(
-            (params.torque_max * jnp.tanh(u)) ** 2)
-        u, _ = lbfgs_minimize(cost, jnp.zeros(n, state0.x.dtype), n_iter)
-        err, tau = play(params.torque_max * jnp.tanh(u), state0)
+    def one(state0, params):
+        squash = lambda u: params.torque_max * jnp.tanh(u)
+        cost = lambda u: jnp.sum(play(squash(u), state0, params)[0] ** 2) + beta * jnp.sum(squash(u) ** 2)
+        u, _ = lbfgs_minimize(cost, jnp.zeros(n_steps, state0.x.dtype), n_iter)
+        err, tau = play(squash(u), state0, params)
         err = jnp.concatenate([jnp.reshape(state_error(state0, params), (1,)).astype(err.dtype), err])
         return episode_metrics(err, tau, params.dt)
 
-    return {k: np.asarray(v) for k, v in jax.jit(jax.vmap(one))(states).items()}
+    return jax.jit(jax.vmap(one, (0, None)))
 
 
 def summarize(name: str, family: str, m: dict) -> dict:

@@ -51,11 +51,13 @@ print(f"75 kg, 1.75 m: m = {adult.mass:.3f} kg, l = {adult.length:.3f} m, I = {a
 # %%
 env = ElbowEnv()
 t = jnp.arange(301) * 0.02
+reset = jax.jit(jax.vmap(env.reset, (0, None)))  # the task is a traced argument: one compile for every family
+reference = jax.jit(jax.vmap(lambda task: jax.vmap(task.evaluate)(t)[0]))
 fig, axes = plt.subplots(1, 4, figsize=(15, 3), sharey=True)
 for ax, name in zip(axes, ["steps", "reaches", "sinusoids", "submovements"]):
     p = EnvParams(task=tasks.family(name), population=patients.uniform(0.3))
-    _, states = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), 5), p)
-    theta_d = jax.vmap(lambda task: jax.vmap(task.evaluate)(t)[0])(states.task)
+    _, states = reset(jax.random.split(jax.random.key(0), 5), p)
+    theta_d = reference(states.task)
     ax.plot(t, theta_d.T)
     ax.set(title=name, xlabel="t (s)")
 axes[0].set_ylabel("θ_d (rad)")
