@@ -8,7 +8,8 @@ The task is ``myoElbowPose1D6MRandom-v0`` (MyoSuite 3.0) and its twin :class:`el
    after compilation, compile time apart, kernels per step from the optimized HLO), three ways: ``vmap`` (the
    per-env ``MusclePoseEnv.step`` vmapped; the first size only), ``batch`` (``MusclePoseBatch``, the same step
    muscle-major, one device) and ``sharded`` (``MusclePoseBatch`` over one host device per core). The JAX rows
-   run in a child process started with ``--xla_force_host_platform_device_count`` = the cores.
+   run in a child process started with ``--xla_force_host_platform_device_count`` = the cores
+   (``benchmarks/muscle_pose_throughput.py``, which also runs alone, without MyoSuite).
 2. **Wall time to the same success rate.** SB3's PPO with its default hyperparameters (``PPO("MlpPolicy", env)``:
    2048 steps per rollout, batch 64, 10 epochs, lr 3e-4, 64-64 tanh; MyoSuite publishes no SB3 settings for
    this task) trains for ``--sb3-steps`` env steps per seed; every ``--eval-every`` steps its deterministic policy
@@ -30,7 +31,6 @@ Run it under the bench venv (``pip install -e ".[bench]"``, which brings ``myosu
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 import time
@@ -39,6 +39,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import muscle_pose_throughput  # noqa: E402
 from _common import RESULTS_DIR, OneLineParser, log, machine_info, package_versions  # noqa: E402
 
 TASK = "myoElbowPose1D6MRandom-v0"
@@ -67,109 +68,6 @@ def myosuite_throughput(n_steps: int, seed: int = 0) -> dict:
             env.reset()
     wall = time.perf_counter() - start
     return {"steps": n_steps, "wall_s": wall, "steps_per_s": n_steps / wall}
-
-
-THROUGHPUT_MODES = ("vmap", "batch", "sharded")
-
-
-def _kernels_per_step(compiled) -> int:
-    """Kernels XLA:CPU launches in the rollout's step loop (its body and the loops nested in it, each once)."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("hlo_fusions", Path(__file__).resolve().parent / "hlo_fusions.py")
-    hf = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(hf)
-    comps = hf.parse_computations(compiled.as_text())
-    entry = next(c for c in comps if c.startswith("main"))
-    bodies = [name for how, name in hf.children(comps[entry]) if how == "while body"]
-    step = max(bodies, key=lambda b: sum(hf.kernels(comps[b]).values()))
-
-    def count(name, seen):
-        seen.add(name)
-        return sum(hf.kernels(comps.get(name, [])).values()) + sum(
-            count(sub, seen) for _, sub in hf.children(comps.get(name, [])) if sub not in seen)
-
-    return count(step, set())
-
-
-def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed: int = 0) -> dict:
-    """JAX env steps/s: ``n_envs`` envs for ``n_steps`` steps of uniform random actions in one ``lax.scan``, with
-    the auto-reset (resets included: every row runs at least one episode end), after compilation (apart).
-    ``mode``: ``vmap`` (``jax.vmap`` of ``MusclePoseEnv.step``, per-env keys split every step), ``batch``
-    (:class:`~elbow_jax.env.muscle_pose_batch.MusclePoseBatch`, the same step muscle-major) or ``sharded`` (that,
-    split over every host device). Wall = median of ``repeats`` runs after a warm-up."""
-    import jax
-    import numpy as np
-
-    from elbow_jax.env.muscle_pose import N_MUSCLES, MusclePoseEnv
-    from elbow_jax.env.muscle_pose_batch import MusclePoseBatch
-
-    env = MusclePoseEnv()
-    params = env.default_params
-    if mode == "vmap":
-        reset = lambda k: jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k, n_envs), params)  # noqa: E731
-        vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
-        step = lambda k, s, a: vstep(jax.random.split(k, n_envs), s, a, params)  # noqa: E731
-    else:
-        batch = MusclePoseBatch(env, n_envs, devices=jax.devices() if mode == "sharded" else None)
-        reset = lambda k: batch.reset(k, params)  # noqa: E731
-        step = lambda k, s, a: batch.step(k, s, a, params)  # noqa: E731
-
-    def rollout(key):
-        k_reset, k_run = jax.random.split(key)
-        _, state = reset(k_reset)
-
-        def body(state, k):
-            k_act, k_step = jax.random.split(k)
-            action = jax.random.uniform(k_act, (n_envs, N_MUSCLES), minval=-1.0, maxval=1.0)
-            _, state, reward, *_ = step(k_step, state, action)
-            return state, reward.sum()
-
-        return jax.lax.scan(body, state, jax.random.split(k_run, n_steps))[1].sum()
-
-    start = time.perf_counter()
-    compiled = jax.jit(rollout).lower(jax.random.PRNGKey(seed)).compile()
-    compile_s = time.perf_counter() - start
-    jax.block_until_ready(compiled(jax.random.PRNGKey(seed)))  # warm
-    walls = []
-    for i in range(repeats):
-        start = time.perf_counter()
-        jax.block_until_ready(compiled(jax.random.PRNGKey(seed + 1 + i)))
-        walls.append(time.perf_counter() - start)
-    wall = float(np.median(walls))
-    return {"mode": mode, "n_envs": n_envs, "steps_per_env": n_steps, "devices": len(jax.devices()) if mode == "sharded" else 1,
-            "wall_s": wall, "walls_s": walls, "compile_s": compile_s, "steps_per_s": n_envs * n_steps / wall,
-            "kernels_per_step": None if mode == "sharded" else _kernels_per_step(compiled)}
-
-
-def jax_throughput_rows(sizes, repeats: int, quick: bool) -> list:
-    """Every JAX throughput row, measured in a child process started with one host device per core
-    (``XLA_FLAGS=--xla_force_host_platform_device_count``) so the sharded rows have their devices and this
-    process's JAX (our PPO below) keeps XLA's defaults. The vmapped row at the first size only (the old row)."""
-    import json
-    import subprocess
-
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
-                                      f" --xla_force_host_platform_device_count={cores}").strip())
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--jax-throughput-child",
-           ",".join(str(n) for n in sizes), "--repeats", str(repeats)] + (["--quick"] if quick else [])
-    out = subprocess.run(cmd, env=env, check=True, capture_output=True, text=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])
-
-
-def _throughput_child(sizes, repeats: int, quick: bool) -> int:
-    import json
-
-    rows = []
-    for i, n in enumerate(sizes):
-        n_steps = 50 if quick else (200 if n <= 4096 else 100)  # >= 1 episode end (100 steps) unless quick
-        for mode in (THROUGHPUT_MODES if i == 0 else THROUGHPUT_MODES[1:]):
-            log(f"throughput: JAX {mode}, {n} envs x {n_steps} steps")
-            rows.append(jax_throughput(n, n_steps, mode, repeats))
-            log(f"  {rows[-1]['steps_per_s']:,.0f} steps/s (compile {rows[-1]['compile_s']:.1f} s apart)")
-    print(json.dumps(rows))
-    return 0
 
 
 # --------------------------------------------------------------------------- 2a. SB3 PPO on MyoSuite
@@ -327,7 +225,6 @@ def parse(argv):
                    help="JAX env counts for the throughput, comma-separated (the vmapped row at the first only)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per JAX throughput row (median)")
     p.add_argument("--throughput-only", action="store_true", help="only the dynamics check and the throughput rows")
-    p.add_argument("--jax-throughput-child", default=None, help=argparse.SUPPRESS)
     p.add_argument("--myo-steps", type=int, default=None, help="MyoSuite throughput steps (default 5000)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "myosuite_pose.json")
     a = p.parse_args(argv)
@@ -341,13 +238,7 @@ def parse(argv):
                  "myo_steps", "repeats"):
         if getattr(a, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(a, name)}")
-    sizes = a.jax_throughput_child if a.jax_throughput_child is not None else a.n_envs
-    try:
-        a.n_envs = [int(v) for v in sizes.split(",")]
-    except ValueError:
-        p.error(f"--n-envs must be comma-separated positive integers, got {sizes!r}")
-    if not a.n_envs or min(a.n_envs) < 1:
-        p.error(f"--n-envs must be comma-separated positive integers, got {sizes!r}")
+    a.n_envs = muscle_pose_throughput.parse_sizes(a.n_envs, p)
     return a
 
 
@@ -367,17 +258,6 @@ def summarize(sb3: list, ours: list, target: float) -> dict:
             "wall_time_ratio_vs_sb3_budget": sb3_wall / med if med else None}
 
 
-def throughput_table(myo: dict, rows: list) -> str:
-    """The throughput rows as a markdown table (steps/s, x MyoSuite, kernels per step, compile apart)."""
-    lines = ["| env | envs | devices | steps/s | x MyoSuite | kernels/step | compile (s) |", "|---|---:|---:|---:|---:|---:|---:|",
-             f"| MyoSuite {TASK}, random actions, 1 core | 1 | - | {myo['steps_per_s']:,.0f} | 1 | - | - |"]
-    for r in rows:
-        kernels = "-" if r["kernels_per_step"] is None else r["kernels_per_step"]
-        lines.append(f"| JAX {r['mode']} | {r['n_envs']:,} | {r['devices']} | {r['steps_per_s']:,.0f} | "
-                     f"{r['steps_per_s'] / myo['steps_per_s']:,.0f} | {kernels} | {r['compile_s']:.1f} |")
-    return "\n".join(lines)
-
-
 def _versions() -> dict:
     return package_versions(("jax", "jaxlib", "numpy", "torch", "stable-baselines3", "gymnasium", "mujoco", "myosuite",
                              "myo-sim"))
@@ -389,21 +269,19 @@ def _args(a) -> dict:
 
 def main(argv=None) -> int:
     a = parse(argv)
-    if a.jax_throughput_child is not None:
-        return _throughput_child(a.n_envs, a.repeats, a.quick)
     from elbow_jax.io import write_json_atomic
 
     log("dynamics check")
     check = dynamics_check()
     log(f"throughput: MyoSuite {a.myo_steps} steps")
     myo_tp = myosuite_throughput(a.myo_steps)
-    jax_rows = jax_throughput_rows(a.n_envs, a.repeats, a.quick)
+    jax_rows = muscle_pose_throughput.jax_throughput_rows(a.n_envs, a.repeats, a.quick)
     best = max(jax_rows, key=lambda r: r["steps_per_s"])
     for r in jax_rows:
         r["ratio_to_myosuite"] = r["steps_per_s"] / myo_tp["steps_per_s"]
     throughput = {"myosuite": myo_tp, "jax": jax_rows, "best": {k: best[k] for k in ("mode", "n_envs", "steps_per_s")},
                   "ratio": best["steps_per_s"] / myo_tp["steps_per_s"]}
-    print(throughput_table(myo_tp, jax_rows))
+    print(muscle_pose_throughput.throughput_table(TASK, myo_tp, jax_rows))
     if a.throughput_only:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(a.out, {"task": TASK, "machine": machine_info(), "versions": _versions(),
