@@ -130,3 +130,20 @@ def test_two_host_devices_equal_one():
     result = subprocess.run([sys.executable, "-c", code], check=False, env=env, capture_output=True, text=True,
                             timeout=300)
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+@pytest.mark.parametrize("script, argv", [("muscle_pose_throughput", ["--n-envs", "0"]),
+                                          ("muscle_pose_throughput", ["--repeats", "0"]),
+                                          ("myosuite_pose", ["--n-envs", "4096,x"])])
+def test_the_throughput_benchmarks_refuse_bad_flags(script, argv, capsys):
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        spec = importlib.util.spec_from_file_location(script, ROOT / "benchmarks" / f"{script}.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        with pytest.raises(SystemExit) as exit_info:
+            (module.main if script == "muscle_pose_throughput" else module.parse)(argv)
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+    assert exit_info.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
