@@ -251,8 +251,8 @@ def make_loop(config, env, family: Family, tx=None):
         key, k_steps = jax.random.split(ts.key)
         keys = jax.random.split(k_steps, (T, n_envs))
         start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
-        cost = lambda p: objective.rate_window_cost(env, lambda o: family.act(p, o, hp), *start, keys, hp.env, hp.gamma,
-                                          hp.beta_rate, hp.reward_window_s, hp.early_weight)
+        cost = lambda p: objective.rate_window_cost(env, lambda o: family.act(p, o, hp), *start, keys, hp.env,
+                                                    hp.gamma, hp.beta_rate, hp.reward_window_s, hp.early_weight)
         (loss, (obs, env_state, prev_tau, reward, err2, rate_cost)), grads = jax.value_and_grad(
             cost, has_aux=True)(ts.params)
         lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)
