@@ -44,14 +44,15 @@ BUDGETS = {"dqn": 100, "td3": 100, "ddpg": 100, "sac": 100, "ppo": 300, "pqn": 3
 QUICK = {"learners": ("apg", "pid"), "seeds": 2, "episodes": 20, "suite_patients": 16}
 
 
-def train_seeds(name: str, episodes: int, seeds) -> tuple:
+def train_seeds(name: str, episodes: int, seeds, extra=()) -> tuple:
     """``(learner, config, hparams, [TrainState per seed], compile_s, train_s)`` of ``name`` under
     :data:`REHAB_FLAGS`, one compiled ``train`` run once per seed."""
     import jax
 
     from elbow_jax.cli import train as train_cli
 
-    argv = ["--agent", name, *REHAB_FLAGS, "--episodes", str(episodes), "--out", str(HERE / "results" / ".unused")]
+    argv = ["--agent", name, *REHAB_FLAGS, "--episodes", str(episodes), *extra,
+            "--out", str(HERE / "results" / ".unused")]
     spec = train_cli.resolve(train_cli.parse_args(argv))
     learner, config, hp = spec["learner"], spec["config"], spec["hparams"]
     train, _, _ = learner.make_train(config)
@@ -146,7 +147,8 @@ def measure(name: str, args) -> dict:
 
     episodes = args.episodes or BUDGETS.get(name, 300)
     log(f"{name}: training {len(args.seed_list)} seeds x {episodes} episodes")
-    learner, config, hp, states, compile_s, train_s = train_seeds(name, episodes, args.seed_list)
+    learner, config, hp, states, compile_s, train_s = train_seeds(name, episodes, args.seed_list,
+                                                                  tuple(args.train_flags.split()))
     t0 = time.perf_counter()
     rms = suite_rms(learner, config, hp.env, states, args.suite_patients, rehab.SUITE_FAMILIES)
     per_seed = {w: {f: np.median(v, axis=1).tolist() for f, v in rms[w].items()} for w in rms}
@@ -175,11 +177,11 @@ def verdict(row: dict) -> tuple[bool, dict]:
 def orchestrate(args) -> dict:
     from elbow_jax.cli import training
 
-    training.configure_runtime_before_jax()
     training.enable_compilation_cache()
     machine, rows = machine_info(), []
     result = lambda: {"machine": machine, "versions": package_versions(("jax", "jaxlib", "flax", "optax")),  # noqa
                       "argv": sys.argv[1:], "suite_patients": args.suite_patients, "rows": rows,
+                      "train_flags": args.train_flags,
                       "load_at_end": machine_info()["load_avg_1_5_15"]}
     for name in args.learner_list:
         rows.append(measure(name, args))
@@ -199,7 +201,8 @@ def render(res: dict) -> str:
              f"Machine: {m['cpu']}, {m['usable_cores']} usable cores; load average at start {m['load_avg_1_5_15']}, "
              f"at the end {res['load_at_end']}. {res['suite_patients']} held-out episodes per family.", "",
              "Each cell: median over seeds of each seed's median RMS error after 2 s (rad), best / final, and the "
-             "seeds with best ≤ final. Flags: `" + " ".join(REHAB_FLAGS) + "`.", "",
+             "seeds with best ≤ final. Flags: `" + " ".join(REHAB_FLAGS) + "`" +
+             (f", and `{res['train_flags']}`" if res.get("train_flags") else "") + ".", "",
              "`in-scan batch`: the in-scan evaluation's own episodes (training distribution), medians over seeds of "
              "the batch-mean return, mean RMS after 2 s and its geometric mean, best / final, and the seeds whose "
              "best has the lower one.", "",
@@ -238,6 +241,8 @@ def parse(argv=None):
     p.add_argument("--seeds", type=int, default=5, help="training seeds 0..N-1 [5]")
     p.add_argument("--episodes", type=int, default=None, help="every learner's episodes [BUDGETS]")
     p.add_argument("--suite-patients", type=int, default=200, help="held-out episodes per family [200]")
+    p.add_argument("--train-flags", default="", help="more train.py flags for every learner, one string "
+                   "(e.g. '--eval-episodes 64')")
     p.add_argument("--quick", action="store_true", help="apg and pid, 2 seeds, 20 episodes, 16 per family")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "best_vs_final.md")
     args = p.parse_args(argv)
@@ -260,8 +265,25 @@ def parse(argv=None):
     return args
 
 
+def check_train_flags(text: str) -> None:
+    """Exit 2 in one line unless ``text`` parses as train.py flags (imports jax: call it after the CPU settings)."""
+    from elbow_jax.cli import train as train_cli
+    from elbow_jax.cli.flags import UsageError
+
+    try:
+        train_cli.parse_args(text.split())
+    except UsageError as exc:
+        print(f"best_vs_final.py: error: --train-flags: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def main(argv=None) -> int:
-    return finish(orchestrate, render, parse(argv))
+    from elbow_jax.cli import training
+
+    args = parse(argv)
+    training.configure_runtime_before_jax()
+    check_train_flags(args.train_flags)
+    return finish(orchestrate, render, args)
 
 
 if __name__ == "__main__":

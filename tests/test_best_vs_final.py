@@ -20,6 +20,14 @@ def test_bad_flags_exit_2_in_one_line(argv, capsys):
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
 
 
+def test_bad_train_flags_exit_2_in_one_line(capsys):
+    with pytest.raises(SystemExit) as exc:
+        bvf.check_train_flags("--eval-episodes x")
+    assert exc.value.code == 2
+    assert len(capsys.readouterr().err.strip().splitlines()) == 1
+    bvf.check_train_flags("--eval-episodes 64")
+
+
 def test_quick_and_defaults():
     args = bvf.parse(["--quick"])
     assert args.learner_list == ("apg", "pid") and args.seed_list == (0, 1) and args.suite_patients == 16
