@@ -43,6 +43,7 @@ def test_verdict_needs_best_at_most_final_on_every_family():
     assert not bvf.verdict(row)[0]
 
 
+@pytest.mark.slow
 def test_suite_rms_is_the_suites_rms_after_2s():
     """A fixed classical policy through suite_rms gives rehab.suite's medians (to float32 rounding: another program)."""
     import elbow_jax.controllers as ctl

@@ -26,8 +26,11 @@ def _assert_same(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-@pytest.mark.parametrize("flags", [{}, {"task": "mixed", "patients": "0.3", "obs": "rates", "integral": "0.02:0.05",
-                                        "noise_theta": 0.002, "noise_theta_dot": 0.05, "lag": 0.043}])
+REHAB_REALISM = {"task": "mixed", "patients": "0.3", "obs": "rates", "integral": "0.02:0.05", "noise_theta": 0.002,
+                 "noise_theta_dot": 0.05, "lag": 0.043}
+
+
+@pytest.mark.parametrize("flags", [{}, pytest.param(REHAB_REALISM, marks=pytest.mark.slow)])
 def test_elbow_warm_up_is_bit_identical_without_the_reset(flags, monkeypatch):
     env_kw, changes = env_options_from_flags(**flags)
     env = common.make_env("elbow", True, 11, tuple(sorted(env_kw.items())))
