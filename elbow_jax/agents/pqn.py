@@ -52,15 +52,14 @@ Seeds to quality (issue 22, item 3; reach and keep 2 % of value iteration, the p
 second: λ and lr traced instead of compile-time constants round differently, and the misses sit at 2-6 %
 over the optimum. Preliminary (load 15-20); defaults unchanged.
 Again (issue 22, H4; 8 seeds vmapped, then 5 seeds one process per seed as ``time_to_quality.py`` runs them;
-preliminary, load 20-30): ``tune.py --agent pqn --lam 0.5,0.65 --max-grad-norm 10,1 --eps-end 0.01,0.001
---seeds 8``: 3-7/8 per setting (max_grad_norm 1 at λ 0.65: 7/8), ``--max-grad-norm 0.3,0.5,1,2``: 4-7/8. One
-process per seed: the defaults 3/5; max_grad_norm 1: 1/5; λ 0.5 with it: 2/5; n_epochs 6: 3/5; n_minibatches
-16: 2/5; ε decay over half the run: 2/5; 360 iterations: 1/5; lr 2e-3 and 5e-3: 3/5 each. No neighbour beats
-the defaults reliably: each keeps about half its seeds. Why seeds miss: seldom a collapse, mostly a plateau
-at +1-5 % that flickers across the 2 % line from one evaluation to the next even in the last 30 iterations (lr ≤ 3e-4): the
-single greedy episode from rest is a chain of near-tied argmaxes, so a small change in Q moves a switching
-time; a vmapped seed and the same seed in its own process (another program's rounding) often land on opposite
-sides of the line.
+preliminary, load 20-30): ``tune.py --agent pqn --lam 0.5,0.65 --max-grad-norm 10,1 --eps-end 0.01,0.001 --seeds
+8``: 3-7/8 per setting (max_grad_norm 1 at λ 0.65: 7/8), ``--max-grad-norm 0.3,0.5,1,2``: 4-7/8. One process per
+seed: the defaults 3/5; max_grad_norm 1: 1/5; λ 0.5 with it: 2/5; n_epochs 6: 3/5; n_minibatches 16: 2/5; ε decay
+over half the run: 2/5; 360 iterations: 1/5; lr 2e-3 and 5e-3: 3/5 each. No neighbour beats the defaults reliably:
+each keeps about half its seeds. Why seeds miss: seldom a collapse, mostly a plateau at +1-5 % that flickers across
+the 2 % line from one evaluation to the next even in the last 30 iterations (lr ≤ 3e-4): the single greedy episode
+from rest is a chain of near-tied argmaxes, so a small change in Q moves a switching time; a vmapped seed and the
+same seed in its own process (another program's rounding) often land on opposite sides of the line.
 """
 
 from __future__ import annotations
