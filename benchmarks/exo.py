@@ -17,6 +17,12 @@ best, :func:`elbow_jax.agents.objective.reward_weight`) and pid_mlp's ``--gain-l
   feed-forward plus a 32-32 tanh MLP residual whose head starts at zero, trained jointly by APG's loop (lr 1e-3);
 - ``apg``: plain APG (a 64-64 MLP from scratch), kept as the row to beat.
 
+pid_mlp's levers, off by default (preliminary 3-seed runs met no more targets than the recipe, see
+``docs/guide/exoskeleton.md``): ``--residual-inputs`` (what the residual reads:
+:data:`elbow_jax.agents.hybrid.RESIDUAL_INPUTS`), ``--start-tuned`` (the law starts at the PID tuned first, exactly as
+the ``pid_tuned`` row, its tuning time counted in the learner's), ``--learner-beta-rate`` (the learners' torque-rate
+price apart from the tuned laws').
+
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
 with the same ``beta_rate`` (without it the tuned PID's derivative gain grows and it lost to the paper PID on steps),
 the exo suite (:mod:`elbow_jax.evaluation.exo_suite`, seed 911_2031) with ``--patients`` per family, and the margins
@@ -29,6 +35,7 @@ writes ``benchmarks/results/exo.md`` atomically. Compile times are measured apar
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -43,6 +50,7 @@ RECIPE = {"task": "mixed", "patients": "0.3", "obs": "rates", "integral": "0.05:
 REWARD = {"alpha": 1.0, "alpha_abs": 1.0}  # 1/rad², 1/rad; β stays the env's 1e-3 (1/(N·m)²)
 WINDOW = {"reward_window_s": 0.0, "early_weight": 1.0}  # the learners' objective window (module docstring)
 GAIN_LR_SCALE = 1.0  # pid_mlp's log-gains' step as a multiple of the residual's
+RESIDUAL_INPUTS = "all"  # what pid_mlp's residual reads (elbow_jax.agents.hybrid.RESIDUAL_INPUTS)
 LEARNERS = ("pid_mlp", "apg")
 FAMILIES = ("steps", "reaches", "sinusoids", "recorded_style")
 
@@ -63,6 +71,13 @@ def parse_args(argv):
                    help="the learners' weight of the rewards before the window")
     p.add_argument("--gain-lr-scale", type=float, default=GAIN_LR_SCALE,
                    help="pid_mlp: the log-gains' Adam step as a multiple of the residual's")
+    p.add_argument("--residual-inputs", default=RESIDUAL_INPUTS,
+                   help="pid_mlp: what the residual reads: all, reference, reference_error, reference_motion "
+                   "(elbow_jax.agents.hybrid.RESIDUAL_INPUTS)")
+    p.add_argument("--start-tuned", action="store_true",
+                   help="pid_mlp: start the law at the PID tuned first (as the pid_tuned row; its time is counted)")
+    p.add_argument("--learner-beta-rate", type=float, default=None,
+                   help="the learners' beta_rate, when it differs from the tuned laws' --beta-rate")
     p.add_argument("--margin-episodes", type=int, default=16)
     p.add_argument("--out", default=str(RESULTS_DIR / "exo.md"))
     a = p.parse_args(argv)
@@ -70,10 +85,13 @@ def parse_args(argv):
     counts = (a.seeds, a.other_seeds, a.patients, a.iterations, a.tuned_iters, a.margin_episodes)
     if min(counts) < 1 or not 0 <= a.spread < 1:
         _usage("counts must be >= 1 and 0 <= --spread < 1")
-    if not learners or any(x not in LEARNERS for x in learners) or a.beta_rate < 0:
+    if not learners or any(x not in LEARNERS for x in learners) or a.beta_rate < 0 or (a.learner_beta_rate or 0) < 0:
         _usage(f"--learners takes some of {','.join(LEARNERS)}; --beta-rate must be >= 0")
     if min(a.reward_window_s, a.early_weight) < 0 or not a.gain_lr_scale > 0:
         _usage("--reward-window-s and --early-weight must be >= 0, --gain-lr-scale > 0")
+    if a.residual_inputs not in ("all", "reference", "reference_error", "reference_motion"):
+        _usage(f"--residual-inputs must be all, reference, reference_error or reference_motion, got "
+               f"{a.residual_inputs!r}")
     a.learners = learners
     return a
 
@@ -93,17 +111,28 @@ def train_learner(args, name: str, n_seeds: int):
 
     agent = agents.get(name)
     env_kw, changes = task_flags.env_options_from_flags(**RECIPE, exo_spread=args.spread)
-    own = {"gain_lr_scale": args.gain_lr_scale} if name == "pid_mlp" else {}
+    own = {"gain_lr_scale": args.gain_lr_scale, "residual_inputs": args.residual_inputs} if name == "pid_mlp" else {}
     config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations, **own)
-    hp = agent.make_hparams(config, beta_rate=args.beta_rate, reward_window_s=args.reward_window_s,
+    beta_rate = args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate
+    hp = agent.make_hparams(config, beta_rate=beta_rate, reward_window_s=args.reward_window_s,
                             early_weight=args.early_weight, **REWARD, **changes)
+    first_s = compile_first = 0.0
+    if args.start_tuned and name == "pid_mlp":  # the law starts at the PID tuned as the tuned row is, seed 0
+        from elbow_jax.agents import tuned
+        from elbow_jax.cli import tuned_rows
+
+        law = tuned_rows.train_law("pid", hp.env, dict(config.env_options).get("delay_steps", 0), args.tuned_iters, 0,
+                                   args.beta_rate)
+        start = tuned.select_params(law["state"], "best")
+        config = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in jax.device_get(start)))
+        first_s, compile_first = law["train_s"], law["compile_s"]
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
-    compile_s, out = time.perf_counter() - t0, {}
+    compile_s, out = time.perf_counter() - t0 + compile_first, {}
     for seed in range(n_seeds):
         t1 = time.perf_counter()
         state, _ = jax.block_until_ready(compiled(jax.random.key(seed), hp))
-        out[seed] = (agent.policy(state, config), time.perf_counter() - t1)
+        out[seed] = (agent.policy(state, config), time.perf_counter() - t1 + first_s)
     return out, rollout_env(config), hp.env, compile_s
 
 

@@ -29,6 +29,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 from jax.flatten_util import ravel_pytree
@@ -43,6 +44,7 @@ import elbow_jax.env.evaluate as evaluate
 
 NAME, DISCRETE = "pid_mlp", False
 N_LEVELS = tuned.N_LEVELS
+RESIDUAL_INPUTS = ("all", "reference", "reference_error", "reference_motion")
 _LOOP_FIELDS = ("n_envs", "unroll_steps", "n_episodes", "steps_per_episode", "anneal_lr", "stagger", "eval_every",
                 "eval_episodes", "env", "env_options")
 
@@ -58,6 +60,12 @@ class HybridConfig(apg.APGConfig):
       gain_lr_scale: the log-gains' Adam step as a multiple of the residual's (> 0; 1: one learning rate).
       initial_log_gains: the law's starting log-gains in :func:`~elbow_jax.agents.tuned.names` order, e.g. a tuned
         law's (:func:`elbow_jax.agents.tuned.select_params`); empty: the paper design.
+      residual_inputs: what the residual reads (:data:`RESIDUAL_INPUTS`): ``"all"``, the whole observation;
+        ``"reference"``, only the reference's ``θ_d = θ - e``, ``θ̇_d``, ``θ̈_d``: a learned feed-forward, which
+        cannot pass the encoder's and the velocity estimate's noise on to the torque; ``"reference_error"``, those
+        and the measured error ``e`` and ``∫e dt`` (the integral entry): no velocity signal (θ̇, ė);
+        ``"reference_motion"``, the reference's, as ``net(θ_d, θ̇_d, θ̈_d) - net(θ_d, 0, 0)``: a feed-forward of
+        the reference's motion, exactly 0 while it rests (a held step is the law's alone).
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -66,11 +74,15 @@ class HybridConfig(apg.APGConfig):
     gravity: bool = True
     gain_lr_scale: float = 1.0
     initial_log_gains: tuple[float, ...] = ()
+    residual_inputs: str = "all"
 
     def validate(self) -> "HybridConfig":
         """``ValueError`` naming the first invalid field (APG's checks, the law's); the config, with the env options
         the law adds (``obs="rates"``, the integral)."""
         super().validate()
+        if self.residual_inputs not in RESIDUAL_INPUTS:
+            raise ValueError(f"HybridConfig.residual_inputs must be one of {RESIDUAL_INPUTS}, got "
+                             f"{self.residual_inputs!r}")
         if not self.gain_lr_scale > 0:
             raise ValueError(f"HybridConfig.gain_lr_scale must be > 0, got {self.gain_lr_scale!r}")
         n = len(tuned.names(law_config(self)))
@@ -120,12 +132,34 @@ def n_gains(config: HybridConfig) -> int:
     return len(tuned.names(law_config(config)))
 
 
+def input_map(config: HybridConfig, env=None):
+    """``S`` (``(obs_dim, n_inputs)`` float32) with the residual's inputs ``obs @ S`` (see ``residual_inputs``);
+    None for ``"all"`` (the observation itself)."""
+    env = make_env(config) if env is None else env
+    if config.residual_inputs == "all":
+        return None
+    layout = laws.obs_layout(env)
+    rows = [layout["theta_d_dot"], layout["theta_d_ddot"]]
+    if config.residual_inputs == "reference_error":
+        rows += [layout["e"]] + ([layout["z"]] if "z" in layout else [])
+    s = np.zeros((env.obs_shape[0], 1 + len(rows)), np.float32)
+    s[layout["theta"], 0], s[layout["e"], 0] = 1.0, -1.0  # θ_d = θ - e
+    s[rows, np.arange(1, 1 + len(rows))] = 1.0
+    return s
+
+
+def n_inputs(config: HybridConfig, env=None) -> int:
+    env = make_env(config) if env is None else env
+    s = input_map(config, env)
+    return env.obs_shape[0] if s is None else s.shape[1]
+
+
 def initial_params(config: HybridConfig, key, env=None):
     """``[log-gains, net]`` (flat float32): the law's initial log-gains (``initial_log_gains`` or the paper
     design's), the MLP from ``key`` with a zero head."""
     env = make_env(config) if env is None else env
     net = make_residual(config)
-    tree = net.init(key, jnp.zeros((env.obs_shape[0],)))
+    tree = net.init(key, jnp.zeros((n_inputs(config, env),)))
     head = f"Dense_{len(config.hidden)}"
     tree = {**tree, "params": {**tree["params"], head: jax.tree.map(jnp.zeros_like, tree["params"][head])}}
     start = config.initial_log_gains or laws.initial_log_gains(config.law, tuned.names(law_config(config)))
@@ -136,10 +170,18 @@ def make_act(config: HybridConfig, env=None):
     """``act(flat, obs, env_params) -> τ``: ``clip(law + net)`` (N·m, shape ``(..., 1)``) of ``[log-gains, net]``."""
     env = make_env(config) if env is None else env
     law = tuned.make_act(law_config(config), env, clip=False)
-    apply, k = networks.flat_apply(make_residual(config), env.obs_shape[0]), n_gains(config)
+    apply, k = networks.flat_apply(make_residual(config), n_inputs(config, env)), n_gains(config)
+    s = input_map(config, env)
+    inputs = (lambda obs: obs) if s is None else (lambda obs: obs @ jnp.asarray(s))
+    if config.residual_inputs == "reference_motion":
+        rest = jnp.asarray([1.0, 0.0, 0.0])  # θ_d kept, the reference's rates zeroed
+        residual = lambda p, x: apply(p, x) - apply(p, x * rest)
+    else:
+        residual = apply
 
     def act(flat, obs, env_params):
-        return jnp.clip(law(flat[:k], obs, env_params) + apply(flat[k:], obs), *env.torque_bounds(env_params))
+        return jnp.clip(law(flat[:k], obs, env_params) + residual(flat[k:], inputs(obs)),
+                        *env.torque_bounds(env_params))
 
     return act
 
@@ -185,7 +227,7 @@ def params_to_save(params, config: HybridConfig) -> dict:
     """``{"log_gains": {gain name: log gain}, "net": the residual's flax pytree}``."""
     flat, k, env = jnp.asarray(params, jnp.float32), n_gains(config), make_env(config)
     return {"log_gains": tuned.params_to_save(flat[:k], law_config(config)),
-            "net": networks.as_tree(flat[k:], make_residual(config), env.obs_shape[0])}
+            "net": networks.as_tree(flat[k:], make_residual(config), n_inputs(config, env))}
 
 
 def _flat(tree, config: HybridConfig):
@@ -212,6 +254,27 @@ def policy(ts: TrainState, config: HybridConfig, which: str = "best") -> evaluat
     return policy_from_saved(select_params(ts, which), config)
 
 
+def _difference_layers(layers: list, s: np.ndarray) -> list:
+    """The layers of ``net(obs @ S) - net(obs @ S @ diag(1, 0, 0))`` as one MLP twice as wide: the two copies side by
+    side (first layer), block-diagonal (hidden layers), the head's second copy negated (its biases cancel)."""
+    f64 = lambda a: np.asarray(a, np.float64)
+    rest = s.copy()
+    rest[:, 1:] = 0.0
+    out = []
+    for i, layer in enumerate(layers):
+        w, b = f64(layer["W"]), f64(layer["b"])
+        if i == 0:
+            w = np.concatenate([f64(s) @ w, f64(rest) @ w], 1)
+        elif i == len(layers) - 1:
+            w, b = np.concatenate([w, -w], 0), np.zeros_like(b)
+        else:
+            w = np.block([[w, np.zeros_like(w)], [np.zeros_like(w), w]])
+        if i < len(layers) - 1:
+            b = np.concatenate([b, b])
+        out.append({**layer, "W": w.astype(np.float32), "b": b.astype(np.float32)})
+    return out
+
+
 def deploy_spec(tree, config: HybridConfig, hparams: apg.HParams) -> dict:
     """The export spec: the residual's layers, the law as the ``feedforward``
     (:func:`elbow_jax.agents.tuned.deploy_spec`'s), the ``clip`` head."""
@@ -220,10 +283,17 @@ def deploy_spec(tree, config: HybridConfig, hparams: apg.HParams) -> dict:
     law_spec = tuned.deploy_spec(flat[:k], law_config(config), tuned.HParams(env=hparams.env))
     if law_spec.get("feedforward") is None:
         raise ValueError("this export format has no feedforward term: the hybrid's law cannot be exported")
-    net = networks.as_tree(flat[k:], make_residual(config), env.obs_shape[0])
-    meta = {**law_spec["metadata"], "residual_hidden": list(config.hidden)}
-    out = spec.spec(NAME, config, hparams, env, policy_from_saved(tree, config), spec.layers(net, config.activation),
-                    law_spec["head"], metadata=meta)
+    net = networks.as_tree(flat[k:], make_residual(config), n_inputs(config, env))
+    meta = {**law_spec["metadata"], "residual_hidden": list(config.hidden), "residual_inputs": config.residual_inputs}
+    layers = spec.layers(net, config.activation)
+    s = input_map(config, env)
+    if config.residual_inputs == "reference_motion":
+        layers = _difference_layers(layers, s)
+    elif s is not None:  # the inputs are linear in the observation: fold them into the first layer
+        w = s.astype(np.float64) @ np.asarray(layers[0]["W"], np.float64)
+        layers[0] = {**layers[0], "W": w.astype(np.float32)}
+    out = spec.spec(NAME, config, hparams, env, policy_from_saved(tree, config), layers, law_spec["head"],
+                    metadata=meta)
     return out | {"feedforward": law_spec["feedforward"]}
 
 

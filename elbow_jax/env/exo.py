@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
@@ -57,6 +58,9 @@ class Exo:
     coulomb_nm: float = 0.1
     viscous_nm_s_rad: float = 0.02
     spread: float = 0.0
+    # Static: the encoder's round passes gradients straight through (d reading / dθ = 1) instead of its exact 0,
+    # which cuts every measured signal (θ, the velocity estimate, e, ∫e) off the learner's gradient. Values alike.
+    straight_through: bool = struct.field(pytree_node=False, default=False)
 
     def validate(self) -> "Exo":
         """Raise ``ValueError`` naming the first bad field (finite, >= 0; spread < 1); return self."""
@@ -116,10 +120,22 @@ def draw(u, exo: Exo, dtype) -> Device:
                   viscous_nm_s_rad=(exo.viscous_nm_s_rad * s[5]).astype(dtype))
 
 
-def quantize(theta_rad, resolution_rad):
-    """The encoder's reading ``q·round(θ/q)`` (rad) of ``theta_rad``; ``q = 0``: ``theta_rad`` unchanged."""
+@jax.custom_jvp
+def _round_straight_through(x):
+    return jnp.round(x)
+
+
+@_round_straight_through.defjvp
+def _round_straight_through_jvp(primals, tangents):
+    return jnp.round(primals[0]), tangents[0]
+
+
+def quantize(theta_rad, resolution_rad, straight_through: bool = False):
+    """The encoder's reading ``q·round(θ/q)`` (rad) of ``theta_rad``; ``q = 0``: ``theta_rad`` unchanged.
+    ``straight_through``: the same values, with the derivative of ``round`` taken as 1 (not 0)."""
     safe = jnp.where(resolution_rad > 0, resolution_rad, 1.0)
-    return jnp.where(resolution_rad > 0, safe * jnp.round(theta_rad / safe), theta_rad)
+    rounded = (_round_straight_through if straight_through else jnp.round)(theta_rad / safe)
+    return jnp.where(resolution_rad > 0, safe * rounded, theta_rad)
 
 
 def filter_gain(cutoff_hz, dt_s):
@@ -151,7 +167,8 @@ def sense(x, previous: Sensor | None, u, realism, device: Device | None, dt_s) -
     theta, theta_dot = _realism.noisy(x[0], x[1], u, realism)
     if device is None:
         return Sensor(theta_rad=theta, theta_dot_rad_s=theta_dot)
-    theta_m = quantize(theta, device.resolution_rad).astype(x.dtype)
+    straight = realism is not None and realism.exo is not None and realism.exo.straight_through
+    theta_m = quantize(theta, device.resolution_rad, straight).astype(x.dtype)
     if previous is None:
         return Sensor(theta_rad=theta_m, theta_dot_rad_s=x[1])
     v = velocity_estimate(previous.theta_rad, theta_m, previous.theta_dot_rad_s, device.velocity_cutoff_hz, dt_s)
