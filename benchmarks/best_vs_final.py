@@ -37,9 +37,9 @@ from _common import (RESULTS_DIR, OneLineParser, finish, log, machine_info, pack
 
 REHAB_FLAGS = ("--task", "mixed", "--patients", "0.3", "--obs", "rates", "--integral", "0.02:0.05",
                "--alpha", "10", "--alpha-abs", "10")
-# Episodes (iterations for the many-env learners) per learner: the many-env and APG-family learners at their
-# defaults, the replay learners at a third of theirs (100 episodes, 30,000 steps) to fit the time.
-BUDGETS = {"dqn": 100, "td3": 100, "ddpg": 100, "sac": 100, "ppo": 300, "pqn": 300, "apg": 1000, "pid": 300,
+# Episodes (iterations for the many-env learners) per learner: the defaults, but PPO and PQN at half the rehab
+# benchmark's budgets (at their default 300 PPO's suite RMS stayed near 0.5 rad, PQN's 0.03-0.09: not learned).
+BUDGETS = {"dqn": 300, "td3": 300, "ddpg": 300, "sac": 300, "ppo": 2000, "pqn": 1000, "apg": 1000, "pid": 300,
            "ct_integral": 300, "impedance": 300, "pid_mlp": 1000}
 QUICK = {"learners": ("apg", "pid"), "seeds": 2, "episodes": 20, "suite_patients": 16}
 
