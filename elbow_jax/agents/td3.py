@@ -51,7 +51,8 @@ the defaults; +430, +123, +39 %); ``--expl-noise-min 0.3 --noise-clip 0.5 --poli
 1/5 (+8.1 %; as tanh 0/5); add ``--policy-noise 0.25,0.4 --lr-final-frac 0.3,1.0``: 2/5, 1/5 (0.25) and 0/5,
 3/5 (0.4; +0.8 %, the misses still falling at the end). That 3/5 is one program's luck: time_to_quality's
 one-process worker gave it 1/5 (finals 0.0367 0.0591 0.0387 0.0349 0.0571, median +11 %; the defaults there: 0/5,
-0.0616 0.0444 0.1316 0.0833 0.0368, +77 %; policy_noise 0.5, clip 0.75: 0/5), so no default changed. DDPG at ``--expl-noise-min 0.01,0.3``: 0/5, 0/5 (+103 %, +85 %).
+0.0616 0.0444 0.1316 0.0833 0.0368, +77 %; policy_noise 0.5, clip 0.75: 0/5), so no default changed. DDPG at
+``--expl-noise-min 0.01,0.3``: 0/5, 0/5 (+103 %, +85 %).
 """
 
 from __future__ import annotations
