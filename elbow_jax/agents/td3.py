@@ -37,22 +37,9 @@ thread settings, which are ``configure_cpu(single_run=True)`` in both); any such
 settle. For the same reason ``train.py --agent td3`` (one unbatched program) and a sweep's run of the same
 seed need not end alike. Only a count over seeds means anything.
 
-Defaults not changed yet: no setting tried reaches and keeps 2 % of trajopt on 4 of 5 seeds (``tune.py --agent
-td3``, 5 seeds, load 15-27; finals per seed, rad²): the defaults (relu, 1e-3) 0.043 0.149 0.043 0.665 0.076 (0/5);
-``--lr-actor 3e-4`` 0.058 0.035 0.060 0.038 0.309 (1/5); tanh at 1e-3 / 3e-4: 0/5, 0/5 (medians 0.135, 0.597);
-tanh, ``--critic-layernorm 1 --lr-actor 3e-4 --lr-final-frac 0.1,0.01``: 0/5, 0/5 (0.127, 0.202); relu, critic
-LayerNorm, 1e-3 / 3e-4: 0/5, 0/5 (0.190, 0.225). The greedy evaluations wander between 0.04 and 0.3 rad² to the
-end, some seeds leaving the set point for a saturated torque (MSTE 20-40) for tens of episodes.
-
-SAC (5/5) keeps its policy's std near 0.24 of the half-range (target entropy 0) and smooths its targets by as
-much; TD3's exploration decays to 0.015, its smoothing noise is 0.1. SAC's noise for TD3 (issue 22, H5; ``tune.py
---agent td3``, 5 seeds, load 20-30, preliminary): ``--expl-noise-min 0.01,0.1,0.2,0.3``: 0/5 each (median +119 %,
-the defaults; +430, +123, +39 %); ``--expl-noise-min 0.3 --noise-clip 0.5 --policy-noise 0.1,0.25``: 1/5 (+23 %),
-1/5 (+8.1 %; as tanh 0/5); add ``--policy-noise 0.25,0.4 --lr-final-frac 0.3,1.0``: 2/5, 1/5 (0.25) and 0/5,
-3/5 (0.4; +0.8 %, the misses still falling at the end). That 3/5 is one program's luck: time_to_quality's
-one-process worker gave it 1/5 (finals 0.0367 0.0591 0.0387 0.0349 0.0571, median +11 %; the defaults there: 0/5,
-0.0616 0.0444 0.1316 0.0833 0.0368, +77 %; policy_noise 0.5, clip 0.75: 0/5), so no default changed. DDPG at
-``--expl-noise-min 0.01,0.3``: 0/5, 0/5 (+103 %, +85 %).
+Defaults not changed: no setting tried reaches and keeps 2 % of trajopt on 4 of 5 seeds one process per seed; the
+search, its commands and per-seed results are in the docs (*Learners* → *Time to quality*, "TD3 and DDPG: the
+seeds search").
 """
 
 from __future__ import annotations
