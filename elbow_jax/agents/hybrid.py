@@ -8,7 +8,9 @@ as the law itself. Both parts are one flat parameter vector ``[g, net]`` trained
 :func:`elbow_jax.agents.apg.make_loop` (truncated windows, Adam with a global-norm clip, ``beta_rate``, the in-scan
 greedy batch keeping the best evaluated parameters, the first after ``eval_every`` Adam steps: the law itself is not
 evaluated). ``gain_lr_scale`` scales the log-gains' steps; ``initial_log_gains`` starts the law at a tuned law's
-gains; the loop's objective window (``reward_window_s``, ``early_weight``) applies as for APG.
+gains; the loop's objective window (``reward_window_s``, ``early_weight``) applies as for APG; ``residual_inputs``
+restricts what ``net`` reads (e.g. ``"reference"``: only the reference's angle and rates, a learned feed-forward
+that passes no sensor noise on; :class:`HybridConfig`), all of them off by default.
 
 Why a hybrid: under the exoskeleton preset (sensor, delay, lag, friction) a plain MLP trained from scratch by APG
 rings or lags on moving references where a PID with feed-forward is already good; the law carries the
