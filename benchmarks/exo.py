@@ -198,7 +198,10 @@ def main(argv=None) -> int:
     md = [f"# Issue 20: learned controllers under the exo preset (spread ±{args.spread:g})", "",
           f"Recipe: {RECIPE}, reward {REWARD}, beta_rate {args.beta_rate:g}; learners' objective window from "
           f"{args.reward_window_s:g} s (early weight {args.early_weight:g}), pid_mlp gain_lr_scale "
-          f"{args.gain_lr_scale:g}. {args.seeds} seeds of {args.learners[0]}, "
+          f"{args.gain_lr_scale:g}, residual inputs {args.residual_inputs}, start at the tuned PID "
+          f"{'on' if args.start_tuned else 'off'}, learners' beta_rate "
+          f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "
+          f"{args.seeds} seeds of {args.learners[0]}, "
           f"{args.other_seeds} of each other learner ({', '.join(args.learners[1:]) or 'none'}), "
           f"{args.iterations} iterations each; tuned laws "
           f"{args.tuned_iters} iterations; {args.patients} held-out episodes per family (seed "

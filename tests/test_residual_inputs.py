@@ -66,7 +66,8 @@ def test_export_folds_the_input_map_into_the_first_layer(inputs):
 
 
 def test_reference_motion_is_zero_while_the_reference_rests():
-    """``"reference_motion"``: no residual torque at θ̇_d = θ̈_d = 0 (any θ, e, θ̇), some once the reference moves."""
+    """``"reference_motion"``: no residual torque at θ̇_d = θ̈_d = 0 (any θ, e, θ̇), some once the reference
+    moves."""
     config = _config("reference_motion")
     env, hp = hybrid.make_env(config), hybrid.make_hparams(config, torque_max=50.0)
     flat = _residual_params(config, env)
