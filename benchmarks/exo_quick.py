@@ -1,0 +1,55 @@
+"""A quick look at a pid_mlp lever of ``benchmarks/exo.py``: its learner against the tuned PID alone, as ratios.
+
+Takes ``exo.py``'s flags (same parser, same recipe, same training: :func:`exo.train_learner`), trains the first
+learner's seeds and the tuned PID (seed 0, ``--tuned-iters``, the same cost), runs the exo suite on ``--patients``
+held-out episodes per family without the paper rows, the other tuned laws or the margins, and prints, per family,
+each seed's median RMS after 2 s, power above 5 Hz and Σ|Δτ| over the tuned PID's on the same episodes (a target
+needs ≤ 1; ≤ 1.5 for Σ|Δτ|), and success. The figures of ``docs/guide/exoskeleton.md``'s residual-inputs table.
+
+    python benchmarks/exo_quick.py --learners pid_mlp --seeds 3 --patients 200 --residual-inputs reference --start-tuned
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import exo as bench  # noqa: E402
+
+
+def main(argv=None) -> int:
+    args = bench.parse_args(sys.argv[1:] if argv is None else argv)
+    from elbow_jax.cli import task_flags, tuned_rows
+    from elbow_jax.evaluation import exo_suite, rehab
+
+    t0 = time.perf_counter()
+    runs, env, base, compile_s = bench.train_learner(args, args.learners[0], args.seeds)
+    names = [f"s{seed}" for seed in runs]
+    policies = {f"s{seed}": rehab.fixed(policy) for seed, (policy, _) in runs.items()}
+    envs = {k: env for k in policies}
+    print("training s per seed:", [round(t, 1) for _, t in runs.values()], f"(+{compile_s:.1f} s compile)", flush=True)
+    factories, tuned_envs, _ = tuned_rows.trained_rows(base, 1, args.tuned_iters, 0, laws=("pid",),
+                                                       beta_rate=args.beta_rate)
+    policies.update(factories)
+    envs.update(tuned_envs)
+    population = task_flags.env_options_from_flags(patients="0.3")[1]["population"]
+    rows, _ = exo_suite.run(policies, envs, args.patients, args.spread, base=base, env=env, population=population,
+                            families=bench.FAMILIES, builtins=(), n_oracle=0)
+    by = {(r["family"], r["controller"]): r for r in rows}
+    print(" ".join(sys.argv[1:] if argv is None else argv))
+    for fam in bench.FAMILIES:
+        pid = by[(fam, "pid_tuned")]
+        ratio = lambda col: " ".join(f"{by[(fam, k)][col] / pid[col]:.3f}" for k in names)
+        success = " ".join(f"{by[(fam, k)]['success_rate']:.3f}" for k in names)
+        print(f"{fam:15s} pid rms {pid['rms_after_2s_median']:.4g} hf {pid['power_above_5hz_median']:.4g} | rms x "
+              f"{ratio('rms_after_2s_median')} | hf x {ratio('power_above_5hz_median')} | dtau x "
+              f"{ratio('sum_abs_dtau_median')} | succ {success}")
+    print(f"wall {time.perf_counter() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
