@@ -63,3 +63,39 @@ def x64():
     """Enable jax x64 for one test and restore the previous setting afterwards."""
     with jax.enable_x64(True):
         yield
+
+
+_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+@pytest.fixture
+def load_benchmark():
+    """``load(name)``: the module ``benchmarks/<name>.py`` loaded by its path (the benchmarks are scripts, not a
+    package); each call loads it anew."""
+    import importlib.util
+
+    def load(name: str):
+        spec = importlib.util.spec_from_file_location(f"benchmark_{name}", os.path.join(_ROOT, "benchmarks",
+                                                                                       f"{name}.py"))
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load
+
+
+@pytest.fixture
+def two_host_devices():
+    """``run(code)``: run the Python ``code`` in a subprocess whose CPU backend has two host devices; a failure
+    shows the subprocess's stderr."""
+    import subprocess
+    import sys
+
+    def run(code: str):
+        env = dict(os.environ, JAX_PLATFORMS="cpu",
+                   XLA_FLAGS=os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2")
+        result = subprocess.run([sys.executable, "-c", code], check=False, env=env, capture_output=True, text=True,
+                                timeout=300)
+        assert result.returncode == 0, result.stderr[-2000:]
+
+    return run

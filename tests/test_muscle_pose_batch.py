@@ -3,7 +3,6 @@
 
 import importlib.util
 import os
-import subprocess
 import sys
 from pathlib import Path
 
@@ -107,7 +106,7 @@ def test_bad_input():
 
 @pytest.mark.skipif(os.name != "posix", reason="a subprocess with two host devices")
 @pytest.mark.slow
-def test_two_host_devices_equal_one():
+def test_two_host_devices_equal_one(two_host_devices):
     code = (
         "import jax, numpy as np\n"
         "import elbow_jax.env.muscle_pose as mp, elbow_jax.env.muscle_pose_batch as mpb\n"
@@ -125,11 +124,7 @@ def test_two_host_devices_equal_one():
         "        np.testing.assert_allclose(np.asarray(y), np.asarray(x), atol=1e-6)\n"
         "assert int(s1.time[0]) == 1 and float(np.ptp(np.asarray(s1.x[:, 0]))) > 1e-3\n"
     )
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"),
-               JAX_PLATFORMS="cpu")
-    result = subprocess.run([sys.executable, "-c", code], check=False, env=env, capture_output=True, text=True,
-                            timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
+    two_host_devices(code)
 
 
 @pytest.mark.parametrize("script, argv", [("muscle_pose_throughput", ["--n-envs", "0"]),

@@ -4,8 +4,6 @@ makes it fast."""
 
 import importlib.util
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -100,7 +98,7 @@ def test_an_rk4_step_compiles_to_a_few_kernels():
 
 @pytest.mark.skipif(os.name != "posix", reason="a subprocess with two host devices")
 @pytest.mark.slow
-def test_two_host_devices_with_padding_equal_one():
+def test_two_host_devices_with_padding_equal_one(two_host_devices):
     code = (
         "import jax, jax.numpy as jnp, numpy as np\n"
         "from elbow_jax.muscles import batch as mb, elbow as me\n"
@@ -115,8 +113,4 @@ def test_two_host_devices_with_padding_equal_one():
         "np.testing.assert_allclose(np.asarray(two), np.asarray(one), atol=1e-6)\n"
         "assert float(jnp.ptp(one[-1, :, 0])) > 1e-3\n"
     )
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"),
-               JAX_PLATFORMS="cpu")
-    result = subprocess.run([sys.executable, "-c", code], check=False, env=env, capture_output=True, text=True,
-                            timeout=300)
-    assert result.returncode == 0, result.stderr[-2000:]
+    two_host_devices(code)

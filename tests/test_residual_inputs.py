@@ -104,14 +104,8 @@ def test_straight_through_encoder_same_values_unit_gradient():
 
 
 @pytest.mark.parametrize("argv", [["--residual-inputs", "future"], ["--learner-beta-rate", "-1"]])
-def test_exo_benchmark_bad_flags_exit_2(argv, capsys):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "exo.py"
-    spec = importlib.util.spec_from_file_location("exo_benchmark_inputs", path)
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+def test_exo_benchmark_bad_flags_exit_2(argv, capsys, load_benchmark):
+    bench = load_benchmark("exo")
     with pytest.raises(SystemExit) as stop:
         bench.parse_args(argv)
     assert stop.value.code == 2 and capsys.readouterr().err.startswith("exo.py: error:")

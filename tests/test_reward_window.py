@@ -91,14 +91,8 @@ def test_gain_lr_scale_scales_the_log_gains_steps_only():
 
 
 @pytest.mark.parametrize("argv", [["--early-weight", "-1"], ["--reward-window-s", "-2"], ["--gain-lr-scale", "0"]])
-def test_exo_benchmark_bad_lever_flags_exit_2(argv, capsys):
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "exo.py"
-    spec = importlib.util.spec_from_file_location("exo_benchmark", path)
-    exo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(exo)
+def test_exo_benchmark_bad_lever_flags_exit_2(argv, capsys, load_benchmark):
+    exo = load_benchmark("exo")
     with pytest.raises(SystemExit) as stop:
         exo.parse_args(argv)
     assert stop.value.code == 2 and capsys.readouterr().err.startswith("exo.py: error:")
