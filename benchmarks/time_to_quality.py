@@ -35,6 +35,13 @@ value-iteration optimum (``results/time_to_quality_sweep.md``).
     python benchmarks/time_to_quality.py --quick          # tiny budgets, to check the script
     python benchmarks/time_to_quality.py --only ppo,pqn --skip-peers
     python benchmarks/time_to_quality.py --sweep
+    python benchmarks/time_to_quality.py --learners td3 --set td3.policy_noise=0.4 --set td3.expl_noise_min=0.3 \
+        --skip-peers --first-seed 5 --yardsticks-from benchmarks/results/time_to_quality.json --out /tmp/td3.md
+
+``--learners`` picks rows by their slug (``dqn_paper dqn_fast ddpg td3 sac ppo_discrete ppo_continuous pqn
+apg``); ``--set KEY.FIELD=VALUE`` (repeatable) overrides a ``Config`` or ``HParams`` field of a row or, with a
+registry name as ``KEY``, of every row of that learner (``benchmarks/_overrides.py``; unknown names and bad values
+exit 2 in one line); ``--first-seed`` moves the seeds (held-out checks of a search's winner).
 """
 
 from __future__ import annotations
@@ -56,6 +63,8 @@ sys.path.insert(0, str(ROOT))
 from _common import (RESULTS_DIR, OneLineParser, emit_json, family, log, machine_info, package_versions,  # noqa: E402
                      reach_and_keep, yardstick_mste)
 from _common import median as _median  # noqa: E402
+from _overrides import UsageError, slug  # noqa: E402
+from _overrides import parse as parse_overrides  # noqa: E402
 
 FIGURE = ROOT / "docs" / "time_to_quality.png"
 
@@ -92,7 +101,18 @@ def rows_env_steps(config) -> tuple[int, int]:
     return per_row, warm
 
 
-def ours_worker(label: str, seeds: int, quick: bool) -> dict:
+def resolved(label: str) -> tuple[str, dict, dict]:
+    """``LEARNERS[label]`` with a preset's names replaced by the dicts they name."""
+    name, cfg_over, hp_over = LEARNERS[label]
+    if isinstance(cfg_over, str):  # a preset the learner's module owns (DQN's fast mode)
+        import importlib
+
+        module = importlib.import_module(f"elbow_jax.agents.{name}")
+        cfg_over, hp_over = getattr(module, cfg_over), getattr(module, hp_over)
+    return name, dict(cfg_over), dict(hp_over)
+
+
+def ours_worker(label: str, seeds: int, quick: bool, overrides: tuple = ({}, {}), first_seed: int = 0) -> dict:
     _configure()
     import jax
     import numpy as np
@@ -100,14 +120,9 @@ def ours_worker(label: str, seeds: int, quick: bool) -> dict:
     jax.config.update("jax_enable_compilation_cache", False)
     from elbow_jax import agents
 
-    name, cfg_over, hp_over = LEARNERS[label]
+    name, cfg_over, hp_over = resolved(label)
     learner = agents.get(name)
-    if isinstance(cfg_over, str):  # a preset the learner's module owns (DQN's fast mode)
-        import importlib
-
-        module = importlib.import_module(f"elbow_jax.agents.{name}")
-        cfg_over, hp_over = getattr(module, cfg_over), getattr(module, hp_over)
-    cfg_over = dict(cfg_over)
+    cfg_over, hp_over = {**cfg_over, **overrides[0]}, {**hp_over, **overrides[1]}
     if quick:
         cfg_over["n_episodes"] = 20 if name == "dqn" else 40
     config = learner.config(**cfg_over)
@@ -125,10 +140,11 @@ def ours_worker(label: str, seeds: int, quick: bool) -> dict:
     compile_s = time.perf_counter() - t0
     per_row, warm = rows_env_steps(config)
     out = {"label": label, "learner": name, "family": family(learner, config), "config": repr(config),
+           "overrides": [overrides[0], overrides[1]], "seed_list": list(range(first_seed, first_seed + seeds)),
            "compile_s": compile_s, "rows": n_rows, "env_steps_per_row": per_row, "warmup_env_steps": warm,
            "env_steps": n_rows * per_row + warm, "wall_s": [], "cpu_s": [], "init_s": [], "eval_rows": None,
            "eval_mste": [], "eval_wall_s": [], "eval_cpu_s": [], "final_mste": [], "best_mste": []}
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         key = jax.random.PRNGKey(seed)
         t0 = time.perf_counter()
         state = jax.block_until_ready(init_c(key, hp))
@@ -298,15 +314,18 @@ def orchestrate(args) -> dict:
            "seeds": args.seeds}
     log(f"load average at start {res['machine']['load_avg_1_5_15']}")
     log("yardsticks (value iteration, trajopt)")
-    res["yardsticks"] = _worker(["--worker", "yardsticks"] + (["--quick"] if args.quick else []))
-    present = set(agents.names())
-    only = set(args.only.split(",")) if args.only else None
+    if args.yardsticks_from is not None:  # a search's shortcut: the yardsticks are deterministic
+        res["yardsticks"] = json.loads(args.yardsticks_from.read_text())["yardsticks"]
+        res["yardsticks_from"] = str(args.yardsticks_from)
+    else:
+        res["yardsticks"] = _worker(["--worker", "yardsticks"] + (["--quick"] if args.quick else []))
     res["ours"] = []
-    for label, (name, _, _) in LEARNERS.items():
-        if name not in present or (only and name not in only):
-            continue
-        log(f"{label}: {args.seeds} seed(s)")
-        r = _worker(["--worker", "ours", "--label", label, "--seeds", str(args.seeds)]
+    res["overrides"], res["first_seed"] = args.set or [], args.first_seed
+    for label in args.rows:
+        log(f"{label}: {args.seeds} seed(s)" + (f" from seed {args.first_seed}" if args.first_seed else "")
+            + (f", overrides {args.overrides[label]}" if label in args.overrides else ""))
+        r = _worker(["--worker", "ours", "--label", label, "--seeds", str(args.seeds),
+                     "--first-seed", str(args.first_seed), "--overrides", json.dumps(args.overrides.get(label, [{}, {}]))]
                     + (["--quick"] if args.quick else []))
         r["load_after"] = os.getloadavg()[0]
         res["ours"].append(r)
@@ -372,7 +391,9 @@ def render(res) -> str:
              f"the first in-scan greedy evaluation from which every later one is within {tol:.0%} of the yardstick. "
              "Wall = training only (compile apart), median over seeds; each learner ran in its own process "
              "(`configure_cpu(single_run=True)`), seeds one after another. Env steps count every env's transitions "
-             "(PPO/PQN: plus the stagger warm-up).", "",
+             "(PPO/PQN: plus the stagger warm-up)."
+             + (f" Seeds {res['first_seed']}-{res['first_seed'] + res['seeds'] - 1}." if res.get("first_seed") else "")
+             + (f" Overrides (`--set`): {', '.join(res['overrides'])}." if res.get("overrides") else ""), "",
              "| learner | env steps (total) | train wall (s) | train CPU (s) | compile (s) | seeds reaching and keeping | "
              "env steps to reach and keep (median) | wall s to reach and keep (median) | CPU s to reach and keep (median) | "
              "final greedy MSTE (median) | load after |", "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -488,12 +509,37 @@ def sweep_render(r: dict, ys: dict, tol: float) -> str:
     return "\n".join(lines)
 
 
+def select_rows(args) -> tuple[list[str], dict]:
+    """The labels ``--only`` and ``--learners`` keep (present in the registry), and their ``--set`` overrides."""
+    from elbow_jax import agents
+
+    present = set(agents.names())
+    only = set(args.only.split(",")) if args.only else None
+    wanted = set(args.learners.split(",")) if args.learners else None
+    unknown = sorted((wanted or set()) - {slug(label) for label in LEARNERS})
+    if unknown:
+        raise UsageError(f"--learners: unknown row(s) {', '.join(unknown)}; choose from "
+                         + ", ".join(slug(label) for label in LEARNERS))
+    rows = [label for label, (name, _, _) in LEARNERS.items() if name in present and (not only or name in only)
+            and (not wanted or slug(label) in wanted)]
+    overrides = parse_overrides(args.set or [], {label: resolved(label) for label in rows}, agents.get)
+    return rows, {label: [c, h] for label, (c, h) in overrides.items()}
+
+
 def main(argv=None) -> int:
     parser = OneLineParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--sb3-seeds", type=int, default=2)
     parser.add_argument("--quick", action="store_true", help="tiny budgets (checks the script, numbers meaningless)")
     parser.add_argument("--only", default=None, help="comma-separated registry names (dqn,ppo,pqn,...)")
+    parser.add_argument("--learners", default=None,
+                        help="comma-separated rows: " + ", ".join(slug(label) for label in LEARNERS))
+    parser.add_argument("--set", action="append", default=None, metavar="KEY.FIELD=VALUE",
+                        help="override a Config or HParams field of a row (td3.policy_noise=0.4) or of every row of "
+                             "a learner (ppo.lr=1e-3); repeatable")
+    parser.add_argument("--first-seed", type=int, default=0, help="seeds first-seed .. first-seed+seeds-1 [0]")
+    parser.add_argument("--yardsticks-from", type=Path, default=None,
+                        help="read the yardsticks from a saved run's JSON instead of recomputing them (searches)")
     parser.add_argument("--skip-peers", action="store_true")
     parser.add_argument("--tolerance", type=float, default=0.02)
     parser.add_argument("--sweep", action="store_true", help="measure the README sweep target with PQN instead")
@@ -505,12 +551,26 @@ def main(argv=None) -> int:
     parser.add_argument("--label", help=argparse.SUPPRESS)
     parser.add_argument("--algo", help=argparse.SUPPRESS)
     parser.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--overrides", default="[{}, {}]", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
-    if args.seeds < 1 or args.sb3_seeds < 0 or not 0 <= args.tolerance < 1:
-        print("error: --seeds must be >= 1, --sb3-seeds >= 0 and --tolerance in [0, 1)", file=sys.stderr)
+    if args.seeds < 1 or args.sb3_seeds < 0 or not 0 <= args.tolerance < 1 or args.first_seed < 0:
+        print("error: --seeds must be >= 1, --sb3-seeds >= 0, --first-seed >= 0 and --tolerance in [0, 1)",
+              file=sys.stderr)
         return 2
+    if args.worker is None and not args.sweep and args.from_json is None:
+        try:
+            args.rows, args.overrides = select_rows(args)
+        except UsageError as err:
+            print(f"time_to_quality.py: error: {err}", file=sys.stderr)
+            return 2
+        if args.yardsticks_from is not None and not args.yardsticks_from.is_file():
+            print(f"time_to_quality.py: error: --yardsticks-from {args.yardsticks_from}: no such file", file=sys.stderr)
+            return 2
+        if not args.rows:
+            print("time_to_quality.py: error: --only / --learners select no row", file=sys.stderr)
+            return 2
     if args.worker == "ours":
-        emit_json(ours_worker(args.label, args.seeds, args.quick))
+        emit_json(ours_worker(args.label, args.seeds, args.quick, tuple(json.loads(args.overrides)), args.first_seed))
     elif args.worker == "yardsticks":
         emit_json(yardstick_worker(args.quick))
     elif args.worker == "rejax":
