@@ -62,7 +62,15 @@ CELLS = {
     "assist": {"train": dict(mas_low=0.0, mas_high=3.0, strength_low=0.5, strength_high=0.5, intent_low=1.0,
                              intent_high=1.0),
                "held_out": [(m, 0.5, "cooperative") for m in (0.0, 1.0, 2.0, 3.0)]},
+    # The issue's own words for the assist target, "Assist-as-needed with a volitional patient at half strength":
+    # volition and half strength, no spasticity named (the spasticity target is a cell of its own), so MAS 0.
+    "assist_volitional": {"train": dict(mas_low=0.0, mas_high=0.0, strength_low=0.5, strength_high=0.5,
+                                        intent_low=1.0, intent_high=1.0),
+                          "held_out": [(0.0, 0.5, "cooperative")]},
 }
+ASSIST_CELLS = ("assist", "assist_volitional")
+BASELINES = ("impedance", "pid", "aan", "impedance_tracking", "impedance_cuff")
+DEFAULT_LAWS = BASELINES[:4]
 METRICS = ("tracking_rms_rad", "peak_interaction_nm", "rms_interaction_nm", "device_work_j", "patient_share",
            "max_error_rad", "in_band")
 
@@ -91,7 +99,13 @@ def parse_args(argv):
     p.add_argument("--alpha-assist", type=float, default=1.0, help="assist reward weight on e² [1]")
     p.add_argument("--gravity-ff", type=int, choices=(0, 1), default=1,
                    help="start the learner's gravity feed-forward at the average patient's (1) or at 0 [1]")
+    p.add_argument("--cuff-ff", type=int, choices=(0, 1), default=0,
+                   help="start the learner's c_i at K / k_cuff, its law the impedance on the cuff-inferred forearm "
+                        "angle (1), or at 0 (0) [0]")
     p.add_argument("--cells", default="spasticity,assist", help="comma-separated cells [spasticity,assist]")
+    p.add_argument("--laws", default=",".join(DEFAULT_LAWS),
+                   help=f"comma-separated baselines to tune, impedance among them, of {','.join(BASELINES)} "
+                        f"[{','.join(DEFAULT_LAWS)}]")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a smoke run")
     p.add_argument("--out", default=str(RESULTS_DIR / "patient.json"))
     a = p.parse_args(argv)
@@ -103,6 +117,9 @@ def parse_args(argv):
     a.cells = tuple(c for c in a.cells.split(",") if c)
     if not a.cells or any(c not in CELLS for c in a.cells):
         _usage(f"--cells takes some of {','.join(CELLS)}, got {','.join(a.cells) or 'none'}")
+    a.laws = tuple(x for x in a.laws.split(",") if x)
+    if "impedance" not in a.laws or any(x not in BASELINES for x in a.laws):
+        _usage(f"--laws takes impedance and any of {','.join(BASELINES)}, got {','.join(a.laws) or 'none'}")
     if os.path.isdir(a.out):
         _usage(f"--out {a.out!r} is a directory (a file path is expected)")
     if a.quick:
@@ -115,7 +132,7 @@ def cell_reward(cell: str, args) -> dict:
     """The reward of ``cell`` as :class:`~elbow_jax.env.human_exo.HumanExoParams` fields."""
     from elbow_jax.env.human_exo import reward_weights
 
-    if cell == "spasticity":
+    if cell not in ASSIST_CELLS:
         return {**reward_weights("tracking"), "gamma_interaction": args.gamma_int, "gamma_peak": args.gamma_peak,
                 "peak_threshold_nm": args.peak_threshold}
     return {**reward_weights("assist", band_rad=args.band), "alpha": args.alpha_assist, "alpha_band": args.alpha_band}
@@ -200,6 +217,8 @@ def train_hybrid(args, params, log_gains):
     def train(key, g):
         ts = init(key, hp)
         flat = ts.params.at[:2].set(g).at[5:8].set(gravity / jnp.asarray(LAW_SCALE[5:8]))
+        if args.cuff_ff:
+            flat = flat.at[3].set(jnp.exp(g[0]) / params.cuff_stiffness_nm_rad / LAW_SCALE[3])
         ts = ts.replace(params=flat, best=ts.best.replace(params=flat))
         ts, _ = run(ts, hp, 0, config.n_episodes)
         return apg.select_params(ts, "best")
@@ -251,13 +270,16 @@ def evaluate_cell(args, cell: str, base, make_policy, batched):
 
     fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, None, None)))
     per = [fn(batched, ps.cell_params(base, *c), keys[i]) for i, c in enumerate(held)]
-    return {m: np.mean(np.concatenate([np.asarray(x[m]) for x in per], axis=1), axis=1) for m in METRICS}
+    out = {m: np.mean(np.concatenate([np.asarray(x[m]) for x in per], axis=1), axis=1) for m in METRICS}
+    out["in_band_by_row"] = np.stack([np.mean(np.asarray(x["in_band"]), axis=1) for x in per], axis=1)
+    return out
 
 
 def run_cell(args, cell: str, log):
     """``(rows {controller: {metric: per-seed list}}, timings)`` of one target cell."""
     import jax
     import jax.numpy as jnp
+    import numpy as np
 
     from elbow_jax.controllers import assist
     from elbow_jax.env.human_exo import HumanExoParams, reward_weights
@@ -268,8 +290,9 @@ def run_cell(args, cell: str, log):
     rows, timings = {}, {}
     laws = [(law, law, train) for law in assist.LAWS] + [("impedance_tracking", "impedance",
                                                           train.replace(**reward_weights("tracking")))]
+    laws += [(law, law, train) for law in assist.SENSED_LAWS]
     gains = {}
-    for name, law, objective in laws:
+    for name, law, objective in (x for x in laws if x[0] in args.laws):
         gains[name], timings[f"tune {name} s"] = tune_law(args, law, objective)
         rows[name] = evaluate_cell(args, cell, base, lambda g, law=law: assist.make(law, g), gains[name])
         log(f"{cell}: {name} tuned in {timings[f'tune {name} s']:.1f} s (compile included): " + ", ".join(
@@ -284,7 +307,7 @@ def run_cell(args, cell: str, log):
         return evaluate.stateless(lambda obs, state, p: act(leaf, obs, hp_like)[..., 0])
 
     rows["learned"] = evaluate_cell(args, cell, base, learned, flat)
-    return {k: {m: [float(x) for x in v] for m, v in r.items()} for k, r in rows.items()}, timings, \
+    return {k: {m: np.asarray(v).tolist() for m, v in r.items()} for k, r in rows.items()}, timings, \
         {"learned_gains": (jax.device_get(flat[:, :N_LAW]) * jnp.asarray(LAW_SCALE)).tolist()}
 
 
@@ -300,6 +323,14 @@ def format_table(cell: str, rows: dict) -> str:
     lines = [f"### {cell}", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     for name, r in rows.items():
         lines.append("| " + " | ".join([name] + [_stat(r[m]) for m in METRICS]) + " |")
+    held = CELLS[cell]["held_out"]
+    if len(held) > 1:
+        heads = [f"MAS {m:g} × {s:g} {i}" for m, s, i in held]
+        lines += ["", "in band per held-out row:", "", "| controller | " + " | ".join(heads) + " |",
+                  "|" + "---|" * (len(heads) + 1)]
+        for name, r in rows.items():
+            by = list(zip(*r["in_band_by_row"]))
+            lines.append("| " + " | ".join([name] + [_stat(v) for v in by]) + " |")
     return "\n".join(lines)
 
 
@@ -319,13 +350,13 @@ def targets(results: dict) -> dict:
         out["spasticity: peak τ_int -10.6 % vs tuned impedance at no worse RMS"] = (
             f"{'met' if d >= PEAK_DROP_TARGET and c <= 0 else 'not met'} (peak {-100 * d:+.1f} %, margin "
             f"{100 * (d - PEAK_DROP_TARGET):+.1f} points; RMS {100 * c:+.1f} %; {int(ok.sum())}/{ok.size} seeds)")
-    if "assist" in results:
-        r = results["assist"]["rows"]
+    for cell in (c for c in ASSIST_CELLS if c in results):
+        r = results[cell]["rows"]
         me, imp = r["learned"], r["impedance"]
         band, work, work_imp = med(me, "in_band"), med(me, "device_work_j"), med(imp, "device_work_j")
         ok = (np.asarray(me["in_band"]) >= IN_BAND_TARGET) & (np.asarray(me["device_work_j"])
                                                               < np.asarray(imp["device_work_j"]))
-        out["assist: in band on >= 99 % with less work than tuned impedance"] = (
+        out[f"{cell}: in band on >= 99 % with less work than tuned impedance"] = (
             f"{'met' if band >= IN_BAND_TARGET and work < work_imp else 'not met'} (in band {100 * band:.1f} %, "
             f"margin {100 * (band - IN_BAND_TARGET):+.1f} points; device work {work:.3g} J vs {work_imp:.3g} J "
             f"({100 * (work / work_imp - 1):+.1f} %); patient's share {med(me, 'patient_share'):.2f} vs "

@@ -72,3 +72,52 @@ def test_the_learner_adds_its_gravity_feed_forward_to_the_impedance_law():
     want = (-30.0 * 0.01 - 2.0 * -0.1 + 0.1 * 2.0 + 0.2 * 1.5 + 0.3 * 0.6
             + 2.0 * np.sin(1.0) - np.cos(1.0) + 0.5)
     np.testing.assert_allclose(float(act(flat, obs, hp)[0]), want, rtol=1e-5)
+
+
+def test_the_cuff_impedance_acts_on_the_forearm_angle_the_cuff_implies():
+    from elbow_jax.controllers import assist
+
+    params = hx.HumanExoParams(cuff_stiffness_nm_rad=150.0)
+    gains = assist.ImpedanceGains(stiffness_nm_rad=100.0, damping_nms_rad=3.0)
+    obs = jnp.asarray([1.0, 0.5, 0.01, -0.1, 2.0, 4.5])  # τ_int 4.5 N·m: the forearm 0.03 rad behind the link
+    tau, _ = assist.make("impedance_cuff", gains).act(None, obs, None, params)
+    np.testing.assert_allclose(float(tau), -100.0 * (0.01 - 4.5 / 150.0) - 3.0 * -0.1, rtol=1e-6)
+    plain, _ = assist.make("impedance", gains).act(None, obs, None, params)
+    np.testing.assert_allclose(float(tau - plain), 100.0 * 4.5 / 150.0, rtol=1e-6)
+    assert "impedance_cuff" not in assist.LAWS  # the defaults' rows are unchanged
+
+
+def test_the_assist_cells_and_baseline_flags():
+    pb = _benchmark()
+    a = pb.parse_args(["--cells", "assist_volitional", "--laws", "impedance,impedance_cuff", "--cuff-ff", "1"])
+    assert a.cells == ("assist_volitional",) and a.laws == ("impedance", "impedance_cuff") and a.cuff_ff == 1
+    assert pb.parse_args([]).laws == ("impedance", "pid", "aan", "impedance_tracking")
+    vol = pb.CELLS["assist_volitional"]
+    assert vol["held_out"] == [(0.0, 0.5, "cooperative")] and vol["train"]["mas_high"] == 0.0
+    assert pb.cell_reward("assist_volitional", a) == pb.cell_reward("assist", a)
+
+
+@pytest.mark.parametrize("argv", [["--laws", "pid"], ["--laws", "impedance,foo"], ["--cuff-ff", "2"],
+                                  ["--cells", "assist,bar"]])
+def test_bad_patient_flags_exit_2(argv):
+    with pytest.raises(SystemExit) as e:
+        _benchmark().parse_args(argv)
+    assert e.value.code == 2
+
+
+def test_the_table_shows_the_in_band_fraction_per_held_out_row():
+    pb = _benchmark()
+    row = {m: [0.5, 0.7] for m in pb.METRICS}
+    row["in_band_by_row"] = [[1.0, 1.0, 0.9, 0.5], [1.0, 0.98, 0.94, 0.6]]  # seeds × the four MAS rows
+    table = pb.format_table("assist", {"learned": row})
+    assert "MAS 3 × 0.5 cooperative" in table and "0.55 [0.5-0.6]" in table and "0.99 [0.98-1]" in table
+
+
+@pytest.mark.parametrize("argv", [["--mas", "4"], ["--mas", "x"], ["--episodes", "0"], ["--lr", "-1"]])
+def test_bad_oracle_flags_exit_2(argv):
+    spec = importlib.util.spec_from_file_location("patient_oracle_flags", ROOT / "benchmarks" / "patient_oracle.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    with pytest.raises(SystemExit) as e:
+        module.parse_args(argv)
+    assert e.value.code == 2

@@ -6,6 +6,9 @@ Each reads only what the device measures, the observation ``[φ, φ̇, e, ė, θ
 is an :class:`~elbow_jax.env.evaluate.Policy` (``act(carry, obs, state, params) -> (τ N·m, carry)``):
 
 - :func:`impedance`: τ = −K e − B ė, the rehabilitation standard (a virtual spring-damper to the reference).
+- :func:`impedance_cuff`: the same law about the forearm's angle as the device infers it through its own cuff,
+  θ̂ = φ − τ_int / k_cuff (the cuff's stiffness is the device's hardware; τ_int its sensor): τ = −K ê − B ė with
+  ê = e − τ_int / k_cuff. Not in :data:`LAWS` (the defaults' rows); :data:`SENSED_LAWS`.
 - :func:`pid`: τ = −K_p e − K_i ∫e dt − K_d ė.
 - :func:`assist_as_needed`: the error-based update law of Emken, Benitez and Reinkensmeyer (2007, J.
   NeuroEng. Rehabil. 4:8; the controller of Emken, Bobrow and Reinkensmeyer, ICORR 2005, "designing a
@@ -30,6 +33,7 @@ import elbow_jax.env.evaluate as evaluate
 from elbow_jax.env.human_exo import HumanExoEnv, HumanExoParams
 
 LAWS = ("impedance", "pid", "aan")
+SENSED_LAWS = ("impedance_cuff",)
 
 
 @struct.dataclass
@@ -64,6 +68,12 @@ def impedance(gains: ImpedanceGains = ImpedanceGains()) -> evaluate.Policy:
     return evaluate.stateless(lambda obs, state, params: -gains.stiffness_nm_rad * obs[2] - gains.damping_nms_rad * obs[3])
 
 
+def impedance_cuff(gains: ImpedanceGains = ImpedanceGains()) -> evaluate.Policy:
+    """Impedance about the reference on the cuff-inferred forearm angle: τ = −K (e − τ_int / k_cuff) − B ė."""
+    return evaluate.stateless(lambda obs, state, params: -gains.stiffness_nm_rad * (
+        obs[2] - obs[5] / params.cuff_stiffness_nm_rad) - gains.damping_nms_rad * obs[3])
+
+
 def pid(gains: PIDGains = PIDGains()) -> evaluate.Policy:
     """PID on the device's error; the carry is ∫e dt (rad·s), integrated before the command."""
 
@@ -88,13 +98,14 @@ def assist_as_needed(gains: AANGains = AANGains()) -> evaluate.Policy:
     return evaluate.Policy(init=lambda params: jnp.zeros(()), act=act)
 
 
-BUILDERS = {"impedance": (impedance, ImpedanceGains), "pid": (pid, PIDGains), "aan": (assist_as_needed, AANGains)}
+BUILDERS = {"impedance": (impedance, ImpedanceGains), "pid": (pid, PIDGains), "aan": (assist_as_needed, AANGains),
+            "impedance_cuff": (impedance_cuff, ImpedanceGains)}
 
 
 def make(law: str, gains=None) -> evaluate.Policy:
-    """The policy of ``law`` (one of :data:`LAWS`) with ``gains`` (default: the law's defaults)."""
+    """The policy of ``law`` (one of :data:`LAWS` or :data:`SENSED_LAWS`) with ``gains`` (default: the law's defaults)."""
     if law not in BUILDERS:
-        raise ValueError(f"law must be one of {LAWS}, got {law!r}")
+        raise ValueError(f"law must be one of {LAWS + SENSED_LAWS}, got {law!r}")
     build, cls = BUILDERS[law]
     return build(cls() if gains is None else gains)
 
@@ -129,7 +140,7 @@ def tune(law: str, params: HumanExoParams, key, iterations: int = 50, n_episodes
     env = HumanExoEnv(continuous=True) if env is None else env
     build, cls = BUILDERS[law] if law in BUILDERS else (None, None)
     if build is None:
-        raise ValueError(f"law must be one of {LAWS}, got {law!r}")
+        raise ValueError(f"law must be one of {LAWS + SENSED_LAWS}, got {law!r}")
     n_steps = params.max_steps_in_episode if n_steps is None else n_steps
     log0 = jax.tree.map(lambda v: jnp.log(jnp.asarray(v, jnp.float32)), cls())
     opt = optax.adam(lr)
@@ -154,5 +165,5 @@ def tune(law: str, params: HumanExoParams, key, iterations: int = 50, n_episodes
     return gains, costs
 
 
-__all__ = ["LAWS", "ImpedanceGains", "PIDGains", "AANGains", "impedance", "pid", "assist_as_needed", "make",
-           "episode", "mean_cost", "tune"]
+__all__ = ["LAWS", "SENSED_LAWS", "ImpedanceGains", "PIDGains", "AANGains", "impedance", "impedance_cuff", "pid",
+           "assist_as_needed", "make", "episode", "mean_cost", "tune"]
