@@ -26,6 +26,9 @@ import elbow_jax.env.muscle_pose as mp
 import elbow_jax.muscles.batch as mbatch
 import elbow_jax.muscles.elbow as me
 import elbow_jax.muscles.geometry as geo
+import elbow_jax.muscles.piecewise_paths as pwp
+
+LENGTH_MODELS = ("table", "piecewise")
 
 
 def _shared_major(tree):
@@ -89,12 +92,14 @@ def _mujoco_tension(m: me.MujocoMuscleParams):
     return tension
 
 
-def _model(muscles: me.MuscleElbowParams):
+def _model(muscles: me.MuscleElbowParams, paths: pwp.PiecewisePaths | None = None):
     """(muscle-major params, ``lengths``, ``tension``) of the shared elbow for
-    :func:`~elbow_jax.muscles.batch._muscle_rates`."""
+    :func:`~elbow_jax.muscles.batch._muscle_rates`; ``paths`` replaces the params' geometry."""
     geom = muscles.geometry
     major = _shared_major(muscles.replace(geometry=None) if isinstance(geom, geo.TabulatedGeometry) else muscles)
-    if isinstance(geom, geo.TabulatedGeometry):
+    if paths is not None:
+        lengths = pwp.lengths_fn(paths)
+    elif isinstance(geom, geo.TabulatedGeometry):
         lengths = _table_lengths(geom)
     elif isinstance(geom, geo.HingeGeometry):
         lengths = lambda theta: mbatch._hinge_length_and_slope(jnp.cos(theta), jnp.sin(theta), major.geometry)  # noqa: E731
@@ -110,10 +115,11 @@ def _model(muscles: me.MuscleElbowParams):
     return major, lengths, tension
 
 
-def physics_step(x, u, params: mp.MusclePoseParams):
+def physics_step(x, u, params: mp.MusclePoseParams, paths: pwp.PiecewisePaths | None = None):
     """:func:`~elbow_jax.env.muscle_pose.physics_step` of ``N`` envs in the muscle-major layout: ``x`` (2 + n, N)
-    (muscles in the model's order), ``u`` excitations (n, N), held; RK4 in ``params.n_substeps``."""
-    major, lengths, tension = _model(params.muscles)
+    (muscles in the model's order), ``u`` excitations (n, N), held; RK4 in ``params.n_substeps``. ``paths``: the
+    piecewise lengths in place of the params' geometry (``None``: the params' geometry)."""
+    major, lengths, tension = _model(params.muscles, paths)
     h = params.dt / params.n_substeps
 
     def f(y):
@@ -136,11 +142,29 @@ class MusclePoseBatch:
     ``env``: the env (its muscles); ``devices``: split the envs over these (``None``: one program on the default
     device). ``reset(key, params)`` and ``step(key, state, action, params)`` take one key for the batch and return
     what the vmapped env returns under ``jax.random.split(key, n_envs)``.
+
+    ``lengths``: ``"table"`` (the default: the params' geometry, MuJoCo's cubic Hermite table gathered per
+    lookup, the vmapped env's model) or ``"piecewise"`` (MyoSuite's paths as
+    :func:`~elbow_jax.muscles.piecewise_paths.myoelbow_paths`' piecewise polynomials, split at MuJoCo's wrap
+    changes and evaluated without a gather; the params' geometry is then not read). Measured by
+    ``benchmarks/muscle_pose_lengths.py``: the piecewise fit is within 2.2e-8 m of MuJoCo's lengths and 1.1e-6 m
+    of its moment arms over the joint range ± 0.1 rad (the table: 2.8e-8 m, 1.2e-5 m), 3.6e-8 m and 1.6e-5 m of
+    the table's; against MuJoCo on the agreement check's 4 excitation patterns from 5 start angles (1 s, float64),
+    the joint angle's worst RMS error is 8.5e-6 rad (the table's 1.3e-5; the target 1e-3). So with it the batch
+    step differs from ``vmap(env.step)`` by the table's own error, not float rounding (float32, 1 s of random
+    actions: up to 1.7e-4 rad).
     """
 
-    def __init__(self, env: mp.MusclePoseEnv, n_envs: int, devices=None):
+    def __init__(self, env: mp.MusclePoseEnv, n_envs: int, devices=None, lengths: str = "table"):
         if not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"MusclePoseBatch.n_envs must be an int >= 1, got {n_envs!r}")
+        if lengths not in LENGTH_MODELS:
+            raise ValueError(f"MusclePoseBatch.lengths must be one of {LENGTH_MODELS}, got {lengths!r}")
+        if lengths == "piecewise" and getattr(env, "muscles", None) != "mujoco":
+            raise ValueError("MusclePoseBatch(lengths='piecewise') fits MyoSuite's paths: it needs the env's "
+                             "MuJoCo muscles (MusclePoseEnv(muscles='mujoco'))")
+        self.lengths = lengths
+        self.paths = pwp.myoelbow_paths() if lengths == "piecewise" else None
         self.env, self.n_envs = env, n_envs
         self.devices = None if devices is None else list(devices)
         if self.devices is not None and n_envs % len(self.devices):
@@ -170,7 +194,7 @@ class MusclePoseBatch:
         """The step of the envs ``first_env .. first_env + len(action)`` of the batch (one device's share)."""
         dtype = state.x.dtype
         u = mp.excitation(jnp.asarray(action, dtype))  # (N, n), MyoSuite's order
-        x = physics_step(state.x.T, u.T[mp._ACTION_TO_MODEL], params).T
+        x = physics_step(state.x.T, u.T[mp._ACTION_TO_MODEL], params, self.paths).T
         new = state.replace(x=x, time=state.time + 1)
         terms = mp.reward_terms(x, state.target_rad, params)
         obs_st = self.env.observe(new, params)
