@@ -106,8 +106,8 @@ def suite_rms(learner, config, env_params, states, n_episodes: int, families) ->
 def batch_scores(learner, config, hp, states) -> dict:
     """``{which: (n_seeds, 3)}``: per seed, the mean return, the mean RMS after 2 s (rad) and the geometric mean of
     the RMS after 2 s (rad) of best and final on
-    the in-scan evaluation's own batch (:func:`evaluation.eval_keys`: the training distribution, keys from
-    ``EVAL_SEED``), through the suite's rollout. Tells a pick on the wrong metric (best's return higher, its RMS
+    the training distribution's batch (:func:`evaluation.eval_keys`, keys from ``EVAL_SEED``: the in-scan batch
+    before task-distribution runs picked on the suite's families), through the suite's rollout. Tells a pick on the wrong metric (best's return higher, its RMS
     worse here too) from a batch that does not carry over to the suite (best better here, worse there)."""
     import jax
     import jax.numpy as jnp
@@ -203,19 +203,21 @@ def render(res: dict) -> str:
              "Each cell: median over seeds of each seed's median RMS error after 2 s (rad), best / final, and the "
              "seeds with best ≤ final. Flags: `" + " ".join(REHAB_FLAGS) + "`" +
              (f", and `{res['train_flags']}`" if res.get("train_flags") else "") + ".", "",
-             "`in-scan batch`: the in-scan evaluation's own episodes (training distribution), medians over seeds of "
+             "`in-scan batch`: the training distribution's episodes from `EVAL_SEED` (the in-scan batch of a run "
+             "without a task distribution; a mixture run now picks on the suite's families instead), medians over seeds of "
              "the batch-mean return, mean RMS after 2 s and its geometric mean, best / final, and the seeds whose "
              "best has the lower one.", "",
-             "| learner | episodes | seeds | " + " | ".join(fams) + " | best ≥ final | best picked at | "
+             "`best is final`: the seeds whose best is the last evaluation (the final parameters).", "",
+             "| learner | episodes | seeds | " + " | ".join(fams) + " | best ≥ final | best picked at | best is final | "
              "in-scan batch return | in-scan batch RMS | in-scan batch RMS, geometric mean |",
-             "|---|---:|---:|" + "---|" * len(fams) + "---|---|---|---|---|"]
+             "|---|---:|---:|" + "---|" * len(fams) + "---|---|---|---|---|---|"]
     for row in rows:
         met, cells = verdict(row)
         n = len(row["seeds"])
         text = [f"{b:.3g} / {f:.3g} ({k}/{n})" for b, f, k in cells.values()]
         lines.append(f"| {row['learner']} | {row['episodes']} | {n} | " + " | ".join(text) +
                      f" | {'met' if met else 'not met'} | {', '.join(map(str, row['best_episode']))} | "
-                     + _batch_cells(row) + " |")
+                     f"{sum(e == row['episodes'] - 1 for e in row['best_episode'])}/{n} | " + _batch_cells(row) + " |")
     lines += ["", "Seconds (compile, train all seeds, suite): " + "; ".join(
         f"{r['learner']} {r['compile_s']:.0f}, {r['train_s']:.0f}, {r['suite_s']:.0f}" for r in rows) + ".", "",
         f"Command: `python benchmarks/best_vs_final.py {' '.join(res['argv'])}`"]

@@ -1,4 +1,5 @@
-"""The in-scan greedy evaluation scores a fixed batch of episodes (agents.evaluation.greedy_batch)."""
+"""The in-scan greedy evaluation scores a fixed batch of episodes (agents.evaluation.greedy_batch); on a task
+distribution, the suite's families by the suite's metric, the final parameters kept unless clearly beaten."""
 
 import dataclasses
 
@@ -16,6 +17,9 @@ OPTIONS, CHANGES = task_flags.env_options_from_flags(task="mixed", patients="0.3
 MIX = apg.APGConfig(hidden=(8,), n_envs=4, unroll_steps=10, n_episodes=6, steps_per_episode=40, eval_every=1,
                     env_options=tuple(sorted(OPTIONS.items())))
 HP_MIX = apg.make_hparams(MIX, lr=3e-2, alpha=10.0, alpha_abs=10.0, **CHANGES)
+OPTIONS_PAT, CHANGES_PAT = task_flags.env_options_from_flags(task="paper", patients="0.3", obs="rates")
+PAT = dataclasses.replace(MIX, env_options=tuple(sorted(OPTIONS_PAT.items())))  # patients drawn, task fixed
+HP_PAT = apg.make_hparams(PAT, lr=3e-2, **CHANGES_PAT)
 PAPER = apg.APGConfig(hidden=(8,), n_envs=4, unroll_steps=10, n_episodes=6, steps_per_episode=40, eval_every=2)
 HP_PAPER = apg.make_hparams(PAPER, lr=3e-2)
 
@@ -42,6 +46,9 @@ def _loop_score(config, hp, flat, n):
 def test_batch_size_follows_the_env_and_the_flag():
     assert evaluation.n_eval_episodes(0, EnvParams()) == 1  # the paper's fixed task
     assert evaluation.n_eval_episodes(0, HP_MIX.env) == evaluation.EVAL_EPISODES == 16
+    assert evaluation.n_eval_episodes(0, HP_PAT.env) == 16
+    assert evaluation.on_families(HP_MIX.env) and not evaluation.on_families(HP_PAT.env)
+    assert not evaluation.on_families(EnvParams()) and not evaluation.on_families(ArmEnvParams())
     assert evaluation.n_eval_episodes(0, ArmEnvParams()) == 16  # the arm draws its targets
     assert evaluation.n_eval_episodes(3, EnvParams()) == 3
     assert MIX.eval_episodes == 0 and apg.APGConfig().eval_episodes == 0
@@ -51,10 +58,10 @@ def test_batch_size_follows_the_env_and_the_flag():
 
 
 def test_batch_score_is_the_mean_of_separately_evaluated_episodes():
-    env, act = _act(MIX, HP_MIX)
-    flat = networks.init_flat(apg.make_actor(MIX, env.action_dim), jax.random.PRNGKey(4), env.obs_shape[0]) * 20.0
-    mste, ret = jax.jit(lambda f: evaluation.greedy_batch(env, act(f), HP_MIX.env, MIX.steps_per_episode))(flat)
-    (want_mste, want_ret), each = _loop_score(MIX, HP_MIX, flat, 16)
+    env, act = _act(PAT, HP_PAT)
+    flat = networks.init_flat(apg.make_actor(PAT, env.action_dim), jax.random.PRNGKey(4), env.obs_shape[0]) * 20.0
+    mste, ret = jax.jit(lambda f: evaluation.greedy_batch(env, act(f), HP_PAT.env, PAT.steps_per_episode))(flat)
+    (want_mste, want_ret), each = _loop_score(PAT, HP_PAT, flat, 16)
     np.testing.assert_allclose([float(mste), float(ret)], [want_mste, want_ret], rtol=1e-5)
     assert np.std(each[:, 1]) > 1e-3 * abs(want_ret)  # the 16 episodes are different movements/patients
     keys = np.asarray(evaluation.eval_keys(16))
@@ -82,21 +89,79 @@ def _chunked_params(config, hp, seed):
     return params, ts, hist, train
 
 
+def _family_score_by_loop(env, act, env_params, n_steps, n):
+    """``family_batch``'s score recomputed in numpy from episodes played one by one."""
+    from elbow_jax.env import tasks
+    from elbow_jax.evaluation import rehab
+
+    one = jax.jit(lambda task, k: evaluation._episode(env, act, env_params.replace(task=task), n_steps, k)[0])
+    keys = np.asarray(evaluation.family_keys(n))
+    t = np.arange(1, n_steps + 1) * float(env_params.dt)
+    after = t >= (rehab.WINDOW_S - 1e-9 if n_steps * float(env_params.dt) > rehab.WINDOW_S else 0.0)
+    medians = [np.median([np.sqrt(np.mean(np.asarray(one(rehab.family_distribution(f), k))[after])) for k in keys[i]])
+               for i, f in enumerate(rehab.SUITE_FAMILIES)]
+    w = np.asarray(env_params.task.weights)[[tasks.FAMILIES.index(f) for f in evaluation.SUITE_AS_TRAINING]]
+    return -np.sum(w * np.log(medians)) / np.sum(w)
+
+
+@pytest.mark.slow
+def test_family_batch_scores_the_suites_families_by_median_rms():
+    """Weighted as the training mixture: a steps-only run is scored on the suite's steps family alone."""
+    from elbow_jax.env import tasks
+
+    env, act = _act(MIX, HP_MIX)
+    flat = networks.init_flat(apg.make_actor(MIX, env.action_dim), jax.random.PRNGKey(4), env.obs_shape[0]) * 20.0
+    steps_only = HP_MIX.env.replace(task=HP_MIX.env.task.replace(weights=jnp.asarray(tasks._one_hot("steps"))))
+    batch = jax.jit(lambda f, p, n_steps: evaluation.greedy_batch(env, act(f), p, n_steps, 3), static_argnums=2)
+    for n_steps, env_params in ((40, HP_MIX.env), (40, steps_only), (120, HP_MIX.env)):  # 0.8 s: whole; 2.4 s
+        mste, ret, score = batch(flat, env_params, n_steps)
+        np.testing.assert_allclose(float(score), _family_score_by_loop(env, act(flat), env_params, n_steps, 3),
+                                   rtol=1e-5)
+        assert np.isfinite(float(mste)) and np.isfinite(float(ret))
+    keys = np.asarray(evaluation.family_keys(3)).reshape(-1, 2)
+    assert len({tuple(k) for k in keys}) == 15  # every family its own episodes
+    assert not any(tuple(k) in {tuple(e) for e in np.asarray(evaluation.eval_keys(16))} for k in keys)
+
+
+def test_final_parameters_win_unless_the_best_is_clearly_better():
+    m, n = evaluation.FINAL_MARGIN, 7
+
+    @jax.jit
+    def run(scores):  # scores per episode (NaN: not evaluated); the "parameters" after episode ep are ep
+        def step(best, ep):
+            fake = lambda p: (-p, -2 * p, scores[ep])
+            return evaluation.maybe_evaluate(best, ep.astype(jnp.float32), ep, 2, n, fake)[0], None
+
+        best = jax.lax.scan(step, evaluation.init_best(jnp.float32(-1)), jnp.arange(n))[0]
+        return best.episode, best.eval_score, best.eval_return, best.params
+
+    def pick(s1, s3, s5, s6):
+        return [float(v) for v in run(jnp.asarray([np.nan, s1, np.nan, s3, np.nan, s5, s6], jnp.float32))]
+
+    assert pick(-5.0, -2.0, -2.0, -4.0) == [3, -2.0, -6.0, 3.0]  # ties keep the earlier; the final far worse
+    assert pick(-5.0, -2.0, -2.5, -2.0 - 0.5 * m)[0] == 6  # the final within the margin: the final
+    assert pick(-5.0, -2.0, -2.5, -2.0 - 2 * m)[0] == 3
+    assert pick(-2.0, -2.0 + 0.5 * m, -3.0, -3.0)[0] == 3  # no margin before the last evaluation
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("seed", [0, 5])
-def test_mixture_best_is_chosen_by_the_batch_on_keys_independent_of_training(seed):
+def test_mixture_best_is_chosen_by_the_family_batch_on_keys_independent_of_training(seed):
     params, ts, hist, train = _chunked_params(MIX, HP_MIX, seed)
     ts1, hist1 = train(jax.random.PRNGKey(seed), HP_MIX)  # chunked == one long run (eval included)
     for k in ("eval_return", "eval_mste"):
         np.testing.assert_array_equal(hist[k], np.asarray(hist1[k]))
-    # Every evaluation is the mean over the same 16 EVAL_SEED episodes, whatever the training seed.
-    loop = np.array([_loop_score(MIX, HP_MIX, p, 16)[0] for p in params])
-    np.testing.assert_allclose(hist["eval_mste"], loop[:, 0], rtol=1e-4)
-    np.testing.assert_allclose(hist["eval_return"], loop[:, 1], rtol=1e-4)
+    env, act = _act(MIX, HP_MIX)
+    batch = jax.jit(lambda f: evaluation.greedy_batch(env, act(f), HP_MIX.env, MIX.steps_per_episode))
+    scores = np.array([[float(v) for v in batch(p)] for p in params])  # (mste, return, score) per iteration
+    np.testing.assert_allclose(hist["eval_mste"], scores[:, 0], rtol=1e-5)
+    np.testing.assert_allclose(hist["eval_return"], scores[:, 1], rtol=1e-5)
+    first = int(np.argmax(scores[:-1, 2]))  # eval_every 1: every iteration; the last one judged with the margin
+    want = len(params) - 1 if scores[-1, 2] > scores[first, 2] - evaluation.FINAL_MARGIN else first
     best = jax.device_get(ts.best)
-    assert int(best.episode) == int(np.argmax(loop[:, 1]))  # the batch's best, not one episode's
-    assert float(best.eval_return) == np.max(hist["eval_return"])
-    np.testing.assert_array_equal(np.asarray(apg.select_params(ts, "best")), np.asarray(params[int(best.episode)]))
+    assert int(best.episode) == want and int(ts1.best.episode) == want
+    np.testing.assert_allclose(float(best.eval_score), scores[want, 2], rtol=1e-5)
+    np.testing.assert_array_equal(np.asarray(apg.select_params(ts, "best")), np.asarray(params[want]))
 
 
 @pytest.mark.slow

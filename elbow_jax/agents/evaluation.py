@@ -14,6 +14,18 @@ its targets) and one episode on a fixed task (the paper's), whose key and score
 are those of the single episode evaluated before batches existed. The episode
 counter comes from the scan's ``xs``, so under vmap the ``cond`` stays a real
 branch.
+
+**Runs on a task distribution** (``env_params.task`` not None: ``--task mixed`` and the other drawn families) pick
+on the held-out suite's terms instead (:func:`family_batch`): the batch is ``n`` episodes of each of the suite's
+family distributions (:data:`elbow_jax.evaluation.rehab.SUITE_FAMILIES`, keys from :data:`EVAL_SEED` folded with
+the family's index: not the suite's ``SUITE_SEED``, which stays held out; the run's own patients), and the score
+(:attr:`Best.eval_score`) is minus the mean over families, weighted as the training mixture weights them, of the
+log of each family's median RMS error after 2 s (the suite's metric). The last evaluation (the final parameters)
+replaces the best unless the best scores at least :data:`FINAL_MARGIN` higher: ``best`` differs from ``final`` only
+where the validation batch says so by more than it resolves. Why: the training mixture is not the suite's
+families, and the late iterates of an annealed run differ by less than a 16-episode batch resolves, so a pick on
+the training distribution's return lost to ``final`` on the suite (issue 22). Fixed-task runs (the paper's) and
+patients-only runs keep the return rule above, bit for bit.
 """
 
 from __future__ import annotations
@@ -26,21 +38,29 @@ from flax import struct
 
 EVAL_SEED = 10_007  # the key of the evaluation episodes; training never uses it
 EVAL_EPISODES = 16  # the evaluation batch when the env draws tasks or patients (eval_episodes = 0)
+# Task-distribution runs: the final parameters stay the pick unless the best's score (minus a mean log RMS) is
+# higher by this much (about 3 % in RMS). See benchmarks/best_vs_final.py for the measurement behind it.
+FINAL_MARGIN = 0.03
+# The suite's families (rehab.SUITE_FAMILIES, in order) as the training mixture's family names (tasks.FAMILIES).
+SUITE_AS_TRAINING = ("steps", "reaches", "sinusoids", "submovements", "paper")
 
 
 @struct.dataclass
 class Best:
-    """Best greedy parameters so far: ``params``, their ``eval_return``, ``eval_mste`` (rad²), ``episode``."""
+    """Best greedy parameters so far: ``params``, their ``eval_return``, ``eval_mste`` (rad²), ``episode``, and
+    ``eval_score``, what the pick compares (the return on a fixed task, :func:`family_batch`'s score on a task
+    distribution)."""
 
     params: Any
     eval_return: jax.Array
     eval_mste: jax.Array
     episode: jax.Array
+    eval_score: jax.Array
 
 
 def init_best(params) -> Best:
-    """Nothing evaluated yet: return -inf, MSTE NaN, episode -1 (``params`` are the initial ones)."""
-    return Best(params, jnp.float32(-jnp.inf), jnp.float32(jnp.nan), jnp.int32(-1))
+    """Nothing evaluated yet: return and score -inf, MSTE NaN, episode -1 (``params`` are the initial ones)."""
+    return Best(params, jnp.float32(-jnp.inf), jnp.float32(jnp.nan), jnp.int32(-1), jnp.float32(-jnp.inf))
 
 
 def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Callable | None = None):
@@ -50,6 +70,12 @@ def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weigh
     given, weights each step's reward in the return by the step counter before it (a learner's reward window,
     :func:`elbow_jax.agents.objective.reward_weight`); None: the plain sum.
     """
+    err2, ret = _episode(env, act, env_params, n_steps, key, weight)
+    return jnp.mean(err2), ret
+
+
+def _episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Callable | None = None):
+    """``(err2 per step (n_steps,), return)`` of :func:`greedy_episode`'s episode."""
     key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
     k_reset, k_steps = jax.random.split(key)
     obs, state = env.reset(k_reset, env_params)
@@ -62,7 +88,50 @@ def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weigh
         return (obs, state), (reward, jnp.sum(jnp.reshape(info["error"], (-1,)) ** 2))
 
     _, (reward, err2) = jax.lax.scan(body, (obs, state), jax.random.split(k_steps, n_steps))
-    return jnp.mean(err2), jnp.sum(reward)
+    return err2, jnp.sum(reward)
+
+
+def on_families(env_params) -> bool:
+    """Static: whether the evaluation plays the suite's families (an elbow env drawing a task per episode: its
+    ``task`` a :class:`~elbow_jax.env.tasks.TaskDistribution`; the arm's ``task`` is another thing)."""
+    from elbow_jax.env import tasks
+
+    return isinstance(getattr(env_params, "task", None), tasks.TaskDistribution)
+
+
+def family_keys(n: int):
+    """``(n_families, n)`` keys of :func:`family_batch`: :data:`EVAL_SEED` folded with each family's index."""
+    key = jax.random.PRNGKey(EVAL_SEED)
+    return jnp.stack([jax.random.split(jax.random.fold_in(key, i), n) for i in range(len(SUITE_AS_TRAINING))])
+
+
+def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: Callable | None = None):
+    """``(mste_rad2, return, score)`` of ``act`` on ``n`` episodes of each of the suite's family distributions.
+
+    MSTE and return are means over all the episodes; ``score`` is minus the mean over families, weighted by the
+    training mixture's ``task.weights`` of each family (equal weights if it gives none of them any), of the log of
+    the family's median RMS error after 2 s (the suite's ``rms_after_2s``, :func:`rehab.episode_metrics`; over the
+    whole episode when it is no longer than 2 s)."""
+    from elbow_jax.env import tasks
+    from elbow_jax.evaluation import rehab
+
+    with jax.ensure_compile_time_eval():  # constants, and validated: family() checks concrete values
+        dists = [rehab.family_distribution(f) for f in rehab.SUITE_FAMILIES]
+        dists = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.result_type(*xs)) for x in xs]), *dists)
+
+    def episode(dist, key):
+        err2, ret = _episode(env, act, env_params.replace(task=dist), n_steps, key, weight)
+        t = jnp.arange(1, n_steps + 1) * env_params.dt  # the time after each step, as the suite's window has it
+        start = jnp.where(n_steps * env_params.dt > rehab.WINDOW_S, rehab.WINDOW_S - 1e-9, 0.0)  # short: all
+        after = t >= start
+        rms = jnp.sqrt(jnp.sum(jnp.where(after, err2, 0.0)) / jnp.maximum(jnp.sum(after), 1))
+        return jnp.mean(err2), ret, rms
+
+    mste, ret, rms = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
+    w = env_params.task.weights[..., jnp.asarray([tasks.FAMILIES.index(f) for f in SUITE_AS_TRAINING])]
+    w = jnp.where(jnp.sum(w) > 0, w, 1.0)
+    score = -jnp.sum(w * jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12))) / jnp.sum(w)
+    return jnp.mean(mste), jnp.mean(ret), score
 
 
 def n_eval_episodes(eval_episodes: int, env_params) -> int:
@@ -84,12 +153,15 @@ def eval_keys(n: int):
 def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: int = 0,
                  weight: Callable | None = None):
     """``(mste_rad2, return)``: the means over the :func:`eval_keys` batch of :func:`greedy_episode` (``weight``
-    its reward weights).
+    its reward weights); on a task distribution :func:`family_batch`'s ``(mste_rad2, return, score)``, ``n``
+    episodes per family.
 
     ``eval_episodes`` resolves by :func:`n_eval_episodes`. One episode is :func:`greedy_episode` with
     ``PRNGKey(EVAL_SEED)``, not vmapped (bit-identical to the single-episode evaluation).
     """
     n = n_eval_episodes(eval_episodes, env_params)
+    if on_families(env_params):
+        return family_batch(env, act, env_params, n_steps, n, weight)
     if n == 1:
         return greedy_episode(env, act, env_params, n_steps, jax.random.PRNGKey(EVAL_SEED), weight)
     mste, ret = jax.vmap(lambda k: greedy_episode(env, act, env_params, n_steps, k, weight))(eval_keys(n))
@@ -104,12 +176,18 @@ def is_eval_episode(episode, eval_every: int, n_episodes: int):
 def maybe_evaluate(best: Best, params, episode, eval_every: int, n_episodes: int, evaluate: Callable):
     """``(best, eval_mste, eval_return)`` after an episode; NaNs when this episode is not evaluated.
 
-    ``evaluate(params) -> (mste, return)`` (a :func:`greedy_batch`: batch means). Ties keep the earlier parameters.
+    ``evaluate(params) -> (mste, return)`` (a :func:`greedy_batch`: batch means), scored by the return; or
+    ``(mste, return, score)`` (:func:`family_batch`), scored by ``score``, the last episode's parameters kept
+    unless the best's score is more than :data:`FINAL_MARGIN` higher. Ties keep the earlier parameters.
     """
     def run(best):
-        mste, ret = evaluate(params)
-        better = ret > best.eval_return
-        new = Best(params, ret.astype(jnp.float32), mste.astype(jnp.float32), jnp.int32(episode))
+        mste, ret, *scored = evaluate(params)
+        score = (scored[0] if scored else ret).astype(jnp.float32)
+        if scored:  # the final parameters win unless the best is clearly better
+            better = score > best.eval_score - jnp.where(episode == n_episodes - 1, FINAL_MARGIN, 0.0)
+        else:
+            better = ret > best.eval_return
+        new = Best(params, ret.astype(jnp.float32), mste.astype(jnp.float32), jnp.int32(episode), score)
         return jax.tree.map(lambda n, o: jnp.where(better, n, o), new, best), mste, ret
 
     def skip(best):
