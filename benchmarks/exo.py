@@ -76,6 +76,8 @@ def parse_args(argv):
                    "(elbow_jax.agents.hybrid.RESIDUAL_INPUTS)")
     p.add_argument("--start-tuned", action="store_true",
                    help="pid_mlp: start the law at the PID tuned first (as the pid_tuned row; its time is counted)")
+    p.add_argument("--freeze-gains", action="store_true",
+                   help="pid_mlp: train the residual alone, the law's gains held at their start")
     p.add_argument("--learner-beta-rate", type=float, default=None,
                    help="the learners' beta_rate, when it differs from the tuned laws' --beta-rate")
     p.add_argument("--margin-episodes", type=int, default=16)
@@ -111,7 +113,8 @@ def train_learner(args, name: str, n_seeds: int):
 
     agent = agents.get(name)
     env_kw, changes = task_flags.env_options_from_flags(**RECIPE, exo_spread=args.spread)
-    own = {"gain_lr_scale": args.gain_lr_scale, "residual_inputs": args.residual_inputs} if name == "pid_mlp" else {}
+    own = {"gain_lr_scale": args.gain_lr_scale, "residual_inputs": args.residual_inputs,
+           "freeze_gains": args.freeze_gains} if name == "pid_mlp" else {}
     config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations, **own)
     beta_rate = args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate
     hp = agent.make_hparams(config, beta_rate=beta_rate, reward_window_s=args.reward_window_s,
@@ -198,7 +201,8 @@ def main(argv=None) -> int:
     md = [f"# Issue 20: learned controllers under the exo preset (spread ±{args.spread:g})", "",
           f"Recipe: {RECIPE}, reward {REWARD}, beta_rate {args.beta_rate:g}; learners' objective window from "
           f"{args.reward_window_s:g} s (early weight {args.early_weight:g}), pid_mlp gain_lr_scale "
-          f"{args.gain_lr_scale:g}, residual inputs {args.residual_inputs}, start at the tuned PID "
+          f"{args.gain_lr_scale:g}{' (gains frozen)' if args.freeze_gains else ''}, residual inputs "
+          f"{args.residual_inputs}, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'}, learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "
           f"{args.seeds} seeds of {args.learners[0]}, "

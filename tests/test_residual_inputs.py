@@ -110,4 +110,23 @@ def test_exo_benchmark_bad_flags_exit_2(argv, capsys, load_benchmark):
         bench.parse_args(argv)
     assert stop.value.code == 2 and capsys.readouterr().err.startswith("exo.py: error:")
     defaults = bench.parse_args([])
-    assert (defaults.residual_inputs, defaults.start_tuned, defaults.learner_beta_rate) == ("all", False, None)
+    assert (defaults.residual_inputs, defaults.start_tuned, defaults.learner_beta_rate, defaults.freeze_gains) == (
+        "all", False, None, False)
+
+
+def test_freeze_gains_stops_the_law_gradient_only():
+    """``freeze_gains``: the same torque, a zero gradient on the law's log-gains, the residual's unchanged."""
+    frozen = hybrid.HybridConfig(hidden=(6,), n_envs=2, env_options=OPTIONS, residual_inputs="reference",
+                                 freeze_gains=True).validate()
+    config = _config("reference")
+    env, hp = hybrid.make_env(config), hybrid.make_hparams(config, torque_max=50.0)
+    flat, k = _residual_params(config, env), hybrid.n_gains(config)
+    obs = jnp.asarray(np.linspace(-0.4, 0.3, 4 * env.obs_shape[0]), jnp.float32).reshape(4, -1)
+    loss = lambda c: jax.grad(lambda p: jnp.sum(hybrid.make_act(c, env)(p, obs, hp.env) ** 2))(flat)
+    g_free, g_frozen = np.asarray(loss(config)), np.asarray(loss(frozen))
+    np.testing.assert_array_equal(g_frozen[:k], 0.0)
+    assert np.all(np.abs(g_free[:k]) > 0)
+    np.testing.assert_allclose(g_frozen[k:], g_free[k:], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(hybrid.make_act(frozen, env)(flat, obs, hp.env)),
+                                  np.asarray(hybrid.make_act(config, env)(flat, obs, hp.env)))
+    assert hybrid.HybridConfig().freeze_gains is False

@@ -8,7 +8,7 @@ as the law itself. Both parts are one flat parameter vector ``[g, net]`` trained
 :func:`elbow_jax.agents.apg.make_loop` (truncated windows, Adam with a global-norm clip, ``beta_rate``, the in-scan
 greedy batch keeping the best evaluated parameters, the first after ``eval_every`` Adam steps: the law itself is not
 evaluated). ``gain_lr_scale`` scales the log-gains' steps; ``initial_log_gains`` starts the law at a tuned law's
-gains; the loop's objective window (``reward_window_s``, ``early_weight``) applies as for APG; ``residual_inputs``
+gains and ``freeze_gains`` holds them there; the loop's objective window (``reward_window_s``, ``early_weight``) applies as for APG; ``residual_inputs``
 restricts what ``net`` reads (e.g. ``"reference"``: only the reference's angle and rates, a learned feed-forward
 that passes no sensor noise on; :class:`HybridConfig`), all of them off by default.
 
@@ -62,6 +62,9 @@ class HybridConfig(apg.APGConfig):
       gain_lr_scale: the log-gains' Adam step as a multiple of the residual's (> 0; 1: one learning rate).
       initial_log_gains: the law's starting log-gains in :func:`~elbow_jax.agents.tuned.names` order, e.g. a tuned
         law's (:func:`elbow_jax.agents.tuned.select_params`); empty: the paper design.
+      freeze_gains: train the residual alone, the law's log-gains held at their start (``initial_log_gains``): their
+        gradient is stopped, so Adam never moves them (with a reference-only residual the loop's stability is the
+        law's).
       residual_inputs: what the residual reads (:data:`RESIDUAL_INPUTS`): ``"all"``, the whole observation;
         ``"reference"``, only the reference's ``θ_d = θ - e``, ``θ̇_d``, ``θ̈_d``: a learned feed-forward, which
         cannot pass the encoder's and the velocity estimate's noise on to the torque; ``"reference_error"``, those
@@ -77,6 +80,7 @@ class HybridConfig(apg.APGConfig):
     gain_lr_scale: float = 1.0
     initial_log_gains: tuple[float, ...] = ()
     residual_inputs: str = "all"
+    freeze_gains: bool = False
 
     def validate(self) -> "HybridConfig":
         """``ValueError`` naming the first invalid field (APG's checks, the law's); the config, with the env options
@@ -181,8 +185,10 @@ def make_act(config: HybridConfig, env=None):
     else:
         residual = apply
 
+    gains = jax.lax.stop_gradient if config.freeze_gains else (lambda g: g)
+
     def act(flat, obs, env_params):
-        return jnp.clip(law(flat[:k], obs, env_params) + residual(flat[k:], inputs(obs)),
+        return jnp.clip(law(gains(flat[:k]), obs, env_params) + residual(flat[k:], inputs(obs)),
                         *env.torque_bounds(env_params))
 
     return act
