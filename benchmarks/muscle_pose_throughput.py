@@ -3,8 +3,10 @@ elbow, stepped three ways, steps/s after compilation (apart) and kernels per ste
 
 Rows: ``vmap`` (``jax.vmap`` of ``MusclePoseEnv.step``; the first size only), ``batch``
 (:class:`~elbow_jax.env.muscle_pose_batch.MusclePoseBatch`, one device) and ``sharded`` (that, over every host
-device); uniform random actions and the auto-reset in the timed loop (every row but ``--quick`` runs at least one
-episode end). Run alone it needs no MyoSuite; ``myosuite_pose.py`` starts it as a child with one host device per
+device), the batch rows with each of ``--lengths``: ``table`` (the env's default, MuJoCo's tabulated lengths
+gathered) and ``piecewise`` (``MusclePoseBatch(..., lengths="piecewise")``: the gather-free piecewise polynomials,
+validated against MuJoCo by ``benchmarks/muscle_pose_lengths.py``); uniform random actions and the auto-reset in
+the timed loop (every row but ``--quick`` runs at least one episode end). Run alone it needs no MyoSuite; ``myosuite_pose.py`` starts it as a child with one host device per
 core and puts MyoSuite's row beside it.
 
     XLA_FLAGS=--xla_force_host_platform_device_count=2 python benchmarks/muscle_pose_throughput.py [--n-envs 4096,16384]
@@ -24,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import OneLineParser, log  # noqa: E402
 
 THROUGHPUT_MODES = ("vmap", "batch", "sharded")
+LENGTH_MODELS = ("table", "piecewise")
 
 
 def _kernels_per_step(compiled) -> int:
@@ -46,12 +49,14 @@ def _kernels_per_step(compiled) -> int:
     return count(step, set())
 
 
-def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed: int = 0) -> dict:
+def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed: int = 0,
+                   lengths: str = "table") -> dict:
     """JAX env steps/s: ``n_envs`` envs for ``n_steps`` steps of uniform random actions in one ``lax.scan``, with
     the auto-reset (resets included: every row runs at least one episode end), after compilation (apart).
     ``mode``: ``vmap`` (``jax.vmap`` of ``MusclePoseEnv.step``, per-env keys split every step), ``batch``
     (:class:`~elbow_jax.env.muscle_pose_batch.MusclePoseBatch`, the same step muscle-major) or ``sharded`` (that,
-    split over every host device). Wall = median of ``repeats`` runs after a warm-up."""
+    split over every host device); ``lengths``: the batch's length model (the vmapped env has the table only).
+    Wall = median of ``repeats`` runs after a warm-up."""
     import jax
     import numpy as np
 
@@ -65,7 +70,7 @@ def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed:
         vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
         step = lambda k, s, a: vstep(jax.random.split(k, n_envs), s, a, params)  # noqa: E731
     else:
-        batch = MusclePoseBatch(env, n_envs, devices=jax.devices() if mode == "sharded" else None)
+        batch = MusclePoseBatch(env, n_envs, devices=jax.devices() if mode == "sharded" else None, lengths=lengths)
         reset = lambda k: batch.reset(k, params)  # noqa: E731
         step = lambda k, s, a: batch.step(k, s, a, params)  # noqa: E731
 
@@ -91,12 +96,12 @@ def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed:
         jax.block_until_ready(compiled(jax.random.PRNGKey(seed + 1 + i)))
         walls.append(time.perf_counter() - start)
     wall = float(np.median(walls))
-    return {"mode": mode, "n_envs": n_envs, "steps_per_env": n_steps, "devices": len(jax.devices()) if mode == "sharded" else 1,
+    return {"mode": mode, "lengths": lengths, "n_envs": n_envs, "steps_per_env": n_steps, "devices": len(jax.devices()) if mode == "sharded" else 1,
             "wall_s": wall, "walls_s": walls, "compile_s": compile_s, "steps_per_s": n_envs * n_steps / wall,
             "kernels_per_step": None if mode == "sharded" else _kernels_per_step(compiled)}
 
 
-def jax_throughput_rows(sizes, repeats: int, quick: bool) -> list:
+def jax_throughput_rows(sizes, repeats: int, quick: bool, lengths=LENGTH_MODELS) -> list:
     """Every JAX throughput row, measured in a child process started with one host device per core
     (``XLA_FLAGS=--xla_force_host_platform_device_count``) so the sharded rows have their devices and the
     caller's JAX (``myosuite_pose.py``'s PPO) keeps XLA's defaults. The vmapped row at the first size only."""
@@ -107,33 +112,34 @@ def jax_throughput_rows(sizes, repeats: int, quick: bool) -> list:
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
                                       f" --xla_force_host_platform_device_count={cores}").strip())
     cmd = [sys.executable, str(Path(__file__).resolve()), "--n-envs", ",".join(str(n) for n in sizes),
-           "--repeats", str(repeats), "--json"] + (["--quick"] if quick else [])
+           "--repeats", str(repeats), "--lengths", ",".join(lengths), "--json"] + (["--quick"] if quick else [])
     out = subprocess.run(cmd, env=env, check=True, stdout=subprocess.PIPE, text=True)  # its log on our stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def measure(sizes, repeats: int, quick: bool) -> list:
+def measure(sizes, repeats: int, quick: bool, lengths=LENGTH_MODELS) -> list:
     """Every row in this process (its JAX as started: the sharded rows use every device it has)."""
     rows = []
     for i, n in enumerate(sizes):
         n_steps = 50 if quick else (200 if n <= 4096 else 100)  # >= 1 episode end (100 steps) unless quick
-        for mode in (THROUGHPUT_MODES if i == 0 else THROUGHPUT_MODES[1:]):
-            log(f"throughput: JAX {mode}, {n} envs x {n_steps} steps")
-            rows.append(jax_throughput(n, n_steps, mode, repeats))
+        runs = [("vmap", "table")] * (i == 0) + [(m, ln) for ln in lengths for m in THROUGHPUT_MODES[1:]]
+        for mode, length_model in runs:
+            log(f"throughput: JAX {mode} ({length_model} lengths), {n} envs x {n_steps} steps")
+            rows.append(jax_throughput(n, n_steps, mode, repeats, lengths=length_model))
             log(f"  {rows[-1]['steps_per_s']:,.0f} steps/s (compile {rows[-1]['compile_s']:.1f} s apart)")
     return rows
 
 
 def throughput_table(task: str, myo: dict, rows: list) -> str:
     """The rows as a markdown table (steps/s, x MyoSuite when ``myo`` is given, kernels per step, compile)."""
-    lines = ["| env | envs | devices | steps/s | x MyoSuite | kernels/step | compile (s) |",
-             "|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| env | lengths | envs | devices | steps/s | x MyoSuite | kernels/step | compile (s) |",
+             "|---|---|---:|---:|---:|---:|---:|---:|"]
     if myo is not None:
-        lines.append(f"| MyoSuite {task}, random actions, 1 core | 1 | - | {myo['steps_per_s']:,.0f} | 1 | - | - |")
+        lines.append(f"| MyoSuite {task}, random actions, 1 core | MuJoCo's | 1 | - | {myo['steps_per_s']:,.0f} | 1 | - | - |")
     for r in rows:
         kernels = "-" if r["kernels_per_step"] is None else r["kernels_per_step"]
         ratio = "-" if myo is None else f"{r['steps_per_s'] / myo['steps_per_s']:,.0f}"
-        lines.append(f"| JAX {r['mode']} | {r['n_envs']:,} | {r['devices']} | {r['steps_per_s']:,.0f} | "
+        lines.append(f"| JAX {r['mode']} | {r.get('lengths', 'table')} | {r['n_envs']:,} | {r['devices']} | {r['steps_per_s']:,.0f} | "
                      f"{ratio} | {kernels} | {r['compile_s']:.1f} |")
     return "\n".join(lines)
 
@@ -149,6 +155,14 @@ def parse_sizes(text: str, parser) -> list:
     return sizes
 
 
+def parse_lengths(text: str, parser) -> tuple:
+    """``"table,piecewise"`` -> ("table", "piecewise"); an unknown or empty list is ``parser.error`` (exit 2)."""
+    names = tuple(v for v in str(text).split(",") if v)
+    if not names or any(v not in LENGTH_MODELS for v in names):
+        parser.error(f"--lengths must be comma-separated names from {', '.join(LENGTH_MODELS)}, got {text!r}")
+    return names
+
+
 def main(argv=None) -> int:
     import json
 
@@ -156,11 +170,13 @@ def main(argv=None) -> int:
     p.add_argument("--n-envs", default="4096,16384,65536", help="env counts, comma-separated")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per row (median)")
     p.add_argument("--quick", action="store_true", help="50 steps per row (no episode end)")
+    p.add_argument("--lengths", default=",".join(LENGTH_MODELS),
+                   help=f"the batch rows' length models, comma-separated ({', '.join(LENGTH_MODELS)})")
     p.add_argument("--json", action="store_true", help="print the rows as one JSON line")
     a = p.parse_args(argv)
     if a.repeats < 1:
         p.error(f"--repeats must be a positive integer, got {a.repeats}")
-    rows = measure(parse_sizes(a.n_envs, p), a.repeats, a.quick)
+    rows = measure(parse_sizes(a.n_envs, p), a.repeats, a.quick, parse_lengths(a.lengths, p))
     if a.json:
         print(json.dumps(rows))
     else:

@@ -7,7 +7,9 @@ The task is ``myoElbowPose1D6MRandom-v0`` (MyoSuite 3.0) and its twin :class:`el
    JAX env stepping ``--n-envs`` envs with uniform random actions and its auto-reset in one ``lax.scan`` (steps/s
    after compilation, compile time apart, kernels per step from the optimized HLO), three ways: ``vmap`` (the
    per-env ``MusclePoseEnv.step`` vmapped; the first size only), ``batch`` (``MusclePoseBatch``, the same step
-   muscle-major, one device) and ``sharded`` (``MusclePoseBatch`` over one host device per core). The JAX rows
+   muscle-major, one device) and ``sharded`` (``MusclePoseBatch`` over one host device per core), the batch rows
+   with each ``--lengths`` model (``table``: the env's, gathered; ``piecewise``: gather-free polynomials, within
+   1e-5 rad of MuJoCo, see ``benchmarks/muscle_pose_lengths.py``). The JAX rows
    run in a child process started with ``--xla_force_host_platform_device_count`` = the cores
    (``benchmarks/muscle_pose_throughput.py``, which also runs alone, without MyoSuite).
 2. **Wall time to the same success rate.** SB3's PPO with its default hyperparameters (``PPO("MlpPolicy", env)``:
@@ -23,7 +25,7 @@ The task is ``myoElbowPose1D6MRandom-v0`` (MyoSuite 3.0) and its twin :class:`el
    both envs, max |θ| difference.
 
     python benchmarks/myosuite_pose.py [--quick] [--sb3-steps 100000] [--sb3-seeds 3] [--seeds 5]
-    python benchmarks/myosuite_pose.py --throughput-only [--n-envs 4096,16384,65536] [--repeats 3]
+    python benchmarks/myosuite_pose.py --throughput-only [--n-envs 4096,16384,65536] [--repeats 3] [--lengths ...]
 
 Run it under the bench venv (``pip install -e ".[bench]"``, which brings ``myosuite``). Writes
 ``results/myosuite_pose.json`` atomically; bad flags exit 2.
@@ -224,6 +226,8 @@ def parse(argv):
     p.add_argument("--n-envs", default="4096,16384,65536",
                    help="JAX env counts for the throughput, comma-separated (the vmapped row at the first only)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per JAX throughput row (median)")
+    p.add_argument("--lengths", default="table,piecewise",
+                   help="the batch rows' length models, comma-separated (table, piecewise)")
     p.add_argument("--throughput-only", action="store_true", help="only the dynamics check and the throughput rows")
     p.add_argument("--myo-steps", type=int, default=None, help="MyoSuite throughput steps (default 5000)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "myosuite_pose.json")
@@ -239,6 +243,7 @@ def parse(argv):
         if getattr(a, name) < 1:
             p.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(a, name)}")
     a.n_envs = muscle_pose_throughput.parse_sizes(a.n_envs, p)
+    a.lengths = muscle_pose_throughput.parse_lengths(a.lengths, p)
     return a
 
 
@@ -275,18 +280,23 @@ def main(argv=None) -> int:
     check = dynamics_check()
     log(f"throughput: MyoSuite {a.myo_steps} steps")
     myo_tp = myosuite_throughput(a.myo_steps)
-    jax_rows = muscle_pose_throughput.jax_throughput_rows(a.n_envs, a.repeats, a.quick)
+    jax_rows = muscle_pose_throughput.jax_throughput_rows(a.n_envs, a.repeats, a.quick, a.lengths)
     best = max(jax_rows, key=lambda r: r["steps_per_s"])
     for r in jax_rows:
         r["ratio_to_myosuite"] = r["steps_per_s"] / myo_tp["steps_per_s"]
-    throughput = {"myosuite": myo_tp, "jax": jax_rows, "best": {k: best[k] for k in ("mode", "n_envs", "steps_per_s")},
-                  "ratio": best["steps_per_s"] / myo_tp["steps_per_s"]}
+    by_lengths = {ln: max(r["ratio_to_myosuite"] for r in jax_rows if r["lengths"] == ln)
+                  for ln in sorted({r["lengths"] for r in jax_rows})}
+    throughput = {"myosuite": myo_tp, "jax": jax_rows,
+                  "best": {k: best[k] for k in ("mode", "lengths", "n_envs", "steps_per_s")},
+                  "ratio": best["steps_per_s"] / myo_tp["steps_per_s"], "ratio_by_lengths": by_lengths}
     print(muscle_pose_throughput.throughput_table(TASK, myo_tp, jax_rows))
+    log("best ratio per length model: " + ", ".join(f"{k} {v:,.0f}x" for k, v in by_lengths.items()))
     if a.throughput_only:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(a.out, {"task": TASK, "machine": machine_info(), "versions": _versions(),
                                   "args": _args(a), "dynamics_check": check, "throughput": throughput})
-        log(f"throughput ratio {throughput['ratio']:.0f}x (best row: {best['mode']}, {best['n_envs']} envs); wrote {a.out}")
+        log(f"throughput ratio {throughput['ratio']:.0f}x (best row: {best['mode']}, {best['lengths']} lengths, "
+            f"{best['n_envs']} envs); wrote {a.out}")
         return 0
     sb3 = []
     for seed in range(a.sb3_seeds):
