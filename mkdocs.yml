@@ -28,6 +28,7 @@ nav:
       - APG: learners/apg.md
       - Continuous torque: learners/continuous.md
       - Time to quality: learners/time_to_quality.md
+      - Best and final parameters: learners/best_selection.md
   - Results:
       - Benchmarks: results/benchmarks.md
       - Rehabilitation table: results/rehab_table.md

@@ -105,10 +105,10 @@ def suite_rms(learner, config, env_params, states, n_episodes: int, families) ->
 
 def batch_scores(learner, config, hp, states) -> dict:
     """``{which: (n_seeds, 3)}``: per seed, the mean return, the mean RMS after 2 s (rad) and the geometric mean of
-    the RMS after 2 s (rad) of best and final on
-    the training distribution's batch (:func:`evaluation.eval_keys`, keys from ``EVAL_SEED``: the in-scan batch
-    before task-distribution runs picked on the suite's families), through the suite's rollout. Tells a pick on the wrong metric (best's return higher, its RMS
-    worse here too) from a batch that does not carry over to the suite (best better here, worse there)."""
+    the RMS after 2 s (rad) of best and final on the training distribution's batch (:func:`evaluation.eval_keys`,
+    keys from ``EVAL_SEED``: the in-scan batch before task-distribution runs picked on the suite's families),
+    through the suite's rollout. Tells a pick on the wrong metric (best's return higher, its RMS worse here too)
+    from a batch that does not carry over to the suite (best better here, worse there)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -204,12 +204,12 @@ def render(res: dict) -> str:
              "seeds with best ≤ final. Flags: `" + " ".join(REHAB_FLAGS) + "`" +
              (f", and `{res['train_flags']}`" if res.get("train_flags") else "") + ".", "",
              "`in-scan batch`: the training distribution's episodes from `EVAL_SEED` (the in-scan batch of a run "
-             "without a task distribution; a mixture run now picks on the suite's families instead), medians over seeds of "
-             "the batch-mean return, mean RMS after 2 s and its geometric mean, best / final, and the seeds whose "
-             "best has the lower one.", "",
+             "without a task distribution; a mixture run picks on the suite's families instead), medians over "
+             "seeds of the batch-mean return, mean RMS after 2 s and its geometric mean, best / final, and the "
+             "seeds whose best has the lower one.", "",
              "`best is final`: the seeds whose best is the last evaluation (the final parameters).", "",
-             "| learner | episodes | seeds | " + " | ".join(fams) + " | best ≥ final | best picked at | best is final | "
-             "in-scan batch return | in-scan batch RMS | in-scan batch RMS, geometric mean |",
+             "| learner | episodes | seeds | " + " | ".join(fams) + " | best ≥ final | best picked at | "
+             "best is final | in-scan batch return | in-scan batch RMS | in-scan batch RMS, geometric mean |",
              "|---|---:|---:|" + "---|" * len(fams) + "---|---|---|---|---|---|"]
     for row in rows:
         met, cells = verdict(row)
