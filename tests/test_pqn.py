@@ -167,3 +167,22 @@ def test_learns_well_above_a_random_policy():
     r = np.asarray(jax.jit(jax.vmap(rand))(jax.random.split(jax.random.PRNGKey(7), 16)))
     assert r.max() < -120
     assert float(m["episode_return"]) > -60, (float(m["episode_return"]), float(m["mste"]))
+
+
+@pytest.mark.slow
+def test_eval_ema_scores_and_keeps_the_polyak_average_of_the_weights():
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, n_episodes=4, eval_ema=0.3)
+    run = jax.jit(pqn.make_train(cfg)[2], static_argnums=3)
+    state = jax.jit(pqn.make_train(cfg)[1])(jax.random.PRNGKey(0), HP)
+    ema, emas = np.asarray(state.q_params), []
+    for it in range(4):  # one iteration per chunk: the average carries across a resume
+        state, _ = run(state, HP, it, 1)
+        ema = ema + 0.3 * (np.asarray(state.q_params) - ema)
+        emas.append(ema)
+    np.testing.assert_allclose(np.asarray(state.ema_params), ema, rtol=1e-5, atol=1e-6)
+    best = int(state.best.episode)
+    assert best in (1, 3)  # eval_every=2
+    np.testing.assert_allclose(np.asarray(state.best.params), emas[best], rtol=1e-5, atol=1e-6)
+    assert not np.allclose(emas[best], np.asarray(state.q_params))

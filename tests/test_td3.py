@@ -272,3 +272,24 @@ def test_trained_greedy_return_is_clearly_above_a_random_policy(name):
         jax.random.split(jax.random.PRNGKey(1), 16)))
     # Random torques cost about -20 over the 2 s episode; reaching π/4 and holding it costs about -5.
     assert trained.min() > rand.mean() + 8.0, (trained, rand.mean())
+
+
+@pytest.mark.slow
+def test_eval_target_scores_and_keeps_the_target_actor():
+    cfg = dataclasses.replace(CFG_A, n_episodes=3, eval_every=1, eval_target=True)
+    hp = td3.make_hparams(cfg, dt=0.05, expl_noise=0.3)
+    _, init, run = td3.make_train(cfg)
+    run = jax.jit(run, static_argnums=3)
+    state, targets, actors, returns = jax.jit(init)(jax.random.PRNGKey(0), hp), [], [], []
+    for ep in range(3):  # one episode per chunk, as a resumed run
+        state, h = run(state, hp, ep, 1)
+        targets.append(np.asarray(state.target_actor))
+        actors.append(np.asarray(state.actor))
+        returns.append(float(h["eval_return"][0]))
+    env = ElbowEnv(continuous=True)
+    net = td3.make_actor(cfg, 1)
+    score = jax.jit(lambda p: evaluation.greedy_episode(env, lambda o: td3.scale_action(
+        jnp.tanh(net.apply(as_tree(p, net, 3), o)), -5.0, 5.0), hp.env, cfg.steps_per_episode)[1])
+    np.testing.assert_allclose(returns, [float(score(t)) for t in targets], rtol=1e-5)
+    assert not np.allclose(returns[1:], [float(score(a)) for a in actors[1:]], rtol=1e-5)  # learning from step 23
+    np.testing.assert_array_equal(np.asarray(state.best.params), targets[int(state.best.episode)])

@@ -104,6 +104,8 @@ class PQNConfig:
       eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
         (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: "elbow" or "arm".
+      eval_ema: Polyak rate τ of the evaluated parameters: the in-scan greedy evaluation (and so ``best``) scores
+        an average of the Q-network's weights, ``ema += τ (q - ema)`` after every iteration (0: the current ones).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -120,11 +122,14 @@ class PQNConfig:
     eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
+    eval_ema: float = 0.0
 
     def validate(self) -> "PQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
         common.check_config(self, ("max_actions", "n_envs", "rollout_steps", "n_epochs", "n_minibatches",
                                    "n_episodes", "steps_per_episode", "eval_every"))
+        if not 0 <= self.eval_ema <= 1:
+            raise ValueError(f"PQNConfig.eval_ema must be in [0, 1], got {self.eval_ema}")
         if self.max_actions < 2:
             raise ValueError(f"PQNConfig.max_actions must be >= 2, got {self.max_actions}")
         if (self.n_envs * self.rollout_steps) % self.n_minibatches:
@@ -198,7 +203,8 @@ def q_lambda_targets(reward, terminated, done, q_next_max, gamma, lam):
 
 @struct.dataclass
 class TrainState:
-    """The scan carry: flat Q-network parameters, Adam state, envs, key, best greedy parameters."""
+    """The scan carry: flat Q-network parameters, Adam state, envs, key, best greedy parameters, and the
+    evaluated weights' average (``eval_ema``; an empty array when it is 0)."""
 
     q_params: jax.Array
     opt_state: Any
@@ -206,6 +212,7 @@ class TrainState:
     env_state: EnvState
     key: jax.Array
     best: Best
+    ema_params: jax.Array
 
 
 class Transition(NamedTuple):
@@ -266,7 +273,8 @@ def make_train(config: PQNConfig = PQNConfig()):
         obs, env_state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k_env, n_envs), hp.env)
         if config.stagger:
             obs, env_state = stagger(obs, env_state, hp.env, k_warm)
-        return TrainState(q_params, opt_state, obs, env_state, key, evaluation.init_best(q_params))
+        ema = q_params if config.eval_ema else jnp.zeros((0,), q_params.dtype)
+        return TrainState(q_params, opt_state, obs, env_state, key, evaluation.init_best(q_params), ema)
 
     def middle_action(env_params):
         """The middle torque level (0 N·m for odd counts): the elbow's, or each joint's of the arm's product."""
@@ -329,9 +337,11 @@ def make_train(config: PQNConfig = PQNConfig()):
 
         (q_params, opt_state), (loss, q_mean) = jax.lax.scan(epoch, (ts.q_params, opt_state),
                                                              jax.random.split(k_perm, config.n_epochs))
+        ema = ts.ema_params + config.eval_ema * (q_params - ts.ema_params) if config.eval_ema else ts.ema_params
         best, eval_mste, eval_return = evaluation.maybe_evaluate(
-            ts.best, q_params, it, config.eval_every, config.n_episodes, lambda q: evaluate_greedy(q, hp))
-        ts = TrainState(q_params, opt_state, obs, env_state, key, best)
+            ts.best, ema if config.eval_ema else q_params, it, config.eval_every, config.n_episodes,
+            lambda q: evaluate_greedy(q, hp))
+        ts = TrainState(q_params, opt_state, obs, env_state, key, best, ema)
         return ts, {"episode_return": jnp.mean(traj.reward) * H, "mste": jnp.mean(traj.err2),
                     "eval_mste": eval_mste, "eval_return": eval_return, "loss": jnp.mean(loss),
                     "q_mean": jnp.mean(q_mean), "epsilon": jnp.asarray(eps, jnp.float32),

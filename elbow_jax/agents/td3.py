@@ -89,6 +89,8 @@ class TD3Config:
       eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
         (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: ``"elbow"`` or ``"arm"``.
+      eval_target: the in-scan greedy evaluation (and so ``best``) scores the target actor, a Polyak average
+        of the actor's weights (rate ``tau``), instead of the current actor.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -107,6 +109,7 @@ class TD3Config:
     eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
+    eval_target: bool = False
 
     def validate(self) -> "TD3Config":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -345,7 +348,7 @@ def make_train(config: TD3Config = TD3Config()):
         ts, (reward, c_loss, a_loss, err2) = jax.lax.scan(
             lambda t, xs: env_step(t, hp, sigma, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), noise))
         best, eval_mste, eval_return = evaluation.maybe_evaluate(
-            ts.best, ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
+            ts.best, ts.target_actor if config.eval_target else ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
         ts = ts.replace(best=best)
         return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": nanmean(c_loss),
                     "actor_loss": nanmean(a_loss), "expl_noise": sigma, "eval_mste": eval_mste,
