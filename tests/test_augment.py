@@ -58,7 +58,10 @@ def test_integral_band_freezes_the_integral_while_the_arm_is_far():
 
 @pytest.mark.slow
 @pytest.mark.parametrize("base, row", [("pid", "pid"), ("ct", "computed_torque")])
-def test_zero_residual_is_exactly_the_suites_classical_row(base, row):
+def test_zero_residual_is_the_suites_classical_row_to_float32_rounding(base, row):
+    """The two rows run in two compiled programs (the suite's params are their argument, not constants), which XLA
+    fuses differently: the angles agree to an ulp and the torques to 1e-5 N·m (the PID's gains amplify the angles'
+    last bit), far below any residual's effect."""
     env = ElbowEnv(11, continuous=True, obs="rates", integral_max_rad_s=0.1, residual=base, residual_base=BASES[base])
     zero = evaluate.stateless(lambda obs, state, params: jnp.zeros(()))
     details = {}
@@ -66,9 +69,9 @@ def test_zero_residual_is_exactly_the_suites_classical_row(base, row):
                 families=("steps", "reaches"), details=details)
     for fam in ("steps", "reaches"):
         (m_zero, t_zero), (m_base, t_base) = details[("zero", fam)], details[(row, fam)]
-        for k in ("error", "torque", "theta"):
-            np.testing.assert_array_equal(t_zero[k], t_base[k])
-        np.testing.assert_array_equal(m_zero["rms_after_2s"], m_base["rms_after_2s"])
+        for k, atol in (("error", 1e-6), ("theta", 1e-6), ("torque", 1e-4)):  # rad, rad, N·m; seen: 1.2e-7, 1e-5
+            np.testing.assert_allclose(t_zero[k], t_base[k], rtol=0, atol=atol)
+        np.testing.assert_allclose(m_zero["rms_after_2s"], m_base["rms_after_2s"], rtol=1e-5)  # seen: 7e-7
     assert np.max(np.abs(details[("zero", "reaches")][1]["torque"])) > 0.1  # the base did drive the arm
 
 

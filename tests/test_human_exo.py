@@ -136,6 +136,6 @@ def test_tuning_a_baseline_through_the_patient_lowers_its_cost():
         jax.random.PRNGKey(0))
     keys = jax.random.split(jax.random.PRNGKey(9), 8)
     env = hx.HumanExoEnv(continuous=True)
-    before = float(assist.mean_cost(env, assist.impedance, assist.ImpedanceGains(), params, keys, 40))
-    after = float(assist.mean_cost(env, assist.impedance, gains, params, keys, 40))
+    cost = jax.jit(lambda g: assist.mean_cost(env, assist.impedance, g, params, keys, 40))  # one compile for both
+    before, after = float(cost(assist.ImpedanceGains())), float(cost(gains))
     assert np.all(np.isfinite(np.asarray(costs))) and after < before

@@ -34,7 +34,7 @@ def test_extra_delay_equals_the_env_delay(episodes):
     got = margins.sweep_axis(_pid(), ElbowEnv(), params, states, "delay_steps", grid)
     for i, k in enumerate(grid):
         env = ElbowEnv(delay_steps=k)
-        _, s = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), states.x.shape[0]), params)
+        _, s = rehab.reset_batch(env)(jax.random.split(jax.random.key(0), states.x.shape[0]), params)
         brute_states = states.replace(actuator=s.actuator)  # the same episodes with k pending torques at rest
         m, _ = rehab.run_policy(env, _pid(), params, brute_states)
         np.testing.assert_allclose(got["rms"][i], m["rms_after_2s"], rtol=1e-4, atol=1e-6)
@@ -60,12 +60,12 @@ def test_extra_lag_equals_the_env_lag(episodes):
     params, states = episodes
     grid = (0.0, 0.05)
     got = margins.sweep_axis(_pd_on_obs(), ElbowEnv(), params, states, "lag_s", grid)
+    env, factory, programs = ElbowEnv(), _pd_on_obs(), {}  # the lag is in the params: one program for the grid
     for i, lag in enumerate(grid):
         p = params.replace(realism=Realism(lag_s=lag))
-        env = ElbowEnv()
-        _, s = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), states.x.shape[0]), p)
-        m, _ = rehab.run_policy(env, _pd_on_obs(), p, s.replace(x=states.x, time=states.time, task=states.task,
-                                                          patient=states.patient))
+        _, s = rehab.reset_batch(env)(jax.random.split(jax.random.key(0), states.x.shape[0]), p)
+        m, _ = rehab.run_policy(env, factory, p, s.replace(x=states.x, time=states.time, task=states.task,
+                                                         patient=states.patient), programs=programs)
         np.testing.assert_allclose(got["rms"][i], m["rms_after_2s"], rtol=1e-4, atol=1e-6)
     assert not np.allclose(got["rms"][0], got["rms"][1])
 
@@ -102,11 +102,11 @@ def test_the_delay_margin_is_the_brute_force_one():
     succ, med = [], []
     drawn = [rehab.draw_episodes(f, 6, BASE, patients.uniform(0.3)) for f in ("steps", "sinusoids")]
     for k in grid:
-        env = ElbowEnv(delay_steps=k)
+        env, factory, programs = ElbowEnv(delay_steps=k), _pid(), {}  # one program per delay, both families
         rms, ok = [], []
         for params, states in drawn:
-            _, s = jax.vmap(env.reset, (0, None))(jax.random.split(jax.random.key(0), states.x.shape[0]), params)
-            m, _ = rehab.run_policy(env, _pid(), params, states.replace(actuator=s.actuator))
+            _, s = rehab.reset_batch(env)(jax.random.split(jax.random.key(0), states.x.shape[0]), params)
+            m, _ = rehab.run_policy(env, factory, params, states.replace(actuator=s.actuator), programs=programs)
             rms.append(m["rms_after_2s"]), ok.append(m["success"])
         succ.append(np.concatenate(ok).mean()), med.append(np.median(np.concatenate(rms)))
     np.testing.assert_allclose(row["median_rms"], med, rtol=1e-4)

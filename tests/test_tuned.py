@@ -164,7 +164,7 @@ def test_apg_rate_gradient_matches_central_differences_with_beta_rate(x64):
     hp = apg.make_hparams(cfg, alpha=10.0, beta_rate=1e-3, **changes)
     flat = networks.init_flat(net, jax.random.PRNGKey(1), env.obs_shape[0]).astype(jnp.float64) * 30.0
     apply = networks.flat_apply(net, env.obs_shape[0])
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(2), 5), hp.env)
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(2), 5), hp.env)
     keys = jax.random.split(jax.random.PRNGKey(3), (10, 5))
     prev = jnp.full((5, 1), 0.3, jnp.float64)
 
@@ -177,7 +177,7 @@ def test_apg_rate_gradient_matches_central_differences_with_beta_rate(x64):
     eps = 1e-6
     fd = (jax.jit(cost)(flat + eps * v) - jax.jit(cost)(flat - eps * v)) / (2 * eps)
     np.testing.assert_allclose(float(jnp.vdot(grad, v)), float(fd), rtol=1e-5)
-    g0 = jax.grad(lambda p: cost(p, 0.0))(flat)
+    g0 = jax.jit(jax.grad(lambda p: cost(p, 0.0)))(flat)
     assert abs(float(jnp.vdot(grad - g0, v))) > 1e-3 * abs(float(jnp.vdot(grad, v)))  # the rate term matters
 
 

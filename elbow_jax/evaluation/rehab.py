@@ -104,20 +104,22 @@ def draw_episodes(name: str, n: int, base: EnvParams, population, seed: int = SU
     params = base.replace(task=family_distribution(name), population=population)
     params.validate()
     key = jax.random.fold_in(jax.random.key(seed), SUITE_FAMILIES.index(name))
-    _, states = _reset_batch(env)(jax.random.split(key, n), params)
+    _, states = reset_batch(env)(jax.random.split(key, n), params)
     return params, states
 
 
 @functools.lru_cache(maxsize=64)
-def _reset_batch(env: ElbowEnv):
+def reset_batch(env: ElbowEnv):
     """``env.reset`` jitted and vmapped over keys, once per env (the params an argument: one compile serves every
     family, where an eager vmap compiled each primitive apart)."""
     return jax.jit(jax.vmap(env.reset, (0, None)))
 
 
-def rollout_from(env: ElbowEnv, policy: Policy, params: EnvParams, state0: EnvState, key, obs_key=None) -> dict:
-    """Run ``policy`` from ``state0`` over the horizon; true errors (T+1,) and motor torques (T,)."""
-    n_steps = int(params.max_steps_in_episode)
+def rollout_from(env: ElbowEnv, policy: Policy, params: EnvParams, state0: EnvState, key, obs_key=None,
+                 n_steps: int | None = None) -> dict:
+    """Run ``policy`` from ``state0`` for ``n_steps`` steps (default: the horizon, which then must be concrete);
+    true errors (T+1,) and motor torques (T,)."""
+    n_steps = int(params.max_steps_in_episode) if n_steps is None else n_steps
     obs0 = env.observe(obs_key, state0, params)
 
     def body(carry, k):
@@ -158,19 +160,26 @@ def power_fraction_above(tau, dt, hz: float = SPECTRUM_HZ):
 
 
 def run_policy(env, factory: Factory, params: EnvParams, states: EnvState, seed: int = SUITE_SEED,
-               keep: int = 0):
+               keep: int = 0, programs: dict | None = None):
     """Per-episode metrics (numpy) of ``factory`` on every episode, and the first ``keep`` trajectories.
 
-    ``params`` are constants of the compiled program, not an argument: a residual env's base then computes exactly
-    the suite's classical row (tests/test_augment.py), which traced params would give only to the last bit."""
-    def one(state0, key):
-        traj = rollout_from(env, factory(params, state0), params, state0, key,
-                            key if params.realism is not None else None)
-        return episode_metrics(traj["error"], traj["torque"], params.dt), traj
+    The episodes run in one jitted, vmapped program that takes ``params`` as an argument, so one trace and one
+    compile serve every family of the same shapes: pass the same ``programs`` dict to every call (the suite does)
+    and a call with the same ``env`` and ``factory`` reuses it. ``factory(params, state0)`` is therefore called on
+    traced params."""
+    n_steps = int(params.max_steps_in_episode)
+    programs = {} if programs is None else programs
+    slot = (id(env), id(factory), n_steps)
+    if slot not in programs:
+        def one(state0, key, p):
+            traj = rollout_from(env, factory(p, state0), p, state0, key, key if p.realism is not None else None,
+                                n_steps)
+            return episode_metrics(traj["error"], traj["torque"], p.dt), traj
 
+        programs[slot] = jax.jit(jax.vmap(one, (0, 0, None)))
     n = states.x.shape[0]
     keys = jax.random.split(jax.random.key(seed + 1), n)
-    m, traj = jax.jit(jax.vmap(one))(states, keys)
+    m, traj = programs[slot](states, keys, params)
     m = {k: np.asarray(v) for k, v in m.items()}
     traj = {k: np.asarray(v[:keep]) for k, v in traj.items()}
     return m, traj
@@ -251,7 +260,7 @@ def suite(policies: Mapping[str, Factory] | None = None, n_patients: int = 1000,
     plain = ElbowEnv(**{**env.options(), "residual": "none", "residual_base": None}) if env.residual != "none" else env
     envs, labels = dict(envs or {}), dict(labels or {})
     label = lambda name: labels.get(name, name)
-    rows = []
+    rows, programs = [], {}  # one program per (env, controller), shared by the families
     for fam in families:
         params, states = draw_episodes(fam, n_patients, base, population, seed, env)
         drawn = {id(env): states}  # the same draws; an env with other augmentations (∫e) gets its own aux state
@@ -260,7 +269,7 @@ def suite(policies: Mapping[str, Factory] | None = None, n_patients: int = 1000,
             own = envs.get(name) or (plain if name in classical else env)
             if id(own) not in drawn:
                 drawn[id(own)] = draw_episodes(fam, n_patients, base, population, seed, own)[1]
-            m, traj = run_policy(own, factory, params, drawn[id(own)], seed, keep)
+            m, traj = run_policy(own, factory, params, drawn[id(own)], seed, keep, programs)
             rows.append(summarize(label(name), fam, m))
             if details is not None:
                 details[(label(name), fam)] = (m, traj)
