@@ -90,7 +90,7 @@ def _chunked_params(config, hp, seed):
 
 
 def _family_score_by_loop(env, act, env_params, n_steps, n):
-    """``family_batch``'s score recomputed in numpy from episodes played one by one."""
+    """``family_batch``'s score and per-family terms recomputed in numpy from episodes played one by one."""
     from elbow_jax.env import tasks
     from elbow_jax.evaluation import rehab
 
@@ -101,7 +101,8 @@ def _family_score_by_loop(env, act, env_params, n_steps, n):
     medians = [np.median([np.sqrt(np.mean(np.asarray(one(rehab.family_distribution(f), k))[after])) for k in keys[i]])
                for i, f in enumerate(rehab.SUITE_FAMILIES)]
     w = np.asarray(env_params.task.weights)[[tasks.FAMILIES.index(f) for f in evaluation.SUITE_AS_TRAINING]]
-    return -np.sum(w * np.log(medians)) / np.sum(w)
+    per_family = np.where(w > 0, -np.log(medians), 0.0)
+    return np.sum(w * per_family) / np.sum(w), per_family
 
 
 @pytest.mark.slow
@@ -114,33 +115,40 @@ def test_family_batch_scores_the_suites_families_by_median_rms():
     steps_only = HP_MIX.env.replace(task=HP_MIX.env.task.replace(weights=jnp.asarray(tasks._one_hot("steps"))))
     batch = jax.jit(lambda f, p, n_steps: evaluation.greedy_batch(env, act(f), p, n_steps, 3), static_argnums=2)
     for n_steps, env_params in ((40, HP_MIX.env), (40, steps_only), (120, HP_MIX.env)):  # 0.8 s: whole; 2.4 s
-        mste, ret, score = batch(flat, env_params, n_steps)
-        np.testing.assert_allclose(float(score), _family_score_by_loop(env, act(flat), env_params, n_steps, 3),
-                                   rtol=1e-5)
+        mste, ret, score, per_family = batch(flat, env_params, n_steps)
+        want, want_families = _family_score_by_loop(env, act(flat), env_params, n_steps, 3)
+        np.testing.assert_allclose(float(score), want, rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(per_family), want_families, rtol=1e-5)
         assert np.isfinite(float(mste)) and np.isfinite(float(ret))
     keys = np.asarray(evaluation.family_keys(3)).reshape(-1, 2)
     assert len({tuple(k) for k in keys}) == 15  # every family its own episodes
     assert not any(tuple(k) in {tuple(e) for e in np.asarray(evaluation.eval_keys(16))} for k in keys)
 
 
-def test_final_parameters_win_unless_the_best_is_clearly_better():
+def test_final_parameters_win_unless_the_best_is_clearly_better_and_no_worse_anywhere():
     m, n = evaluation.FINAL_MARGIN, 7
 
     @jax.jit
-    def run(scores):  # scores per episode (NaN: not evaluated); the "parameters" after episode ep are ep
+    def run(scores, families):  # per episode (NaN: not evaluated); the "parameters" after episode ep are ep
         def step(best, ep):
-            fake = lambda p: (-p, -2 * p, scores[ep])
+            fake = lambda p: (-p, -2 * p, scores[ep], families[ep])
             return evaluation.maybe_evaluate(best, ep.astype(jnp.float32), ep, 2, n, fake)[0], None
 
         best = jax.lax.scan(step, evaluation.init_best(jnp.float32(-1)), jnp.arange(n))[0]
         return best.episode, best.eval_score, best.eval_return, best.params
 
-    def pick(s1, s3, s5, s6):
-        return [float(v) for v in run(jnp.asarray([np.nan, s1, np.nan, s3, np.nan, s5, s6], jnp.float32))]
+    def pick(s1, s3, s5, s6, last_family=None):  # every evaluation's families at its score but the last's
+        scores = np.asarray([np.nan, s1, np.nan, s3, np.nan, s5, s6], np.float32)
+        families = np.repeat(scores[:, None], len(evaluation.SUITE_AS_TRAINING), axis=1)
+        if last_family is not None:
+            families[6, 0] = last_family
+        return [float(v) for v in run(jnp.asarray(scores), jnp.asarray(families))]
 
     assert pick(-5.0, -2.0, -2.0, -4.0) == [3, -2.0, -6.0, 3.0]  # ties keep the earlier; the final far worse
     assert pick(-5.0, -2.0, -2.5, -2.0 - 0.5 * m)[0] == 6  # the final within the margin: the final
     assert pick(-5.0, -2.0, -2.5, -2.0 - 2 * m)[0] == 3
+    assert pick(-5.0, -2.0, -2.5, -4.0, last_family=-1.0)[0] == 6  # the final better on one family: the final
+    assert pick(-5.0, -2.0, -2.5, np.nan)[0] == 3  # a NaN final never replaces
     assert pick(-2.0, -2.0 + 0.5 * m, -3.0, -3.0)[0] == 3  # no margin before the last evaluation
 
 
@@ -153,11 +161,13 @@ def test_mixture_best_is_chosen_by_the_family_batch_on_keys_independent_of_train
         np.testing.assert_array_equal(hist[k], np.asarray(hist1[k]))
     env, act = _act(MIX, HP_MIX)
     batch = jax.jit(lambda f: evaluation.greedy_batch(env, act(f), HP_MIX.env, MIX.steps_per_episode))
-    scores = np.array([[float(v) for v in batch(p)] for p in params])  # (mste, return, score) per iteration
+    out = [jax.device_get(batch(p)) for p in params]  # (mste, return, score, per_family) per iteration
+    scores = np.array([[float(v) for v in o[:3]] for o in out])
     np.testing.assert_allclose(hist["eval_mste"], scores[:, 0], rtol=1e-5)
     np.testing.assert_allclose(hist["eval_return"], scores[:, 1], rtol=1e-5)
-    first = int(np.argmax(scores[:-1, 2]))  # eval_every 1: every iteration; the last one judged with the margin
-    want = len(params) - 1 if scores[-1, 2] > scores[first, 2] - evaluation.FINAL_MARGIN else first
+    first = int(np.argmax(scores[:-1, 2]))  # eval_every 1: every iteration; the last one judged against it
+    keep = scores[first, 2] - scores[-1, 2] > evaluation.FINAL_MARGIN and np.all(out[first][3] >= out[-1][3])
+    want = first if keep else len(params) - 1
     best = jax.device_get(ts.best)
     assert int(best.episode) == want and int(ts1.best.episode) == want
     np.testing.assert_allclose(float(best.eval_score), scores[want, 2], rtol=1e-5)

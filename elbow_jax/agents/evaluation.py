@@ -21,8 +21,9 @@ family distributions (:data:`elbow_jax.evaluation.rehab.SUITE_FAMILIES`, keys fr
 the family's index: not the suite's ``SUITE_SEED``, which stays held out; the run's own patients), and the score
 (:attr:`Best.eval_score`) is minus the mean over families, weighted as the training mixture weights them, of the
 log of each family's median RMS error after 2 s (the suite's metric). The last evaluation (the final parameters)
-replaces the best unless the best scores at least :data:`FINAL_MARGIN` higher: ``best`` differs from ``final`` only
-where the validation batch says so by more than it resolves. Why: the training mixture is not the suite's
+replaces the best unless the best scores more than :data:`FINAL_MARGIN` higher and is no worse on any family
+(:attr:`Best.eval_families`): ``best`` differs from ``final`` only where the validation batch says it is clearly
+better overall and no worse anywhere. Why: the training mixture is not the suite's
 families, and the late iterates of an annealed run differ by less than a 16-episode batch resolves, so a pick on
 the training distribution's return lost to ``final`` on the suite (issue 22). Fixed-task runs (the paper's) and
 patients-only runs keep the return rule above, bit for bit.
@@ -39,7 +40,7 @@ from flax import struct
 EVAL_SEED = 10_007  # the key of the evaluation episodes; training never uses it
 EVAL_EPISODES = 16  # the evaluation batch when the env draws tasks or patients (eval_episodes = 0)
 # Task-distribution runs: the final parameters stay the pick unless the best's score (minus a mean log RMS) is
-# higher by this much (about 3 % in RMS). See benchmarks/best_vs_final.py for the measurement behind it.
+# higher by more than this (about 3 % in RMS) and no family's is lower. Chosen before measuring, not tuned.
 FINAL_MARGIN = 0.03
 # The suite's families (rehab.SUITE_FAMILIES, in order) as the training mixture's family names (tasks.FAMILIES).
 SUITE_AS_TRAINING = ("steps", "reaches", "sinusoids", "submovements", "paper")
@@ -49,18 +50,20 @@ SUITE_AS_TRAINING = ("steps", "reaches", "sinusoids", "submovements", "paper")
 class Best:
     """Best greedy parameters so far: ``params``, their ``eval_return``, ``eval_mste`` (rad²), ``episode``, and
     ``eval_score``, what the pick compares (the return on a fixed task, :func:`family_batch`'s score on a task
-    distribution)."""
+    distribution), and ``eval_families``, the score's per-family terms (zeros on a fixed task)."""
 
     params: Any
     eval_return: jax.Array
     eval_mste: jax.Array
     episode: jax.Array
     eval_score: jax.Array
+    eval_families: jax.Array
 
 
 def init_best(params) -> Best:
     """Nothing evaluated yet: return and score -inf, MSTE NaN, episode -1 (``params`` are the initial ones)."""
-    return Best(params, jnp.float32(-jnp.inf), jnp.float32(jnp.nan), jnp.int32(-1), jnp.float32(-jnp.inf))
+    return Best(params, jnp.float32(-jnp.inf), jnp.float32(jnp.nan), jnp.int32(-1), jnp.float32(-jnp.inf),
+                jnp.zeros(len(SUITE_AS_TRAINING), jnp.float32))
 
 
 def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Callable | None = None):
@@ -106,12 +109,13 @@ def family_keys(n: int):
 
 
 def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: Callable | None = None):
-    """``(mste_rad2, return, score)`` of ``act`` on ``n`` episodes of each of the suite's family distributions.
+    """``(mste_rad2, return, score, per_family)`` of ``act`` on ``n`` episodes of each of the suite's family
+    distributions.
 
-    MSTE and return are means over all the episodes; ``score`` is minus the mean over families, weighted by the
-    training mixture's ``task.weights`` of each family (equal weights if it gives none of them any), of the log of
-    the family's median RMS error after 2 s (the suite's ``rms_after_2s``, :func:`rehab.episode_metrics`; over the
-    whole episode when it is no longer than 2 s)."""
+    MSTE and return are means over all the episodes; ``per_family`` is minus the log of each family's median RMS
+    error after 2 s (0 where the mixture does not weight the family), ``score`` their mean weighted by the training
+    mixture's ``task.weights`` of each family (equal weights if it gives none of them any); the RMS is the suite's
+    ``rms_after_2s`` (:func:`rehab.episode_metrics`; over the whole episode when it is no longer than 2 s)."""
     from elbow_jax.env import tasks
     from elbow_jax.evaluation import rehab
 
@@ -130,8 +134,8 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
     mste, ret, rms = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
     w = env_params.task.weights[..., jnp.asarray([tasks.FAMILIES.index(f) for f in SUITE_AS_TRAINING])]
     w = jnp.where(jnp.sum(w) > 0, w, 1.0)
-    score = -jnp.sum(w * jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12))) / jnp.sum(w)
-    return jnp.mean(mste), jnp.mean(ret), score
+    per_family = jnp.where(w > 0, -jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12)), 0.0)
+    return jnp.mean(mste), jnp.mean(ret), jnp.sum(w * per_family) / jnp.sum(w), per_family
 
 
 def n_eval_episodes(eval_episodes: int, env_params) -> int:
@@ -153,8 +157,8 @@ def eval_keys(n: int):
 def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: int = 0,
                  weight: Callable | None = None):
     """``(mste_rad2, return)``: the means over the :func:`eval_keys` batch of :func:`greedy_episode` (``weight``
-    its reward weights); on a task distribution :func:`family_batch`'s ``(mste_rad2, return, score)``, ``n``
-    episodes per family.
+    its reward weights); on a task distribution :func:`family_batch`'s ``(mste_rad2, return, score, per_family)``,
+    ``n`` episodes per family.
 
     ``eval_episodes`` resolves by :func:`n_eval_episodes`. One episode is :func:`greedy_episode` with
     ``PRNGKey(EVAL_SEED)``, not vmapped (bit-identical to the single-episode evaluation).
@@ -177,17 +181,20 @@ def maybe_evaluate(best: Best, params, episode, eval_every: int, n_episodes: int
     """``(best, eval_mste, eval_return)`` after an episode; NaNs when this episode is not evaluated.
 
     ``evaluate(params) -> (mste, return)`` (a :func:`greedy_batch`: batch means), scored by the return; or
-    ``(mste, return, score)`` (:func:`family_batch`), scored by ``score``, the last episode's parameters kept
-    unless the best's score is more than :data:`FINAL_MARGIN` higher. Ties keep the earlier parameters.
+    ``(mste, return, score, per_family)`` (:func:`family_batch`), scored by ``score``; there the last evaluation
+    replaces the best unless the best's score is more than :data:`FINAL_MARGIN` higher and none of its
+    ``per_family`` is lower than the last's (a NaN score never replaces). Ties keep the earlier parameters.
     """
     def run(best):
         mste, ret, *scored = evaluate(params)
-        score = (scored[0] if scored else ret).astype(jnp.float32)
-        if scored:  # the final parameters win unless the best is clearly better
-            better = score > best.eval_score - jnp.where(episode == n_episodes - 1, FINAL_MARGIN, 0.0)
+        if scored:
+            score, fams = (x.astype(jnp.float32) for x in scored)
+            keep = ((best.eval_score - score > FINAL_MARGIN) & jnp.all(best.eval_families >= fams)) | jnp.isnan(score)
+            better = jnp.where(episode == n_episodes - 1, ~keep, score > best.eval_score)
         else:
+            score, fams = ret.astype(jnp.float32), best.eval_families
             better = ret > best.eval_return
-        new = Best(params, ret.astype(jnp.float32), mste.astype(jnp.float32), jnp.int32(episode), score)
+        new = Best(params, ret.astype(jnp.float32), mste.astype(jnp.float32), jnp.int32(episode), score, fams)
         return jax.tree.map(lambda n, o: jnp.where(better, n, o), new, best), mste, ret
 
     def skip(best):
