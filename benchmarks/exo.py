@@ -20,8 +20,9 @@ best, :func:`elbow_jax.agents.objective.reward_weight`) and pid_mlp's ``--gain-l
 pid_mlp's levers, off by default (preliminary 3-seed runs met no more targets than the recipe, see
 ``docs/guide/exoskeleton.md``): ``--residual-inputs`` (what the residual reads:
 :data:`elbow_jax.agents.hybrid.RESIDUAL_INPUTS`), ``--start-tuned`` (the law starts at the PID tuned first, exactly as
-the ``pid_tuned`` row, its tuning time counted in the learner's), ``--learner-beta-rate`` (the learners' torque-rate
-price apart from the tuned laws').
+the ``pid_tuned`` row, its tuning time counted in the learner's), ``--freeze-gains`` (the law's gains held at their
+start, the residual alone trained), ``--learner-beta-rate`` (the learners' torque-rate price apart from the tuned
+laws').
 
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
 with the same ``beta_rate`` (without it the tuned PID's derivative gain grows and it lost to the paper PID on steps),
