@@ -80,10 +80,8 @@ def jax_run(params64, paths, pattern, x0, duration_s=1.0, dt=1e-3):
 def mujoco_agreement(theta0s, activation0=0.05, duration_s=1.0):
     """Rows per (pattern, θ0): RMS and max Δθ (rad) and max ΔF (% of peak) of each length model against MuJoCo."""
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
-    import elbow_jax.env.muscle_pose as mp
     import elbow_jax.muscles.elbow as me
     import elbow_jax.muscles.mujoco_model as mm
     import elbow_jax.muscles.piecewise_paths as pwp
@@ -93,7 +91,7 @@ def mujoco_agreement(theta0s, activation0=0.05, duration_s=1.0):
     paths = pwp.myoelbow_paths()
     rows = []
     with jax.enable_x64(True):
-        params64 = me.cast(mp._mujoco_elbow(), jnp.float64)
+        params64 = mm.jax_params(mm.load(), fit="table")[0]  # its table built in float64
         fit = fit_errors(paths, params64.geometry)
         for name, pattern in mm.PATTERNS.items():
             for theta0 in theta0s:
@@ -148,16 +146,18 @@ def table(fit, rows, env_diff) -> str:
              "piecewise max Δθ | table max ΔF (%) | piecewise max ΔF (%) |", "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         t, p = r["table"], r["piecewise"]
-        lines.append(f"| {r['pattern']} | {r['theta0_rad']:g} | {r['theta_span_rad'][0]:.2f}-{r['theta_span_rad'][1]:.2f}"
-                     f" | {t['rms_theta_rad']:.2e} | {t['max_theta_rad']:.2e} | {p['rms_theta_rad']:.2e} | "
+        lo, hi = r["theta_span_rad"]
+        lines.append(f"| {r['pattern']} | {r['theta0_rad']:g} | {lo:.2f}-{hi:.2f} | {t['rms_theta_rad']:.2e} | {t['max_theta_rad']:.2e} | {p['rms_theta_rad']:.2e} | "
                      f"{p['max_theta_rad']:.2e} | {t['max_force_err_pct']:.2g} | {p['max_force_err_pct']:.2g} |")
     worst = {k: max(r[k]["rms_theta_rad"] for r in rows) for k in ("table", "piecewise")}
     lines += ["", f"Worst RMS Δθ against MuJoCo (target 1e-3 rad): table {worst['table']:.2e}, "
               f"piecewise {worst['piecewise']:.2e} rad.",
-              f"Fit: against MuJoCo max |Δl| {fit['vs_mujoco_length_m']:.1e} m, |Δr| {fit['vs_mujoco_moment_m']:.1e} m; "
-              f"against the table |Δl| {fit['vs_table_length_m']:.1e} m, |Δr| {fit['vs_table_moment_m']:.1e} m.",
+              f"Fit: against MuJoCo max |Δl| {fit['vs_mujoco_length_m']:.1e} m, "
+              f"|Δr| {fit['vs_mujoco_moment_m']:.1e} m; against the table |Δl| {fit['vs_table_length_m']:.1e} m, "
+              f"|Δr| {fit['vs_table_moment_m']:.1e} m.",
               f"The env (float32, 20 ms steps, limits on), {env_diff['n_envs']} envs x {env_diff['n_steps']} steps: "
-              f"piecewise - table max |Δθ| {env_diff['max_theta_rad']:.1e} rad, RMS {env_diff['rms_theta_rad']:.1e} rad."]
+              f"piecewise - table max |Δθ| {env_diff['max_theta_rad']:.1e} rad, "
+              f"RMS {env_diff['rms_theta_rad']:.1e} rad."]
     return "\n".join(lines)
 
 

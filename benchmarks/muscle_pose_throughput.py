@@ -81,8 +81,8 @@ def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed:
         def body(state, k):
             k_act, k_step = jax.random.split(k)
             action = jax.random.uniform(k_act, (n_envs, N_MUSCLES), minval=-1.0, maxval=1.0)
-            _, state, reward, *_ = step(k_step, state, action)
-            return state, reward.sum()
+            obs, state, reward, *_ = step(k_step, state, action)
+            return state, reward.sum() + obs.sum()  # the observations are computed, as MyoSuite's step does
 
         return jax.lax.scan(body, state, jax.random.split(k_run, n_steps))[1].sum()
 

@@ -15,7 +15,6 @@ pytest.importorskip("myo_sim")
 
 import elbow_jax.env.muscle_pose as mp  # noqa: E402
 import elbow_jax.env.muscle_pose_batch as mpb  # noqa: E402
-import elbow_jax.muscles.elbow as me  # noqa: E402
 import elbow_jax.muscles.piecewise_paths as pwp  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -26,15 +25,27 @@ def paths():
     return pwp.myoelbow_paths()
 
 
+@pytest.fixture(scope="module")
+def elbow64():
+    """MyoSuite's elbow with its table built in float64 (the env's cached one, built in float32 when x64 is off,
+    holds float32-rounded lengths: their slopes then err by ~3e-6 m)."""
+    import elbow_jax.muscles.mujoco_model as mm
+
+    with jax.enable_x64(True):
+        params = mm.jax_params(mm.load(), fit="table")[0]
+    assert params.geometry.lengths_m.dtype == jnp.float64
+    return params
+
+
 def _theta(paths, n=4001):
     lo, hi = paths.report["theta_range_rad"]
     return np.linspace(lo, hi, n)
 
 
-def test_the_fit_is_within_its_bounds_of_mujoco_and_the_table(paths, x64):
+def test_the_fit_is_within_its_bounds_of_mujoco_and_the_table(paths, elbow64, x64):
     # against MuJoCo (the fit's own report, a fine grid): the table's errors are 2.8e-8 m and 1.2e-5 m
     assert paths.report["length_err_m"] < 5e-8 and paths.report["moment_arm_err_m"] < 3e-6
-    geom = me.cast(mp._mujoco_elbow(), jnp.float64).geometry
+    geom = elbow64.geometry
     theta = jnp.asarray(_theta(paths))
     fit_l, fit_d = pwp.lengths_fn(paths)(theta)
     tab_l, tab_d = mpb._table_lengths(geom)(theta)
@@ -81,10 +92,9 @@ def test_the_piecewise_physics_holds_no_gather(paths):
 
 
 @pytest.mark.slow
-def test_the_batch_step_with_piecewise_lengths_tracks_the_tables(x64):
+def test_the_batch_step_with_piecewise_lengths_tracks_the_tables(elbow64, x64):
     env = mp.MusclePoseEnv()
-    params = env.default_params.replace(muscles=me.cast(env.default_params.muscles, jnp.float64), dt=0.005,
-                                        n_substeps=1)
+    params = env.default_params.replace(muscles=elbow64, dt=0.005, n_substeps=1)
     out = {}
     for lengths in mpb.LENGTH_MODELS:
         batch = mpb.MusclePoseBatch(env, 16, lengths=lengths)

@@ -37,6 +37,24 @@ def _shared_major(tree):
                         tree)
 
 
+def _permute_rows(v, order):
+    """``v[order]`` for a static ``order`` as contiguous slices joined (an index array would be a scalar gather)."""
+    runs, start = [], 0
+    for k in range(1, len(order) + 1):
+        if k == len(order) or order[k] != order[k - 1] + 1:
+            runs.append(v[int(order[start]):int(order[k - 1]) + 1])
+            start = k
+    return jnp.concatenate(runs, axis=0) if len(runs) > 1 else runs[0]
+
+
+def _observe(state: mp.MusclePoseState, params: mp.MusclePoseParams):
+    """``MusclePoseEnv.observe`` of a batch of states ((N, 9), the same values) with the activations reordered
+    by static slices instead of an index array."""
+    x = state.x
+    head = jnp.stack([x[:, 0], x[:, 1] * params.dt, state.target_rad - x[:, 0]], axis=-1)
+    return jnp.concatenate([head, _permute_rows(x[:, 2:].T, mp._MODEL_TO_ACTION).T], axis=-1)
+
+
 def _table_lengths(geom: geo.TabulatedGeometry):
     """``lengths(θ) -> (l_MT, d l_MT/dθ)``, each (n, N), of a shared cubic Hermite table (tables (n, J)) in closed
     form: :func:`~elbow_jax.muscles.geometry.muscle_tendon_length`'s interpolation and its θ-derivative."""
@@ -194,10 +212,10 @@ class MusclePoseBatch:
         """The step of the envs ``first_env .. first_env + len(action)`` of the batch (one device's share)."""
         dtype = state.x.dtype
         u = mp.excitation(jnp.asarray(action, dtype))  # (N, n), MyoSuite's order
-        x = physics_step(state.x.T, u.T[mp._ACTION_TO_MODEL], params, self.paths).T
+        x = physics_step(state.x.T, _permute_rows(u.T, mp._ACTION_TO_MODEL), params, self.paths).T
         new = state.replace(x=x, time=state.time + 1)
         terms = mp.reward_terms(x, state.target_rad, params)
-        obs_st = self.env.observe(new, params)
+        obs_st = _observe(new, params)
         terminated, truncated = terms["done"], self.env.is_truncated(new, params)
         done = terminated | truncated
 
