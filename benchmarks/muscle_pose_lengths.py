@@ -143,12 +143,14 @@ def env_difference(n_envs=256, n_steps=50, seed=0):
 
 def table(fit, rows, env_diff) -> str:
     lines = ["| pattern | θ0 (rad) | MuJoCo's θ span (rad) | table RMS Δθ | table max Δθ | piecewise RMS Δθ | "
-             "piecewise max Δθ | table max ΔF (%) | piecewise max ΔF (%) |", "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
+             "piecewise max Δθ | table max ΔF (%) | piecewise max ΔF (%) |",
+             "|---|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         t, p = r["table"], r["piecewise"]
         lo, hi = r["theta_span_rad"]
-        lines.append(f"| {r['pattern']} | {r['theta0_rad']:g} | {lo:.2f}-{hi:.2f} | {t['rms_theta_rad']:.2e} | {t['max_theta_rad']:.2e} | {p['rms_theta_rad']:.2e} | "
-                     f"{p['max_theta_rad']:.2e} | {t['max_force_err_pct']:.2g} | {p['max_force_err_pct']:.2g} |")
+        lines.append(f"| {r['pattern']} | {r['theta0_rad']:g} | {lo:.2f}-{hi:.2f} | {t['rms_theta_rad']:.2e} | "
+                     f"{t['max_theta_rad']:.2e} | {p['rms_theta_rad']:.2e} | {p['max_theta_rad']:.2e} | "
+                     f"{t['max_force_err_pct']:.2g} | {p['max_force_err_pct']:.2g} |")
     worst = {k: max(r[k]["rms_theta_rad"] for r in rows) for k in ("table", "piecewise")}
     lines += ["", f"Worst RMS Δθ against MuJoCo (target 1e-3 rad): table {worst['table']:.2e}, "
               f"piecewise {worst['piecewise']:.2e} rad.",
