@@ -35,8 +35,9 @@ over a fresh permutation.
   scan and the parameters of the best batch-mean return are kept
   (:mod:`elbow_jax.agents.evaluation`).
 
-Defaults (64 envs x 16 steps, 4 epochs x 8 minibatches of 128, LayerNorm ReLU 64-64, lr 3e-3 annealed
-to 0 over 300 iterations = 307k env steps, λ 0.65, ε 1 -> 0.01 over the first quarter). λ, ε and lr come
+Defaults (64 envs x 16 steps, 4 epochs x 16 minibatches of 64 (8 of 128 before issue 22's seeds search, below),
+LayerNorm ReLU 64-64, lr 3e-3 annealed to 0 over 300 iterations = 307k env steps, λ 0.65, ε 1 -> 0.01 over the
+first quarter). λ, ε and lr come
 from vmapped grids on the paper scenario (2 seeds each): λ 0.8-0.95 learns the ε-greedy behaviour's values
 (Peng's Q(λ) is on-policy-biased) and stays 4-9 % above the value-iteration optimum; ε floor 0.05 likewise.
 Width and minibatches (issue 22, item 5): ``sweep.py --agent pqn --alpha 1,10 --n-actions 11,21 --seeds 5``
@@ -45,21 +46,14 @@ over its value-iteration optimum (0.03478, 0.03476, 0.03446, 0.03446 rad²), see
 minibatches (the former default, 4 seeds) +3.0 %, 15/16; 64-64 x 4 +22 %, 14/20; 64-64 x 2 epochs +83 %;
 128-128 x 2 epochs x 150 iterations +209 %; 64-64 x 6 epochs +2.9 %, 18/20; **64-64 x 8 minibatches
 +1.8 %, 20/20 (15/20 within 2 %)** at 29 % of the former FLOPs. Preliminary (2 loaded cores, load 13-16).
-Seeds to quality (issue 22, item 3; reach and keep 2 % of value iteration, the paper task, 5 seeds):
-``python benchmarks/tune.py --agent pqn`` 3/5 (median final +1.3 %); ``--lam 0.65,0.8 --lr 3e-3,1e-3``:
-λ 0.65 lr 3e-3 (the defaults) 3/5, lr 1e-3 2/5, λ 0.8 1/5 and 0/5. The defaults' seeds ended
-0.0361 0.0352 0.0351 0.0355 0.0352 rad² in the first sweep and 0.0369 0.0354 0.0354 0.0355 0.0351 in the
-second: λ and lr traced instead of compile-time constants round differently, and the misses sit at 2-6 %
-over the optimum. Preliminary (load 15-20); defaults unchanged.
-Again (issue 22, H4; 8 seeds vmapped, then 5 seeds one process per seed as ``time_to_quality.py`` runs them;
-preliminary, load 20-30): ``tune.py --agent pqn --lam 0.5,0.65 --max-grad-norm 10,1 --eps-end 0.01,0.001 --seeds
-8``: 3-7/8 per setting (max_grad_norm 1 at λ 0.65: 7/8), ``--max-grad-norm 0.3,0.5,1,2``: 4-7/8. One process per
-seed: the defaults 3/5; max_grad_norm 1: 1/5; λ 0.5 with it: 2/5; n_epochs 6: 3/5; n_minibatches 16: 2/5; ε decay
-over half the run: 2/5; 360 iterations: 1/5; lr 2e-3 and 5e-3: 3/5 each. No neighbour beats the defaults reliably:
-each keeps about half its seeds. Why seeds miss: seldom a collapse, mostly a plateau at +1-5 % that flickers across
-the 2 % line from one evaluation to the next even in the last 30 iterations (lr ≤ 3e-4): the single greedy episode
-from rest is a chain of near-tied argmaxes, so a small change in Q moves a switching time; a vmapped seed and the
-same seed in its own process (another program's rounding) often land on opposite sides of the line.
+Seeds to quality (issue 22, item 3: reach and keep 2 % of value iteration on the paper task): the searches,
+``benchmarks/tune.py`` and ``benchmarks/time_to_quality.py --set pqn.FIELD=VALUE``, are recorded in
+``docs/learners/time_to_quality.md`` (*PQN: the seeds search*). With 8 minibatches and the current weights
+evaluated, no neighbour kept more than about half its seeds (3/5 on seeds 0-4, 0/5 on 5-9): a plateau at +2-5 %
+over the optimum that flickers across the line. **16 minibatches of 64** (twice the Adam steps, the same FLOPs)
+**with the greedy evaluation on a Polyak average of the weights** (``eval_ema`` 0.1 per iteration; ``best`` keeps
+that average) keep 7/10 (4/5 on seeds 0-4, 3/5 on 5-9; each alone 2/5 and 5/10); 6 epochs with the average 8/10
+at 1.4x the CPU (H5, one process per seed as time_to_quality.py runs them, load 10-19, preliminary).
 """
 
 from __future__ import annotations
@@ -105,7 +99,8 @@ class PQNConfig:
         (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: "elbow" or "arm".
       eval_ema: Polyak rate τ of the evaluated parameters: the in-scan greedy evaluation (and so ``best``) scores
-        an average of the Q-network's weights, ``ema += τ (q - ema)`` after every iteration (0: the current ones).
+        an average of the Q-network's weights, ``ema += τ (q - ema)`` after every iteration (0: the current
+        ones; the default 0.1 comes from issue 22's seeds search, in the module docstring).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -113,7 +108,7 @@ class PQNConfig:
     n_envs: int = 64
     rollout_steps: int = 16
     n_epochs: int = 4
-    n_minibatches: int = 8
+    n_minibatches: int = 16
     n_episodes: int = 300
     steps_per_episode: int = 300
     anneal_lr: bool = True
@@ -122,7 +117,7 @@ class PQNConfig:
     eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
-    eval_ema: float = 0.0
+    eval_ema: float = 0.1
 
     def validate(self) -> "PQNConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""

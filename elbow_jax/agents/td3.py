@@ -347,8 +347,9 @@ def make_train(config: TD3Config = TD3Config()):
         noise = ac.episode_noise(k_ep, config, nets.act_dim, (config.batch_size, nets.act_dim))
         ts, (reward, c_loss, a_loss, err2) = jax.lax.scan(
             lambda t, xs: env_step(t, hp, sigma, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), noise))
+        scored = ts.target_actor if config.eval_target else ts.actor
         best, eval_mste, eval_return = evaluation.maybe_evaluate(
-            ts.best, ts.target_actor if config.eval_target else ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
+            ts.best, scored, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
         ts = ts.replace(best=best)
         return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": nanmean(c_loss),
                     "actor_loss": nanmean(a_loss), "expl_noise": sigma, "eval_mste": eval_mste,
