@@ -16,6 +16,15 @@ distribution and reward, and its held-out patients from the patient suite's grid
   on e²); held out: MAS 0, 1, 2, 3 × strength 0.5 × cooperative. Target: in-band fraction (max |e| over the whole
   episode <= 0.05 rad, :data:`~elbow_jax.evaluation.patient_suite.IN_BAND_RAD`) >= 99 % with less positive
   device work than the tuned impedance; the patient's share of the work is reported.
+- ``assist_volitional``: the assist target in the issue's own words, "Assist-as-needed with a volitional patient at
+  half strength": volitional (cooperative) patients at half strength, no spasticity named, so MAS 0 (trained and
+  held out); the same reward and target as ``assist``, whose MAS 0-3 figure stays beside it (not a default cell:
+  ``--cells assist,assist_volitional``).
+
+``--laws`` picks the baselines tuned (impedance always, the learner starts from it); ``impedance_cuff``
+(:func:`~elbow_jax.controllers.assist.impedance_cuff`, not a default row) gives the impedance the learner's cuff
+sensor: the law about the forearm angle the cuff implies, φ − τ_int / k_cuff. ``--cuff-ff 1`` starts the learner's
+c_i at K / k_cuff, so its law starts as that impedance.
 
 The learned controller (:func:`hybrid_family`): impedance plus feed-forward plus an MLP residual,
 ``τ = clip(−K e − B ė + c_a θ̈_d + c_i τ_int + c_v θ̇_d + g_s sin φ + g_c cos φ + g_0 + net(obs), ±τ_max)``, the

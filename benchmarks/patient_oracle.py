@@ -2,11 +2,12 @@
 
 For each held-out episode of ``benchmarks/patient.py``'s ``assist`` cell (MAS 0-3, half strength, cooperative;
 the same keys), the oracle optimizes that episode's own torque sequence through the differentiable patient,
-``τ_t = clip(u_t − K e_t − B ė_t, ±τ_max)`` (a stiff impedance about the reference keeps the gradients tame; the
+``τ_t = clip(u_t − K e_t − B ė_t, ±τ_max)`` (a moderate impedance about the reference keeps the gradients tame; the
 per-step ``u_t`` are the free variables, started at the average patient's gravity compensation), by Adam on
-``Σ_t 1e4 max(0, |e_t| − margin)² + 1e-4 τ_t²``. The oracle sees the patient, the reflex and the whole future: no
-causal controller on the device's sensors can beat it, so the fraction it keeps within 0.05 rad bounds the
-in-band fraction any learned controller can reach on these episodes with a ±``τ_max`` device.
+``Σ_t 1e4 max(0, |e_t| − margin)² + 1e-4 τ_t²``. The oracle sees the patient, the reflex and the whole future, which
+no controller on the device's sensors does; the fraction it keeps within 0.05 rad estimates from above the in-band
+fraction a controller can reach on these episodes with a ±``τ_max`` device (an estimate, not a proof: Adam finds a
+local optimum of each episode's torques; the figure is the best max |e| over its iterates).
 
     python benchmarks/patient_oracle.py                 # 50 episodes per MAS grade, 400 Adam steps
     python benchmarks/patient_oracle.py --mas 3 --episodes 20
@@ -36,6 +37,9 @@ def parse_args(argv):
     p.add_argument("--steps", type=int, default=400, help="Adam steps per episode [400]")
     p.add_argument("--lr", type=float, default=0.05, help="Adam rate on u (N·m) [0.05]")
     p.add_argument("--margin", type=float, default=0.03, help="the hinge's threshold on |e| (rad) [0.03]")
+    p.add_argument("--stiffness", type=float, default=60.0,
+                   help="the oracle's feedback K (N·m/rad); B dt / I_device must stay below 2 [60]")
+    p.add_argument("--damping", type=float, default=1.5, help="the oracle's feedback B (N·m·s/rad) [1.5]")
     p.add_argument("--torque-max", type=float, default=10.0, help="the device's limit (N·m) [10]")
     p.add_argument("--horizon", type=int, default=200, help="steps per episode [200]")
     p.add_argument("--held-out", type=int, default=200, help="patient.py's --episodes (fixes the keys) [200]")
@@ -47,8 +51,10 @@ def parse_args(argv):
         p.error(f"--mas takes comma-separated grades, got {a.mas!r}")
     if not a.mas or any(m not in (0.0, 1.0, 2.0, 3.0) for m in a.mas):
         p.error("--mas takes some of 0,1,2,3")
-    if min(a.episodes, a.steps, a.horizon, a.held_out) < 1 or not (a.lr > 0 and a.margin >= 0 and a.torque_max > 0):
-        p.error("--episodes, --steps, --horizon, --held-out >= 1; --lr, --torque-max > 0; --margin >= 0")
+    if min(a.episodes, a.steps, a.horizon, a.held_out) < 1 or not (a.lr > 0 and a.margin >= 0 and a.torque_max > 0
+                                                                       and a.stiffness >= 0 and a.damping >= 0):
+        p.error("--episodes, --steps, --horizon, --held-out >= 1; --lr, --torque-max > 0; --margin, --stiffness, "
+                "--damping >= 0")
     return a
 
 
@@ -65,7 +71,7 @@ def oracle(args, params, keys):
 
     env = HumanExoEnv(continuous=True)
     gravity = pb.holding_torque_fit(params)
-    stiff, damp = 150.0, 6.0
+    stiff, damp = args.stiffness, args.damping
 
     def policy(u):
         def act(t, obs, state, p):
