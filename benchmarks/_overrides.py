@@ -67,7 +67,7 @@ def parse(items: list[str], rows: dict, learner_of) -> dict[str, tuple[dict, dic
             raise UsageError(f"--set {item!r}: expected KEY.FIELD=VALUE (e.g. td3.policy_noise=0.4)")
         labels = [slugs[target]] if target in slugs else [lb for lb, r in rows.items() if r[0] == target]
         if not labels:
-            raise UsageError(f"--set {item!r}: unknown learner {target!r}; choose one of "
+            raise UsageError(f"--set {item!r}: {target!r} names no selected row; choose one of "
                              f"{', '.join(sorted(set(slugs) | {r[0] for r in rows.values()}))}")
         for label in labels:
             name, cfg0, hp0 = rows[label]
