@@ -8,11 +8,17 @@ to a few fused loops over envs instead of dozens of small kernels. The auto-rese
 on the steps where an episode ended (``lax.cond``; every env of a batch started together ends together), and
 selects them as :func:`~elbow_jax.env.autoreset.auto_reset_step` does.
 
+The muscle-tendon lengths: by default the params' geometry (MuJoCo's table, whose lookup is a gather XLA:CPU
+runs scalar, in a kernel of its own); with ``lengths="piecewise"`` the gather-free piecewise polynomials of
+:mod:`elbow_jax.muscles.piecewise_paths`, within 1e-5 rad of MuJoCo's joint angle on its agreement check (see
+:class:`MusclePoseBatch`); its physics ran at 1.9x the table's per CPU-second (4,096 envs, a loaded machine:
+preliminary).
+
 Its ``step(key, state, action, params)`` equals ``jax.vmap(env.step, in_axes=(0, 0, 0, None))(
 jax.random.split(key, N), state, action, params)`` (the same states, observations, rewards, flags and info) to
-float rounding: the state and observation layouts are the vmapped ones ((N, 2 + n), (N, 9)). With ``devices``
-(two or more), the envs are split over them by ``jax.shard_map``; on CPU start JAX with one host device per core
-(``XLA_FLAGS=--xla_force_host_platform_device_count=2``).
+float rounding with the default table lengths: the state and observation layouts are the vmapped ones
+((N, 2 + n), (N, 9)). With ``devices`` (two or more), the envs are split over them by ``jax.shard_map``; on CPU
+start JAX with one host device per core (``XLA_FLAGS=--xla_force_host_platform_device_count=2``).
 """
 
 from __future__ import annotations
