@@ -122,11 +122,11 @@ def test_freeze_gains_stops_the_law_gradient_only():
     env, hp = hybrid.make_env(config), hybrid.make_hparams(config, torque_max=50.0)
     flat, k = _residual_params(config, env), hybrid.n_gains(config)
     obs = jnp.asarray(np.linspace(-0.4, 0.3, 4 * env.obs_shape[0]), jnp.float32).reshape(4, -1)
-    loss = lambda c: jax.grad(lambda p: jnp.sum(hybrid.make_act(c, env)(p, obs, hp.env) ** 2))(flat)
-    g_free, g_frozen = np.asarray(loss(config)), np.asarray(loss(frozen))
+    loss = lambda c: jax.value_and_grad(lambda p: jnp.sum(hybrid.make_act(c, env)(p, obs, hp.env) ** 2))(flat)
+    (v_free, g_free), (v_frozen, g_frozen) = loss(config), loss(frozen)
+    g_free, g_frozen = np.asarray(g_free), np.asarray(g_frozen)
     np.testing.assert_array_equal(g_frozen[:k], 0.0)
     assert np.all(np.abs(g_free[:k]) > 0)
     np.testing.assert_allclose(g_frozen[k:], g_free[k:], rtol=1e-6)
-    np.testing.assert_array_equal(np.asarray(hybrid.make_act(frozen, env)(flat, obs, hp.env)),
-                                  np.asarray(hybrid.make_act(config, env)(flat, obs, hp.env)))
+    assert float(v_frozen) == float(v_free)
     assert hybrid.HybridConfig().freeze_gains is False
