@@ -69,7 +69,9 @@ from _overrides import parse as parse_overrides  # noqa: E402
 FIGURE = ROOT / "docs" / "time_to_quality.png"
 
 # label -> (registry name, Config overrides, HParams overrides) or (name, "PRESET_CONFIG", "PRESET_HPARAMS"): the
-# names of two dicts in the learner's module (DQN's fast mode); quick budgets replace n_episodes.
+# names of two dicts in the learner's module (DQN's fast mode, PPO's continuous preset); quick budgets replace
+# n_episodes. The plain continuous head (PPOConfig(discrete=False)): --set ppo_continuous.n_epochs=4 --set
+# ppo_continuous.n_minibatches=4 --set ppo_continuous.ent_coef=1e-3.
 LEARNERS = {
     "DQN paper config": ("dqn", {}, {}),
     "DQN fast mode (8 envs)": ("dqn", "FAST_CONFIG", "FAST_HPARAMS"),  # elbow_jax.agents.dqn's, read in the worker
@@ -77,7 +79,7 @@ LEARNERS = {
     "TD3": ("td3", {}, {}),
     "SAC": ("sac", {}, {}),
     "PPO discrete": ("ppo", {}, {}),
-    "PPO continuous": ("ppo", {"discrete": False}, {}),
+    "PPO continuous (8 epochs x 8 minibatches)": ("ppo", "CONTINUOUS_CONFIG", "CONTINUOUS_HPARAMS"),  # ppo's preset
     "PQN": ("pqn", {}, {}),
     "APG": ("apg", {}, {}),
 }
@@ -440,7 +442,7 @@ def render(res) -> str:
 def targets(res, summ) -> list[str]:
     out = []
     by = {s["label"]: s for s in summ}
-    for label in ("PPO discrete", "PPO continuous", "PQN"):
+    for label in ("PPO discrete", "PPO continuous (8 epochs x 8 minibatches)", "PQN"):
         s = by.get(label)
         if s is None:
             continue

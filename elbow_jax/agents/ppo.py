@@ -192,6 +192,14 @@ _AGENT_FIELDS = ("lr", "gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef",
 #: clip_eps 0.1, max_grad_norm 2, gae_lambda 0.9 in every combination: 0-2/5.
 CONTINUOUS_ENT_COEF = 1e-3
 
+#: The continuous head's seeds-to-quality preset (issue 22, H5; what benchmarks/time_to_quality.py's row runs, as
+#: DQN's FAST_CONFIG): twice the epochs and minibatches (4x the Adam steps on the same 300 rollouts, ~2.5x the CPU)
+#: at entropy 3e-3. One process per seed, load 15-20, preliminary: 4/5 on seeds 0-4 and 5/5 on 5-9 (the plain
+#: defaults: 2/5 and 0/5, two of those seeds spinning to the end); 8 epochs alone at 3e-3: 2/5; the search in
+#: docs/learners/time_to_quality.md. ``PPOConfig(discrete=False)`` itself is unchanged.
+CONTINUOUS_CONFIG = {"discrete": False, "n_epochs": 8, "n_minibatches": 8}
+CONTINUOUS_HPARAMS = {"ent_coef": 3e-3}
+
 
 def make_hparams(config: PPOConfig = PPOConfig(), **flat: Any) -> HParams:
     """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields).
@@ -383,6 +391,7 @@ def deploy_spec(tree, config: PPOConfig, hparams: HParams) -> dict:
 
 
 __all__ = ["NAME", "DISCRETE", "is_discrete", "Config", "PPOConfig", "HParams", "make_hparams", "make_train",
+           "CONTINUOUS_ENT_COEF", "CONTINUOUS_CONFIG", "CONTINUOUS_HPARAMS",
            "TrainState", "Actor", "gae", "clipped_surrogate", "masked_logits", "sample_discrete", "categorical_logp_entropy",
            "gaussian_logp_entropy", "squash", "ObsStats", "update_stats", "policy", "select_params",
            "params_to_save", "policy_from_saved", "deploy_spec"]
