@@ -1,8 +1,8 @@
 """Time to quality: how much training each learner needs to reach, and keep, a near-optimal greedy policy.
 
 For every learner in the registry (DQN at the paper config and in fast mode,
-DDPG/TD3/SAC when present, PPO with its discrete and its continuous head,
-PQN), ``--seeds`` seeds (default 5), each in a process of its own with
+DDPG/TD3/SAC when present, PPO with its discrete head and its continuous
+head's preset ``ppo.CONTINUOUS_CONFIG``, PQN, APG), ``--seeds`` seeds (default 5), each in a process of its own with
 ``configure_cpu(single_run=True)`` as ``train.py``:
 
 - training wall time, compile apart: ``init`` and ``run`` compiled with
