@@ -35,6 +35,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 EVAL_SEED = 10_007  # the key of the evaluation episodes; training never uses it
@@ -132,7 +133,7 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
         return jnp.mean(err2), ret, rms
 
     mste, ret, rms = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
-    w = env_params.task.weights[..., jnp.asarray([tasks.FAMILIES.index(f) for f in SUITE_AS_TRAINING])]
+    w = jnp.asarray(env_params.task.weights)[..., np.asarray([tasks.FAMILIES.index(f) for f in SUITE_AS_TRAINING])]
     w = jnp.where(jnp.sum(w) > 0, w, 1.0)
     per_family = jnp.where(w > 0, -jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12)), 0.0)
     return jnp.mean(mste), jnp.mean(ret), jnp.sum(w * per_family) / jnp.sum(w), per_family
