@@ -17,7 +17,7 @@ branch.
 
 **Runs on a task distribution** (``env_params.task`` not None: ``--task mixed`` and the other drawn families) pick
 on the held-out suite's terms instead (:func:`family_batch`): the batch is ``n`` episodes of each of the suite's
-family distributions (:data:`elbow_jax.evaluation.rehab.SUITE_FAMILIES`, keys from :data:`EVAL_SEED` folded with
+family distributions (:data:`elbow_jax.env.suite_families.SUITE_FAMILIES`, keys from :data:`EVAL_SEED` folded with
 the family's index: not the suite's ``SUITE_SEED``, which stays held out; the run's own patients), and the score
 (:attr:`Best.eval_score`) is minus the mean over families, weighted as the training mixture weights them, of the
 log of each family's median RMS error after 2 s (the suite's metric). The last evaluation (the final parameters)
@@ -43,7 +43,7 @@ EVAL_EPISODES = 16  # the evaluation batch when the env draws tasks or patients 
 # Task-distribution runs: the final parameters stay the pick unless the best's score (minus a mean log RMS) is
 # higher by more than this (about 3 % in RMS) and no family's is lower. Chosen before measuring, not tuned.
 FINAL_MARGIN = 0.03
-# The suite's families (rehab.SUITE_FAMILIES, in order) as the training mixture's family names (tasks.FAMILIES).
+# The suite's families (suite_families.SUITE_FAMILIES, in order) as the training mixture's family names (tasks.FAMILIES).
 SUITE_AS_TRAINING = ("steps", "reaches", "sinusoids", "submovements", "paper")
 
 
@@ -116,18 +116,18 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
     MSTE and return are means over all the episodes; ``per_family`` is minus the log of each family's median RMS
     error after 2 s (0 where the mixture does not weight the family), ``score`` their mean weighted by the training
     mixture's ``task.weights`` of each family (equal weights if it gives none of them any); the RMS is the suite's
-    ``rms_after_2s`` (:func:`rehab.episode_metrics`; over the whole episode when it is no longer than 2 s)."""
+    ``rms_after_2s`` (:func:`elbow_jax.evaluation.rehab.episode_metrics`; over the whole episode when it is no longer than 2 s)."""
     from elbow_jax.env import tasks
-    from elbow_jax.evaluation import rehab
+    from elbow_jax.env import suite_families as suite
 
     with jax.ensure_compile_time_eval():  # constants, and validated: family() checks concrete values
-        dists = [rehab.family_distribution(f) for f in rehab.SUITE_FAMILIES]
+        dists = [suite.family_distribution(f) for f in suite.SUITE_FAMILIES]
         dists = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.result_type(*xs)) for x in xs]), *dists)
 
     def episode(dist, key):
         err2, ret = _episode(env, act, env_params.replace(task=dist), n_steps, key, weight)
         t = jnp.arange(1, n_steps + 1) * env_params.dt  # the time after each step, as the suite's window has it
-        start = jnp.where(n_steps * env_params.dt > rehab.WINDOW_S, rehab.WINDOW_S - 1e-9, 0.0)  # short: all
+        start = jnp.where(n_steps * env_params.dt > suite.WINDOW_S, suite.WINDOW_S - 1e-9, 0.0)  # short: all
         after = t >= start
         rms = jnp.sqrt(jnp.sum(jnp.where(after, err2, 0.0)) / jnp.maximum(jnp.sum(after), 1))
         return jnp.mean(err2), ret, rms

@@ -28,7 +28,7 @@ def reward_weight(time, dt, window_s, early_weight):
 
     With ``window_s = 0`` every weight is exactly 1 (the plain cost, bit-identical). Where it is 2 s and
     ``early_weight`` small, the cost is the suites' metric window (RMS after 2 s,
-    :data:`elbow_jax.evaluation.rehab.WINDOW_S`) rather than the whole episode, whose large steps' saturated
+    :data:`elbow_jax.env.suite_families.WINDOW_S`) rather than the whole episode, whose large steps' saturated
     transients otherwise dominate it; the actions before the window still pay for the errors they cause in it."""
     reached_steps = time + 1  # compared in steps, to a thousandth of one: float32 rounds 5 · 0.02 below 0.1
     return jnp.where(reached_steps >= window_s / dt - 1e-3, 1.0, early_weight)

@@ -47,32 +47,19 @@ import elbow_jax.controllers as ctl
 import elbow_jax.controllers.residual as residual
 import elbow_jax.dynamics as dynamics
 import elbow_jax.env.patients as patients
-import elbow_jax.env.tasks as tasks
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState, reference_of, reference_terms, state_error
 from elbow_jax.env.evaluate import Policy
+from elbow_jax.env.suite_families import SUITE_FAMILIES, WINDOW_S, family_distribution
 from elbow_jax.controllers.optim import lbfgs_minimize
 
 SUITE_SEED = 911_2027  # held out: no training or sweep in elbow_jax uses it
 SUCCESS_RAD = 0.175
-WINDOW_S = 2.0
 SUITE_EPISODE_S = 6.0  # episode length of a run folder's policy in the suite (the paper's 300 x 0.02 s)
-SUITE_FAMILIES = ("steps", "reaches", "sinusoids", "recorded_style", "paper")
 SPECTRUM_HZ = 5.0
 METRICS = ("rms_after_2s", "max_error", "sum_abs_dtau", "sum_abs_tau", "peak_dtau_dt", "power_above_5hz")
 BUILTIN = ("pid", "computed_torque", "lqr_ff", "computed_torque_true", "oracle")
 
 Factory = Callable[[EnvParams, EnvState], Policy]
-
-
-def family_distribution(name: str) -> tasks.TaskDistribution:
-    """The suite's :class:`~elbow_jax.env.tasks.TaskDistribution` of family ``name``."""
-    if name == "steps":  # one step per episode (held past the horizon)
-        return tasks.family("steps", step_hold_low_s=1e3, step_hold_high_s=1e3)
-    if name == "recorded_style":
-        return tasks.family("submovements")
-    if name in ("reaches", "sinusoids", "paper"):
-        return tasks.family(name)
-    raise ValueError(f"family must be one of {SUITE_FAMILIES}, got {name!r}")
 
 
 def fixed(policy: Policy) -> Factory:
