@@ -559,6 +559,10 @@ def main(argv=None) -> int:
         print("error: --seeds must be >= 1, --sb3-seeds >= 0, --first-seed >= 0 and --tolerance in [0, 1)",
               file=sys.stderr)
         return 2
+    if args.sweep and (args.set or args.learners is not None):
+        print("time_to_quality.py: error: --sweep runs the README sweep's own PQN config: --set and --learners do not "
+              "apply to it", file=sys.stderr)
+        return 2
     if args.worker is None and not args.sweep and args.from_json is None:
         try:
             args.rows, args.overrides = select_rows(args)

@@ -5,16 +5,9 @@ import types
 import pytest
 
 
-@pytest.fixture(scope="module")
-def ttq():
-    import importlib.util
-    from pathlib import Path
-
-    path = Path(__file__).resolve().parents[1] / "benchmarks" / "time_to_quality.py"
-    spec = importlib.util.spec_from_file_location("benchmark_time_to_quality_flags", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+@pytest.fixture
+def ttq(load_benchmark):
+    return load_benchmark("time_to_quality")
 
 
 def _args(learners=None, only=None, sets=None):
@@ -24,7 +17,8 @@ def _args(learners=None, only=None, sets=None):
 @pytest.mark.parametrize("argv", [["--set", "td3.bogus=1"], ["--set", "nope.lr=1"], ["--set", "td3.policy_noise=abc"],
                                   ["--set", "td3.policy_noise=-1"], ["--set", "noequals"], ["--learners", "xyz"],
                                   ["--set", "pqn.stagger=maybe"], ["--first-seed", "-1"],
-                                  ["--only", "apg", "--learners", "td3"], ["--yardsticks-from", "/no/such.json"]])
+                                  ["--only", "apg", "--learners", "td3"], ["--yardsticks-from", "/no/such.json"],
+                                  ["--sweep", "--set", "pqn.n_minibatches=8"], ["--sweep", "--learners", "pqn"]])
 def test_bad_flags_exit_2_in_one_line(ttq, argv, capsys):
     try:
         status = ttq.main(argv)
