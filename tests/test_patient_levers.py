@@ -1,8 +1,6 @@
 """Issue 21's learned-control levers: the hinge on the cuff's peak torque (off by default, the reward unchanged),
 the average patient's holding-torque fit and the learner's gravity feed-forward in ``benchmarks/patient.py``."""
 
-import importlib.util
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -11,14 +9,6 @@ import pytest
 
 import elbow_jax.env.human_exo as hx
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location("patient_benchmark_levers", ROOT / "benchmarks" / "patient.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def test_the_peak_hinge_charges_only_the_torque_above_its_threshold():
@@ -45,8 +35,8 @@ def test_bad_hinge_fields_raise():
 
 
 @pytest.mark.slow
-def test_the_holding_fit_is_the_average_patients_gravity_less_its_muscles():
-    pb = _benchmark()
+def test_the_holding_fit_is_the_average_patients_gravity_less_its_muscles(load_benchmark):
+    pb = load_benchmark("patient")
     base = hx.HumanExoParams()
     fit = np.asarray(pb.holding_torque_fit(base, n_patients=8))
     assert fit.shape == (3,) and np.all(np.isfinite(fit))
@@ -56,8 +46,8 @@ def test_the_holding_fit_is_the_average_patients_gravity_less_its_muscles():
 
 
 @pytest.mark.slow
-def test_the_learner_adds_its_gravity_feed_forward_to_the_impedance_law():
-    pb = _benchmark()
+def test_the_learner_adds_its_gravity_feed_forward_to_the_impedance_law(load_benchmark):
+    pb = load_benchmark("patient")
     import elbow_jax.agents.apg as apg
 
     config = apg.APGConfig(hidden=(4,), n_envs=2, unroll_steps=2, n_episodes=1, steps_per_episode=4,
@@ -87,8 +77,8 @@ def test_the_cuff_impedance_acts_on_the_forearm_angle_the_cuff_implies():
     assert "impedance_cuff" not in assist.LAWS  # the defaults' rows are unchanged
 
 
-def test_the_assist_cells_and_baseline_flags():
-    pb = _benchmark()
+def test_the_assist_cells_and_baseline_flags(load_benchmark):
+    pb = load_benchmark("patient")
     a = pb.parse_args(["--cells", "assist_volitional", "--laws", "impedance,impedance_cuff", "--cuff-ff", "1"])
     assert a.cells == ("assist_volitional",) and a.laws == ("impedance", "impedance_cuff") and a.cuff_ff == 1
     assert pb.parse_args([]).laws == ("impedance", "pid", "aan", "impedance_tracking")
@@ -99,14 +89,14 @@ def test_the_assist_cells_and_baseline_flags():
 
 @pytest.mark.parametrize("argv", [["--laws", "pid"], ["--laws", "impedance,foo"], ["--cuff-ff", "2"],
                                   ["--cells", "assist,bar"]])
-def test_bad_patient_flags_exit_2(argv):
+def test_bad_patient_flags_exit_2(argv, load_benchmark):
     with pytest.raises(SystemExit) as e:
-        _benchmark().parse_args(argv)
+        load_benchmark("patient").parse_args(argv)
     assert e.value.code == 2
 
 
-def test_the_table_shows_the_in_band_fraction_per_held_out_row():
-    pb = _benchmark()
+def test_the_table_shows_the_in_band_fraction_per_held_out_row(load_benchmark):
+    pb = load_benchmark("patient")
     row = {m: [0.5, 0.7] for m in pb.METRICS}
     row["in_band_by_row"] = [[1.0, 1.0, 0.9, 0.5], [1.0, 0.98, 0.94, 0.6]]  # seeds × the four MAS rows
     table = pb.format_table("assist", {"learned": row})
@@ -114,10 +104,8 @@ def test_the_table_shows_the_in_band_fraction_per_held_out_row():
 
 
 @pytest.mark.parametrize("argv", [["--mas", "4"], ["--mas", "x"], ["--episodes", "0"], ["--lr", "-1"]])
-def test_bad_oracle_flags_exit_2(argv):
-    spec = importlib.util.spec_from_file_location("patient_oracle_flags", ROOT / "benchmarks" / "patient_oracle.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+def test_bad_oracle_flags_exit_2(argv, load_benchmark):
+    module = load_benchmark("patient_oracle")
     with pytest.raises(SystemExit) as e:
         module.parse_args(argv)
     assert e.value.code == 2
