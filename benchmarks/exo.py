@@ -21,7 +21,9 @@ pid_mlp's levers, off by default (preliminary 3-seed runs met no more targets th
 ``docs/guide/exoskeleton.md``): ``--residual-inputs`` (what the residual reads:
 :data:`elbow_jax.agents.hybrid.RESIDUAL_INPUTS`), ``--start-tuned`` (the law starts at the PID tuned first, exactly as
 the ``pid_tuned`` row, its tuning time counted in the learner's), ``--freeze-gains`` (the law's gains held at their
-start, the residual alone trained), ``--learner-beta-rate`` (the learners' torque-rate price apart from the tuned
+start, the residual alone trained), ``--residual-filter-hz`` (a low-pass on the residual's output, its state in the
+controller), ``--residual-rate-scale`` (a training price on the residual's own torque rate,
+:mod:`elbow_jax.agents.residual_filter`), ``--learner-beta-rate`` (the learners' torque-rate price apart from the tuned
 laws').
 
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
@@ -79,6 +81,10 @@ def parse_args(argv):
                    help="pid_mlp: start the law at the PID tuned first (as the pid_tuned row; its time is counted)")
     p.add_argument("--freeze-gains", action="store_true",
                    help="pid_mlp: train the residual alone, the law's gains held at their start")
+    p.add_argument("--residual-filter-hz", type=float, default=0.0,
+                   help="pid_mlp: a first-order low-pass on the residual's output at this cutoff, Hz (0: none)")
+    p.add_argument("--residual-rate-scale", type=float, default=0.0,
+                   help="pid_mlp: a training price on the residual's own torque rate, as a multiple of beta_rate")
     p.add_argument("--learner-beta-rate", type=float, default=None,
                    help="the learners' beta_rate, when it differs from the tuned laws' --beta-rate")
     p.add_argument("--margin-episodes", type=int, default=16)
@@ -92,6 +98,8 @@ def parse_args(argv):
         _usage(f"--learners takes some of {','.join(LEARNERS)}; --beta-rate must be >= 0")
     if min(a.reward_window_s, a.early_weight) < 0 or not a.gain_lr_scale > 0:
         _usage("--reward-window-s and --early-weight must be >= 0, --gain-lr-scale > 0")
+    if min(a.residual_filter_hz, a.residual_rate_scale) < 0:
+        _usage("--residual-filter-hz and --residual-rate-scale must be >= 0")
     if a.residual_inputs not in ("all", "reference", "reference_error", "reference_motion"):
         _usage(f"--residual-inputs must be all, reference, reference_error or reference_motion, got "
                f"{a.residual_inputs!r}")
@@ -115,7 +123,8 @@ def train_learner(args, name: str, n_seeds: int):
     agent = agents.get(name)
     env_kw, changes = task_flags.env_options_from_flags(**RECIPE, exo_spread=args.spread)
     own = {"gain_lr_scale": args.gain_lr_scale, "residual_inputs": args.residual_inputs,
-           "freeze_gains": args.freeze_gains} if name == "pid_mlp" else {}
+           "freeze_gains": args.freeze_gains, "residual_filter_hz": args.residual_filter_hz,
+           "residual_rate_scale": args.residual_rate_scale} if name == "pid_mlp" else {}
     config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations, **own)
     beta_rate = args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate
     hp = agent.make_hparams(config, beta_rate=beta_rate, reward_window_s=args.reward_window_s,

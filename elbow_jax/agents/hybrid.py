@@ -10,7 +10,8 @@ greedy batch keeping the best evaluated parameters, the first after ``eval_every
 evaluated). ``gain_lr_scale`` scales the log-gains' steps; ``initial_log_gains`` starts the law at a tuned law's
 gains and ``freeze_gains`` holds them there; the loop's objective window (``reward_window_s``, ``early_weight``) applies as for APG; ``residual_inputs``
 restricts what ``net`` reads (e.g. ``"reference"``: only the reference's angle and rates, a learned feed-forward
-that passes no sensor noise on; :class:`HybridConfig`), all of them off by default.
+that passes no sensor noise on; :class:`HybridConfig`), ``residual_filter_hz`` low-passes its output and
+``residual_rate_scale`` prices its rate (:mod:`elbow_jax.agents.residual_filter`), all of them off by default.
 
 Why a hybrid: under the exoskeleton preset (sensor, delay, lag, friction) a plain MLP trained from scratch by APG
 rings or lags on moving references where a PID with feed-forward is already good; the law carries the
@@ -39,6 +40,7 @@ from jax.flatten_util import ravel_pytree
 import elbow_jax.agents.apg as apg
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.networks as networks
+import elbow_jax.agents.residual_filter as residual_filter
 import elbow_jax.agents.spec as spec
 import elbow_jax.agents.tuned as tuned
 import elbow_jax.controllers.tuned_laws as laws
@@ -71,6 +73,10 @@ class HybridConfig(apg.APGConfig):
         and the measured error ``e`` and ``∫e dt`` (the integral entry): no velocity signal (θ̇, ė);
         ``"reference_motion"``, the reference's, as ``net(θ_d, θ̇_d, θ̈_d) - net(θ_d, 0, 0)``: a feed-forward of
         the reference's motion, exactly 0 while it rests (a held step is the law's alone).
+      residual_filter_hz: a first-order low-pass on the residual's output at this cutoff (Hz; 0: none), its state in
+        the controller (:mod:`elbow_jax.agents.residual_filter`; not exportable yet).
+      residual_rate_scale: a training price on the residual's own torque rate, this multiple of ``beta_rate``
+        (0: none; :mod:`elbow_jax.agents.residual_filter`).
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -81,6 +87,8 @@ class HybridConfig(apg.APGConfig):
     initial_log_gains: tuple[float, ...] = ()
     residual_inputs: str = "all"
     freeze_gains: bool = False
+    residual_filter_hz: float = 0.0
+    residual_rate_scale: float = 0.0
 
     def validate(self) -> "HybridConfig":
         """``ValueError`` naming the first invalid field (APG's checks, the law's); the config, with the env options
@@ -89,6 +97,9 @@ class HybridConfig(apg.APGConfig):
         if self.residual_inputs not in RESIDUAL_INPUTS:
             raise ValueError(f"HybridConfig.residual_inputs must be one of {RESIDUAL_INPUTS}, got "
                              f"{self.residual_inputs!r}")
+        if not (self.residual_filter_hz >= 0 and self.residual_rate_scale >= 0):
+            raise ValueError(f"HybridConfig.residual_filter_hz and residual_rate_scale must be >= 0, got "
+                             f"{self.residual_filter_hz!r}, {self.residual_rate_scale!r}")
         if not self.gain_lr_scale > 0:
             raise ValueError(f"HybridConfig.gain_lr_scale must be > 0, got {self.gain_lr_scale!r}")
         n = len(tuned.names(law_config(self)))
@@ -172,11 +183,10 @@ def initial_params(config: HybridConfig, key, env=None):
     return jnp.concatenate([jnp.asarray(start, jnp.float32), ravel_pytree(tree)[0]])
 
 
-def make_act(config: HybridConfig, env=None):
-    """``act(flat, obs, env_params) -> τ``: ``clip(law + net)`` (N·m, shape ``(..., 1)``) of ``[log-gains, net]``."""
-    env = make_env(config) if env is None else env
+def _parts(config: HybridConfig, env):
+    """``(law(g, obs, env_params), residual(w, obs))``, both N·m before the clip; ``g`` held when ``freeze_gains``."""
     law = tuned.make_act(law_config(config), env, clip=False)
-    apply, k = networks.flat_apply(make_residual(config), n_inputs(config, env)), n_gains(config)
+    apply = networks.flat_apply(make_residual(config), n_inputs(config, env))
     s = input_map(config, env)
     inputs = (lambda obs: obs) if s is None else (lambda obs: obs @ jnp.asarray(s))
     if config.residual_inputs == "reference_motion":
@@ -186,18 +196,37 @@ def make_act(config: HybridConfig, env=None):
         residual = apply
 
     gains = jax.lax.stop_gradient if config.freeze_gains else (lambda g: g)
+    return (lambda g, obs, p: law(gains(g), obs, p)), (lambda w, obs: residual(w, inputs(obs)))
+
+
+def make_act(config: HybridConfig, env=None):
+    """``act(flat, obs, env_params) -> τ``: ``clip(law + net)`` (N·m, shape ``(..., 1)``) of ``[log-gains, net]``."""
+    env = make_env(config) if env is None else env
+    (law, residual), k = _parts(config, env), n_gains(config)
 
     def act(flat, obs, env_params):
-        return jnp.clip(law(gains(flat[:k]), obs, env_params) + residual(flat[k:], inputs(obs)),
-                        *env.torque_bounds(env_params))
+        return jnp.clip(law(flat[:k], obs, env_params) + residual(flat[k:], obs), *env.torque_bounds(env_params))
 
     return act
+
+
+def has_carry(config: HybridConfig) -> bool:
+    """Whether the residual has a filter state or a rate price (:mod:`elbow_jax.agents.residual_filter`)."""
+    return config.residual_filter_hz > 0 or config.residual_rate_scale > 0
+
+
+def make_carry_act(config: HybridConfig, env=None):
+    """``(act(flat, obs_ext, env_params) -> [τ, s·r̄], scale s)`` on the :class:`~.residual_filter.CarryEnv`."""
+    env = make_env(config) if env is None else env
+    scale, k = residual_filter.action_scale(config.residual_rate_scale), n_gains(config)
+    act = residual_filter.make_act(*_parts(config, env), env, config.residual_filter_hz, scale)
+    return (lambda flat, obs, p: act(flat[:k], flat[k:], obs, p)), scale
 
 
 def family(config: HybridConfig, env=None) -> apg.Family:
     """The hybrid as a policy family of APG's loop (one key: the residual's hidden layers)."""
     env = make_env(config) if env is None else env
-    act = make_act(config, env)
+    act = make_carry_act(config, env)[0] if has_carry(config) else make_act(config, env)
     return apg.Family(init=lambda keys: initial_params(config, keys[0], env),
                       act=lambda flat, obs, hp: act(flat, obs, hp.env), n_init_keys=1)
 
@@ -221,7 +250,8 @@ def make_train(config: HybridConfig = HybridConfig()):
     config = config.validate()
     env = make_env(config)
     n_params = initial_params(config, jax.random.PRNGKey(0), env).shape[0]
-    return apg.make_loop(config, env, family(config, env), make_optimizer(config, n_params))
+    loop_env = residual_filter.CarryEnv(env, make_carry_act(config, env)[1]) if has_carry(config) else env
+    return apg.make_loop(config, loop_env, family(config, env), make_optimizer(config, n_params))
 
 
 # --------------------------------------------------------------------------- the trained controller
@@ -253,7 +283,16 @@ def gains(tree, config: HybridConfig) -> dict:
 def policy_from_saved(tree, config: HybridConfig) -> evaluate.Policy:
     """The policy ``clip(law + net)`` (N·m) of saved parameters (the :func:`params_to_save` dict or the flat vector)."""
     env = make_env(config)
-    act, flat = make_act(config, env), _flat(tree, config)
+    flat = _flat(tree, config)
+    if config.residual_filter_hz > 0:  # the filter's state r̄ (N·m) is the policy's carry
+        act, scale = make_carry_act(config, env)
+
+        def step(rf, obs, state, p):
+            out = act(flat, jnp.concatenate([obs, rf.astype(obs.dtype)], -1), p)
+            return env.action_to_torque(out[..., :1], p), out[..., 1:] / scale
+
+        return evaluate.Policy(init=lambda p: jnp.zeros((1,), jnp.float32), act=step)
+    act = make_act(config, env)
     return evaluate.stateless(lambda obs, state, p: env.action_to_torque(act(flat, obs, p), p))
 
 
@@ -287,6 +326,9 @@ def deploy_spec(tree, config: HybridConfig, hparams: apg.HParams) -> dict:
     """The export spec: the residual's layers, the law as the ``feedforward``
     (:func:`elbow_jax.agents.tuned.deploy_spec`'s), the ``clip`` head."""
     config = config.validate()
+    if config.residual_filter_hz > 0:
+        raise ValueError("the residual's low-pass (residual_filter_hz) has a state that the export spec cannot hold "
+                         "yet: this hybrid cannot be exported")
     env, flat, k = make_env(config), _flat(tree, config), n_gains(config)
     law_spec = tuned.deploy_spec(flat[:k], law_config(config), tuned.HParams(env=hparams.env))
     if law_spec.get("feedforward") is None:
