@@ -21,6 +21,12 @@ distribution and reward, and its held-out patients from the patient suite's grid
   held out); the same reward and target as ``assist``, whose MAS 0-3 figure stays beside it (not a default cell:
   ``--cells assist,assist_volitional``).
 
+``--learner-reward FIELD=VALUE,...`` gives the learner an objective of its own (the baselines keep the cell's, so
+the tuned impedance the target names is unchanged): e.g. ``alpha=0,beta=0,beta_power=5,band_rad=0.035``, the
+target's own terms: no tracking cost inside a dead band, the hinge outside it, and a steep price on the device's
+positive power (max(0, τ φ̇), one-sided: braking is free). ``--laws ...,impedance_learner_reward`` tunes an
+impedance on that objective too, beside the rest.
+
 ``--laws`` picks the baselines tuned (impedance always, the learner starts from it); ``impedance_cuff``
 (:func:`~elbow_jax.controllers.assist.impedance_cuff`, not a default row) gives the impedance the learner's cuff
 sensor: the law about the forearm angle the cuff implies, φ − τ_int / k_cuff. ``--cuff-ff 1`` starts the learner's
@@ -56,14 +62,11 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from _common import RESULTS_DIR, OneLineParser, machine_info, write_atomic  # noqa: E402
+from patient_learner import (LAW_SCALE, N_LAW, OBS_SCALE, holding_torque_fit, hybrid_family,  # noqa: E402,F401
+                             train_hybrid)
 
 PEAK_DROP_TARGET = 0.106
 IN_BAND_TARGET = 0.99
-N_LAW = 8  # the learner's structured parameters ahead of the net's: log K, log B, c_a, c_i, c_v, g_s, g_c, g_0
-# Each structured parameter is LAW_SCALE × its flat entry, so that Adam's steps (about lr per iteration, whatever
-# the gradient's size) move the feed-forward gains (N·m per unit) as fast as the log-gains move K and B.
-LAW_SCALE = (1.0, 1.0, 10.0, 10.0, 10.0, 10.0, 10.0, 10.0)
-OBS_SCALE = (1.0, 0.3, 10.0, 2.0, 0.25, 0.2)  # [φ, φ̇, e, ė, θ̈_d, τ_int] to order one for the residual net
 CELLS = {
     "spasticity": {"train": dict(mas_low=2.0, mas_high=3.0, strength_low=0.5, strength_high=1.0),
                    "held_out": [(2.0, 1.0, "passive"), (2.0, 0.5, "passive"), (3.0, 1.0, "passive"),
@@ -78,7 +81,10 @@ CELLS = {
                           "held_out": [(0.0, 0.5, "cooperative")]},
 }
 ASSIST_CELLS = ("assist", "assist_volitional")
-BASELINES = ("impedance", "pid", "aan", "impedance_tracking", "impedance_cuff")
+BASELINES = ("impedance", "pid", "aan", "impedance_tracking", "impedance_cuff", "impedance_learner_reward")
+# The reward fields --learner-reward may set (HumanExoParams' names): the learner's objective apart from the cell's.
+LEARNER_REWARD_FIELDS = ("alpha", "beta", "alpha_band", "band_rad", "beta_power", "gamma_interaction", "gamma_peak",
+                         "peak_threshold_nm")
 DEFAULT_LAWS = BASELINES[:4]
 METRICS = ("tracking_rms_rad", "peak_interaction_nm", "rms_interaction_nm", "device_work_j", "patient_share",
            "max_error_rad", "in_band")
@@ -115,6 +121,9 @@ def parse_args(argv):
     p.add_argument("--laws", default=",".join(DEFAULT_LAWS),
                    help=f"comma-separated baselines to tune, impedance among them, of {','.join(BASELINES)} "
                         f"[{','.join(DEFAULT_LAWS)}]")
+    p.add_argument("--learner-reward", default="",
+                   help="the learner's reward apart from the cell's (the baselines keep the cell's): comma-separated "
+                        f"FIELD=VALUE of {','.join(LEARNER_REWARD_FIELDS)}, e.g. beta_power=5,alpha=0 [none]")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a smoke run")
     p.add_argument("--out", default=str(RESULTS_DIR / "patient.json"))
     a = p.parse_args(argv)
@@ -129,12 +138,32 @@ def parse_args(argv):
     a.laws = tuple(x for x in a.laws.split(",") if x)
     if "impedance" not in a.laws or any(x not in BASELINES for x in a.laws):
         _usage(f"--laws takes impedance and any of {','.join(BASELINES)}, got {','.join(a.laws) or 'none'}")
+    a.learner_reward = _learner_reward(a.learner_reward)
+    if "impedance_learner_reward" in a.laws and not a.learner_reward:
+        _usage("--laws impedance_learner_reward needs --learner-reward")
     if os.path.isdir(a.out):
         _usage(f"--out {a.out!r} is a directory (a file path is expected)")
     if a.quick:
         a.seeds, a.iterations, a.n_envs, a.horizon, a.episodes = min(a.seeds, 2), min(a.iterations, 4), \
             min(a.n_envs, 4), min(a.horizon, 40), min(a.episodes, 8)
     return a
+
+
+def _learner_reward(text: str) -> dict:
+    """``{field: value}`` of ``--learner-reward``'s ``FIELD=VALUE,...``; exit 2 on a bad one."""
+    out = {}
+    for item in (x for x in text.split(",") if x):
+        name, _, value = item.partition("=")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            _usage(f"--learner-reward takes FIELD=VALUE items, got {item!r}")
+        if name not in LEARNER_REWARD_FIELDS or not (out[name] >= 0 and out[name] < float("inf")):
+            _usage(f"--learner-reward: {item!r}: the field must be one of {','.join(LEARNER_REWARD_FIELDS)} and "
+                   "the value finite and >= 0")
+        if name == "band_rad" and out[name] <= 0:
+            _usage("--learner-reward: band_rad must be > 0")
+    return out
 
 
 def cell_reward(cell: str, args) -> dict:
@@ -145,100 +174,6 @@ def cell_reward(cell: str, args) -> dict:
         return {**reward_weights("tracking"), "gamma_interaction": args.gamma_int, "gamma_peak": args.gamma_peak,
                 "peak_threshold_nm": args.peak_threshold}
     return {**reward_weights("assist", band_rad=args.band), "alpha": args.alpha_assist, "alpha_band": args.alpha_band}
-
-
-def holding_torque_fit(params, n_patients: int = 256, key=None):
-    """``(3,)`` N·m: the least-squares ``[g_s, g_c, g_0]`` of ``g_s sin θ + g_c cos θ + g_0`` to the mean static
-    holding torque (gravity less the muscles' torque at rest at the tone) of ``n_patients`` drawn from
-    ``params.population`` over θ in 0-2.2 rad: the average patient's gravity compensation, the learner's start."""
-    import jax
-    import jax.numpy as jnp
-
-    import elbow_jax.muscles.elbow as me
-    from elbow_jax.env.hashing import hash_uniforms
-    from elbow_jax.env.human_exo import N_UNIFORMS, draw_patient
-
-    keys = jax.random.split(jax.random.PRNGKey(7) if key is None else key, n_patients)
-    theta = jnp.linspace(0.0, 2.2, 45)
-
-    def hold(k):
-        body, person = draw_patient(hash_uniforms(k, N_UNIFORMS, salt=2), params.population, params.muscles)
-        b = body.body
-        n = jnp.shape(body.muscles.max_isometric_force_n)[-1]
-        muscles = jax.vmap(lambda t: me.muscle_torque(t, 0.0, jnp.full((n,), person.tone), body))(theta)
-        return b.mass * b.gravity * b.length * jnp.sin(theta + body.gravity_offset_rad) - muscles
-
-    mean = jnp.mean(jax.vmap(hold)(keys), axis=0)
-    basis = jnp.stack([jnp.sin(theta), jnp.cos(theta), jnp.ones_like(theta)], -1)
-    return jnp.linalg.lstsq(basis, mean)[0]
-
-
-def hybrid_family(config, env):
-    """The learned controller's :class:`~elbow_jax.agents.apg.Family` (module docstring) on a flat vector
-    ``[log K, log B, c_a, c_i, c_v, g_s, g_c, g_0, net...]`` (each × :data:`LAW_SCALE`): the law adds the reference's
-    velocity feed-forward ``c_v θ̇_d`` (θ̇_d = φ̇ − ė) and the gravity feed-forward ``g_s sin φ + g_c cos φ + g_0`` on the
-    device's angle, which starts at :func:`holding_torque_fit` (set by :func:`train_hybrid`)."""
-    import jax.numpy as jnp
-
-    import elbow_jax.agents.apg as apg
-    import elbow_jax.agents.networks as networks
-
-    net = networks.MLP(tuple(config.hidden), 1, config.activation, head_scale=0.01)
-    apply = networks.flat_apply(net, env.obs_shape[0])
-    scale = jnp.asarray(OBS_SCALE)
-
-    law_scale = jnp.asarray(LAW_SCALE)
-
-    def act(flat, obs, hp):
-        phi, phi_dot, e, e_dot, acc, tau_int = (obs[..., i] for i in range(6))
-        c = flat[:N_LAW] * law_scale
-        law = (-jnp.exp(c[0]) * e - jnp.exp(c[1]) * e_dot + c[2] * acc + c[3] * tau_int
-               + c[4] * (phi_dot - e_dot))
-        gravity = c[5] * jnp.sin(phi) + c[6] * jnp.cos(phi) + c[7]
-        tau = law + gravity + apply(flat[N_LAW:], obs * scale)[..., 0]
-        return jnp.clip(tau, -hp.env.torque_max, hp.env.torque_max)[..., None]
-
-    def init(keys):
-        return jnp.concatenate([jnp.log(jnp.asarray([30.0, 2.0])), jnp.zeros(N_LAW - 2),
-                                networks.init_flat(net, keys[0], env.obs_shape[0])])
-
-    return apg.Family(init=init, act=act, n_init_keys=1), act
-
-
-def train_hybrid(args, params, log_gains):
-    """``(flat params (S, P), act, train_s, compile_s)``: the learner on every seed, from each seed's tuned
-    impedance log-gains ``log_gains`` (S, 2)."""
-    import jax
-    import jax.numpy as jnp
-
-    import elbow_jax.agents.apg as apg
-
-    config = apg.APGConfig(hidden=(32, 32), n_envs=args.n_envs, unroll_steps=args.window,
-                           n_episodes=args.iterations, steps_per_episode=args.horizon,
-                           eval_every=max(1, args.iterations // 10), eval_episodes=16, env="patient").validate()
-    env = apg.make_env(config)
-    family, act = hybrid_family(config, env)
-    _, init, run = apg.make_loop(config, env, family)
-    hp = apg.HParams(env=params, lr=args.lr)
-
-    gravity = holding_torque_fit(params) * (1.0 if args.gravity_ff else 0.0)
-
-    def train(key, g):
-        ts = init(key, hp)
-        flat = ts.params.at[:2].set(g).at[5:8].set(gravity / jnp.asarray(LAW_SCALE[5:8]))
-        if args.cuff_ff:
-            flat = flat.at[3].set(jnp.exp(g[0]) / params.cuff_stiffness_nm_rad / LAW_SCALE[3])
-        ts = ts.replace(params=flat, best=ts.best.replace(params=flat))
-        ts, _ = run(ts, hp, 0, config.n_episodes)
-        return apg.select_params(ts, "best")
-
-    keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(args.seeds))
-    t0 = time.perf_counter()
-    compiled = jax.jit(jax.vmap(train)).lower(keys, log_gains).compile()
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    flat = jax.block_until_ready(compiled(keys, log_gains))
-    return flat, act, time.perf_counter() - t0, compile_s
 
 
 def tune_law(args, law: str, objective):
@@ -300,6 +235,8 @@ def run_cell(args, cell: str, log):
     laws = [(law, law, train) for law in assist.LAWS] + [("impedance_tracking", "impedance",
                                                           train.replace(**reward_weights("tracking")))]
     laws += [(law, law, train) for law in assist.SENSED_LAWS]
+    learner_train = train.replace(**args.learner_reward)
+    laws += [("impedance_learner_reward", "impedance", learner_train)]
     gains = {}
     for name, law, objective in (x for x in laws if x[0] in args.laws):
         gains[name], timings[f"tune {name} s"] = tune_law(args, law, objective)
@@ -307,7 +244,7 @@ def run_cell(args, cell: str, log):
         log(f"{cell}: {name} tuned in {timings[f'tune {name} s']:.1f} s (compile included): " + ", ".join(
             f"{k} {float(jnp.median(v)):.3g}" for k, v in vars(gains[name]).items()))
     log_gains = jnp.log(jnp.stack([gains["impedance"].stiffness_nm_rad, gains["impedance"].damping_nms_rad], -1))
-    flat, act, train_s, compile_s = train_hybrid(args, train, log_gains)
+    flat, act, train_s, compile_s = train_hybrid(args, learner_train, log_gains)
     timings.update({"learner train s": train_s, "learner compile s": compile_s})
     log(f"{cell}: learner ({args.seeds} seeds vmapped) trained in {train_s:.1f} s after a {compile_s:.1f} s compile")
     hp_like = type("HP", (), {"env": base})

@@ -87,8 +87,24 @@ def test_the_assist_cells_and_baseline_flags(load_benchmark):
     assert pb.cell_reward("assist_volitional", a) == pb.cell_reward("assist", a)
 
 
+def test_the_learner_reward_overrides_only_the_named_fields(load_benchmark):
+    pb = load_benchmark("patient")
+    assert pb.parse_args([]).learner_reward == {}  # the default: the learner's reward is the cell's
+    a = pb.parse_args(["--learner-reward", "beta_power=5,alpha=0,band_rad=0.035",
+                       "--laws", "impedance,impedance_learner_reward"])
+    assert a.learner_reward == {"beta_power": 5.0, "alpha": 0.0, "band_rad": 0.035}
+    cell = hx.HumanExoParams().replace(**pb.cell_reward("assist", a))
+    learner = cell.replace(**a.learner_reward)
+    assert (learner.beta_power, learner.alpha, learner.band_rad) == (5.0, 0.0, 0.035)
+    assert (learner.alpha_band, learner.beta) == (cell.alpha_band, cell.beta)
+
+
 @pytest.mark.parametrize("argv", [["--laws", "pid"], ["--laws", "impedance,foo"], ["--cuff-ff", "2"],
-                                  ["--cells", "assist,bar"]])
+                                  ["--cells", "assist,bar"], ["--learner-reward", "beta_power"],
+                                  ["--learner-reward", "beta_power=x"], ["--learner-reward", "torque_max=3"],
+                                  ["--learner-reward", "alpha=-1"], ["--learner-reward", "band_rad=0"],
+                                  ["--learner-reward", "beta_power=inf"],
+                                  ["--laws", "impedance,impedance_learner_reward"]])
 def test_bad_patient_flags_exit_2(argv, load_benchmark):
     with pytest.raises(SystemExit) as e:
         load_benchmark("patient").parse_args(argv)
