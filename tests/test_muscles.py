@@ -87,14 +87,14 @@ def test_moment_arms_are_minus_the_finite_difference_of_path_length(x64):
     g = me.cast(me.arm26(), jnp.float64).geometry
     h = 1e-6
     theta = jnp.asarray([0.2, 1.0, 1.9])
-    r = np.asarray(geo.moment_arm(theta, g))
-    length = geo.muscle_tendon_length
+    moment_arm, length = jax.jit(geo.moment_arm), jax.jit(geo.muscle_tendon_length)  # one program each, not op by op
+    r = np.asarray(moment_arm(theta, g))
     fd = -(np.asarray(length(theta + h, g)) - np.asarray(length(theta - h, g))) / (2 * h)
     np.testing.assert_allclose(r, fd, atol=1e-9)
-    r = np.asarray(geo.moment_arm(jnp.asarray(1.57), g))
+    r = np.asarray(moment_arm(jnp.asarray(1.57), g))
     assert np.all(r[:3] > 0.015) and np.all(r[3:] < -0.01)  # flexors flex, extensors extend
     # batched angles against one angle at a time
-    np.testing.assert_allclose(np.asarray(geo.moment_arm(theta, g))[1], np.asarray(geo.moment_arm(theta[1], g)))
+    np.testing.assert_allclose(np.asarray(moment_arm(theta, g))[1], np.asarray(moment_arm(theta[1], g)))
 
 
 def test_polynomial_and_table_reproduce_a_path(x64):

@@ -115,8 +115,9 @@ def test_vmap_over_patients_equals_a_loop(arm):
     levels, strengths = jnp.asarray([0.0, 1.5, 3.0]), jnp.asarray([1.0, 0.5, 0.8])
     people = jax.vmap(lambda g, s: pe.from_mas(g, strength=s, intent_gain=0.5))(levels, strengths)
     batched = jax.jit(jax.vmap(lambda p: _episode(p, arm)))(people)
+    episode = jax.jit(lambda p: _episode(p, arm))  # one program for the three patients of the loop
     for i in range(3):
-        one = _episode(pe.from_mas(levels[i], strength=strengths[i], intent_gain=0.5), arm)
+        one = episode(pe.from_mas(levels[i], strength=strengths[i], intent_gain=0.5))
         np.testing.assert_allclose(batched[i], one, rtol=1e-5, atol=1e-6)
     assert float(batched[2, -1]) > float(batched[0, -1])  # the spastic arm resists the stretch
 
