@@ -47,8 +47,8 @@ def test_the_fit_is_within_its_bounds_of_mujoco_and_the_table(paths, elbow64, x6
     assert paths.report["length_err_m"] < 5e-8 and paths.report["moment_arm_err_m"] < 3e-6
     geom = elbow64.geometry
     theta = jnp.asarray(_theta(paths))
-    fit_l, fit_d = pwp.lengths_fn(paths)(theta)
-    tab_l, tab_d = mpb._table_lengths(geom)(theta)
+    fit_l, fit_d = jax.jit(pwp.lengths_fn(paths))(theta)  # jitted: one program, not op by op
+    tab_l, tab_d = jax.jit(mpb._table_lengths(geom))(theta)
     assert float(jnp.max(jnp.abs(fit_l - tab_l))) < 1e-7
     # the table's own error at the wrap changes (its cubic spans the kink) dominates: 1.5e-5 m there
     assert float(jnp.max(jnp.abs(fit_d - tab_d))) < 3e-5
@@ -75,8 +75,8 @@ def test_pieces_split_where_mujocos_wrap_counts_change(paths):
 def test_slope_is_the_lengths_derivative_and_numpy_agrees(paths, x64):
     theta = _theta(paths, 401)
     fn = pwp.lengths_fn(paths)
-    length, slope = fn(jnp.asarray(theta))
-    jac = jax.vmap(jax.jacfwd(lambda t: fn(t[None])[0][:, 0]))(jnp.asarray(theta))
+    length, slope = jax.jit(fn)(jnp.asarray(theta))
+    jac = jax.jit(jax.vmap(jax.jacfwd(lambda t: fn(t[None])[0][:, 0])))(jnp.asarray(theta))
     np.testing.assert_allclose(np.asarray(slope), np.asarray(jac).T, atol=1e-12)
     ref_l, ref_d = pwp._eval_numpy(paths, theta)
     np.testing.assert_allclose(np.asarray(length).T, ref_l, atol=1e-13)
