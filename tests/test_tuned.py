@@ -23,9 +23,10 @@ def pid_run():
     agent = agents.get("pid")
     config = agent.config(**TINY)
     hp = agent.make_hparams(config)
-    train, _, _ = agent.make_train(config)
-    ts, hist = jax.jit(train)(jax.random.PRNGKey(0), hp)
-    return agent, config, hp, ts, jax.device_get(hist)
+    train, init, run = agent.make_train(config)
+    programs = jax.jit(train), jax.jit(init), jax.jit(run, static_argnums=3)  # the chunked test reuses them
+    ts, hist = programs[0](jax.random.PRNGKey(0), hp)
+    return agent, config, hp, ts, jax.device_get(hist), programs
 
 
 def test_registry_names_the_three_laws_and_validate_adds_the_integral():
@@ -71,7 +72,7 @@ def test_linear_weights_reproduce_the_law_without_gravity(law):
 
 
 def test_tuning_improves_the_greedy_return_with_finite_gradients(pid_run):
-    _, config, _, ts, hist = pid_run
+    _, config, _, ts, hist, _ = pid_run
     assert np.all(np.isfinite(hist["grad_norm"])) and np.all(np.isfinite(hist["loss"]))
     evals = hist["eval_return"][np.isfinite(hist["eval_return"])]
     assert len(evals) == 3 and evals[-1] > evals[0]
@@ -81,7 +82,7 @@ def test_tuning_improves_the_greedy_return_with_finite_gradients(pid_run):
 
 
 def test_the_saved_gains_are_the_trained_policy(pid_run):
-    agent, config, hp, ts, _ = pid_run
+    agent, config, hp, ts, _, _ = pid_run
     saved = agent.params_to_save(agent.select_params(ts), config)
     assert set(saved) == set(tuned.names(config))
     env = tuned.make_env(config)
@@ -94,15 +95,15 @@ def test_the_saved_gains_are_the_trained_policy(pid_run):
 
 
 @pytest.mark.slow
-def test_chunked_runs_equal_one_long_run():
-    config = tuned.TunedConfig(**{**TINY, "n_episodes": 4, "eval_every": 2})
-    hp = tuned.make_hparams(config, beta_rate=1e-4)
-    train, init, run = tuned.make_train(config)
-    key = jax.random.PRNGKey(1)
-    full, h_full = jax.jit(train)(key, hp)
+def test_chunked_runs_equal_one_long_run(pid_run):
+    """The fixture's programs (the hparams are their argument): one long run against two chunks, with a rate cost."""
+    agent, config, _, _, _, (train, init, run) = pid_run
+    hp = agent.make_hparams(config, beta_rate=1e-4)
+    key, half = jax.random.PRNGKey(1), config.n_episodes // 2
+    full, h_full = train(key, hp)
     ts = init(key, hp)
-    ts, h1 = run(ts, hp, 0, 2)
-    ts, h2 = run(ts, hp, 2, 2)
+    ts, h1 = run(ts, hp, 0, half)
+    ts, h2 = run(ts, hp, half, half)
     np.testing.assert_allclose(np.asarray(ts.params), np.asarray(full.params), rtol=1e-5)
     np.testing.assert_allclose(np.concatenate([h1["loss"], h2["loss"]]), h_full["loss"], rtol=1e-5)
     assert np.all(np.asarray(h_full["rate_cost"]) > 0)
@@ -168,16 +169,17 @@ def test_apg_rate_gradient_matches_central_differences_with_beta_rate(x64):
     keys = jax.random.split(jax.random.PRNGKey(3), (10, 5))
     prev = jnp.full((5, 1), 0.3, jnp.float64)
 
-    def cost(p, beta_rate=hp.beta_rate):
+    def cost(p, beta_rate):  # beta_rate an argument: one program for both gradients
         act = lambda o: apg.squash(apply(p, o), *env.torque_bounds(hp.env))
         return objective.rate_window_cost(env, act, obs, state, prev, keys, hp.env, 0.99, beta_rate)[0]
 
     v = jax.random.normal(jax.random.PRNGKey(4), flat.shape, jnp.float64)
-    grad = jax.jit(jax.grad(cost))(flat)
+    grad_of, cost_of = jax.jit(jax.grad(cost)), jax.jit(cost)
+    grad = grad_of(flat, hp.beta_rate)
     eps = 1e-6
-    fd = (jax.jit(cost)(flat + eps * v) - jax.jit(cost)(flat - eps * v)) / (2 * eps)
+    fd = (cost_of(flat + eps * v, hp.beta_rate) - cost_of(flat - eps * v, hp.beta_rate)) / (2 * eps)
     np.testing.assert_allclose(float(jnp.vdot(grad, v)), float(fd), rtol=1e-5)
-    g0 = jax.jit(jax.grad(lambda p: cost(p, 0.0)))(flat)
+    g0 = grad_of(flat, 0.0)
     assert abs(float(jnp.vdot(grad - g0, v))) > 1e-3 * abs(float(jnp.vdot(grad, v)))  # the rate term matters
 
 
@@ -188,12 +190,11 @@ def test_rate_cost_by_hand_and_one_definition():
 
     cfg = apg.APGConfig(hidden=(4,), n_envs=2)
     env, hp = apg.make_env(cfg), apg.make_hparams(cfg)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 2), hp.env)
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), 2), hp.env)
     keys = jax.random.split(jax.random.PRNGKey(1), (4, 2))
     beta, prev = 1e-3, jnp.array([[0.1], [0.0]])
-    _, (_, _, end_prev, reward, _, rate) = objective.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state,
-                                                               prev, keys, hp.env, 1.0, beta)
-    cost = objective.rate_window_cost(env, lambda o: jnp.full((2, 1), 0.5), obs, state, prev, keys, hp.env, 1.0, beta)[0]
+    cost, (_, _, end_prev, reward, _, rate) = jax.jit(lambda o, s: objective.rate_window_cost(
+        env, lambda _: jnp.full((2, 1), 0.5), o, s, prev, keys, hp.env, 1.0, beta))(obs, state)
     # a constant 0.5 N·m: the first step pays (0.5 - prev)²/dt², the rest 0; the cost adds it to the -reward
     want0 = beta * ((0.5 - np.array([0.1, 0.0])) / hp.env.dt) ** 2
     np.testing.assert_allclose(np.asarray(rate[0]), want0, rtol=1e-5)
@@ -213,10 +214,12 @@ def test_beta_rate_lowers_the_torque_variation_of_a_tiny_apg_run():
     cfg = apg.APGConfig(hidden=(16,), n_envs=8, unroll_steps=20, n_episodes=60, steps_per_episode=100,
                         eval_every=20)
     train = jax.jit(apg.make_train(cfg)[0])
+    env_params = apg.make_hparams(cfg, lr=1e-2).env  # beta_rate is no env parameter: the same MDP for both runs
+    torque = jax.jit(lambda ts: evaluate.rollout(apg.policy(ts, cfg, "final"), env_params, jax.random.PRNGKey(0))[
+        "torque"])  # evaluate.evaluate's trajectory, one program for both runs
     out = {}
     for b in (0.0, 1e-3):
         hp = apg.make_hparams(cfg, lr=1e-2, beta_rate=b)
         ts, _ = train(jax.random.PRNGKey(0), hp)
-        traj, _ = evaluate.evaluate(apg.policy(ts, cfg, "final"), hp.env)
-        out[b] = float(np.sum(np.abs(np.diff(np.asarray(traj["torque"]).reshape(-1)))))
+        out[b] = float(np.sum(np.abs(np.diff(np.asarray(torque(ts)).reshape(-1)))))
     assert out[1e-3] < out[0.0], out
