@@ -2,6 +2,7 @@
 distribution, the suite's families by the suite's metric, the final parameters kept unless clearly beaten."""
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -24,10 +25,24 @@ PAPER = apg.APGConfig(hidden=(8,), n_envs=4, unroll_steps=10, n_episodes=6, step
 HP_PAPER = apg.make_hparams(PAPER, lr=3e-2)
 
 
+_ACT, _BATCH = {}, {}
+
+
 def _act(config, hp):
-    env = apg.make_env(config)
-    apply = networks.flat_apply(apg.make_actor(config, env.action_dim), env.obs_shape[0])
-    return env, lambda flat: (lambda obs: apg.squash(apply(flat, obs), *env.torque_bounds(hp.env)))
+    """``(env, act)``: one env per config, so that the cached programs below see the same object."""
+    if config not in _ACT:
+        env = apg.make_env(config)
+        apply = networks.flat_apply(apg.make_actor(config, env.action_dim), env.obs_shape[0])
+        _ACT[config] = env, lambda flat: (lambda obs: apg.squash(apply(flat, obs), *env.torque_bounds(hp.env)))
+    return _ACT[config]
+
+
+def _batch(config, hp):
+    """``greedy_batch`` of flat parameters on ``hp.env``, jitted once per config (every seed and test reuses it)."""
+    if config not in _BATCH:
+        env, act = _act(config, hp)
+        _BATCH[config] = jax.jit(lambda f: evaluation.greedy_batch(env, act(f), hp.env, config.steps_per_episode))
+    return _BATCH[config]
 
 
 _EPISODE = {}
@@ -60,7 +75,7 @@ def test_batch_size_follows_the_env_and_the_flag():
 def test_batch_score_is_the_mean_of_separately_evaluated_episodes():
     env, act = _act(PAT, HP_PAT)
     flat = networks.init_flat(apg.make_actor(PAT, env.action_dim), jax.random.PRNGKey(4), env.obs_shape[0]) * 20.0
-    mste, ret = jax.jit(lambda f: evaluation.greedy_batch(env, act(f), HP_PAT.env, PAT.steps_per_episode))(flat)
+    mste, ret = _batch(PAT, HP_PAT)(flat)
     (want_mste, want_ret), each = _loop_score(PAT, HP_PAT, flat, 16)
     np.testing.assert_allclose([float(mste), float(ret)], [want_mste, want_ret], rtol=1e-5)
     assert np.std(each[:, 1]) > 1e-3 * abs(want_ret)  # the 16 episodes are different movements/patients
@@ -89,12 +104,18 @@ def _chunked_params(config, hp, seed):
     return params, ts, hist, train
 
 
-def _family_score_by_loop(env, act, env_params, n_steps, n):
+_ONE = {}
+
+
+def _family_score_by_loop(env, act, flat, env_params, n_steps, n):
     """``family_batch``'s score and per-family terms recomputed in numpy from episodes played one by one."""
     from elbow_jax.env import tasks
     from elbow_jax.evaluation import rehab
 
-    one = jax.jit(lambda task, k: evaluation._episode(env, act, env_params.replace(task=task), n_steps, k)[0])
+    if (env, n_steps) not in _ONE:  # the params an argument: one program for every mixture of the same horizon
+        _ONE[env, n_steps] = jax.jit(lambda f, p, task, k: evaluation._episode(env, act(f), p.replace(task=task),
+                                                                          n_steps, k)[0])
+    one = functools.partial(_ONE[env, n_steps], flat, env_params)
     keys = np.asarray(evaluation.family_keys(n))
     t = np.arange(1, n_steps + 1) * float(env_params.dt)
     after = t >= (rehab.WINDOW_S - 1e-9 if n_steps * float(env_params.dt) > rehab.WINDOW_S else 0.0)
@@ -116,7 +137,7 @@ def test_family_batch_scores_the_suites_families_by_median_rms():
     batch = jax.jit(lambda f, p, n_steps: evaluation.greedy_batch(env, act(f), p, n_steps, 3), static_argnums=2)
     for n_steps, env_params in ((40, HP_MIX.env), (40, steps_only), (120, HP_MIX.env)):  # 0.8 s: whole; 2.4 s
         mste, ret, score, per_family = batch(flat, env_params, n_steps)
-        want, want_families = _family_score_by_loop(env, act(flat), env_params, n_steps, 3)
+        want, want_families = _family_score_by_loop(env, act, flat, env_params, n_steps, 3)
         np.testing.assert_allclose(float(score), want, rtol=1e-5)
         np.testing.assert_allclose(np.asarray(per_family), want_families, rtol=1e-5)
         assert np.isfinite(float(mste)) and np.isfinite(float(ret))
@@ -159,8 +180,7 @@ def test_mixture_best_is_chosen_by_the_family_batch_on_keys_independent_of_train
     ts1, hist1 = train(jax.random.PRNGKey(seed), HP_MIX)  # chunked == one long run (eval included)
     for k in ("eval_return", "eval_mste"):
         np.testing.assert_array_equal(hist[k], np.asarray(hist1[k]))
-    env, act = _act(MIX, HP_MIX)
-    batch = jax.jit(lambda f: evaluation.greedy_batch(env, act(f), HP_MIX.env, MIX.steps_per_episode))
+    batch = _batch(MIX, HP_MIX)
     out = [jax.device_get(batch(p)) for p in params]  # (mste, return, score, per_family) per iteration
     scores = np.array([[float(v) for v in o[:3]] for o in out])
     np.testing.assert_allclose(hist["eval_mste"], scores[:, 0], rtol=1e-5)
