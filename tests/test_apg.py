@@ -1,9 +1,6 @@
 """APG: its gradient against finite differences through the env, determinism, vmap, chunking, learning, export, CLI."""
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import jax
@@ -17,6 +14,7 @@ from elbow_jax import agents, deploy, io
 from elbow_jax.env import evaluate
 from elbow_jax.env import tasks
 from elbow_jax.agents import apg, networks, objective
+from _train_cli import run_train
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -164,20 +162,9 @@ def test_saved_policy_and_deploy_spec_act_like_the_trained_policy(trained):
 
 # --------------------------------------------------------------------------- through train.py
 
-@pytest.fixture(scope="module")
-def cli_env(tmp_path_factory):
-    env = dict(os.environ)  # the session's compilation cache (conftest.py), else a fresh one
-    env.setdefault("ELBOW_JAX_CACHE_DIR", str(tmp_path_factory.mktemp("jax_cache")))
-    return env
-
-
-def _train(args, env, cwd):
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], env=env, cwd=cwd,
-                          capture_output=True, text=True, timeout=300)
-
-
 @pytest.mark.slow
-def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loads(tmp_path, cli_env, capsys):
+def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loads(tmp_path, capsys):
+    """In process (tests/_train_cli.py): the three runs share one traced program."""
     tiny = ["--agent", "apg", "--episodes", "6", "--steps", "30", "--hidden", "16", "--n-envs", "4",
             "--unroll-steps", "10", "--chunk-episodes", "2", "--eval-every", "2", "--seed", "3", "--no-compare",
             "--no-plots", "--task", "mixed", "--patients", "0.3", "--obs", "rates", "--integral", "0.02:0.05",
@@ -185,8 +172,8 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
     full, stopped = tmp_path / "full", tmp_path / "stopped"
     for args in ([*tiny, "--out", str(full)], [*tiny, "--out", str(stopped), "--stop-after", "2"],
                  ["--resume", str(stopped), "--no-plots"]):
-        proc = _train(args, cli_env, tmp_path)
-        assert proc.returncode == 0, proc.stderr[-2000:]
+        status, _, stderr = run_train(args)
+        assert status == 0, stderr[-2000:]
     for name in (io.PARAMS_FILE, io.BEST_PARAMS_FILE, io.HISTORY_FILE):
         assert (full / name).read_bytes() == (stopped / name).read_bytes(), name
     ma, mb = (json.loads((d / io.METRICS_FILE).read_text()) for d in (full, stopped))
@@ -194,7 +181,7 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
     assert json.loads((full / io.CONFIG_FILE).read_text())["learner"] == "apg"
     run = runs.load_run(full)
     assert run.agent.name == "apg" and run.config.env_options
-    from elbow_jax.cli import train as train_cli# bad input is refused before jax is needed: in process
+    from elbow_jax.cli import train as train_cli
 
     assert train_cli.main([*tiny[:-2], "--alpha-abs", "-1", "--out", str(tmp_path / "bad")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -5,7 +5,6 @@ import json
 import subprocess
 import sys
 import types
-from pathlib import Path
 
 import jax
 import numpy as np
@@ -20,7 +19,6 @@ from elbow_jax.deploy import verify as export_verify
 from elbow_jax.deploy.c import C_FLAGS, compile_c, find_c_compiler
 
 N = 100_000
-ROOT = Path(__file__).resolve().parents[1]
 needs_cc = pytest.mark.skipif(find_c_compiler() is None, reason="no C compiler (cc, gcc, clang or $CC) on this machine")
 
 
@@ -248,14 +246,13 @@ def test_cli_bad_flags_are_one_line_exit_2(args, message, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_cli_on_a_trained_run(tmp_path, capsys):
+    """train.py and the export command in process (the real export command's exit status: the test above)."""
+    from _train_cli import run_train
+
     run = tmp_path / "run"
-    subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--no-plots",
-                    "--no-compare", "--out", str(run)], check=True, capture_output=True, cwd=ROOT)
-    proc = subprocess.run([sys.executable, "-m", "elbow_jax.cli.export", str(run), "--format", "numpy", "--out",
-                           str(tmp_path / "out"), "--verify", "5000"], capture_output=True, text=True, cwd=ROOT)
-    assert proc.returncode == 0, proc.stderr
-    assert "numpy: ok on 5,000 observations" in proc.stdout
-    for fmt in ["onnx"] + (["c"] if find_c_compiler() else []):  # in-process: the same main(), less start-up
+    status, _, stderr = run_train(["--episodes", "2", "--steps", "20", "--no-plots", "--no-compare", "--out", str(run)])
+    assert status == 0, stderr[-2000:]
+    for fmt in ["numpy", "onnx"] + (["c"] if find_c_compiler() else []):
         assert export_cli.main([str(run), "--format", fmt, "--out", str(tmp_path / "out"), "--verify", "5000"]) == 0
         assert f"{fmt}: ok on 5,000 observations" in capsys.readouterr().out
     ctrl = deploy.Controller.load(tmp_path / "out" / "elbow_policy.npz")

@@ -95,21 +95,17 @@ def test_bad_flags_exit_2_with_one_line(argv, needle, tmp_path, capsys):
 
 @pytest.mark.slow
 def test_train_py_run_folder_round_trip(tmp_path):
-    """``train.py --agent pid_mlp --exo`` writes a run folder whose policy loads back and exports as itself."""
-    import subprocess
-    import sys
-    from pathlib import Path
-
+    """``train.py --agent pid_mlp --exo`` (in process) writes a run folder whose policy loads back and exports as
+    itself."""
+    from _train_cli import run_train
     from elbow_jax.agents import runs
     from elbow_jax.env import evaluate
 
     out = tmp_path / "hyb"
-    root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, str(root / "train.py"), "--agent", "pid_mlp", "--exo", "--hidden", "8",
-                           "--episodes", "4", "--steps", "40", "--n-envs", "4", "--unroll-steps", "10",
-                           "--eval-every", "2", "--chunk-episodes", "2", "--no-plots", "--no-compare", "--out",
-                           str(out)], capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    status, _, stderr = run_train(["--agent", "pid_mlp", "--exo", "--hidden", "8", "--episodes", "4", "--steps", "40",
+                                   "--n-envs", "4", "--unroll-steps", "10", "--eval-every", "2", "--chunk-episodes",
+                                   "2", "--no-plots", "--no-compare", "--out", str(out)])
+    assert status == 0, stderr[-2000:]
     run = runs.load_run(out)
     assert run.agent.name == "pid_mlp" and dict(run.config.env_options)["obs"] == "rates"
     assert dict(run.config.env_options)["delay_steps"] == 1

@@ -1,7 +1,8 @@
 """train.py end to end on a tiny config: the run folder, load_policy, --resume equality, Ctrl-C, bad flags.
 
-The runs are subprocesses (their own jax, threading and compilation cache in a
-temporary folder shared by this module); bad-flag checks run in-process.
+The runs call ``main(argv)`` in this process (``_train_cli``: one program per config, traced once);
+Ctrl-C and the exit status of the real commands run in subprocesses (their own jax, the session's compilation
+cache, else a temporary one for this module).
 """
 
 import json
@@ -21,6 +22,7 @@ from elbow_jax.agents import runs
 from elbow_jax.env import evaluate
 from elbow_jax.cli import train as train_cli
 from elbow_jax.evaluation.plots.training import FIGURES
+from _train_cli import run_train as _train
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--episodes", "4", "--steps", "20", "--buffer-size", "64", "--batch-size", "16", "--learning-starts", "16",
@@ -36,23 +38,18 @@ def cli_env(tmp_path_factory):
     return env
 
 
-def _train(args, env, cwd, **kw):
-    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], env=env, cwd=cwd,
-                          capture_output=True, text=True, timeout=300, **kw)
-
-
 @pytest.fixture(scope="module")
-def full_run(tmp_path_factory, cli_env):
+def full_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("runs") / "full"
-    proc = _train([*TINY, "--out", str(out)], cli_env, out.parent)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    return out, proc
+    status, stdout, stderr = _train([*TINY, "--out", str(out)])
+    assert status == 0, stderr[-2000:]
+    return out, stdout
 
 
 # --------------------------------------------------------------------------- the run folder
 
 def test_cli_writes_every_file_of_the_run_folder(full_run):
-    out, proc = full_run
+    out, stdout = full_run
     for name in (io.CONFIG_FILE, io.METRICS_FILE, io.HISTORY_FILE, io.PARAMS_FILE, io.BEST_PARAMS_FILE,
                  io.CHECKPOINT_FILE):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
@@ -78,7 +75,7 @@ def test_cli_writes_every_file_of_the_run_folder(full_run):
     np.testing.assert_allclose(hist["eval_mste"][[1, 3]] > 0, True)
     assert np.isnan(hist["eval_mste"][[0, 2]]).all()
     assert metrics["env_steps"] == 80
-    assert "MSTE" in proc.stdout and "run folder" in proc.stdout
+    assert "MSTE" in stdout and "run folder" in stdout
 
 
 def test_load_policy_rebuilds_the_greedy_policy_of_the_run(full_run):
@@ -117,17 +114,16 @@ def _assert_same_result(a: Path, b: Path):
     assert ma["mste"] == mb["mste"] and ma["episode_return"] == mb["episode_return"]
 
 
-@pytest.mark.slow
-def test_resume_after_a_stop_equals_the_uninterrupted_run(tmp_path, full_run, cli_env):
+def test_resume_after_a_stop_equals_the_uninterrupted_run(tmp_path, full_run):
     out = tmp_path / "stopped"
-    proc = _train([*TINY, "--out", str(out), "--stop-after", "2", "--no-plots"], cli_env, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "--resume" in proc.stderr
+    status, _, stderr = _train([*TINY, "--out", str(out), "--stop-after", "2", "--no-plots"])
+    assert status == 0, stderr[-2000:]
+    assert "--resume" in stderr
     assert json.loads((out / io.CONFIG_FILE).read_text())["status"] == "running"
     assert not (out / io.PARAMS_FILE).exists()
     assert io.checkpoint_header(out / io.CHECKPOINT_FILE)["episodes_done"] == 2
-    proc = _train(["--resume", str(out), "--no-plots", "--no-compare"], cli_env, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    status, _, stderr = _train(["--resume", str(out), "--no-plots", "--no-compare"])
+    assert status == 0, stderr[-2000:]
     assert json.loads((out / io.CONFIG_FILE).read_text())["status"] == "complete"
     _assert_same_result(full_run[0], out)
 
@@ -150,8 +146,8 @@ def test_ctrl_c_leaves_a_consistent_folder_that_resumes_to_the_same_result(tmp_p
     assert "Traceback" not in err and "--resume" in err
     assert json.loads((out / io.CONFIG_FILE).read_text())["status"] == "running"
     assert not list(out.glob(".*.tmp"))
-    proc = _train(["--resume", str(out), "--no-plots"], cli_env, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    status, _, stderr = _train(["--resume", str(out), "--no-plots"])  # in process: the same bits (checked)
+    assert status == 0, stderr[-2000:]
     _assert_same_result(full_run[0], out)
 
 
@@ -329,16 +325,14 @@ def _tiny_for(agent):
 
 
 @pytest.mark.slow
-def test_a_continuous_learner_resumes_to_the_same_run_and_loads(tmp_path, cli_env):
+def test_a_continuous_learner_resumes_to_the_same_run_and_loads(tmp_path):
     """SAC through the same front end: run folder, resume equality, load_policy, a continuous torque."""
     tiny = _tiny_for("sac")
     full, stopped = tmp_path / "sac", tmp_path / "sac_stopped"
-    proc = _train([*tiny, "--out", str(full), "--no-plots"], cli_env, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    proc = _train([*tiny, "--out", str(stopped), "--no-plots", "--stop-after", "2"], cli_env, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    proc = _train(["--resume", str(stopped), "--no-plots"], cli_env, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    for argv in ([*tiny, "--out", str(full), "--no-plots"], [*tiny, "--out", str(stopped), "--no-plots", "--stop-after",
+                                                            "2"], ["--resume", str(stopped), "--no-plots"]):
+        status, _, stderr = _train(argv)
+        assert status == 0, stderr[-2000:]
     _assert_same_result(full, stopped)
     assert json.loads((full / io.CONFIG_FILE).read_text())["learner"] == "sac"
     policy, params = runs.load_policy(full)
@@ -348,11 +342,11 @@ def test_a_continuous_learner_resumes_to_the_same_run_and_loads(tmp_path, cli_en
 
 
 @pytest.mark.slow
-def test_the_arm_trains_through_train_py(tmp_path, cli_env):
+def test_the_arm_trains_through_train_py(tmp_path):
     out = tmp_path / "arm"
     tiny = [a for a in _tiny_for("dqn") if a not in ("--dt", "0.05")]
-    proc = _train([*tiny, "--env", "arm", "--arm-levels", "3", "--out", str(out)], cli_env, tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    status, _, stderr = _train([*tiny, "--env", "arm", "--arm-levels", "3", "--out", str(out)])
+    assert status == 0, stderr[-2000:]
     cfg = json.loads((out / io.CONFIG_FILE).read_text())
     assert cfg["learner_config"]["env"] == "arm" and cfg["learner_config"]["max_actions"] == 9
     assert (out / "arm_strobe.png").read_bytes().startswith(PNG_MAGIC)

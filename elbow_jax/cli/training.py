@@ -10,6 +10,7 @@ evaluates the best and the final greedy parameters, and writes the folder
 from __future__ import annotations
 
 import datetime
+import functools
 import math
 import os
 import shlex
@@ -64,6 +65,15 @@ def chunk_sizes(first_episode: int, n_episodes: int, chunk: int) -> list[int]:
 
 
 # --------------------------------------------------------------------------- the run
+
+@functools.lru_cache(maxsize=4)
+def _programs(learner, config):
+    """Jitted ``(init, run)`` of ``learner`` for ``config``, memoized: a second run in one process reuses the traces."""
+    import jax
+
+    _, init, run = learner.make_train(config)
+    return jax.jit(init), jax.jit(run, static_argnums=3)
+
 
 def execute(spec: dict, argv_for_record: list[str] | None = None, cpu_note: str = "") -> int:
     """Train, evaluate and write the run folder of a resolved spec; return the exit status.
@@ -125,10 +135,10 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
         print(f"{PROG}: warning: {n_transitions} transitions < --learning-starts {learning_starts}: "
               "no gradient step will be taken", file=sys.stderr)
 
-    _, init, run = learner.make_train(config)
+    init_jit, run_jit = _programs(learner, config)
     key = jax.random.PRNGKey(seed)
     t_compile = time.perf_counter()
-    init_c = jax.jit(init).lower(key, hp).compile()
+    init_c = init_jit.lower(key, hp).compile()
     compile_s = time.perf_counter() - t_compile
     state = init_c(key, hp)
     done, history, prev_train_s = 0, None, 0.0
@@ -142,7 +152,6 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
         state = jax.device_put(state)
 
     sizes = chunk_sizes(done, config.n_episodes, chunk)
-    run_jit = jax.jit(run, static_argnums=3)
     compiled = {}
     t_compile = time.perf_counter()
     for n in sorted(set(sizes)):
