@@ -1,6 +1,7 @@
 """Every registered learner on the two-joint arm (``env="arm"``), unchanged, with its sizes from the env.
 
-For each learner a tiny jitted run (2 episodes x 30 steps, small nets) must give a finite history, and its
+For each learner a tiny jitted run (2 episodes x 30 steps, small nets; for PPO the reach training below, one
+program for both tests) must give a finite history, and its
 ``policy(state, config)`` must act with (2,) torques inside the arm's bounds through
 ``arm.baselines.arm_rollout``, and replay, step for step, the greedy evaluation episode the learner scored
 inside its own scan (``best.eval_return``). One learner must also learn a short joint-space reach: its greedy
@@ -63,25 +64,54 @@ def test_the_elbow_only_learners_refuse_the_arm(name):
         agents.get(name).config(env="arm")
 
 
+# --------------------------------------------------------------------------- it learns a reach
+
+LEARN_NAME = "ppo"
+LEARN_STEPS = 50  # a 0.5 s joint-space reach (dt 0.01 s), default subject
+# eval_every=1: this training is also the "ppo" case of the per-learner test below (one program for both), whose
+# plumbing checks want every episode evaluated; 40 greedy evaluations of 16 episodes cost nothing beside training.
+LEARN_CONFIG = dict(hidden=(32, 32), n_envs=64, rollout_steps=25, n_epochs=4, n_minibatches=4, n_episodes=40,
+                    steps_per_episode=LEARN_STEPS, discrete=False, eval_every=1)
+LEARN_HP = dict(lr=3e-3, gamma=0.95, ent_coef=0.0, init_log_std=1.0)
+HELD_OUT = 16
+
+
+@pytest.fixture(scope="module")
+def learned_reach():
+    learner = agents.get(LEARN_NAME)
+    config = learner.config(env="arm", **LEARN_CONFIG)
+    hp = learner.make_hparams(config, task=0, **LEARN_HP)
+    ts, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(0), hp)
+    return learner, config, hp, ts, hist
+
+
 def _tiny(case):
     learner = agents.get(case.removesuffix("-discrete"))
     config = learner.config(env="arm", n_episodes=N_EPISODES, steps_per_episode=STEPS, eval_every=1, **TINY[case])
     return learner, config, learner.make_hparams(config)
 
 
+def _trained(case, request):
+    """(learner, config, hparams, train state, history): the tiny run, or for ``LEARN_NAME`` the reach training."""
+    if case == LEARN_NAME:
+        return request.getfixturevalue("learned_reach")
+    learner, config, hp = _tiny(case)
+    return (learner, config, hp, *jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(0), hp))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("case", _cases())
-def test_learner_runs_on_the_arm_with_sizes_from_the_env(case):
-    learner, config, hp = _tiny(case)
+def test_learner_runs_on_the_arm_with_sizes_from_the_env(case, request):
+    learner, config, hp, ts, hist = _trained(case, request)
+    n_episodes, steps = config.n_episodes, config.steps_per_episode
     env = ArmEnv()  # reset and torque bounds do not depend on the action mode
     assert env.obs_shape == (8,) and env.action_dim == 2
-    assert type(hp.env).__name__ == "ArmEnvParams" and int(hp.env.max_steps_in_episode) == STEPS
+    assert type(hp.env).__name__ == "ArmEnvParams" and int(hp.env.max_steps_in_episode) == steps
 
-    ts, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(0), hp)
     hist = jax.device_get(hist)
     for k in ("episode_return", "mste", "eval_return", "eval_mste"):
         v = np.asarray(hist[k])
-        assert v.shape == (N_EPISODES,), (k, v.shape)
+        assert v.shape == (n_episodes,), (k, v.shape)
         assert np.all(np.isfinite(v)), (k, v)  # eval_every=1: every episode is evaluated
     assert np.all(np.asarray(hist["episode_return"]) < 0) and np.all(np.asarray(hist["mste"]) > 0)
     for k, v in hist.items():  # the learner's own entries: finite or NaN (NaN before learning starts)
@@ -91,44 +121,29 @@ def test_learner_runs_on_the_arm_with_sizes_from_the_env(case):
     np.testing.assert_allclose(high, [30.0, 15.0])
     policy = learner.policy(ts, config)
     eval_keys = evaluation.eval_keys(evaluation.n_eval_episodes(config.eval_episodes, hp.env))  # 16: drawn targets
-    k_resets = jax.vmap(lambda k: jax.random.split(k)[0])(eval_keys)
-    k_reset = k_resets[0]
 
     @jax.jit
-    def replay_eval():
-        traj = arm_ctl.arm_rollout(policy, hp.env, k_reset, STEPS)
-        obs0, state0 = env.reset(k_reset, hp.env)
+    def replay_eval(eval_keys):
+        k_resets = jax.vmap(lambda k: jax.random.split(k)[0])(eval_keys)
+        trajs = jax.vmap(lambda k: arm_ctl.arm_rollout(policy, hp.env, k, steps))(k_resets)  # one rollout program
+        obs0, state0 = env.reset(k_resets[0], hp.env)
         raw, _ = policy.act(policy.init(hp.env), obs0, state0, hp.env)  # before arm_rollout's clip
-        returns = jax.vmap(lambda k: arm_ctl.arm_rollout(policy, hp.env, k, STEPS)["reward"].sum())(k_resets)
-        return traj, raw, returns
+        return jax.tree.map(lambda x: x[0], trajs), raw, trajs["reward"].sum(-1)
 
-    traj, raw, returns = jax.device_get(replay_eval())
+    traj, raw, returns = jax.device_get(replay_eval(eval_keys))
     assert raw.shape == (2,) and np.all(raw >= low - 1e-4) and np.all(raw <= high + 1e-4), raw
-    assert traj["torque"].shape == (STEPS, 2) and np.all(np.isfinite(traj["torque"]))
+    assert traj["torque"].shape == (steps, 2) and np.all(np.isfinite(traj["torque"]))
     np.testing.assert_allclose(traj["torque"][0], raw, rtol=1e-6, atol=1e-6)
     # The policy is the learner's greedy one: it replays the evaluation batch whose mean scored best.eval_return.
     best = jax.device_get(ts.best)
-    assert int(best.episode) in range(N_EPISODES) and len(returns) == 16
+    assert int(best.episode) in range(n_episodes) and len(returns) == 16
     np.testing.assert_allclose(np.mean(returns), float(best.eval_return), rtol=2e-4)
     np.testing.assert_allclose(float(best.eval_return), np.nanmax(hist["eval_return"]), rtol=1e-6)
 
 
-# --------------------------------------------------------------------------- it learns a reach
-
-LEARN_NAME = "ppo"
-LEARN_STEPS = 50  # a 0.5 s joint-space reach (dt 0.01 s), default subject
-LEARN_CONFIG = dict(hidden=(32, 32), n_envs=64, rollout_steps=25, n_epochs=4, n_minibatches=4, n_episodes=40,
-                    steps_per_episode=LEARN_STEPS, discrete=False, eval_every=10)
-LEARN_HP = dict(lr=3e-3, gamma=0.95, ent_coef=0.0, init_log_std=1.0)
-HELD_OUT = 16
-
-
 @pytest.mark.slow
-def test_a_learner_beats_zero_torque_on_a_short_joint_reach():
-    learner = agents.get(LEARN_NAME)
-    config = learner.config(env="arm", **LEARN_CONFIG)
-    hp = learner.make_hparams(config, task=0, **LEARN_HP)
-    ts, hist = jax.jit(learner.make_train(config)[0])(jax.random.PRNGKey(0), hp)
+def test_a_learner_beats_zero_torque_on_a_short_joint_reach(learned_reach):
+    learner, config, hp, ts, _ = learned_reach
     policy = learner.policy(ts, config)
     zero = arm_ctl.open_loop(jnp.zeros((LEARN_STEPS, 2)))
     keys = jax.random.split(jax.random.PRNGKey(2024), HELD_OUT)  # episodes the learner never trained on
