@@ -80,7 +80,8 @@ def test_device_draws_under_vmap_lie_in_the_spread_and_match_plain_calls():
     s = 0.3
     params = EnvParams(realism=realism.Realism(exo=exo.EXO_PRESET.replace(spread=s)))
     keys = jax.random.split(jax.random.key(3), 64)
-    _, states = jax.jit(jax.vmap(env.reset, (0, None)))(keys, params)
+    reset = jax.jit(jax.vmap(env.reset, (0, None)))  # the params an argument: one program for both presets
+    _, states = reset(keys, params)
     dev = states.actuator.device
     nominal = {"resolution_rad": Q14, "velocity_cutoff_hz": 10.0, "lag_s": realism.LAG_3P7_HZ_S,
                "rate_limit_nm_s": 100.0, "coulomb_nm": 0.1, "viscous_nm_s_rad": 0.02}
@@ -89,12 +90,11 @@ def test_device_draws_under_vmap_lie_in_the_spread_and_match_plain_calls():
         assert d.shape == (64,), name
         assert np.all(d >= v * (1 - s) * (1 - 1e-6)) and np.all(d <= v * (1 + s) * (1 + 1e-6)), name
         assert d.std() > 0.1 * v * s, name  # actually drawn
-    one = env.reset(keys[5], params)[1].actuator.device
+    one = jax.jit(env.reset)(keys[5], params)[1].actuator.device
     for name in nominal:
         assert float(getattr(one, name)) == pytest.approx(float(getattr(dev, name)[5]), rel=1e-6)
     # no spread: every episode the preset's device; the draws differ between the six values
-    _, fixed = jax.vmap(env.reset, (0, None))(keys, params.replace(realism=params.realism.replace(
-        exo=exo.EXO_PRESET)))
+    _, fixed = reset(keys, params.replace(realism=params.realism.replace(exo=exo.EXO_PRESET)))
     np.testing.assert_allclose(fixed.actuator.device.lag_s, realism.LAG_3P7_HZ_S, rtol=1e-6)  # float32
     assert not np.allclose(dev.lag_s / nominal["lag_s"], dev.coulomb_nm / nominal["coulomb_nm"])
 
@@ -105,7 +105,7 @@ def test_vmapped_params_over_spreads():
     base = EnvParams(realism=realism.Realism(exo=exo.EXO_PRESET))
     params = jax.vmap(lambda sp: base.replace(realism=base.realism.replace(exo=base.realism.exo.replace(spread=sp))))(
         jnp.array([0.0, 0.5]))
-    _, st = jax.vmap(env.reset, (None, 0))(jax.random.key(1), params)
+    _, st = jax.jit(jax.vmap(env.reset, (None, 0)))(jax.random.key(1), params)
     assert float(st.actuator.device.lag_s[0]) == pytest.approx(realism.LAG_3P7_HZ_S)
     assert float(st.actuator.device.lag_s[1]) != pytest.approx(realism.LAG_3P7_HZ_S)
 
