@@ -50,9 +50,11 @@ def test_the_grid_covers_every_grade_strength_and_intent():
 
 
 @pytest.mark.slow
-def test_run_plays_the_same_episodes_for_two_copies_of_a_controller(tmp_path):
+def test_run_plays_the_same_episodes_for_a_controller_under_two_names(tmp_path):
+    """Every name on the same keys: the one impedance under two names (one program) gives the same episodes."""
     base = HumanExoParams(max_steps_in_episode=15)
-    policies = {"impedance": assist.impedance(), "same": assist.impedance(), "aan": assist.assist_as_needed()}
+    impedance = assist.impedance()
+    policies = {"impedance": impedance, "same": impedance, "aan": assist.assist_as_needed()}
     rows, episodes = ps.run(policies, base, n_per_cell=1)
     assert len(rows) == 3 * len(ps.cells())
     for metric in ps.METRICS:

@@ -96,9 +96,11 @@ def run(policies: Mapping[str, Policy], base: HumanExoParams | None = None, n_pe
     base = HumanExoParams() if base is None else base
     n_steps = int(base.max_steps_in_episode)
     keys = jax.random.split(jax.random.PRNGKey(seed), (len(cells()), n_per_cell))
-    rows, episodes = [], {}
+    rows, episodes, runners = [], {}, {}
     for name, policy in policies.items():
-        runner = _cell_runner(env, policy, n_steps)
+        if id(policy) not in runners:  # a policy listed under two names: one program
+            runners[id(policy)] = _cell_runner(env, policy, n_steps)
+        runner = runners[id(policy)]
         per_cell = []
         for i, (mas, strength, intent) in enumerate(cells()):
             m = {k: np.asarray(v) for k, v in runner(cell_params(base, mas, strength, intent), keys[i]).items()}
