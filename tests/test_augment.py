@@ -1,9 +1,5 @@
 """The ∫e dt observation and residual learning (elbow_jax.env.augment): semantics, suite equality, flags, export."""
 
-import subprocess
-import sys
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -18,8 +14,6 @@ from elbow_jax.deploy import export
 from elbow_jax.evaluation import rehab
 from elbow_jax.env import tasks
 from elbow_jax.env import ElbowEnv, EnvParams
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_integral_accumulates_the_error_clips_and_resets_per_episode():
@@ -135,12 +129,13 @@ def test_train_py_bad_values_exit_2_with_one_line(argv, needle, tmp_path, capsys
 
 @pytest.mark.slow
 def test_export_of_a_residual_run_is_refused_with_one_line(tmp_path, capsys):
-    run = tmp_path / "run"
-    proc = subprocess.run([sys.executable, str(ROOT / "train.py"), "--episodes", "2", "--steps", "20", "--hidden",
-                           "8,8", "--buffer-size", "64", "--batch-size", "16", "--learning-starts", "16",
-                           "--residual", "pid", "--integral", "0.1", "--no-plots", "--no-compare", "--out", str(run)],
-                          capture_output=True, text=True, cwd=ROOT, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    from elbow_jax.cli import train as train_cli
+
+    run = tmp_path / "run"  # trained in-process (the front end's main): the worker's programs and cache shared
+    assert train_cli.main(["--episodes", "2", "--steps", "20", "--hidden", "8,8", "--buffer-size", "64",
+                           "--batch-size", "16", "--learning-starts", "16", "--residual", "pid", "--integral", "0.1",
+                           "--no-plots", "--no-compare", "--out", str(run)]) == 0
+    capsys.readouterr()
     status = export_cli.main([str(run), "--format", "numpy", "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 2 and len(err) == 1 and "residual" in err[0] and "cannot be exported" in err[0]
