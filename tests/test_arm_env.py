@@ -168,11 +168,15 @@ def test_controllers_reach_and_trajopt_is_the_oracle(tmp_path):
 
     p = P.replace(max_steps_in_episode=80)
     key = jax.random.PRNGKey(0)
-    trajs, metrics = {}, {}
-    for name, policy in [("ct", ctrl.computed_torque()), ("pdg", ctrl.pd_gravity()), ("lqr", ctrl.lqr()),
-                         ("zero", ctrl.open_loop(jnp.zeros((1, 2))))]:
-        trajs[name] = ctrl.arm_rollout(policy, p, key)
-        metrics[name] = ctrl.arm_metrics(trajs[name])
+    policies = {"ct": ctrl.computed_torque(), "pdg": ctrl.pd_gravity(), "lqr": ctrl.lqr(),
+                "zero": ctrl.open_loop(jnp.zeros((1, 2)))}
+
+    @jax.jit  # one program for the four rollouts and their metrics (eager, each op compiled on its own)
+    def run_all(key):  # p closed over: its horizon is static
+        trajs = {name: ctrl.arm_rollout(policy, p, key) for name, policy in policies.items()}
+        return trajs, {name: ctrl.arm_metrics(traj) for name, traj in trajs.items()}
+
+    trajs, metrics = jax.device_get(run_all(key))
     for name in ("ct", "pdg", "lqr"):
         assert np.abs(trajs[name]["error"][-1]).max() < 0.02  # at the target within 0.8 s
         assert metrics[name]["discounted_cost"] < 0.2 * metrics["zero"]["discounted_cost"]
@@ -185,6 +189,6 @@ def test_controllers_reach_and_trajopt_is_the_oracle(tmp_path):
     torque, cost, history = ctrl.arm_trajopt(p, key, n_steps=80, n_iter=15)
     assert float(cost) <= float(metrics["lqr"]["discounted_cost"]) + 1e-4  # warm start: LQR
     assert float(cost) < 0.99 * float(min(metrics[k]["discounted_cost"] for k in ("ct", "pdg")))
-    assert float(ctrl.arm_cost(torque, p, key)) == pytest.approx(float(cost), rel=1e-5)
+    assert float(jax.jit(ctrl.arm_cost)(torque, p, key)) == pytest.approx(float(cost), rel=1e-5)
     png = arm_plots.strobe({"lqr": tr}, tmp_path / "strobe.png")
     assert png.stat().st_size > 10_000

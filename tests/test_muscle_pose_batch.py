@@ -114,7 +114,7 @@ def test_two_host_devices_equal_one(two_host_devices):
         "env = mp.MusclePoseEnv(muscles='degroote')\n"
         "p = env.default_params.replace(max_steps_in_episode=3, dt=0.005, n_substeps=1)\n"
         "one, two = mpb.MusclePoseBatch(env, 4), mpb.MusclePoseBatch(env, 4, devices=jax.devices())\n"
-        "_, s1 = one.reset(jax.random.PRNGKey(0), p); s2 = s1\n"
+        "_, s1 = jax.jit(one.reset)(jax.random.PRNGKey(0), p); s2 = s1\n"  # jitted: one compile, not one per op
         "f1, f2 = jax.jit(one.step), jax.jit(two.step)\n"
         "for i in range(4):\n"
         "    a = jax.random.uniform(jax.random.PRNGKey(i), (4, mp.N_MUSCLES), minval=-1, maxval=1)\n"

@@ -72,18 +72,18 @@ def test_paper_task_beats_every_controller_and_the_discrete_optimum():
     cost = float(res.cost)
     assert np.max(np.abs(np.asarray(res.torque))) <= params.torque_max
     assert np.abs(np.asarray(res.torque[:10])).min() > 0.95 * params.torque_max  # it saturates at first
-    costs = {}
-    for name, policy in {
+    solution = controllers.value_iteration(params, controllers.Grid(n_theta=101, n_theta_dot=101), GAMMA)
+    policies = {
         "pd_saturated": controllers.saturated(controllers.pid(gravity_ff=False)),
         "pid": controllers.pid(),
         "computed_torque": controllers.saturated(controllers.computed_torque()),
         "lqr": controllers.lqr(params, GAMMA),
-    }.items():
-        _, m = evaluate.evaluate(policy, params, gamma=GAMMA)
-        costs[name] = -float(m["discounted_return"])
-    solution = controllers.value_iteration(params, controllers.Grid(n_theta=101, n_theta_dot=101), GAMMA)
-    _, m = evaluate.evaluate(controllers.optimum_policy(solution), params, gamma=GAMMA)
-    costs["value_iteration"] = -float(m["discounted_return"])
+        "value_iteration": controllers.optimum_policy(solution),
+    }
+    # one program for the five episodes (eager, each rollout and metric op is compiled on its own)
+    returns = jax.jit(lambda: {name: evaluate.evaluate(policy, params, gamma=GAMMA)[1]["discounted_return"]
+                               for name, policy in policies.items()})()
+    costs = {name: -float(r) for name, r in returns.items()}
     assert all(cost < c for c in costs.values()), (cost, costs)
     # continuous torque can only do better than 11 levels; the DP optimum is close
     assert costs["value_iteration"] - cost < 0.01 * cost, (cost, costs)
