@@ -10,7 +10,8 @@ The tests compile with LLVM's optimizations off (``--xla_backend_optimization_le
 and for every subprocess): the tests' programs run for milliseconds and compile for seconds, and at -O0 XLA:CPU
 compiles them in about half the CPU time (PPO's test file: 102 → 60 CPU s; the margins', run-bound, 64 → 62). The
 HLO and its semantics are the same; only the machine code is less optimized. ``ELBOW_JAX_TEST_XLA_OPT=default``
-keeps XLA's default level. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last.
+keeps XLA's default level. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last,
+and each module runs whole on one worker (:func:`_whole_modules_per_worker`).
 """
 
 import collections
@@ -40,8 +41,20 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: -slow[item.module.__name__])
 
 
+def _whole_modules_per_worker(config):
+    """With ``-n N``, send each module to one xdist worker whole (``--dist loadfile``, in the conftest's order),
+    instead of xdist's default of slicing the collection into chunks: a module split between two workers traces,
+    compiles and runs its module-scoped fixtures (shared trainings, shared programs) once on each.
+    ``ELBOW_JAX_TEST_DIST=load`` keeps xdist's default."""
+    if getattr(config.option, "dist", "no") == "load" and os.environ.get("ELBOW_JAX_TEST_DIST", "loadfile") != "load":
+        config.option.dist = "loadfile"
+        config.option.loadscopereorder = False  # keep pytest_collection_modifyitems' order: longest modules first
+
+
 def pytest_configure(config):
     _compile_fast()
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        _whole_modules_per_worker(config)
     if os.environ.get("ELBOW_JAX_TEST_CACHE", "1") == "0":
         return
     if os.environ.get("PYTEST_XDIST_WORKER") is None:  # the controller (or a run without xdist) makes the folder
