@@ -33,9 +33,10 @@ def test_defaults_build_no_carry_and_a_price_alone_keeps_the_torque():
     assert not hybrid.has_carry(hybrid.HybridConfig())
     config, env, hp, flat, obs = _setup(residual_rate_scale=4.0)
     act, scale = hybrid.make_carry_act(config, env)
-    out = act(flat, jnp.concatenate([obs, jnp.asarray([0.7])]), hp.env)
-    tau = hybrid.make_act(config, env)(flat, obs, hp.env)
-    law = tuned.make_act(hybrid.law_config(config), env, clip=False)(flat[:hybrid.n_gains(config)], obs, hp.env)
+    out = jax.jit(act)(flat, jnp.concatenate([obs, jnp.asarray([0.7])]), hp.env)  # jitted: one program, not op by op
+    tau = jax.jit(hybrid.make_act(config, env))(flat, obs, hp.env)
+    law = jax.jit(tuned.make_act(hybrid.law_config(config), env, clip=False))(flat[:hybrid.n_gains(config)], obs,
+                                                                               hp.env)
     assert scale == 2.0
     np.testing.assert_allclose(out[:1], tau, rtol=1e-6)
     np.testing.assert_allclose(out[1:] / scale, tau - law, rtol=1e-5, atol=1e-6)
@@ -63,16 +64,16 @@ def test_carry_env_steps_the_torque_and_restarts_the_filter():
     config, env, hp, _, _ = _setup(residual_filter_hz=5.0)
     wrapped = residual_filter.CarryEnv(env, 0.5)
     key = jax.random.PRNGKey(3)
-    obs, state = wrapped.reset(key, hp.env)
-    obs0, state0 = env.reset(key, hp.env)
+    obs, state = jax.jit(wrapped.reset)(key, hp.env)  # jitted: one program each, not op by op
+    obs0, state0 = jax.jit(env.reset)(key, hp.env)
     assert wrapped.obs_shape == (env.obs_shape[0] + 1,) and float(obs[-1]) == 0.0
     np.testing.assert_array_equal(obs[:-1], obs0)
-    o1, s1, r1, *_ = wrapped.step_env(key, state, jnp.asarray([1.5, 0.2]), hp.env)
-    o2, s2, r2, *_ = env.step_env(key, state0, jnp.asarray([1.5]), hp.env)
+    o1, s1, r1, *_ = jax.jit(wrapped.step_env)(key, state, jnp.asarray([1.5, 0.2]), hp.env)
+    o2, s2, r2, *_ = jax.jit(env.step_env)(key, state0, jnp.asarray([1.5]), hp.env)
     np.testing.assert_array_equal(o1[:-1], o2)
     assert float(r1) == float(r2) and float(o1[-1]) == pytest.approx(0.4) and int(s1.time) == int(s2.time)
     last = state.replace(inner=state.inner.replace(time=jnp.asarray(hp.env.max_steps_in_episode - 1, jnp.int32)))
-    o3, *_ = wrapped.step(key, last, jnp.asarray([1.5, 0.2]), hp.env)
+    o3, *_ = jax.jit(wrapped.step)(key, last, jnp.asarray([1.5, 0.2]), hp.env)
     assert float(o3[-1]) == 0.0
 
 
