@@ -28,7 +28,7 @@ from elbow_jax.agents import dqn
 from elbow_jax.env import EnvState, action_to_torque
 
 if FAST:
-    config = dqn.DQNConfig(hidden=(32, 32), n_episodes=10, steps_per_episode=100, buffer_size=2_000,
+    config = dqn.DQNConfig(hidden=(32, 32), n_episodes=5, steps_per_episode=100, buffer_size=2_000,
                            learning_starts=200)
     chunk = 5
 else:  # the paper's run: 300 episodes of 300 steps (a few minutes on a CPU)
@@ -73,7 +73,7 @@ plt.show()
 grid = controllers.Grid(n_theta=61, n_theta_dot=61) if FAST else controllers.Grid()
 solution = controllers.value_iteration(env_params, grid, gamma=float(hparams.gamma))
 print(f"value iteration: {int(solution.n_iter)} Bellman sweeps, residual {float(solution.residual):.1e}")
-best = trajopt.optimize(env_params, gamma=float(hparams.gamma), n_iter=150 if FAST else 300)
+best = trajopt.optimize(env_params, gamma=float(hparams.gamma), n_iter=50 if FAST else 300)
 
 # %% [markdown]
 # ## Inside the network: value and greedy policy over $(\theta, \dot\theta)$

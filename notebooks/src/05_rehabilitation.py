@@ -83,10 +83,10 @@ later iterations buy is the hold accuracy the suite below measures (300 iteratio
 # %%
 env_kw, changes = task_flags.env_options_from_flags(task="mixed", patients="0.3", obs="rates", integral="0.02:0.05")
 learner = agents.get("apg")
-config = learner.config(n_episodes=20 if FAST else 3000, env_options=tuple(sorted(env_kw.items())))
+config = learner.config(n_episodes=4 if FAST else 3000, env_options=tuple(sorted(env_kw.items())))
 hp = learner.make_hparams(config, alpha=10.0, alpha_abs=10.0, **changes)
-train, _, _ = learner.make_train(config)
-state, history = jax.jit(train)(jax.random.key(0), hp)
+train = jax.jit(learner.make_train(config)[0])
+state, history = train(jax.random.key(0), hp)
 policy = learner.policy(state, config, which="final")
 cost = np.asarray(history["loss"])
 window = min(50, len(cost))
@@ -147,12 +147,17 @@ for fam in families:
 # %%
 anthro = patients.anthropometric_range()
 env_kw_a, changes_a = task_flags.env_options_from_flags(task="mixed", patients="anthro", obs="rates", integral="0.02:0.05")
-config_a = learner.config(n_episodes=20 if FAST else 1000, steps_per_episode=1200, unroll_steps=100,
-                          env_options=tuple(sorted(env_kw_a.items())))
+if FAST:  # the first run's static config (its compiled program; the adults and dt = 0.005 s are traced)
+    config_a, train_a = config, train
+else:
+    config_a = learner.config(n_episodes=1000, steps_per_episode=1200, unroll_steps=100,
+                              env_options=tuple(sorted(env_kw_a.items())))
+    train_a = jax.jit(learner.make_train(config_a)[0])
 hp_a = learner.make_hparams(config_a, alpha=10.0, alpha_abs=10.0, dt=0.005, **changes_a)
-state_a, _ = jax.jit(learner.make_train(config_a)[0])(jax.random.key(0), hp_a)
+state_a, _ = train_a(jax.random.key(0), hp_a)
 rows_a = rehab.suite({"learned (adults, 200 Hz)": rehab.fixed(learner.policy(state_a, config_a, which="final"))},
-                     8 if FAST else 300, population=anthro, base=hp_a.env, env=learner.make_env(config_a),
+                     8 if FAST else 300, population=anthro, base=hp_a.env.replace(max_steps_in_episode=1200),
+                     env=learner.make_env(config_a),
                      families=("steps",) if FAST else ("steps", "reaches"),
                      builtins=("pid", "computed_torque", "computed_torque_true"), n_oracle=0)
 display(Markdown(rehab.format_table(rows_a)))

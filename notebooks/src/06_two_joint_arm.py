@@ -54,10 +54,10 @@ xs = jax.vmap(lambda tau: arm.rollout(jnp.zeros(4), jnp.broadcast_to(tau, (n_ste
 t = np.arange(n_steps + 1) * dt
 
 
+@jax.jit  # one compiled Newton loop: run eagerly, its 30 steps of small ops cost ~20x more
 def equilibrium(tau, q=jnp.array([0.3, 0.3])):
-    for _ in range(30):
-        q = q - jnp.linalg.solve(jax.jacobian(arm.gravity_torque)(q, p), arm.gravity_torque(q, p) - tau)
-    return q
+    newton = lambda _, q: q - jnp.linalg.solve(jax.jacobian(arm.gravity_torque)(q, p), arm.gravity_torque(q, p) - tau)
+    return jax.lax.fori_loop(0, 30, newton, q)
 
 
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.5), sharex=True)
@@ -206,9 +206,9 @@ if not FAST:
 
 # %%
 ppo = agents.get("ppo")
-config = ppo.config(env="arm", discrete=False, hidden=(64, 64), n_envs=32 if FAST else 512,
-                    rollout_steps=20, n_epochs=4, n_minibatches=8, n_episodes=8 if FAST else 300,
-                    steps_per_episode=200, eval_every=4 if FAST else 50)
+config = ppo.config(env="arm", discrete=False, hidden=(64, 64), n_envs=8 if FAST else 512,
+                    rollout_steps=20, n_epochs=4, n_minibatches=8, n_episodes=2 if FAST else 300,
+                    steps_per_episode=200, eval_every=2 if FAST else 50)
 hp = ppo.make_hparams(config, task=0, random_subject=True, lr=1e-3, gamma=0.99, ent_coef=0.0)
 train = jax.jit(ppo.make_train(config)[0])
 t0 = time.perf_counter()
@@ -244,9 +244,10 @@ key = keys[0]
 policies = {"PPO": ppo.policy(ts, config, "final"), "LQR": baselines["LQR"],
             "computed torque": baselines["computed torque"]}
 trajs = {k: jax.device_get(jax.jit(lambda pol=pol: arm_ctl.arm_rollout(pol, params, key))()) for k, pol in policies.items()}
+subject = jnp.stack(jax.jit(lambda k: ArmEnv().reset(k, params)[1].subject)(key))  # the episode's arm
+hand = jax.jit(lambda target: arm.forward_kinematics(target, physics_of(subject, params))[1])
 for k, tr in trajs.items():
-    subject = jnp.stack(ArmEnv().reset(key, params)[1].subject)
-    tr["target_hand"] = np.asarray(arm.forward_kinematics(jnp.asarray(tr["target"]), physics_of(subject, params))[1])
+    tr["target_hand"] = np.asarray(hand(jnp.asarray(tr["target"])))
 path = arm_plots.strobe(trajs, Path(tempfile.mkdtemp()) / "arm_strobe.png")
 fig, ax = plt.subplots(figsize=(11, 4))
 ax.imshow(plt.imread(path))

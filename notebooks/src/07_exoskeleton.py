@@ -37,7 +37,7 @@ from elbow_jax.evaluation import exo_suite, margins, rehab
 # %%
 apg = agents.get("apg")
 FLAGS = dict(task="mixed", patients="0.3", obs="rates", integral="0.05:0.1")
-ITERS = 20 if FAST else 1500
+ITERS = 4 if FAST else 1500
 
 
 def train_apg(**flags):
@@ -60,7 +60,7 @@ ideal_policy, ideal_env, ideal_hp = train_apg()
 # power above 5 Hz.
 
 # %%
-N = 8 if FAST else 200
+N = 4 if FAST else 200
 FAMILY = "sinusoids"
 population = patients.uniform(0.3)
 ideal_base = rehab.suite_base(ideal_hp.env)
@@ -125,7 +125,7 @@ plt.show()
 # only the PID is tuned, for a few iterations, and only against the paper PID: fewer compiles, same story.)
 
 # %%
-TUNE_ITERS = 8 if FAST else 300
+TUNE_ITERS = 2 if FAST else 300
 tuned_envs, tuned_policies, tuned_gains = {}, {}, {}
 for law in ("pid",) if FAST else tuned_laws.LAWS:
     env_kw, changes = task_flags.env_options_from_flags(task="mixed", patients="0.3", exo="on", exo_spread=0.2)
@@ -163,7 +163,7 @@ if not FAST:  # FAST: one compile
 margin_rows = []
 for name, (factory, env) in contestants.items():
     margin_rows += margins.margins({name: factory}, base=exo_suite.exo_params(ideal_base), env=exo_suite.exo_env(env),
-                                   n_per_family=4 if FAST else 64, families=("steps", FAMILY), axes=tuple(grids),
+                                   n_per_family=2 if FAST else 64, families=("steps", FAMILY), axes=tuple(grids),
                                    grids=grids, seed=SEED)
 display(Markdown(margins.format_table(margin_rows)))
 
