@@ -199,18 +199,20 @@ def test_resume_after_interruption_gives_the_uninterrupted_results(swept, tmp_pa
 # ---------------------------------------------------------------------------------------- devices
 
 @pytest.mark.slow
-def test_two_cpu_devices_give_the_results_of_one(tmp_path):
-    """The CLI in two processes, 1 and 2 host devices; 3 runs, so 2 devices pad to 4."""
-    procs = {}
+def test_two_cpu_devices_give_the_results_of_one(tmp_path, capsys):
+    """The command in a process with 2 host devices against ``main`` here on one; 3 runs, so 2 devices pad to 4."""
+    argv = ["--alpha", "1,10,100", "--n-actions", "4", "--seeds", "1", *CLI_TINY, "--no-progress"]
+    env = {**os.environ, "JAX_PLATFORMS": "cpu",  # the session's XLA flags (conftest) and compilation cache
+           "XLA_FLAGS": f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2".strip()}
+    proc = subprocess.Popen([sys.executable, "-m", "elbow_jax.cli.sweep", *argv, "--out", str(tmp_path / "d2")],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert sweep.main([*argv, "--devices", "1", "--out", str(tmp_path / "d1")]) == 0
+    finally:
+        outputs = {2: proc.communicate(timeout=600)}
+    outputs[1] = (capsys.readouterr().out, "")
+    assert proc.returncode == 0, outputs[2][1][-2000:]
     for n in (1, 2):
-        env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count={n}", "JAX_PLATFORMS": "cpu",
-               "JAX_COMPILATION_CACHE_DIR": str(tmp_path / f"cache{n}")}
-        cmd = [sys.executable, "-m", "elbow_jax.cli.sweep", "--alpha", "1,10,100", "--n-actions", "4", "--seeds", "1",
-               *CLI_TINY, "--no-progress", "--out", str(tmp_path / f"d{n}")]
-        procs[n] = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    outputs = {n: p.communicate(timeout=600) for n, p in procs.items()}
-    for n, p in procs.items():
-        assert p.returncode == 0, outputs[n][1][-2000:]
         assert "best: alpha=" in outputs[n][0]
     cfg = {n: json.loads((tmp_path / f"d{n}" / "config.json").read_text()) for n in (1, 2)}
     assert len(cfg[1]["devices"]) == 1 and len(cfg[2]["devices"]) == 2

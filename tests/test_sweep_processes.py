@@ -69,9 +69,10 @@ def test_the_command_line_trains_on_worker_processes(local, tmp_path):
     rows = sweep.read_csv(out / "results.csv")
     for m in ("mste", "best_mste", "greedy_return", "sum_abs_tau"):
         assert [r[m] for r in rows] == [r[m] for r in local.rows], m
-    out1 = tmp_path / "default"
-    assert sweep.main(["--alpha", "1", "--seeds", "2", *TINY, "--out", str(out1)]) == 0
+    out1 = tmp_path / "default"  # the fixture's grid: its program, already built in this process
+    assert sweep.main(["--alpha", "1,10", "--n-actions", "3,5", "--seeds", "1", *TINY, "--out", str(out1)]) == 0
     assert json.loads((out1 / "config.json").read_text())["backend"] == "local"  # in-process by default
+    assert [r["mste"] for r in sweep.read_csv(out1 / "results.csv")] == [r["mste"] for r in local.rows]
 
 
 @pytest.mark.parametrize("flags, message", [
