@@ -1,10 +1,9 @@
 """One training run of any learner, chunk by chunk, into a run folder (the job behind ``train.py``).
 
-:func:`execute` takes a spec from :func:`elbow_jax.cli.train.resolve`: it compiles
-``init`` and the chunked ``run`` of the learner (compile time measured apart),
-trains with a progress bar and an atomic checkpoint after every chunk,
-evaluates the best and the final greedy parameters, and writes the folder
-(:mod:`elbow_jax.io`), the figures and the comparison table.
+:func:`execute` takes a spec from :func:`elbow_jax.cli.train.resolve`: it compiles ``init`` and the chunked ``run``
+of the learner (compile time measured apart), trains with a progress bar and an atomic checkpoint after every chunk,
+evaluates the best and the final greedy parameters, and writes the folder (:mod:`elbow_jax.io`), the figures and
+the comparison table.
 """
 
 from __future__ import annotations
