@@ -278,6 +278,7 @@ def test_moved_dqn_reproduces_the_pre_registry_dqn():
 
 # --------------------------------------------------------------------------- learning-rate decay, fast mode
 
+@pytest.mark.slow
 def test_lr_final_frac_decays_the_rate_linearly_per_episode_and_chunks_equal_one_run(trained_a):
     config = dataclasses.replace(CFG_A, lr_final_frac=0.25)
     _, init, run = dqn.make_train(config)

@@ -41,6 +41,7 @@ def test_the_cuff_torque_is_the_spring_damper_and_the_rigid_device_moves_with_th
     np.testing.assert_array_equal(state.device, state.limb[:2])
 
 
+@pytest.mark.slow
 def test_holding_still_the_cuff_carries_the_gravity_load():
     env = hx.HumanExoEnv(continuous=True)
     params = _fixed(0.0, max_steps_in_episode=100)

@@ -46,6 +46,7 @@ def test_zero_init_is_the_law():
     assert np.any(np.asarray(flat[hybrid.n_gains(config):]) != 0)  # the hidden layers are not zero
 
 
+@pytest.mark.slow
 def test_gradient_reaches_both_parts():
     """From a nonzero residual head the window cost's gradient is nonzero on the log-gains and on every layer."""
     config = hybrid.HybridConfig(**TINY).validate()

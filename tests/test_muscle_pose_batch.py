@@ -50,6 +50,7 @@ def _compare(ref, out, atol):
                                    err_msg=jax.tree_util.keystr(path))
 
 
+@pytest.mark.slow
 def test_float32_equals_the_vmapped_step_across_an_episode_end():
     env = mp.MusclePoseEnv()  # MyoSuite's muscles (the DeGroote path: the two-device test)
     ref, out = _both(env, env.default_params.replace(**FAST), 11)

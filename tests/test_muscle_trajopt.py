@@ -41,6 +41,7 @@ def test_reach_ends_near_its_target_cheaper_than_the_trivial_excitation(reach):
         assert float(mt.cost(result.excitation, params, problem)) == pytest.approx(float(result.cost), rel=1e-12)
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences_on_three_steps(params):
     problem = mt.Reach(theta0_rad=0.5, target_rad=0.6, duration_s=0.015, n_intervals=3, n_substeps=1)
     with jax.enable_x64(True):

@@ -125,6 +125,7 @@ def _final_theta(strength, excitation, params, n_steps=25, dt=0.008):
     return xs[-1, 0]
 
 
+@pytest.mark.slow
 def test_gradients_through_a_rollout_match_central_differences(x64):
     params = me.prepare(me.cast(me.arm26(), jnp.float64))  # the exact hinge form of the paths: light to compile
     u = jnp.asarray([0.2, 0.2, 0.2, 0.1, 0.1, 0.1])

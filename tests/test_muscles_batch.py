@@ -38,6 +38,7 @@ def _plain(x0, taus, u, batch, dt, n_substeps=1):
                             out_axes=1))(batch, taus, u)
 
 
+@pytest.mark.slow
 def test_per_patient_inputs_substeps_and_final_only_equal_the_plain_rollout(x64):
     batch = _patients([0.6, 1.0, 1.4])
     dt, n = 0.01, 10

@@ -122,6 +122,7 @@ def test_vmap_over_patients_equals_a_loop(arm):
     assert float(batched[2, -1]) > float(batched[0, -1])  # the spastic arm resists the stretch
 
 
+@pytest.mark.slow
 def test_gradients_flow_through_the_reflex(x64):
     arm = me.cast(me.prepare(me.arm26()), jnp.float64)
     f = jax.jit(lambda g: _episode(pe.Person(reflex_gain=g, reflex_threshold=0.1, reflex_delay_s=0.02), arm, 12)[-1])

@@ -87,6 +87,7 @@ def test_vmap_over_patients_equals_a_loop_and_the_arm_moves(run):
     assert float(batched[2, 1] - batched[0, 1]) > 0.1  # stronger flexors flex faster (rad/s)
 
 
+@pytest.mark.slow
 def test_gradient_matches_finite_differences(run):
     p = compliant()
     f = lambda s: run(s, p)[1]  # noqa: E731  θ̇ after 15 ms (rad/s)
