@@ -44,9 +44,12 @@ def pytest_collection_modifyitems(config, items):
 def _whole_modules_per_worker(config):
     """With ``-n N``, send each module to one xdist worker whole (``--dist loadfile``, in the conftest's order),
     instead of xdist's default of slicing the collection into chunks: a module split between two workers traces,
-    compiles and runs its module-scoped fixtures (shared trainings, shared programs) once on each.
-    ``ELBOW_JAX_TEST_DIST=load`` keeps xdist's default."""
-    if getattr(config.option, "dist", "no") == "load" and os.environ.get("ELBOW_JAX_TEST_DIST", "loadfile") != "load":
+    compiles and runs its module-scoped fixtures (shared trainings, shared programs) once on each. Not for the fast
+    tier (``-m "not slow"``): its modules are small and xdist's slicing balances its two workers better (quiet, one
+    clone: 178 and 193 s sliced against 196 and 207 s whole). ``ELBOW_JAX_TEST_DIST=load`` keeps xdist's default always."""
+    fast_tier = "not slow" in (getattr(config.option, "markexpr", "") or "")
+    if (getattr(config.option, "dist", "no") == "load" and not fast_tier
+            and os.environ.get("ELBOW_JAX_TEST_DIST", "loadfile") != "load"):
         config.option.dist = "loadfile"
         config.option.loadscopereorder = False  # keep pytest_collection_modifyitems' order: longest modules first
 
