@@ -129,13 +129,13 @@ def test_train_py_bad_values_exit_2_with_one_line(argv, needle, tmp_path, capsys
 
 @pytest.mark.slow
 def test_export_of_a_residual_run_is_refused_with_one_line(tmp_path, capsys):
-    from elbow_jax.cli import train as train_cli
+    from _train_cli import run_train
 
-    run = tmp_path / "run"  # trained in-process (the front end's main): the worker's programs and cache shared
-    assert train_cli.main(["--episodes", "2", "--steps", "20", "--hidden", "8,8", "--buffer-size", "64",
-                           "--batch-size", "16", "--learning-starts", "16", "--residual", "pid", "--integral", "0.1",
-                           "--no-plots", "--no-compare", "--out", str(run)]) == 0
-    capsys.readouterr()
+    run = tmp_path / "run"  # trained in-process: the worker's programs and cache shared
+    status, _, err = run_train(["--episodes", "2", "--steps", "20", "--hidden", "8,8", "--buffer-size", "64",
+                                "--batch-size", "16", "--learning-starts", "16", "--residual", "pid", "--integral",
+                                "0.1", "--no-plots", "--no-compare", "--out", str(run)])
+    assert status == 0, err[-2000:]
     status = export_cli.main([str(run), "--format", "numpy", "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip().splitlines()
     assert status == 2 and len(err) == 1 and "residual" in err[0] and "cannot be exported" in err[0]
