@@ -186,10 +186,12 @@ def test_chunked_run_equals_one_shot_train(trained_a, fns_a):
         state, h = run(state, HP_A, first, 2)
         hists.append(jax.device_get(h))
     ref_state, ref_hist = trained_a
+    # `train` is init and run fused in one XLA program, which may round differently (with the tests' XLA flags one
+    # ulp: critics 6e-8 apart); --resume's bit equality (chunks of the same compiled run) is test_train_cli's.
     for name in ("actor", "critics", "target_actor", "buffer"):
-        np.testing.assert_array_equal(np.asarray(getattr(state, name)), getattr(ref_state, name))
+        np.testing.assert_allclose(np.asarray(getattr(state, name)), getattr(ref_state, name), rtol=1e-5, atol=1e-6)
     for k in ref_hist:
-        np.testing.assert_array_equal(np.concatenate([h[k] for h in hists]), ref_hist[k])
+        np.testing.assert_allclose(np.concatenate([h[k] for h in hists]), ref_hist[k], rtol=1e-5, atol=1e-6)
 
 
 def test_history_and_best_params_keep_the_best_evaluated_episode(trained_a):
