@@ -193,7 +193,7 @@ def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loa
 def test_a_population_run_ends_with_the_held_out_suite(tmp_path, monkeypatch, capsys):
     """What train.py prints after a run over movements or patients: the suite on the run's own population."""
     from elbow_jax.evaluation import rehab
-    from elbow_jax.cli import training
+    from elbow_jax.cli import run_report
 
     real = rehab.suite
     monkeypatch.setattr(rehab, "suite", lambda *a, **k: real(*a, **k, families=("steps", "paper"), builtins=("pid",)))
@@ -201,8 +201,8 @@ def test_a_population_run_ends_with_the_held_out_suite(tmp_path, monkeypatch, ca
     cfg = apg.APGConfig(hidden=(8,), env_options=tuple(sorted(options.items())))
     hp = apg.make_hparams(cfg, **changes)
     policy = apg.policy_from_saved(networks.init_flat(apg.make_actor(cfg), jax.random.PRNGKey(0), 6), cfg)
-    monkeypatch.setattr(training, "SUITE_PATIENTS", 3)
-    training._print_rehab_suite(tmp_path, "apg", policy, hp.env, apg.make_env(cfg))
+    monkeypatch.setattr(run_report, "SUITE_PATIENTS", 3)
+    run_report.print_rehab_suite(tmp_path, "apg", policy, hp.env, apg.make_env(cfg))
     text = capsys.readouterr().out
     assert "held-out rehabilitation suite, 3 patients per family" in text
     table = (tmp_path / "rehab" / "rehab.md").read_text()

@@ -2,8 +2,8 @@
 
 :func:`execute` takes a spec from :func:`elbow_jax.cli.train.resolve`: it compiles ``init`` and the chunked ``run``
 of the learner (compile time measured apart), trains with a progress bar and an atomic checkpoint after every chunk,
-evaluates the best and the final greedy parameters, and writes the folder (:mod:`elbow_jax.io`), the figures and
-the comparison table.
+evaluates the best and the final greedy parameters, and writes the folder (:mod:`elbow_jax.io`); the figures and
+the comparison tables are :mod:`elbow_jax.cli.run_report`'s.
 """
 
 from __future__ import annotations
@@ -16,6 +16,8 @@ import shlex
 import sys
 import time
 from pathlib import Path
+
+from elbow_jax.cli import run_report
 
 PROG = "train.py"
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "elbow_jax" / "jax_cache"
@@ -209,23 +211,24 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     io.save_params(out / io.PARAMS_FILE, trees["final"])
     io.save_params(out / io.BEST_PARAMS_FILE, trees["best"])
     io.write_history_csv(out / io.HISTORY_FILE, history)
-    figures = _figures(spec, learner, config, hp, history, traj, out) if spec["plots"] else {}
+    figures = run_report.figures(spec, learner, config, hp, history, traj, out) if spec["plots"] else {}
     io.write_json_atomic(out / io.METRICS_FILE, metrics)
     record.update(status="complete", figures=figures,
                   timings={"compile_s": compile_s, "train_s": train_s, "eval_s": eval_s},
                   finished=datetime.datetime.now().isoformat(timespec="seconds"))
     io.write_json_atomic(out / io.CONFIG_FILE, record)
-    print(summary(out, metrics, learner.name) if config.env == "elbow" else _arm_summary(out, metrics, learner.name)
-          if config.env == "arm" else _patient_cli().run_summary(out, metrics, learner.name))
+    print(run_report.summary(out, metrics, learner.name) if config.env == "elbow"
+          else run_report.arm_summary(out, metrics, learner.name) if config.env == "arm"
+          else _patient_cli().run_summary(out, metrics, learner.name))
     if spec["compare"] and config.env == "patient":
         _patient_cli().print_suite(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env)
     elif spec["compare"] and config.env == "arm":
-        _print_arm_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp, seed)
+        run_report.print_arm_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp, seed)
     elif spec["compare"] and (hp.env.task is not None or hp.env.population is not None):
-        _print_rehab_suite(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
+        run_report.print_rehab_suite(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
                            _rollout_env(config))
     elif spec["compare"]:
-        _print_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
+        run_report.print_comparison(out, learner.name, learner.policy_from_saved(trees["best"], config), hp.env,
                           float(hp.gamma), discrete=_is_discrete(learner, config), env=_rollout_env(config))
     return 0
 
@@ -265,90 +268,15 @@ def _with_metrics(traj, metrics_fn, gamma):
     return traj, metrics_fn(traj, gamma)
 
 
-def _figures(spec, learner, config, hp, history, traj, out) -> dict:
-    import elbow_jax.evaluation.plots.training as training_plots
-
-    if config.env == "patient":
-        paths = {k: fn(history, out / training_plots.FIGURES[k], **kw) for k, fn, kw in (
-            ("learning_curve", training_plots.learning_curve, {"learner": learner.name}),
-            ("training_loss", training_plots.training_loss, {}))}
-        return {k: p.name for k, p in paths.items()}
-    if config.env == "arm":
-        import elbow_jax.evaluation.plots.arm as arm_plots
-
-        paths = {"learning_curve": training_plots.learning_curve(history, out / training_plots.FIGURES["learning_curve"],
-                                                                 learner=learner.name),
-                 "training_loss": training_plots.training_loss(history, out / training_plots.FIGURES["training_loss"]),
-                 "strobe": arm_plots.strobe({learner.name: traj}, out / "arm_strobe.png",
-                                            title=f"{learner.name}: greedy reach of the two-joint arm")}
-        return {k: p.name for k, p in paths.items()}
-    paths = training_plots.write_all(history, traj, out, float(hp.env.torque_max), learner.name)
-    return {k: p.name for k, p in paths.items()}
 
 
-def _arm_summary(out: Path, m: dict, learner: str) -> str:
-    return "\n".join([
-        f"run folder: {out}",
-        f"{learner} greedy policy on the arm (best evaluated, episode {m.get('best_episode')}): "
-        f"MSTE {m['mste']:.4f} rad² (summed over joints), discounted cost {m['discounted_cost']:.3f}, "
-        f"Σ|τ| {m['sum_abs_tau']:.1f} N·m",
-        f"time: compile {m['compile_time_s']:.1f} s, train {m['train_time_s']:.1f} s",
-    ])
 
 
-def _print_arm_comparison(out: Path, name: str, policy, hp, seed: int) -> None:
-    """The learner against the arm's classical controllers and the trajopt oracle on one episode."""
-    import jax
-
-    import elbow_jax.evaluation.compare as compare_mod
-    import elbow_jax.io as io
-    import elbow_jax.arm.baselines as arm_ctl
-
-    try:
-        key = jax.random.PRNGKey(seed)
-        plan = arm_ctl.arm_trajopt(hp.env, key, float(hp.gamma), n_steps=int(hp.env.max_steps_in_episode))
-        policies = {name: policy, "computed_torque": arm_ctl.computed_torque(), "pd_gravity": arm_ctl.pd_gravity(),
-                    "lqr": arm_ctl.lqr(float(hp.gamma)), "trajopt": arm_ctl.open_loop(_plan_torque(plan))}
-        rows = []
-        for k, pol in policies.items():
-            traj = jax.jit(lambda p=pol: arm_ctl.arm_rollout(p, hp.env, key))()
-            rows.append({"controller": k, **{m: float(v) for m, v in arm_ctl.arm_metrics(traj, float(hp.gamma)).items()}})
-        table = compare_mod.format_table(rows, tuple((c, c) for c in rows[0] if c != "controller"))
-    except Exception as exc:  # never fail a finished run over the comparison
-        print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
-        return
-    io.write_text_atomic(out / "comparison.md", table + "\n")
-    print(f"\ncomparison on the training episode (also in {out / 'comparison.md'}):")
-    print(table)
 
 
-SUITE_PATIENTS = 200  # per family at the end of a train.py run; compare --suite rehab defaults to 1,000
 
 
-def _print_rehab_suite(out: Path, name: str, policy, env_params, env) -> None:
-    """A run trained over movements or patients: the held-out rehabilitation suite (:mod:`elbow_jax.evaluation.rehab`,
-    ``SUITE_PATIENTS`` per family of the run's population, ±30 % for a movements-only run; no oracle)."""
-    import elbow_jax.env.patients as patients
-    import elbow_jax.evaluation.rehab as rehab
 
-    try:
-        t0 = time.perf_counter()
-        population = env_params.population if env_params.population is not None else patients.uniform(0.3)
-        rows = rehab.suite({name: rehab.fixed(policy)}, SUITE_PATIENTS, population=population,
-                           base=rehab.suite_base(env_params), env=env, n_oracle=0)
-        table = rehab.format_table(rows)
-        rehab.write_outputs(out / "rehab", rows, meta=f"Held-out suite at the end of training: {SUITE_PATIENTS} "
-                            f"episodes per family (seed {rehab.SUITE_SEED}), the run's best parameters.")
-    except Exception as exc:  # never fail a finished run over the comparison
-        print(f"{PROG}: rehabilitation suite skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
-        return
-    print(f"\nheld-out rehabilitation suite, {SUITE_PATIENTS} patients per family ({time.perf_counter() - t0:.1f} s; "
-          f"also in {out / 'rehab'}; more: elbow-jax compare --run {out} --suite rehab):")
-    print(table)
-
-
-def _plan_torque(plan):
-    return plan.torque if hasattr(plan, "torque") else plan[0]
 
 
 def _gradient_steps(config) -> int:
@@ -357,18 +285,6 @@ def _gradient_steps(config) -> int:
     return max(0, total_steps - first) * config.updates_per_step
 
 
-def summary(out: Path, m: dict, learner: str = "dqn") -> str:
-    """A few lines: where the run is, the best greedy policy's metrics, the timings."""
-    settle = "never" if not math.isfinite(m["settling_time"]) else f"{m['settling_time']:.2f} s"
-    return "\n".join([
-        f"run folder: {out}",
-        f"{learner} greedy policy (best evaluated, episode {m.get('best_episode')}): MSTE {m['mste']:.4f} rad² (with initial state {m['mste_with_initial']:.4f}), "
-        f"steady-state MSE {m['steady_state_mse']:.2e} rad², settling {settle}, overshoot {m['overshoot']:.3f} rad, "
-        f"Σ|τ| {m['sum_abs_tau']:.1f} N·m, Σ|Δτ| {m['total_variation']:.1f} N·m, return {m['episode_return']:.2f}",
-        f"time: compile {m['compile_time_s']:.1f} s, train {m['train_time_s']:.1f} s "
-        f"({m['env_steps_per_s']:.0f} env steps/s)" if m["env_steps_per_s"] else
-        f"time: compile {m['compile_time_s']:.1f} s",
-    ])
 
 
 def _is_discrete(learner, config) -> bool:
@@ -380,25 +296,3 @@ def _rollout_env(config):
 
     return rollout_env(config)
 
-
-def _print_comparison(out: Path, name: str, policy, env_params, gamma: float, discrete: bool = True,
-                      env=None) -> None:
-    """The learner against the reference controllers (``elbow_jax.evaluation.compare``) on the training MDP.
-
-    Discrete learners meet classical control on their levels; continuous ones
-    meet it unquantized and beside the ``trajopt`` row, the continuous optimum.
-    """
-    import elbow_jax.evaluation.compare as compare_mod
-    import elbow_jax.io as io
-
-    try:
-        t0 = time.perf_counter()
-        refs = compare_mod.reference_policies(env_params, gamma, quantize=discrete, trajopt=not discrete)
-        rows = compare_mod.compare({name: policy, **refs}, env_params, gamma=gamma, envs={name: env})
-        table = compare_mod.format_table(rows)
-    except Exception as exc:  # never fail a finished run over the comparison
-        print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
-        return
-    io.write_text_atomic(out / "comparison.md", table + "\n")
-    print(f"\ncomparison on the training MDP ({time.perf_counter() - t0:.1f} s; also in {out / 'comparison.md'}):")
-    print(table)
