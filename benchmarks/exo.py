@@ -85,8 +85,14 @@ def parse_args(argv):
                    help="pid_mlp: a first-order low-pass on the residual's output at this cutoff, Hz (0: none)")
     p.add_argument("--residual-rate-scale", type=float, default=0.0,
                    help="pid_mlp: a training price on the residual's own torque rate, as a multiple of beta_rate")
+    p.add_argument("--hf-price-hz", type=float, default=0.0,
+                   help="pid_mlp: the cutoff of a training price on the motor torque's power above it, Hz (0: none)")
+    p.add_argument("--beta-hf", default="0",
+                   help="pid_mlp: that price's weight, 1/(N·m)^2 (exo_quick.py: comma-separated, one compile)")
     p.add_argument("--learner-beta-rate", type=float, default=None,
                    help="the learners' beta_rate, when it differs from the tuned laws' --beta-rate")
+    p.add_argument("--print-gains", action="store_true",
+                   help="pid_mlp: print the law's gains at the start and end of training per seed, beside the tuned PID's")
     p.add_argument("--margin-episodes", type=int, default=16)
     p.add_argument("--out", default=str(RESULTS_DIR / "exo.md"))
     a = p.parse_args(argv)
@@ -98,8 +104,14 @@ def parse_args(argv):
         _usage(f"--learners takes some of {','.join(LEARNERS)}; --beta-rate must be >= 0")
     if min(a.reward_window_s, a.early_weight) < 0 or not a.gain_lr_scale > 0:
         _usage("--reward-window-s and --early-weight must be >= 0, --gain-lr-scale > 0")
-    if min(a.residual_filter_hz, a.residual_rate_scale) < 0:
-        _usage("--residual-filter-hz and --residual-rate-scale must be >= 0")
+    if min(a.residual_filter_hz, a.residual_rate_scale, a.hf_price_hz) < 0:
+        _usage("--residual-filter-hz, --residual-rate-scale and --hf-price-hz must be >= 0")
+    try:
+        a.beta_hf = tuple(float(x) for x in a.beta_hf.split(","))
+    except ValueError:
+        _usage(f"--beta-hf takes comma-separated numbers, got {a.beta_hf!r}")
+    if not all(w >= 0 for w in a.beta_hf):  # also refuses nan
+        _usage("--beta-hf must be >= 0")
     if a.residual_inputs not in ("all", "reference", "reference_error", "reference_motion"):
         _usage(f"--residual-inputs must be all, reference, reference_error or reference_motion, got "
                f"{a.residual_inputs!r}")
@@ -112,8 +124,10 @@ def _usage(message: str):
     raise SystemExit(2)
 
 
-def train_learner(args, name: str, n_seeds: int):
-    """``{seed: (policy, train_s)}``, the env, the training MDP and the compile time of ``name`` under the device."""
+def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
+    """``{seed: (policy, train_s)}``, the env, the training MDP and the compile time of ``name`` under the device.
+    For pid_mlp, ``gains_log`` (when given) gets ``{seed: {"start"|"best"|"final": {gain: value}}}``, the law's
+    gains in physical units (:func:`elbow_jax.agents.hybrid.gains`)."""
     import jax
 
     from elbow_jax import agents
@@ -124,11 +138,12 @@ def train_learner(args, name: str, n_seeds: int):
     env_kw, changes = task_flags.env_options_from_flags(**RECIPE, exo_spread=args.spread)
     own = {"gain_lr_scale": args.gain_lr_scale, "residual_inputs": args.residual_inputs,
            "freeze_gains": args.freeze_gains, "residual_filter_hz": args.residual_filter_hz,
-           "residual_rate_scale": args.residual_rate_scale} if name == "pid_mlp" else {}
+           "residual_rate_scale": args.residual_rate_scale, "hf_price_hz": args.hf_price_hz} if name == "pid_mlp" else {}
+    own_hp = {"beta_hf": args.beta_hf[0]} if name == "pid_mlp" else {}
     config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations, **own)
     beta_rate = args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate
     hp = agent.make_hparams(config, beta_rate=beta_rate, reward_window_s=args.reward_window_s,
-                            early_weight=args.early_weight, **REWARD, **changes)
+                            early_weight=args.early_weight, **REWARD, **changes, **own_hp)
     first_s = compile_first = 0.0
     if args.start_tuned and name == "pid_mlp":  # the law starts at the PID tuned as the tuned row is, seed 0
         from elbow_jax.agents import tuned
@@ -142,11 +157,30 @@ def train_learner(args, name: str, n_seeds: int):
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
     compile_s, out = time.perf_counter() - t0 + compile_first, {}
-    for seed in range(n_seeds):
+    weights = args.beta_hf if name == "pid_mlp" else (None,)
+    for weight, seed in ((w, s) for w in weights for s in range(n_seeds)):  # one compile: beta_hf is traced
         t1 = time.perf_counter()
-        state, _ = jax.block_until_ready(compiled(jax.random.key(seed), hp))
-        out[seed] = (agent.policy(state, config), time.perf_counter() - t1 + first_s)
+        state, _ = jax.block_until_ready(compiled(jax.random.key(seed), hp if weight is None else
+                                                  hp.replace(beta_hf=weight)))
+        key = seed if len(weights) == 1 else f"hf{weight:g}_s{seed}"
+        out[key] = (agent.policy(state, config), time.perf_counter() - t1 + first_s)
+        if gains_log is not None and name == "pid_mlp":
+            start = agent.initial_params(config, jax.random.key(0))
+            gains_log[key] = {w: agent.gains(p, config) for w, p in
+                              (("start", start), ("best", agent.select_params(state, "best")),
+                               ("final", agent.select_params(state, "final")))}
     return out, rollout_env(config), hp.env, compile_s
+
+
+def gain_lines(gains_log: dict, tuned_gains: dict) -> list[str]:
+    """One line per seed and stage: the law's gains and, in brackets, each over the tuned PID's."""
+    fmt = lambda g: ", ".join(f"{k} {v:.4g} [x{v / tuned_gains[k]:.2f}]" if k in tuned_gains else f"{k} {v:.4g}"
+                              for k, v in g.items())
+    lines = ["pid_tuned gains: " + ", ".join(f"{k} {v:.4g}" for k, v in tuned_gains.items())]
+    for seed, stages in gains_log.items():
+        label = f"s{seed}" if isinstance(seed, int) else seed
+        lines += [f"{label} {stage} gains: {fmt(g)}" for stage, g in stages.items()]
+    return lines
 
 
 def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
@@ -176,13 +210,16 @@ def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
+    if len(args.beta_hf) > 1:
+        _usage("exo.py takes one --beta-hf (exo_quick.py sweeps several)")
     from elbow_jax.cli import task_flags, tuned_rows
     from elbow_jax.evaluation import exo_suite, rehab
 
     t_start = time.perf_counter()
-    policies, envs, timing, base, first = {}, {}, {}, None, None
+    policies, envs, timing, base, first, gains_log = {}, {}, {}, None, None, {}
     for learner in args.learners:
-        runs, env, params, compile_s = train_learner(args, learner, args.seeds if first is None else args.other_seeds)
+        runs, env, params, compile_s = train_learner(args, learner, args.seeds if first is None else args.other_seeds,
+                                                     gains_log if first is None else None)
         base = params if base is None else base  # every learner trains on the same MDP (RECIPE)
         for seed, (policy, train_s) in runs.items():
             name = f"{learner}_s{seed}"
@@ -194,6 +231,8 @@ def main(argv=None) -> int:
                                                                 beta_rate=args.beta_rate)  # the learners' cost
     policies.update(tuned_factories)
     envs.update(tuned_envs)
+    gains_md = gain_lines(gains_log, info["pid_tuned"]["gains"]) if args.print_gains and gains_log else []
+    print("\n".join(gains_md), flush=True)
     population = task_flags.env_options_from_flags(patients="0.3")[1]["population"]
     t_tuned = time.perf_counter()
     rows, margin_rows = exo_suite.run(policies, envs, args.patients, args.spread, base=base, env=envs[first],
@@ -213,7 +252,8 @@ def main(argv=None) -> int:
           f"{args.reward_window_s:g} s (early weight {args.early_weight:g}), pid_mlp gain_lr_scale "
           f"{args.gain_lr_scale:g}{' (gains frozen)' if args.freeze_gains else ''}, residual inputs "
           f"{args.residual_inputs}, residual low-pass {args.residual_filter_hz:g} Hz (0: none), residual rate price "
-          f"{args.residual_rate_scale:g}x, start at the tuned PID "
+          f"{args.residual_rate_scale:g}x, power price above {args.hf_price_hz:g} Hz (0: none) weight "
+          f"{args.beta_hf[0]:g}, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'}, learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "
           f"{args.seeds} seeds of {args.learners[0]}, "
@@ -223,7 +263,7 @@ def main(argv=None) -> int:
           f"{exo_suite.EXO_SUITE_SEED}); margins on {args.margin_episodes} per family. Machine: {machine_info()}", "",
           "Training (run / compile, s): " + ", ".join(f"{k} {a:.1f}/{c:.1f}" for k, (a, c) in timing.items())
           + "; " + ", ".join(f"{k} {v['train_s']:.1f}/{v['compile_s']:.1f}" for k, v in info.items()), "",
-          *lines, "", "## Targets", ""]
+          *lines, "", *([f"- {g}" for g in gains_md] + [""] if gains_md else []), "## Targets", ""]
     for k, t in targets.items():
         met = sum(v.startswith("met") for v in t.values())
         md += [f"### {k}: {met}/{len(t)} met", ""] + [f"- {name}: {v}" for name, v in t.items()] + [""]

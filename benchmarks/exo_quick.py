@@ -26,20 +26,24 @@ def main(argv=None) -> int:
     from elbow_jax.evaluation import exo_suite, rehab
 
     t0 = time.perf_counter()
-    runs, env, base, compile_s = bench.train_learner(args, args.learners[0], args.seeds)
-    names = [f"s{seed}" for seed in runs]
-    policies = {f"s{seed}": rehab.fixed(policy) for seed, (policy, _) in runs.items()}
+    gains_log = {}
+    runs, env, base, compile_s = bench.train_learner(args, args.learners[0], args.seeds, gains_log)
+    names = [f"s{seed}" if isinstance(seed, int) else seed for seed in runs]
+    policies = {k: rehab.fixed(policy) for k, (policy, _) in zip(names, runs.values())}
     envs = {k: env for k in policies}
     print("training s per seed:", [round(t, 1) for _, t in runs.values()], f"(+{compile_s:.1f} s compile)", flush=True)
-    factories, tuned_envs, _ = tuned_rows.trained_rows(base, 1, args.tuned_iters, 0, laws=("pid",),
+    factories, tuned_envs, info = tuned_rows.trained_rows(base, 1, args.tuned_iters, 0, laws=("pid",),
                                                        beta_rate=args.beta_rate)
     policies.update(factories)
     envs.update(tuned_envs)
+    if args.print_gains and gains_log:
+        print("\n".join(bench.gain_lines(gains_log, info["pid_tuned"]["gains"])), flush=True)
     population = task_flags.env_options_from_flags(patients="0.3")[1]["population"]
     rows, _ = exo_suite.run(policies, envs, args.patients, args.spread, base=base, env=env, population=population,
                             families=bench.FAMILIES, builtins=(), n_oracle=0)
     by = {(r["family"], r["controller"]): r for r in rows}
     print(" ".join(sys.argv[1:] if argv is None else argv))
+    print("ratio columns: " + " ".join(names))
     for fam in bench.FAMILIES:
         pid = by[(fam, "pid_tuned")]
         ratio = lambda col: " ".join(f"{by[(fam, k)][col] / pid[col]:.3f}" for k in names)

@@ -225,12 +225,14 @@ def mlp_family(config: APGConfig, env) -> Family:
     return Family(init=lambda keys: networks.init_flat(net, keys[0], obs_dim), act=act, n_init_keys=1)
 
 
-def make_loop(config, env, family: Family, tx=None):
+def make_loop(config, env, family: Family, tx=None, window_price=None):
     """``(train, init, run)`` of APG's loop on ``env`` for any policy ``family`` (:func:`make_train`'s contract).
 
     ``config`` needs the loop fields of :class:`APGConfig` (``n_envs``, ``unroll_steps``, ``n_episodes``,
     ``steps_per_episode``, ``anneal_lr``, ``stagger``, ``eval_every``, ``eval_episodes``); the hyperparameters
-    those of :class:`HParams`; ``tx`` defaults to :func:`make_optimizer`."""
+    those of :class:`HParams`; ``tx`` defaults to :func:`make_optimizer`. ``window_price(torques, dones, hp)``
+    (None: none) is a training-only term added to each window's cost
+    (:func:`~elbow_jax.agents.objective.rate_window_cost`)."""
     tx = make_optimizer() if tx is None else tx
     n_envs, T, H, action_dim = config.n_envs, config.unroll_steps, config.steps_per_episode, env.action_dim
 
@@ -251,8 +253,10 @@ def make_loop(config, env, family: Family, tx=None):
         key, k_steps = jax.random.split(ts.key)
         keys = jax.random.split(k_steps, (T, n_envs))
         start = jax.lax.stop_gradient((ts.obs, ts.env_state, ts.prev_tau))
+        price = None if window_price is None else (lambda tau, done: window_price(tau, done, hp))
         cost = lambda p: objective.rate_window_cost(env, lambda o: family.act(p, o, hp), *start, keys, hp.env,
-                                                    hp.gamma, hp.beta_rate, hp.reward_window_s, hp.early_weight)
+                                                    hp.gamma, hp.beta_rate, hp.reward_window_s, hp.early_weight,
+                                                    price)
         (loss, (obs, env_state, prev_tau, reward, err2, rate_cost)), grads = jax.value_and_grad(
             cost, has_aux=True)(ts.params)
         lr = hp.lr * (jnp.maximum(0.0, 1.0 - it / config.n_episodes) if config.anneal_lr else 1.0)

@@ -11,7 +11,8 @@ evaluated). ``gain_lr_scale`` scales the log-gains' steps; ``initial_log_gains``
 gains and ``freeze_gains`` holds them there; the loop's objective window (``reward_window_s``, ``early_weight``) applies as for APG; ``residual_inputs``
 restricts what ``net`` reads (e.g. ``"reference"``: only the reference's angle and rates, a learned feed-forward
 that passes no sensor noise on; :class:`HybridConfig`), ``residual_filter_hz`` low-passes its output and
-``residual_rate_scale`` prices its rate (:mod:`elbow_jax.agents.residual_filter`), all of them off by default.
+``residual_rate_scale`` prices its rate (:mod:`elbow_jax.agents.residual_filter`), ``hf_price_hz`` prices the
+torque's power above a cutoff (:mod:`elbow_jax.agents.spectral_price`), all of them off by default.
 
 Why a hybrid: under the exoskeleton preset (sensor, delay, lag, friction) a plain MLP trained from scratch by APG
 rings or lags on moving references where a PID with feed-forward is already good; the law carries the
@@ -42,6 +43,7 @@ import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.networks as networks
 import elbow_jax.agents.residual_filter as residual_filter
 import elbow_jax.agents.spec as spec
+import elbow_jax.agents.spectral_price as spectral_price
 import elbow_jax.agents.tuned as tuned
 import elbow_jax.controllers.tuned_laws as laws
 import elbow_jax.env.evaluate as evaluate
@@ -77,6 +79,8 @@ class HybridConfig(apg.APGConfig):
         the controller (:mod:`elbow_jax.agents.residual_filter`; not exportable yet).
       residual_rate_scale: a training price on the residual's own torque rate, this multiple of ``beta_rate``
         (0: none; :mod:`elbow_jax.agents.residual_filter`).
+      hf_price_hz: the cutoff (Hz) of a training price on the motor torque's power above it, weighted by the
+        traced ``HParams.beta_hf`` (0: no price built; :mod:`elbow_jax.agents.spectral_price`).
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -89,6 +93,7 @@ class HybridConfig(apg.APGConfig):
     freeze_gains: bool = False
     residual_filter_hz: float = 0.0
     residual_rate_scale: float = 0.0
+    hf_price_hz: float = 0.0
 
     def validate(self) -> "HybridConfig":
         """``ValueError`` naming the first invalid field (APG's checks, the law's); the config, with the env options
@@ -97,9 +102,9 @@ class HybridConfig(apg.APGConfig):
         if self.residual_inputs not in RESIDUAL_INPUTS:
             raise ValueError(f"HybridConfig.residual_inputs must be one of {RESIDUAL_INPUTS}, got "
                              f"{self.residual_inputs!r}")
-        if not (self.residual_filter_hz >= 0 and self.residual_rate_scale >= 0):
-            raise ValueError(f"HybridConfig.residual_filter_hz and residual_rate_scale must be >= 0, got "
-                             f"{self.residual_filter_hz!r}, {self.residual_rate_scale!r}")
+        if not (self.residual_filter_hz >= 0 and self.residual_rate_scale >= 0 and self.hf_price_hz >= 0):
+            raise ValueError(f"HybridConfig.residual_filter_hz, residual_rate_scale and hf_price_hz must be >= 0, "
+                             f"got {self.residual_filter_hz!r}, {self.residual_rate_scale!r}, {self.hf_price_hz!r}")
         if not self.gain_lr_scale > 0:
             raise ValueError(f"HybridConfig.gain_lr_scale must be > 0, got {self.gain_lr_scale!r}")
         n = len(tuned.names(law_config(self)))
@@ -116,15 +121,18 @@ class HParams(apg.HParams):
 
     Attributes:
       lr: Adam learning rate of the log-gains and the residual (annealed linearly to 0 with anneal_lr).
+      beta_hf: weight (1/(N·m)²) of the price on the motor torque's power above ``HybridConfig.hf_price_hz``
+        (read only when that is > 0).
     """
 
     lr: float = 1e-3  # 3e-3 (APG's) moved the gains off the law and lost accuracy; 3e-4 and 1e-3 were alike
+    beta_hf: float = 0.0
 
 
 def make_hparams(config: HybridConfig = HybridConfig(), **flat: Any) -> HParams:
     """Validated :class:`HParams` from flat names (agent fields and
     :class:`~elbow_jax.env.EnvParams` fields)."""
-    return apg.build_hparams(HParams, config, flat)
+    return apg.build_hparams(HParams, config, flat, {"beta_hf": lambda v: v >= 0})
 
 
 TrainState = apg.TrainState
@@ -251,7 +259,8 @@ def make_train(config: HybridConfig = HybridConfig()):
     env = make_env(config)
     n_params = initial_params(config, jax.random.PRNGKey(0), env).shape[0]
     loop_env = residual_filter.CarryEnv(env, make_carry_act(config, env)[1]) if has_carry(config) else env
-    return apg.make_loop(config, loop_env, family(config, env), make_optimizer(config, n_params))
+    price = spectral_price.make_price(config.hf_price_hz) if config.hf_price_hz > 0 else None
+    return apg.make_loop(config, loop_env, family(config, env), make_optimizer(config, n_params), price)
 
 
 # --------------------------------------------------------------------------- the trained controller

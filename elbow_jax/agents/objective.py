@@ -35,12 +35,14 @@ def reward_weight(time, dt, window_s, early_weight):
 
 
 def rate_window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma=1.0, beta_rate=0.0,
-                     window_s=0.0, early_weight=1.0):
+                     window_s=0.0, early_weight=1.0, window_price=None):
     """``(cost, (obs, env_state, prev_tau, reward, err2, rate_cost))``: :func:`window_cost` plus
     :func:`torque_rate_cost` per step, from each env's last command ``prev_tau`` (N·m, ``(n_envs, action_dim)``);
     also the last commands where the window ends (0 where an episode ended) and the per-step rate costs.
     Each step's reward is weighted by :func:`reward_weight` (``window_s`` s, ``early_weight``) in the cost;
-    the returned rewards are not."""
+    the returned rewards are not. ``window_price`` (None: none, the cost as before) adds
+    ``window_price(torques, dones)`` to the cost: the window's motor torques ``info["torque"]`` and whether each
+    step ended its episode, both stacked (T, n_envs, ...) (:mod:`.spectral_price`)."""
     step_all = jax.vmap(env.step, in_axes=(0, 0, 0, None))
 
     def step(carry, k):
@@ -51,12 +53,15 @@ def rate_window_cost(env, act, obs, env_state, prev_tau, keys, env_params, gamma
         obs, s, reward, term, trunc, info = step_all(k, s, tau, env_params)
         prev = jnp.where((term | trunc)[:, None], jnp.zeros_like(tau), tau)
         err2 = jnp.sum(jnp.reshape(info["error"] ** 2, (reward.shape[0], -1)), -1)
-        return (obs, s, prev), (reward, err2, rate, w.astype(reward.dtype) * reward)
+        out = (reward, err2, rate, w.astype(reward.dtype) * reward)
+        return (obs, s, prev), out if window_price is None else out + (info["torque"], term | trunc)
 
-    (obs, env_state, prev), (reward, err2, rate_cost, weighted) = jax.lax.scan(step, (obs, env_state, prev_tau),
-                                                                               keys)
+    (obs, env_state, prev), outs = jax.lax.scan(step, (obs, env_state, prev_tau), keys)
+    reward, err2, rate_cost, weighted = outs[:4]
     weight = jnp.asarray(gamma, reward.dtype) ** jnp.arange(reward.shape[0], dtype=reward.dtype)
     cost = jnp.sum(weight * jnp.mean(rate_cost - weighted, 1)) / jnp.sum(weight)
+    if window_price is not None:
+        cost = cost + window_price(*outs[4:])
     return cost, (obs, env_state, prev, reward, err2, rate_cost)
 
 
