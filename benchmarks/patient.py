@@ -62,8 +62,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from _common import RESULTS_DIR, OneLineParser, machine_info, write_atomic  # noqa: E402
-from patient_learner import (LAW_SCALE, N_LAW, OBS_SCALE, holding_torque_fit, hybrid_family,  # noqa: E402,F401
-                             train_hybrid)
+from patient_learner import (LAW_SCALE, N_LAW, OBS_SCALE, holding_torque, holding_torque_fit,  # noqa: E402,F401
+                             hybrid_family, patient_obs_env, train_hybrid, with_patient_obs)
 
 PEAK_DROP_TARGET = 0.106
 IN_BAND_TARGET = 0.99
@@ -112,8 +112,12 @@ def parse_args(argv):
     p.add_argument("--alpha-band", type=float, default=100.0,
                    help="assist reward weight on max(0, |e| - --band)² [100, the preset's]")
     p.add_argument("--alpha-assist", type=float, default=1.0, help="assist reward weight on e² [1]")
-    p.add_argument("--gravity-ff", type=int, choices=(0, 1), default=1,
-                   help="start the learner's gravity feed-forward at the average patient's (1) or at 0 [1]")
+    p.add_argument("--gravity-ff", type=float, default=1.0,
+                   help="start the learner's gravity feed-forward at this fraction (0-1) of the average patient's "
+                        "holding torque (of the patient's own with --patient-ff 1) [1]")
+    p.add_argument("--patient-ff", type=int, choices=(0, 1), default=0,
+                   help="give the learner the patient's own holding torque at the device angle (a 7th observation, "
+                        "a calibrated per-patient support) and a gain c_h on it (1) [0]")
     p.add_argument("--cuff-ff", type=int, choices=(0, 1), default=0,
                    help="start the learner's c_i at K / k_cuff, its law the impedance on the cuff-inferred forearm "
                         "angle (1), or at 0 (0) [0]")
@@ -124,6 +128,8 @@ def parse_args(argv):
     p.add_argument("--learner-reward", default="",
                    help="the learner's reward apart from the cell's (the baselines keep the cell's): comma-separated "
                         f"FIELD=VALUE of {','.join(LEARNER_REWARD_FIELDS)}, e.g. beta_power=5,alpha=0 [none]")
+    p.add_argument("--work-split", action="store_true",
+                   help="also split the device's positive work by phase and patient weight (patient_work.py)")
     p.add_argument("--quick", action="store_true", help="tiny sizes for a smoke run")
     p.add_argument("--out", default=str(RESULTS_DIR / "patient.json"))
     a = p.parse_args(argv)
@@ -132,6 +138,8 @@ def parse_args(argv):
     if not (a.lr > 0 and a.gamma_int >= 0 and a.band > 0 and a.alpha_assist >= 0 and a.alpha_band >= 0 and a.gamma_peak >= 0
             and a.peak_threshold >= 0):
         _usage("--lr and --band must be > 0, --gamma-int, --gamma-peak, --peak-threshold, --alpha-band and --alpha-assist >= 0")
+    if not 0.0 <= a.gravity_ff <= 1.0:
+        _usage(f"--gravity-ff must be a fraction in [0, 1], got {a.gravity_ff:g}")
     a.cells = tuple(c for c in a.cells.split(",") if c)
     if not a.cells or any(c not in CELLS for c in a.cells):
         _usage(f"--cells takes some of {','.join(CELLS)}, got {','.join(a.cells) or 'none'}")
@@ -202,6 +210,7 @@ def evaluate_cell(args, cell: str, base, make_policy, batched):
     from elbow_jax.controllers import assist
     from elbow_jax.env.human_exo import HumanExoEnv
     import elbow_jax.evaluation.patient_suite as ps
+    import patient_work as pw
 
     env = HumanExoEnv(continuous=True)
     held = CELLS[cell]["held_out"]
@@ -210,12 +219,18 @@ def evaluate_cell(args, cell: str, base, make_policy, batched):
 
     def one(leaf, p, k):
         _, infos = assist.episode(env, make_policy(leaf), p, k, args.horizon)
-        return ps.episode_metrics(infos, p.dt)
+        out = ps.episode_metrics(infos, p.dt)
+        return {**out, **pw.episode_split(env, infos, k, p)} if args.work_split else out
 
     fn = jax.jit(jax.vmap(jax.vmap(one, in_axes=(None, None, 0)), in_axes=(0, None, None)))
     per = [fn(batched, ps.cell_params(base, *c), keys[i]) for i, c in enumerate(held)]
-    out = {m: np.mean(np.concatenate([np.asarray(x[m]) for x in per], axis=1), axis=1) for m in METRICS}
+    every = lambda m: np.concatenate([np.asarray(x[m]) for x in per], axis=1)  # noqa: E731  (S, N) per episode
+    out = {m: np.mean(every(m), axis=1) for m in METRICS}
     out["in_band_by_row"] = np.stack([np.mean(np.asarray(x["in_band"]), axis=1) for x in per], axis=1)
+    if args.work_split:
+        out.update({m: np.mean(every(m), axis=1) for m in pw.SPLIT_METRICS})
+        out["by_mass"] = pw.by_mass({m: every(m) for m in (*pw.SPLIT_METRICS, "mgl_nm")}, every("in_band"),
+                                    every("device_work_j"))
     return out
 
 
@@ -249,12 +264,16 @@ def run_cell(args, cell: str, log):
     log(f"{cell}: learner ({args.seeds} seeds vmapped) trained in {train_s:.1f} s after a {compile_s:.1f} s compile")
     hp_like = type("HP", (), {"env": base})
 
+    see = with_patient_obs if args.patient_ff else (lambda obs, state: obs)
+
     def learned(leaf):
-        return evaluate.stateless(lambda obs, state, p: act(leaf, obs, hp_like)[..., 0])
+        return evaluate.stateless(lambda obs, state, p: act(leaf, see(obs, state), hp_like)[..., 0])
 
     rows["learned"] = evaluate_cell(args, cell, base, learned, flat)
-    return {k: {m: np.asarray(v).tolist() for m, v in r.items()} for k, r in rows.items()}, timings, \
-        {"learned_gains": (jax.device_get(flat[:, :N_LAW]) * jnp.asarray(LAW_SCALE)).tolist()}
+    listed = lambda v: {m: listed(x) for m, x in v.items()} if isinstance(v, dict) else np.asarray(v).tolist()  # noqa: E731
+    return {k: listed(r) for k, r in rows.items()}, timings, \
+        {"learned_gains": (jax.device_get(flat[:, :N_LAW]) * jnp.asarray(LAW_SCALE)).tolist(),
+         **({"learned_c_h": jax.device_get(flat[:, N_LAW]).tolist()} if args.patient_ff else {})}
 
 
 def _stat(values) -> str:
@@ -321,6 +340,10 @@ def main(argv=None) -> int:
         timings["cell wall s"] = time.perf_counter() - t0
         results[cell] = {"rows": rows, "timings": timings, **extra}
         log(format_table(cell, rows))
+        if args.work_split:
+            import patient_work
+
+            log(patient_work.format_split(cell, rows))
     verdicts = targets(results)
     wall_s = time.perf_counter() - t_start
     for k, v in verdicts.items():

@@ -39,19 +39,60 @@ def holding_torque_fit(params, n_patients: int = 256, key=None):
     return jnp.linalg.lstsq(basis, mean)[0]
 
 
+def holding_torque(theta, body, person):
+    """The patient's own static holding torque (N·m) at θ (rad): gravity less its muscles' torque at rest at the
+    tone, as :func:`holding_torque_fit` takes it, for the one patient ``(body, person)`` of an episode."""
+    import jax.numpy as jnp
+
+    import elbow_jax.muscles.elbow as me
+
+    b = body.body
+    n = jnp.shape(body.muscles.max_isometric_force_n)[-1]
+    return (b.mass * b.gravity * b.length * jnp.sin(theta + body.gravity_offset_rad)
+            - me.muscle_torque(theta, 0.0, jnp.full((n,), person.tone), body))
+
+
+def with_patient_obs(obs, state):
+    """``obs`` with the episode's patient's holding torque at the device angle appended: the support a clinic
+    calibrates per patient (its weight and height give m g l, a relaxed static hold its tone), not the average's."""
+    import jax.numpy as jnp
+
+    return jnp.concatenate([obs, holding_torque(state.device[0], state.body, state.person)[None]])
+
+
+def patient_obs_env(max_actions: int):
+    """A :class:`~elbow_jax.env.human_exo.HumanExoEnv` (continuous) whose observation carries
+    :func:`with_patient_obs`'s 7th entry; the dynamics and reward unchanged."""
+    from elbow_jax.env.human_exo import HumanExoEnv
+
+    class PatientObsEnv(HumanExoEnv):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            self.obs_shape = (self.obs_shape[0] + 1,)
+
+        def observe(self, key, state, params):
+            return with_patient_obs(super().observe(key, state, params), state)
+
+    return PatientObsEnv(max_actions, continuous=True)
+
+
 def hybrid_family(config, env):
     """The learned controller's :class:`~elbow_jax.agents.apg.Family` (module docstring) on a flat vector
     ``[log K, log B, c_a, c_i, c_v, g_s, g_c, g_0, net...]`` (each × :data:`LAW_SCALE`): the law adds the reference's
     velocity feed-forward ``c_v θ̇_d`` (θ̇_d = φ̇ − ė) and the gravity feed-forward ``g_s sin φ + g_c cos φ + g_0`` on the
-    device's angle, which starts at :func:`holding_torque_fit` (set by :func:`train_hybrid`)."""
+    device's angle, which starts at :func:`holding_torque_fit` (set by :func:`train_hybrid`). On
+    :func:`patient_obs_env`'s 7-entry observation one more parameter follows the eight, ``c_h``, and the law adds
+    ``c_h h`` (h the patient's own holding torque, the 7th entry; the net sees the first six)."""
     import jax.numpy as jnp
 
     import elbow_jax.agents.apg as apg
     import elbow_jax.agents.networks as networks
 
     net = networks.MLP(tuple(config.hidden), 1, config.activation, head_scale=0.01)
-    apply = networks.flat_apply(net, env.obs_shape[0])
+    n_obs = len(OBS_SCALE)
+    apply = networks.flat_apply(net, n_obs)
     scale = jnp.asarray(OBS_SCALE)
+    n_law = N_LAW + (env.obs_shape[0] - n_obs)  # c_h on the patient observation
 
     law_scale = jnp.asarray(LAW_SCALE)
 
@@ -61,12 +102,14 @@ def hybrid_family(config, env):
         law = (-jnp.exp(c[0]) * e - jnp.exp(c[1]) * e_dot + c[2] * acc + c[3] * tau_int
                + c[4] * (phi_dot - e_dot))
         gravity = c[5] * jnp.sin(phi) + c[6] * jnp.cos(phi) + c[7]
-        tau = law + gravity + apply(flat[N_LAW:], obs * scale)[..., 0]
+        if n_law > N_LAW:
+            gravity = gravity + flat[N_LAW] * obs[..., n_obs]
+        tau = law + gravity + apply(flat[n_law:], obs[..., :n_obs] * scale)[..., 0]
         return jnp.clip(tau, -hp.env.torque_max, hp.env.torque_max)[..., None]
 
     def init(keys):
-        return jnp.concatenate([jnp.log(jnp.asarray([30.0, 2.0])), jnp.zeros(N_LAW - 2),
-                                networks.init_flat(net, keys[0], env.obs_shape[0])])
+        return jnp.concatenate([jnp.log(jnp.asarray([30.0, 2.0])), jnp.zeros(n_law - 2),
+                                networks.init_flat(net, keys[0], n_obs)])
 
     return apg.Family(init=init, act=act, n_init_keys=1), act
 
@@ -83,15 +126,22 @@ def train_hybrid(args, params, log_gains):
                            n_episodes=args.iterations, steps_per_episode=args.horizon,
                            eval_every=max(1, args.iterations // 10), eval_episodes=16, env="patient").validate()
     env = apg.make_env(config)
+    patient_ff = bool(getattr(args, "patient_ff", 0))
+    if patient_ff:
+        env = patient_obs_env(env.max_actions)
     family, act = hybrid_family(config, env)
     _, init, run = apg.make_loop(config, env, family)
     hp = apg.HParams(env=params, lr=args.lr)
 
-    gravity = holding_torque_fit(params) * (1.0 if args.gravity_ff else 0.0)
+    # --gravity-ff is the support's start as a fraction: of the patient's own holding torque (c_h, the average's
+    # fit then 0) with --patient-ff 1, else of the average patient's fit
+    gravity = holding_torque_fit(params) * (0.0 if patient_ff else float(args.gravity_ff))
 
     def train(key, g):
         ts = init(key, hp)
         flat = ts.params.at[:2].set(g).at[5:8].set(gravity / jnp.asarray(LAW_SCALE[5:8]))
+        if patient_ff:
+            flat = flat.at[N_LAW].set(float(args.gravity_ff))
         if args.cuff_ff:
             flat = flat.at[3].set(jnp.exp(g[0]) / params.cuff_stiffness_nm_rad / LAW_SCALE[3])
         ts = ts.replace(params=flat, best=ts.best.replace(params=flat))

@@ -104,7 +104,8 @@ def test_the_learner_reward_overrides_only_the_named_fields(load_benchmark):
                                   ["--learner-reward", "beta_power=x"], ["--learner-reward", "torque_max=3"],
                                   ["--learner-reward", "alpha=-1"], ["--learner-reward", "band_rad=0"],
                                   ["--learner-reward", "beta_power=inf"],
-                                  ["--laws", "impedance,impedance_learner_reward"]])
+                                  ["--laws", "impedance,impedance_learner_reward"], ["--gravity-ff", "1.5"],
+                                  ["--gravity-ff", "nan"], ["--gravity-ff", "x"], ["--patient-ff", "2"]])
 def test_bad_patient_flags_exit_2(argv, load_benchmark):
     with pytest.raises(SystemExit) as e:
         load_benchmark("patient").parse_args(argv)
