@@ -74,10 +74,10 @@ def test_the_chains_hold_every_command_and_block_once():
 @pytest.mark.slow
 @pytest.mark.parametrize("chain", sorted(groups()))
 def test_every_quick_start_command_and_code_block_runs(chain, tmp_path, monkeypatch, capsys):
-    from elbow_jax.cli import main, training
+    from elbow_jax.cli import main, run_report
 
     monkeypatch.chdir(tmp_path)
-    monkeypatch.setattr(training, "SUITE_PATIENTS", 2)  # the end-of-training suite of the rehabilitation run
+    monkeypatch.setattr(run_report, "SUITE_PATIENTS", 2)  # the end-of-training suite of the rehabilitation run
     argvs, codes = groups()[chain]
     for argv in argvs:
         assert argv[0] == "elbow-jax", argv
