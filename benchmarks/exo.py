@@ -23,8 +23,11 @@ pid_mlp's levers, off by default (preliminary 3-seed runs met no more targets th
 the ``pid_tuned`` row, its tuning time counted in the learner's), ``--freeze-gains`` (the law's gains held at their
 start, the residual alone trained), ``--residual-filter-hz`` (a low-pass on the residual's output, its state in the
 controller), ``--residual-rate-scale`` (a training price on the residual's own torque rate,
-:mod:`elbow_jax.agents.residual_filter`), ``--learner-beta-rate`` (the learners' torque-rate price apart from the tuned
-laws').
+:mod:`elbow_jax.agents.residual_filter`), ``--hf-price-hz F --beta-hf W`` (a training price on the motor torque's
+energy above F Hz, :mod:`elbow_jax.agents.spectral_price`), ``--learner-beta-rate`` (the learners' torque-rate price
+apart from the tuned laws'), ``--which final`` (the learners' final parameters in the suite, not the in-scan best).
+``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
+seed's training, beside the tuned PID's.
 
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
 with the same ``beta_rate`` (without it the tuned PID's derivative gain grows and it lost to the paper PID on steps),
@@ -91,6 +94,8 @@ def parse_args(argv):
                    help="pid_mlp: that price's weight, 1/(N·m)^2 (exo_quick.py: comma-separated, one compile)")
     p.add_argument("--learner-beta-rate", type=float, default=None,
                    help="the learners' beta_rate, when it differs from the tuned laws' --beta-rate")
+    p.add_argument("--which", default="best", help="the learners' parameters in the suite: best (the in-scan "
+                   "pick) or final (exo_quick.py: both)")
     p.add_argument("--print-gains", action="store_true",
                    help="pid_mlp: print the law's gains at the start and end of training per seed, beside the tuned PID's")
     p.add_argument("--margin-episodes", type=int, default=16)
@@ -112,6 +117,8 @@ def parse_args(argv):
         _usage(f"--beta-hf takes comma-separated numbers, got {a.beta_hf!r}")
     if not all(w >= 0 for w in a.beta_hf):  # also refuses nan
         _usage("--beta-hf must be >= 0")
+    if a.which not in ("best", "final", "both"):
+        _usage(f"--which must be best, final or both, got {a.which!r}")
     if a.residual_inputs not in ("all", "reference", "reference_error", "reference_motion"):
         _usage(f"--residual-inputs must be all, reference, reference_error or reference_motion, got "
                f"{a.residual_inputs!r}")
@@ -163,11 +170,16 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
         state, _ = jax.block_until_ready(compiled(jax.random.key(seed), hp if weight is None else
                                                   hp.replace(beta_hf=weight)))
         key = seed if len(weights) == 1 else f"hf{weight:g}_s{seed}"
-        out[key] = (agent.policy(state, config), time.perf_counter() - t1 + first_s)
+        train_s = time.perf_counter() - t1 + first_s
+        out[key] = (agent.policy(state, config, "final" if args.which == "final" else "best"), train_s)
+        if args.which == "both":  # exo_quick.py: the final parameters as a row of their own
+            out[f"s{key}_final" if isinstance(key, int) else f"{key}_final"] = (agent.policy(state, config, "final"),
+                                                                               train_s)
         if gains_log is not None and name == "pid_mlp":
             start = agent.initial_params(config, jax.random.key(0))
             gains_log[key] = {w: agent.gains(p, config) for w, p in
-                              (("start", start), ("best", agent.select_params(state, "best")),
+                              (("start", start), (f"best (iteration {int(state.best.episode)})",
+                                                  agent.select_params(state, "best")),
                                ("final", agent.select_params(state, "final")))}
     return out, rollout_env(config), hp.env, compile_s
 
@@ -210,8 +222,8 @@ def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    if len(args.beta_hf) > 1:
-        _usage("exo.py takes one --beta-hf (exo_quick.py sweeps several)")
+    if len(args.beta_hf) > 1 or args.which == "both":
+        _usage("exo.py takes one --beta-hf and --which best or final (exo_quick.py sweeps several, and both)")
     from elbow_jax.cli import task_flags, tuned_rows
     from elbow_jax.evaluation import exo_suite, rehab
 
@@ -253,7 +265,7 @@ def main(argv=None) -> int:
           f"{args.gain_lr_scale:g}{' (gains frozen)' if args.freeze_gains else ''}, residual inputs "
           f"{args.residual_inputs}, residual low-pass {args.residual_filter_hz:g} Hz (0: none), residual rate price "
           f"{args.residual_rate_scale:g}x, power price above {args.hf_price_hz:g} Hz (0: none) weight "
-          f"{args.beta_hf[0]:g}, start at the tuned PID "
+          f"{args.beta_hf[0]:g}, {args.which} parameters, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'}, learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "
           f"{args.seeds} seeds of {args.learners[0]}, "

@@ -60,7 +60,7 @@ def test_price_gradient_and_weight():
     hp = hybrid.make_hparams(hybrid.HybridConfig(), beta_hf=2.0)
     x = jnp.asarray(np.random.default_rng(2).normal(size=(T, 3, 1)), jnp.float32)
     done = jnp.zeros((T, 3), bool)
-    value, grad = jax.value_and_grad(lambda x: price(x, done, hp))(x)
+    value, grad = jax.jit(jax.value_and_grad(lambda x, hp: price(x, done, hp)))(x, hp)  # one program
     expected = 2.0 * np.mean([_reference(np.asarray(x[:, j, 0])) for j in range(3)]) / T
     assert float(value) == pytest.approx(expected, rel=1e-3)
     assert np.all(np.isfinite(grad)) and float(jnp.abs(grad).max()) > 0
@@ -73,6 +73,23 @@ def test_off_by_default_and_bad_values():
     with pytest.raises(ValueError, match="beta_hf"):
         hybrid.make_hparams(hybrid.HybridConfig(), beta_hf=-1.0)
     bench = Path(__file__).resolve().parents[1] / "benchmarks" / "exo.py"
-    for flags in (["--beta-hf", "-1"], ["--beta-hf", "x"], ["--hf-price-hz", "-5"], ["--beta-hf", "1,2"]):
+    for flags in (["--beta-hf", "-1"], ["--beta-hf", "x"], ["--hf-price-hz", "-5"], ["--beta-hf", "1,2"],
+                  ["--which", "both"], ["--which", "last"]):
         out = subprocess.run([sys.executable, str(bench), *flags], capture_output=True, text=True)
         assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, (flags, out.stderr)
+
+
+@pytest.mark.slow  # two tiny hybrid compiles
+def test_training_with_the_price():
+    """A zero weight trains as no price (to float rounding: the term is added, times 0); a weight changes the run."""
+    tiny = dict(hidden=(6,), n_envs=4, unroll_steps=10, n_episodes=3, steps_per_episode=20, eval_every=2,
+                env_options=(("integral_band_rad", 0.1), ("integral_max_rad_s", 0.05), ("obs", "rates")))
+    key = jax.random.PRNGKey(3)
+    off = hybrid.HybridConfig(**tiny)
+    on = hybrid.HybridConfig(**tiny, hf_price_hz=HZ)
+    hp = hybrid.make_hparams(off, torque_max=50.0)
+    train_on = jax.jit(hybrid.make_train(on)[0])
+    base = jax.jit(hybrid.make_train(off)[0])(key, hp)[0].params
+    np.testing.assert_allclose(train_on(key, hp)[0].params, base, rtol=1e-5, atol=1e-6)
+    priced = train_on(key, hp.replace(beta_hf=1e3))[0].params
+    assert np.all(np.isfinite(priced)) and float(jnp.max(jnp.abs(priced - base))) > 1e-5
