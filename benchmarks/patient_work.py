@@ -2,8 +2,9 @@
 
 Per held-out episode: the device's positive work Σ max(0, τ φ̇) dt split by the therapy target's phase (``rise``:
 θ̇_d > :data:`MOVING_RAD_S`, the forearm lifted against gravity as θ grows; ``lower``: θ̇_d < −that; ``hold``: the
-rest), the patient's positive muscle work in the same phases, and the patient's static holding torque amplitude
-m g l (N·m, the forearm-hand's weight times its lever; the heavier patient needs more support). :func:`by_mass`
+rest), the patient's positive muscle work and the device's negative work (its braking, free) in the same phases,
+and the patient's static holding torque amplitude m g l (N·m, the forearm-hand's weight times its lever; the heavier
+patient needs more support). :func:`by_mass`
 groups the episodes into terciles of m g l. Holding still costs no positive work (φ̇ = 0), so a support's price is
 paid in the rises; the lowering is free unless the device pushes down."""
 
@@ -30,16 +31,18 @@ def episode_split(env, infos, key, params) -> dict:
     masks = {"rise": v > MOVING_RAD_S, "lower": v < -MOVING_RAD_S}
     masks["hold"] = ~(masks["rise"] | masks["lower"])
     device = jax.nn.relu(infos["device_power_w"]) * params.dt
+    brake = jax.nn.relu(-infos["device_power_w"]) * params.dt
     muscle = jax.nn.relu(infos["muscle_power_w"]) * params.dt
     b = state.body.body
     out = {"mgl_nm": b.mass * b.gravity * b.length}
     for phase, m in masks.items():
         out[f"work_{phase}_j"] = jnp.sum(jnp.where(m, device, 0.0))
         out[f"muscle_{phase}_j"] = jnp.sum(jnp.where(m, muscle, 0.0))
+        out[f"brake_{phase}_j"] = jnp.sum(jnp.where(m, brake, 0.0))
     return out
 
 
-SPLIT_METRICS = tuple(f"{k}_{p}_j" for k in ("work", "muscle") for p in PHASES)
+SPLIT_METRICS = tuple(f"{k}_{p}_j" for k in ("work", "muscle", "brake") for p in PHASES)
 
 
 def by_mass(per_episode: dict, in_band, device_work_j) -> dict:
@@ -62,9 +65,10 @@ def format_split(cell: str, rows: dict) -> str:
     import numpy as np
 
     med = lambda v: f"{np.median(np.asarray(v)):.3g}"  # noqa: E731
-    lines = [f"#### {cell}: positive work by phase (J per episode; device | patient's muscles)", "",
-             "| controller | " + " | ".join(f"device {p}" for p in PHASES) + " | "
-             + " | ".join(f"muscle {p}" for p in PHASES) + " |", "|" + "---|" * (1 + 2 * len(PHASES))]
+    lines = [f"#### {cell}: work by phase (J per episode; the device's positive, the patient's muscles' positive, "
+             "the device's negative: its braking)", "",
+             "| controller | " + " | ".join(f"{k} {p}" for k in ("device", "muscle", "brake") for p in PHASES) + " |",
+             "|" + "---|" * (1 + 3 * len(PHASES))]
     split = {k: r for k, r in rows.items() if "work_rise_j" in r}
     for name, r in split.items():
         lines.append("| " + " | ".join([name] + [med(r[m]) for m in SPLIT_METRICS]) + " |")
