@@ -8,9 +8,13 @@ Set ``ELBOW_JAX_TEST_CACHE=0`` to run without it.
 
 The tests compile with LLVM's optimizations off (``--xla_backend_optimization_level=0`` in ``XLA_FLAGS``, in-process
 and for every subprocess): the tests' programs run for milliseconds and compile for seconds, and at -O0 XLA:CPU
-compiles them in about half the CPU time (PPO's test file: 102 → 60 CPU s; the margins', run-bound, 64 → 62). The
-HLO and its semantics are the same; only the machine code is less optimized. ``ELBOW_JAX_TEST_XLA_OPT=default``
-keeps XLA's default level. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last,
+compiles them in about half the CPU time (PPO's test file: 102 → 60 CPU s; the margins', run-bound, 64 → 62). They
+also use XLA:CPU's elemental emitters instead of its fusion emitters (``--xla_cpu_use_fusion_emitters=false``),
+which halves compile time again (a tiny PPO arm training program 11.2 → 5.6 CPU s at -O0). The HLO and its
+semantics are the same; only the machine code differs, and so may the rounding of two *different* programs: the
+learners' tests check ``--resume``'s bit equality on chunks of one compiled ``run`` (what train.py and the sweeps
+execute), and the fused ``train`` (init and run in one program) to float rounding. ``ELBOW_JAX_TEST_XLA_OPT=default``
+keeps XLA's defaults for both. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last,
 and each module runs whole on one worker (:func:`_whole_modules_per_worker`).
 """
 
@@ -24,14 +28,18 @@ import pytest
 
 
 _SESSION_VAR = "ELBOW_JAX_TEST_SESSION_CACHE"
-_FAST_COMPILE = "--xla_backend_optimization_level=0"
+_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
 
 
 def _compile_fast():
-    """Append :data:`_FAST_COMPILE` to ``XLA_FLAGS`` (before any backend starts) unless opted out or present."""
+    """Append each flag of :data:`_FAST_COMPILE` to ``XLA_FLAGS`` (before any backend starts) unless opted out or set."""
     flags = os.environ.get("XLA_FLAGS", "")
-    if os.environ.get("ELBOW_JAX_TEST_XLA_OPT") != "default" and "xla_backend_optimization_level" not in flags:
-        os.environ["XLA_FLAGS"] = f"{flags} {_FAST_COMPILE}".strip()
+    if os.environ.get("ELBOW_JAX_TEST_XLA_OPT") == "default":
+        return
+    for flag in _FAST_COMPILE:
+        if flag.split("=")[0] not in flags:
+            flags = f"{flags} {flag}".strip()
+    os.environ["XLA_FLAGS"] = flags
 
 
 def pytest_collection_modifyitems(config, items):

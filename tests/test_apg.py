@@ -21,7 +21,13 @@ ROOT = Path(__file__).resolve().parents[1]
 CFG = apg.APGConfig(hidden=(16, 16), n_envs=4, unroll_steps=10, n_episodes=6, steps_per_episode=25, eval_every=2)
 HP = apg.make_hparams(CFG, lr=1e-2)
 TRAIN, INIT, RUN = apg.make_train(CFG)
-TRAIN_JIT = jax.jit(TRAIN)
+INIT_JIT, RUN_JIT = jax.jit(INIT), jax.jit(RUN, static_argnums=3)
+
+
+def TRAIN_JIT(key, hp):
+    """``train`` as train.py and the sweeps run it: ``init`` and ``run`` compiled apart (chunks of the same ``run``
+    equal it bit for bit; the fused ``train`` may round differently, and is the vmap test's)."""
+    return RUN_JIT(INIT_JIT(key, hp), hp, 0, CFG.n_episodes)
 
 
 def test_config_and_hparams_validation_name_the_field():
@@ -106,8 +112,8 @@ def test_history_has_one_row_per_iteration_and_evaluates_on_the_cadence(trained)
 def test_same_seed_same_run_and_chunked_run_equals_one_shot(trained):
     again = TRAIN_JIT(jax.random.PRNGKey(0), HP)
     np.testing.assert_array_equal(np.asarray(again[0].params), np.asarray(trained[0].params))
-    run = jax.jit(RUN, static_argnums=3)
-    state = jax.jit(INIT)(jax.random.PRNGKey(0), HP)
+    run = RUN_JIT
+    state = INIT_JIT(jax.random.PRNGKey(0), HP)
     state, h1 = run(state, HP, 0, 3)
     state, h2 = run(state, HP, 3, 3)
     ref_state, ref_hist = trained

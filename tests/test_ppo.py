@@ -14,7 +14,13 @@ CFG = ppo.PPOConfig(n_envs=8, rollout_steps=8, n_epochs=2, n_minibatches=2, n_ep
                     eval_every=2)
 HP = ppo.make_hparams(CFG, lr=1e-3, n_actions=5)
 TRAIN, INIT, RUN = ppo.make_train(CFG)
-TRAIN_JIT = jax.jit(TRAIN)  # shared: one compile for the fixture and the vmap test
+INIT_JIT, RUN_JIT = jax.jit(INIT), jax.jit(RUN, static_argnums=3)
+
+
+def TRAIN_JIT(key, hp):
+    """``train`` as train.py and the sweeps run it: ``init`` and ``run`` compiled apart (chunks of the same ``run``
+    equal it bit for bit; the fused ``train`` may round differently, and is the vmap test's)."""
+    return RUN_JIT(INIT_JIT(key, hp), hp, 0, CFG.n_episodes)
 
 
 # --------------------------------------------------------------------------- pieces
@@ -156,8 +162,8 @@ def test_vmap_over_two_seeds_and_two_learning_rates_equals_separate_runs():
 
 @pytest.mark.slow
 def test_chunked_run_equals_one_shot(trained):
-    run = jax.jit(RUN, static_argnums=3)
-    state = jax.jit(INIT)(jax.random.PRNGKey(0), HP)
+    run = RUN_JIT
+    state = INIT_JIT(jax.random.PRNGKey(0), HP)
     state, h1 = run(state, HP, 0, 3)
     state, h2 = run(state, HP, 3, 3)  # the same compiled chunk, from iteration 3
     ref_state, ref_hist = trained
