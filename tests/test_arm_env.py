@@ -171,12 +171,14 @@ def test_controllers_reach_and_trajopt_is_the_oracle(tmp_path):
     policies = {"ct": ctrl.computed_torque(), "pdg": ctrl.pd_gravity(), "lqr": ctrl.lqr(),
                 "zero": ctrl.open_loop(jnp.zeros((1, 2)))}
 
-    @jax.jit  # one program for the four rollouts and their metrics (eager, each op compiled on its own)
+    @jax.jit  # one program for the four rollouts, their metrics and the oracle (XLA shares their LQR rollout)
     def run_all(key):  # p closed over: its horizon is static
         trajs = {name: ctrl.arm_rollout(policy, p, key) for name, policy in policies.items()}
-        return trajs, {name: ctrl.arm_metrics(traj) for name, traj in trajs.items()}
+        torque, cost, history = ctrl.arm_trajopt(p, key, n_steps=80, n_iter=15)
+        oracle = {"torque": torque, "cost": cost, "recomputed": ctrl.arm_cost(torque, p, key)}
+        return trajs, {name: ctrl.arm_metrics(traj) for name, traj in trajs.items()}, oracle
 
-    trajs, metrics = jax.device_get(run_all(key))
+    trajs, metrics, oracle = jax.device_get(run_all(key))
     for name in ("ct", "pdg", "lqr"):
         assert np.abs(trajs[name]["error"][-1]).max() < 0.02  # at the target within 0.8 s
         assert metrics[name]["discounted_cost"] < 0.2 * metrics["zero"]["discounted_cost"]
@@ -186,9 +188,9 @@ def test_controllers_reach_and_trajopt_is_the_oracle(tmp_path):
     assert float(m["sum_abs_dtau"]) == pytest.approx(np.abs(np.diff(tau, axis=0)).sum(), rel=1e-5)
     r = -p.alpha * (e[1:] ** 2).sum(1) - p.beta * (tau**2).sum(1)
     assert float(m["discounted_return"]) == pytest.approx((0.99 ** np.arange(80) * r).sum(), rel=1e-4)
-    torque, cost, history = ctrl.arm_trajopt(p, key, n_steps=80, n_iter=15)
+    cost = oracle["cost"]
     assert float(cost) <= float(metrics["lqr"]["discounted_cost"]) + 1e-4  # warm start: LQR
     assert float(cost) < 0.99 * float(min(metrics[k]["discounted_cost"] for k in ("ct", "pdg")))
-    assert float(jax.jit(ctrl.arm_cost)(torque, p, key)) == pytest.approx(float(cost), rel=1e-5)
+    assert float(oracle["recomputed"]) == pytest.approx(float(cost), rel=1e-5)
     png = arm_plots.strobe({"lqr": tr}, tmp_path / "strobe.png")
     assert png.stat().st_size > 10_000
