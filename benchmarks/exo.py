@@ -26,7 +26,8 @@ controller), ``--residual-rate-scale`` (a training price on the residual's own t
 :mod:`elbow_jax.agents.residual_filter`), ``--hf-price-hz F --beta-hf W`` (a training price on the motor torque's
 energy above F Hz, :mod:`elbow_jax.agents.spectral_price`), ``--learner-beta-rate`` (the learners' torque-rate price
 apart from the tuned laws'), ``--which final`` (the learners' final parameters in the suite, not the in-scan best).
-``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
+``--start-blend B`` (with ``--start-tuned``: the law starts at
+``tuned + B·(paper − tuned)`` in log-gains). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
 seed's training, beside the tuned PID's.
 
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
@@ -82,6 +83,9 @@ def parse_args(argv):
                    "(elbow_jax.agents.hybrid.RESIDUAL_INPUTS)")
     p.add_argument("--start-tuned", action="store_true",
                    help="pid_mlp: start the law at the PID tuned first (as the pid_tuned row; its time is counted)")
+    p.add_argument("--start-blend", type=float, default=0.0,
+                   help="pid_mlp with --start-tuned: start the log-gains this far from the tuned PID's toward the "
+                   "paper design's (0: the tuned PID, 1: the paper design)")
     p.add_argument("--freeze-gains", action="store_true",
                    help="pid_mlp: train the residual alone, the law's gains held at their start")
     p.add_argument("--residual-filter-hz", type=float, default=0.0,
@@ -117,6 +121,8 @@ def parse_args(argv):
         _usage(f"--beta-hf takes comma-separated numbers, got {a.beta_hf!r}")
     if not all(w >= 0 for w in a.beta_hf):  # also refuses nan
         _usage("--beta-hf must be >= 0")
+    if not 0 <= a.start_blend <= 1:
+        _usage("--start-blend must be within [0, 1]")
     if a.which not in ("best", "final", "both"):
         _usage(f"--which must be best, final or both, got {a.which!r}")
     if a.residual_inputs not in ("all", "reference", "reference_error", "reference_motion"):
@@ -153,13 +159,18 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
                             early_weight=args.early_weight, **REWARD, **changes, **own_hp)
     first_s = compile_first = 0.0
     if args.start_tuned and name == "pid_mlp":  # the law starts at the PID tuned as the tuned row is, seed 0
+        import numpy as np
+
         from elbow_jax.agents import tuned
         from elbow_jax.cli import tuned_rows
+        from elbow_jax.controllers import tuned_laws as laws
 
         law = tuned_rows.train_law("pid", hp.env, dict(config.env_options).get("delay_steps", 0), args.tuned_iters, 0,
                                    args.beta_rate)
-        start = tuned.select_params(law["state"], "best")
-        config = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in jax.device_get(start)))
+        start = np.asarray(jax.device_get(tuned.select_params(law["state"], "best")), np.float64)
+        paper = np.asarray(laws.initial_log_gains("pid", tuned.names(agent.law_config(config))), np.float64)
+        start = start + args.start_blend * (paper - start)  # 0: the tuned PID's log-gains, 1: the paper design's
+        config = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in start))
         first_s, compile_first = law["train_s"], law["compile_s"]
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
@@ -266,7 +277,7 @@ def main(argv=None) -> int:
           f"{args.residual_inputs}, residual low-pass {args.residual_filter_hz:g} Hz (0: none), residual rate price "
           f"{args.residual_rate_scale:g}x, power price above {args.hf_price_hz:g} Hz (0: none) weight "
           f"{args.beta_hf[0]:g}, {args.which} parameters, start at the tuned PID "
-          f"{'on' if args.start_tuned else 'off'}, learners' beta_rate "
+          f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design), learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "
           f"{args.seeds} seeds of {args.learners[0]}, "
           f"{args.other_seeds} of each other learner ({', '.join(args.learners[1:]) or 'none'}), "
