@@ -1,6 +1,7 @@
 """Every notebook in notebooks/ runs top to bottom on a fresh kernel (small sizes: ELBOW_NB_FAST=1)."""
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -51,6 +52,11 @@ def test_notebooks_are_stored_without_outputs_and_match_their_sources():
 def test_notebook_runs_top_to_bottom(path, jupyter_path, monkeypatch):
     monkeypatch.setenv("JUPYTER_PATH", str(jupyter_path))
     monkeypatch.setenv("ELBOW_NB_FAST", "1")
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR") and os.environ.get("ELBOW_JAX_NB_CACHE_ALL", "1") == "1":
+        # the kernel shares the session's cache (the conftest exports its folder) for every program, as the tests
+        # do in process, not only for those compiling over JAX's default 1 s: the notebooks' many small eager ops
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, kernel_name=KERNEL_NAME, timeout=600, startup_timeout=300,
                                      resources={"metadata": {"path": str(NOTEBOOK_DIR)}})

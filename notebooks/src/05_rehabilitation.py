@@ -107,7 +107,7 @@ plt.show()
 # %%
 n = 16 if FAST else 300
 families = ("reaches", "paper") if FAST else rehab.SUITE_FAMILIES  # FAST: fewer compiles, same story
-builtins = ("pid", "computed_torque", "computed_torque_true", "oracle") if FAST else rehab.BUILTIN
+builtins = ("pid", "computed_torque") if FAST else rehab.BUILTIN  # FAST: what the verdicts below need
 out = Path(tempfile.mkdtemp(prefix="elbow_rehab_"))
 details = {}
 rows = rehab.suite({"learned": rehab.fixed(policy)}, n, base=hp.env, env=learner.make_env(config),
@@ -159,5 +159,5 @@ rows_a = rehab.suite({"learned (adults, 200 Hz)": rehab.fixed(learner.policy(sta
                      8 if FAST else 300, population=anthro, base=hp_a.env.replace(max_steps_in_episode=1200),
                      env=learner.make_env(config_a),
                      families=("steps",) if FAST else ("steps", "reaches"),
-                     builtins=("pid", "computed_torque", "computed_torque_true"), n_oracle=0)
+                     builtins=("pid",) if FAST else ("pid", "computed_torque", "computed_torque_true"), n_oracle=0)
 display(Markdown(rehab.format_table(rows_a)))

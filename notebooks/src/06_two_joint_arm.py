@@ -178,14 +178,23 @@ n_eval = 16 if FAST else 256
 keys = jax.random.split(jax.random.PRNGKey(2024), n_eval)
 
 
-def costs(policy, keys=keys):
-    run = lambda k: arm_ctl.arm_metrics(arm_ctl.arm_rollout(policy, params, k), 0.99)["discounted_cost"]
-    return np.asarray(jax.jit(jax.vmap(run))(keys))
+first = {}  # each controller's trajectory of the first episode, from the same program (the strobe figure below)
+
+
+def costs(policy, name=None, keys=keys):
+    def run(k):
+        traj = arm_ctl.arm_rollout(policy, params, k)
+        return arm_ctl.arm_metrics(traj, 0.99)["discounted_cost"], traj
+
+    cost, trajs = jax.device_get(jax.jit(jax.vmap(run))(keys))
+    if name is not None:
+        first[name] = jax.tree.map(lambda v: v[0], trajs)
+    return np.asarray(cost)
 
 
 baselines = {"computed torque": arm_ctl.computed_torque(), "PD + gravity": arm_ctl.pd_gravity(),
              "LQR": arm_ctl.lqr(0.99)}
-base = {k: costs(v) for k, v in baselines.items()}
+base = {k: costs(v, k) for k, v in baselines.items()}
 zero = costs(arm_ctl.open_loop(jnp.zeros((200, 2))))
 for k, c in {**base, "zero torque": zero}.items():
     print(f"{k:16s} discounted cost median {np.median(c):7.3f}, vs LQR median x{np.median(c / base['LQR']):.3f}")
@@ -217,7 +226,7 @@ t1 = time.perf_counter()
 ts, history = jax.block_until_ready(compiled(jax.random.PRNGKey(0), hp))
 print(f"compile {t1 - t0:.1f} s, training {time.perf_counter() - t1:.1f} s "
       f"({config.n_episodes * config.n_envs * config.rollout_steps:,} env steps)")
-learned = costs(ppo.policy(ts, config, "final"))
+learned = costs(ppo.policy(ts, config, "final"), "PPO")
 print(f"PPO discounted cost median {np.median(learned):.3f}, vs LQR median x{np.median(learned / base['LQR']):.3f}, "
       f"vs zero torque x{np.median(learned / zero):.3f}")
 fig, ax = plt.subplots(figsize=(6, 3))
@@ -241,9 +250,7 @@ plt.show()
 
 # %%
 key = keys[0]
-policies = {"PPO": ppo.policy(ts, config, "final"), "LQR": baselines["LQR"],
-            "computed torque": baselines["computed torque"]}
-trajs = {k: jax.device_get(jax.jit(lambda pol=pol: arm_ctl.arm_rollout(pol, params, key))()) for k, pol in policies.items()}
+trajs = {k: dict(first[k]) for k in ("PPO", "LQR", "computed torque")}  # episode keys[0], rolled out above
 subject = jnp.stack(jax.jit(lambda k: ArmEnv().reset(k, params)[1].subject)(key))  # the episode's arm
 hand = jax.jit(lambda target: arm.forward_kinematics(target, physics_of(subject, params))[1])
 for k, tr in trajs.items():

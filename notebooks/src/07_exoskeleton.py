@@ -122,7 +122,7 @@ plt.show()
 # APG's loop, on the same movements, patients, device and reward (`elbow_jax.agents.tuned`). The laws read the
 # sensor, as the learner does. The exo suite sets them beside the paper-tuned PID (`pid_paper`, the same sensor)
 # and the computed torque that knows each patient's true model (`computed_torque_true`). (With `ELBOW_NB_FAST=1`
-# only the PID is tuned, for a few iterations, and only against the paper PID: fewer compiles, same story.)
+# only the PID is tuned, for a few iterations, and set beside the learner alone: fewer compiles, same story.)
 
 # %%
 TUNE_ITERS = 2 if FAST else 300
@@ -142,7 +142,7 @@ for law, g in tuned_gains.items():
 policies = {"apg_exo": rehab.fixed(exo_policy), **{k: rehab.fixed(p) for k, p in tuned_policies.items()}}
 rows, _ = exo_suite.run(policies, envs={"apg_exo": exo_env, **tuned_envs}, n_patients=N, base=ideal_base,
                         families=(FAMILY,) if FAST else rehab.SUITE_FAMILIES,
-                        builtins=("pid",) if FAST else ("pid", "computed_torque_true"), n_oracle=0)
+                        builtins=() if FAST else ("pid", "computed_torque_true"), n_oracle=0)
 display(Markdown(rehab.format_table(rows)))
 
 # %% [markdown]
