@@ -35,7 +35,8 @@ c_i at K / k_cuff, so its law starts as that impedance.
 The learned controller (:func:`hybrid_family`): impedance plus feed-forward plus an MLP residual,
 ``τ = clip(−K e − B ė + c_a θ̈_d + c_i τ_int + c_v θ̇_d + g_s sin φ + g_c cos φ + g_0 + net(obs), ±τ_max)``, the
 log-gains starting at the same seed's tuned impedance, the gravity feed-forward at the average training patient's
-holding torque (:func:`holding_torque_fit`; ``--gravity-ff 0`` starts it at 0), the other feed-forward at 0 and the
+holding torque (:func:`holding_torque_fit`; ``--gravity-ff F`` starts it at the fraction F), or with
+``--patient-ff 1`` at F times the patient's own (a 7th observation, :func:`with_patient_obs`), the other feed-forward at 0 and the
 net's head near 0, all trained jointly by APG's loop
 (:func:`elbow_jax.agents.apg.make_loop`: gradients through the muscles, truncated windows, the best greedy batch
 kept). The baselines (:mod:`elbow_jax.controllers.assist`: impedance, PID, Emken AAN) are tuned per seed on the
@@ -46,6 +47,7 @@ the tracking preset) is shown beside them. Every seed is vmapped: one compile pe
     python benchmarks/patient.py            # the full benchmark: 5 seeds, 200 held-out episodes per cell
     python benchmarks/patient.py --quick    # a smoke run (tiny sizes)
 
+``--work-split`` adds where the device's positive work goes (by phase and patient weight, ``patient_work.py``).
 Prints one table per cell (median [min-max] over seeds) and each target as met / not met with its margin; writes
 ``benchmarks/results/patient.json`` atomically. Bad flags: one line, exit status 2.
 """
