@@ -39,7 +39,10 @@ seed need not end alike. Only a count over seeds means anything.
 
 Defaults not changed: no setting tried reaches and keeps 2 % of trajopt on 4 of 5 seeds one process per seed; the
 search, its commands and per-seed results are in the docs (*Learners* → *Time to quality*, "TD3 and DDPG: the
-seeds search").
+seeds search"). What it found (issue 22, H22): under the decaying learning rates the defaults' misses are frozen hold
+offsets (the greedy actor holds at e = -0.09 to -0.28 rad with too little torque); with constant rates the actors
+reach 2 % early and then wander in and out of it at batch 64; ``batch_size`` 256 with constant rates, exploration
+0.3 and smoothing 0.4 (clip 0.5) damps the wander to +1-9 % (2/3 seeds, preliminary).
 """
 
 from __future__ import annotations
