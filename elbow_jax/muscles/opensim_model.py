@@ -210,10 +210,16 @@ def jax_simulate(params, pattern, x0, duration_s=1.0, dt=1e-3, tau_spec=None):
         tau_fn = None if tau_spec is None else (lambda t: excitation_fn([tau_spec])(t)[..., 0])
         x0 = jnp.asarray(x0, dtype=jnp.float64)
         n_mus = x0.shape[0] - 2
-        if me.is_compliant(p):  # the tendon forces in equilibrium, as OpenSim starts
-            x0 = jnp.concatenate([x0, tendon.equilibrium_tendon_force(x0[0], x0[1], x0[2:], p.muscles, p.geometry)])
-        xs = me.simulate(x0, excitation_fn(pattern), p, dt, n, tau_fn)
-        force, _ = jax.vmap(lambda x: me.state_forces(x, p))(xs)
+
+        @jax.jit  # one program: run eagerly, the start and the force readout compiled op by op (~140 programs)
+        def run(x0, p):
+            if me.is_compliant(p):  # the tendon forces in equilibrium, as OpenSim starts
+                x0 = jnp.concatenate([x0, tendon.equilibrium_tendon_force(x0[0], x0[1], x0[2:], p.muscles,
+                                                                          p.geometry)])
+            xs = me.simulate(x0, excitation_fn(pattern), p, dt, n, tau_fn)
+            return xs, jax.vmap(lambda x: me.state_forces(x, p))(xs)[0]
+
+        xs, force = run(x0, p)
         return {"t": np.arange(n + 1) * dt, "theta": np.asarray(xs[:, 0]), "theta_dot": np.asarray(xs[:, 1]),
                 "activation": np.asarray(xs[:, 2:2 + n_mus]), "force": np.asarray(force)}
 
