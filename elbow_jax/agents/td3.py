@@ -42,7 +42,8 @@ search, its commands and per-seed results are in the docs (*Learners* → *Time 
 seeds search"). What it found (issue 22, H22): under the decaying learning rates the defaults' misses are frozen hold
 offsets (the greedy actor holds at e = -0.09 to -0.28 rad with too little torque); with constant rates the actors
 reach 2 % early and then wander in and out of it at batch 64; ``batch_size`` 256 with constant rates, exploration
-0.3 and smoothing 0.4 (clip 0.5) damps the wander to +1-9 % (2/3 seeds, preliminary).
+0.3 and smoothing 0.4 (clip 0.5) damps the wander to +1-9 % in a vmapped sweep (2/3 seeds), but one process per
+seed gave 1/5, three seeds flat at ≈ 0.06 rad² (the defaults' median): a stable offset, not noise (preliminary).
 """
 
 from __future__ import annotations
