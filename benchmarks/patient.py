@@ -30,7 +30,10 @@ impedance on that objective too, beside the rest.
 ``--laws`` picks the baselines tuned (impedance always, the learner starts from it); ``impedance_cuff``
 (:func:`~elbow_jax.controllers.assist.impedance_cuff`, not a default row) gives the impedance the learner's cuff
 sensor: the law about the forearm angle the cuff implies, φ − τ_int / k_cuff. ``--cuff-ff 1`` starts the learner's
-c_i at K / k_cuff, so its law starts as that impedance.
+c_i at K / k_cuff, so its law starts as that impedance. ``impedance_support``
+(:func:`~elbow_jax.controllers.assist.impedance_support`, not a default row) is the impedance plus a tuned fraction of
+the patient's own holding torque: the same per-patient calibration as the learner's ``--patient-ff 1``, so a
+learner that observes it meets an impedance that has it.
 
 The learned controller (:func:`hybrid_family`): impedance plus feed-forward plus an MLP residual,
 ``τ = clip(−K e − B ė + c_a θ̈_d + c_i τ_int + c_v θ̇_d + g_s sin φ + g_c cos φ + g_0 + net(obs), ±τ_max)``, the
@@ -83,7 +86,8 @@ CELLS = {
                           "held_out": [(0.0, 0.5, "cooperative")]},
 }
 ASSIST_CELLS = ("assist", "assist_volitional")
-BASELINES = ("impedance", "pid", "aan", "impedance_tracking", "impedance_cuff", "impedance_learner_reward")
+BASELINES = ("impedance", "pid", "aan", "impedance_tracking", "impedance_cuff", "impedance_learner_reward",
+             "impedance_support")
 # The reward fields --learner-reward may set (HumanExoParams' names): the learner's objective apart from the cell's.
 LEARNER_REWARD_FIELDS = ("alpha", "beta", "alpha_band", "band_rad", "beta_power", "gamma_interaction", "gamma_peak",
                          "peak_threshold_nm")
@@ -251,7 +255,7 @@ def run_cell(args, cell: str, log):
     rows, timings = {}, {}
     laws = [(law, law, train) for law in assist.LAWS] + [("impedance_tracking", "impedance",
                                                           train.replace(**reward_weights("tracking")))]
-    laws += [(law, law, train) for law in assist.SENSED_LAWS]
+    laws += [(law, law, train) for law in assist.SENSED_LAWS + assist.CALIBRATED_LAWS]
     learner_train = train.replace(**args.learner_reward)
     laws += [("impedance_learner_reward", "impedance", learner_train)]
     gains = {}

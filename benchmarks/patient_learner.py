@@ -40,16 +40,11 @@ def holding_torque_fit(params, n_patients: int = 256, key=None):
 
 
 def holding_torque(theta, body, person):
-    """The patient's own static holding torque (N·m) at θ (rad): gravity less its muscles' torque at rest at the
-    tone, as :func:`holding_torque_fit` takes it, for the one patient ``(body, person)`` of an episode."""
-    import jax.numpy as jnp
+    """The patient's own static holding torque (N·m) at θ (rad), as :func:`holding_torque_fit` takes it:
+    :func:`elbow_jax.controllers.assist.holding_torque`."""
+    from elbow_jax.controllers.assist import holding_torque as own
 
-    import elbow_jax.muscles.elbow as me
-
-    b = body.body
-    n = jnp.shape(body.muscles.max_isometric_force_n)[-1]
-    return (b.mass * b.gravity * b.length * jnp.sin(theta + body.gravity_offset_rad)
-            - me.muscle_torque(theta, 0.0, jnp.full((n,), person.tone), body))
+    return own(theta, body, person)
 
 
 def with_patient_obs(obs, state):

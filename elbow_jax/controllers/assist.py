@@ -30,10 +30,12 @@ import optax
 from flax import struct
 
 import elbow_jax.env.evaluate as evaluate
+import elbow_jax.muscles.elbow as me
 from elbow_jax.env.human_exo import HumanExoEnv, HumanExoParams
 
 LAWS = ("impedance", "pid", "aan")
 SENSED_LAWS = ("impedance_cuff",)
+CALIBRATED_LAWS = ("impedance_support",)  # read the patient's calibration (its body and tone) from the env state
 
 
 @struct.dataclass
@@ -42,6 +44,15 @@ class ImpedanceGains:
 
     stiffness_nm_rad: jax.Array = 30.0
     damping_nms_rad: jax.Array = 2.0
+
+
+@struct.dataclass
+class SupportGains:
+    """K (N·m/rad), B (N·m·s/rad), and the fraction of the patient's own holding torque given as support."""
+
+    stiffness_nm_rad: jax.Array = 30.0
+    damping_nms_rad: jax.Array = 2.0
+    support: jax.Array = 0.9
 
 
 @struct.dataclass
@@ -74,6 +85,24 @@ def impedance_cuff(gains: ImpedanceGains = ImpedanceGains()) -> evaluate.Policy:
         obs[2] - obs[5] / params.cuff_stiffness_nm_rad) - gains.damping_nms_rad * obs[3])
 
 
+def holding_torque(theta, body, person):
+    """The patient's own static holding torque (N·m) at θ (rad): gravity less its muscles' torque at rest at its
+    tone, for the one patient ``(body, person)`` of an episode (what a clinic calibrates: weight and height give
+    m g l, a relaxed static hold the tone)."""
+    b = body.body
+    n = jnp.shape(body.muscles.max_isometric_force_n)[-1]
+    return (b.mass * b.gravity * b.length * jnp.sin(theta + body.gravity_offset_rad)
+            - me.muscle_torque(theta, 0.0, jnp.full((n,), person.tone), body))
+
+
+def impedance_support(gains: SupportGains = SupportGains()) -> evaluate.Policy:
+    """Impedance plus a fraction of the patient's own holding torque at the device's angle:
+    τ = −K e − B ė + s h(φ). It reads the episode's patient from the env state (a per-patient calibration, the
+    same information as the learner's ``patient.py --patient-ff 1``), so it is not in :data:`LAWS`."""
+    return evaluate.stateless(lambda obs, state, params: -gains.stiffness_nm_rad * obs[2] - gains.damping_nms_rad
+                              * obs[3] + gains.support * holding_torque(state.device[0], state.body, state.person))
+
+
 def pid(gains: PIDGains = PIDGains()) -> evaluate.Policy:
     """PID on the device's error; the carry is ∫e dt (rad·s), integrated before the command."""
 
@@ -99,13 +128,13 @@ def assist_as_needed(gains: AANGains = AANGains()) -> evaluate.Policy:
 
 
 BUILDERS = {"impedance": (impedance, ImpedanceGains), "pid": (pid, PIDGains), "aan": (assist_as_needed, AANGains),
-            "impedance_cuff": (impedance_cuff, ImpedanceGains)}
+            "impedance_cuff": (impedance_cuff, ImpedanceGains), "impedance_support": (impedance_support, SupportGains)}
 
 
 def make(law: str, gains=None) -> evaluate.Policy:
-    """The policy of ``law`` (one of :data:`LAWS` or :data:`SENSED_LAWS`) with ``gains`` (default: the law's defaults)."""
+    """The policy of ``law`` (one of :data:`LAWS`, :data:`SENSED_LAWS`, :data:`CALIBRATED_LAWS`) with ``gains`` (default: the law's defaults)."""
     if law not in BUILDERS:
-        raise ValueError(f"law must be one of {LAWS + SENSED_LAWS}, got {law!r}")
+        raise ValueError(f"law must be one of {LAWS + SENSED_LAWS + CALIBRATED_LAWS}, got {law!r}")
     build, cls = BUILDERS[law]
     return build(cls() if gains is None else gains)
 
@@ -140,7 +169,7 @@ def tune(law: str, params: HumanExoParams, key, iterations: int = 50, n_episodes
     env = HumanExoEnv(continuous=True) if env is None else env
     build, cls = BUILDERS[law] if law in BUILDERS else (None, None)
     if build is None:
-        raise ValueError(f"law must be one of {LAWS + SENSED_LAWS}, got {law!r}")
+        raise ValueError(f"law must be one of {LAWS + SENSED_LAWS + CALIBRATED_LAWS}, got {law!r}")
     n_steps = params.max_steps_in_episode if n_steps is None else n_steps
     log0 = jax.tree.map(lambda v: jnp.log(jnp.asarray(v, jnp.float32)), cls())
     opt = optax.adam(lr)
@@ -165,5 +194,6 @@ def tune(law: str, params: HumanExoParams, key, iterations: int = 50, n_episodes
     return gains, costs
 
 
-__all__ = ["LAWS", "SENSED_LAWS", "ImpedanceGains", "PIDGains", "AANGains", "impedance", "impedance_cuff", "pid",
+__all__ = ["LAWS", "SENSED_LAWS", "CALIBRATED_LAWS", "ImpedanceGains", "SupportGains", "PIDGains", "AANGains",
+           "holding_torque", "impedance", "impedance_cuff", "impedance_support", "pid",
            "assist_as_needed", "make", "episode", "mean_cost", "tune"]
