@@ -48,7 +48,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import subprocess
 import sys
@@ -61,12 +60,12 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(ROOT))
 
 from _common import (RESULTS_DIR, OneLineParser, emit_json, family, log, machine_info, package_versions,  # noqa: E402
-                     reach_and_keep, yardstick_mste)
-from _common import median as _median  # noqa: E402
+                     yardstick_mste)
 from _overrides import UsageError, slug  # noqa: E402
 from _overrides import parse as parse_overrides  # noqa: E402
+from time_to_quality_peers import rejax_worker, sb3_worker  # noqa: E402
+from time_to_quality_report import FIGURE, sweep_render, write_outputs  # noqa: E402
 
-FIGURE = ROOT / "docs" / "time_to_quality.png"
 
 # label -> (registry name, Config overrides, HParams overrides) or (name, "PRESET_CONFIG", "PRESET_HPARAMS"): the
 # names of two dicts in the learner's module (DQN's fast mode, PPO's continuous preset); quick budgets replace
@@ -194,66 +193,6 @@ def yardstick_worker(quick: bool) -> dict:
     return out
 
 
-def _peer_settings(quick: bool) -> dict:
-    """Our PPO / PQN defaults, and their total env steps, for the peers (same env steps as ours)."""
-    from elbow_jax.agents import ppo, pqn
-
-    pc, ph = ppo.PPOConfig(), ppo.HParams()
-    qc, qh = pqn.PQNConfig(), pqn.HParams()
-    if quick:
-        pc, qc = ppo.PPOConfig(n_episodes=40), pqn.PQNConfig(n_episodes=40)
-    p_steps = pc.n_episodes * pc.n_envs * pc.rollout_steps
-    q_steps = qc.n_episodes * qc.n_envs * qc.rollout_steps
-    return {
-        "ppo": {"n_envs": pc.n_envs, "rollout_steps": pc.rollout_steps, "n_epochs": pc.n_epochs,
-                "n_minibatches": pc.n_minibatches, "lr": float(ph.lr), "gamma": float(ph.gamma),
-                "gae_lambda": float(ph.gae_lambda), "clip_eps": float(ph.clip_eps), "vf_coef": float(ph.vf_coef),
-                "ent_coef": float(ph.ent_coef), "max_grad_norm": float(ph.max_grad_norm), "hidden": list(pc.hidden),
-                "activation": pc.activation, "total_steps": p_steps,
-                "eval_steps": pc.eval_every * pc.n_envs * pc.rollout_steps},
-        "pqn": {"n_envs": qc.n_envs, "rollout_steps": qc.rollout_steps, "n_epochs": qc.n_epochs,
-                "n_minibatches": qc.n_minibatches, "lr": float(qh.lr), "gamma": float(qh.gamma), "lam": float(qh.lam),
-                "eps_start": float(qh.eps_start), "eps_end": float(qh.eps_end), "eps_decay": float(qh.eps_decay),
-                "max_grad_norm": float(qh.max_grad_norm), "hidden": list(qc.hidden), "total_steps": q_steps,
-                "eval_steps": qc.eval_every * qc.n_envs * qc.rollout_steps},
-    }
-
-
-def rejax_worker(algo: str, seeds: int, quick: bool) -> dict:
-    _configure()
-    from ttq_rejax import train_rejax
-
-    return train_rejax(algo, _peer_settings(quick)[algo], seeds)
-
-
-def sb3_worker(seed: int, quick: bool) -> dict:
-    import torch
-
-    torch.set_num_threads(1)
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    from _common import greedy_mste_gym
-    from elbow_jax.env import EnvParams
-    from elbow_jax.env.gym import ElbowGymEnv
-
-    s = _peer_settings(quick)["ppo"]
-    venv = DummyVecEnv([lambda: ElbowGymEnv(EnvParams()) for _ in range(s["n_envs"])])
-    batch = s["n_envs"] * s["rollout_steps"]
-    model = PPO("MlpPolicy", venv, learning_rate=lambda f: s["lr"] * f, n_steps=s["rollout_steps"],
-                batch_size=batch // s["n_minibatches"], n_epochs=s["n_epochs"], gamma=s["gamma"],
-                gae_lambda=s["gae_lambda"], clip_range=s["clip_eps"], ent_coef=s["ent_coef"], vf_coef=s["vf_coef"],
-                max_grad_norm=s["max_grad_norm"], seed=seed, device="cpu", verbose=0,
-                policy_kwargs={"net_arch": list(s["hidden"]), "activation_fn": torch.nn.Tanh})
-    t0, c0 = time.perf_counter(), time.process_time()
-    model.learn(total_timesteps=s["total_steps"])
-    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    env = ElbowGymEnv(EnvParams())
-    mste = greedy_mste_gym(lambda o: int(model.predict(o, deterministic=True)[0]), env)
-    return {"impl": "sb3 ppo", "seed": seed, "wall_s": wall, "cpu_s": cpu, "mste": float(mste),
-            "env_steps": s["total_steps"], "settings": s}
-
-
 def sweep_worker(quick: bool) -> dict:
     """PQN over α ∈ {1, 10} × n_actions ∈ {11, 21} × 4 seeds in one vmapped, jitted call (sweep.py has no --agent yet)."""
     os.environ.setdefault("XLA_FLAGS", "")
@@ -303,10 +242,6 @@ def _worker(args_list: list[str]) -> dict:
     return json.loads(results[-1])
 
 
-def _finite(x):
-    return None if x is None or math.isinf(x) or math.isnan(x) else x
-
-
 def orchestrate(args) -> dict:
     from elbow_jax import agents
 
@@ -349,166 +284,6 @@ def orchestrate(args) -> dict:
     res["finished"] = time.strftime("%Y-%m-%d %H:%M:%S")
     res["load_at_end"] = [round(v, 2) for v in os.getloadavg()]
     return res
-
-
-def yardstick_of(res, fam) -> float:
-    return res["yardsticks"]["vi"]["1,11"] if fam == "discrete" else res["yardsticks"]["trajopt"]
-
-
-def summarize(res) -> list[dict]:
-    out = []
-    tol = res["tolerance"]
-    for r in res["ours"]:
-        ys = yardstick_of(res, r["family"])
-        target = ys * (1 + tol)
-        steps, secs, cpus = [], [], []
-        for mstes, walls, cs in zip(r["eval_mste"], r["eval_wall_s"], r["eval_cpu_s"]):
-            j = reach_and_keep(r["eval_rows"], mstes, target)
-            steps.append(None if j is None else (r["eval_rows"][j] + 1) * r["env_steps_per_row"] + r["warmup_env_steps"])
-            secs.append(None if j is None else walls[j])
-            cpus.append(None if j is None else cs[j])
-        out.append({"label": r["label"], "family": r["family"], "yardstick": ys, "target": target,
-                    "wall": _median(r["wall_s"]), "cpu": _median(r["cpu_s"]), "compile": r["compile_s"],
-                    "env_steps": r["env_steps"], "reached": sum(s is not None for s in steps), "seeds": len(steps),
-                    # medians over all seeds, a seed that never gets there counting as infinitely late
-                    "steps_to": _finite(_median([math.inf if s is None else s for s in steps])),
-                    "secs_to": _finite(_median([math.inf if s is None else s for s in secs])),
-                    "cpu_to": _finite(_median([math.inf if s is None else s for s in cpus])),
-                    "steps_all": steps, "secs_all": secs, "cpus_all": cpus,
-                    "final": _median(r["final_mste"]), "best": _median(r["best_mste"]),
-                    "finals": r["final_mste"], "load": r.get("load_after")})
-    return out
-
-
-def render(res) -> str:
-    m, v = res["machine"], res["versions"]
-    tol = res["tolerance"]
-    ys = res["yardsticks"]
-    lines = [f"# Time to quality ({'quick' if res['quick'] else 'default'} budgets, {res['seeds']} seeds)", "",
-             f"Machine: {m['cpu']}, {m['usable_cores']} usable cores, load average at start {m['load_avg_1_5_15']}, "
-             f"at end {res['load_at_end']}; {m['os']}; Python {m['python']}; "
-             + ", ".join(f"{k} {val}" for k, val in v.items() if val) + f". Run {res['started']} - {res['finished']}.",
-             "", f"Yardsticks (greedy MSTE from rest, rad²): value iteration on 11 levels {ys['vi']['1,11']:.5f} "
-             f"(discrete learners), trajectory optimisation {ys['trajopt']:.5f} (continuous learners). 'Reach and keep': "
-             f"the first in-scan greedy evaluation from which every later one is within {tol:.0%} of the yardstick. "
-             "Wall = training only (compile apart), median over seeds; each learner ran in its own process "
-             "(`configure_cpu(single_run=True)`), seeds one after another. Env steps count every env's transitions "
-             "(PPO/PQN: plus the stagger warm-up)."
-             + (f" Seeds {res['first_seed']}-{res['first_seed'] + res['seeds'] - 1}." if res.get("first_seed") else "")
-             + (f" Overrides (`--set`): {', '.join(res['overrides'])}." if res.get("overrides") else ""), "",
-             "| learner | env steps (total) | train wall (s) | train CPU (s) | compile (s) | seeds reaching and keeping | "
-             "env steps to reach and keep (median) | wall s to reach and keep (median) | CPU s to reach and keep (median) | "
-             "final greedy MSTE (median) | load after |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-    summ = summarize(res)
-    for s in summ:
-        to = "-" if s["steps_to"] is None else f"{s['steps_to']:,.0f}"
-        sec = "-" if s["secs_to"] is None else f"{s['secs_to']:.2f}"
-        cpu = "-" if s["cpu_to"] is None else f"{s['cpu_to']:.2f}"
-        lines.append(f"| {s['label']} | {s['env_steps']:,} | {s['wall']:.2f} | {s['cpu']:.2f} | {s['compile']:.1f} | "
-                     f"{s['reached']}/{s['seeds']} | {to} | {sec} | {cpu} | {s['final']:.4f} | {s['load']:.1f} |")
-    lines.append("")
-    lines.append("Per seed (seconds to reach and keep; '-' never): " + "; ".join(
-        f"{s['label']}: " + ", ".join("-" if x is None else f"{x:.2f}" for x in s["secs_all"]) for s in summ))
-    lines.append("")
-    peers = res.get("peers") or {}
-    if peers:
-        lines += ["## Peers at the same env steps", "",
-                  "| implementation | env steps | train wall (s, median) | train CPU (s) | compile (s) | final greedy MSTE "
-                  "(median) | ours (wall, MSTE) | speed-up |", "|---|---|---|---|---|---|---|---|"]
-        ours = {s["label"]: s for s in summ}
-        for name, p in peers.items():
-            mine = ours.get("PQN") if "pqn" in name else ours.get("PPO discrete")
-            if isinstance(p, dict) and "error" in p:
-                lines.append(f"| {name} | - | failed: {p['error'][:120]} | | | | | |")
-                continue
-            if isinstance(p, list):
-                if not p:
-                    continue
-                wall, cpu, comp = _median([x["wall_s"] for x in p]), _median([x["cpu_s"] for x in p]), "-"
-                final, steps = _median([x["mste"] for x in p]), p[0]["env_steps"]
-                n = len(p)
-            else:
-                wall, cpu, comp = _median(p["wall_s"]), _median(p["cpu_s"]), f"{p['compile_s']:.1f}"
-                final, steps, n = _median([c[-1] for c in p["eval_mste"]]), p["env_steps"], len(p["wall_s"])
-            ratio = "-" if mine is None else f"{wall / mine['wall']:.1f}x"
-            ours_cell = "-" if mine is None else f"{mine['wall']:.2f} s, {mine['final']:.4f}"
-            lines.append(f"| {name} ({n} seeds) | {steps:,} | {wall:.2f} | {cpu:.2f} | {comp} | {final:.4f} | "
-                         f"{ours_cell} | {ratio} |")
-        lines.append("")
-    lines += ["## Targets", ""] + [f"- {t}" for t in targets(res, summ)] + [""]
-    return "\n".join(lines)
-
-
-def targets(res, summ) -> list[str]:
-    out = []
-    by = {s["label"]: s for s in summ}
-    for label in ("PPO discrete", "PPO continuous (8 epochs x 8 minibatches)", "PQN"):
-        s = by.get(label)
-        if s is None:
-            continue
-        ok = s["secs_to"] is not None and s["secs_to"] <= 2.0
-        secs = "-" if s["secs_to"] is None else f"{s['secs_to']:.2f} s wall"
-        cpu = "" if s["cpu_to"] is None else f" ({s['cpu_to']:.2f} s CPU)"
-        out.append(f"{label}: reach and keep within {res['tolerance']:.0%} of {s['yardstick']:.4f} in <= 2 s of training "
-                   f"(median of {s['seeds']}): {s['reached']}/{s['seeds']} seeds, median {secs}{cpu}: "
-                   f"{'met' if ok else 'NOT met'} on wall time"
-                   + ("" if s["cpu_to"] is None else f", {'met' if s['cpu_to'] <= 2.0 else 'NOT met'} on CPU time"))
-    peers = res.get("peers") or {}
-    for name, mine_label, factor in (("sb3 ppo", "PPO discrete", 10.0), ("rejax ppo", "PPO discrete", 2.0),
-                                     ("rejax pqn", "PQN", 2.0)):
-        p, mine = peers.get(name), by.get(mine_label)
-        if not p or mine is None or (isinstance(p, dict) and "error" in p):
-            continue
-        if isinstance(p, list):
-            wall, final = _median([x["wall_s"] for x in p]), _median([x["mste"] for x in p])
-        else:
-            wall, final = _median(p["wall_s"]), _median([c[-1] for c in p["eval_mste"]])
-        speed = wall / mine["wall"]
-        ok = speed >= factor and mine["final"] <= final
-        out.append(f"{mine_label} vs {name} at equal env steps: {speed:.1f}x faster (target >= {factor:g}x), median "
-                   f"MSTE {mine['final']:.4f} vs {final:.4f} (target: equal or better): {'met' if ok else 'NOT met'}")
-    return out
-
-
-def write_outputs(res, out: Path, figure: Path = FIGURE) -> None:
-    from elbow_jax.io import write_text_atomic
-
-    report = render(res)
-    print(report)
-    write_text_atomic(out, report + "\n")
-    write_text_atomic(out.with_suffix(".json"), json.dumps(res, indent=1) + "\n")
-    try:
-        from elbow_jax.evaluation.plots.time_to_quality import plot_time_to_quality
-
-        plot_time_to_quality(res, figure)
-        log(f"wrote {figure}")
-    except Exception as err:  # the table is the result; a figure failure is reported, not fatal
-        log(f"figure not written: {err}")
-    log(f"wrote {out} and {out.with_suffix('.json')}")
-
-
-def sweep_render(r: dict, ys: dict, tol: float) -> str:
-    m = machine_info()
-    lines = ["# README sweep with PQN: alpha 1,10 x n_actions 11,21 x 4 seeds (16 runs, one vmapped call)", "",
-             f"Machine: {m['cpu']}, {m['usable_cores']} usable cores, load average {m['load_avg_1_5_15']}. "
-             "`sweep.py --agent` is not there yet, so this is `jax.jit(jax.vmap(pqn.make_train(cfg)[0]))` over the 16 "
-             f"(key, hparams) pairs directly, {r['config']}; {r['env_steps_per_run']:,} env steps per run.", "",
-             f"Compile {r['compile_s']:.1f} s; training {r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU "
-             "(target <= 20 s).", "",
-             "| alpha | n_actions | value-iteration optimum (rad²) | median greedy MSTE, best params (rad²) | gap | "
-             f"within {tol:.0%} | median final-iteration greedy MSTE |", "|---|---|---|---|---|---|---|"]
-    all_ok = True
-    for i, ((a, n), row) in enumerate(zip(r["settings"], r["mste"])):
-        opt = ys["vi"][f"{a:g},{n}"]
-        med = _median(row)
-        ok = med <= opt * (1 + tol)
-        all_ok &= ok
-        fin = _median(r["final_mste"][i]) if "final_mste" in r else float("nan")
-        lines.append(f"| {a:g} | {n} | {opt:.5f} | {med:.5f} ({', '.join(f'{x:.4f}' for x in row)}) | "
-                     f"{med / opt - 1:+.1%} | {'yes' if ok else 'no'} | {fin:.5f} |")
-    lines += ["", f"Target: <= 20 s of training with every setting's median within {tol:.0%}: "
-              f"{'met' if (all_ok and r['wall_s'] <= 20) else 'NOT met'}.", ""]
-    return "\n".join(lines)
 
 
 def select_rows(args) -> tuple[list[str], dict]:
