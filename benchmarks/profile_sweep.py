@@ -19,7 +19,7 @@ instruction (self time: an op's time minus the ops it encloses, such as a
 ``while`` around its body). The table names each op's HLO opcode from the
 optimized module (``compiled.as_text()``; ``--dump DIR`` also writes XLA's
 own dump, ``XLA_FLAGS=--xla_dump_to=DIR``). FLOPs: counted analytically per
-env step (``benchmarks/sweep_speed.py:step_flops``); the reference rate is a
+env step (``benchmarks/sweep_speed_report.py:step_flops``); the reference rate is a
 batched matmul of the update's own shapes (runs x 64-row minibatch through the
 3-64-64-A network, forward, input gradient and weight gradient), sharded over
 the same devices and timed in the same process.
@@ -240,7 +240,7 @@ def worker(args) -> dict:
     from elbow_jax.cli import sweep
     from elbow_jax.agents import dqn
     from elbow_jax.cli.sweep import execute
-    from sweep_speed import step_flops
+    from sweep_speed_report import step_flops
 
     cfg = _config(args)
     if args.single:

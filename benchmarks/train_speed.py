@@ -141,7 +141,7 @@ def jax_worker(args) -> dict:
 
 
 def _flop_rate(cfg) -> dict:
-    """The run's FLOPs (``sweep_speed.step_flops``) and the 64x64x64 float32 product's GFLOP/s, timed here.
+    """The run's FLOPs (``sweep_speed_report.step_flops``) and the 64x64x64 float32 product's GFLOP/s, timed here.
 
     The product runs in the worker's own process after training, under the same threading, so the achieved
     fraction compares like with like on whatever CPU this is (issue 22: one run at >= 70 % of the 1-thread rate).
@@ -149,7 +149,8 @@ def _flop_rate(cfg) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from sweep_speed import _timeit, step_flops
+    from sweep_speed_machine import timeit
+    from sweep_speed_report import step_flops
 
     f = step_flops(cfg.hidden, cfg.max_actions, cfg.batch_size, cfg.n_envs, cfg.updates_per_step)
     total_steps = cfg.n_episodes * cfg.steps_per_episode
@@ -157,7 +158,7 @@ def _flop_rate(cfg) -> dict:
     flop = total_steps * f["act"] + max(0, total_steps - first_learning) * cfg.updates_per_step * f["update"]
     a = jax.random.normal(jax.random.PRNGKey(0), (64, 64), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(1), (64, 64), jnp.float32)
-    matmul_gflops = 2 * 64**3 / _timeit(jax.jit(lambda x, y: x @ y), a, b) / 1e9
+    matmul_gflops = 2 * 64**3 / timeit(jax.jit(lambda x, y: x @ y), a, b) / 1e9
     return {"run_gflop": flop / 1e9, "matmul64_gflops": matmul_gflops}
 
 
