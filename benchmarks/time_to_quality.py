@@ -194,7 +194,8 @@ def yardstick_worker(quick: bool) -> dict:
 
 
 def sweep_worker(quick: bool) -> dict:
-    """PQN over α ∈ {1, 10} × n_actions ∈ {11, 21} × 4 seeds in one vmapped, jitted call (sweep.py has no --agent yet)."""
+    """PQN over α ∈ {1, 10} × n_actions ∈ {11, 21} × 4 seeds in one vmapped, jitted call on one device
+    (``sweep.py --agent pqn`` shards the same grid over the cores)."""
     os.environ.setdefault("XLA_FLAGS", "")
     _configure()
     import jax
@@ -361,7 +362,16 @@ def main(argv=None) -> int:
     elif args.worker == "sweep":
         emit_json(sweep_worker(args.quick))
     elif args.from_json is not None:
-        write_outputs(json.loads(args.from_json.read_text()), args.out or RESULTS_DIR / "time_to_quality.md")
+        try:
+            saved = json.loads(args.from_json.read_text())
+        except (OSError, ValueError) as err:
+            saved = {"error": str(err)}
+        if not isinstance(saved, dict) or not {"machine", "ours", "yardsticks"} <= set(saved):
+            why = saved.get("error", "no machine/ours/yardsticks keys") if isinstance(saved, dict) else "not an object"
+            print(f"time_to_quality.py: error: --from-json {args.from_json}: not a saved time-to-quality run ({why})",
+                  file=sys.stderr)
+            return 2
+        write_outputs(saved, args.out or RESULTS_DIR / "time_to_quality.md")
     elif args.sweep:
         from elbow_jax.io import write_text_atomic
 

@@ -157,8 +157,9 @@ def sweep_render(r: dict, ys: dict, tol: float) -> str:
     m = machine_info()
     lines = ["# README sweep with PQN: alpha 1,10 x n_actions 11,21 x 4 seeds (16 runs, one vmapped call)", "",
              f"Machine: {m['cpu']}, {m['usable_cores']} usable cores, load average {m['load_avg_1_5_15']}. "
-             "`sweep.py --agent` is not there yet, so this is `jax.jit(jax.vmap(pqn.make_train(cfg)[0]))` over the 16 "
-             f"(key, hparams) pairs directly, {r['config']}; {r['env_steps_per_run']:,} env steps per run.", "",
+             "One unsharded program, `jax.jit(jax.vmap(pqn.make_train(cfg)[0]))` over the 16 "
+             "(key, hparams) pairs (`sweep.py --agent pqn` shards the same grid over the cores), "
+             f"{r['config']}; {r['env_steps_per_run']:,} env steps per run.", "",
              f"Compile {r['compile_s']:.1f} s; training {r['wall_s']:.2f} s wall, {r['cpu_s']:.2f} s CPU "
              "(target <= 20 s).", "",
              "| alpha | n_actions | value-iteration optimum (rad²) | median greedy MSTE, best params (rad²) | gap | "
