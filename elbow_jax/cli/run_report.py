@@ -50,7 +50,6 @@ def print_arm_comparison(out: Path, name: str, policy, hp, seed: int) -> None:
     import jax
 
     import elbow_jax.evaluation.compare as compare_mod
-    import elbow_jax.io as io
     import elbow_jax.arm.baselines as arm_ctl
 
     try:
@@ -66,9 +65,7 @@ def print_arm_comparison(out: Path, name: str, policy, hp, seed: int) -> None:
     except Exception as exc:  # never fail a finished run over the comparison
         print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
         return
-    io.write_text_atomic(out / "comparison.md", table + "\n")
-    print(f"\ncomparison on the training episode (also in {out / 'comparison.md'}):")
-    print(table)
+    _publish(out, table, "comparison on the training episode", "")
 
 
 SUITE_PATIENTS = 200  # per family at the end of a train.py run; compare --suite rehab defaults to 1,000
@@ -122,7 +119,6 @@ def print_comparison(out: Path, name: str, policy, env_params, gamma: float, dis
     meet it unquantized and beside the ``trajopt`` row, the continuous optimum.
     """
     import elbow_jax.evaluation.compare as compare_mod
-    import elbow_jax.io as io
 
     try:
         t0 = time.perf_counter()
@@ -132,6 +128,13 @@ def print_comparison(out: Path, name: str, policy, env_params, gamma: float, dis
     except Exception as exc:  # never fail a finished run over the comparison
         print(f"{PROG}: comparison skipped ({type(exc).__name__}: {exc})", file=sys.stderr)
         return
+    _publish(out, table, "comparison on the training MDP", f"{time.perf_counter() - t0:.1f} s; ")
+
+
+def _publish(out: Path, table: str, title: str, note: str) -> None:
+    """Write ``table`` to ``out/comparison.md`` atomically and print it under ``title``."""
+    import elbow_jax.io as io
+
     io.write_text_atomic(out / "comparison.md", table + "\n")
-    print(f"\ncomparison on the training MDP ({time.perf_counter() - t0:.1f} s; also in {out / 'comparison.md'}):")
+    print(f"\n{title} ({note}also in {out / 'comparison.md'}):")
     print(table)
