@@ -37,13 +37,11 @@ thread settings, which are ``configure_cpu(single_run=True)`` in both); any such
 settle. For the same reason ``train.py --agent td3`` (one unbatched program) and a sweep's run of the same
 seed need not end alike. Only a count over seeds means anything.
 
-Defaults not changed: no setting tried reaches and keeps 2 % of trajopt on 4 of 5 seeds one process per seed; the
-search, its commands and per-seed results are in the docs (*Learners* → *Time to quality*, "TD3 and DDPG: the
-seeds search"). What it found (issue 22, H22): under the decaying learning rates the defaults' misses are frozen hold
-offsets (the greedy actor holds at e = -0.09 to -0.28 rad with too little torque); with constant rates the actors
-reach 2 % early and then wander in and out of it at batch 64; ``batch_size`` 256 with constant rates, exploration
-0.3 and smoothing 0.4 (clip 0.5) damps the wander to +1-9 % in a vmapped sweep (2/3 seeds), but one process per
-seed gave 1/5, three seeds flat at ≈ 0.06 rad² (the defaults' median): a stable offset, not noise (preliminary).
+Defaults not changed: no setting tried reaches and keeps 2 % of trajopt on 4 of 5 seeds (the search, its commands
+and per-seed results: docs, *Learners* → *Time to quality*, "TD3 and DDPG: the seeds search"). Found (issue 22):
+the defaults' misses are hold offsets frozen by the decaying learning rates; with constant rates the actors reach 2 %
+and then wander; batch 256 with constant rates damps that in a vmapped sweep (2/3) but gives 1/5 one process per
+seed (quiet), three seeds flat at ≈ 0.06 rad², where the critics peak at the actor's own action.
 """
 
 from __future__ import annotations
