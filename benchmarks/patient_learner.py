@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import time
 
+from elbow_jax.controllers.assist import holding_torque  # noqa: F401 (re-exported: patient.py, tests)
+
 N_LAW = 8  # the learner's structured parameters ahead of the net's: log K, log B, c_a, c_i, c_v, g_s, g_c, g_0
 # Each structured parameter is LAW_SCALE × its flat entry, so that Adam's steps (about lr per iteration, whatever
 # the gradient's size) move the feed-forward gains (N·m per unit) as fast as the log-gains move K and B.
@@ -20,7 +22,6 @@ def holding_torque_fit(params, n_patients: int = 256, key=None):
     import jax
     import jax.numpy as jnp
 
-    import elbow_jax.muscles.elbow as me
     from elbow_jax.env.hashing import hash_uniforms
     from elbow_jax.env.human_exo import N_UNIFORMS, draw_patient
 
@@ -29,22 +30,11 @@ def holding_torque_fit(params, n_patients: int = 256, key=None):
 
     def hold(k):
         body, person = draw_patient(hash_uniforms(k, N_UNIFORMS, salt=2), params.population, params.muscles)
-        b = body.body
-        n = jnp.shape(body.muscles.max_isometric_force_n)[-1]
-        muscles = jax.vmap(lambda t: me.muscle_torque(t, 0.0, jnp.full((n,), person.tone), body))(theta)
-        return b.mass * b.gravity * b.length * jnp.sin(theta + body.gravity_offset_rad) - muscles
+        return jax.vmap(lambda t: holding_torque(t, body, person))(theta)
 
     mean = jnp.mean(jax.vmap(hold)(keys), axis=0)
     basis = jnp.stack([jnp.sin(theta), jnp.cos(theta), jnp.ones_like(theta)], -1)
     return jnp.linalg.lstsq(basis, mean)[0]
-
-
-def holding_torque(theta, body, person):
-    """The patient's own static holding torque (N·m) at θ (rad), as :func:`holding_torque_fit` takes it:
-    :func:`elbow_jax.controllers.assist.holding_torque`."""
-    from elbow_jax.controllers.assist import holding_torque as own
-
-    return own(theta, body, person)
 
 
 def with_patient_obs(obs, state):
