@@ -8,13 +8,12 @@ Set ``ELBOW_JAX_TEST_CACHE=0`` to run without it.
 
 The tests compile with LLVM's optimizations off (``--xla_backend_optimization_level=0`` in ``XLA_FLAGS``, in-process
 and for every subprocess): the tests' programs run for milliseconds and compile for seconds, and at -O0 XLA:CPU
-compiles them in about half the CPU time (PPO's test file: 102 → 60 CPU s; the margins', run-bound, 64 → 62). They
-also use XLA:CPU's elemental emitters instead of its fusion emitters (``--xla_cpu_use_fusion_emitters=false``),
-which halves compile time again (a tiny PPO arm training program 11.2 → 5.6 CPU s at -O0). The HLO and its
-semantics are the same; only the machine code differs, and so may the rounding of two *different* programs: the
-learners' tests check ``--resume``'s bit equality on chunks of one compiled ``run`` (what train.py and the sweeps
-execute), and the fused ``train`` (init and run in one program) to float rounding. ``ELBOW_JAX_TEST_XLA_OPT=default``
-keeps XLA's defaults for both. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last,
+compiles them in about half the CPU time (PPO's test file: 102 → 60 CPU s; the margins', run-bound, 64 → 62). The
+XLA:CPU elemental emitters (``--xla_cpu_use_fusion_emitters=false``) halved compile time again here, but are not used:
+on CI's machine the gymnax ``step`` of the MinimumJerk env returned a tracking error of -0.93 where its own ``step_env``
+(and the formula) gave 0.144 (tests/test_env.py, 2026-12-21; not reproduced on this AMD EPYC). The learners' tests
+check ``--resume``'s bit equality on chunks of one compiled ``run`` (what train.py and the sweeps execute), and the
+fused ``train`` (init and run in one program) to float rounding. ``ELBOW_JAX_TEST_XLA_OPT=default`` keeps XLA's defaults. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last,
 and each module runs whole on one worker (:func:`_whole_modules_per_worker`).
 """
 
@@ -28,7 +27,7 @@ import pytest
 
 
 _SESSION_VAR = "ELBOW_JAX_TEST_SESSION_CACHE"
-_FAST_COMPILE = ("--xla_backend_optimization_level=0", "--xla_cpu_use_fusion_emitters=false")
+_FAST_COMPILE = ("--xla_backend_optimization_level=0",)
 
 
 def _compile_fast():
