@@ -26,7 +26,9 @@ controller), ``--residual-rate-scale`` (a training price on the residual's own t
 :mod:`elbow_jax.agents.residual_filter`), ``--hf-price-hz F --beta-hf W`` (a training price on the motor torque's
 energy above F Hz, :mod:`elbow_jax.agents.spectral_price`), ``--learner-beta-rate`` (the learners' torque-rate price
 apart from the tuned laws'), ``--which final`` (the learners' final parameters in the suite, not the in-scan best).
-``--start-blend B`` (with ``--start-tuned``: the law starts at
+``--pick-hf-hz F --pick-hf-weight V`` (the in-scan best pick also charges each family V times the log of its median
+share of torque power above F Hz, :func:`elbow_jax.agents.evaluation.family_batch`), ``--eval-episodes N`` (the
+learners' in-scan evaluation batch per family). ``--start-blend B`` (with ``--start-tuned``: the law starts at
 ``tuned + B·(paper − tuned)`` in log-gains). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
 seed's training, beside the tuned PID's.
 
@@ -96,6 +98,13 @@ def parse_args(argv):
                    help="pid_mlp: the cutoff of a training price on the motor torque's power above it, Hz (0: none)")
     p.add_argument("--beta-hf", default="0",
                    help="pid_mlp: that price's weight, 1/(N·m)^2 (exo_quick.py: comma-separated, one compile)")
+    p.add_argument("--pick-hf-hz", type=float, default=0.0,
+                   help="pid_mlp: score the torque's power above this cutoff in the in-scan best pick, Hz (0: the "
+                   "pick as every learner's)")
+    p.add_argument("--pick-hf-weight", default="0",
+                   help="pid_mlp: that term's weight (exo_quick.py: comma-separated, one compile)")
+    p.add_argument("--eval-episodes", type=int, default=0,
+                   help="the learners' in-scan evaluation episodes per family (0: the default, 16)")
     p.add_argument("--learner-beta-rate", type=float, default=None,
                    help="the learners' beta_rate, when it differs from the tuned laws' --beta-rate")
     p.add_argument("--which", default="best", help="the learners' parameters in the suite: best (the in-scan "
@@ -115,12 +124,15 @@ def parse_args(argv):
         _usage("--reward-window-s and --early-weight must be >= 0, --gain-lr-scale > 0")
     if min(a.residual_filter_hz, a.residual_rate_scale, a.hf_price_hz) < 0:
         _usage("--residual-filter-hz, --residual-rate-scale and --hf-price-hz must be >= 0")
-    try:
-        a.beta_hf = tuple(float(x) for x in a.beta_hf.split(","))
-    except ValueError:
-        _usage(f"--beta-hf takes comma-separated numbers, got {a.beta_hf!r}")
-    if not all(w >= 0 for w in a.beta_hf):  # also refuses nan
-        _usage("--beta-hf must be >= 0")
+    for flag in ("beta_hf", "pick_hf_weight"):
+        try:
+            setattr(a, flag, tuple(float(x) for x in getattr(a, flag).split(",")))
+        except ValueError:
+            _usage(f"--{flag.replace('_', '-')} takes comma-separated numbers, got {getattr(a, flag)!r}")
+        if not all(w >= 0 for w in getattr(a, flag)):  # also refuses nan
+            _usage(f"--{flag.replace('_', '-')} must be >= 0")
+    if not a.pick_hf_hz >= 0 or a.eval_episodes < 0:
+        _usage("--pick-hf-hz and --eval-episodes must be >= 0")
     if not 0 <= a.start_blend <= 1:
         _usage("--start-blend must be within [0, 1]")
     if a.which not in ("best", "final", "both"):
@@ -151,9 +163,11 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
     env_kw, changes = task_flags.env_options_from_flags(**RECIPE, exo_spread=args.spread)
     own = {"gain_lr_scale": args.gain_lr_scale, "residual_inputs": args.residual_inputs,
            "freeze_gains": args.freeze_gains, "residual_filter_hz": args.residual_filter_hz,
-           "residual_rate_scale": args.residual_rate_scale, "hf_price_hz": args.hf_price_hz} if name == "pid_mlp" else {}
-    own_hp = {"beta_hf": args.beta_hf[0]} if name == "pid_mlp" else {}
-    config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations, **own)
+           "residual_rate_scale": args.residual_rate_scale, "hf_price_hz": args.hf_price_hz,
+           "pick_hf_hz": args.pick_hf_hz} if name == "pid_mlp" else {}
+    own_hp = {"beta_hf": args.beta_hf[0], "pick_hf_weight": args.pick_hf_weight[0]} if name == "pid_mlp" else {}
+    config = agent.config(env_options=tuple(sorted(env_kw.items())), n_episodes=args.iterations,
+                          eval_episodes=args.eval_episodes, **own)
     beta_rate = args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate
     hp = agent.make_hparams(config, beta_rate=beta_rate, reward_window_s=args.reward_window_s,
                             early_weight=args.early_weight, **REWARD, **changes, **own_hp)
@@ -175,12 +189,12 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
     compile_s, out = time.perf_counter() - t0 + compile_first, {}
-    weights = args.beta_hf if name == "pid_mlp" else (None,)
-    for weight, seed in ((w, s) for w in weights for s in range(n_seeds)):  # one compile: beta_hf is traced
+    weights = [(w, v) for w in args.beta_hf for v in args.pick_hf_weight] if name == "pid_mlp" else [None]
+    for weight, seed in ((w, s) for w in weights for s in range(n_seeds)):  # one compile: the weights are traced
         t1 = time.perf_counter()
         state, _ = jax.block_until_ready(compiled(jax.random.key(seed), hp if weight is None else
-                                                  hp.replace(beta_hf=weight)))
-        key = seed if len(weights) == 1 else f"hf{weight:g}_s{seed}"
+                                                  hp.replace(beta_hf=weight[0], pick_hf_weight=weight[1])))
+        key = seed if len(weights) == 1 else sweep_label(args, weight) + f"_s{seed}"
         train_s = time.perf_counter() - t1 + first_s
         out[key] = (agent.policy(state, config, "final" if args.which == "final" else "best"), train_s)
         if args.which == "both":  # exo_quick.py: the final parameters as a row of their own
@@ -193,6 +207,14 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
                                                   agent.select_params(state, "best")),
                                ("final", agent.select_params(state, "final")))}
     return out, rollout_env(config), hp.env, compile_s
+
+
+def sweep_label(args, weight: tuple) -> str:
+    """``hf<W>`` and/or ``pick<V>``: the swept weights of one row (those given more than one value)."""
+    parts = [f"{tag}{v:g}" for tag, v, values in (("hf", weight[0], args.beta_hf), ("pick", weight[1],
+                                                                                    args.pick_hf_weight))
+             if len(values) > 1]
+    return "_".join(parts)
 
 
 def gain_lines(gains_log: dict, tuned_gains: dict) -> list[str]:
@@ -233,8 +255,9 @@ def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    if len(args.beta_hf) > 1 or args.which == "both":
-        _usage("exo.py takes one --beta-hf and --which best or final (exo_quick.py sweeps several, and both)")
+    if len(args.beta_hf) > 1 or len(args.pick_hf_weight) > 1 or args.which == "both":
+        _usage("exo.py takes one --beta-hf, one --pick-hf-weight and --which best or final (exo_quick.py sweeps "
+               "several, and both)")
     from elbow_jax.cli import task_flags, tuned_rows
     from elbow_jax.evaluation import exo_suite, rehab
 
@@ -276,7 +299,9 @@ def main(argv=None) -> int:
           f"{args.gain_lr_scale:g}{' (gains frozen)' if args.freeze_gains else ''}, residual inputs "
           f"{args.residual_inputs}, residual low-pass {args.residual_filter_hz:g} Hz (0: none), residual rate price "
           f"{args.residual_rate_scale:g}x, power price above {args.hf_price_hz:g} Hz (0: none) weight "
-          f"{args.beta_hf[0]:g}, {args.which} parameters, start at the tuned PID "
+          f"{args.beta_hf[0]:g}, best pick's power term above {args.pick_hf_hz:g} Hz (0: none) weight "
+          f"{args.pick_hf_weight[0]:g}, "
+          f"in-scan evaluation episodes {args.eval_episodes} (0: 16), {args.which} parameters, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design), learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "
           f"{args.seeds} seeds of {args.learners[0]}, "

@@ -225,14 +225,15 @@ def mlp_family(config: APGConfig, env) -> Family:
     return Family(init=lambda keys: networks.init_flat(net, keys[0], obs_dim), act=act, n_init_keys=1)
 
 
-def make_loop(config, env, family: Family, tx=None, window_price=None):
+def make_loop(config, env, family: Family, tx=None, window_price=None, pick=None):
     """``(train, init, run)`` of APG's loop on ``env`` for any policy ``family`` (:func:`make_train`'s contract).
 
     ``config`` needs the loop fields of :class:`APGConfig` (``n_envs``, ``unroll_steps``, ``n_episodes``,
     ``steps_per_episode``, ``anneal_lr``, ``stagger``, ``eval_every``, ``eval_episodes``); the hyperparameters
     those of :class:`HParams`; ``tx`` defaults to :func:`make_optimizer`. ``window_price(torques, dones, hp)``
     (None: none) is a training-only term added to each window's cost
-    (:func:`~elbow_jax.agents.objective.rate_window_cost`)."""
+    (:func:`~elbow_jax.agents.objective.rate_window_cost`); ``pick(hp) -> dict`` (None: none) adds keyword
+    arguments to the in-scan evaluation (:func:`~elbow_jax.agents.evaluation.greedy_batch`'s ``hf``)."""
     tx = make_optimizer() if tx is None else tx
     n_envs, T, H, action_dim = config.n_envs, config.unroll_steps, config.steps_per_episode, env.action_dim
 
@@ -266,7 +267,7 @@ def make_loop(config, env, family: Family, tx=None, window_price=None):
         params = optax.apply_updates(ts.params, updates)
         weight = lambda time: objective.reward_weight(time, hp.env.dt, hp.reward_window_s, hp.early_weight)
         greedy = lambda p: evaluation.greedy_batch(env, lambda o: family.act(p, o, hp), hp.env, H,
-                                                   config.eval_episodes, weight)
+                                                   config.eval_episodes, weight, **({} if pick is None else pick(hp)))
         best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, params, it, config.eval_every,
                                                                  config.n_episodes, greedy)
         row = {"episode_return": jnp.mean(reward) * H, "mste": jnp.mean(err2), "eval_mste": eval_mste,

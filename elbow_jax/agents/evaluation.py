@@ -26,7 +26,9 @@ replaces the best unless the best scores more than :data:`FINAL_MARGIN` higher a
 better overall and no worse anywhere. Why: the training mixture is not the suite's
 families, and the late iterates of an annealed run differ by less than a 16-episode batch resolves, so a pick on
 the training distribution's return lost to ``final`` on the suite (issue 22). Fixed-task runs (the paper's) and
-patients-only runs keep the return rule above, bit for bit.
+patients-only runs keep the return rule above, bit for bit. An optional term (``hf``, off by default; a learner's
+loop passes it, :func:`elbow_jax.agents.apg.make_loop`'s ``pick``) also charges each family its median share of
+torque power above a cutoff, the suites' second target (issue 20).
 """
 
 from __future__ import annotations
@@ -37,6 +39,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+
+import elbow_jax.agents.spectral_price as spectral_price
 
 EVAL_SEED = 10_007  # the key of the evaluation episodes; training never uses it
 EVAL_EPISODES = 16  # the evaluation batch when the env draws tasks or patients (eval_episodes = 0)
@@ -78,8 +82,10 @@ def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weigh
     return jnp.mean(err2), ret
 
 
-def _episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Callable | None = None):
-    """``(err2 per step (n_steps,), return)`` of :func:`greedy_episode`'s episode."""
+def _episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Callable | None = None,
+             torque: bool = False):
+    """``(err2 per step (n_steps,), return)`` of :func:`greedy_episode`'s episode; with ``torque`` (static) also the
+    motor torque of each step (``info["torque"]``'s first entry, N·m, (n_steps,))."""
     key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
     k_reset, k_steps = jax.random.split(key)
     obs, state = env.reset(k_reset, env_params)
@@ -89,10 +95,11 @@ def _episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Cal
         w = None if weight is None else weight(state.time)
         obs, state, reward, _, info = env.step_env(k, state, act(obs), env_params)
         reward = reward if w is None else w * reward
-        return (obs, state), (reward, jnp.sum(jnp.reshape(info["error"], (-1,)) ** 2))
+        out = (reward, jnp.sum(jnp.reshape(info["error"], (-1,)) ** 2))
+        return (obs, state), out + ((jnp.reshape(info["torque"], (-1,))[0],) if torque else ())
 
-    _, (reward, err2) = jax.lax.scan(body, (obs, state), jax.random.split(k_steps, n_steps))
-    return err2, jnp.sum(reward)
+    _, (reward, err2, *tau) = jax.lax.scan(body, (obs, state), jax.random.split(k_steps, n_steps))
+    return (err2, jnp.sum(reward)) + ((tau[0],) if torque else ())
 
 
 def on_families(env_params) -> bool:
@@ -109,14 +116,19 @@ def family_keys(n: int):
     return jnp.stack([jax.random.split(jax.random.fold_in(key, i), n) for i in range(len(SUITE_AS_TRAINING))])
 
 
-def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: Callable | None = None):
+def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: Callable | None = None,
+                 hf: tuple | None = None):
     """``(mste_rad2, return, score, per_family)`` of ``act`` on ``n`` episodes of each of the suite's family
     distributions.
 
     MSTE and return are means over all the episodes; ``per_family`` is minus the log of each family's median RMS
     error after 2 s (0 where the mixture does not weight the family), ``score`` their mean weighted by the training
     mixture's ``task.weights`` of each family (equal weights if it gives none of them any); the RMS is the suite's
-    ``rms_after_2s`` (:func:`elbow_jax.evaluation.rehab.episode_metrics`; over the whole episode when it is no longer than 2 s)."""
+    ``rms_after_2s`` (:func:`elbow_jax.evaluation.rehab.episode_metrics`; over the whole episode when it is no longer than 2 s).
+    ``hf = (hz, w)`` (None: none, the terms above bit for bit) also charges each family ``w`` times the log of its
+    median fraction of the motor torque's power above ``hz`` (static) Hz, the suite's ``power_above_5hz``
+    (:func:`elbow_jax.agents.spectral_price.power_fraction_above`): with ``w`` (traced) > 0 the pick trades tracking
+    against high-frequency torque, a relative change in either counting alike at ``w = 1``."""
     from elbow_jax.env import tasks
     from elbow_jax.env import suite_families as suite
 
@@ -125,17 +137,21 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
         dists = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.result_type(*xs)) for x in xs]), *dists)
 
     def episode(dist, key):
-        err2, ret = _episode(env, act, env_params.replace(task=dist), n_steps, key, weight)
+        err2, ret, *tau = _episode(env, act, env_params.replace(task=dist), n_steps, key, weight, hf is not None)
         t = jnp.arange(1, n_steps + 1) * env_params.dt  # the time after each step, as the suite's window has it
         start = jnp.where(n_steps * env_params.dt > suite.WINDOW_S, suite.WINDOW_S - 1e-9, 0.0)  # short: all
         after = t >= start
         rms = jnp.sqrt(jnp.sum(jnp.where(after, err2, 0.0)) / jnp.maximum(jnp.sum(after), 1))
-        return jnp.mean(err2), ret, rms
+        return (jnp.mean(err2), ret, rms) + ((spectral_price.power_fraction_above(tau[0], env_params.dt, hf[0]),)
+                                             if tau else ())
 
-    mste, ret, rms = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
+    mste, ret, rms, *frac = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
     w = jnp.asarray(env_params.task.weights)[..., np.asarray([tasks.FAMILIES.index(f) for f in SUITE_AS_TRAINING])]
     w = jnp.where(jnp.sum(w) > 0, w, 1.0)
-    per_family = jnp.where(w > 0, -jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12)), 0.0)
+    term = -jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12))
+    if frac:
+        term = term - hf[1] * jnp.log(jnp.maximum(jnp.median(frac[0], axis=1), 1e-12))
+    per_family = jnp.where(w > 0, term, 0.0)
     return jnp.mean(mste), jnp.mean(ret), jnp.sum(w * per_family) / jnp.sum(w), per_family
 
 
@@ -156,17 +172,19 @@ def eval_keys(n: int):
 
 
 def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: int = 0,
-                 weight: Callable | None = None):
+                 weight: Callable | None = None, hf: tuple | None = None):
     """``(mste_rad2, return)``: the means over the :func:`eval_keys` batch of :func:`greedy_episode` (``weight``
     its reward weights); on a task distribution :func:`family_batch`'s ``(mste_rad2, return, score, per_family)``,
-    ``n`` episodes per family.
+    ``n`` episodes per family (``hf``: its high-frequency term, task distributions only).
 
     ``eval_episodes`` resolves by :func:`n_eval_episodes`. One episode is :func:`greedy_episode` with
     ``PRNGKey(EVAL_SEED)``, not vmapped (bit-identical to the single-episode evaluation).
     """
     n = n_eval_episodes(eval_episodes, env_params)
     if on_families(env_params):
-        return family_batch(env, act, env_params, n_steps, n, weight)
+        return family_batch(env, act, env_params, n_steps, n, weight, hf)
+    if hf is not None:
+        raise ValueError("the pick's high-frequency term (hf) needs a task distribution (the suite's families)")
     if n == 1:
         return greedy_episode(env, act, env_params, n_steps, jax.random.PRNGKey(EVAL_SEED), weight)
     mste, ret = jax.vmap(lambda k: greedy_episode(env, act, env_params, n_steps, k, weight))(eval_keys(n))

@@ -12,7 +12,8 @@ gains and ``freeze_gains`` holds them there; the loop's objective window (``rewa
 restricts what ``net`` reads (e.g. ``"reference"``: only the reference's angle and rates, a learned feed-forward
 that passes no sensor noise on; :class:`HybridConfig`), ``residual_filter_hz`` low-passes its output and
 ``residual_rate_scale`` prices its rate (:mod:`elbow_jax.agents.residual_filter`), ``hf_price_hz`` prices the
-torque's power above a cutoff (:mod:`elbow_jax.agents.spectral_price`), all of them off by default.
+torque's power above a cutoff (:mod:`elbow_jax.agents.spectral_price`) and ``pick_hf_hz`` scores it in the best
+pick, all of them off by default.
 
 Why a hybrid: under the exoskeleton preset (sensor, delay, lag, friction) a plain MLP trained from scratch by APG
 rings or lags on moving references where a PID with feed-forward is already good; the law carries the
@@ -81,6 +82,9 @@ class HybridConfig(apg.APGConfig):
         (0: none; :mod:`elbow_jax.agents.residual_filter`).
       hf_price_hz: the cutoff (Hz) of a training price on the motor torque's power above it, weighted by the
         traced ``HParams.beta_hf`` (0: no price built; :mod:`elbow_jax.agents.spectral_price`).
+      pick_hf_hz: the cutoff (Hz) of a term of the in-scan best pick: each family's log median share of torque
+        power above it, weighted by the traced ``HParams.pick_hf_weight`` (0: the pick as every learner's;
+        :func:`elbow_jax.agents.evaluation.family_batch`'s ``hf``; task distributions only).
     """
 
     hidden: tuple[int, ...] = (32, 32)
@@ -94,6 +98,7 @@ class HybridConfig(apg.APGConfig):
     residual_filter_hz: float = 0.0
     residual_rate_scale: float = 0.0
     hf_price_hz: float = 0.0
+    pick_hf_hz: float = 0.0
 
     def validate(self) -> "HybridConfig":
         """``ValueError`` naming the first invalid field (APG's checks, the law's); the config, with the env options
@@ -102,9 +107,10 @@ class HybridConfig(apg.APGConfig):
         if self.residual_inputs not in RESIDUAL_INPUTS:
             raise ValueError(f"HybridConfig.residual_inputs must be one of {RESIDUAL_INPUTS}, got "
                              f"{self.residual_inputs!r}")
-        if not (self.residual_filter_hz >= 0 and self.residual_rate_scale >= 0 and self.hf_price_hz >= 0):
-            raise ValueError(f"HybridConfig.residual_filter_hz, residual_rate_scale and hf_price_hz must be >= 0, "
-                             f"got {self.residual_filter_hz!r}, {self.residual_rate_scale!r}, {self.hf_price_hz!r}")
+        rates = (self.residual_filter_hz, self.residual_rate_scale, self.hf_price_hz, self.pick_hf_hz)
+        if not all(v >= 0 for v in rates):
+            raise ValueError(f"HybridConfig.residual_filter_hz, residual_rate_scale, hf_price_hz and pick_hf_hz must "
+                             f"be >= 0, got {rates!r}")
         if not self.gain_lr_scale > 0:
             raise ValueError(f"HybridConfig.gain_lr_scale must be > 0, got {self.gain_lr_scale!r}")
         n = len(tuned.names(law_config(self)))
@@ -123,16 +129,19 @@ class HParams(apg.HParams):
       lr: Adam learning rate of the log-gains and the residual (annealed linearly to 0 with anneal_lr).
       beta_hf: weight (1/(N·m)²) of the price on the motor torque's power above ``HybridConfig.hf_price_hz``
         (read only when that is > 0).
+      pick_hf_weight: the weight of the best pick's high-frequency term (read only when
+        ``HybridConfig.pick_hf_hz`` > 0).
     """
 
     lr: float = 1e-3  # 3e-3 (APG's) moved the gains off the law and lost accuracy; 3e-4 and 1e-3 were alike
     beta_hf: float = 0.0
+    pick_hf_weight: float = 0.0
 
 
 def make_hparams(config: HybridConfig = HybridConfig(), **flat: Any) -> HParams:
     """Validated :class:`HParams` from flat names (agent fields and
     :class:`~elbow_jax.env.EnvParams` fields)."""
-    return apg.build_hparams(HParams, config, flat, {"beta_hf": lambda v: v >= 0})
+    return apg.build_hparams(HParams, config, flat, {"beta_hf": lambda v: v >= 0, "pick_hf_weight": lambda v: v >= 0})
 
 
 TrainState = apg.TrainState
@@ -260,7 +269,8 @@ def make_train(config: HybridConfig = HybridConfig()):
     n_params = initial_params(config, jax.random.PRNGKey(0), env).shape[0]
     loop_env = residual_filter.CarryEnv(env, make_carry_act(config, env)[1]) if has_carry(config) else env
     price = spectral_price.make_price(config.hf_price_hz) if config.hf_price_hz > 0 else None
-    return apg.make_loop(config, loop_env, family(config, env), make_optimizer(config, n_params), price)
+    pick = (lambda hp: {"hf": (config.pick_hf_hz, hp.pick_hf_weight)}) if config.pick_hf_hz > 0 else None
+    return apg.make_loop(config, loop_env, family(config, env), make_optimizer(config, n_params), price, pick)
 
 
 # --------------------------------------------------------------------------- the trained controller

@@ -1,0 +1,89 @@
+"""The in-scan best pick's optional high-frequency term (agents.evaluation.family_batch's ``hf``, pid_mlp's
+``pick_hf_hz`` / ``pick_hf_weight``): the share of power against the suites' own, the term per family, off by
+default (bit for bit), refused on a fixed task, and exo.py's bad flags."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from elbow_jax.agents import evaluation, hybrid, spectral_price
+from elbow_jax.cli import task_flags
+from elbow_jax.evaluation import rehab
+
+DT, HZ, N_STEPS = 0.02, 5.0, 20
+TINY = dict(hidden=(6,), n_envs=4, unroll_steps=10, n_episodes=4, steps_per_episode=N_STEPS, eval_every=2,
+            eval_episodes=2, env_options=(("integral_band_rad", 0.1), ("integral_max_rad_s", 0.05), ("obs", "rates")))
+
+
+def test_share_of_power_is_the_suites():
+    t = np.arange(300) * DT
+    rng = np.random.default_rng(0)
+    for tau in (np.sin(2 * np.pi * t) + 0.1 * np.sin(2 * np.pi * 8 * t), rng.normal(size=300), np.full(300, 1.5)):
+        x = jnp.asarray(tau, jnp.float32)
+        ours = float(spectral_price.power_fraction_above(x, DT, HZ))
+        assert ours == pytest.approx(float(rehab.power_fraction_above(x, DT, HZ)), rel=1e-6, abs=1e-12)
+    assert float(spectral_price.power_fraction_above(jnp.asarray(np.full(300, 1.5)), DT, HZ)) == 0.0
+
+
+def _mixed_hparams(config):
+    return hybrid.make_hparams(config, **task_flags.env_options_from_flags(task="mixed")[1])
+
+
+@pytest.mark.slow  # two compiles of a tiny five-family batch
+def test_the_term_per_family_and_its_default():
+    config = hybrid.HybridConfig(**TINY).validate()
+    env, hp = hybrid.make_env(config), _mixed_hparams(config)
+    act = lambda o: jnp.clip(-30.0 * o[..., 2:3] - 3.0 * o[..., 1:2], -5.0, 5.0)  # a stiff PD on e and θ̇: chatters
+    plain = jax.jit(lambda: evaluation.family_batch(env, act, hp.env, N_STEPS, 2))()
+    priced = jax.jit(lambda w: evaluation.family_batch(env, act, hp.env, N_STEPS, 2, hf=(HZ, w)))
+    zero, one, two = (priced(jnp.float32(w)) for w in (0.0, 1.0, 2.0))  # one program
+    for a, b in zip(plain, zero):  # weight 0: every output as without the term
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    d1, d2 = np.asarray(one[3] - plain[3]), np.asarray(two[3] - plain[3])
+    weighted = np.asarray(plain[3]) != 0
+    assert np.all(d1[weighted] > 0) and np.all(np.isfinite(d1))  # minus the log of a share < 1
+    np.testing.assert_allclose(d2, 2 * d1, rtol=1e-5)
+    assert float(two[2]) > float(one[2]) > float(plain[2])
+
+
+def test_refused_on_a_fixed_task_and_off_by_default():
+    config = hybrid.HybridConfig(**TINY).validate()
+    env, hp = hybrid.make_env(config), hybrid.make_hparams(config)  # the paper's fixed task
+    with pytest.raises(ValueError, match="task distribution"):
+        evaluation.greedy_batch(env, lambda o: jnp.zeros((1,)), hp.env, N_STEPS, 0, hf=(HZ, 1.0))
+    assert hybrid.HybridConfig().pick_hf_hz == 0.0 and hybrid.HParams().pick_hf_weight == 0.0
+    with pytest.raises(ValueError, match="pick_hf_hz"):
+        hybrid.HybridConfig(pick_hf_hz=-1.0).validate()
+    with pytest.raises(ValueError, match="pick_hf_weight"):
+        hybrid.make_hparams(hybrid.HybridConfig(), pick_hf_weight=-1.0)
+
+
+def test_exo_bad_flags(capsys):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+    import exo
+
+    for flags in (["--pick-hf-weight", "-1"], ["--pick-hf-weight", "x"], ["--pick-hf-hz", "-5"],
+                  ["--eval-episodes", "-1"]):
+        with pytest.raises(SystemExit) as out:
+            exo.parse_args(flags)
+        assert out.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1, flags
+    with pytest.raises(SystemExit) as out:
+        exo.main(["--pick-hf-weight", "1,2"])  # a sweep is exo_quick.py's
+    assert out.value.code == 2
+
+
+@pytest.mark.slow  # one tiny hybrid compile
+def test_training_with_the_pick_term():
+    """The term reaches the loop's pick (its score rises by the weight's term) and never the training."""
+    on = hybrid.HybridConfig(**TINY, pick_hf_hz=HZ)
+    hp, key = _mixed_hparams(on), jax.random.PRNGKey(3)
+    train_on = jax.jit(hybrid.make_train(on)[0])
+    base, scored = (train_on(key, hp.replace(pick_hf_weight=w))[0] for w in (0.0, 1.0))
+    np.testing.assert_array_equal(np.asarray(scored.params), np.asarray(base.params))
+    assert float(scored.best.eval_score) > float(base.best.eval_score)
