@@ -17,7 +17,10 @@ Option sets (the README's rehabilitation and realism flags):
 - ``base``: the learner's defaults (the paper's task);
 - ``rehab``: ``--task mixed --patients 0.3 --obs rates --integral 0.02:0.05``;
 - ``realism``: ``--noise-theta 0.002 --noise-theta-dot 0.05 --lag 0.043``;
-- ``rehab+realism``: both.
+- ``rehab+realism``: both;
+- ``exo``: ``benchmarks/exo.py``'s recipe (``--task mixed --patients 0.3 --obs rates --integral 0.05:0.1 --exo
+  --exo-spread 0.2 --alpha 1 --alpha-abs 1``, and ``--beta-rate 4e-5`` for the learners that take it), as it
+  trains ``pid_mlp`` and ``apg``.
 
 A learner that refuses an option set (say, a flag it cannot take) gets ``n/a`` and the reason.
 
@@ -46,7 +49,12 @@ from _common import RESULTS_DIR, OneLineParser, emit_json, finish, log, machine_
 
 REHAB = ("--task", "mixed", "--patients", "0.3", "--obs", "rates", "--integral", "0.02:0.05")
 REALISM = ("--noise-theta", "0.002", "--noise-theta-dot", "0.05", "--lag", "0.043")
-VARIANTS = {"base": (), "rehab": REHAB, "realism": REALISM, "rehab+realism": REHAB + REALISM}
+# benchmarks/exo.py's recipe (RECIPE, REWARD, BETA_RATE; --spread's default), as it trains pid_mlp and apg
+EXO = ("--task", "mixed", "--patients", "0.3", "--obs", "rates", "--integral", "0.05:0.1", "--exo",
+       "--exo-spread", "0.2", "--alpha", "1", "--alpha-abs", "1")
+EXO_COST = ("--beta-rate", "4e-5")  # exo.py's training price on the torque rate: a flag of these learners only
+RATE_COST_LEARNERS = ("apg", "pid_mlp", "pid", "ct_integral", "impedance")
+VARIANTS = {"base": (), "rehab": REHAB, "realism": REALISM, "rehab+realism": REHAB + REALISM, "exo": EXO}
 TINY = ("--episodes", "2")
 QUICK = {"learners": ("dqn", "apg"), "variants": ("base", "rehab")}
 
@@ -74,7 +82,8 @@ def worker(agent: str, variant: str, cache_dir: str | None) -> dict:
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     else:
         jax.config.update("jax_enable_compilation_cache", False)
-    argv = ["--agent", agent, *TINY, *VARIANTS[variant], "--no-plots", "--no-compare"]
+    cost = EXO_COST if variant == "exo" and agent in RATE_COST_LEARNERS else ()
+    argv = ["--agent", agent, *TINY, *VARIANTS[variant], *cost, "--no-plots", "--no-compare"]
     try:
         spec = train_cli.resolve(train_cli.parse_args(argv))
     except (SystemExit, Exception) as exc:  # a refused combination: the reason, not a crash
@@ -137,13 +146,38 @@ def orchestrate(args) -> dict:
                     log(f"{agent} / {variant}: warm")
                     row["warm"] = _spawn(agent, variant, cache)
             rows.append(row)
+    return _result(args, machine, rows)
+
+
+def orchestrate_no_fill(args) -> dict:
+    """Two processes a row: cold with an empty persistent cache that it fills (a user's first ``train.py`` run,
+    which writes the cache by default), then warm from it."""
+    machine, rows = machine_info(), []
+    for agent in args.learners:
+        for variant in args.variants:
+            with tempfile.TemporaryDirectory(prefix="compile_cache_") as cache:
+                log(f"{agent} / {variant}: cold (filling an empty cache)")
+                row = {"agent": agent, "variant": variant, "cold": _spawn(agent, variant, cache)}
+                if "error" not in row["cold"]:
+                    log(f"{agent} / {variant}: warm")
+                    row["warm"] = _spawn(agent, variant, cache)
+            rows.append(row)
+    return _result(args, machine, rows)
+
+
+def _result(args, machine: dict, rows: list) -> dict:
     return {"machine": machine, "versions": package_versions(("jax", "jaxlib", "flax", "optax")),
-            "argv": sys.argv[1:], "rows": rows, "load_at_end": machine_info()["load_avg_1_5_15"]}
+            "argv": sys.argv[1:], "rows": rows, "load_at_end": machine_info()["load_avg_1_5_15"],
+            "cold": "an empty persistent cache, filled by that process" if args.no_fill else "persistent cache off"}
+
+
+COLD_TARGET_S, WARM_TARGET_S = 15.0, 1.0  # issue 22's targets (a quiet machine)
 
 
 def render(res: dict) -> str:
     m = res["machine"]
-    lines = ["# Compile time of every learner (cold: persistent cache off; warm: cache filled by a previous process)",
+    lines = ["# Compile time of every learner (cold: " + res.get("cold", "persistent cache off")
+             + "; warm: cache filled by a previous process)",
              "",
              f"Machine: {m['cpu']}, {m['usable_cores']} usable cores; load average at start {m['load_avg_1_5_15']}, "
              f"at the end {res['load_at_end']}. Versions: "
@@ -151,26 +185,50 @@ def render(res: dict) -> str:
              "",
              "Each row: `train.py --agent NAME --episodes 2 [options]` built by `elbow_jax.cli.train.resolve`, "
              "`init` and one `run` chunk lowered (`lower`: tracing + StableHLO) and compiled (`compile`: XLA), "
-             "nothing run; wall seconds (`compile CPU`: process CPU seconds of XLA's compile, steadier on a loaded "
-             "machine; `init`/`run`: its two executables). `HLO`: instructions in the optimized `run` module.",
+             "nothing run. Wall seconds, process CPU seconds in brackets (steadier on a loaded machine; the "
+             "compile's split into its `init` + `run` executables). Targets (issue 22): cold total <= "
+             f"{COLD_TARGET_S:g} s, warm total <= {WARM_TARGET_S:g} s, judged here on the CPU seconds. "
+             "`HLO`: instructions in the optimized `run` module.",
              "",
-             "| learner | options | cold lower | cold compile | cold total | cold compile CPU (init + run) "
-             "| warm lower "
-             "| warm compile | warm total | HLO |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| learner | options | cold lower | cold compile (CPU: init + run) | cold total | warm lower | "
+             "warm compile | warm total | cold <= 15 s | warm <= 1 s | HLO |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in res["rows"]:
         c, w = row["cold"], row.get("warm")
         if "error" in c:
-            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {c['error'][:90]} | | | | | | | |")
+            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {c['error'][:90]} | | | | | | | | |")
             continue
-        total = lambda r: r["lower_s"] + r["compile_s"]  # noqa: E731
-        lines.append(f"| {row['agent']} | {row['variant']} | {c['lower_s']:.2f} | {c['compile_s']:.2f} | "
-                     f"{total(c):.2f} | {c['compile_cpu_s']:.2f} ({_parts(c)}) | {w['lower_s']:.2f} | "
-                     f"{w['compile_s']:.2f} | {total(w):.2f} | "
+        lines.append(f"| {row['agent']} | {row['variant']} | {_pair(c, 'lower')} | {c['compile_s']:.2f} "
+                     f"({c['compile_cpu_s']:.2f}: {_parts(c)}) | {_total(c)} | {_pair(w, 'lower')} | "
+                     f"{_pair(w, 'compile')} | {_total(w)} | {_met(c, COLD_TARGET_S)} | {_met(w, WARM_TARGET_S)} | "
                      f"{c['optimized_hlo_instructions']} |")
     lines += ["", "Options: " + "; ".join(f"`{k}`: `{' '.join(v) or '(defaults)'}`" for k, v in VARIANTS.items())
-              + ".", "", f"Command: `python benchmarks/compile_time.py {' '.join(res['argv'])}`"]
+              + f" (`exo` adds `{' '.join(EXO_COST)}` for {', '.join(RATE_COST_LEARNERS)}).", "",
+              f"Command: `python benchmarks/compile_time.py {' '.join(res['argv'])}`"]
     return "\n".join(lines)
+
+
+def _cpu(r: dict, part: str):
+    return r.get(f"{part}_cpu_s")
+
+
+def _pair(r: dict, part: str) -> str:
+    """``wall (CPU)`` of ``part`` (lower or compile); the CPU left out where a result did not keep it."""
+    cpu = _cpu(r, part)
+    return f"{r[part + '_s']:.2f}" + ("" if cpu is None else f" ({cpu:.2f})")
+
+
+def _total(r: dict) -> str:
+    wall = r["lower_s"] + r["compile_s"]
+    cpu = None if None in (_cpu(r, "lower"), _cpu(r, "compile")) else _cpu(r, "lower") + _cpu(r, "compile")
+    return f"{wall:.2f}" + ("" if cpu is None else f" ({cpu:.2f})")
+
+
+def _met(r: dict, target_s: float) -> str:
+    """``yes`` / ``no (+x s)`` on the CPU seconds (the wall where they were not kept)."""
+    cpu = None if None in (_cpu(r, "lower"), _cpu(r, "compile")) else _cpu(r, "lower") + _cpu(r, "compile")
+    total = r["lower_s"] + r["compile_s"] if cpu is None else cpu
+    return "yes" if total <= target_s else f"no (+{total - target_s:.1f} s)"
 
 
 def _parts(r: dict) -> str:
@@ -185,6 +243,8 @@ def parse(argv=None):
     p.add_argument("--learners", nargs="+", default=None, help="registry names (default: all)")
     p.add_argument("--variants", nargs="+", default=None, choices=list(VARIANTS), help="option sets (default: all)")
     p.add_argument("--quick", action="store_true", help="dqn and apg, base and rehab only (checks the script)")
+    p.add_argument("--no-fill", action="store_true",
+                   help="two processes a row: the cold one fills an empty cache (as a first train.py run does)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "compile_time.md")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--agent", default=None, help=argparse.SUPPRESS)
@@ -207,7 +267,7 @@ def main(argv=None) -> int:
     if args.worker:
         emit_json(worker(args.agent, args.variant, args.cache_dir))
         return 0
-    return finish(orchestrate, render, args)
+    return finish(orchestrate_no_fill if args.no_fill else orchestrate, render, args)
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""benchmarks/compile_time.py: the table's init + run split, and its one-line refusal of an unknown learner."""
+"""benchmarks/compile_time.py: the table's CPU seconds, init + run split and targets, its one-line refusal of an
+unknown learner, and the exo option set's rate price only for the learners that take it."""
 
 import sys
 from pathlib import Path
@@ -14,13 +15,20 @@ def _row(agent, **extra):
     return {"agent": agent, "variant": "rehab", "cold": cold, "warm": {"lower_s": 1.0, "compile_s": 0.5}}
 
 
-def test_table_gives_init_and_run_compile_cpu():
+def test_table_gives_cpu_seconds_init_and_run_and_the_targets():
     res = {"machine": {"cpu": "X", "usable_cores": 2, "load_avg_1_5_15": [0.1, 0.1, 0.1]}, "load_at_end": [0.2],
            "versions": {"jax": "0"}, "argv": [],
-           "rows": [_row("apg", init_compile_cpu_s=3.46, run_compile_cpu_s=5.04), _row("dqn")]}
+           "rows": [_row("apg", lower_cpu_s=0.5, init_compile_cpu_s=3.46, run_compile_cpu_s=5.04),
+                    _row("dqn", lower_s=7.0, compile_s=9.5)]}
     text = compile_time.render(res)
-    assert "| apg | rehab | 1.00 | 9.00 | 10.00 | 8.50 (3.5 + 5.0) | 1.00 | 0.50 | 1.50 | 123 |" in text
-    assert "| dqn | rehab | 1.00 | 9.00 | 10.00 | 8.50 (?) |" in text
+    assert ("| apg | rehab | 1.00 (0.50) | 9.00 (8.50: 3.5 + 5.0) | 10.00 (9.00) | 1.00 | 0.50 | 1.50 | yes | "
+            "no (+0.5 s) | 123 |") in text
+    assert "| dqn | rehab | 7.00 | 9.50 (8.50: ?) | 16.50 | 1.00 | 0.50 | 1.50 | no (+1.5 s) |" in text
+
+
+def test_exo_rate_price_only_where_the_learner_takes_it():
+    assert "--beta-rate" not in compile_time.VARIANTS["exo"] and "apg" in compile_time.RATE_COST_LEARNERS
+    assert "dqn" not in compile_time.RATE_COST_LEARNERS
 
 
 def test_unknown_learner_exits_2(capsys):
