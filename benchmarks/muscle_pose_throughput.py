@@ -5,7 +5,8 @@ Rows: ``vmap`` (``jax.vmap`` of ``MusclePoseEnv.step``; the first size only), ``
 (:class:`~elbow_jax.env.muscle_pose_batch.MusclePoseBatch`, one device) and ``sharded`` (that, over every host
 device), the batch rows with each of ``--lengths``: ``table`` (the env's default, MuJoCo's tabulated lengths
 gathered) and ``piecewise`` (``MusclePoseBatch(..., lengths="piecewise")``: the gather-free piecewise polynomials,
-validated against MuJoCo by ``benchmarks/muscle_pose_lengths.py``); uniform random actions and the auto-reset in
+validated against MuJoCo by ``benchmarks/muscle_pose_lengths.py``) and ``piecewise-shared`` (the same polynomials,
+each path shape evaluated once, ``shared_paths=True``: fewer kernels, to measure against); uniform random actions and the auto-reset in
 the timed loop (every row but ``--quick`` runs at least one episode end). Run alone it needs no MyoSuite; ``myosuite_pose.py`` starts it as a child with one host device per
 core and puts MyoSuite's row beside it.
 
@@ -26,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import OneLineParser, log  # noqa: E402
 
 THROUGHPUT_MODES = ("vmap", "batch", "sharded")
-LENGTH_MODELS = ("table", "piecewise")
+LENGTH_MODELS = ("table", "piecewise", "piecewise-shared")
 
 
 def _kernels_per_step(compiled) -> int:
@@ -70,7 +71,8 @@ def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed:
         vstep = jax.vmap(env.step, in_axes=(0, 0, 0, None))
         step = lambda k, s, a: vstep(jax.random.split(k, n_envs), s, a, params)  # noqa: E731
     else:
-        batch = MusclePoseBatch(env, n_envs, devices=jax.devices() if mode == "sharded" else None, lengths=lengths)
+        batch = MusclePoseBatch(env, n_envs, devices=jax.devices() if mode == "sharded" else None,
+                                lengths=lengths.split("-")[0], shared_paths=lengths == "piecewise-shared")
         reset = lambda k: batch.reset(k, params)  # noqa: E731
         step = lambda k, s, a: batch.step(k, s, a, params)  # noqa: E731
 
@@ -170,7 +172,7 @@ def main(argv=None) -> int:
     p.add_argument("--n-envs", default="4096,16384,65536", help="env counts, comma-separated")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per row (median)")
     p.add_argument("--quick", action="store_true", help="50 steps per row (no episode end)")
-    p.add_argument("--lengths", default=",".join(LENGTH_MODELS),
+    p.add_argument("--lengths", default="table,piecewise",
                    help=f"the batch rows' length models, comma-separated ({', '.join(LENGTH_MODELS)})")
     p.add_argument("--json", action="store_true", help="print the rows as one JSON line")
     a = p.parse_args(argv)

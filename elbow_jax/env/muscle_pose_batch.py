@@ -118,7 +118,7 @@ def _mujoco_tension(m: me.MujocoMuscleParams):
 
 def _model(muscles: me.MuscleElbowParams, paths: pwp.PiecewisePaths | None = None):
     """(muscle-major params, ``lengths``, ``tension``) of the shared elbow for
-    :func:`~elbow_jax.muscles.batch._muscle_rates`; ``paths`` replaces the params' geometry."""
+    :func:`~elbow_jax.muscles.batch._muscle_rates`; ``paths`` replaces the params' geometry (as (n, N) rows)."""
     geom = muscles.geometry
     major = _shared_major(muscles.replace(geometry=None) if isinstance(geom, geo.TabulatedGeometry) else muscles)
     if paths is not None:
@@ -139,15 +139,53 @@ def _model(muscles: me.MuscleElbowParams, paths: pwp.PiecewisePaths | None = Non
     return major, lengths, tension
 
 
-def physics_step(x, u, params: mp.MusclePoseParams, paths: pwp.PiecewisePaths | None = None):
+def _piecewise_rates(y, u, major, lengths, tensions):
+    """(θ̈ (N,), da/dt (n, N)): :func:`~elbow_jax.muscles.batch._muscle_rates`' equations, in its order, with the
+    lengths as rows (``lengths(θ)`` -> n (N,) lengths and n slopes, shared terms computed once) and muscle ``i``'s
+    tension ``tensions[i]`` on its own row."""
+    theta, theta_dot, a = y[0], y[1], y[2:]
+    length_m, slope = lengths(theta)
+    torque = None
+    for i, tension in enumerate(tensions):
+        term = tension(length_m[i], slope[i] * theta_dot, a[i]) * slope[i]
+        torque = term if torque is None else torque + term
+    body = major.body
+    gravity = (mbatch._row(body.mass) * mbatch._row(body.gravity) * mbatch._row(body.length)
+               * jnp.sin(theta + mbatch._row(major.gravity_offset_rad)))
+    net = 0.0 - torque - mbatch._row(body.damping) * theta_dot - gravity
+    return net / mbatch._row(body.inertia), me.activation_derivative(u, a, major.muscles)
+
+
+def _piecewise_model(muscles: me.MuscleElbowParams, paths: pwp.PiecewisePaths):
+    """(muscle-major params, rates(y, u) -> (θ̈, da/dt)) with ``paths``' lengths (the params' geometry unread)."""
+    major = _shared_major(muscles.replace(geometry=None))
+    row = lambda i: jax.tree.map(lambda v: v[i] if jnp.ndim(v) else v, major.muscles)  # noqa: E731  (n, 1) -> (1,)
+    tensions = [_mujoco_tension(row(i)) for i in range(len(paths.shape_of))]
+    lengths = pwp.shared_lengths_fn(paths)
+    return major, lambda y, u: _piecewise_rates(y, u, major, lengths, tensions)
+
+
+def physics_step(x, u, params: mp.MusclePoseParams, paths: pwp.PiecewisePaths | None = None,
+                 shared_paths: bool = False):
     """:func:`~elbow_jax.env.muscle_pose.physics_step` of ``N`` envs in the muscle-major layout: ``x`` (2 + n, N)
     (muscles in the model's order), ``u`` excitations (n, N), held; RK4 in ``params.n_substeps``. ``paths``: the
-    piecewise lengths in place of the params' geometry (``None``: the params' geometry)."""
-    major, lengths, tension = _model(params.muscles, paths)
+    piecewise lengths in place of the params' geometry (``None``: the params' geometry). ``shared_paths`` (with
+    ``paths`` and MuJoCo's muscles): each path shape evaluated once for the muscles on it and the muscles as rows
+    (:func:`_piecewise_rates`: 53 kernels a step against 68, 2.4x fewer length operations, the same values to
+    float rounding) but measured 10-20 % slower on a loaded machine (XLA then fuses each RK4 stage's combine into
+    the muscle kernel); ``False`` (the default): every muscle's polynomial at the highest degree as one (n, N)
+    array (stop 29's program)."""
+    if paths is None or not shared_paths:
+        major, lengths, tension = _model(params.muscles, paths)
+        rates = lambda y, u: mbatch._muscle_rates(y, 0.0, u, major, lengths, tension)  # noqa: E731
+    else:
+        if not isinstance(params.muscles.muscles, me.MujocoMuscleParams):
+            raise ValueError("MusclePoseBatch's piecewise lengths need MuJoCo's muscles")
+        major, rates = _piecewise_model(params.muscles, paths)
     h = params.dt / params.n_substeps
 
     def f(y):
-        theta_ddot, da = mbatch._muscle_rates(y, 0.0, u, major, lengths, tension)
+        theta_ddot, da = rates(y, u)
         theta_ddot = mp.limited_acceleration(y[0], y[1], theta_ddot, params)
         return jnp.concatenate([y[1][None], theta_ddot[None], da], axis=0)
 
@@ -176,10 +214,12 @@ class MusclePoseBatch:
     the table's; against MuJoCo on the agreement check's 4 excitation patterns from 5 start angles (1 s, float64),
     the joint angle's worst RMS error is 8.5e-6 rad (the table's 1.3e-5; the target 1e-3). So with it the batch
     step differs from ``vmap(env.step)`` by the table's own error, not float rounding (float32, 1 s of random
-    actions: up to 1.7e-4 rad).
+    actions: up to 1.7e-4 rad). ``shared_paths`` (piecewise only): the path shapes evaluated once each and the
+    muscles as rows (see :func:`physics_step`; off by default: fewer kernels, not faster where measured).
     """
 
-    def __init__(self, env: mp.MusclePoseEnv, n_envs: int, devices=None, lengths: str = "table"):
+    def __init__(self, env: mp.MusclePoseEnv, n_envs: int, devices=None, lengths: str = "table",
+                 shared_paths: bool = False):
         if not isinstance(n_envs, int) or n_envs < 1:
             raise ValueError(f"MusclePoseBatch.n_envs must be an int >= 1, got {n_envs!r}")
         if lengths not in LENGTH_MODELS:
@@ -187,7 +227,7 @@ class MusclePoseBatch:
         if lengths == "piecewise" and getattr(env, "muscles", None) != "mujoco":
             raise ValueError("MusclePoseBatch(lengths='piecewise') fits MyoSuite's paths: it needs the env's "
                              "MuJoCo muscles (MusclePoseEnv(muscles='mujoco'))")
-        self.lengths = lengths
+        self.lengths, self.shared_paths = lengths, bool(shared_paths)
         self.paths = pwp.myoelbow_paths() if lengths == "piecewise" else None
         self.env, self.n_envs = env, n_envs
         self.devices = None if devices is None else list(devices)
@@ -218,7 +258,7 @@ class MusclePoseBatch:
         """The step of the envs ``first_env .. first_env + len(action)`` of the batch (one device's share)."""
         dtype = state.x.dtype
         u = mp.excitation(jnp.asarray(action, dtype))  # (N, n), MyoSuite's order
-        x = physics_step(state.x.T, _permute_rows(u.T, mp._ACTION_TO_MODEL), params, self.paths).T
+        x = physics_step(state.x.T, _permute_rows(u.T, mp._ACTION_TO_MODEL), params, self.paths, self.shared_paths).T
         new = state.replace(x=x, time=state.time + 1)
         terms = mp.reward_terms(x, state.target_rad, params)
         obs_st = _observe(new, params)

@@ -204,4 +204,60 @@ def lengths_fn(paths: PiecewisePaths, dtype=None):
     return lengths
 
 
-__all__ = ["PiecewisePaths", "Shape", "fit_mujoco", "myoelbow_paths", "lengths_fn"]
+def _shape_tables(paths: PiecewisePaths, shape: int):
+    """One shape's pieces at its own degree: breaks (P - 1,), centres and 1 / half-widths (P,), coefficients
+    (P, deg + 1) (no offset)."""
+    s = paths.shapes[shape]
+    return (np.asarray(s.breaks_rad), np.asarray(s.centre_rad), np.asarray(s.inv_half_width), s.coeffs_m)
+
+
+def shared_lengths_fn(paths: PiecewisePaths, dtype=None):
+    """:func:`lengths_fn` evaluated once per shape instead of once per muscle: each shape's Horner loop at its
+    own degree (not the highest over all shapes) with its own pieces, shared by the muscles on it (the two
+    biceps, the three triceps); only Horner's last step, the one that adds the muscle's constant (its offset
+    folded in), is per muscle. The same operations in the same order as :func:`lengths_fn` on each row, so the
+    same values to float rounding (the padded rows' extra terms there are exact zeros); about 2.5x fewer
+    operations. Returns the rows as tuples of n (N,) arrays, not stacked: a stack of rows that share their terms
+    is a kernel of its own on XLA:CPU (its consumers would each recompute the shared terms), while rows used one
+    by one fuse into the muscle kernel."""
+    order = list(dict.fromkeys(paths.shape_of))  # the shapes in the order muscles first use them
+    tables = {s: _shape_tables(paths, s) for s in order}
+
+    def lengths(theta):
+        dt = theta.dtype if dtype is None else dtype
+        const = lambda v: jnp.asarray(v, dt)  # noqa: E731
+        partial, slopes, ts, gates_of = {}, {}, {}, {}
+        for s in order:
+            breaks, centres, inv_halves, coeffs = tables[s]
+            gates = [theta >= const(b) for b in breaks]
+            gates_of[s] = gates
+
+            def pick(values, gates=gates):  # values (P,): the piece's value, (N,)
+                out = const(values[0])
+                for k, gate in enumerate(gates):
+                    out = jnp.where(gate, const(values[k + 1]), out)
+                return out
+
+            inv_half = pick(inv_halves)
+            t = (theta - pick(centres)) * inv_half
+            value, slope = pick(coeffs[:, -1]), 0.0
+            for k in range(coeffs.shape[1] - 2, 0, -1):
+                slope = slope * t + value
+                value = value * t + pick(coeffs[:, k])
+            partial[s], ts[s] = value, t
+            slopes[s] = (slope * t + value) * inv_half
+
+        rows_l, rows_d = [], []
+        for i, s in enumerate(paths.shape_of):
+            c0 = tables[s][3][:, 0] + paths.offset_m[i]  # the constant with the offset folded, as lengths_fn's
+            out = const(c0[0])
+            for k, gate in enumerate(gates_of[s]):
+                out = jnp.where(gate, const(c0[k + 1]), out)
+            rows_l.append(partial[s] * ts[s] + out)
+            rows_d.append(slopes[s])
+        return tuple(rows_l), tuple(rows_d)
+
+    return lengths
+
+
+__all__ = ["PiecewisePaths", "Shape", "fit_mujoco", "myoelbow_paths", "lengths_fn", "shared_lengths_fn"]
