@@ -149,10 +149,11 @@ def _usage(message: str):
     raise SystemExit(2)
 
 
-def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
+def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, params_log: dict | None = None):
     """``{seed: (policy, train_s)}``, the env, the training MDP and the compile time of ``name`` under the device.
     For pid_mlp, ``gains_log`` (when given) gets ``{seed: {"start"|"best"|"final": {gain: value}}}``, the law's
-    gains in physical units (:func:`elbow_jax.agents.hybrid.gains`)."""
+    gains in physical units (:func:`elbow_jax.agents.hybrid.gains`); ``params_log`` (when given) gets
+    ``{"config": the config, seed: the scored (best or final) parameters}``."""
     import jax
 
     from elbow_jax import agents
@@ -197,6 +198,9 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None):
         key = seed if len(weights) == 1 else sweep_label(args, weight) + f"_s{seed}"
         train_s = time.perf_counter() - t1 + first_s
         out[key] = (agent.policy(state, config, "final" if args.which == "final" else "best"), train_s)
+        if params_log is not None:
+            params_log.update({"config": config, key: agent.select_params(state, "final" if args.which == "final"
+                                                                          else "best")})
         if args.which == "both":  # exo_quick.py: the final parameters as a row of their own
             out[f"s{key}_final" if isinstance(key, int) else f"{key}_final"] = (agent.policy(state, config, "final"),
                                                                                train_s)
