@@ -76,6 +76,26 @@ def _programs(learner, config):
     return jax.jit(init), jax.jit(run, static_argnums=3)
 
 
+def compile_programs(init_jit, run_jit, key, hp, sizes=()):
+    """``init`` compiled, and ``run`` for each chunk length in ``sizes``: ``init``'s XLA compile runs in a thread
+    (XLA releases the GIL) while ``run`` is traced and compiled from ``init``'s output shapes, so on two free
+    cores a cold start costs about the longer of the two, not their sum. The same executables as compiled one
+    after the other (their optimized HLO differs only in source-line metadata)."""
+    import concurrent.futures
+
+    import jax
+    import jax.numpy as jnp
+
+    lowered_init = init_jit.lower(key, hp)
+    if not sizes:
+        return lowered_init.compile(), {}
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        init_future = pool.submit(lowered_init.compile)
+        shapes = jax.eval_shape(init_jit, key, hp)
+        compiled = {n: run_jit.lower(shapes, hp, jnp.int32(0), n).compile() for n in sorted(set(sizes))}
+        return init_future.result(), compiled
+
+
 def execute(spec: dict, argv_for_record: list[str] | None = None, cpu_note: str = "") -> int:
     """Train, evaluate and write the run folder of a resolved spec; return the exit status.
 
@@ -138,13 +158,15 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
 
     init_jit, run_jit = _programs(learner, config)
     key = jax.random.PRNGKey(seed)
+    ckpt = out / io.CHECKPOINT_FILE
+    resuming = spec["resume"] and ckpt.exists()
     t_compile = time.perf_counter()
-    init_c = init_jit.lower(key, hp).compile()
+    init_c, compiled = compile_programs(init_jit, run_jit, key, hp,
+                                        () if resuming else chunk_sizes(0, config.n_episodes, chunk))
     compile_s = time.perf_counter() - t_compile
     state = init_c(key, hp)
     done, history, prev_train_s = 0, None, 0.0
-    ckpt = out / io.CHECKPOINT_FILE
-    if spec["resume"] and ckpt.exists():
+    if resuming:
         try:
             state, done, history, prev_train_s = io.load_checkpoint(ckpt, state, record["fingerprint"])
         except ValueError as exc:
@@ -153,9 +175,8 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
         state = jax.device_put(state)
 
     sizes = chunk_sizes(done, config.n_episodes, chunk)
-    compiled = {}
     t_compile = time.perf_counter()
-    for n in sorted(set(sizes)):
+    for n in sorted(set(sizes) - set(compiled)):
         compiled[n] = run_jit.lower(state, hp, jnp.int32(done), n).compile()
     compile_s += time.perf_counter() - t_compile
     print(f"{learner.name}: compiled in {compile_s:.1f} s (chunks of {sorted(set(sizes))} episodes; "
