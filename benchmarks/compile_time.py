@@ -112,6 +112,7 @@ def worker(agent: str, variant: str, cache_dir: str | None) -> dict:
             "lower_cpu_s": span(t0, t1, 1) + span(t3, t4, 1),
             "compile_s": span(t1, t2) + span(t4, t5), "compile_cpu_s": span(t1, t2, 1) + span(t4, t5, 1),
             "run_lower_s": span(t3, t4), "run_compile_s": span(t4, t5), "init_compile_cpu_s": span(t1, t2, 1),
+            "init_lower_cpu_s": span(t0, t1, 1), "run_lower_cpu_s": span(t3, t4, 1),
             "run_compile_cpu_s": span(t4, t5, 1), "stablehlo_chars": len(lowered_run.as_text()),
             "optimized_hlo_instructions": hlo_ops}
 
@@ -190,18 +191,23 @@ def render(res: dict) -> str:
              f"{COLD_TARGET_S:g} s, warm total <= {WARM_TARGET_S:g} s, judged here on the CPU seconds. "
              "`HLO`: instructions in the optimized `run` module.",
              "",
-             "| learner | options | cold lower | cold compile (CPU: init + run) | cold total | warm lower | "
-             "warm compile | warm total | cold <= 15 s | warm <= 1 s | HLO |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "`overlapped`: train.py's start (`elbow_jax.cli.training.compile_programs`: init's XLA compile in a "
+             "thread while run is traced and compiled), estimated as the CPU seconds of its longer path, init's "
+             "lowering + max(init's compile, run's lowering + compile): its wall on two free cores.",
+             "",
+             "| learner | options | cold lower | cold compile (CPU: init + run) | cold total | cold overlapped | "
+             "warm lower | warm compile | warm total | warm overlapped | cold <= 15 s (overlapped) | "
+             "warm <= 1 s (overlapped) | HLO |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in res["rows"]:
         c, w = row["cold"], row.get("warm")
         if "error" in c:
-            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {c['error'][:90]} | | | | | | | | |")
+            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {c['error'][:90]} | | | | | | | | | | |")
             continue
         lines.append(f"| {row['agent']} | {row['variant']} | {_pair(c, 'lower')} | {c['compile_s']:.2f} "
-                     f"({c['compile_cpu_s']:.2f}: {_parts(c)}) | {_total(c)} | {_pair(w, 'lower')} | "
-                     f"{_pair(w, 'compile')} | {_total(w)} | {_met(c, COLD_TARGET_S)} | {_met(w, WARM_TARGET_S)} | "
-                     f"{c['optimized_hlo_instructions']} |")
+                     f"({c['compile_cpu_s']:.2f}: {_parts(c)}) | {_total(c)} | {_fmt(overlapped_s(c))} | "
+                     f"{_pair(w, 'lower')} | {_pair(w, 'compile')} | {_total(w)} | {_fmt(overlapped_s(w))} | "
+                     f"{_met(c, COLD_TARGET_S)} | {_met(w, WARM_TARGET_S)} | {c['optimized_hlo_instructions']} |")
     lines += ["", "Options: " + "; ".join(f"`{k}`: `{' '.join(v) or '(defaults)'}`" for k, v in VARIANTS.items())
               + f" (`exo` adds `{' '.join(EXO_COST)}` for {', '.join(RATE_COST_LEARNERS)}).", "",
               f"Command: `python benchmarks/compile_time.py {' '.join(res['argv'])}`"]
@@ -224,11 +230,27 @@ def _total(r: dict) -> str:
     return f"{wall:.2f}" + ("" if cpu is None else f" ({cpu:.2f})")
 
 
+def overlapped_s(r: dict):
+    """CPU seconds of train.py's longer path: init's lowering, then the longer of init's XLA compile and run's
+    lowering + compile (``None`` for a result written before the parts were kept)."""
+    keys = ("init_lower_cpu_s", "init_compile_cpu_s", "run_lower_cpu_s", "run_compile_cpu_s")
+    if any(k not in r for k in keys):
+        return None
+    return r["init_lower_cpu_s"] + max(r["init_compile_cpu_s"], r["run_lower_cpu_s"] + r["run_compile_cpu_s"])
+
+
+def _fmt(x) -> str:
+    return "?" if x is None else f"{x:.2f}"
+
+
 def _met(r: dict, target_s: float) -> str:
-    """``yes`` / ``no (+x s)`` on the CPU seconds (the wall where they were not kept)."""
+    """``yes`` / ``no (+x s)`` on the CPU seconds, then the overlapped estimate in brackets (the wall where
+    the CPU seconds were not kept)."""
     cpu = None if None in (_cpu(r, "lower"), _cpu(r, "compile")) else _cpu(r, "lower") + _cpu(r, "compile")
     total = r["lower_s"] + r["compile_s"] if cpu is None else cpu
-    return "yes" if total <= target_s else f"no (+{total - target_s:.1f} s)"
+    verdict = lambda t: "yes" if t <= target_s else f"no (+{t - target_s:.1f} s)"  # noqa: E731
+    over = overlapped_s(r)
+    return verdict(total) + ("" if over is None else f" ({verdict(over)})")
 
 
 def _parts(r: dict) -> str:

@@ -21,9 +21,17 @@ def test_table_gives_cpu_seconds_init_and_run_and_the_targets():
            "rows": [_row("apg", lower_cpu_s=0.5, init_compile_cpu_s=3.46, run_compile_cpu_s=5.04),
                     _row("dqn", lower_s=7.0, compile_s=9.5)]}
     text = compile_time.render(res)
-    assert ("| apg | rehab | 1.00 (0.50) | 9.00 (8.50: 3.5 + 5.0) | 10.00 (9.00) | 1.00 | 0.50 | 1.50 | yes | "
-            "no (+0.5 s) | 123 |") in text
-    assert "| dqn | rehab | 7.00 | 9.50 (8.50: ?) | 16.50 | 1.00 | 0.50 | 1.50 | no (+1.5 s) |" in text
+    assert ("| apg | rehab | 1.00 (0.50) | 9.00 (8.50: 3.5 + 5.0) | 10.00 (9.00) | ? | 1.00 | 0.50 | 1.50 | ? | "
+            "yes | no (+0.5 s) | 123 |") in text
+    assert "| dqn | rehab | 7.00 | 9.50 (8.50: ?) | 16.50 | ? | 1.00 | 0.50 | 1.50 | ? | no (+1.5 s) |" in text
+
+
+def test_overlapped_is_init_lowering_plus_the_longer_path():
+    parts = {"init_lower_cpu_s": 0.5, "init_compile_cpu_s": 4.0, "run_lower_cpu_s": 3.0, "run_compile_cpu_s": 15.0}
+    assert compile_time.overlapped_s(parts) == 18.5
+    assert compile_time.overlapped_s({**parts, "init_compile_cpu_s": 20.0}) == 20.5
+    row = {"lower_s": 9.0, "compile_s": 30.0, "lower_cpu_s": 3.5, "compile_cpu_s": 19.0, **parts}
+    assert compile_time._met(row, 15.0) == "no (+7.5 s) (no (+3.5 s))"
 
 
 def test_exo_rate_price_only_where_the_learner_takes_it():
