@@ -62,14 +62,19 @@ def test_minimum_jerk_sequences_stay_in_range_and_are_smooth(x64, name):
     assert np.mean(np.abs(theta_dot).max(axis=1) > 0.1) > 0.99  # they do move
     # θ̇_d and θ̈_d against central differences of θ_d and θ̇_d, for a few episodes.
     h = 1e-6
-    for i in range(0, N, 397):
-        task = jax.tree.map(lambda v: v[i], state.task)
-        t = jnp.linspace(0.013, 5.97, 200)
-        th, thd, thdd = jax.vmap(task.evaluate)(t)
-        p = jax.vmap(task.evaluate)(t + h)
-        m = jax.vmap(task.evaluate)(t - h)
-        np.testing.assert_allclose(thd, (p[0] - m[0]) / (2 * h), atol=1e-5)
-        np.testing.assert_allclose(thdd, (p[1] - m[1]) / (2 * h), atol=1e-4)
+    some = jax.tree.map(lambda v: v[::397], state.task)
+    t = jnp.linspace(0.013, 5.97, 200)
+    (_, thd, thdd), p, m = _evaluate_at(some, jnp.stack([t, t + h, t - h]))  # one compile, not eager op by op
+    np.testing.assert_allclose(thd, (p[0] - m[0]) / (2 * h), atol=1e-5)
+    np.testing.assert_allclose(thdd, (p[1] - m[1]) / (2 * h), atol=1e-4)
+
+
+@jax.jit
+def _evaluate_at(tasks_batch, times):
+    """``(θ_d, θ̇_d, θ̈_d)`` of each task at each time, for each row of ``times``: a list of three triples."""
+    on_row = lambda task, row: jax.vmap(task.evaluate)(row)
+    ev = jax.vmap(lambda task: jax.vmap(lambda row: on_row(task, row))(times))(tasks_batch)  # each (k, 3, 200)
+    return [tuple(v[:, j] for v in ev) for j in range(times.shape[0])]
 
 
 def test_sinusoid_draws():
