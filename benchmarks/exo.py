@@ -103,6 +103,9 @@ def parse_args(argv):
                    "pick as every learner's)")
     p.add_argument("--pick-hf-weight", default="0",
                    help="pid_mlp: that term's weight (exo_quick.py: comma-separated, one compile)")
+    p.add_argument("--pick-ref-tuned", action="store_true",
+                   help="pid_mlp with --pick-hf-hz: the pick charges each family's shortfall against the tuned PID's "
+                   "RMS and power on its batch (the PID tuned first, as --start-tuned; its time is counted)")
     p.add_argument("--eval-episodes", type=int, default=0,
                    help="the learners' in-scan evaluation episodes per family (0: the default, 16)")
     p.add_argument("--learner-beta-rate", type=float, default=None,
@@ -133,6 +136,8 @@ def parse_args(argv):
             _usage(f"--{flag.replace('_', '-')} must be >= 0")
     if not a.pick_hf_hz >= 0 or a.eval_episodes < 0:
         _usage("--pick-hf-hz and --eval-episodes must be >= 0")
+    if a.pick_ref_tuned and not a.pick_hf_hz > 0:
+        _usage("--pick-ref-tuned needs --pick-hf-hz > 0")
     if not 0 <= a.start_blend <= 1:
         _usage("--start-blend must be within [0, 1]")
     if a.which not in ("best", "final", "both"):
@@ -173,7 +178,7 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
     hp = agent.make_hparams(config, beta_rate=beta_rate, reward_window_s=args.reward_window_s,
                             early_weight=args.early_weight, **REWARD, **changes, **own_hp)
     first_s = compile_first = 0.0
-    if args.start_tuned and name == "pid_mlp":  # the law starts at the PID tuned as the tuned row is, seed 0
+    if (args.start_tuned or args.pick_ref_tuned) and name == "pid_mlp":  # the PID tuned as the tuned row is, seed 0
         import numpy as np
 
         from elbow_jax.agents import tuned
@@ -182,11 +187,15 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
 
         law = tuned_rows.train_law("pid", hp.env, dict(config.env_options).get("delay_steps", 0), args.tuned_iters, 0,
                                    args.beta_rate)
-        start = np.asarray(jax.device_get(tuned.select_params(law["state"], "best")), np.float64)
-        paper = np.asarray(laws.initial_log_gains("pid", tuned.names(agent.law_config(config))), np.float64)
-        start = start + args.start_blend * (paper - start)  # 0: the tuned PID's log-gains, 1: the paper design's
-        config = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in start))
+        pid = np.asarray(jax.device_get(tuned.select_params(law["state"], "best")), np.float64)
         first_s, compile_first = law["train_s"], law["compile_s"]
+        if args.pick_ref_tuned:  # the tuned PID's terms on the pick's batch: the law with a zero residual
+            ref = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in pid))
+            hp = hp.replace(pick_ref=agent.reference_terms(ref, agent.initial_params(ref, jax.random.key(0)), hp))
+        if args.start_tuned:
+            paper = np.asarray(laws.initial_log_gains("pid", tuned.names(agent.law_config(config))), np.float64)
+            start = pid + args.start_blend * (paper - pid)  # 0: the tuned PID's log-gains, 1: the paper design's
+            config = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in start))
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
     compile_s, out = time.perf_counter() - t0 + compile_first, {}
@@ -304,7 +313,7 @@ def main(argv=None) -> int:
           f"{args.residual_inputs}, residual low-pass {args.residual_filter_hz:g} Hz (0: none), residual rate price "
           f"{args.residual_rate_scale:g}x, power price above {args.hf_price_hz:g} Hz (0: none) weight "
           f"{args.beta_hf[0]:g}, best pick's power term above {args.pick_hf_hz:g} Hz (0: none) weight "
-          f"{args.pick_hf_weight[0]:g}, "
+          f"{args.pick_hf_weight[0]:g}{' against the tuned PID' if args.pick_ref_tuned else ''}, "
           f"in-scan evaluation episodes {args.eval_episodes} (0: 16), {args.which} parameters, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design), learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "

@@ -41,8 +41,9 @@ def test_the_term_per_family_and_its_default():
     env, hp = hybrid.make_env(config), _mixed_hparams(config)
     act = lambda o: jnp.clip(-30.0 * o[..., 2:3] - 3.0 * o[..., 1:2], -5.0, 5.0)  # a stiff PD on e and θ̇: chatters
     plain = jax.jit(lambda: evaluation.family_batch(env, act, hp.env, N_STEPS, 2))()
-    priced = jax.jit(lambda w: evaluation.family_batch(env, act, hp.env, N_STEPS, 2, hf=(HZ, w)))
-    zero, one, two = (priced(jnp.float32(w)) for w in (0.0, 1.0, 2.0))  # one program
+    priced = jax.jit(lambda w, ref: evaluation.family_batch(env, act, hp.env, N_STEPS, 2, hf=(HZ, w, ref)))
+    loose = jnp.full((2, 5), 10.0)  # a reference far worse than anything: no shortfall
+    zero, one, two = (priced(jnp.float32(w), loose) for w in (0.0, 1.0, 2.0))  # one program
     for a, b in zip(plain, zero):  # weight 0: every output as without the term
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     d1, d2 = np.asarray(one[3] - plain[3]), np.asarray(two[3] - plain[3])
@@ -50,6 +51,11 @@ def test_the_term_per_family_and_its_default():
     assert np.all(d1[weighted] > 0) and np.all(np.isfinite(d1))  # minus the log of a share < 1
     np.testing.assert_allclose(d2, 2 * d1, rtol=1e-5)
     assert float(two[2]) > float(one[2]) > float(plain[2])
+    own = jnp.stack([-plain[3], plain[3] - one[3]])  # the policy's own log RMS and log share: its reference
+    better = own - jnp.asarray([[0.01], [0.0]])  # a reference 1 % better on RMS on every family
+    np.testing.assert_allclose(np.asarray(priced(jnp.float32(1.0), own)[3]), np.asarray(one[3]), atol=1e-4)
+    short = np.asarray(priced(jnp.float32(1.0), better)[3] - one[3])
+    np.testing.assert_allclose(short[weighted], -evaluation.SHORTFALL_WEIGHT * 0.01, rtol=1e-3)
 
 
 def test_refused_on_a_fixed_task_and_off_by_default():
@@ -73,6 +79,9 @@ def test_exo_bad_flags(capsys):
         with pytest.raises(SystemExit) as out:
             exo.parse_args(flags)
         assert out.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1, flags
+    with pytest.raises(SystemExit) as out:
+        exo.parse_args(["--pick-ref-tuned"])  # needs the term's cutoff
+    assert out.value.code == 2
     with pytest.raises(SystemExit) as out:
         exo.main(["--pick-hf-weight", "1,2"])  # a sweep is exo_quick.py's
     assert out.value.code == 2

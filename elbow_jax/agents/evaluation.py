@@ -49,6 +49,7 @@ EVAL_EPISODES = 16  # the evaluation batch when the env draws tasks or patients 
 FINAL_MARGIN = 0.03
 # The suite's families (suite_families.SUITE_FAMILIES, in order) as the training mixture's family names (tasks.FAMILIES).
 SUITE_AS_TRAINING = ("steps", "reaches", "sinusoids", "submovements", "paper")
+SHORTFALL_WEIGHT = 100.0  # hf's reference term: a 1 % shortfall on one family outweighs a 2.7x better RMS elsewhere
 
 
 @struct.dataclass
@@ -128,7 +129,10 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
     ``hf = (hz, w)`` (None: none, the terms above bit for bit) also charges each family ``w`` times the log of its
     median fraction of the motor torque's power above ``hz`` (static) Hz, the suite's ``power_above_5hz``
     (:func:`elbow_jax.agents.spectral_price.power_fraction_above`): with ``w`` (traced) > 0 the pick trades tracking
-    against high-frequency torque, a relative change in either counting alike at ``w = 1``."""
+    against high-frequency torque, a relative change in either counting alike at ``w = 1``. ``hf = (hz, w, ref)``,
+    ``ref`` (2, n_families) a reference controller's log median RMS and log median share on the same batch (None:
+    none), also charges :data:`SHORTFALL_WEIGHT` times each family's shortfall in log against it (0 where both are
+    no worse): the pick then prefers, before anything else, parameters that meet the reference on both."""
     from elbow_jax.env import tasks
     from elbow_jax.env import suite_families as suite
 
@@ -150,7 +154,11 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
     w = jnp.where(jnp.sum(w) > 0, w, 1.0)
     term = -jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12))
     if frac:
-        term = term - hf[1] * jnp.log(jnp.maximum(jnp.median(frac[0], axis=1), 1e-12))
+        log_frac = jnp.log(jnp.maximum(jnp.median(frac[0], axis=1), 1e-12))
+        if len(hf) > 2 and hf[2] is not None:  # shortfall against a reference's (2, n_families) log RMS, log share
+            short = jax.nn.relu(-term - hf[2][0]) + jax.nn.relu(log_frac - hf[2][1])
+            term = term - SHORTFALL_WEIGHT * short
+        term = term - hf[1] * log_frac
     per_family = jnp.where(w > 0, term, 0.0)
     return jnp.mean(mste), jnp.mean(ret), jnp.sum(w * per_family) / jnp.sum(w), per_family
 

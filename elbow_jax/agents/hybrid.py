@@ -131,11 +131,15 @@ class HParams(apg.HParams):
         (read only when that is > 0).
       pick_hf_weight: the weight of the best pick's high-frequency term (read only when
         ``HybridConfig.pick_hf_hz`` > 0).
+      pick_ref: None, or a reference controller's (2, n_families) log median RMS and log median share of power
+        above ``pick_hf_hz`` on the pick's batch: the pick then charges each family's shortfall against it
+        (:func:`elbow_jax.agents.evaluation.family_batch`; :func:`reference_terms` computes it).
     """
 
     lr: float = 1e-3  # 3e-3 (APG's) moved the gains off the law and lost accuracy; 3e-4 and 1e-3 were alike
     beta_hf: float = 0.0
     pick_hf_weight: float = 0.0
+    pick_ref: Any = None
 
 
 def make_hparams(config: HybridConfig = HybridConfig(), **flat: Any) -> HParams:
@@ -248,6 +252,19 @@ def family(config: HybridConfig, env=None) -> apg.Family:
                       act=lambda flat, obs, hp: act(flat, obs, hp.env), n_init_keys=1)
 
 
+def reference_terms(config: HybridConfig, flat, hp):
+    """``pick_ref`` of the hybrid ``flat`` (e.g. a tuned law's log-gains with a zero residual: that law itself):
+    its (2, n_families) log median RMS after 2 s and log median share of power above ``pick_hf_hz`` on the pick's
+    batch (float32)."""
+    config = config.validate()
+    env, act = make_env(config), make_act(config)
+    n = evaluation.n_eval_episodes(config.eval_episodes, hp.env)
+    run = lambda w: evaluation.family_batch(env, lambda o: act(flat, o, hp.env), hp.env, config.steps_per_episode, n,
+                                            hf=(config.pick_hf_hz, w))[3]
+    rms_term, both = jax.jit(lambda: (run(0.0), run(1.0)))()
+    return jnp.stack([-rms_term, rms_term - both]).astype(jnp.float32)
+
+
 def make_optimizer(config: HybridConfig, n_params: int):
     """APG's optimizer (:func:`elbow_jax.agents.apg.make_optimizer`), its Adam steps on the log-gains scaled by
     ``gain_lr_scale`` (APG's own optimizer itself when it is 1)."""
@@ -269,7 +286,7 @@ def make_train(config: HybridConfig = HybridConfig()):
     n_params = initial_params(config, jax.random.PRNGKey(0), env).shape[0]
     loop_env = residual_filter.CarryEnv(env, make_carry_act(config, env)[1]) if has_carry(config) else env
     price = spectral_price.make_price(config.hf_price_hz) if config.hf_price_hz > 0 else None
-    pick = (lambda hp: {"hf": (config.pick_hf_hz, hp.pick_hf_weight)}) if config.pick_hf_hz > 0 else None
+    pick = (lambda hp: {"hf": (config.pick_hf_hz, hp.pick_hf_weight, hp.pick_ref)}) if config.pick_hf_hz > 0 else None
     return apg.make_loop(config, loop_env, family(config, env), make_optimizer(config, n_params), price, pick)
 
 
@@ -367,5 +384,5 @@ def deploy_spec(tree, config: HybridConfig, hparams: apg.HParams) -> dict:
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "HybridConfig", "HParams", "make_hparams", "make_train", "TrainState",
-           "law_config", "initial_params", "gains", "policy", "select_params", "params_to_save", "policy_from_saved",
+           "law_config", "initial_params", "gains", "reference_terms", "policy", "select_params", "params_to_save", "policy_from_saved",
            "deploy_spec"]
