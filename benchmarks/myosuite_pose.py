@@ -9,7 +9,8 @@ The task is ``myoElbowPose1D6MRandom-v0`` (MyoSuite 3.0) and its twin :class:`el
    per-env ``MusclePoseEnv.step`` vmapped; the first size only), ``batch`` (``MusclePoseBatch``, the same step
    muscle-major, one device) and ``sharded`` (``MusclePoseBatch`` over one host device per core), the batch rows
    with each ``--lengths`` model (``table``: the env's, gathered; ``piecewise``: gather-free polynomials, within
-   1e-5 rad of MuJoCo, see ``benchmarks/muscle_pose_lengths.py``). The JAX rows
+   1e-5 rad of MuJoCo, see ``benchmarks/muscle_pose_lengths.py``; ``piecewise-shared``: the same polynomials with
+   each path shape evaluated once, ``MusclePoseBatch(shared_paths=True)``). The JAX rows
    run in a child process started with ``--xla_force_host_platform_device_count`` = the cores
    (``benchmarks/muscle_pose_throughput.py``, which also runs alone, without MyoSuite).
 2. **Wall time to the same success rate.** SB3's PPO with its default hyperparameters (``PPO("MlpPolicy", env)``:
@@ -227,7 +228,7 @@ def parse(argv):
                    help="JAX env counts for the throughput, comma-separated (the vmapped row at the first only)")
     p.add_argument("--repeats", type=int, default=3, help="timed runs per JAX throughput row (median)")
     p.add_argument("--lengths", default="table,piecewise",
-                   help="the batch rows' length models, comma-separated (table, piecewise)")
+                   help="the batch rows' length models, comma-separated (table, piecewise, piecewise-shared)")
     p.add_argument("--throughput-only", action="store_true", help="only the dynamics check and the throughput rows")
     p.add_argument("--myo-steps", type=int, default=None, help="MyoSuite throughput steps (default 5000)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "myosuite_pose.json")
