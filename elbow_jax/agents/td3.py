@@ -1,47 +1,28 @@
 """TD3 (and DDPG as a setting of it) for continuous torque, in one ``lax.scan``, in the PureJaxRL style.
 
-Fujimoto et al. (2018): a deterministic actor ``μ(s)`` squashed by tanh onto
-the torque range ``env.torque_bounds``, ``n_critics`` Q-networks (2: clipped
-double Q), target networks updated by Polyak averaging, target policy smoothing
-(clipped Gaussian noise on the target action) and delayed actor and target
-updates (every ``policy_delay`` gradient steps). DDPG (Lillicrap et al.) is
-``n_critics=1, policy_delay=1, policy_noise=0``: the registry name ``ddpg``.
+Fujimoto et al. (2018): a deterministic actor ``μ(s)`` squashed by tanh onto ``env.torque_bounds``, ``n_critics``
+Q-networks (2: clipped double Q), Polyak-averaged target networks, target policy smoothing (clipped Gaussian noise
+on the target action) and delayed actor and target updates (every ``policy_delay`` gradient steps). DDPG
+(Lillicrap et al.) is ``n_critics=1, policy_delay=1, policy_noise=0``: the registry name ``ddpg``.
 
-Loop structure as in :mod:`.dqn`: an outer scan over episodes, an inner scan
-over the ``steps_per_episode`` steps of ``n_envs`` synchronous envs. Each step
-stores ``n_envs`` transitions; until ``learning_starts`` transitions are
-stored the actions are uniform over the torque range, then
-``μ(s) + N(0, σ_k²)`` clipped to it, ``σ_k`` the exploration schedule of
-episode k. From then on each step takes ``updates_per_step`` gradient steps.
+Loop structure as in :mod:`.dqn`: an outer scan over episodes, an inner scan over the ``steps_per_episode`` steps
+of ``n_envs`` synchronous envs. Each step stores ``n_envs`` transitions; until ``learning_starts`` transitions are
+stored the actions are uniform over the torque range, then ``μ(s) + N(0, σ_k²)`` clipped to it, ``σ_k`` the
+exploration schedule of episode k. From then on each step takes ``updates_per_step`` gradient steps.
 
-Documented update steps: gradient steps are counted ``c = 1, 2, ...`` from the
-first one; every one updates the critics; the actor and all target networks
-are updated on the steps with ``c % policy_delay == 0`` only (so with the
-default 2: the 2nd, 4th, ...; Fujimoto's and SB3's convention). Every counter
-comes from the scan's ``xs``, so under vmap the ``lax.cond``s stay branches.
+Gradient steps are counted ``c = 1, 2, ...`` from the first one; every one updates the critics; the actor and all
+target networks are updated on the steps with ``c % policy_delay == 0`` only (with the default 2: the 2nd, 4th,
+...; Fujimoto's and SB3's convention). Every counter comes from the scan's ``xs``, so under vmap the
+``lax.cond``s stay branches. Targets bootstrap through truncation: the buffer's ``next_obs`` is
+``info["final_observation"]`` and only ``terminated`` stops the bootstrap. Actions are stored in N·m; the critics
+see them normalised to [-1, 1]. The pieces SAC shares (critics, replay step, tanh policy): :mod:`.actor_critic`.
 
-Targets bootstrap through truncation: the buffer's ``next_obs`` is
-``info["final_observation"]`` and only ``terminated`` stops the bootstrap.
-Actions are stored in N·m; the critics see them normalised to [-1, 1]. The pieces SAC shares
-(critics, replay step, tanh policy) are in :mod:`.actor_critic`.
-
-Seeds and reproducibility (issue 22, item 3). A run is deterministic: the same seed and program give the same
-bits (seed 0 ended at the same final greedy MSTE, 0.04333 rad², in a 10-run and in a 3-run vmapped sweep). But
-its outcome is chaotic in the program's rounding: three runs of seed 0 at ``lr_actor`` 1e-3 and 1e-3 · (1 ± 1.2e-6)
-(about ten float32 ulps) ended at 0.0433, 0.0592 and 0.4615 rad² (``python benchmarks/tune.py --agent td3
---lr-actor 0.001,0.0010000012,0.0009999988 --seeds 1``, preliminary). That is why the time-to-quality
-benchmark's TD3 row changed between its two runs (1/5 seeds at 03:08, 0/5 at 08:31): the first ran an
-uncommitted work-in-progress td3.py, and by the second the export spec, the shared config checks and the
-env's ``alpha_abs`` reward term had changed the traced program (not the defaults, not the seeds, not the XLA
-thread settings, which are ``configure_cpu(single_run=True)`` in both); any such change reshuffles which seeds
-settle. For the same reason ``train.py --agent td3`` (one unbatched program) and a sweep's run of the same
-seed need not end alike. Only a count over seeds means anything.
-
-Defaults not changed: no setting tried reaches and keeps 2 % of trajopt on 4 of 5 seeds (the search, its commands
-and per-seed results: docs, *Learners* → *Time to quality*, "TD3 and DDPG: the seeds search"). Found (issue 22):
-the defaults' misses are hold offsets frozen by the decaying learning rates; with constant rates the actors reach 2 %
-and then wander; batch 256 with constant rates damps that in a vmapped sweep (2/3) but gives 1/5 one process per
-seed (quiet), three seeds flat at ≈ 0.06 rad², where the critics peak at the actor's own action.
+Defaults' provenance (issue 22, item 3): a run's outcome is chaotic in the program's rounding, so only a count over
+seeds means anything (docs, *Time to quality*, "TD3's seeds"). No setting tried reaches and keeps 2 % of trajopt
+on 4 of 5 seeds ("TD3 and DDPG: the seeds search"): the defaults' misses are hold offsets frozen by the decaying
+rates, on critics that overestimate by ≈ 2 (``benchmarks/td3_probe.py``; maximisation bias through a
+near-deterministic buffer). Matching SAC on all but its stochastic actor (``actor_min_q``, ``target_from_actor``,
+``pre_tanh_noise``, ``actor_noise``; off by default) removes the bias but gives 1/5 in four variants (H22).
 """
 
 from __future__ import annotations
@@ -93,6 +74,9 @@ class TD3Config:
       env: ``"elbow"`` or ``"arm"``.
       eval_target: the in-scan greedy evaluation (and so ``best``) scores the target actor, a Polyak average
         of the actor's weights (rate ``tau``), instead of the current actor.
+      actor_min_q: the actor maximises ``min_i Q_i`` (SAC's loss) instead of ``Q₁`` (Fujimoto's).
+      target_from_actor: the critics' target action is the current actor's (as SAC's), not the target actor's.
+      pre_tanh_noise: exploration and smoothing noise go before the tanh (SAC's ``tanh(y + σ ε)``), not after it.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -112,6 +96,9 @@ class TD3Config:
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
     eval_target: bool = False
+    actor_min_q: bool = False
+    target_from_actor: bool = False
+    pre_tanh_noise: bool = False
 
     def validate(self) -> "TD3Config":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -147,6 +134,8 @@ class HParams:
         actor back to where tanh has a gradient (0: plain TD3).
       lr_final_frac: both learning rates decay linearly per episode from ``lr`` to ``lr · lr_final_frac``
         at the last episode (1: constant).
+      actor_noise: the actor's loss at ``tanh(y + actor_noise · ε)`` (SAC's sample at a fixed std; ε: the
+        update's smoothing normals), 0: at ``tanh(y)`` (Fujimoto's).
     """
 
     env: EnvParams = EnvParams()
@@ -161,10 +150,11 @@ class HParams:
     noise_clip: float = 0.25
     saturation_penalty: float = 1.0
     lr_final_frac: float = 0.1
+    actor_noise: float = 0.0
 
 
 _AGENT_FIELDS = ("lr_actor", "lr_critic", "gamma", "tau", "expl_noise", "expl_noise_decay", "expl_noise_min",
-                 "policy_noise", "noise_clip", "saturation_penalty", "lr_final_frac")
+                 "policy_noise", "noise_clip", "saturation_penalty", "lr_final_frac", "actor_noise")
 SATURATION_LIMIT = 3.0  # pre-tanh |y| beyond which the leash pulls (tanh(3) = 0.995)
 
 
@@ -183,7 +173,7 @@ def make_hparams(config: TD3Config = TD3Config(), **flat: Any) -> HParams:
         "tau": lambda v: (v > 0) & (v <= 1), "expl_noise": lambda v: v >= 0,
         "expl_noise_decay": lambda v: (v > 0) & (v <= 1), "expl_noise_min": lambda v: v >= 0,
         "policy_noise": lambda v: v >= 0, "noise_clip": lambda v: v >= 0, "saturation_penalty": lambda v: v >= 0,
-        "lr_final_frac": lambda v: (v > 0) & (v <= 1)}, "HParams")
+        "lr_final_frac": lambda v: (v > 0) & (v <= 1), "actor_noise": lambda v: v >= 0}, "HParams")
     return hp
 
 
@@ -234,8 +224,10 @@ def make_target(config: TD3Config):
 
     def target(target_actor, target_critics, batch, noise, hp: HParams):
         _, _, reward, next_obs, terminated = replay.unpack(nets.lay, batch)
-        u_next = smoothed_target_action(jnp.tanh(nets.actor_apply(target_actor, next_obs)), noise, hp.policy_noise,
-                                        hp.noise_clip)
+        y_next = nets.actor_apply(target_actor, next_obs)
+        u_next = (jnp.tanh(y_next + jnp.clip(hp.policy_noise * noise, -hp.noise_clip, hp.noise_clip))
+                  if config.pre_tanh_noise else smoothed_target_action(jnp.tanh(y_next), noise, hp.policy_noise,
+                                                                       hp.noise_clip))
         return td_target(reward, terminated, hp.gamma, nets.q_all(target_critics, next_obs, u_next))
 
     return target
@@ -270,6 +262,11 @@ def make_train(config: TD3Config = TD3Config()):
         """The deterministic action in [-1, 1]."""
         return jnp.tanh(nets.actor_apply(actor, obs))
 
+    def explore(actor, obs, noise):
+        """The exploring action in [-1, 1]: ``noise`` added before the tanh or after it (clipped)."""
+        y = nets.actor_apply(actor, obs)
+        return jnp.tanh(y + noise) if config.pre_tanh_noise else jnp.clip(jnp.tanh(y) + noise, -1.0, 1.0)
+
     def init(key, hp: HParams) -> TrainState:
         key, actor, critics, obs, env_state, buffer = ac.init_nets(nets, config, key, config.n_critics, hp.env)
         return TrainState(actor, critics, actor, critics, with_lr(tx.init(actor), hp.lr_actor),
@@ -285,22 +282,25 @@ def make_train(config: TD3Config = TD3Config()):
         q = q_all(critics, obs, unscale_action(a, low, high))
         return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
 
-    def actor_loss(actor, critics, obs, hp: HParams):
+    def actor_loss(actor, critics, obs, noise, hp: HParams):
         y = nets.actor_apply(actor, obs)
         leash = jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(y) - SATURATION_LIMIT) ** 2, -1))
-        return -jnp.mean(q_all(critics[:1], obs, jnp.tanh(y))[0]) + hp.saturation_penalty * leash
+        u = jnp.tanh(y + hp.actor_noise * noise)
+        q = jnp.min(q_all(critics, obs, u), 0) if config.actor_min_q else q_all(critics[:1], obs, u)[0]
+        return -jnp.mean(q) + hp.saturation_penalty * leash
 
     def gradient_step(nets, batch, noise, count, hp: HParams):
         """One critic step, then (when ``count % policy_delay == 0``) the actor step and the target updates."""
         actor, critics, t_actor, t_critics, a_opt, c_opt = nets
-        c_loss, grads = jax.value_and_grad(critic_loss)(critics, t_actor, t_critics, batch, noise, hp)
+        bootstrap_actor = actor if config.target_from_actor else t_actor
+        c_loss, grads = jax.value_and_grad(critic_loss)(critics, bootstrap_actor, t_critics, batch, noise, hp)
         updates, c_opt = tx.update(grads, c_opt, critics)
         critics = optax.apply_updates(critics, updates)
 
         def actor_step(args):
             actor, t_actor, t_critics, a_opt = args
             obs = replay.unpack(lay, batch)[0]
-            a_loss, grads = jax.value_and_grad(actor_loss)(actor, critics, obs, hp)
+            a_loss, grads = jax.value_and_grad(actor_loss)(actor, critics, obs, noise, hp)
             updates, a_opt = tx.update(grads, a_opt, actor)
             actor = optax.apply_updates(actor, updates)
             t_actor = optax.incremental_update(actor, t_actor, hp.tau)
@@ -324,7 +324,7 @@ def make_train(config: TD3Config = TD3Config()):
         return nets, (jnp.mean(c_loss), nanmean(a_loss))
 
     def env_step(ts: TrainState, hp: HParams, sigma, global_step, noise: ac.EpisodeNoise):
-        u = jnp.clip(mu(ts.actor, ts.obs) + sigma * noise.eps_act, -1.0, 1.0)
+        u = explore(ts.actor, ts.obs, sigma * noise.eps_act)
         s = store(ts.obs, ts.env_state, ts.buffer, u, noise, global_step, hp.env)
         first_count = (global_step - first_learn_step) * n_upd + 1
         nets = (ts.actor, ts.critics, ts.target_actor, ts.target_critics, ts.actor_opt, ts.critic_opt)
