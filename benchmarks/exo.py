@@ -27,7 +27,8 @@ controller), ``--residual-rate-scale`` (a training price on the residual's own t
 energy above F Hz, :mod:`elbow_jax.agents.spectral_price`), ``--learner-beta-rate`` (the learners' torque-rate price
 apart from the tuned laws'), ``--which final`` (the learners' final parameters in the suite, not the in-scan best).
 ``--pick-hf-hz F --pick-hf-weight V`` (the in-scan best pick also charges each family V times the log of its median
-share of torque power above F Hz, :func:`elbow_jax.agents.evaluation.family_batch`), ``--eval-episodes N`` (the
+share of torque power above F Hz, :func:`elbow_jax.agents.evaluation.family_batch`; ``--pick-ref-tuned``: and
+its shortfall against the tuned PID's on the same batch), ``--eval-episodes N`` (the
 learners' in-scan evaluation batch per family). ``--start-blend B`` (with ``--start-tuned``: the law starts at
 ``tuned + B·(paper − tuned)`` in log-gains). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
 seed's training, beside the tuned PID's.
