@@ -73,6 +73,13 @@ def test_target_smooths_clips_takes_the_min_and_bootstraps_through_truncation_on
     y0 = np.asarray(td3.make_target(cfg)(actor, critics, jnp.asarray(batch), jnp.asarray(noise, jnp.float32),
                                          hp.replace(policy_noise=0.0)))
     assert np.all(np.abs(y0 - y)[[0, 2, 5]] > 1e-6) and np.isclose(y0[4], y[4])
+    # pre_tanh_noise (SAC's form): the clipped noise goes inside the tanh
+    y_pre = np.asarray(td3.make_target(dataclasses.replace(cfg, pre_tanh_noise=True))(
+        actor, critics, jnp.asarray(batch), jnp.asarray(noise, jnp.float32), hp), np.float64)
+    u_pre = np.tanh(_apply(actor, a_net, 3, next_obs) + np.clip(0.2 * noise, -0.3, 0.3))
+    q_pre = np.stack([_apply(c, c_net, 4, np.concatenate([next_obs, u_pre], 1))[:, 0] for c in np.asarray(critics)])
+    np.testing.assert_allclose(y_pre, reward + 0.9 * (1 - terminated) * q_pre.min(0), rtol=1e-5, atol=1e-6)
+    assert np.any(np.abs(y_pre - y) > 1e-6)
 
 
 def test_smoothed_target_action_values():

@@ -17,7 +17,9 @@ import re
 RENAMED = {"n_episodes": "episodes", "steps_per_episode": "steps", "target_update_period": "target_update"}
 COMMON = ("n_episodes", "steps_per_episode", "n_envs", "hidden", "eval_every",
           "eval_episodes")  # every learner has them
-SKIP = {"env", "env_options", "polyak", "target_tau", "max_actions", "initial_log_gains"}  # set through other flags (--polyak TAU, --max-actions)
+# set through other flags (--polyak TAU, --max-actions), or arrays a script computes (pid_mlp's pick_ref: a reference
+# controller's per-family terms, benchmarks/exo.py --pick-ref-tuned)
+SKIP = {"env", "env_options", "polyak", "target_tau", "max_actions", "initial_log_gains", "pick_ref"}
 
 
 class UsageError(Exception):
