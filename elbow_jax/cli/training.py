@@ -78,9 +78,10 @@ def _programs(learner, config):
 
 def compile_programs(init_jit, run_jit, key, hp, sizes=()):
     """``init`` compiled, and ``run`` for each chunk length in ``sizes``: ``init``'s XLA compile runs in a thread
-    (XLA releases the GIL) while ``run`` is traced and compiled from ``init``'s output shapes, so on two free
-    cores a cold start costs about the longer of the two, not their sum. The same executables as compiled one
-    after the other (their optimized HLO differs only in source-line metadata)."""
+    (XLA releases the GIL) while ``run`` is traced and compiled from ``init``'s output shapes. The same executables
+    as compiled one after the other (their optimized HLO differs only in source-line metadata). On 2 quiet cores it
+    gained nothing (APG rehab: 13.6 s against 13.54 s sequential; XLA's compile already keeps both cores busy); it
+    can only shorten a start where a compile leaves cores idle."""
     import concurrent.futures
 
     import jax
