@@ -12,8 +12,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax.agents import evaluation, hybrid, spectral_price
+from elbow_jax.agents import evaluation, hybrid
 from elbow_jax.cli import task_flags
+from elbow_jax.env.evaluate import power_fraction_above
 from elbow_jax.evaluation import rehab
 
 DT, HZ, N_STEPS = 0.02, 5.0, 20
@@ -22,13 +23,17 @@ TINY = dict(hidden=(6,), n_envs=4, unroll_steps=10, n_episodes=4, steps_per_epis
 
 
 def test_share_of_power_is_the_suites():
+    """The one measure (env.evaluate, used by the suite and the pick) against a NumPy rfft written out."""
     t = np.arange(300) * DT
     rng = np.random.default_rng(0)
-    for tau in (np.sin(2 * np.pi * t) + 0.1 * np.sin(2 * np.pi * 8 * t), rng.normal(size=300), np.full(300, 1.5)):
-        x = jnp.asarray(tau, jnp.float32)
-        ours = float(spectral_price.power_fraction_above(x, DT, HZ))
-        assert ours == pytest.approx(float(rehab.power_fraction_above(x, DT, HZ)), rel=1e-6, abs=1e-12)
-    assert float(spectral_price.power_fraction_above(jnp.asarray(np.full(300, 1.5)), DT, HZ)) == 0.0
+    for tau in (np.sin(2 * np.pi * t) + 0.1 * np.sin(2 * np.pi * 8 * t), rng.normal(size=300)):
+        x = tau.astype(np.float32) - np.mean(tau.astype(np.float32))
+        spectrum = np.abs(np.fft.rfft(x)) ** 2
+        expected = spectrum[np.fft.rfftfreq(300, DT) > HZ].sum() / spectrum.sum()
+        ours = float(power_fraction_above(jnp.asarray(tau, jnp.float32), DT, HZ))
+        assert ours == pytest.approx(expected, rel=1e-5)
+    assert float(power_fraction_above(jnp.asarray(np.full(300, 1.5), jnp.float32), DT, HZ)) == 0.0
+    assert rehab.power_fraction_above is power_fraction_above  # the suite scores the same function
 
 
 def _mixed_hparams(config):

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-import elbow_jax.agents.spectral_price as spectral_price
+from elbow_jax.env.evaluate import power_fraction_above
 
 EVAL_SEED = 10_007  # the key of the evaluation episodes; training never uses it
 EVAL_EPISODES = 16  # the evaluation batch when the env draws tasks or patients (eval_episodes = 0)
@@ -128,7 +128,7 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
     ``rms_after_2s`` (:func:`elbow_jax.evaluation.rehab.episode_metrics`; over the whole episode when it is no longer than 2 s).
     ``hf = (hz, w)`` (None: none, the terms above bit for bit) also charges each family ``w`` times the log of its
     median fraction of the motor torque's power above ``hz`` (static) Hz, the suite's ``power_above_5hz``
-    (:func:`elbow_jax.agents.spectral_price.power_fraction_above`): with ``w`` (traced) > 0 the pick trades tracking
+    (:func:`elbow_jax.env.evaluate.power_fraction_above`): with ``w`` (traced) > 0 the pick trades tracking
     against high-frequency torque, a relative change in either counting alike at ``w = 1``. ``hf = (hz, w, ref)``,
     ``ref`` (2, n_families) a reference controller's log median RMS and log median share on the same batch (None:
     none), also charges :data:`SHORTFALL_WEIGHT` times each family's shortfall in log against it (0 where both are
@@ -146,7 +146,7 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
         start = jnp.where(n_steps * env_params.dt > suite.WINDOW_S, suite.WINDOW_S - 1e-9, 0.0)  # short: all
         after = t >= start
         rms = jnp.sqrt(jnp.sum(jnp.where(after, err2, 0.0)) / jnp.maximum(jnp.sum(after), 1))
-        return (jnp.mean(err2), ret, rms) + ((spectral_price.power_fraction_above(tau[0], env_params.dt, hf[0]),)
+        return (jnp.mean(err2), ret, rms) + ((power_fraction_above(tau[0], env_params.dt, hf[0]),)
                                              if tau else ())
 
     mste, ret, rms, *frac = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))

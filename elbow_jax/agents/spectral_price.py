@@ -1,6 +1,6 @@
 """A differentiable training price on the torque's power above a cutoff (the exo suite's "power above 5 Hz").
 
-The suites score ``power_above_5hz`` (:func:`elbow_jax.evaluation.rehab.power_fraction_above`): the share of the
+The suites score ``power_above_5hz`` (:func:`elbow_jax.env.evaluate.power_fraction_above`): the share of the
 power of the motor torque's ``rfft`` over an episode above 5 Hz. APG's loop sees one truncated window of
 ``T = unroll_steps`` steps at a time, which may straddle an episode's end, so the price is taken per window and
 per episode segment: the window's motor torques (``info["torque"]``, N·m, after the actuator's delay, rate limit
@@ -81,15 +81,3 @@ def make_price(hz: float):
         return hp.beta_hf * jnp.mean(hf_energy(tau, done, hp.env.dt, hz)) / tau.shape[0]
 
     return price
-
-
-def power_fraction_above(tau, dt, hz: float):
-    """Fraction of the power of ``τ - mean(τ)`` (one-sided ``rfft``, period ``dt`` s) above ``hz`` Hz; 0 for a
-    constant ``τ``: the suites' ``power_above_5hz`` (:func:`elbow_jax.evaluation.rehab.power_fraction_above`, a
-    layer above the learners; ``tests/test_pick_hf.py`` checks they agree), for the in-scan pick
-    (:func:`elbow_jax.agents.evaluation.family_batch`)."""
-    x = tau - jnp.mean(tau)
-    spectrum = jnp.abs(jnp.fft.rfft(x)) ** 2
-    high = jnp.sum(jnp.where(jnp.fft.rfftfreq(tau.shape[0]) / dt > hz, spectrum, 0.0))
-    varies = jnp.sum(x**2) > 1e-10 * jnp.sum(tau**2)  # a constant's rounding residue is not a spectrum
-    return jnp.where(varies, high / jnp.where(varies, jnp.sum(spectrum), 1.0), 0.0)

@@ -147,3 +147,15 @@ def evaluate(policy: Policy, params: EnvParams, key: jax.Array | None = None, ga
     key = jax.random.PRNGKey(0) if key is None else key
     traj = rollout(policy, params, key, env=env)
     return traj, metrics(traj, gamma, band)
+
+
+def power_fraction_above(tau, dt, hz: float):
+    """Fraction of the power of ``τ - mean(τ)`` (one-sided ``rfft`` of the series of period ``dt`` s) at
+    frequencies above ``hz`` (Hz); 0 when ``τ`` is constant (jittable). The suites' ``power_above_5hz``
+    (:func:`elbow_jax.evaluation.rehab.episode_metrics`) and the in-scan pick's high-frequency term
+    (:func:`elbow_jax.agents.evaluation.family_batch`) both use it."""
+    x = tau - jnp.mean(tau)
+    spectrum = jnp.abs(jnp.fft.rfft(x)) ** 2
+    high = jnp.sum(jnp.where(jnp.fft.rfftfreq(tau.shape[0]) / dt > hz, spectrum, 0.0))
+    varies = jnp.sum(x**2) > 1e-10 * jnp.sum(tau**2)  # a constant's rounding residue is not a spectrum
+    return jnp.where(varies, high / jnp.where(varies, jnp.sum(spectrum), 1.0), 0.0)

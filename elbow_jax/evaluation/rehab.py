@@ -48,7 +48,7 @@ import elbow_jax.controllers.residual as residual
 import elbow_jax.dynamics as dynamics
 import elbow_jax.env.patients as patients
 from elbow_jax.env import ElbowEnv, EnvParams, EnvState, reference_of, reference_terms, state_error
-from elbow_jax.env.evaluate import Policy
+from elbow_jax.env.evaluate import Policy, power_fraction_above
 from elbow_jax.env.suite_families import SUITE_FAMILIES, WINDOW_S, family_distribution
 from elbow_jax.controllers.optim import lbfgs_minimize
 
@@ -132,18 +132,7 @@ def episode_metrics(err, tau, dt) -> dict:
     dtau = jnp.abs(jnp.diff(tau))
     return {"rms_after_2s": rms, "max_error": max_err, "success": max_err <= SUCCESS_RAD,
             "sum_abs_dtau": jnp.sum(dtau), "sum_abs_tau": jnp.sum(jnp.abs(tau)),
-            "peak_dtau_dt": jnp.max(dtau, initial=0.0) / dt, "power_above_5hz": power_fraction_above(tau, dt)}
-
-
-def power_fraction_above(tau, dt, hz: float = SPECTRUM_HZ):
-    """Fraction of the power of ``τ - mean(τ)`` (one-sided ``rfft`` of the series of period ``dt`` s) at
-    frequencies above ``hz`` (Hz); 0 when ``τ`` is constant (jittable)."""
-    x = tau - jnp.mean(tau)
-    spectrum = jnp.abs(jnp.fft.rfft(x)) ** 2
-    high = jnp.sum(jnp.where(jnp.fft.rfftfreq(tau.shape[0]) / dt > hz, spectrum, 0.0))
-    total = jnp.sum(spectrum)
-    varies = jnp.sum(x**2) > 1e-10 * jnp.sum(tau**2)  # a constant's rounding residue is not a spectrum
-    return jnp.where(varies, high / jnp.where(varies, total, 1.0), 0.0)
+            "peak_dtau_dt": jnp.max(dtau, initial=0.0) / dt, "power_above_5hz": power_fraction_above(tau, dt, SPECTRUM_HZ)}
 
 
 def run_policy(env, factory: Factory, params: EnvParams, states: EnvState, seed: int = SUITE_SEED,
