@@ -57,6 +57,8 @@ def test_the_term_per_family_and_its_default():
     np.testing.assert_allclose(d2, 2 * d1, rtol=1e-5)
     assert float(two[2]) > float(one[2]) > float(plain[2])
     own = jnp.stack([-plain[3], plain[3] - one[3]])  # the policy's own log RMS and log share: its reference
+    logs = jax.jit(lambda: evaluation.family_log_medians(env, act, hp.env, N_STEPS, 2, HZ))()  # what exo.py reads
+    np.testing.assert_allclose(np.asarray(logs)[:, weighted], np.asarray(own)[:, weighted], rtol=1e-5, atol=1e-6)
     better = own - jnp.asarray([[0.01], [0.0]])  # a reference 1 % better on RMS on every family
     np.testing.assert_allclose(np.asarray(priced(jnp.float32(1.0), own)[3]), np.asarray(one[3]), atol=1e-4)
     short = np.asarray(priced(jnp.float32(1.0), better)[3] - one[3])

@@ -117,6 +117,41 @@ def family_keys(n: int):
     return jnp.stack([jax.random.split(jax.random.fold_in(key, i), n) for i in range(len(SUITE_AS_TRAINING))])
 
 
+def _family_runs(env, act: Callable, env_params, n_steps: int, n: int, weight: Callable | None, hz):
+    """Per family and episode (each ``(n_families, n)``): MSTE, return, the suite's RMS after 2 s and (``hz``
+    static, else None) the motor torque's share of power above ``hz`` Hz."""
+    from elbow_jax.env import suite_families as suite
+
+    with jax.ensure_compile_time_eval():  # constants, and validated: family() checks concrete values
+        dists = [suite.family_distribution(f) for f in suite.SUITE_FAMILIES]
+        dists = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.result_type(*xs)) for x in xs]), *dists)
+
+    def episode(dist, key):
+        err2, ret, *tau = _episode(env, act, env_params.replace(task=dist), n_steps, key, weight, hz is not None)
+        t = jnp.arange(1, n_steps + 1) * env_params.dt  # the time after each step, as the suite's window has it
+        start = jnp.where(n_steps * env_params.dt > suite.WINDOW_S, suite.WINDOW_S - 1e-9, 0.0)  # short: all
+        after = t >= start
+        rms = jnp.sqrt(jnp.sum(jnp.where(after, err2, 0.0)) / jnp.maximum(jnp.sum(after), 1))
+        return (jnp.mean(err2), ret, rms) + ((power_fraction_above(tau[0], env_params.dt, hz),)
+                                             if tau else ())
+
+    mste, ret, rms, *frac = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
+    return mste, ret, rms, (frac[0] if frac else None)
+
+
+def _log_medians(rms, frac):
+    """``(log median RMS, log median share)`` per family (the share's None without one)."""
+    log_rms = jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12))
+    return log_rms, None if frac is None else jnp.log(jnp.maximum(jnp.median(frac, axis=1), 1e-12))
+
+
+def family_log_medians(env, act: Callable, env_params, n_steps: int, n: int, hz: float):
+    """``(2, n_families)``: ``act``'s log median RMS after 2 s and log median share of power above ``hz`` Hz on
+    :func:`family_batch`'s episodes: the reference ``ref`` of its ``hf = (hz, w, ref)``."""
+    _, _, rms, frac = _family_runs(env, act, env_params, n_steps, n, None, hz)
+    return jnp.stack(_log_medians(rms, frac))
+
+
 def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: Callable | None = None,
                  hf: tuple | None = None):
     """``(mste_rad2, return, score, per_family)`` of ``act`` on ``n`` episodes of each of the suite's family
@@ -134,27 +169,13 @@ def family_batch(env, act: Callable, env_params, n_steps: int, n: int, weight: C
     none), also charges :data:`SHORTFALL_WEIGHT` times each family's shortfall in log against it (0 where both are
     no worse): the pick then prefers, before anything else, parameters that meet the reference on both."""
     from elbow_jax.env import tasks
-    from elbow_jax.env import suite_families as suite
 
-    with jax.ensure_compile_time_eval():  # constants, and validated: family() checks concrete values
-        dists = [suite.family_distribution(f) for f in suite.SUITE_FAMILIES]
-        dists = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.result_type(*xs)) for x in xs]), *dists)
-
-    def episode(dist, key):
-        err2, ret, *tau = _episode(env, act, env_params.replace(task=dist), n_steps, key, weight, hf is not None)
-        t = jnp.arange(1, n_steps + 1) * env_params.dt  # the time after each step, as the suite's window has it
-        start = jnp.where(n_steps * env_params.dt > suite.WINDOW_S, suite.WINDOW_S - 1e-9, 0.0)  # short: all
-        after = t >= start
-        rms = jnp.sqrt(jnp.sum(jnp.where(after, err2, 0.0)) / jnp.maximum(jnp.sum(after), 1))
-        return (jnp.mean(err2), ret, rms) + ((power_fraction_above(tau[0], env_params.dt, hf[0]),)
-                                             if tau else ())
-
-    mste, ret, rms, *frac = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
+    mste, ret, rms, frac = _family_runs(env, act, env_params, n_steps, n, weight, None if hf is None else hf[0])
     w = jnp.asarray(env_params.task.weights)[..., np.asarray([tasks.FAMILIES.index(f) for f in SUITE_AS_TRAINING])]
     w = jnp.where(jnp.sum(w) > 0, w, 1.0)
-    term = -jnp.log(jnp.maximum(jnp.median(rms, axis=1), 1e-12))
-    if frac:
-        log_frac = jnp.log(jnp.maximum(jnp.median(frac[0], axis=1), 1e-12))
+    log_rms, log_frac = _log_medians(rms, frac)
+    term = -log_rms
+    if frac is not None:
         if len(hf) > 2 and hf[2] is not None:  # shortfall against a reference's (2, n_families) log RMS, log share
             short = jax.nn.relu(-term - hf[2][0]) + jax.nn.relu(log_frac - hf[2][1])
             term = term - SHORTFALL_WEIGHT * short

@@ -259,10 +259,9 @@ def reference_terms(config: HybridConfig, flat, hp):
     config = config.validate()
     env, act = make_env(config), make_act(config)
     n = evaluation.n_eval_episodes(config.eval_episodes, hp.env)
-    run = lambda w: evaluation.family_batch(env, lambda o: act(flat, o, hp.env), hp.env, config.steps_per_episode, n,
-                                            hf=(config.pick_hf_hz, w))[3]
-    rms_term, both = jax.jit(lambda: (run(0.0), run(1.0)))()
-    return jnp.stack([-rms_term, rms_term - both]).astype(jnp.float32)
+    logs = jax.jit(lambda: evaluation.family_log_medians(env, lambda o: act(flat, o, hp.env), hp.env,
+                                                         config.steps_per_episode, n, config.pick_hf_hz))
+    return logs().astype(jnp.float32)
 
 
 def make_optimizer(config: HybridConfig, n_params: int):
