@@ -52,19 +52,26 @@ def parse_sets(mod, items):
 
 
 def greedy_episode(nets, actor, cfg, hp):
-    """Observations ``(T, obs_dim)``, pre-tanh actor outputs ``(T, out)`` and rewards ``(T,)`` of the greedy run."""
+    """Observations ``(T, obs_dim)``, pre-tanh actor outputs ``(T, out)`` and rewards ``(T,)`` of the greedy run
+    (one jitted scan: no per-step dispatch or host round trip)."""
     env = nets.env
     low, high = env.torque_bounds(hp.env)
-    obs, state = env.reset(jax.random.PRNGKey(EVAL_SEED), hp.env)
-    observations, rewards = [], []
-    for _ in range(cfg.steps_per_episode):
-        out = nets.actor_apply(actor, obs)
-        observations.append(obs)
-        obs, state, reward = env.step_torque(None, state, ac.scale_action(jnp.tanh(out[:1]), low, high)[0],
-                                             hp.env)[:3]
-        rewards.append(float(reward))
-    observations = jnp.stack(observations)
-    return observations, nets.actor_apply(actor, observations), np.array(rewards)
+
+    @jax.jit
+    def run(actor):
+        obs, state = env.reset(jax.random.PRNGKey(EVAL_SEED), hp.env)
+
+        def body(carry, _):
+            obs, state = carry
+            tau = ac.scale_action(jnp.tanh(nets.actor_apply(actor, obs)[:1]), low, high)[0]
+            next_obs, state, reward = env.step_torque(None, state, tau, hp.env)[:3]
+            return (next_obs, state), (obs, reward)
+
+        _, (observations, rewards) = jax.lax.scan(body, (obs, state), None, length=cfg.steps_per_episode)
+        return observations, nets.actor_apply(actor, observations), rewards
+
+    observations, outputs, rewards = run(actor)
+    return observations, outputs, np.asarray(rewards, np.float64)
 
 
 def return_to_go(rewards, gamma):
