@@ -28,7 +28,8 @@ energy above F Hz, :mod:`elbow_jax.agents.spectral_price`), ``--learner-beta-rat
 apart from the tuned laws'), ``--which final`` (the learners' final parameters in the suite, not the in-scan best).
 ``--pick-hf-hz F --pick-hf-weight V`` (the in-scan best pick also charges each family V times the log of its median
 share of torque power above F Hz, :func:`elbow_jax.agents.evaluation.family_batch`; ``--pick-ref-tuned``: and
-its shortfall against the tuned PID's on the same batch), ``--eval-episodes N`` (the
+its shortfall against the tuned PID's on the same batch; ``--pick-ref-hf-factor F``: against F times the tuned PID's
+share, a margin, :func:`elbow_jax.agents.hybrid.lower_reference_share`), ``--eval-episodes N`` (the
 learners' in-scan evaluation batch per family). ``--start-blend B`` (with ``--start-tuned``: the law starts at
 ``tuned + B·(paper − tuned)`` in log-gains). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
 seed's training, beside the tuned PID's.
@@ -107,6 +108,9 @@ def parse_args(argv):
     p.add_argument("--pick-ref-tuned", action="store_true",
                    help="pid_mlp with --pick-hf-hz: the pick charges each family's shortfall against the tuned PID's "
                    "RMS and power on its batch (the PID tuned first, as --start-tuned; its time is counted)")
+    p.add_argument("--pick-ref-hf-factor", default="1",
+                   help="pid_mlp with --pick-ref-tuned: the tuned PID's power share lowered by this factor in (0, 1] "
+                   "inside the pick's shortfall term, a margin (1: none; exo_quick.py: comma-separated, one compile)")
     p.add_argument("--eval-episodes", type=int, default=0,
                    help="the learners' in-scan evaluation episodes per family (0: the default, 16)")
     p.add_argument("--learner-beta-rate", type=float, default=None,
@@ -128,13 +132,17 @@ def parse_args(argv):
         _usage("--reward-window-s and --early-weight must be >= 0, --gain-lr-scale > 0")
     if min(a.residual_filter_hz, a.residual_rate_scale, a.hf_price_hz) < 0:
         _usage("--residual-filter-hz, --residual-rate-scale and --hf-price-hz must be >= 0")
-    for flag in ("beta_hf", "pick_hf_weight"):
+    for flag in ("beta_hf", "pick_hf_weight", "pick_ref_hf_factor"):
         try:
             setattr(a, flag, tuple(float(x) for x in getattr(a, flag).split(",")))
         except ValueError:
             _usage(f"--{flag.replace('_', '-')} takes comma-separated numbers, got {getattr(a, flag)!r}")
         if not all(w >= 0 for w in getattr(a, flag)):  # also refuses nan
             _usage(f"--{flag.replace('_', '-')} must be >= 0")
+    if not all(0 < f <= 1 for f in a.pick_ref_hf_factor):
+        _usage("--pick-ref-hf-factor must be within (0, 1]")
+    if a.pick_ref_hf_factor != (1.0,) and not a.pick_ref_tuned:
+        _usage("--pick-ref-hf-factor needs --pick-ref-tuned")
     if not a.pick_hf_hz >= 0 or a.eval_episodes < 0:
         _usage("--pick-hf-hz and --eval-episodes must be >= 0")
     if a.pick_ref_tuned and not a.pick_hf_hz > 0:
@@ -192,7 +200,8 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
         first_s, compile_first = law["train_s"], law["compile_s"]
         if args.pick_ref_tuned:  # the tuned PID's terms on the pick's batch: the law with a zero residual
             ref = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in pid))
-            hp = hp.replace(pick_ref=agent.reference_terms(ref, agent.initial_params(ref, jax.random.key(0)), hp))
+            pick_ref = agent.reference_terms(ref, agent.initial_params(ref, jax.random.key(0)), hp)
+            hp = hp.replace(pick_ref=agent.lower_reference_share(pick_ref, args.pick_ref_hf_factor[0]))
         if args.start_tuned:
             paper = np.asarray(laws.initial_log_gains("pid", tuned.names(agent.law_config(config))), np.float64)
             start = pid + args.start_blend * (paper - pid)  # 0: the tuned PID's log-gains, 1: the paper design's
@@ -200,11 +209,14 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
     compile_s, out = time.perf_counter() - t0 + compile_first, {}
-    weights = [(w, v) for w in args.beta_hf for v in args.pick_hf_weight] if name == "pid_mlp" else [None]
+    weights = ([(w, v, f) for w in args.beta_hf for v in args.pick_hf_weight for f in args.pick_ref_hf_factor]
+               if name == "pid_mlp" else [None])
     for weight, seed in ((w, s) for w in weights for s in range(n_seeds)):  # one compile: the weights are traced
         t1 = time.perf_counter()
-        state, _ = jax.block_until_ready(compiled(jax.random.key(seed), hp if weight is None else
-                                                  hp.replace(beta_hf=weight[0], pick_hf_weight=weight[1])))
+        run_hp = hp if weight is None else hp.replace(beta_hf=weight[0], pick_hf_weight=weight[1])
+        if weight is not None and len(args.pick_ref_hf_factor) > 1:  # a sweep: each factor's margin on one ref
+            run_hp = run_hp.replace(pick_ref=agent.lower_reference_share(pick_ref, weight[2]))
+        state, _ = jax.block_until_ready(compiled(jax.random.key(seed), run_hp))
         key = seed if len(weights) == 1 else sweep_label(args, weight) + f"_s{seed}"
         train_s = time.perf_counter() - t1 + first_s
         out[key] = (agent.policy(state, config, "final" if args.which == "final" else "best"), train_s)
@@ -224,9 +236,11 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
 
 
 def sweep_label(args, weight: tuple) -> str:
-    """``hf<W>`` and/or ``pick<V>``: the swept weights of one row (those given more than one value)."""
-    parts = [f"{tag}{v:g}" for tag, v, values in (("hf", weight[0], args.beta_hf), ("pick", weight[1],
-                                                                                    args.pick_hf_weight))
+    """``hf<W>``, ``pick<V>`` and/or ``ref<F>``: the swept weights and factors of one row (those given more than
+    one value)."""
+    parts = [f"{tag}{v:g}" for tag, v, values in (("hf", weight[0], args.beta_hf),
+                                                  ("pick", weight[1], args.pick_hf_weight),
+                                                  ("ref", weight[2], args.pick_ref_hf_factor))
              if len(values) > 1]
     return "_".join(parts)
 
@@ -269,9 +283,10 @@ def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
 
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
-    if len(args.beta_hf) > 1 or len(args.pick_hf_weight) > 1 or args.which == "both":
-        _usage("exo.py takes one --beta-hf, one --pick-hf-weight and --which best or final (exo_quick.py sweeps "
-               "several, and both)")
+    if len(args.beta_hf) > 1 or len(args.pick_hf_weight) > 1 or len(args.pick_ref_hf_factor) > 1 \
+            or args.which == "both":
+        _usage("exo.py takes one --beta-hf, one --pick-hf-weight, one --pick-ref-hf-factor and --which best or "
+               "final (exo_quick.py sweeps several, and both)")
     from elbow_jax.cli import task_flags, tuned_rows
     from elbow_jax.evaluation import exo_suite, rehab
 
@@ -314,7 +329,8 @@ def main(argv=None) -> int:
           f"{args.residual_inputs}, residual low-pass {args.residual_filter_hz:g} Hz (0: none), residual rate price "
           f"{args.residual_rate_scale:g}x, power price above {args.hf_price_hz:g} Hz (0: none) weight "
           f"{args.beta_hf[0]:g}, best pick's power term above {args.pick_hf_hz:g} Hz (0: none) weight "
-          f"{args.pick_hf_weight[0]:g}{' against the tuned PID' if args.pick_ref_tuned else ''}, "
+          f"{args.pick_hf_weight[0]:g}{' against the tuned PID' if args.pick_ref_tuned else ''}"
+          f"{f' (its share x{args.pick_ref_hf_factor[0]:g})' if args.pick_ref_hf_factor[0] != 1 else ''}, "
           f"in-scan evaluation episodes {args.eval_episodes} (0: 16), {args.which} parameters, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design), learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "

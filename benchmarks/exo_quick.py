@@ -5,9 +5,9 @@ learner's seeds and the tuned PID (seed 0, ``--tuned-iters``, the same cost), ru
 held-out episodes per family without the paper rows, the other tuned laws or the margins, and prints, per family,
 each seed's median RMS after 2 s, power above 5 Hz and Σ|Δτ| over the tuned PID's on the same episodes (a target
 needs ≤ 1; ≤ 1.5 for Σ|Δτ|), and success. The figures of ``docs/guide/exoskeleton.md``'s residual-inputs table.
-Here ``--beta-hf`` and ``--pick-hf-weight`` may list several weights (each a row per seed, ``hf<W>_s<seed>`` /
-``pick<V>_s<seed>``, on one compile: the weights are traced) and ``--which both`` adds each seed's final parameters
-as a row (``..._final``).
+Here ``--beta-hf``, ``--pick-hf-weight`` and ``--pick-ref-hf-factor`` may list several values (each a row per seed,
+``hf<W>_s<seed>`` / ``pick<V>_s<seed>`` / ``ref<F>_s<seed>``, on one compile: the weights and the reference are
+traced) and ``--which both`` adds each seed's final parameters as a row (``..._final``).
 
     python benchmarks/exo_quick.py --learners pid_mlp --seeds 3 --patients 200 --residual-inputs reference --start-tuned
     python benchmarks/exo_quick.py --learners pid_mlp --seeds 3 --patients 200 --hf-price-hz 5 --beta-hf 0,10,100 \

@@ -63,6 +63,8 @@ def test_the_term_per_family_and_its_default():
     np.testing.assert_allclose(np.asarray(priced(jnp.float32(1.0), own)[3]), np.asarray(one[3]), atol=1e-4)
     short = np.asarray(priced(jnp.float32(1.0), better)[3] - one[3])
     np.testing.assert_allclose(short[weighted], -evaluation.SHORTFALL_WEIGHT * 0.01, rtol=1e-3)
+    margin = np.asarray(priced(jnp.float32(1.0), hybrid.lower_reference_share(own, 0.97))[3] - one[3])
+    np.testing.assert_allclose(margin[weighted], evaluation.SHORTFALL_WEIGHT * np.log(0.97), rtol=1e-3)  # own share
 
 
 def test_refused_on_a_fixed_task_and_off_by_default():
@@ -77,21 +79,40 @@ def test_refused_on_a_fixed_task_and_off_by_default():
         hybrid.make_hparams(hybrid.HybridConfig(), pick_hf_weight=-1.0)
 
 
+def test_the_reference_share_margin():
+    """hybrid.lower_reference_share (exo.py --pick-ref-hf-factor): 1 is the reference itself (the default pick bit for
+    bit), F < 1 adds log F to the share's row only, values outside (0, 1] are refused."""
+    ref = jnp.asarray([[-5.0, -6.0, -7.0, -6.5, -5.5], [-5.2, -5.3, -4.7, -5.8, -5.0]], jnp.float32)
+    assert hybrid.lower_reference_share(ref, 1.0) is ref
+    low = np.asarray(hybrid.lower_reference_share(ref, 0.97))
+    np.testing.assert_array_equal(low[0], np.asarray(ref)[0])
+    np.testing.assert_allclose(np.exp(low[1]), 0.97 * np.exp(np.asarray(ref)[1]), rtol=1e-6)
+    for bad in (0.0, -0.5, 1.01, float("nan")):
+        with pytest.raises(ValueError, match="share_factor"):
+            hybrid.lower_reference_share(ref, bad)
+
+
 def test_exo_bad_flags(capsys):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import exo
 
     for flags in (["--pick-hf-weight", "-1"], ["--pick-hf-weight", "x"], ["--pick-hf-hz", "-5"],
-                  ["--eval-episodes", "-1"]):
+                  ["--eval-episodes", "-1"], ["--pick-ref-hf-factor", "0"], ["--pick-ref-hf-factor", "1.5"],
+                  ["--pick-ref-hf-factor", "x"], ["--pick-ref-hf-factor", "nan"],
+                  ["--pick-ref-hf-factor", "0.97"]):  # the last: without --pick-ref-tuned
         with pytest.raises(SystemExit) as out:
             exo.parse_args(flags)
         assert out.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1, flags
     with pytest.raises(SystemExit) as out:
         exo.parse_args(["--pick-ref-tuned"])  # needs the term's cutoff
     assert out.value.code == 2
-    with pytest.raises(SystemExit) as out:
-        exo.main(["--pick-hf-weight", "1,2"])  # a sweep is exo_quick.py's
-    assert out.value.code == 2
+    for sweep in (["--pick-hf-weight", "1,2"],
+                  ["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-hf-factor", "1,0.97"]):
+        with pytest.raises(SystemExit) as out:
+            exo.main(sweep)  # a sweep is exo_quick.py's
+        assert out.value.code == 2
+    assert exo.parse_args(["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-hf-factor", "0.97,1"]
+                          ).pick_ref_hf_factor == (0.97, 1.0)
 
 
 @pytest.mark.slow  # one tiny hybrid compile

@@ -252,16 +252,30 @@ def family(config: HybridConfig, env=None) -> apg.Family:
                       act=lambda flat, obs, hp: act(flat, obs, hp.env), n_init_keys=1)
 
 
-def reference_terms(config: HybridConfig, flat, hp):
+def reference_terms(config: HybridConfig, flat, hp, share_factor: float = 1.0):
     """``pick_ref`` of the hybrid ``flat`` (e.g. a tuned law's log-gains with a zero residual: that law itself):
     its (2, n_families) log median RMS after 2 s and log median share of power above ``pick_hf_hz`` on the pick's
-    batch (float32)."""
+    batch (float32).
+
+    ``share_factor`` (in (0, 1]; 1, the default: the reference's own share, these values bit for bit) lowers the
+    reference's share by that factor (``log(share_factor)`` added to the second row), so the pick's shortfall term
+    charges a family whose share on the batch exceeds ``share_factor`` times the reference's: a margin, so that an
+    iterate that meets it on the pick's batch more likely meets the reference on the suite's episodes."""
+    lower_reference_share(jnp.zeros((2, 1), jnp.float32), share_factor)  # checked before the batch runs
     config = config.validate()
     env, act = make_env(config), make_act(config)
     n = evaluation.n_eval_episodes(config.eval_episodes, hp.env)
     logs = jax.jit(lambda: evaluation.family_log_medians(env, lambda o: act(flat, o, hp.env), hp.env,
                                                          config.steps_per_episode, n, config.pick_hf_hz))
-    return logs().astype(jnp.float32)
+    return lower_reference_share(logs().astype(jnp.float32), share_factor)
+
+
+def lower_reference_share(ref, share_factor: float):
+    """``ref`` (a :func:`reference_terms` (2, n_families) array) with its share lowered by ``share_factor`` (in
+    (0, 1], else ``ValueError``): ``log(share_factor)`` added to the second row; ``ref`` itself at 1."""
+    if not 0.0 < share_factor <= 1.0:  # also refuses nan
+        raise ValueError(f"the reference's share_factor must be within (0, 1], got {share_factor!r}")
+    return ref if share_factor == 1.0 else ref.at[1].add(jnp.float32(np.log(share_factor)))
 
 
 def make_optimizer(config: HybridConfig, n_params: int):
@@ -383,5 +397,5 @@ def deploy_spec(tree, config: HybridConfig, hparams: apg.HParams) -> dict:
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "HybridConfig", "HParams", "make_hparams", "make_train", "TrainState",
-           "law_config", "initial_params", "gains", "reference_terms", "policy", "select_params", "params_to_save", "policy_from_saved",
-           "deploy_spec"]
+           "law_config", "initial_params", "gains", "reference_terms", "lower_reference_share", "policy",
+           "select_params", "params_to_save", "policy_from_saved", "deploy_spec"]
