@@ -17,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from elbow_jax.cli import run_report
+from elbow_jax.cli import program_store, run_report
 
 PROG = "train.py"
 DEFAULT_CACHE_DIR = Path.home() / ".cache" / "elbow_jax" / "jax_cache"
@@ -157,13 +157,17 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
         print(f"{PROG}: warning: {n_transitions} transitions < --learning-starts {learning_starts}: "
               "no gradient step will be taken", file=sys.stderr)
 
-    init_jit, run_jit = _programs(learner, config)
     key = jax.random.PRNGKey(seed)
     ckpt = out / io.CHECKPOINT_FILE
     resuming = spec["resume"] and ckpt.exists()
     t_compile = time.perf_counter()
-    init_c, compiled = compile_programs(init_jit, run_jit, key, hp,
-                                        () if resuming else chunk_sizes(0, config.n_episodes, chunk))
+    first_sizes = () if resuming else chunk_sizes(0, config.n_episodes, chunk)
+    programs = program_store.open_programs(learner, config, hp, key, cache_dir)
+    if programs is None:
+        init_jit, run_jit = _programs(learner, config)
+        init_c, compiled = compile_programs(init_jit, run_jit, key, hp, first_sizes)
+    else:
+        init_c, compiled = programs.compile_all(first_sizes)
     compile_s = time.perf_counter() - t_compile
     state = init_c(key, hp)
     done, history, prev_train_s = 0, None, 0.0
@@ -178,10 +182,11 @@ def _execute(spec: dict, argv_for_record: list[str] | None, cpu_note: str) -> in
     sizes = chunk_sizes(done, config.n_episodes, chunk)
     t_compile = time.perf_counter()
     for n in sorted(set(sizes) - set(compiled)):
-        compiled[n] = run_jit.lower(state, hp, jnp.int32(done), n).compile()
+        compiled[n] = (run_jit.lower(state, hp, jnp.int32(done), n).compile() if programs is None
+                       else programs.run(n))
     compile_s += time.perf_counter() - t_compile
     print(f"{learner.name}: compiled in {compile_s:.1f} s (chunks of {sorted(set(sizes))} episodes; "
-          f"cache {cache_dir or 'off'})", file=sys.stderr)
+          f"cache {cache_dir or 'off'}; {program_store.describe(programs)})", file=sys.stderr)
 
     train_s, budget = 0.0, spec.get("stop_after")
     bar = tqdm(total=config.n_episodes, initial=done, desc=f"train {learner.name}", unit="ep", file=sys.stderr,
