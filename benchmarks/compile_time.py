@@ -2,15 +2,18 @@
 
 Each row is one learner (``elbow_jax.agents.names()``) under one option set, built exactly as ``train.py`` builds
 it (``elbow_jax.cli.train.resolve``) with ``--episodes 2`` (loop lengths do not change the program, so the
-default network sizes and env counts are kept and the figure is the one a user's run pays), then compiled the
-way ``train.py`` compiles it: ``jax.jit(init)`` and ``jax.jit(run, static_argnums=3)`` for one chunk,
-``.lower()`` (tracing and lowering to StableHLO) timed apart from ``.compile()`` (XLA). Nothing is run.
+default network sizes and env counts are kept and the figure is the one a user's run pays). Nothing is run.
 
 Per row, three fresh processes (``train.py``'s CPU settings: ``configure_cpu(single_run=True)``):
 
-- **cold**: the persistent compilation cache off;
-- a process that fills an empty persistent cache (a temporary folder; not reported);
-- **warm**: a process that reads that cache: what a second ``train.py`` run with the same flags pays.
+- **cold**: the persistent compilation cache off, compiled as ``train.py`` compiles with the cache off:
+  ``jax.jit(init)`` and ``jax.jit(run, static_argnums=3)`` for one chunk, ``.lower()`` (tracing and lowering to
+  StableHLO) timed apart from ``.compile()`` (XLA);
+- **first**: ``train.py``'s start with an empty cache folder (a temporary one), through
+  :mod:`elbow_jax.cli.program_store` as ``train.py`` starts: the programs traced, exported into the store and
+  compiled, filling the store and the persistent cache; what a first ``train.py`` run pays;
+- **warm**: ``train.py``'s start reading that folder (the store's programs deserialized, their compile a
+  persistent-cache hit, the learner never traced): what a second ``train.py`` run with the same flags pays.
 
 Option sets (the README's rehabilitation and realism flags):
 
@@ -27,6 +30,7 @@ A learner that refuses an option set (say, a flag it cannot take) gets ``n/a`` a
     python benchmarks/compile_time.py                       # every learner x 4 option sets (3 processes a row)
     python benchmarks/compile_time.py --learners apg --variants rehab rehab+realism
     python benchmarks/compile_time.py --quick               # dqn and apg, base and rehab: checks the script
+    python benchmarks/compile_time.py --no-fill ...         # two processes a row: first and warm (no cold)
 
 Writes ``benchmarks/results/compile_time.md`` (and ``.json``) atomically and prints the table.
 """
@@ -117,10 +121,45 @@ def worker(agent: str, variant: str, cache_dir: str | None) -> dict:
             "optimized_hlo_instructions": hlo_ops}
 
 
+def store_worker(agent: str, variant: str, cache_dir: str) -> dict:
+    """``train.py``'s start for ``agent`` under ``variant`` with the cache folder ``cache_dir``, as
+    ``elbow_jax.cli.training`` starts: the compilation cache on, then the programs through the store
+    (``program_store.open_programs(...).compile_all(chunk lengths)``). ``hash_s``: the package's source hash,
+    part of the start."""
+    from elbow_jax.cli import program_store
+    from elbow_jax.cli import train as train_cli
+    from elbow_jax.cli import training
+
+    training.configure_runtime_before_jax()
+    os.environ["ELBOW_JAX_CACHE_DIR"] = cache_dir
+    import jax
+
+    cost = EXO_COST if variant == "exo" and agent in RATE_COST_LEARNERS else ()
+    try:
+        spec = train_cli.resolve(train_cli.parse_args(["--agent", agent, *TINY, *VARIANTS[variant], *cost,
+                                                       "--no-plots", "--no-compare"]))
+    except (SystemExit, Exception) as exc:  # a refused combination: the reason, not a crash
+        return {"agent": agent, "variant": variant, "error": f"{type(exc).__name__}: {exc}".splitlines()[0]}
+    learner, config, hp = spec["learner"], spec["config"], spec["hparams"]
+    sizes = training.chunk_sizes(0, config.n_episodes, spec["chunk_episodes"])
+    key = jax.random.PRNGKey(0)
+    clock = lambda: (time.perf_counter(), time.process_time())  # noqa: E731
+    t0 = clock()
+    cache = training.enable_compilation_cache()
+    program_store.source_hash()
+    t1 = clock()
+    programs = program_store.open_programs(learner, config, hp, key, cache)
+    programs.compile_all(sizes)
+    t2 = clock()
+    return {"agent": agent, "variant": variant, "start_s": t2[0] - t0[0], "start_cpu_s": t2[1] - t0[1],
+            "hash_s": t1[0] - t0[0], "loaded": programs.hits, "exported": programs.misses,
+            "notes": programs.notes}
+
+
 # --------------------------------------------------------------------------- orchestration
 
-def _spawn(agent: str, variant: str, cache_dir: str | None) -> dict:
-    cmd = [sys.executable, __file__, "--worker", "--agent", agent, "--variant", variant]
+def _spawn(agent: str, variant: str, cache_dir: str | None, mode: str = "jit") -> dict:
+    cmd = [sys.executable, __file__, "--worker", "--agent", agent, "--variant", variant, "--mode", mode]
     if cache_dir:
         cmd += ["--cache-dir", cache_dir]
     env = {**os.environ, "ELBOW_JAX_CACHE_DIR": ""}
@@ -135,41 +174,29 @@ def _spawn(agent: str, variant: str, cache_dir: str | None) -> dict:
 
 
 def orchestrate(args) -> dict:
+    """Per row: cold (cache off, the jit path) unless ``--no-fill``, then first and warm (``train.py``'s start
+    through the store, an empty temporary cache folder, then the same folder again)."""
     machine, rows = machine_info(), []
     for agent in args.learners:
         for variant in args.variants:
-            log(f"{agent} / {variant}: cold")
-            cold = _spawn(agent, variant, None)
-            row = {"agent": agent, "variant": variant, "cold": cold}
-            if "error" not in cold:
+            row = {"agent": agent, "variant": variant}
+            if not args.no_fill:
+                log(f"{agent} / {variant}: cold")
+                row["cold"] = _spawn(agent, variant, None)
+            if "error" not in row.get("cold", {}):
                 with tempfile.TemporaryDirectory(prefix="compile_cache_") as cache:
-                    _spawn(agent, variant, cache)
-                    log(f"{agent} / {variant}: warm")
-                    row["warm"] = _spawn(agent, variant, cache)
-            rows.append(row)
-    return _result(args, machine, rows)
-
-
-def orchestrate_no_fill(args) -> dict:
-    """Two processes a row: cold with an empty persistent cache that it fills (a user's first ``train.py`` run,
-    which writes the cache by default), then warm from it."""
-    machine, rows = machine_info(), []
-    for agent in args.learners:
-        for variant in args.variants:
-            with tempfile.TemporaryDirectory(prefix="compile_cache_") as cache:
-                log(f"{agent} / {variant}: cold (filling an empty cache)")
-                row = {"agent": agent, "variant": variant, "cold": _spawn(agent, variant, cache)}
-                if "error" not in row["cold"]:
-                    log(f"{agent} / {variant}: warm")
-                    row["warm"] = _spawn(agent, variant, cache)
+                    log(f"{agent} / {variant}: first (empty cache folder)")
+                    row["first"] = _spawn(agent, variant, cache, "store")
+                    if "error" not in row["first"]:
+                        log(f"{agent} / {variant}: warm")
+                        row["warm"] = _spawn(agent, variant, cache, "store")
             rows.append(row)
     return _result(args, machine, rows)
 
 
 def _result(args, machine: dict, rows: list) -> dict:
     return {"machine": machine, "versions": package_versions(("jax", "jaxlib", "flax", "optax")),
-            "argv": sys.argv[1:], "rows": rows, "load_at_end": machine_info()["load_avg_1_5_15"],
-            "cold": "an empty persistent cache, filled by that process" if args.no_fill else "persistent cache off"}
+            "argv": sys.argv[1:], "rows": rows, "load_at_end": machine_info()["load_avg_1_5_15"]}
 
 
 COLD_TARGET_S, WARM_TARGET_S = 15.0, 1.0  # issue 22's targets (a quiet machine)
@@ -177,86 +204,62 @@ COLD_TARGET_S, WARM_TARGET_S = 15.0, 1.0  # issue 22's targets (a quiet machine)
 
 def render(res: dict) -> str:
     m = res["machine"]
-    lines = ["# Compile time of every learner (cold: " + res.get("cold", "persistent cache off")
-             + "; warm: cache filled by a previous process)",
+    lines = ["# Compile time of every learner: cold (cache off), train.py's first and second (warm) start",
              "",
              f"Machine: {m['cpu']}, {m['usable_cores']} usable cores; load average at start {m['load_avg_1_5_15']}, "
              f"at the end {res['load_at_end']}. Versions: "
              + ", ".join(f"{k} {v}" for k, v in res["versions"].items()) + ".",
              "",
              "Each row: `train.py --agent NAME --episodes 2 [options]` built by `elbow_jax.cli.train.resolve`, "
-             "`init` and one `run` chunk lowered (`lower`: tracing + StableHLO) and compiled (`compile`: XLA), "
-             "nothing run. Wall seconds, process CPU seconds in brackets (steadier on a loaded machine; the "
-             "compile's split into its `init` + `run` executables). Targets (issue 22): cold total <= "
-             f"{COLD_TARGET_S:g} s, warm total <= {WARM_TARGET_S:g} s, judged here on the CPU seconds. "
-             "`HLO`: instructions in the optimized `run` module.",
+             "nothing run. Wall seconds, process CPU seconds in brackets (steadier on a loaded machine). **cold**: "
+             "the cache off, `init` and one `run` chunk lowered (`lower`: tracing + StableHLO) and compiled "
+             "(`compile`: XLA; CPU split into init + run). **first**: train.py's start with an empty cache folder "
+             "(`cli/program_store`: traced, exported into the store, compiled). **warm**: the start reading what "
+             "`first` wrote (programs loaded from the store, XLA's compile a persistent-cache hit, no trace). "
+             f"Targets (issue 22, wall): cold <= {COLD_TARGET_S:g} s (judged on `first`, a first train.py run), "
+             f"warm <= {WARM_TARGET_S:g} s. `HLO`: instructions in the optimized `run` module.",
              "",
-             "`overlapped`: train.py's start (`elbow_jax.cli.training.compile_programs`: init's XLA compile in a "
-             "thread while run is traced and compiled), estimated as the CPU seconds of its longer path, init's "
-             "lowering + max(init's compile, run's lowering + compile): its wall on two free cores.",
-             "",
-             "| learner | options | cold lower | cold compile (CPU: init + run) | cold total | cold overlapped | "
-             "warm lower | warm compile | warm total | warm overlapped | cold <= 15 s (overlapped) | "
-             "warm <= 1 s (overlapped) | HLO |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| learner | options | cold lower | cold compile (CPU: init + run) | cold total | first start | "
+             "warm start | first <= 15 s | warm <= 1 s | store (warm) | HLO |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in res["rows"]:
-        c, w = row["cold"], row.get("warm")
-        if "error" in c:
-            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {c['error'][:90]} | | | | | | | | | | |")
+        c, f, w = row.get("cold"), row.get("first"), row.get("warm")
+        refused = next((r["error"] for r in (c, f) if r is not None and "error" in r), None)
+        if refused is not None:
+            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {refused[:90]} | | | | | | | | |")
             continue
-        lines.append(f"| {row['agent']} | {row['variant']} | {_pair(c, 'lower')} | {c['compile_s']:.2f} "
-                     f"({c['compile_cpu_s']:.2f}: {_parts(c)}) | {_total(c)} | {_fmt(overlapped_s(c))} | "
-                     f"{_pair(w, 'lower')} | {_pair(w, 'compile')} | {_total(w)} | {_fmt(overlapped_s(w))} | "
-                     f"{_met(c, COLD_TARGET_S)} | {_met(w, WARM_TARGET_S)} | {c['optimized_hlo_instructions']} |")
+        cold = (f"{_pair(c, 'lower')} | {c['compile_s']:.2f} ({c['compile_cpu_s']:.2f}: {_parts(c)}) | {_total(c)}"
+                if c is not None else "- | - | -")
+        store = f"{w['loaded']} loaded, {w['exported']} exported" + (f"; {'; '.join(w['notes'])}" if w["notes"]
+                                                                      else "")
+        lines.append(f"| {row['agent']} | {row['variant']} | {cold} | {_start(f)} | {_start(w)} | "
+                     f"{_met(f['start_s'], COLD_TARGET_S)} | {_met(w['start_s'], WARM_TARGET_S)} | {store} | "
+                     f"{c['optimized_hlo_instructions'] if c is not None else '-'} |")
     lines += ["", "Options: " + "; ".join(f"`{k}`: `{' '.join(v) or '(defaults)'}`" for k, v in VARIANTS.items())
               + f" (`exo` adds `{' '.join(EXO_COST)}` for {', '.join(RATE_COST_LEARNERS)}).", "",
               f"Command: `python benchmarks/compile_time.py {' '.join(res['argv'])}`"]
     return "\n".join(lines)
 
 
-def _cpu(r: dict, part: str):
-    return r.get(f"{part}_cpu_s")
-
-
 def _pair(r: dict, part: str) -> str:
-    """``wall (CPU)`` of ``part`` (lower or compile); the CPU left out where a result did not keep it."""
-    cpu = _cpu(r, part)
-    return f"{r[part + '_s']:.2f}" + ("" if cpu is None else f" ({cpu:.2f})")
+    """``wall (CPU)`` of ``part`` (lower or compile)."""
+    return f"{r[part + '_s']:.2f} ({r[part + '_cpu_s']:.2f})"
 
 
 def _total(r: dict) -> str:
-    wall = r["lower_s"] + r["compile_s"]
-    cpu = None if None in (_cpu(r, "lower"), _cpu(r, "compile")) else _cpu(r, "lower") + _cpu(r, "compile")
-    return f"{wall:.2f}" + ("" if cpu is None else f" ({cpu:.2f})")
+    return f"{r['lower_s'] + r['compile_s']:.2f} ({r['lower_cpu_s'] + r['compile_cpu_s']:.2f})"
 
 
-def overlapped_s(r: dict):
-    """CPU seconds of train.py's longer path: init's lowering, then the longer of init's XLA compile and run's
-    lowering + compile (``None`` for a result written before the parts were kept)."""
-    keys = ("init_lower_cpu_s", "init_compile_cpu_s", "run_lower_cpu_s", "run_compile_cpu_s")
-    if any(k not in r for k in keys):
-        return None
-    return r["init_lower_cpu_s"] + max(r["init_compile_cpu_s"], r["run_lower_cpu_s"] + r["run_compile_cpu_s"])
+def _start(r: dict) -> str:
+    return f"{r['start_s']:.2f} ({r['start_cpu_s']:.2f})"
 
 
-def _fmt(x) -> str:
-    return "?" if x is None else f"{x:.2f}"
-
-
-def _met(r: dict, target_s: float) -> str:
-    """``yes`` / ``no (+x s)`` on the CPU seconds, then the overlapped estimate in brackets (the wall where
-    the CPU seconds were not kept)."""
-    cpu = None if None in (_cpu(r, "lower"), _cpu(r, "compile")) else _cpu(r, "lower") + _cpu(r, "compile")
-    total = r["lower_s"] + r["compile_s"] if cpu is None else cpu
-    verdict = lambda t: "yes" if t <= target_s else f"no (+{t - target_s:.1f} s)"  # noqa: E731
-    over = overlapped_s(r)
-    return verdict(total) + ("" if over is None else f" ({verdict(over)})")
+def _met(seconds: float, target_s: float) -> str:
+    return "yes" if seconds <= target_s else f"no (+{seconds - target_s:.1f} s)"
 
 
 def _parts(r: dict) -> str:
-    """``init + run`` compile CPU seconds of a worker result (``?`` in a result written before they were kept)."""
-    if "init_compile_cpu_s" not in r:
-        return "?"
+    """``init + run`` compile CPU seconds of a worker result."""
     return f"{r['init_compile_cpu_s']:.1f} + {r['run_compile_cpu_s']:.1f}"
 
 
@@ -266,12 +269,13 @@ def parse(argv=None):
     p.add_argument("--variants", nargs="+", default=None, choices=list(VARIANTS), help="option sets (default: all)")
     p.add_argument("--quick", action="store_true", help="dqn and apg, base and rehab only (checks the script)")
     p.add_argument("--no-fill", action="store_true",
-                   help="two processes a row: the cold one fills an empty cache (as a first train.py run does)")
+                   help="two processes a row: first and warm (train.py's starts), no cold (cache off) process")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "compile_time.md")
     p.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--agent", default=None, help=argparse.SUPPRESS)
     p.add_argument("--variant", default="base", choices=list(VARIANTS), help=argparse.SUPPRESS)
     p.add_argument("--cache-dir", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--mode", default="jit", choices=("jit", "store"), help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
         return args
@@ -287,9 +291,10 @@ def parse(argv=None):
 def main(argv=None) -> int:
     args = parse(argv)
     if args.worker:
-        emit_json(worker(args.agent, args.variant, args.cache_dir))
+        emit_json(store_worker(args.agent, args.variant, args.cache_dir) if args.mode == "store"
+                  else worker(args.agent, args.variant, args.cache_dir))
         return 0
-    return finish(orchestrate_no_fill if args.no_fill else orchestrate, render, args)
+    return finish(orchestrate, render, args)
 
 
 if __name__ == "__main__":
