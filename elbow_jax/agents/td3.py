@@ -14,8 +14,9 @@ Gradient steps are counted ``c = 1, 2, ...`` from the first one; every one updat
 target networks are updated on the steps with ``c % policy_delay == 0`` only (with the default 2: the 2nd, 4th,
 ...; Fujimoto's and SB3's convention). Every counter comes from the scan's ``xs``, so under vmap the
 ``lax.cond``s stay branches. Targets bootstrap through truncation: the buffer's ``next_obs`` is
-``info["final_observation"]`` and only ``terminated`` stops the bootstrap. Actions are stored in N·m; the critics
-see them normalised to [-1, 1]. The pieces SAC shares (critics, replay step, tanh policy): :mod:`.actor_critic`.
+``info["final_observation"]`` and only ``terminated`` stops the bootstrap; ``n_step > 1``: n-step targets cut at
+episode ends (:mod:`.nstep`). Actions are stored in N·m; the critics see them normalised to [-1, 1]. The pieces
+SAC shares (critics, replay step, tanh policy): :mod:`.actor_critic`.
 
 Defaults' provenance (issue 22, item 3): a run's outcome is chaotic in the program's rounding, so only a count over
 seeds means anything (docs, *Time to quality*, "TD3's seeds"). No setting tried reaches and keeps 2 % of trajopt
@@ -39,6 +40,7 @@ import elbow_jax.env.evaluate as evaluate
 import elbow_jax.agents.actor_critic as ac
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
+import elbow_jax.agents.nstep as nstep
 import elbow_jax.agents.replay as replay
 import elbow_jax.agents.schedules as schedules
 import elbow_jax.agents.spec as spec
@@ -46,6 +48,7 @@ from elbow_jax.agents.actor_critic import (ENV_MAX_ACTIONS, make_env, nanmean, s
                                            unscale_action, with_lr)
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.networks import MLP
+from elbow_jax.agents.nstep import smoothed_target_action, td_target
 from elbow_jax.env import EnvParams, EnvState
 
 NAME, DISCRETE = "td3", False
@@ -77,6 +80,7 @@ class TD3Config:
       actor_min_q: the actor maximises ``min_i Q_i`` (SAC's loss) instead of ``Q₁`` (Fujimoto's).
       target_from_actor: the critics' target action is the current actor's (as SAC's), not the target actor's.
       pre_tanh_noise: exploration and smoothing noise go before the tanh (SAC's ``tanh(y + σ ε)``), not after it.
+      n_step: the critics' targets are n-step returns cut at episode ends (:mod:`.nstep`); 1: the 1-step target.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -99,12 +103,13 @@ class TD3Config:
     actor_min_q: bool = False
     target_from_actor: bool = False
     pre_tanh_noise: bool = False
+    n_step: int = 1
 
     def validate(self) -> "TD3Config":
         """Raise ``ValueError`` naming the first invalid field; return self."""
         common.check_config(self, ("n_critics", "policy_delay", "buffer_size", "batch_size", "n_envs",
                                    "n_episodes", "steps_per_episode", "learning_starts", "updates_per_step",
-                                   "eval_every"), replay=True)
+                                   "eval_every", "n_step"), replay=True)
         if self.n_critics not in (1, 2):
             raise ValueError(f"{type(self).__name__}.n_critics must be 1 or 2, got {self.n_critics}")
         return self
@@ -182,19 +187,6 @@ def expl_noise(hp: HParams, episode):
     return schedules.exponential(hp.expl_noise, hp.expl_noise_decay, hp.expl_noise_min, episode)
 
 
-def td_target(reward, terminated, gamma, q_next):
-    """``r + γ (1 - terminated) min_i Q⁻_i(s', a')``; ``q_next`` is ``(n_critics, batch)``.
-
-    A truncation is not ``terminated``: it bootstraps from the stored ``final_observation``.
-    """
-    return reward + gamma * (1.0 - terminated) * jnp.min(q_next, axis=0)
-
-
-def smoothed_target_action(a_next, noise, policy_noise, noise_clip):
-    """Target policy smoothing in [-1, 1] units: ``clip(a' + clip(σ ε, -c, c), -1, 1)``."""
-    return jnp.clip(a_next + jnp.clip(policy_noise * noise, -noise_clip, noise_clip), -1.0, 1.0)
-
-
 @struct.dataclass
 class TrainState:
     """The training carry. Parameters are flat float32 vectors; the critics' are stacked ``(n_critics, P)``."""
@@ -210,6 +202,7 @@ class TrainState:
     env_state: EnvState
     key: jax.Array
     best: Best
+    window: Any = None  # n_step > 1: the last n steps' 1-step rows (:mod:`.nstep`)
 
 
 def make_actor(config: TD3Config, action_dim: int) -> MLP:
@@ -228,7 +221,10 @@ def make_target(config: TD3Config):
         u_next = (jnp.tanh(y_next + jnp.clip(hp.policy_noise * noise, -hp.noise_clip, hp.noise_clip))
                   if config.pre_tanh_noise else smoothed_target_action(jnp.tanh(y_next), noise, hp.policy_noise,
                                                                        hp.noise_clip))
-        return td_target(reward, terminated, hp.gamma, nets.q_all(target_critics, next_obs, u_next))
+        q_next = nets.q_all(target_critics, next_obs, u_next)
+        if config.n_step > 1:
+            return nstep.n_step_target(batch, nets.lay, q_next)
+        return td_target(reward, terminated, hp.gamma, q_next)
 
     return target
 
@@ -253,10 +249,11 @@ def make_train(config: TD3Config = TD3Config()):
     nets = ac.make_nets(config, make_actor)
     env, lay, q_all = nets.env, nets.lay, nets.q_all
     tx = ac.make_optimizer()
-    store = ac.make_store(config, nets)
+    store = nstep.make_store(config, nets)
     steps, n_upd = config.steps_per_episode, config.updates_per_step
     delay = config.policy_delay
-    first_learn_step = -(-config.learning_starts // config.n_envs) - 1  # the global step that stores learning_starts
+    # the global step that stores learning_starts (n-step rows are written n - 1 steps late)
+    first_learn_step = -(-config.learning_starts // config.n_envs) - 1 + config.n_step - 1
 
     def mu(actor, obs):
         """The deterministic action in [-1, 1]."""
@@ -269,9 +266,10 @@ def make_train(config: TD3Config = TD3Config()):
 
     def init(key, hp: HParams) -> TrainState:
         key, actor, critics, obs, env_state, buffer = ac.init_nets(nets, config, key, config.n_critics, hp.env)
+        buffer, window = nstep.init(config, lay, buffer)
         return TrainState(actor, critics, actor, critics, with_lr(tx.init(actor), hp.lr_actor),
                           with_lr(tx.init(critics), hp.lr_critic), buffer, obs, env_state, key,
-                          evaluation.init_best(actor))
+                          evaluation.init_best(actor), window)
 
     target = make_target(config)
 
@@ -325,14 +323,14 @@ def make_train(config: TD3Config = TD3Config()):
 
     def env_step(ts: TrainState, hp: HParams, sigma, global_step, noise: ac.EpisodeNoise):
         u = explore(ts.actor, ts.obs, sigma * noise.eps_act)
-        s = store(ts.obs, ts.env_state, ts.buffer, u, noise, global_step, hp.env)
+        s, window = store(ts.obs, ts.env_state, ts.buffer, ts.window, u, noise, global_step, hp.env, hp.gamma)
         first_count = (global_step - first_learn_step) * n_upd + 1
         nets = (ts.actor, ts.critics, ts.target_actor, ts.target_critics, ts.actor_opt, ts.critic_opt)
         nan = jnp.float32(jnp.nan)
         nets, (c_loss, a_loss) = jax.lax.cond(
             s.learn, lambda n: update(n, s.batches, noise.eps_update, first_count, hp), lambda n: (n, (nan, nan)),
             nets)
-        ts = TrainState(*nets, s.buffer, s.obs, s.env_state, ts.key, ts.best)
+        ts = TrainState(*nets, s.buffer, s.obs, s.env_state, ts.key, ts.best, window)
         return ts, (jnp.mean(s.reward), c_loss, a_loss, s.err2)
 
     def evaluate_greedy(actor, hp: HParams):
