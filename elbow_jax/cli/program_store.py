@@ -213,14 +213,19 @@ class Programs:
             self.notes.append(f"{program}: {type(exc).__name__}: {reason}")
             return key_text, None
 
-    @staticmethod
-    def _finish(key_text: str, prepared, args):
+    def _finish(self, program: str, key_text: str, prepared, args, fallback):
+        """``prepared`` compiled (``Exported.call``, its XLA compile a persistent-cache hit on a warm start);
+        ``fallback()`` where that fails (``notes`` says why)."""
         import jax
 
         if isinstance(prepared, Compiled):
             return prepared
         exported, out_tree, out_avals = prepared
-        compiled = Compiled(jax.jit(exported.call).lower(*args).compile(), out_tree, out_avals)
+        try:
+            compiled = Compiled(jax.jit(exported.call).lower(*args).compile(), out_tree, out_avals)
+        except Exception as exc:  # noqa: BLE001 -- an exported program XLA refuses: the usual compile
+            self.notes.append(f"{program}: {type(exc).__name__}: {(str(exc).splitlines() or [''])[0][:120]}")
+            return fallback()
         if len(_MEMO) >= _MEMO_SIZE:
             _MEMO.pop(next(iter(_MEMO)))
         _MEMO[key_text] = compiled
@@ -243,18 +248,22 @@ class Programs:
 
         key_text, prepared = self._prepare("init", init_flat, self._init_args())
         if prepared is None:
-            init = self._make_train()[1]
-            self._init = jax.jit(init).lower(self.key, self.hp).compile()
-            avals, tree = jax.tree.flatten(jax.eval_shape(init, self.key, self.hp))
+            self._init = self._jit_init()
+            avals, tree = jax.tree.flatten(jax.eval_shape(self._make_train()[1], self.key, self.hp))
             self._state = (tree, avals)
             return
         self._state = (prepared.out_tree, prepared.out_avals) if isinstance(prepared, Compiled) else prepared[1:]
         self._pending = (key_text, prepared)
 
+    def _jit_init(self):
+        import jax
+
+        return jax.jit(self._make_train()[1]).lower(self.key, self.hp).compile()
+
     def _compile_init(self):
         if self._init is None:
             key_text, prepared = self._pending
-            self._init = self._finish(key_text, prepared, self._init_args())
+            self._init = self._finish("init", key_text, prepared, self._init_args(), self._jit_init)
         return self._init
 
     def init(self):
@@ -276,13 +285,16 @@ class Programs:
             return self._make_train()[2](state, jax.tree.unflatten(hp_tree, leaves[n_state:-1]), leaves[-1],
                                          n_episodes)
 
-        args = (*state_avals, *self.hp_leaves, jnp.int32(0))
-        key_text, prepared = self._prepare(f"run/{n_episodes}", run_flat, args)
-        if prepared is None:
+        def fallback():
             state = jax.tree.unflatten(state_tree, state_avals)
             return jax.jit(self._make_train()[2], static_argnums=3).lower(state, self.hp, jnp.int32(0),
                                                                        n_episodes).compile()
-        return self._finish(key_text, prepared, args)
+
+        args = (*state_avals, *self.hp_leaves, jnp.int32(0))
+        key_text, prepared = self._prepare(f"run/{n_episodes}", run_flat, args)
+        if prepared is None:
+            return fallback()
+        return self._finish(f"run/{n_episodes}", key_text, prepared, args, fallback)
 
     def compile_all(self, sizes=()):
         """``(init compiled, {n: run compiled})`` for the chunk lengths ``sizes``: ``init``'s XLA compile runs in a
