@@ -119,6 +119,9 @@ def parse_args(argv):
                    "pick) or final (exo_quick.py: both)")
     p.add_argument("--print-gains", action="store_true",
                    help="pid_mlp: print the law's gains at the start and end of training per seed, beside the tuned PID's")
+    p.add_argument("--print-pick-batch", action="store_true",
+                   help="exo_quick.py with --pick-ref-tuned: print each row's picked parameters' median RMS and power "
+                   "share on the pick's own batch, over the tuned PID's there")
     p.add_argument("--margin-episodes", type=int, default=16)
     p.add_argument("--out", default=str(RESULTS_DIR / "exo.md"))
     a = p.parse_args(argv)
@@ -147,6 +150,8 @@ def parse_args(argv):
         _usage("--pick-hf-hz and --eval-episodes must be >= 0")
     if a.pick_ref_tuned and not a.pick_hf_hz > 0:
         _usage("--pick-ref-tuned needs --pick-hf-hz > 0")
+    if a.print_pick_batch and not a.pick_ref_tuned:
+        _usage("--print-pick-batch needs --pick-ref-tuned")
     if not 0 <= a.start_blend <= 1:
         _usage("--start-blend must be within [0, 1]")
     if a.which not in ("best", "final", "both"):
@@ -167,7 +172,8 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
     """``{seed: (policy, train_s)}``, the env, the training MDP and the compile time of ``name`` under the device.
     For pid_mlp, ``gains_log`` (when given) gets ``{seed: {"start"|"best"|"final": {gain: value}}}``, the law's
     gains in physical units (:func:`elbow_jax.agents.hybrid.gains`); ``params_log`` (when given) gets
-    ``{"config": the config, seed: the scored (best or final) parameters}``."""
+    ``{"config": the config, "hp": the hyperparameters, seed: the scored (best or final) parameters}`` and, with
+    ``--pick-ref-tuned``, ``"pick_ref"``: the tuned PID's terms on the pick's batch (no margin)."""
     import jax
 
     from elbow_jax import agents
@@ -202,6 +208,8 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
             ref = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in pid))
             pick_ref = agent.reference_terms(ref, agent.initial_params(ref, jax.random.key(0)), hp)
             hp = hp.replace(pick_ref=agent.lower_reference_share(pick_ref, args.pick_ref_hf_factor[0]))
+            if params_log is not None:  # exo_quick.py --print-pick-batch: the tuned PID's own terms (no margin)
+                params_log["pick_ref"] = pick_ref
         if args.start_tuned:
             paper = np.asarray(laws.initial_log_gains("pid", tuned.names(agent.law_config(config))), np.float64)
             start = pid + args.start_blend * (paper - pid)  # 0: the tuned PID's log-gains, 1: the paper design's
@@ -221,8 +229,8 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
         train_s = time.perf_counter() - t1 + first_s
         out[key] = (agent.policy(state, config, "final" if args.which == "final" else "best"), train_s)
         if params_log is not None:
-            params_log.update({"config": config, key: agent.select_params(state, "final" if args.which == "final"
-                                                                          else "best")})
+            params_log.update({"config": config, "hp": hp, key: agent.select_params(state, "final" if args.which
+                                                                                    == "final" else "best")})
         if args.which == "both":  # exo_quick.py: the final parameters as a row of their own
             out[f"s{key}_final" if isinstance(key, int) else f"{key}_final"] = (agent.policy(state, config, "final"),
                                                                                train_s)
@@ -284,9 +292,9 @@ def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if len(args.beta_hf) > 1 or len(args.pick_hf_weight) > 1 or len(args.pick_ref_hf_factor) > 1 \
-            or args.which == "both":
+            or args.which == "both" or args.print_pick_batch:
         _usage("exo.py takes one --beta-hf, one --pick-hf-weight, one --pick-ref-hf-factor and --which best or "
-               "final (exo_quick.py sweeps several, and both)")
+               "final (exo_quick.py sweeps several, does both and --print-pick-batch)")
     from elbow_jax.cli import task_flags, tuned_rows
     from elbow_jax.evaluation import exo_suite, rehab
 

@@ -99,7 +99,7 @@ def test_exo_bad_flags(capsys):
     for flags in (["--pick-hf-weight", "-1"], ["--pick-hf-weight", "x"], ["--pick-hf-hz", "-5"],
                   ["--eval-episodes", "-1"], ["--pick-ref-hf-factor", "0"], ["--pick-ref-hf-factor", "1.5"],
                   ["--pick-ref-hf-factor", "x"], ["--pick-ref-hf-factor", "nan"],
-                  ["--pick-ref-hf-factor", "0.97"]):  # the last: without --pick-ref-tuned
+                  ["--pick-ref-hf-factor", "0.97"], ["--print-pick-batch"]):  # the last two: no --pick-ref-tuned
         with pytest.raises(SystemExit) as out:
             exo.parse_args(flags)
         assert out.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1, flags
@@ -107,9 +107,10 @@ def test_exo_bad_flags(capsys):
         exo.parse_args(["--pick-ref-tuned"])  # needs the term's cutoff
     assert out.value.code == 2
     for sweep in (["--pick-hf-weight", "1,2"],
-                  ["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-hf-factor", "1,0.97"]):
+                  ["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-hf-factor", "1,0.97"],
+                  ["--pick-hf-hz", "5", "--pick-ref-tuned", "--print-pick-batch"]):
         with pytest.raises(SystemExit) as out:
-            exo.main(sweep)  # a sweep is exo_quick.py's
+            exo.main(sweep)  # a sweep (and the batch's printout) is exo_quick.py's
         assert out.value.code == 2
     assert exo.parse_args(["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-hf-factor", "0.97,1"]
                           ).pick_ref_hf_factor == (0.97, 1.0)
