@@ -19,7 +19,8 @@ state flax dataclasses, ``step`` with auto-reset), continuous actions only. The 
   ``solved`` = d < thd; the episode terminates when d > 2π and is truncated at 100 steps;
 - success of an episode: solved on more than 5 of its steps (:func:`episode_success`).
 
-Differences, stated: RK4 in ``n_substeps`` (4 by default, 5 ms) where MuJoCo takes ten 2 ms Euler steps; the
+Differences, stated: by default RK4 in ``n_substeps`` (4, 5 ms) where MuJoCo takes ten 2 ms steps of its Euler
+integrator (``MusclePoseEnv(integrator="euler")`` integrates as MuJoCo does: :func:`integrate`); the
 joint limits follow MuJoCo's soft-constraint formulas for one active scalar constraint
 (:func:`limited_acceleration`, the model's ``solref`` and ``solimp``) without its solver; no contacts (the
 model's geoms have ``conaffinity`` 0, so MuJoCo has none either).
@@ -48,6 +49,8 @@ ACTION_ORDER = ("TRIlong", "TRIlat", "TRImed", "BIClong", "BICshort", "BRA")
 _ACTION_TO_MODEL = np.array([ACTION_ORDER.index(n) for n in me.MUSCLE_NAMES])
 _MODEL_TO_ACTION = np.array([me.MUSCLE_NAMES.index(n) for n in ACTION_ORDER])
 SUCCESSFUL_STEPS = 5  # MyoSuite: an episode succeeds when solved on more than this many steps
+INTEGRATORS = ("rk4", "euler")
+MUJOCO_TIMESTEP_S = 0.002  # myoelbow_1dof6muscles.xml's <option timestep>; its integrator is MuJoCo's default Euler
 
 
 @functools.lru_cache(maxsize=None)
@@ -89,7 +92,10 @@ class MusclePoseParams:
     w_pose, w_bonus, w_penalty, w_act_reg (reward weights); limit_low_rad, limit_high_rad (the joint range);
     limit_time_constant_s, limit_d0, limit_dmax, limit_width_rad (the limits' MuJoCo ``solref`` time
     constant (s) and ``solimp`` d0, dmax, width (rad)); max_steps_in_episode; task (:class:`PoseTask`);
-    muscles (the :class:`~elbow_jax.muscles.elbow.MuscleElbowParams`); n_substeps (static: RK4 steps per dt).
+    muscles (the :class:`~elbow_jax.muscles.elbow.MuscleElbowParams`); n_substeps (static: integrator steps
+    per dt); integrator (static: ``"rk4"``, classic RK4, or ``"euler"``, MuJoCo's semi-implicit Euler with its
+    implicit joint damping, see :func:`integrate`; :meth:`MusclePoseEnv.default_params` gives it MuJoCo's
+    2 ms, ``n_substeps`` 10).
     """
 
     dt: float = 0.02
@@ -109,6 +115,7 @@ class MusclePoseParams:
     task: PoseTask = PoseTask()
     muscles: Any = None
     n_substeps: int = struct.field(pytree_node=False, default=4)
+    integrator: str = struct.field(pytree_node=False, default="rk4")
 
     def validate(self) -> "MusclePoseParams":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -132,6 +139,8 @@ class MusclePoseParams:
             raise ValueError(f"MusclePoseParams.limit_d0/limit_dmax must satisfy 0 < d0 <= dmax < 1, got ({d0}, {dmax})")
         if not isinstance(self.n_substeps, int) or self.n_substeps < 1:
             raise ValueError(f"MusclePoseParams.n_substeps must be an int >= 1, got {self.n_substeps!r}")
+        if self.integrator not in INTEGRATORS:
+            raise ValueError(f"MusclePoseParams.integrator must be one of {INTEGRATORS}, got {self.integrator!r}")
         if self.muscles is None:
             raise ValueError("MusclePoseParams.muscles is None: build params with MusclePoseEnv.default_params")
         return self
@@ -180,17 +189,42 @@ def derivative(x, u, params: MusclePoseParams):
     return dx.at[1].set(limited_acceleration(x[0], x[1], dx[1], params))
 
 
-def physics_step(x, u, params: MusclePoseParams):
-    """``x`` after one control period under excitations ``u`` (n,), held (RK4 in ``params.n_substeps``)."""
+def integrate(x, f, params: MusclePoseParams):
+    """``x`` ``[θ, θ̇, a_1..a_n, ...]`` (rows first: (2 + n,) or (2 + n, N)) after one control period ``params.dt``
+    of dx/dt = ``f(x)``, in ``params.n_substeps`` steps h of ``params.integrator``:
+
+    - ``"rk4"``: classic RK4 (4 evaluations of ``f`` a step);
+    - ``"euler"``: MuJoCo's ``mj_Euler`` (1 evaluation a step): with the joint damping b > 0 it is implicit in the
+      damping, θ̈ = I θ̈_f / (I + h b) (MuJoCo solves (M + h diag(b)) q̈ = the smooth and constraint forces; θ̈_f
+      = ``f``'s, the damping torque −b θ̇ in it, I the inertia with armature); then ``mj_advance``: activations
+      a += h ȧ (``act_dot``; the model's muscles are not ``actlimited``, so no clamp), θ̇ += h θ̈, and θ += h θ̇
+      with the new θ̇ (semi-implicit).
+
+    Raises ``ValueError`` on an unknown integrator (static: at trace time)."""
     h = params.dt / params.n_substeps
-    f = lambda y: derivative(y, u, params)  # noqa: E731
+    if params.integrator == "rk4":
+        for _ in range(params.n_substeps):
+            k1 = f(x)
+            k2 = f(x + 0.5 * h * k1)
+            k3 = f(x + 0.5 * h * k2)
+            k4 = f(x + h * k3)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return x
+    if params.integrator != "euler":
+        raise ValueError(f"MusclePoseParams.integrator must be one of {INTEGRATORS}, got {params.integrator!r}")
+    body = params.muscles.body
+    implicit = body.inertia / (body.inertia + h * body.damping)  # (M + h B)^-1 M, a scalar for the hinge
     for _ in range(params.n_substeps):
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        dx = f(x)
+        theta_dot = x[1] + h * (implicit * dx[1])
+        x = jnp.concatenate([(x[0] + h * theta_dot)[None], theta_dot[None], x[2:] + h * dx[2:]], axis=0)
     return x
+
+
+def physics_step(x, u, params: MusclePoseParams):
+    """``x`` after one control period under excitations ``u`` (n,), held (:func:`integrate`: RK4 or MuJoCo's
+    Euler in ``params.n_substeps``)."""
+    return integrate(x, lambda y: derivative(y, u, params), params)
 
 
 def reward_terms(x, target_rad, params: MusclePoseParams) -> dict:
@@ -216,16 +250,21 @@ class MusclePoseEnv:
     """gymnax-style env of MyoSuite's elbow pose task on the JAX muscle elbow (see the module docstring).
 
     ``muscles``: ``"mujoco"`` (MyoSuite's model, like for like) or ``"degroote"`` (arm26, no MuJoCo needed).
+    ``integrator``: ``"rk4"`` (the default, 4 substeps of 5 ms) or ``"euler"`` (MuJoCo's own scheme, ten 2 ms
+    steps; see :func:`integrate`), what :attr:`default_params` sets.
     ``info`` of a step: ``error`` (θ − θ*, rad), ``solved``, ``excitation`` (n, :data:`ACTION_ORDER`),
     ``activation`` (n, the model's order) and the reward components.
     """
 
-    def __init__(self, max_actions: int = 11, continuous: bool = True, muscles: str = "mujoco"):
+    def __init__(self, max_actions: int = 11, continuous: bool = True, muscles: str = "mujoco",
+                 integrator: str = "rk4"):
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"MusclePoseEnv.integrator must be one of {INTEGRATORS}, got {integrator!r}")
         if not continuous:
             raise ValueError("MusclePoseEnv has continuous actions only (six muscle excitations)")
         if muscles not in MUSCLE_MODELS:
             raise ValueError(f"MusclePoseEnv.muscles must be one of {MUSCLE_MODELS}, got {muscles!r}")
-        self.continuous, self.muscles = True, muscles
+        self.continuous, self.muscles, self.integrator = True, muscles, integrator
         self.max_actions = int(max_actions)  # unused: the registry's signature
         self.obs_shape = (OBS_DIM,)
         self.action_dim = N_MUSCLES
@@ -236,7 +275,12 @@ class MusclePoseEnv:
 
     @property
     def default_params(self) -> MusclePoseParams:
-        return MusclePoseParams(muscles=reference_elbow(self.muscles))
+        """The task's params; with ``integrator="euler"`` MuJoCo's scheme at MuJoCo's timestep (``n_substeps`` =
+        dt / 2 ms = 10), else RK4 in 4 substeps."""
+        params = MusclePoseParams(muscles=reference_elbow(self.muscles))
+        if self.integrator == "euler":
+            params = params.replace(integrator="euler", n_substeps=int(round(params.dt / MUJOCO_TIMESTEP_S)))
+        return params
 
     @property
     def num_actions(self) -> int:
@@ -311,6 +355,6 @@ def success_rate(env: MusclePoseEnv, act, params: MusclePoseParams, keys):
     return jnp.mean(jax.vmap(episode)(keys).astype(jnp.float32))
 
 
-__all__ = ["MUSCLE_MODELS", "N_MUSCLES", "OBS_DIM", "ACTION_ORDER", "SUCCESSFUL_STEPS", "reference_elbow", "PoseTask",
-           "MusclePoseParams", "MusclePoseState", "excitation", "limited_acceleration", "derivative", "physics_step", "reward_terms",
+__all__ = ["MUSCLE_MODELS", "N_MUSCLES", "OBS_DIM", "ACTION_ORDER", "SUCCESSFUL_STEPS", "INTEGRATORS", "MUJOCO_TIMESTEP_S", "reference_elbow", "PoseTask",
+           "MusclePoseParams", "MusclePoseState", "excitation", "limited_acceleration", "derivative", "integrate", "physics_step", "reward_terms",
            "episode_success", "MusclePoseEnv", "success_rate"]

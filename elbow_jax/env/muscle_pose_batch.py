@@ -6,7 +6,9 @@ muscle quantity an (n, N) array (envs innermost), the muscle sum explicit row ad
 and slope in closed form (no jvp) and the per-muscle constants computed once per step, so an RK4 stage compiles
 to a few fused loops over envs instead of dozens of small kernels. The auto-reset draws the new episodes only
 on the steps where an episode ended (``lax.cond``; every env of a batch started together ends together), and
-selects them as :func:`~elbow_jax.env.autoreset.auto_reset_step` does.
+selects them as :func:`~elbow_jax.env.autoreset.auto_reset_step` does. The integrator is the params' (RK4 by
+default; ``MusclePoseEnv(integrator="euler").default_params``: MuJoCo's Euler in ten 2 ms steps, one derivative
+evaluation each against RK4's 16 a step).
 
 The muscle-tendon lengths: by default the params' geometry (MuJoCo's table, whose lookup is a gather XLA:CPU
 runs scalar, in a kernel of its own); with ``lengths="piecewise"`` the gather-free piecewise polynomials of
@@ -168,7 +170,8 @@ def _piecewise_model(muscles: me.MuscleElbowParams, paths: pwp.PiecewisePaths):
 def physics_step(x, u, params: mp.MusclePoseParams, paths: pwp.PiecewisePaths | None = None,
                  shared_paths: bool = False):
     """:func:`~elbow_jax.env.muscle_pose.physics_step` of ``N`` envs in the muscle-major layout: ``x`` (2 + n, N)
-    (muscles in the model's order), ``u`` excitations (n, N), held; RK4 in ``params.n_substeps``. ``paths``: the
+    (muscles in the model's order), ``u`` excitations (n, N), held; ``params.integrator`` (RK4 or MuJoCo's Euler,
+    :func:`~elbow_jax.env.muscle_pose.integrate`) in ``params.n_substeps``. ``paths``: the
     piecewise lengths in place of the params' geometry (``None``: the params' geometry). ``shared_paths`` (with
     ``paths`` and MuJoCo's muscles): each path shape evaluated once for the muscles on it and the muscles as rows
     (:func:`_piecewise_rates`: 53 kernels a step against 68, 2.4x fewer length operations, the same values to
@@ -182,20 +185,13 @@ def physics_step(x, u, params: mp.MusclePoseParams, paths: pwp.PiecewisePaths | 
         if not isinstance(params.muscles.muscles, me.MujocoMuscleParams):
             raise ValueError("MusclePoseBatch's piecewise lengths need MuJoCo's muscles")
         major, rates = _piecewise_model(params.muscles, paths)
-    h = params.dt / params.n_substeps
 
     def f(y):
         theta_ddot, da = rates(y, u)
         theta_ddot = mp.limited_acceleration(y[0], y[1], theta_ddot, params)
         return jnp.concatenate([y[1][None], theta_ddot[None], da], axis=0)
 
-    for _ in range(params.n_substeps):
-        k1 = f(x)
-        k2 = f(x + (0.5 * h) * k1)
-        k3 = f(x + (0.5 * h) * k2)
-        k4 = f(x + h * k3)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return x
+    return mp.integrate(x, f, params)
 
 
 class MusclePoseBatch:
