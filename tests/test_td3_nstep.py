@@ -34,7 +34,8 @@ def test_oldest_rows_against_a_hand_computation_with_termination_and_truncation_
              [(0, 0), (0, 1), (0, 0)]]   # env 3: truncated at k=1
     window = np.array([[_window_row(obs[k, e], act[k, e], rew[k, e], nxt[k, e], *flags[e][k]) for e in range(4)]
                        for k in range(n)], np.float32)
-    got = np.asarray(nstep.oldest_rows(jnp.asarray(window), LAY, jnp.float32(g)), np.float64)
+    got = np.asarray(jax.jit(lambda w, gamma: nstep.oldest_rows(w, LAY, gamma))(jnp.asarray(window), jnp.float32(g)),
+                     np.float64)
     r = rew.astype(np.float32).astype(np.float64)
     expected_return = [r[0, 0] + g * r[1, 0] + g ** 2 * r[2, 0], r[0, 1], r[0, 2] + g * r[1, 2],
                        r[0, 3] + g * r[1, 3]]
