@@ -1,7 +1,9 @@
 """One training run of any learner, chunk by chunk, into a run folder (the job behind ``train.py``).
 
 :func:`execute` takes a spec from :func:`elbow_jax.cli.train.resolve`: it compiles ``init`` and the chunked ``run``
-of the learner (compile time measured apart), trains with a progress bar and an atomic checkpoint after every chunk,
+of the learner (compile time measured apart; through :mod:`elbow_jax.cli.program_store` when the compilation cache
+is on, so that a second start with the same flags loads the exported programs instead of tracing the learner; with
+``ELBOW_JAX_CACHE_DIR=''``, :func:`_programs` and :func:`compile_programs`), trains with a progress bar and an atomic checkpoint after every chunk,
 evaluates the best and the final greedy parameters, and writes the folder (:mod:`elbow_jax.io`); the figures and
 the comparison tables are :mod:`elbow_jax.cli.run_report`'s.
 """
@@ -69,7 +71,8 @@ def chunk_sizes(first_episode: int, n_episodes: int, chunk: int) -> list[int]:
 
 @functools.lru_cache(maxsize=4)
 def _programs(learner, config):
-    """Jitted ``(init, run)`` of ``learner`` for ``config``, memoized: a second run in one process reuses the traces."""
+    """Jitted ``(init, run)`` of ``learner`` for ``config``, memoized: a second run in one process reuses the traces
+    (the path with the cache off; :mod:`~elbow_jax.cli.program_store` memoizes its own compiled programs)."""
     import jax
 
     _, init, run = learner.make_train(config)
