@@ -29,7 +29,8 @@ apart from the tuned laws'), ``--which final`` (the learners' final parameters i
 ``--pick-hf-hz F --pick-hf-weight V`` (the in-scan best pick also charges each family V times the log of its median
 share of torque power above F Hz, :func:`elbow_jax.agents.evaluation.family_batch`; ``--pick-ref-tuned``: and
 its shortfall against the tuned PID's on the same batch; ``--pick-ref-hf-factor F``: against F times the tuned PID's
-share, a margin, :func:`elbow_jax.agents.hybrid.lower_reference_share`), ``--eval-episodes N`` (the
+share, a margin, :func:`elbow_jax.agents.hybrid.lower_reference_share`; ``--pick-ref-exo-only``: on the exo suite's
+four families only, not the paper family), ``--eval-episodes N`` (the
 learners' in-scan evaluation batch per family). ``--start-blend B`` (with ``--start-tuned``: the law starts at
 ``tuned + B·(paper − tuned)`` in log-gains). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
 seed's training, beside the tuned PID's.
@@ -119,6 +120,9 @@ def parse_args(argv):
                    "pick) or final (exo_quick.py: both)")
     p.add_argument("--print-gains", action="store_true",
                    help="pid_mlp: print the law's gains at the start and end of training per seed, beside the tuned PID's")
+    p.add_argument("--pick-ref-exo-only", action="store_true",
+                   help="pid_mlp with --pick-ref-tuned: charge the shortfall on the exo suite's four families only "
+                   "(not the paper family, which the mixture weights but no exo target scores)")
     p.add_argument("--print-pick-batch", action="store_true",
                    help="exo_quick.py with --pick-ref-tuned: print each row's picked parameters' median RMS and power "
                    "share on the pick's own batch, over the tuned PID's there")
@@ -150,8 +154,8 @@ def parse_args(argv):
         _usage("--pick-hf-hz and --eval-episodes must be >= 0")
     if a.pick_ref_tuned and not a.pick_hf_hz > 0:
         _usage("--pick-ref-tuned needs --pick-hf-hz > 0")
-    if a.print_pick_batch and not a.pick_ref_tuned:
-        _usage("--print-pick-batch needs --pick-ref-tuned")
+    if (a.print_pick_batch or a.pick_ref_exo_only) and not a.pick_ref_tuned:
+        _usage("--print-pick-batch and --pick-ref-exo-only need --pick-ref-tuned")
     if not 0 <= a.start_blend <= 1:
         _usage("--start-blend must be within [0, 1]")
     if a.which not in ("best", "final", "both"):
@@ -207,7 +211,7 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
         if args.pick_ref_tuned:  # the tuned PID's terms on the pick's batch: the law with a zero residual
             ref = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in pid))
             pick_ref = agent.reference_terms(ref, agent.initial_params(ref, jax.random.key(0)), hp)
-            hp = hp.replace(pick_ref=agent.lower_reference_share(pick_ref, args.pick_ref_hf_factor[0]))
+            hp = hp.replace(pick_ref=charged_reference(args, agent, pick_ref, args.pick_ref_hf_factor[0]))
             if params_log is not None:  # exo_quick.py --print-pick-batch: the tuned PID's own terms (no margin)
                 params_log["pick_ref"] = pick_ref
         if args.start_tuned:
@@ -223,7 +227,7 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
         t1 = time.perf_counter()
         run_hp = hp if weight is None else hp.replace(beta_hf=weight[0], pick_hf_weight=weight[1])
         if weight is not None and len(args.pick_ref_hf_factor) > 1:  # a sweep: each factor's margin on one ref
-            run_hp = run_hp.replace(pick_ref=agent.lower_reference_share(pick_ref, weight[2]))
+            run_hp = run_hp.replace(pick_ref=charged_reference(args, agent, pick_ref, weight[2]))
         state, _ = jax.block_until_ready(compiled(jax.random.key(seed), run_hp))
         key = seed if len(weights) == 1 else sweep_label(args, weight) + f"_s{seed}"
         train_s = time.perf_counter() - t1 + first_s
@@ -241,6 +245,16 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
                                                   agent.select_params(state, "best")),
                                ("final", agent.select_params(state, "final")))}
     return out, rollout_env(config), hp.env, compile_s
+
+
+def charged_reference(args, agent, pick_ref, share_factor: float):
+    """The ``pick_ref`` the pick charges: the tuned PID's terms with its share lowered by ``share_factor``
+    (:func:`elbow_jax.agents.hybrid.lower_reference_share`) and, with ``--pick-ref-exo-only``, the paper family's
+    terms set out of reach (1e6 in log: no shortfall there)."""
+    from elbow_jax.agents.evaluation import SUITE_AS_TRAINING
+
+    ref = agent.lower_reference_share(pick_ref, share_factor)
+    return ref.at[:, SUITE_AS_TRAINING.index("paper")].set(1e6) if args.pick_ref_exo_only else ref
 
 
 def sweep_label(args, weight: tuple) -> str:
@@ -338,7 +352,8 @@ def main(argv=None) -> int:
           f"{args.residual_rate_scale:g}x, power price above {args.hf_price_hz:g} Hz (0: none) weight "
           f"{args.beta_hf[0]:g}, best pick's power term above {args.pick_hf_hz:g} Hz (0: none) weight "
           f"{args.pick_hf_weight[0]:g}{' against the tuned PID' if args.pick_ref_tuned else ''}"
-          f"{f' (its share x{args.pick_ref_hf_factor[0]:g})' if args.pick_ref_hf_factor[0] != 1 else ''}, "
+          f"{f' (its share x{args.pick_ref_hf_factor[0]:g})' if args.pick_ref_hf_factor[0] != 1 else ''}"
+          f"{' (the exo families only)' if args.pick_ref_exo_only else ''}, "
           f"in-scan evaluation episodes {args.eval_episodes} (0: 16), {args.which} parameters, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design), learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "

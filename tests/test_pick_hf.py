@@ -99,7 +99,8 @@ def test_exo_bad_flags(capsys):
     for flags in (["--pick-hf-weight", "-1"], ["--pick-hf-weight", "x"], ["--pick-hf-hz", "-5"],
                   ["--eval-episodes", "-1"], ["--pick-ref-hf-factor", "0"], ["--pick-ref-hf-factor", "1.5"],
                   ["--pick-ref-hf-factor", "x"], ["--pick-ref-hf-factor", "nan"],
-                  ["--pick-ref-hf-factor", "0.97"], ["--print-pick-batch"]):  # the last two: no --pick-ref-tuned
+                  ["--pick-ref-hf-factor", "0.97"], ["--print-pick-batch"],
+                  ["--pick-ref-exo-only"]):  # the last three: no --pick-ref-tuned
         with pytest.raises(SystemExit) as out:
             exo.parse_args(flags)
         assert out.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1, flags
