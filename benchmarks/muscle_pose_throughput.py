@@ -6,7 +6,10 @@ Rows: ``vmap`` (``jax.vmap`` of ``MusclePoseEnv.step``; the first size only), ``
 device), the batch rows with each of ``--lengths``: ``table`` (the env's default, MuJoCo's tabulated lengths
 gathered) and ``piecewise`` (``MusclePoseBatch(..., lengths="piecewise")``: the gather-free piecewise polynomials,
 validated against MuJoCo by ``benchmarks/muscle_pose_lengths.py``) and ``piecewise-shared`` (the same polynomials,
-each path shape evaluated once, ``shared_paths=True``: fewer kernels, to measure against); uniform random actions and the auto-reset in
+each path shape evaluated once, ``shared_paths=True``: fewer kernels, to measure against), and each of
+``--integrator`` (``rk4``, the default: RK4 in 4 substeps of 5 ms, 16 derivative evaluations a step; ``euler``:
+``MusclePoseEnv(integrator="euler")``, MuJoCo's own Euler in ten 2 ms steps, 10 evaluations, validated by
+``benchmarks/muscle_pose_integrator.py``); uniform random actions and the auto-reset in
 the timed loop (every row but ``--quick`` runs at least one episode end). Run alone it needs no MyoSuite; ``myosuite_pose.py`` starts it as a child with one host device per
 core and puts MyoSuite's row beside it.
 
@@ -28,6 +31,7 @@ from _common import OneLineParser, log  # noqa: E402
 
 THROUGHPUT_MODES = ("vmap", "batch", "sharded")
 LENGTH_MODELS = ("table", "piecewise", "piecewise-shared")
+INTEGRATORS = ("rk4", "euler")
 
 
 def _kernels_per_step(compiled) -> int:
@@ -51,12 +55,13 @@ def _kernels_per_step(compiled) -> int:
 
 
 def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed: int = 0,
-                   lengths: str = "table") -> dict:
+                   lengths: str = "table", integrator: str = "rk4") -> dict:
     """JAX env steps/s: ``n_envs`` envs for ``n_steps`` steps of uniform random actions in one ``lax.scan``, with
     the auto-reset (resets included: every row runs at least one episode end), after compilation (apart).
     ``mode``: ``vmap`` (``jax.vmap`` of ``MusclePoseEnv.step``, per-env keys split every step), ``batch``
     (:class:`~elbow_jax.env.muscle_pose_batch.MusclePoseBatch`, the same step muscle-major) or ``sharded`` (that,
-    split over every host device); ``lengths``: the batch's length model (the vmapped env has the table only).
+    split over every host device); ``lengths``: the batch's length model (the vmapped env has the table only);
+    ``integrator``: the env's (``MusclePoseEnv(integrator=...)``, its default params).
     Wall = median of ``repeats`` runs after a warm-up."""
     import jax
     import numpy as np
@@ -64,7 +69,7 @@ def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed:
     from elbow_jax.env.muscle_pose import N_MUSCLES, MusclePoseEnv
     from elbow_jax.env.muscle_pose_batch import MusclePoseBatch
 
-    env = MusclePoseEnv()
+    env = MusclePoseEnv(integrator=integrator)
     params = env.default_params
     if mode == "vmap":
         reset = lambda k: jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(k, n_envs), params)  # noqa: E731
@@ -98,12 +103,12 @@ def jax_throughput(n_envs: int, n_steps: int, mode: str, repeats: int = 3, seed:
         jax.block_until_ready(compiled(jax.random.PRNGKey(seed + 1 + i)))
         walls.append(time.perf_counter() - start)
     wall = float(np.median(walls))
-    return {"mode": mode, "lengths": lengths, "n_envs": n_envs, "steps_per_env": n_steps, "devices": len(jax.devices()) if mode == "sharded" else 1,
+    return {"mode": mode, "lengths": lengths, "integrator": integrator, "n_envs": n_envs, "steps_per_env": n_steps, "devices": len(jax.devices()) if mode == "sharded" else 1,
             "wall_s": wall, "walls_s": walls, "compile_s": compile_s, "steps_per_s": n_envs * n_steps / wall,
             "kernels_per_step": None if mode == "sharded" else _kernels_per_step(compiled)}
 
 
-def jax_throughput_rows(sizes, repeats: int, quick: bool, lengths=LENGTH_MODELS) -> list:
+def jax_throughput_rows(sizes, repeats: int, quick: bool, lengths=LENGTH_MODELS, integrators=("rk4",)) -> list:
     """Every JAX throughput row, measured in a child process started with one host device per core
     (``XLA_FLAGS=--xla_force_host_platform_device_count``) so the sharded rows have their devices and the
     caller's JAX (``myosuite_pose.py``'s PPO) keeps XLA's defaults. The vmapped row at the first size only."""
@@ -114,34 +119,37 @@ def jax_throughput_rows(sizes, repeats: int, quick: bool, lengths=LENGTH_MODELS)
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") +
                                       f" --xla_force_host_platform_device_count={cores}").strip())
     cmd = [sys.executable, str(Path(__file__).resolve()), "--n-envs", ",".join(str(n) for n in sizes),
-           "--repeats", str(repeats), "--lengths", ",".join(lengths), "--json"] + (["--quick"] if quick else [])
+           "--repeats", str(repeats), "--lengths", ",".join(lengths), "--integrator", ",".join(integrators), "--json"] + (["--quick"] if quick else [])
     out = subprocess.run(cmd, env=env, check=True, stdout=subprocess.PIPE, text=True)  # its log on our stderr
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def measure(sizes, repeats: int, quick: bool, lengths=LENGTH_MODELS) -> list:
-    """Every row in this process (its JAX as started: the sharded rows use every device it has)."""
+def measure(sizes, repeats: int, quick: bool, lengths=LENGTH_MODELS, integrators=("rk4",)) -> list:
+    """Every row in this process (its JAX as started: the sharded rows use every device it has); the vmapped
+    row at the first size with the first integrator only."""
     rows = []
     for i, n in enumerate(sizes):
         n_steps = 50 if quick else (200 if n <= 4096 else 100)  # >= 1 episode end (100 steps) unless quick
-        runs = [("vmap", "table")] * (i == 0) + [(m, ln) for ln in lengths for m in THROUGHPUT_MODES[1:]]
-        for mode, length_model in runs:
-            log(f"throughput: JAX {mode} ({length_model} lengths), {n} envs x {n_steps} steps")
-            rows.append(jax_throughput(n, n_steps, mode, repeats, lengths=length_model))
+        runs = [("vmap", "table", integrators[0])] * (i == 0) + [
+            (m, ln, integ) for integ in integrators for ln in lengths for m in THROUGHPUT_MODES[1:]]
+        for mode, length_model, integ in runs:
+            log(f"throughput: JAX {mode} ({length_model} lengths, {integ}), {n} envs x {n_steps} steps")
+            rows.append(jax_throughput(n, n_steps, mode, repeats, lengths=length_model, integrator=integ))
             log(f"  {rows[-1]['steps_per_s']:,.0f} steps/s (compile {rows[-1]['compile_s']:.1f} s apart)")
     return rows
 
 
 def throughput_table(task: str, myo: dict, rows: list) -> str:
     """The rows as a markdown table (steps/s, x MyoSuite when ``myo`` is given, kernels per step, compile)."""
-    lines = ["| env | lengths | envs | devices | steps/s | x MyoSuite | kernels/step | compile (s) |",
-             "|---|---|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| env | lengths | integrator | envs | devices | steps/s | x MyoSuite | kernels/step | compile (s) |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     if myo is not None:
-        lines.append(f"| MyoSuite {task}, random actions, 1 core | MuJoCo's | 1 | - | {myo['steps_per_s']:,.0f} | 1 | - | - |")
+        lines.append(f"| MyoSuite {task}, random actions, 1 core | MuJoCo's | MuJoCo's Euler, 2 ms | 1 | - | "
+                     f"{myo['steps_per_s']:,.0f} | 1 | - | - |")
     for r in rows:
         kernels = "-" if r["kernels_per_step"] is None else r["kernels_per_step"]
         ratio = "-" if myo is None else f"{r['steps_per_s'] / myo['steps_per_s']:,.0f}"
-        lines.append(f"| JAX {r['mode']} | {r.get('lengths', 'table')} | {r['n_envs']:,} | {r['devices']} | {r['steps_per_s']:,.0f} | "
+        lines.append(f"| JAX {r['mode']} | {r.get('lengths', 'table')} | {r.get('integrator', 'rk4')} | {r['n_envs']:,} | {r['devices']} | {r['steps_per_s']:,.0f} | "
                      f"{ratio} | {kernels} | {r['compile_s']:.1f} |")
     return "\n".join(lines)
 
@@ -165,6 +173,14 @@ def parse_lengths(text: str, parser) -> tuple:
     return names
 
 
+def parse_integrators(text: str, parser) -> tuple:
+    """``"rk4,euler"`` -> ("rk4", "euler"); an unknown or empty list is ``parser.error`` (exit 2)."""
+    names = tuple(v for v in str(text).split(",") if v)
+    if not names or any(v not in INTEGRATORS for v in names) or len(set(names)) < len(names):
+        parser.error(f"--integrator must be comma-separated distinct names from {', '.join(INTEGRATORS)}, got {text!r}")
+    return names
+
+
 def main(argv=None) -> int:
     import json
 
@@ -174,11 +190,14 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="50 steps per row (no episode end)")
     p.add_argument("--lengths", default="table,piecewise",
                    help=f"the batch rows' length models, comma-separated ({', '.join(LENGTH_MODELS)})")
+    p.add_argument("--integrator", default="rk4",
+                   help=f"the env's integrators, comma-separated ({', '.join(INTEGRATORS)})")
     p.add_argument("--json", action="store_true", help="print the rows as one JSON line")
     a = p.parse_args(argv)
     if a.repeats < 1:
         p.error(f"--repeats must be a positive integer, got {a.repeats}")
-    rows = measure(parse_sizes(a.n_envs, p), a.repeats, a.quick, parse_lengths(a.lengths, p))
+    rows = measure(parse_sizes(a.n_envs, p), a.repeats, a.quick, parse_lengths(a.lengths, p),
+                   parse_integrators(a.integrator, p))
     if a.json:
         print(json.dumps(rows))
     else:

@@ -10,7 +10,9 @@ The task is ``myoElbowPose1D6MRandom-v0`` (MyoSuite 3.0) and its twin :class:`el
    muscle-major, one device) and ``sharded`` (``MusclePoseBatch`` over one host device per core), the batch rows
    with each ``--lengths`` model (``table``: the env's, gathered; ``piecewise``: gather-free polynomials, within
    1e-5 rad of MuJoCo, see ``benchmarks/muscle_pose_lengths.py``; ``piecewise-shared``: the same polynomials with
-   each path shape evaluated once, ``MusclePoseBatch(shared_paths=True)``). The JAX rows
+   each path shape evaluated once, ``MusclePoseBatch(shared_paths=True)``) and each ``--integrator`` (``rk4``, the
+   default: RK4 in 4 substeps; ``euler``: ``MusclePoseEnv(integrator="euler")``, MuJoCo's own Euler in ten 2 ms
+   steps, see ``benchmarks/muscle_pose_integrator.py``). The JAX rows
    run in a child process started with ``--xla_force_host_platform_device_count`` = the cores
    (``benchmarks/muscle_pose_throughput.py``, which also runs alone, without MyoSuite).
 2. **Wall time to the same success rate.** SB3's PPO with its default hyperparameters (``PPO("MlpPolicy", env)``:
@@ -23,10 +25,11 @@ The task is ``myoElbowPose1D6MRandom-v0`` (MyoSuite 3.0) and its twin :class:`el
    headline ratio is SB3's wall time to first reach its final success rate over ours to reach it (the ratio
    against SB3's whole budget is reported beside it).
 3. A like-for-like check of the dynamics: one episode of random then constant excitations from the same state in
-   both envs, max |θ| difference.
+   both envs, max |θ| difference (with ``--throughput-only``, one per ``--integrator``).
 
     python benchmarks/myosuite_pose.py [--quick] [--sb3-steps 100000] [--sb3-seeds 3] [--seeds 5]
     python benchmarks/myosuite_pose.py --throughput-only [--n-envs 4096,16384,65536] [--repeats 3] [--lengths ...]
+        [--integrator rk4,euler]
 
 Run it under the bench venv (``pip install -e ".[bench]"``, which brings ``myosuite``). Writes
 ``results/myosuite_pose.json`` atomically; bad flags exit 2.
@@ -185,7 +188,7 @@ def our_run(seed: int, target: float, prog: dict) -> dict:
 
 # --------------------------------------------------------------------------- 3. dynamics check
 
-def dynamics_check(seed: int = 3) -> dict:
+def dynamics_check(seed: int = 3, integrator: str = "rk4") -> dict:
     """Max |θ| and activation differences (rad, -) over one 100-step episode, same start and actions."""
     import jax
     import jax.numpy as jnp
@@ -195,7 +198,7 @@ def dynamics_check(seed: int = 3) -> dict:
 
     myo = make_myo_env()
     obs, _ = myo.reset(seed=seed)
-    env = MusclePoseEnv()
+    env = MusclePoseEnv(integrator=integrator)
     params = env.default_params
     state = MusclePoseState(x=jnp.concatenate([jnp.array([obs[0], 0.0]), jnp.zeros(N_MUSCLES)]),
                             target_rad=jnp.asarray(obs[0] + obs[2]), time=jnp.int32(0))
@@ -208,7 +211,7 @@ def dynamics_check(seed: int = 3) -> dict:
         ours, state, *_ = step(None, state, jnp.asarray(a), params)
         d_theta = max(d_theta, abs(float(ours[0]) - float(obs[0])))
         d_act = max(d_act, float(np.max(np.abs(np.asarray(ours[3:]) - obs[3:]))))
-    return {"max_theta_diff_rad": d_theta, "max_activation_diff": d_act,
+    return {"integrator": integrator, "max_theta_diff_rad": d_theta, "max_activation_diff": d_act,
             "actions": "50 uniform random steps then 50 steps of full triceps, no flexors"}
 
 
@@ -229,6 +232,8 @@ def parse(argv):
     p.add_argument("--repeats", type=int, default=3, help="timed runs per JAX throughput row (median)")
     p.add_argument("--lengths", default="table,piecewise",
                    help="the batch rows' length models, comma-separated (table, piecewise, piecewise-shared)")
+    p.add_argument("--integrator", default="rk4",
+                   help="the JAX env's integrators for the throughput rows, comma-separated (rk4, euler)")
     p.add_argument("--throughput-only", action="store_true", help="only the dynamics check and the throughput rows")
     p.add_argument("--myo-steps", type=int, default=None, help="MyoSuite throughput steps (default 5000)")
     p.add_argument("--out", type=Path, default=RESULTS_DIR / "myosuite_pose.json")
@@ -245,6 +250,7 @@ def parse(argv):
             p.error(f"--{name.replace('_', '-')} must be a positive integer, got {getattr(a, name)}")
     a.n_envs = muscle_pose_throughput.parse_sizes(a.n_envs, p)
     a.lengths = muscle_pose_throughput.parse_lengths(a.lengths, p)
+    a.integrator = muscle_pose_throughput.parse_integrators(a.integrator, p)
     return a
 
 
@@ -278,25 +284,34 @@ def main(argv=None) -> int:
     from elbow_jax.io import write_json_atomic
 
     log("dynamics check")
-    check = dynamics_check()
+    if a.throughput_only and a.integrator != ("rk4",):
+        check = {"by_integrator": [dynamics_check(integrator=k) for k in a.integrator]}
+        log("dynamics check: " + ", ".join(f"{c['integrator']} max |Δθ| {c['max_theta_diff_rad']:.2e} rad"
+                                           for c in check["by_integrator"]))
+    else:
+        check = dynamics_check()
     log(f"throughput: MyoSuite {a.myo_steps} steps")
     myo_tp = myosuite_throughput(a.myo_steps)
-    jax_rows = muscle_pose_throughput.jax_throughput_rows(a.n_envs, a.repeats, a.quick, a.lengths)
+    jax_rows = muscle_pose_throughput.jax_throughput_rows(a.n_envs, a.repeats, a.quick, a.lengths, a.integrator)
     best = max(jax_rows, key=lambda r: r["steps_per_s"])
     for r in jax_rows:
         r["ratio_to_myosuite"] = r["steps_per_s"] / myo_tp["steps_per_s"]
     by_lengths = {ln: max(r["ratio_to_myosuite"] for r in jax_rows if r["lengths"] == ln)
                   for ln in sorted({r["lengths"] for r in jax_rows})}
     throughput = {"myosuite": myo_tp, "jax": jax_rows,
-                  "best": {k: best[k] for k in ("mode", "lengths", "n_envs", "steps_per_s")},
-                  "ratio": best["steps_per_s"] / myo_tp["steps_per_s"], "ratio_by_lengths": by_lengths}
+                  "best": {k: best[k] for k in ("mode", "lengths", "integrator", "n_envs", "steps_per_s")},
+                  "ratio": best["steps_per_s"] / myo_tp["steps_per_s"], "ratio_by_lengths": by_lengths,
+                  "ratio_by_integrator": {k: max(r["ratio_to_myosuite"] for r in jax_rows if r["integrator"] == k)
+                                          for k in a.integrator}}
     print(muscle_pose_throughput.throughput_table(TASK, myo_tp, jax_rows))
-    log("best ratio per length model: " + ", ".join(f"{k} {v:,.0f}x" for k, v in by_lengths.items()))
+    log("best ratio per length model: " + ", ".join(f"{k} {v:,.0f}x" for k, v in by_lengths.items())
+        + "; per integrator: " + ", ".join(f"{k} {v:,.0f}x" for k, v in throughput["ratio_by_integrator"].items()))
     if a.throughput_only:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(a.out, {"task": TASK, "machine": machine_info(), "versions": _versions(),
                                   "args": _args(a), "dynamics_check": check, "throughput": throughput})
         log(f"throughput ratio {throughput['ratio']:.0f}x (best row: {best['mode']}, {best['lengths']} lengths, "
+            f"{best['integrator']}, "
             f"{best['n_envs']} envs); wrote {a.out}")
         return 0
     sb3 = []

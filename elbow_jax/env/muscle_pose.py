@@ -200,6 +200,9 @@ def integrate(x, f, params: MusclePoseParams):
       a += h ȧ (``act_dot``; the model's muscles are not ``actlimited``, so no clamp), θ̇ += h θ̈, and θ += h θ̇
       with the new θ̇ (semi-implicit).
 
+    Each Euler step's derivative and new state sit behind ``jax.lax.optimization_barrier`` (values unchanged): without
+    them XLA:CPU fused the derivative into each of its consumers (the new state's rows, step after step) and
+    recomputed it, 42x slower than RK4 (24k against 1.0M steps/s, 1,024 envs, ``MusclePoseBatch``, loaded machine).
     Raises ``ValueError`` on an unknown integrator (static: at trace time)."""
     h = params.dt / params.n_substeps
     if params.integrator == "rk4":
@@ -215,9 +218,10 @@ def integrate(x, f, params: MusclePoseParams):
     body = params.muscles.body
     implicit = body.inertia / (body.inertia + h * body.damping)  # (M + h B)^-1 M, a scalar for the hinge
     for _ in range(params.n_substeps):
-        dx = f(x)
+        dx = jax.lax.optimization_barrier(f(x))
         theta_dot = x[1] + h * (implicit * dx[1])
         x = jnp.concatenate([(x[0] + h * theta_dot)[None], theta_dot[None], x[2:] + h * dx[2:]], axis=0)
+        x = jax.lax.optimization_barrier(x)
     return x
 
 
