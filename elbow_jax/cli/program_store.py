@@ -20,15 +20,19 @@ cache. The learner is never traced on such a start (``make_train`` is not even c
   checkout never loads a stale program. The entry stores the full key text too and is used only when it matches.
 - **Determinism.** A start that misses exports, writes, then deserializes the bytes it wrote and compiles those,
   exactly as a later start that hits does: the first run and the second run execute the same program. (The
-  exported program also gave the same bits as ``jax.jit`` of the learner's functions on DQN and APG:
-  tests/test_program_store.py checks the round trip on DQN.)
+  exported program also gave the same bits as ``jax.jit`` of the learner's functions, the cache-off path: DQN and
+  APG base, and train.py's APG rehab run, params and history byte-equal; tests/test_program_store.py checks it on a
+  toy learner and train.py's tiny DQN.)
 - **Failures.** An entry that is missing, unreadable, corrupt, of another format or whose key text differs is a
   miss (the entry is rebuilt and rewritten); a program that cannot be exported or written (say, a host callback in
   it, a read-only folder) is compiled the usual way, ``jax.jit`` of the learner's functions, with one line saying
   why. ``ELBOW_JAX_CACHE_DIR=''`` (the cache off) turns the store off: :func:`open_programs` returns ``None``.
 
 Entries are written atomically (a temporary file in the same folder, then :func:`os.replace`) and never pruned;
-each is tens of kB (DQN's default ``init`` + one ``run`` chunk: 87 kB).
+tens to hundreds of kB a program (train.py's tiny test DQN, ``init`` + one ``run`` chunk: 94 kB; APG exo: 273 kB).
+What a warm start still pays: reading the XLA executables back from the persistent cache (most of it, and growing
+with the program), the lowering of ``Exported.call`` (parsing the stored module; on CPU it also triggers jax's
+one-off LAPACK registration, which imports scipy: 0.17 CPU s) and the source hash (tens of ms).
 """
 
 from __future__ import annotations
