@@ -13,8 +13,8 @@ integrator (Euler, what MyoSuite runs) and with RK4, both at the model's 2 ms, j
    ``MusclePoseBatch``'s with the piecewise lengths) against MuJoCo-Euler and MuJoCo-RK4.
 2. The task's success rate (solved on more than 5 of 100 steps), the same start states (the JAX env's resets)
    and actions in MuJoCo-Euler (MyoSuite's physics, stepped here without MyoSuite) and in the env with each
-   integrator: uniform random actions and a fixed proportional-derivative rule on the observation
-   (:func:`pd_policy`), with the episodes whose verdict differs from MuJoCo's.
+   integrator: uniform random actions and a fixed proportional rule on the observation
+   (:func:`p_policy`), with the episodes whose verdict differs from MuJoCo's.
 
     python benchmarks/muscle_pose_integrator.py [--theta0 0.3,1.0,1.6,2.0] [--episodes 200] [--no-limits] [--json]
 
@@ -175,13 +175,15 @@ def _rows(names, refs, ours, label):
     return {"rows": rows, "mujoco_euler_vs_rk4": peer}
 
 
-def pd_policy(obs, dt=0.02):
-    """A fixed proportional-derivative rule on the pose observation ``[θ, θ̇·dt, θ* − θ, a..]`` (..., 9): flexor
-    actions ``clip(0.5 + 3 e − 0.3 θ̇)``, extensor actions ``clip(0.5 − 3 e + 0.3 θ̇)`` in [-1, 1] (e = θ* − θ)."""
+GAIN_PER_RAD = 0.3  # the proportional rule's gain: ~0.8 success, so the rates can differ both ways
+
+
+def p_policy(obs):
+    """A fixed proportional rule on the pose observation ``[θ, θ̇·dt, θ* − θ, a..]`` (..., 9): flexor actions
+    ``clip(0.5 + k e)``, extensor actions ``clip(0.5 − k e)`` in [-1, 1], e = θ* − θ, k = :data:`GAIN_PER_RAD`."""
     import numpy as np
 
-    e, v = obs[..., 2], obs[..., 1] / dt
-    drive = 3.0 * e - 0.3 * v
+    drive = GAIN_PER_RAD * obs[..., 2]
     flex, ext = np.clip(0.5 + drive, -1.0, 1.0), np.clip(0.5 - drive, -1.0, 1.0)
     # ACTION_ORDER: TRIlong, TRIlat, TRImed (extensors), BIClong, BICshort, BRA (flexors)
     return np.stack([ext, ext, ext, flex, flex, flex], axis=-1)
@@ -189,7 +191,7 @@ def pd_policy(obs, dt=0.02):
 
 def success_rates(n_episodes: int, limits: bool = True, seed: int = 0):
     """Success rates (and per-episode verdict differences from MuJoCo-Euler) under random actions and
-    :func:`pd_policy`, float32 JAX envs (as trained) against float64 MuJoCo-Euler."""
+    :func:`p_policy`, float32 JAX envs (as trained) against float64 MuJoCo-Euler."""
     import jax
     import jax.numpy as jnp
     import mujoco
@@ -210,13 +212,13 @@ def success_rates(n_episodes: int, limits: bool = True, seed: int = 0):
     thd = float(params["rk4"].pose_threshold_rad)
 
     def jax_solved(name, policy):
-        """Per-step ``solved`` (E, T) of the JAX env ``name`` under the random actions or ``pd_policy_jnp``."""
+        """Per-step ``solved`` (E, T) of the JAX env ``name`` under the random actions or ``p_policy_jnp``."""
         env, p = envs[name], params[name]
 
         def run(state, acts):
             def body(carry, a_t):
                 obs, state = carry
-                a = a_t if policy is None else pd_policy_jnp(obs)
+                a = a_t if policy is None else p_policy_jnp(obs)
                 obs, state, _, _, info = jax.vmap(env.step_env, in_axes=(None, 0, 0, None))(None, state, a, p)
                 return (obs, state), info["solved"]
 
@@ -245,7 +247,7 @@ def success_rates(n_episodes: int, limits: bool = True, seed: int = 0):
         return solved
 
     out = {}
-    for label, policy in (("random", None), ("pd", pd_policy)):
+    for label, policy in (("random", None), ("proportional", p_policy)):
         ref = mujoco_solved(policy).sum(1) > mp.SUCCESSFUL_STEPS
         row = {"mujoco_euler": float(ref.mean())}
         for name in mp.INTEGRATORS:
@@ -258,12 +260,11 @@ def success_rates(n_episodes: int, limits: bool = True, seed: int = 0):
     return out
 
 
-def pd_policy_jnp(obs, dt=0.02):
-    """:func:`pd_policy` in JAX (the same rule)."""
+def p_policy_jnp(obs):
+    """:func:`p_policy` in JAX (the same rule)."""
     import jax.numpy as jnp
 
-    e, v = obs[..., 2], obs[..., 1] / dt
-    drive = 3.0 * e - 0.3 * v
+    drive = GAIN_PER_RAD * obs[..., 2]
     flex, ext = jnp.clip(0.5 + drive, -1.0, 1.0), jnp.clip(0.5 - drive, -1.0, 1.0)
     return jnp.stack([ext, ext, ext, flex, flex, flex], axis=-1)
 
@@ -283,7 +284,7 @@ def table(traj, succ) -> str:
               "MusclePoseEnv makes them (down to 5.5e-4), which MuJoCo clamps and the env does not.", "",
               "| actions | MuJoCo-Euler success | JAX rk4 | verdicts differing | JAX euler | verdicts differing |",
               "|---|---:|---:|---:|---:|---:|"]
-    for label in ("random", "pd"):
+    for label in ("random", "proportional"):
         r = succ[label]
         lines.append(f"| {label} | {r['mujoco_euler']:.3f} | {r['jax_rk4']:.3f} | {r['jax_rk4_verdicts_differing']} | "
                      f"{r['jax_euler']:.3f} | {r['jax_euler_verdicts_differing']} |")

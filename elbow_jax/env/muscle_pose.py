@@ -23,7 +23,10 @@ Differences, stated: by default RK4 in ``n_substeps`` (4, 5 ms) where MuJoCo tak
 integrator (``MusclePoseEnv(integrator="euler")`` integrates as MuJoCo does: :func:`integrate`); the
 joint limits follow MuJoCo's soft-constraint formulas for one active scalar constraint
 (:func:`limited_acceleration`, the model's ``solref`` and ``solimp``) without its solver; no contacts (the
-model's geoms have ``conaffinity`` 0, so MuJoCo has none either).
+model's geoms have ``conaffinity`` 0, so MuJoCo has none either); the excitations are not clamped to the model's
+``ctrlrange`` [0.001, 1] as MuJoCo clamps ``ctrl`` (``normalize_act`` gives down to 5.5e-4 at a = −1): with the
+Euler integrator that is the rest of the gap to MuJoCo (``benchmarks/muscle_pose_integrator.py``: 4e-5 rad RMS
+over 1 s as the env makes them, 2e-6 with the excitations clamped on both sides).
 """
 
 from __future__ import annotations
