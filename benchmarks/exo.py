@@ -32,7 +32,7 @@ its shortfall against the tuned PID's on the same batch; ``--pick-ref-hf-factor 
 share, a margin, :func:`elbow_jax.agents.hybrid.lower_reference_share`; ``--pick-ref-exo-only``: on the exo suite's
 four families only, not the paper family), ``--eval-episodes N`` (the
 learners' in-scan evaluation batch per family). ``--start-blend B`` (with ``--start-tuned``: the law starts at
-``tuned + B·(paper − tuned)`` in log-gains). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
+``tuned + B·(paper − tuned)`` in log-gains; ``--start-blend-kd``: the derivative gain's own B). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
 seed's training, beside the tuned PID's.
 
 Then the tuned PID / ct_integral / impedance (:mod:`elbow_jax.cli.tuned_rows`) on the same distribution and reward,
@@ -91,6 +91,8 @@ def parse_args(argv):
     p.add_argument("--start-blend", type=float, default=0.0,
                    help="pid_mlp with --start-tuned: start the log-gains this far from the tuned PID's toward the "
                    "paper design's (0: the tuned PID, 1: the paper design)")
+    p.add_argument("--start-blend-kd", type=float, default=None,
+                   help="pid_mlp with --start-tuned: the derivative gain's own blend (default: --start-blend's)")
     p.add_argument("--freeze-gains", action="store_true",
                    help="pid_mlp: train the residual alone, the law's gains held at their start")
     p.add_argument("--residual-filter-hz", type=float, default=0.0,
@@ -156,8 +158,10 @@ def parse_args(argv):
         _usage("--pick-ref-tuned needs --pick-hf-hz > 0")
     if (a.print_pick_batch or a.pick_ref_exo_only) and not a.pick_ref_tuned:
         _usage("--print-pick-batch and --pick-ref-exo-only need --pick-ref-tuned")
-    if not 0 <= a.start_blend <= 1:
-        _usage("--start-blend must be within [0, 1]")
+    if not 0 <= a.start_blend <= 1 or not (a.start_blend_kd is None or 0 <= a.start_blend_kd <= 1):
+        _usage("--start-blend and --start-blend-kd must be within [0, 1]")
+    if a.start_blend_kd is not None and not a.start_tuned:
+        _usage("--start-blend-kd needs --start-tuned")
     if a.which not in ("best", "final", "both"):
         _usage(f"--which must be best, final or both, got {a.which!r}")
     if a.residual_inputs not in ("all", "reference", "reference_error", "reference_motion"):
@@ -216,7 +220,10 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
                 params_log["pick_ref"] = pick_ref
         if args.start_tuned:
             paper = np.asarray(laws.initial_log_gains("pid", tuned.names(agent.law_config(config))), np.float64)
-            start = pid + args.start_blend * (paper - pid)  # 0: the tuned PID's log-gains, 1: the paper design's
+            blend = np.full(pid.shape, args.start_blend)
+            if args.start_blend_kd is not None:  # the derivative gain's own blend
+                blend[list(tuned.names(agent.law_config(config))).index("kd")] = args.start_blend_kd
+            start = pid + blend * (paper - pid)  # 0: the tuned PID's log-gains, 1: the paper design's
             config = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in start))
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
@@ -355,7 +362,8 @@ def main(argv=None) -> int:
           f"{f' (its share x{args.pick_ref_hf_factor[0]:g})' if args.pick_ref_hf_factor[0] != 1 else ''}"
           f"{' (the exo families only)' if args.pick_ref_exo_only else ''}, "
           f"in-scan evaluation episodes {args.eval_episodes} (0: 16), {args.which} parameters, start at the tuned PID "
-          f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design), learners' beta_rate "
+          f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design"
+          f"{'' if args.start_blend_kd is None else f', kd {args.start_blend_kd:g}'}), learners' beta_rate "
           f"{args.beta_rate if args.learner_beta_rate is None else args.learner_beta_rate:g}. "
           f"{args.seeds} seeds of {args.learners[0]}, "
           f"{args.other_seeds} of each other learner ({', '.join(args.learners[1:]) or 'none'}), "

@@ -100,7 +100,8 @@ def test_exo_bad_flags(capsys):
                   ["--eval-episodes", "-1"], ["--pick-ref-hf-factor", "0"], ["--pick-ref-hf-factor", "1.5"],
                   ["--pick-ref-hf-factor", "x"], ["--pick-ref-hf-factor", "nan"],
                   ["--pick-ref-hf-factor", "0.97"], ["--print-pick-batch"],
-                  ["--pick-ref-exo-only"]):  # the last three: no --pick-ref-tuned
+                  ["--pick-ref-exo-only"],  # the last three: no --pick-ref-tuned
+                  ["--start-blend-kd", "0"], ["--start-tuned", "--start-blend-kd", "1.5"]):
         with pytest.raises(SystemExit) as out:
             exo.parse_args(flags)
         assert out.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1, flags
