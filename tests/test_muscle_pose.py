@@ -67,9 +67,19 @@ def test_reward_and_success_semantics(setup):
     np.testing.assert_array_equal(mp.episode_success(solved), [True, False])
 
 
+def test_ctrl_range_is_the_models():
+    mm = pytest.importorskip("elbow_jax.muscles.mujoco_model")
+    pytest.importorskip("mujoco")
+    model = mm.load()
+    np.testing.assert_array_equal(model.actuator_ctrllimited, 1)
+    np.testing.assert_allclose(model.actuator_ctrlrange, np.tile(mp.CTRL_RANGE, (mp.N_MUSCLES, 1)))
+
+
 def test_action_order_and_excitation():
     np.testing.assert_allclose(mp.excitation(jnp.array([0.5, -1.0, 1.0, jnp.nan])),
-                               [0.5, 1 / (1 + np.exp(7.5)), 1 / (1 + np.exp(-2.5)), 1 / (1 + np.exp(2.5))], rtol=1e-6)
+                               [0.5, 0.001, 1 / (1 + np.exp(-2.5)), 1 / (1 + np.exp(2.5))], rtol=1e-6)
+    # the sigmoid's 1 / (1 + e^7.5) = 5.5e-4 at a = -1 is clamped to the actuators' ctrlrange, as MuJoCo clamps ctrl
+    assert float(mp.excitation(jnp.array(-0.4))) == pytest.approx(1 / (1 + np.exp(4.5)), rel=1e-6)
     env = mp.MusclePoseEnv(muscles="degroote")
     params = env.default_params
     action = jnp.full((mp.N_MUSCLES,), -1.0).at[mp.ACTION_ORDER.index("BRA")].set(1.0)

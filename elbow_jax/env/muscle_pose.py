@@ -23,10 +23,10 @@ Differences, stated: by default RK4 in ``n_substeps`` (4, 5 ms) where MuJoCo tak
 integrator (``MusclePoseEnv(integrator="euler")`` integrates as MuJoCo does: :func:`integrate`); the
 joint limits follow MuJoCo's soft-constraint formulas for one active scalar constraint
 (:func:`limited_acceleration`, the model's ``solref`` and ``solimp``) without its solver; no contacts (the
-model's geoms have ``conaffinity`` 0, so MuJoCo has none either); the excitations are not clamped to the model's
-``ctrlrange`` [0.001, 1] as MuJoCo clamps ``ctrl`` (``normalize_act`` gives down to 5.5e-4 at a = −1): with the
-Euler integrator that is the rest of the gap to MuJoCo (``benchmarks/muscle_pose_integrator.py``: 4e-5 rad RMS
-over 1 s as the env makes them, 2e-6 with the excitations clamped on both sides).
+model's geoms have ``conaffinity`` 0, so MuJoCo has none either). The excitations are clamped to the model's
+``ctrlrange`` [0.001, 1] (:data:`CTRL_RANGE`) as MuJoCo clamps ``ctrl`` (``normalize_act`` alone gives down to
+5.5e-4 at a = −1; before the clamp that was the rest of the Euler step's gap to MuJoCo,
+``benchmarks/muscle_pose_integrator.py``: 4e-5 rad RMS over 1 s unclamped, 2e-6 clamped).
 """
 
 from __future__ import annotations
@@ -52,6 +52,7 @@ ACTION_ORDER = ("TRIlong", "TRIlat", "TRImed", "BIClong", "BICshort", "BRA")
 _ACTION_TO_MODEL = np.array([ACTION_ORDER.index(n) for n in me.MUSCLE_NAMES])
 _MODEL_TO_ACTION = np.array([me.MUSCLE_NAMES.index(n) for n in ACTION_ORDER])
 SUCCESSFUL_STEPS = 5  # MyoSuite: an episode succeeds when solved on more than this many steps
+CTRL_RANGE = (0.001, 1.0)  # myoelbow_1dof6muscles.xml: every muscle ctrllimited, ctrlrange "0.001 1"
 INTEGRATORS = ("rk4", "euler")
 MUJOCO_TIMESTEP_S = 0.002  # myoelbow_1dof6muscles.xml's <option timestep>; its integrator is MuJoCo's default Euler
 
@@ -159,9 +160,10 @@ class MusclePoseState:
 
 
 def excitation(action):
-    """MyoSuite's ``normalize_act`` map of actions (clipped to [-1, 1]; NaN -> 0) to excitations in (0, 1)."""
+    """MyoSuite's ``normalize_act`` map of actions (clipped to [-1, 1]; NaN -> 0) to excitations, then clamped to
+    the actuators' :data:`CTRL_RANGE` as MuJoCo clamps ``ctrl`` (the sigmoid alone reaches down to 5.5e-4)."""
     a = jnp.clip(jnp.where(jnp.isnan(action), 0.0, action), -1.0, 1.0)
-    return jax.nn.sigmoid(5.0 * (a - 0.5))
+    return jnp.clip(jax.nn.sigmoid(5.0 * (a - 0.5)), *CTRL_RANGE)
 
 
 def _impedance(violation_rad, params: MusclePoseParams):
