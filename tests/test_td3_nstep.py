@@ -118,7 +118,6 @@ def test_learning_starts_when_learning_starts_n_step_rows_are_written_and_the_de
     assert [a for _, a in moves] == [False] * 7 + [True, False, False]  # c = 3: the first actor step
 
 
-@pytest.mark.slow  # 7 s at load 4 (tracing init and two stores)
 def test_n_step_one_is_the_one_step_program():
     cfg = dataclasses.replace(CFG_W, n_step=1)
     nets = actor_critic.make_nets(cfg, td3.make_actor)
