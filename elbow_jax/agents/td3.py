@@ -24,7 +24,8 @@ on 4 of 5 seeds ("TD3 and DDPG: the seeds search"): the defaults' misses are hol
 rates, on critics that overestimate by ≈ 2 (``benchmarks/td3_probe.py``; maximisation bias through a
 near-deterministic buffer). Matching SAC on all but its stochastic actor (``actor_min_q``, ``target_from_actor``,
 ``pre_tanh_noise``, ``actor_noise``; off by default) removes the bias but gives 1/5 in four variants (H22).
-A smaller ``gamma`` (0.9-0.97) and n-step targets (``n_step`` 3, 5; with γ 0.97, constant rates): 0-1/5 each.
+A smaller ``gamma`` (0.9-0.97) and n-step targets (``n_step`` 3, 5; with γ 0.95-0.98, constant rates, wider
+noise): 0-1/5 each ("The discount and n-step returns").
 """
 
 from __future__ import annotations
