@@ -1,5 +1,6 @@
-"""``train.py`` in the test process: the training programs are traced once per config for the whole worker
-(``elbow_jax.cli.training._programs``), where a subprocess pays the interpreter, JAX's import and every trace again."""
+"""``train.py`` in the test process: the training programs are built once per config for the whole worker (with the
+compilation cache on, ``elbow_jax.cli.program_store`` keeps them compiled in memory; off, ``cli.training._programs``
+keeps the traces), where a subprocess pays the interpreter, JAX's import and every trace or load again."""
 
 from __future__ import annotations
 
