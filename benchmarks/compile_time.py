@@ -224,9 +224,10 @@ def render(res: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in res["rows"]:
         c, f, w = row.get("cold"), row.get("first"), row.get("warm")
-        refused = next((r["error"] for r in (c, f) if r is not None and "error" in r), None)
-        if refused is not None:
-            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {refused[:90]} | | | | | | | | |")
+        refused = next((r["error"] for r in (c, f, w) if r is not None and "error" in r), None)
+        if refused is not None or f is None or w is None:
+            reason = refused if refused is not None else "no first or warm start measured"
+            lines.append(f"| {row['agent']} | {row['variant']} | n/a: {reason[:90]} | | | | | | | | |")
             continue
         cold = (f"{_pair(c, 'lower')} | {c['compile_s']:.2f} ({c['compile_cpu_s']:.2f}: {_parts(c)}) | {_total(c)}"
                 if c is not None else "- | - | -")
