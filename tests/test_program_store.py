@@ -20,6 +20,12 @@ from elbow_jax.cli import program_store, training
 from elbow_jax.cli import train as train_cli
 
 
+@pytest.fixture(autouse=True)
+def _store_on(monkeypatch):
+    """This module tests the store: on, whatever the session's default (tests/conftest.py turns it off)."""
+    monkeypatch.setenv(program_store.STORE_SWITCH, "1")
+
+
 class ToyHParams(NamedTuple):
     lr: float
     scale: jax.Array
@@ -189,6 +195,10 @@ def test_the_cache_off_turns_the_store_off(monkeypatch):
     assert program_store.open_programs(ToyLearner(), ToyConfig(), HP, KEY, "") is None
     assert program_store.open_programs(ToyLearner(), ToyConfig(), HP, KEY, None) is None
     assert program_store.describe(None) == "program store off"
+    monkeypatch.setenv(program_store.STORE_SWITCH, "0")  # the store alone off, the cache on
+    assert program_store.open_programs(ToyLearner(), ToyConfig(), HP, KEY, "/a/cache") is None
+    monkeypatch.setenv(program_store.STORE_SWITCH, "1")
+    assert program_store.open_programs(ToyLearner(), ToyConfig(), HP, KEY, "/a/cache") is not None
     monkeypatch.setenv("ELBOW_JAX_CACHE_DIR", "")
     assert training.enable_compilation_cache() is None  # what train.py hands to open_programs
 

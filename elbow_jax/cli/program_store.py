@@ -26,7 +26,8 @@ cache. The learner is never traced on such a start (``make_train`` is not even c
 - **Failures.** An entry that is missing, unreadable, corrupt, of another format or whose key text differs is a
   miss (the entry is rebuilt and rewritten); a program that cannot be exported or written (say, a host callback in
   it, a read-only folder) is compiled the usual way, ``jax.jit`` of the learner's functions, with one line saying
-  why. ``ELBOW_JAX_CACHE_DIR=''`` (the cache off) turns the store off: :func:`open_programs` returns ``None``.
+  why. ``ELBOW_JAX_CACHE_DIR=''`` (the cache off) turns the store off: :func:`open_programs` returns ``None``;
+  ``ELBOW_JAX_PROGRAM_STORE=0`` turns the store alone off (the compilation cache stays on).
 
 Entries are written atomically (a temporary file in the same folder, then :func:`os.replace`) and never pruned;
 tens to hundreds of kB a program (train.py's tiny test DQN, ``init`` + one ``run`` chunk: 94 kB; APG exo: 273 kB).
@@ -49,6 +50,7 @@ from pathlib import Path
 FORMAT = 1
 STORE_FOLDER = "exported"
 SUFFIX = ".jaxexp"
+STORE_SWITCH = "ELBOW_JAX_PROGRAM_STORE"  # "0": the store off, the compilation cache on
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]  # the elbow_jax folder
 _TRACE_SETTINGS = ("jax_enable_x64", "jax_default_prng_impl", "jax_threefry_partitionable",
                    "jax_default_matmul_precision", "jax_numpy_dtype_promotion", "jax_numpy_rank_promotion")
@@ -315,8 +317,8 @@ class Programs:
 
 def open_programs(learner, config, hp, key, cache_dir) -> Programs | None:
     """The store's :class:`Programs` for this run, or ``None`` when the compilation cache is off (``cache_dir``
-    ``None`` or empty: ``ELBOW_JAX_CACHE_DIR=''``)."""
-    if not cache_dir:
+    ``None`` or empty: ``ELBOW_JAX_CACHE_DIR=''``) or the store alone is (``ELBOW_JAX_PROGRAM_STORE=0``)."""
+    if not cache_dir or os.environ.get(STORE_SWITCH, "1") == "0":
         return None
     return Programs(learner, config, hp, key, cache_dir)
 
