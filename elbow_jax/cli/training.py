@@ -3,9 +3,10 @@
 :func:`execute` takes a spec from :func:`elbow_jax.cli.train.resolve`: it compiles ``init`` and the chunked ``run``
 of the learner (compile time measured apart; through :mod:`elbow_jax.cli.program_store` when the compilation cache
 is on, so that a second start with the same flags loads the exported programs instead of tracing the learner; with
-``ELBOW_JAX_CACHE_DIR=''``, :func:`_programs` and :func:`compile_programs`), trains with a progress bar and an
-atomic checkpoint after every chunk, evaluates the best and the final greedy parameters, and writes the folder
-(:mod:`elbow_jax.io`); the figures and the comparison tables are :mod:`elbow_jax.cli.run_report`'s.
+``ELBOW_JAX_CACHE_DIR=''`` or ``ELBOW_JAX_PROGRAM_STORE=0``, :func:`_programs` and :func:`compile_programs`), trains
+with a progress bar and an atomic checkpoint after every chunk, evaluates the best and the final greedy parameters,
+and writes the folder (:mod:`elbow_jax.io`); the figures and the comparison tables are
+:mod:`elbow_jax.cli.run_report`'s.
 """
 
 from __future__ import annotations
