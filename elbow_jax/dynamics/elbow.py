@@ -152,6 +152,17 @@ def step(x, tau, params: ElbowParams = ElbowParams(), dt=0.02, integrator: str =
     raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
 
 
+def rk4_substeps(f, x, h, n_substeps: int):
+    """``n_substeps`` classical Runge-Kutta steps of ``h`` seconds of ``x' = f(x)`` (unrolled; ``n_substeps`` static)."""
+    for _ in range(n_substeps):
+        k1 = f(x)
+        k2 = f(x + 0.5 * h * k1)
+        k3 = f(x + 0.5 * h * k2)
+        k4 = f(x + h * k3)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
 def rollout(x0, taus, params: ElbowParams = ElbowParams(), dt=0.02, integrator: str = "rk4"):
     """Simulate a torque sequence ``taus`` (shape ``(T, *batch)``) from ``x0``.
 

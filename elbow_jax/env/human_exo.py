@@ -39,6 +39,7 @@ from flax import struct
 
 import elbow_jax.env.autoreset as autoreset
 import elbow_jax.dynamics.anthropometry as anthropometry
+import elbow_jax.dynamics.elbow as elbow_dynamics
 import elbow_jax.env.tasks as tasks
 import elbow_jax.muscles.elbow as me
 import elbow_jax.muscles.person as pe
@@ -225,12 +226,7 @@ def physics_step(limb, device, tau, u, body, params: HumanExoParams, coupling: s
     else:
         z = limb
         f = lambda y: _rigid_derivative(y, tau, u, body, params)  # noqa: E731
-    for _ in range(params.n_substeps):
-        k1 = f(z)
-        k2 = f(z + 0.5 * h * k1)
-        k3 = f(z + 0.5 * h * k2)
-        k4 = f(z + h * k3)
-        z = z + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    z = elbow_dynamics.rk4_substeps(f, z, h, params.n_substeps)
     if coupling == "cuff":
         limb, device = z[:-2], z[-2:]
         return limb, device, interaction_torque(limb, device, params)

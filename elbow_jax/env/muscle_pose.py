@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+import elbow_jax.dynamics.elbow as elbow_dynamics
 import elbow_jax.env.autoreset as autoreset
 import elbow_jax.env.spaces as own_spaces
 import elbow_jax.muscles.elbow as me
@@ -211,13 +212,7 @@ def integrate(x, f, params: MusclePoseParams):
     Raises ``ValueError`` on an unknown integrator (static: at trace time)."""
     h = params.dt / params.n_substeps
     if params.integrator == "rk4":
-        for _ in range(params.n_substeps):
-            k1 = f(x)
-            k2 = f(x + 0.5 * h * k1)
-            k3 = f(x + 0.5 * h * k2)
-            k4 = f(x + h * k3)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-        return x
+        return elbow_dynamics.rk4_substeps(f, x, h, params.n_substeps)
     if params.integrator != "euler":
         raise ValueError(f"MusclePoseParams.integrator must be one of {INTEGRATORS}, got {params.integrator!r}")
     body = params.muscles.body
