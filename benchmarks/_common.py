@@ -148,6 +148,17 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message}\n")
 
 
+def start_angles(text: str, parser: argparse.ArgumentParser, flag: str = "--theta0") -> list[float]:
+    """Comma-separated start angles (rad) within the pose model's joint range [0, 2.26893]; else ``parser.error``."""
+    try:
+        angles = [float(v) for v in text.split(",")]
+    except ValueError:
+        parser.error(f"{flag} must be comma-separated numbers, got {text!r}")
+    if not angles or not all(0.0 <= t <= 2.26893 for t in angles):
+        parser.error(f"{flag} values must lie in the joint range [0, 2.26893] rad, got {text!r}")
+    return angles
+
+
 def peer_main(train, description: str, argv=None) -> int:
     """The command line of a peer script: ``--seed --episodes --steps --threads``; prints train's JSON.
 

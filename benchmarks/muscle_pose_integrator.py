@@ -28,7 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import OneLineParser, log  # noqa: E402
+from _common import OneLineParser, log, start_angles  # noqa: E402
 
 N_PERIODS = 50  # 1 s of 20 ms control periods
 JAX_RUNS = (("rk4", "table"), ("euler", "table"), ("rk4", "piecewise"), ("euler", "piecewise"))
@@ -301,12 +301,7 @@ def main(argv=None) -> int:
     p.add_argument("--no-limits", action="store_true", help="joint limits off on both sides")
     p.add_argument("--json", action="store_true", help="print the results as one JSON line")
     a = p.parse_args(argv)
-    try:
-        theta0s = [float(v) for v in a.theta0.split(",")]
-    except ValueError:
-        p.error(f"--theta0 must be comma-separated numbers, got {a.theta0!r}")
-    if not theta0s or not all(0.0 <= t <= 2.26893 for t in theta0s):
-        p.error(f"--theta0 values must lie in the joint range [0, 2.26893] rad, got {a.theta0!r}")
+    theta0s = start_angles(a.theta0, p)
     if a.episodes < 1:
         p.error(f"--episodes must be a positive integer, got {a.episodes}")
     traj = trajectories(theta0s, limits=not a.no_limits)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from _common import OneLineParser, log  # noqa: E402
+from _common import OneLineParser, log, start_angles  # noqa: E402
 
 
 def fit_errors(paths, geom64):
@@ -170,12 +170,7 @@ def main(argv=None) -> int:
     p.add_argument("--theta0", default="0.3,0.8,1.2,1.6,2.0", help="start angles (rad), comma-separated")
     p.add_argument("--json", action="store_true", help="print the results as one JSON line")
     a = p.parse_args(argv)
-    try:
-        theta0s = [float(v) for v in a.theta0.split(",")]
-    except ValueError:
-        p.error(f"--theta0 must be comma-separated numbers, got {a.theta0!r}")
-    if not theta0s or not all(0.0 <= t <= 2.26893 for t in theta0s):
-        p.error(f"--theta0 values must lie in the joint range [0, 2.26893] rad, got {a.theta0!r}")
+    theta0s = start_angles(a.theta0, p)
     fit, rows = mujoco_agreement(theta0s)
     env_diff = env_difference()
     if a.json:
