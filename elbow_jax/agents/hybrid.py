@@ -257,11 +257,10 @@ def reference_terms(config: HybridConfig, flat, hp, share_factor: float = 1.0):
     its (2, n_families) log median RMS after 2 s and log median share of power above ``pick_hf_hz`` on the pick's
     batch (float32).
 
-    ``share_factor`` (in (0, 1]; 1, the default: the reference's own share, these values bit for bit) lowers the
-    reference's share by that factor (``log(share_factor)`` added to the second row), so the pick's shortfall term
-    charges a family whose share on the batch exceeds ``share_factor`` times the reference's: a margin, so that an
-    iterate that meets it on the pick's batch more likely meets the reference on the suite's episodes."""
-    lower_reference_share(jnp.zeros((2, 1), jnp.float32), share_factor)  # checked before the batch runs
+    ``share_factor`` (in (0, 1]; 1: these values bit for bit) lowers the reference's share by that factor
+    (:func:`lower_reference_share`), a margin: the pick then charges a family whose share on the batch exceeds
+    ``share_factor`` times the reference's. Checked before the batch runs."""
+    lower_reference_share(jnp.zeros((2, 1), jnp.float32), share_factor)
     config = config.validate()
     env, act = make_env(config), make_act(config)
     n = evaluation.n_eval_episodes(config.eval_episodes, hp.env)
