@@ -29,7 +29,8 @@ apart from the tuned laws'), ``--which final`` (the learners' final parameters i
 ``--pick-hf-hz F --pick-hf-weight V`` (the in-scan best pick also charges each family V times the log of its median
 share of torque power above F Hz, :func:`elbow_jax.agents.evaluation.family_batch`; ``--pick-ref-tuned``: and
 its shortfall against the tuned PID's on the same batch; ``--pick-ref-hf-factor F``: against F times the tuned PID's
-share, a margin, :func:`elbow_jax.agents.hybrid.lower_reference_share`; ``--pick-ref-exo-only``: on the exo suite's
+share, a margin, :func:`elbow_jax.agents.hybrid.lower_reference_share`; ``--pick-ref-rms-factor F``: against F times
+its RMS, :func:`elbow_jax.agents.pick_terms.lower_reference_rms`; ``--pick-ref-exo-only``: on the exo suite's
 four families only, not the paper family), ``--eval-episodes N`` (the
 learners' in-scan evaluation batch per family). ``--start-blend B`` (with ``--start-tuned``: the law starts at
 ``tuned + B·(paper − tuned)`` in log-gains; ``--start-blend-kd``: the derivative gain's own B). ``--print-gains`` prints pid_mlp's law gains at the start, the best pick (and its iteration) and the end of each
@@ -88,11 +89,13 @@ def parse_args(argv):
                    "(elbow_jax.agents.hybrid.RESIDUAL_INPUTS)")
     p.add_argument("--start-tuned", action="store_true",
                    help="pid_mlp: start the law at the PID tuned first (as the pid_tuned row; its time is counted)")
-    p.add_argument("--start-blend", type=float, default=0.0,
+    p.add_argument("--start-blend", default="0",
                    help="pid_mlp with --start-tuned: start the log-gains this far from the tuned PID's toward the "
-                   "paper design's (0: the tuned PID, 1: the paper design)")
-    p.add_argument("--start-blend-kd", type=float, default=None,
-                   help="pid_mlp with --start-tuned: the derivative gain's own blend (default: --start-blend's)")
+                   "paper design's (0: the tuned PID, 1: the paper design; exo_quick.py: comma-separated, a "
+                   "compile each)")
+    p.add_argument("--start-blend-kd", default=None,
+                   help="pid_mlp with --start-tuned: the derivative gain's own blend (default: --start-blend's; "
+                   "exo_quick.py: comma-separated, a compile each)")
     p.add_argument("--freeze-gains", action="store_true",
                    help="pid_mlp: train the residual alone, the law's gains held at their start")
     p.add_argument("--residual-filter-hz", type=float, default=0.0,
@@ -114,6 +117,9 @@ def parse_args(argv):
     p.add_argument("--pick-ref-hf-factor", default="1",
                    help="pid_mlp with --pick-ref-tuned: the tuned PID's power share lowered by this factor in (0, 1] "
                    "inside the pick's shortfall term, a margin (1: none; exo_quick.py: comma-separated, one compile)")
+    p.add_argument("--pick-ref-rms-factor", default="1",
+                   help="pid_mlp with --pick-ref-tuned: the tuned PID's RMS lowered by this factor in (0, 1] inside "
+                   "the pick's shortfall term, a margin (1: none; exo_quick.py: comma-separated, one compile)")
     p.add_argument("--eval-episodes", type=int, default=0,
                    help="the learners' in-scan evaluation episodes per family (0: the default, 16)")
     p.add_argument("--learner-beta-rate", type=float, default=None,
@@ -141,25 +147,33 @@ def parse_args(argv):
         _usage("--reward-window-s and --early-weight must be >= 0, --gain-lr-scale > 0")
     if min(a.residual_filter_hz, a.residual_rate_scale, a.hf_price_hz) < 0:
         _usage("--residual-filter-hz, --residual-rate-scale and --hf-price-hz must be >= 0")
-    for flag in ("beta_hf", "pick_hf_weight", "pick_ref_hf_factor"):
+    for flag in ("beta_hf", "pick_hf_weight", "pick_ref_hf_factor", "pick_ref_rms_factor"):
         try:
             setattr(a, flag, tuple(float(x) for x in getattr(a, flag).split(",")))
         except ValueError:
             _usage(f"--{flag.replace('_', '-')} takes comma-separated numbers, got {getattr(a, flag)!r}")
         if not all(w >= 0 for w in getattr(a, flag)):  # also refuses nan
             _usage(f"--{flag.replace('_', '-')} must be >= 0")
-    if not all(0 < f <= 1 for f in a.pick_ref_hf_factor):
-        _usage("--pick-ref-hf-factor must be within (0, 1]")
-    if a.pick_ref_hf_factor != (1.0,) and not a.pick_ref_tuned:
-        _usage("--pick-ref-hf-factor needs --pick-ref-tuned")
+    if not all(0 < f <= 1 for f in a.pick_ref_hf_factor + a.pick_ref_rms_factor):
+        _usage("--pick-ref-hf-factor and --pick-ref-rms-factor must be within (0, 1]")
+    if (a.pick_ref_hf_factor != (1.0,) or a.pick_ref_rms_factor != (1.0,)) and not a.pick_ref_tuned:
+        _usage("--pick-ref-hf-factor and --pick-ref-rms-factor need --pick-ref-tuned")
     if not a.pick_hf_hz >= 0 or a.eval_episodes < 0:
         _usage("--pick-hf-hz and --eval-episodes must be >= 0")
     if a.pick_ref_tuned and not a.pick_hf_hz > 0:
         _usage("--pick-ref-tuned needs --pick-hf-hz > 0")
     if (a.print_pick_batch or a.pick_ref_exo_only) and not a.pick_ref_tuned:
         _usage("--print-pick-batch and --pick-ref-exo-only need --pick-ref-tuned")
-    if not 0 <= a.start_blend <= 1 or not (a.start_blend_kd is None or 0 <= a.start_blend_kd <= 1):
-        _usage("--start-blend and --start-blend-kd must be within [0, 1]")
+    for flag in ("start_blend", "start_blend_kd"):  # a tuple of blends each; start_blend(_kd) the first
+        text = getattr(a, flag)
+        try:
+            values = (None,) if text is None else tuple(float(x) for x in text.split(","))
+        except ValueError:
+            _usage(f"--{flag.replace('_', '-')} takes comma-separated numbers, got {text!r}")
+        if not all(v is None or 0 <= v <= 1 for v in values):  # also refuses nan
+            _usage("--start-blend and --start-blend-kd must be within [0, 1]")
+        setattr(a, f"{flag}_values", values)
+        setattr(a, flag, values[0])
     if a.start_blend_kd is not None and not a.start_tuned:
         _usage("--start-blend-kd needs --start-tuned")
     if a.which not in ("best", "final", "both"):
@@ -215,7 +229,8 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
         if args.pick_ref_tuned:  # the tuned PID's terms on the pick's batch: the law with a zero residual
             ref = dataclasses.replace(config, initial_log_gains=tuple(float(v) for v in pid))
             pick_ref = agent.reference_terms(ref, agent.initial_params(ref, jax.random.key(0)), hp)
-            hp = hp.replace(pick_ref=charged_reference(args, agent, pick_ref, args.pick_ref_hf_factor[0]))
+            hp = hp.replace(pick_ref=charged_reference(args, agent, pick_ref, args.pick_ref_hf_factor[0],
+                                                       args.pick_ref_rms_factor[0]))
             if params_log is not None:  # exo_quick.py --print-pick-batch: the tuned PID's own terms (no margin)
                 params_log["pick_ref"] = pick_ref
         if args.start_tuned:
@@ -228,13 +243,13 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
     t0 = time.perf_counter()
     compiled = jax.jit(agent.make_train(config)[0]).lower(jax.random.key(0), hp).compile()
     compile_s, out = time.perf_counter() - t0 + compile_first, {}
-    weights = ([(w, v, f) for w in args.beta_hf for v in args.pick_hf_weight for f in args.pick_ref_hf_factor]
-               if name == "pid_mlp" else [None])
+    weights = ([(w, v, f, r) for w in args.beta_hf for v in args.pick_hf_weight for f in args.pick_ref_hf_factor
+                for r in args.pick_ref_rms_factor] if name == "pid_mlp" else [None])
     for weight, seed in ((w, s) for w in weights for s in range(n_seeds)):  # one compile: the weights are traced
         t1 = time.perf_counter()
         run_hp = hp if weight is None else hp.replace(beta_hf=weight[0], pick_hf_weight=weight[1])
-        if weight is not None and len(args.pick_ref_hf_factor) > 1:  # a sweep: each factor's margin on one ref
-            run_hp = run_hp.replace(pick_ref=charged_reference(args, agent, pick_ref, weight[2]))
+        if weight is not None and len(args.pick_ref_hf_factor) * len(args.pick_ref_rms_factor) > 1:  # a sweep:
+            run_hp = run_hp.replace(pick_ref=charged_reference(args, agent, pick_ref, weight[2], weight[3]))  # one ref
         state, _ = jax.block_until_ready(compiled(jax.random.key(seed), run_hp))
         key = seed if len(weights) == 1 else sweep_label(args, weight) + f"_s{seed}"
         train_s = time.perf_counter() - t1 + first_s
@@ -254,22 +269,25 @@ def train_learner(args, name: str, n_seeds: int, gains_log: dict | None = None, 
     return out, rollout_env(config), hp.env, compile_s
 
 
-def charged_reference(args, agent, pick_ref, share_factor: float):
+def charged_reference(args, agent, pick_ref, share_factor: float, rms_factor: float = 1.0):
     """The ``pick_ref`` the pick charges: the tuned PID's terms with its share lowered by ``share_factor``
-    (:func:`elbow_jax.agents.hybrid.lower_reference_share`) and, with ``--pick-ref-exo-only``, the paper family's
-    terms set out of reach (1e6 in log: no shortfall there)."""
+    (:func:`elbow_jax.agents.hybrid.lower_reference_share`), its RMS by ``rms_factor``
+    (:func:`elbow_jax.agents.pick_terms.lower_reference_rms`; both 1: the terms themselves) and, with
+    ``--pick-ref-exo-only``, the paper family's terms set out of reach (1e6 in log: no shortfall there)."""
     from elbow_jax.agents.evaluation import SUITE_AS_TRAINING
+    from elbow_jax.agents.pick_terms import lower_reference_rms
 
-    ref = agent.lower_reference_share(pick_ref, share_factor)
+    ref = lower_reference_rms(agent.lower_reference_share(pick_ref, share_factor), rms_factor)
     return ref.at[:, SUITE_AS_TRAINING.index("paper")].set(1e6) if args.pick_ref_exo_only else ref
 
 
 def sweep_label(args, weight: tuple) -> str:
-    """``hf<W>``, ``pick<V>`` and/or ``ref<F>``: the swept weights and factors of one row (those given more than
-    one value)."""
+    """``hf<W>``, ``pick<V>``, ``ref<F>`` and/or ``rms<F>``: the swept weights and factors of one row (those given
+    more than one value)."""
     parts = [f"{tag}{v:g}" for tag, v, values in (("hf", weight[0], args.beta_hf),
                                                   ("pick", weight[1], args.pick_hf_weight),
-                                                  ("ref", weight[2], args.pick_ref_hf_factor))
+                                                  ("ref", weight[2], args.pick_ref_hf_factor),
+                                                  ("rms", weight[3], args.pick_ref_rms_factor))
              if len(values) > 1]
     return "_".join(parts)
 
@@ -313,9 +331,13 @@ def check(rows, margin_rows, learned, train_s, tuned_s) -> dict:
 def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     if len(args.beta_hf) > 1 or len(args.pick_hf_weight) > 1 or len(args.pick_ref_hf_factor) > 1 \
+            or len(args.pick_ref_rms_factor) > 1 \
+            or len(args.start_blend_values) > 1 or len(args.start_blend_kd_values) > 1 \
             or args.which == "both" or args.print_pick_batch:
-        _usage("exo.py takes one --beta-hf, one --pick-hf-weight, one --pick-ref-hf-factor and --which best or "
-               "final (exo_quick.py sweeps several, does both and --print-pick-batch)")
+        _usage("exo.py takes one --beta-hf, one --pick-hf-weight, one --pick-ref-hf-factor, one --pick-ref-rms-factor, "
+               "one --start-blend, one "
+               "--start-blend-kd and --which best or final (exo_quick.py sweeps several, does both and "
+               "--print-pick-batch)")
     from elbow_jax.cli import task_flags, tuned_rows
     from elbow_jax.evaluation import exo_suite, rehab
 
@@ -360,6 +382,7 @@ def main(argv=None) -> int:
           f"{args.beta_hf[0]:g}, best pick's power term above {args.pick_hf_hz:g} Hz (0: none) weight "
           f"{args.pick_hf_weight[0]:g}{' against the tuned PID' if args.pick_ref_tuned else ''}"
           f"{f' (its share x{args.pick_ref_hf_factor[0]:g})' if args.pick_ref_hf_factor[0] != 1 else ''}"
+          f"{f' (its RMS x{args.pick_ref_rms_factor[0]:g})' if args.pick_ref_rms_factor[0] != 1 else ''}"
           f"{' (the exo families only)' if args.pick_ref_exo_only else ''}, "
           f"in-scan evaluation episodes {args.eval_episodes} (0: 16), {args.which} parameters, start at the tuned PID "
           f"{'on' if args.start_tuned else 'off'} (blend {args.start_blend:g} toward the paper design"

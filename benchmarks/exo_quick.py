@@ -7,8 +7,10 @@ each seed's median RMS after 2 s, power above 5 Hz and Σ|Δτ| over the tuned P
 needs ≤ 1; ≤ 1.5 for Σ|Δτ|), and success. The figures of ``docs/guide/exoskeleton.md``'s residual-inputs table.
 Here ``--beta-hf``, ``--pick-hf-weight`` and ``--pick-ref-hf-factor`` may list several values (each a row per seed,
 ``hf<W>_s<seed>`` / ``pick<V>_s<seed>`` / ``ref<F>_s<seed>``, on one compile: the weights and the reference are
-traced) and ``--which both`` adds each seed's final parameters as a row (``..._final``). ``--print-pick-batch``
-(with ``--pick-ref-tuned``) prints each row's picked parameters' median RMS and power share on the pick's own batch
+traced; ``--pick-ref-rms-factor`` too, ``rms<F>_s<seed>``), so may ``--start-blend`` and ``--start-blend-kd``
+(every pair a compile of its own, its rows prefixed ``b<B>_kd<K>_``; the tuned PID and the suite once for all), and
+``--which both`` adds each seed's final parameters as a row (``..._final``). ``--print-pick-batch`` (with
+``--pick-ref-tuned``) prints each row's picked parameters' median RMS and power share on the pick's own batch
 (``--eval-episodes`` per family, the in-scan episodes) over the tuned PID's there: where the pick's view and the
 suite's ratios below differ, the batch does not carry to the suite.
 
@@ -19,6 +21,7 @@ suite's ratios below differ, the batch does not carry to the suite.
 
 from __future__ import annotations
 
+import copy
 import sys
 import time
 
@@ -37,11 +40,24 @@ def main(argv=None) -> int:
 
     t0 = time.perf_counter()
     gains_log, params_log = {}, ({} if args.print_pick_batch else None)
-    runs, env, base, compile_s = bench.train_learner(args, args.learners[0], args.seeds, gains_log, params_log)
-    names = [f"s{seed}" if isinstance(seed, int) else seed for seed in runs]
-    policies = {k: rehab.fixed(policy) for k, (policy, _) in zip(names, runs.values())}
-    envs = {k: env for k in policies}
-    print("training s per seed:", [round(t, 1) for _, t in runs.values()], f"(+{compile_s:.1f} s compile)", flush=True)
+    policies, envs, names = {}, {}, []
+    for blend, blend_kd in start_grid(args):  # one compile per start; the suite once, on every row
+        one = copy.copy(args)
+        one.start_blend, one.start_blend_kd = blend, blend_kd
+        gains_one, params_one = {}, ({} if args.print_pick_batch else None)
+        runs, env, base, compile_s = bench.train_learner(one, args.learners[0], args.seeds, gains_one, params_one)
+        prefix = "" if len(start_grid(args)) == 1 else f"b{blend:g}_kd{'=b' if blend_kd is None else f'{blend_kd:g}'}_"
+        label = lambda key: prefix + (f"s{key}" if isinstance(key, int) else key)
+        names += [label(key) for key in runs]
+        policies.update({label(key): rehab.fixed(policy) for key, (policy, _) in runs.items()})
+        envs.update({label(key): env for key in runs})
+        gains_log.update({label(key): g for key, g in gains_one.items()})
+        if params_one:
+            params_log.setdefault("pick_ref", params_one["pick_ref"])  # the tuned PID's: the same for every start
+            params_log.update({label(key) if key not in ("config", "hp", "pick_ref") else key: v
+                               for key, v in params_one.items() if key != "pick_ref"})
+        print(f"{prefix or 'training '}s per seed:", [round(t, 1) for _, t in runs.values()],
+              f"(+{compile_s:.1f} s compile)", flush=True)
     factories, tuned_envs, info = tuned_rows.trained_rows(base, 1, args.tuned_iters, 0, laws=("pid",),
                                                        beta_rate=args.beta_rate)
     policies.update(factories)
@@ -65,6 +81,12 @@ def main(argv=None) -> int:
               f"{ratio('sum_abs_dtau_median')} | succ {success}")
     print(f"wall {time.perf_counter() - t0:.0f} s")
     return 0
+
+
+def start_grid(args) -> list[tuple]:
+    """The ``(--start-blend, --start-blend-kd)`` pairs (every value of each, kd's None: the other gains' blend), in
+    the order given: one compile each (the start is the config's)."""
+    return [(b, k) for b in args.start_blend_values for k in args.start_blend_kd_values]
 
 
 def pick_batch_lines(args, params_log: dict) -> list[str]:

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from elbow_jax.agents import evaluation, hybrid
+from elbow_jax.agents import evaluation, hybrid, pick_terms
 from elbow_jax.cli import task_flags
 from elbow_jax.env.evaluate import power_fraction_above
 from elbow_jax.evaluation import rehab
@@ -65,6 +65,8 @@ def test_the_term_per_family_and_its_default():
     np.testing.assert_allclose(short[weighted], -evaluation.SHORTFALL_WEIGHT * 0.01, rtol=1e-3)
     margin = np.asarray(priced(jnp.float32(1.0), hybrid.lower_reference_share(own, 0.97))[3] - one[3])
     np.testing.assert_allclose(margin[weighted], evaluation.SHORTFALL_WEIGHT * np.log(0.97), rtol=1e-3)  # own share
+    rms_margin = np.asarray(priced(jnp.float32(1.0), pick_terms.lower_reference_rms(own, 0.97))[3] - one[3])
+    np.testing.assert_allclose(rms_margin[weighted], evaluation.SHORTFALL_WEIGHT * np.log(0.97), rtol=1e-3)  # own RMS
 
 
 def test_refused_on_a_fixed_task_and_off_by_default():
@@ -92,6 +94,21 @@ def test_the_reference_share_margin():
             hybrid.lower_reference_share(ref, bad)
 
 
+def test_the_reference_rms_margin():
+    """pick_terms.lower_reference_rms (exo.py --pick-ref-rms-factor): 1 is the reference itself (the default pick bit
+    for bit), F < 1 adds log F to the RMS row only, on every family; values outside (0, 1] are refused."""
+    ref = jnp.asarray([[-5.0, -6.0, -7.0, -6.5, -5.5], [-5.2, -5.3, -4.7, -5.8, -5.0]], jnp.float32)
+    assert pick_terms.lower_reference_rms(ref, 1.0) is ref
+    low = np.asarray(pick_terms.lower_reference_rms(ref, 0.97))
+    np.testing.assert_array_equal(low[1], np.asarray(ref)[1])
+    np.testing.assert_allclose(np.exp(low[0]), 0.97 * np.exp(np.asarray(ref)[0]), rtol=1e-6)
+    both = np.asarray(pick_terms.lower_reference_rms(hybrid.lower_reference_share(ref, 0.9), 0.95))
+    np.testing.assert_allclose(np.exp(both), np.exp(np.asarray(ref)) * np.asarray([[0.95], [0.9]]), rtol=1e-6)
+    for bad in (0.0, -0.5, 1.01, float("nan")):
+        with pytest.raises(ValueError, match="rms_factor"):
+            pick_terms.lower_reference_rms(ref, bad)
+
+
 def test_exo_bad_flags(capsys):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
     import exo
@@ -101,7 +118,12 @@ def test_exo_bad_flags(capsys):
                   ["--pick-ref-hf-factor", "x"], ["--pick-ref-hf-factor", "nan"],
                   ["--pick-ref-hf-factor", "0.97"], ["--print-pick-batch"],
                   ["--pick-ref-exo-only"],  # the last three: no --pick-ref-tuned
-                  ["--start-blend-kd", "0"], ["--start-tuned", "--start-blend-kd", "1.5"]):
+                  ["--pick-ref-rms-factor", "0.97"],  # nor here
+                  *(["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-rms-factor", v] for v in ("0", "1.5", "x",
+                                                                                                 "nan")),
+                  ["--start-blend-kd", "0"], ["--start-tuned", "--start-blend-kd", "1.5"],
+                  ["--start-tuned", "--start-blend", "0.3,x"], ["--start-tuned", "--start-blend", "0.3,1.2"],
+                  ["--start-tuned", "--start-blend-kd", "0.1,nan"]):
         with pytest.raises(SystemExit) as out:
             exo.parse_args(flags)
         assert out.value.code == 2 and len(capsys.readouterr().err.strip().splitlines()) == 1, flags
@@ -110,12 +132,22 @@ def test_exo_bad_flags(capsys):
     assert out.value.code == 2
     for sweep in (["--pick-hf-weight", "1,2"],
                   ["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-hf-factor", "1,0.97"],
+                  ["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-rms-factor", "1,0.97"],
+                  ["--start-tuned", "--start-blend", "0.3,0.5"], ["--start-tuned", "--start-blend-kd", "0.1,0.2"],
                   ["--pick-hf-hz", "5", "--pick-ref-tuned", "--print-pick-batch"]):
         with pytest.raises(SystemExit) as out:
             exo.main(sweep)  # a sweep (and the batch's printout) is exo_quick.py's
         assert out.value.code == 2
     assert exo.parse_args(["--pick-hf-hz", "5", "--pick-ref-tuned", "--pick-ref-hf-factor", "0.97,1"]
                           ).pick_ref_hf_factor == (0.97, 1.0)
+    grid = exo.parse_args(["--start-tuned", "--start-blend", "0.3,0.5", "--start-blend-kd", "0.1,0.25"])
+    assert (grid.start_blend, grid.start_blend_kd) == (0.3, 0.1)  # the first of each: what exo.py trains
+    import exo_quick
+
+    assert exo_quick.start_grid(grid) == [(0.3, 0.1), (0.3, 0.25), (0.5, 0.1), (0.5, 0.25)]
+    plain = exo.parse_args([])
+    assert (plain.start_blend, plain.start_blend_kd, exo_quick.start_grid(plain)) == (0.0, None, [(0.0, None)])
+    assert exo.parse_args(["--pick-hf-hz", "5", "--pick-ref-tuned"]).pick_ref_rms_factor == (1.0,)
 
 
 @pytest.mark.slow  # one tiny hybrid compile
