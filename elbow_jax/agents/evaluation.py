@@ -33,6 +33,7 @@ torque power above a cutoff, the suites' second target (issue 20).
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import jax
@@ -40,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from elbow_jax.agents import eval_keys as eval_keys_np
 from elbow_jax.env.evaluate import power_fraction_above
 
 EVAL_SEED = 10_007  # the key of the evaluation episodes; training never uses it
@@ -84,11 +86,12 @@ def greedy_episode(env, act: Callable, env_params, n_steps: int, key=None, weigh
 
 
 def _episode(env, act: Callable, env_params, n_steps: int, key=None, weight: Callable | None = None,
-             torque: bool = False):
+             torque: bool = False, split_keys=None):
     """``(err2 per step (n_steps,), return)`` of :func:`greedy_episode`'s episode; with ``torque`` (static) also the
-    motor torque of each step (``info["torque"]``'s first entry, N·m, (n_steps,))."""
+    motor torque of each step (``info["torque"]``'s first entry, N·m, (n_steps,)). ``split_keys``: ``key``'s
+    ``jax.random.split`` (its reset key and step key) already made (None: split here)."""
     key = jax.random.PRNGKey(EVAL_SEED) if key is None else key
-    k_reset, k_steps = jax.random.split(key)
+    k_reset, k_steps = jax.random.split(key) if split_keys is None else split_keys
     obs, state = env.reset(k_reset, env_params)
 
     def body(carry, k):
@@ -113,8 +116,37 @@ def on_families(env_params) -> bool:
 
 def family_keys(n: int):
     """``(n_families, n)`` keys of :func:`family_batch`: :data:`EVAL_SEED` folded with each family's index."""
-    key = jax.random.PRNGKey(EVAL_SEED)
-    return jnp.stack([jax.random.split(jax.random.fold_in(key, i), n) for i in range(len(SUITE_AS_TRAINING))])
+    return _family_keys(n)[0]
+
+
+def _family_keys(n: int):
+    """``(keys, reset keys, step keys)``, each ``(n_families, n, 2)`` uint32 constants: :func:`family_keys` and
+    their ``jax.random.split`` into each episode's reset and step keys, as :func:`_episode` splits them.
+
+    NumPy, outside any trace (:mod:`elbow_jax.agents.eval_keys`, the same bits as ``jax.random``): they depend on
+    :data:`EVAL_SEED` and ``n`` only, so a program holds them as constants instead of compiling 11 threefry loops
+    (a fold-in and a split per family, the per-episode split) into the in-scan evaluation. ``jax.random`` where
+    jax draws keys another way (:func:`elbow_jax.agents.eval_keys.available`)."""
+    if not eval_keys_np.available():
+        key = jax.random.PRNGKey(EVAL_SEED)
+        keys = jnp.stack([jax.random.split(jax.random.fold_in(key, i), n) for i in range(len(SUITE_AS_TRAINING))])
+        split = jax.vmap(jax.vmap(jax.random.split))(keys)
+        return keys, split[:, :, 0], split[:, :, 1]
+    return _np_keys(n, True, eval_keys_np.mode())
+
+
+@functools.lru_cache(maxsize=None)
+def _np_keys(n: int, families: bool, mode):
+    """:func:`_family_keys` (``families``) or :func:`_eval_keys` in NumPy, read-only, cached per jax key mode."""
+    key = eval_keys_np.prng_key(EVAL_SEED)
+    if families:
+        keys = np.stack([eval_keys_np.split(eval_keys_np.fold_in(key, i), n) for i in range(len(SUITE_AS_TRAINING))])
+    else:
+        keys = key[None] if n == 1 else eval_keys_np.split(key, n)
+    out = (keys, *np.moveaxis(eval_keys_np.split_each(keys), -2, 0))
+    for a in out:
+        a.setflags(write=False)
+    return out
 
 
 def _family_runs(env, act: Callable, env_params, n_steps: int, n: int, weight: Callable | None, hz):
@@ -126,8 +158,9 @@ def _family_runs(env, act: Callable, env_params, n_steps: int, n: int, weight: C
         dists = [suite.family_distribution(f) for f in suite.SUITE_FAMILIES]
         dists = jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x, jnp.result_type(*xs)) for x in xs]), *dists)
 
-    def episode(dist, key):
-        err2, ret, *tau = _episode(env, act, env_params.replace(task=dist), n_steps, key, weight, hz is not None)
+    def episode(dist, k_reset, k_steps):
+        err2, ret, *tau = _episode(env, act, env_params.replace(task=dist), n_steps, None, weight, hz is not None,
+                                   (k_reset, k_steps))
         t = jnp.arange(1, n_steps + 1) * env_params.dt  # the time after each step, as the suite's window has it
         start = jnp.where(n_steps * env_params.dt > suite.WINDOW_S, suite.WINDOW_S - 1e-9, 0.0)  # short: all
         after = t >= start
@@ -135,7 +168,9 @@ def _family_runs(env, act: Callable, env_params, n_steps: int, n: int, weight: C
         return (jnp.mean(err2), ret, rms) + ((power_fraction_above(tau[0], env_params.dt, hz),)
                                              if tau else ())
 
-    mste, ret, rms, *frac = jax.vmap(lambda d, ks: jax.vmap(lambda k: episode(d, k))(ks))(dists, family_keys(n))
+    _, k_reset, k_steps = _family_keys(n)
+    mste, ret, rms, *frac = jax.vmap(lambda d, kr, ks: jax.vmap(lambda r, s: episode(d, r, s))(kr, ks))(
+        dists, k_reset, k_steps)
     return mste, ret, rms, (frac[0] if frac else None)
 
 
@@ -196,8 +231,19 @@ def n_eval_episodes(eval_episodes: int, env_params) -> int:
 def eval_keys(n: int):
     """The keys of the ``n`` evaluation episodes, from :data:`EVAL_SEED` only: ``PRNGKey(EVAL_SEED)`` itself
     for one episode (the key of the single evaluation episode), its ``n``-way split otherwise."""
-    key = jax.random.PRNGKey(EVAL_SEED)
-    return key[None] if n == 1 else jax.random.split(key, n)
+    return _eval_keys(n)[0]
+
+
+def _eval_keys(n: int):
+    """``(keys, reset keys, step keys)`` of :func:`eval_keys` (``(n, 2)`` uint32 each, the last two each key's
+    ``jax.random.split`` as :func:`_episode` splits it): NumPy constants where :mod:`~elbow_jax.agents.eval_keys`
+    applies (see :func:`_family_keys`), else ``jax.random``."""
+    if not eval_keys_np.available():
+        key = jax.random.PRNGKey(EVAL_SEED)
+        keys = key[None] if n == 1 else jax.random.split(key, n)
+        split = jax.vmap(jax.random.split)(keys)
+        return keys, split[:, 0], split[:, 1]
+    return _np_keys(n, False, eval_keys_np.mode())
 
 
 def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: int = 0,
@@ -207,16 +253,23 @@ def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: in
     ``n`` episodes per family (``hf``: its high-frequency term, task distributions only).
 
     ``eval_episodes`` resolves by :func:`n_eval_episodes`. One episode is :func:`greedy_episode` with
-    ``PRNGKey(EVAL_SEED)``, not vmapped (bit-identical to the single-episode evaluation).
+    ``PRNGKey(EVAL_SEED)``, not vmapped (bit-identical to the single-episode evaluation). The keys' splits are
+    constants (:func:`_eval_keys`): the same keys as :func:`greedy_episode` splits, not drawn in the program.
     """
     n = n_eval_episodes(eval_episodes, env_params)
     if on_families(env_params):
         return family_batch(env, act, env_params, n_steps, n, weight, hf)
     if hf is not None:
         raise ValueError("the pick's high-frequency term (hf) needs a task distribution (the suite's families)")
+    _, k_reset, k_steps = _eval_keys(n)
+
+    def one(kr, ks):
+        err2, ret = _episode(env, act, env_params, n_steps, None, weight, split_keys=(kr, ks))
+        return jnp.mean(err2), ret
+
     if n == 1:
-        return greedy_episode(env, act, env_params, n_steps, jax.random.PRNGKey(EVAL_SEED), weight)
-    mste, ret = jax.vmap(lambda k: greedy_episode(env, act, env_params, n_steps, k, weight))(eval_keys(n))
+        return one(k_reset[0], k_steps[0])
+    mste, ret = jax.vmap(one)(k_reset, k_steps)
     return jnp.mean(mste), jnp.mean(ret)
 
 
