@@ -10,6 +10,11 @@ per-env-step work and its learning branch is one gradient update (forward, backw
     python benchmarks/hlo_fusions.py                    # the paper-config DQN
     python benchmarks/hlo_fusions.py --agent pqn --min 5
     python benchmarks/hlo_fusions.py --list update      # also list the kernels of computations matching 'update'
+    python benchmarks/hlo_fusions.py --agent pqn --runs 8 --max-actions 21   # one device's share of the README sweep
+
+``--runs N`` compiles ``jax.vmap(train)`` over N runs (N seeds of the default hparams), the layout a sweep runs
+on each device (the README sweep: 16 runs on 2 devices, 8 each, ``max_actions`` 21); its counts can differ from
+the single run's, since XLA fuses the batched shapes differently.
 
 Prints the call tree (computations with at least ``--min`` kernels); nothing is written.
 """
@@ -84,7 +89,12 @@ def main(argv=None) -> int:
     p.add_argument("--agent", default="dqn", help="a registered learner (default dqn, the paper config)")
     p.add_argument("--min", type=int, default=10, help="show computations with at least this many kernels")
     p.add_argument("--list", default=None, metavar="SUBSTRING", help="list each kernel of matching computations")
+    p.add_argument("--runs", type=int, default=0, help="vmap train over this many runs (0: one, unbatched)")
+    p.add_argument("--max-actions", type=int, default=0, help="the config's max_actions (discrete learners; 0: default)")
     args = p.parse_args(argv)
+    if args.runs < 0 or args.max_actions < 0:
+        print("error: --runs and --max-actions must be >= 0", file=sys.stderr)
+        return 2
     import jax
 
     import elbow_jax.agents as agents
@@ -93,9 +103,20 @@ def main(argv=None) -> int:
         print(f"error: unknown learner {args.agent!r}; choose from {', '.join(agents.names())}", file=sys.stderr)
         return 2
     learner = agents.get(args.agent)
-    config = learner.config(n_episodes=2)
+    if args.max_actions and not hasattr(learner.config(n_episodes=2), "max_actions"):
+        print(f"error: --max-actions: {args.agent} is not a discrete learner", file=sys.stderr)
+        return 2
+    config = learner.config(n_episodes=2, **({"max_actions": args.max_actions} if args.max_actions else {}))
     train = learner.make_train(config)[0]
-    text = jax.jit(train).lower(jax.random.PRNGKey(0), learner.make_hparams(config)).compile().as_text()
+    hparams = learner.make_hparams(config)
+    if args.runs:
+        keys = jax.random.split(jax.random.PRNGKey(0), args.runs)
+        hparams = jax.tree.map(lambda x: jax.numpy.stack([jax.numpy.asarray(x)] * args.runs), hparams)
+        train = jax.vmap(train)
+        lowered = jax.jit(train).lower(keys, hparams)
+    else:
+        lowered = jax.jit(train).lower(jax.random.PRNGKey(0), hparams)
+    text = lowered.compile().as_text()
     comps = parse_computations(text)
     entry = next(c for c in comps if c.startswith("main"))
     print("\n".join(tree(comps, entry, args.min)))

@@ -317,7 +317,10 @@ def make_train(config: PQNConfig = PQNConfig()):
         eps = epsilon(hp, it, config.n_episodes)
         key, k_roll, k_perm = jax.random.split(ts.key, 3)
         obs, env_state, traj = rollout(ts, hp, eps, k_roll)
-        q_next_max = jnp.max(masked_q(q_apply(ts.q_params, traj.final_obs), env.valid_action_mask(hp.env)), -1)
+        # One (T·n_envs, obs) matrix, not (T, n_envs, obs): XLA:CPU fuses the whole network into one library kernel
+        # either way, and the rank-3 input made it ~10x slower (issue 22 item 5: 40 % of an iteration); bit-equal.
+        q_next = q_apply(ts.q_params, traj.final_obs.reshape((batch_n, obs_dim))).reshape((T, n_envs, -1))
+        q_next_max = jnp.max(masked_q(q_next, env.valid_action_mask(hp.env)), -1)
         target = q_lambda_targets(traj.reward, traj.terminated, traj.done, q_next_max, hp.gamma, hp.lam)
         batch = {"obs": traj.obs, "action": traj.action, "target": target}
         batch = jax.tree.map(lambda x: x.reshape((batch_n,) + x.shape[2:]), batch)
