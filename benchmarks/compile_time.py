@@ -8,7 +8,8 @@ Per row, three fresh processes (``train.py``'s CPU settings: ``configure_cpu(sin
 
 - **cold**: the persistent compilation cache off, compiled as ``train.py`` compiles with the cache off:
   ``jax.jit(init)`` and ``jax.jit(run, static_argnums=3)`` for one chunk, ``.lower()`` (tracing and lowering to
-  StableHLO) timed apart from ``.compile()`` (XLA);
+  StableHLO) timed apart from ``.compile()`` (XLA); also the optimized ``run``'s HLO instructions, and how many
+  of them are the in-scan greedy evaluation's (op_name under ``elbow_jax.agents.evaluation.SCOPE``);
 - **first**: ``train.py``'s start with an empty cache folder (a temporary one), through
   :mod:`elbow_jax.cli.program_store` as ``train.py`` starts: the programs traced, exported into the store and
   compiled, filling the store and the persistent cache; what a first ``train.py`` run pays;
@@ -111,14 +112,18 @@ def worker(agent: str, variant: str, cache_dir: str | None) -> dict:
     t5 = clock()
     span = lambda a, b, i=0: b[i] - a[i]  # noqa: E731
     del init_c
-    hlo_ops = sum(1 for line in run_c.as_text().splitlines() if " = " in line)
+    from elbow_jax.agents.evaluation import SCOPE
+
+    instructions = [line for line in run_c.as_text().splitlines() if " = " in line]
+    hlo_ops = len(instructions)
+    eval_ops = sum(1 for line in instructions if SCOPE in line)  # the in-scan evaluation's (by op_name)
     return {"agent": agent, "variant": variant, "lower_s": span(t0, t1) + span(t3, t4),
             "lower_cpu_s": span(t0, t1, 1) + span(t3, t4, 1),
             "compile_s": span(t1, t2) + span(t4, t5), "compile_cpu_s": span(t1, t2, 1) + span(t4, t5, 1),
             "run_lower_s": span(t3, t4), "run_compile_s": span(t4, t5), "init_compile_cpu_s": span(t1, t2, 1),
             "init_lower_cpu_s": span(t0, t1, 1), "run_lower_cpu_s": span(t3, t4, 1),
             "run_compile_cpu_s": span(t4, t5, 1), "stablehlo_chars": len(lowered_run.as_text()),
-            "optimized_hlo_instructions": hlo_ops}
+            "optimized_hlo_instructions": hlo_ops, "eval_hlo_instructions": eval_ops}
 
 
 def store_worker(agent: str, variant: str, cache_dir: str) -> dict:
@@ -217,7 +222,8 @@ def render(res: dict) -> str:
              "(`cli/program_store`: traced, exported into the store, compiled). **warm**: the start reading what "
              "`first` wrote (programs loaded from the store, XLA's compile a persistent-cache hit, no trace). "
              f"Targets (issue 22, wall): cold <= {COLD_TARGET_S:g} s (judged on `first`, a first train.py run), "
-             f"warm <= {WARM_TARGET_S:g} s. `HLO`: instructions in the optimized `run` module.",
+             f"warm <= {WARM_TARGET_S:g} s. `HLO`: instructions in the optimized `run` module (of which the in-scan "
+             "evaluation's, by its op_name scope `agents.evaluation.SCOPE`).",
              "",
              "| learner | options | cold lower | cold compile (CPU: init + run) | cold total | first start | "
              "warm start | first <= 15 s | warm <= 1 s | store (warm) | HLO |",
@@ -235,11 +241,19 @@ def render(res: dict) -> str:
                                                                       else "")
         lines.append(f"| {row['agent']} | {row['variant']} | {cold} | {_start(f)} | {_start(w)} | "
                      f"{_met(f['start_s'], COLD_TARGET_S)} | {_met(w['start_s'], WARM_TARGET_S)} | {store} | "
-                     f"{c['optimized_hlo_instructions'] if c is not None else '-'} |")
+                     f"{_hlo(c)} |")
     lines += ["", "Options: " + "; ".join(f"`{k}`: `{' '.join(v) or '(defaults)'}`" for k, v in VARIANTS.items())
               + f" (`exo` adds `{' '.join(EXO_COST)}` for {', '.join(RATE_COST_LEARNERS)}).", "",
               f"Command: `python benchmarks/compile_time.py {' '.join(res['argv'])}`"]
     return "\n".join(lines)
+
+
+def _hlo(c: dict | None) -> str:
+    """The run's optimized HLO instructions ``total (evaluation's)``; ``-`` without a cold row."""
+    if c is None:
+        return "-"
+    return f"{c['optimized_hlo_instructions']:,}" + (f" ({c['eval_hlo_instructions']:,})"
+                                                     if "eval_hlo_instructions" in c else "")
 
 
 def _pair(r: dict, part: str) -> str:

@@ -45,6 +45,7 @@ from elbow_jax.agents import eval_keys as eval_keys_np
 from elbow_jax.env.evaluate import power_fraction_above
 
 EVAL_SEED = 10_007  # the key of the evaluation episodes; training never uses it
+SCOPE = "in_scan_evaluation"  # the evaluation's name scope: its ops' op_name (benchmarks/compile_time counts them)
 EVAL_EPISODES = 16  # the evaluation batch when the env draws tasks or patients (eval_episodes = 0)
 # Task-distribution runs: the final parameters stay the pick unless the best's score (minus a mean log RMS) is
 # higher by more than this (about 3 % in RMS) and no family's is lower. Chosen before measuring, not tuned.
@@ -287,7 +288,8 @@ def maybe_evaluate(best: Best, params, episode, eval_every: int, n_episodes: int
     ``per_family`` is lower than the last's (a NaN score never replaces). Ties keep the earlier parameters.
     """
     def run(best):
-        mste, ret, *scored = evaluate(params)
+        with jax.named_scope(SCOPE):  # names the evaluation's ops (metadata only: the program is the same)
+            mste, ret, *scored = evaluate(params)
         if scored:
             score, fams = (x.astype(jnp.float32) for x in scored)
             keep = ((best.eval_score - score > FINAL_MARGIN) & jnp.all(best.eval_families >= fams)) | jnp.isnan(score)
