@@ -187,6 +187,7 @@ def test_gradients_wrt_every_param_match_finite_differences(x64):
     np.testing.assert_allclose(ju, fd_u.T, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_jit_and_vmap_agree_with_plain_calls():
     x, tau = (jnp.asarray(a, jnp.float32) for a in _random_states(5, 4))
     plain = np.stack([arm.step(x[i], tau[i], P) for i in range(4)])

@@ -134,6 +134,7 @@ def test_bad_flags_exit_2_with_one_line(argv, tmp_path, capsys):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_module_exit_status_is_2_on_bad_input(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "elbow_jax.cli.compare", "--episodes", "-3", "--out", str(tmp_path / "x")],
                           capture_output=True, text=True, timeout=120)

@@ -63,6 +63,7 @@ def test_raises_once_the_backend_exists():
         configure_cpu(single_run=True)
 
 
+@pytest.mark.slow
 def test_jax_sees_the_settings_in_a_fresh_process():
     code = (
         "import json, os\n"

@@ -164,6 +164,7 @@ def test_vmapped_train_over_seeds_and_learning_rates_equals_separate_runs(fns_a)
     assert not np.allclose(np.asarray(vstate.q_params[0]), np.asarray(vstate.q_params[1]))
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_one_shot_train(trained_a, fns_a):
     _, init, run = fns_a
     state = init(jax.random.PRNGKey(0), HP_A)

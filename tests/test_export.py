@@ -219,6 +219,7 @@ def test_cli_with_a_stand_in_load_run(tmp_path, monkeypatch, capsys):
     assert capsys.readouterr().err.strip() == f"error: the run in {str(run_dir)!r} has no best params"
 
 
+@pytest.mark.slow
 def test_cli_missing_folder_is_one_line_exit_2(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "elbow_jax.cli.export", "does/not/exist", "--format", "numpy", "--out",
                            "x"], capture_output=True, text=True, cwd=tmp_path)

@@ -143,6 +143,7 @@ def test_spaces_and_bad_input():
         ElbowGymEnv(EnvParams(alpha=jnp.ones(2)))
 
 
+@pytest.mark.slow
 def test_importing_elbow_jax_does_not_import_gymnasium():
     code = ("import sys, elbow_jax, elbow_jax.env, elbow_jax.env.evaluate, elbow_jax.dynamics; "
             "assert 'gymnasium' not in sys.modules, 'gymnasium imported'")

@@ -19,16 +19,13 @@ def _fixed(mas, strength=1.0, intent=0.0, offset=0.0, **fields):
 
 
 def test_reset_and_step_shapes():
-    for coupling, continuous in (("cuff", False),):
-        if True:
-            env = hx.HumanExoEnv(7, continuous=continuous, coupling=coupling)
-            params = env.default_params.validate()
-            obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
-            assert obs.shape == env.obs_shape and state.limb.shape == (8,)
-            action = jnp.asarray([2.0]) if continuous else 3
-            obs, state, reward, term, trunc, info = jax.jit(env.step)(jax.random.PRNGKey(1), state, action, params)
-            assert obs.shape == (6,) and np.isfinite(float(reward)) and not bool(term)
-            assert int(state.time) == 1 and np.isfinite(float(info["interaction_nm"]))
+    env = hx.HumanExoEnv(7, continuous=False, coupling="cuff")
+    params = env.default_params.validate()
+    obs, state = jax.jit(env.reset)(jax.random.PRNGKey(0), params)
+    assert obs.shape == env.obs_shape and state.limb.shape == (8,)
+    obs, state, reward, term, trunc, info = jax.jit(env.step)(jax.random.PRNGKey(1), state, 3, params)
+    assert obs.shape == (6,) and np.isfinite(float(reward)) and not bool(term)
+    assert int(state.time) == 1 and np.isfinite(float(info["interaction_nm"]))
 
 
 def test_the_cuff_torque_is_the_spring_damper_and_the_rigid_device_moves_with_the_arm():

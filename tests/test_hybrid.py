@@ -67,6 +67,7 @@ def test_gradient_reaches_both_parts():
         assert np.any(np.asarray(layer["kernel"]) != 0), name
 
 
+@pytest.mark.slow
 def test_tiny_run_saves_and_reloads_its_policy():
     agent = agents.get("pid_mlp")
     config = agent.config(**TINY)

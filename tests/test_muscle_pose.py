@@ -37,6 +37,7 @@ def test_reset_and_step_shapes(setup):
     assert np.all(np.asarray(state2.x[2:]) > 0)  # excited muscles activate
 
 
+@pytest.mark.slow
 def test_vmap_equals_loop(setup):
     env, params, reset, step = setup
     keys = jax.random.split(jax.random.PRNGKey(1), 3)

@@ -64,6 +64,7 @@ def test_float32_equals_the_vmapped_step_across_an_episode_end():
                                    err_msg=jax.tree_util.keystr(path))
 
 
+@pytest.mark.slow
 def test_float64_equals_the_vmapped_step_to_1e_12(x64):
     env = mp.MusclePoseEnv()
     params = env.default_params.replace(muscles=me.cast(env.default_params.muscles, jnp.float64), **FAST)

@@ -42,6 +42,7 @@ def test_euler_step_matches_numpy_euler():
     assert not np.allclose(ours, np.asarray(rk4), atol=1e-6)  # the two schemes differ, so the check above can fail
 
 
+@pytest.mark.slow
 def test_default_is_rk4_unchanged_and_batch_follows_params():
     env = mp.MusclePoseEnv(muscles="degroote")
     params = env.default_params

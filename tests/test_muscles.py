@@ -141,6 +141,7 @@ def test_gradients_through_a_rollout_match_central_differences(x64):
     assert abs(float(g_u[0])) > 0.1  # the excitation matters: the test can fail
 
 
+@pytest.mark.slow
 def test_vmap_over_patients_equals_a_loop_and_float32_tracks_float64(x64):
     base = me.prepare(me.cast(me.arm26(), jnp.float64))
     masses, coms, strengths = jnp.asarray([1.2, 1.6, 2.0]), jnp.asarray([0.16, 0.18, 0.2]), jnp.asarray([0.5, 1.0, 1.5])

@@ -111,6 +111,7 @@ def _episode(person, arm, n_steps=20):
     return thetas
 
 
+@pytest.mark.slow
 def test_vmap_over_patients_equals_a_loop(arm):
     levels, strengths = jnp.asarray([0.0, 1.5, 3.0]), jnp.asarray([1.0, 0.5, 0.8])
     people = jax.vmap(lambda g, s: pe.from_mas(g, strength=s, intent_gain=0.5))(levels, strengths)

@@ -77,6 +77,7 @@ def run():
     return jax.jit(final)
 
 
+@pytest.mark.slow
 def test_vmap_over_patients_equals_a_loop_and_the_arm_moves(run):
     p = compliant()
     strengths = jnp.asarray([0.5, 1.0, 1.5])

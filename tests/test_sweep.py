@@ -156,6 +156,7 @@ def _resume_argv(out):
             "--no-progress", "--no-figures", "--out", str(out)]
 
 
+@pytest.mark.slow
 def test_resume_after_interruption_gives_the_uninterrupted_results(swept, tmp_path, monkeypatch, capsys):
     result, _, _ = swept
     out = tmp_path / "sweep"

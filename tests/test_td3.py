@@ -185,6 +185,7 @@ def test_vmapped_train_over_seeds_and_learning_rates_equals_separate_runs(fns_a)
     assert not np.allclose(np.asarray(vstate.actor[0]), np.asarray(vstate.actor[1]))
 
 
+@pytest.mark.slow
 def test_chunked_run_equals_one_shot_train(trained_a, fns_a):
     _, init, run = fns_a
     state = init(jax.random.PRNGKey(0), HP_A)

@@ -223,6 +223,7 @@ def test_resume_with_a_checkpoint_of_another_run_exits_2(tmp_path, full_run, cap
     assert status == 2 and "another config" in stderr and len(stderr.strip().splitlines()) == 1
 
 
+@pytest.mark.slow
 def test_the_real_command_exits_2_without_a_traceback(tmp_path, cli_env):
     for cmd in ([sys.executable, str(ROOT / "train.py"), "--lr", "abc"],
                 [sys.executable, "-m", "elbow_jax.cli.train", "--n-actions", "1"]):
