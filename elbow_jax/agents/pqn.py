@@ -37,9 +37,8 @@ over a fresh permutation.
 
 Defaults (64 envs x 16 steps, 4 epochs x 16 minibatches of 64 (8 of 128 before issue 22's seeds search, below),
 LayerNorm ReLU 64-64, lr 3e-3 annealed to 0 over 300 iterations = 307k env steps, λ 0.65, ε 1 -> 0.01 over the
-first quarter). λ, ε and lr come
-from vmapped grids on the paper scenario (2 seeds each): λ 0.8-0.95 learns the ε-greedy behaviour's values
-(Peng's Q(λ) is on-policy-biased) and stays 4-9 % above the value-iteration optimum; ε floor 0.05 likewise.
+first quarter). λ, ε and lr come from vmapped grids on the paper scenario (2 seeds each): λ 0.8-0.95 learns the
+ε-greedy behaviour's values (Peng's Q(λ) is on-policy-biased), 4-9 % above the value-iteration optimum; ε 0.05 too.
 Width and minibatches (issue 22, item 5): ``sweep.py --agent pqn --alpha 1,10 --n-actions 11,21 --seeds 5``
 with ``--hidden``, ``--n-epochs``, ``--n-minibatches`` varied; worst setting's median best-parameter MSTE
 over its value-iteration optimum (0.03478, 0.03476, 0.03446, 0.03446 rad²), seeds within 5 %: 128-128 x 4
@@ -196,10 +195,16 @@ def q_lambda_targets(reward, terminated, done, q_next_max, gamma, lam):
     return g
 
 
+def bootstrap_max(q_apply, q_params, final_obs, n_valid):
+    """``max_a Q(s', a)`` over the valid levels (shape ``final_obs.shape[:-1]``), the net run on one ``(rows, obs)``
+    matrix: XLA:CPU fuses the net into one library kernel, ~10x slower on the ``(T, n_envs, obs)`` input (issue 22)."""
+    q = q_apply(q_params, final_obs.reshape((-1, final_obs.shape[-1]))).reshape(final_obs.shape[:-1] + (-1,))
+    return jnp.max(masked_q(q, n_valid), -1)
+
+
 @struct.dataclass
 class TrainState:
-    """The scan carry: flat Q-network parameters, Adam state, envs, key, best greedy parameters, and the
-    evaluated weights' average (``eval_ema``; an empty array when it is 0)."""
+    """The scan carry: flat Q-net parameters, Adam state, envs, key, best, evaluated weights' average (or empty)."""
 
     q_params: jax.Array
     opt_state: Any
@@ -317,10 +322,7 @@ def make_train(config: PQNConfig = PQNConfig()):
         eps = epsilon(hp, it, config.n_episodes)
         key, k_roll, k_perm = jax.random.split(ts.key, 3)
         obs, env_state, traj = rollout(ts, hp, eps, k_roll)
-        # One (T·n_envs, obs) matrix, not (T, n_envs, obs): XLA:CPU fuses the whole network into one library kernel
-        # either way, and the rank-3 input made it ~10x slower (issue 22 item 5: 40 % of an iteration); bit-equal.
-        q_next = q_apply(ts.q_params, traj.final_obs.reshape((batch_n, obs_dim))).reshape((T, n_envs, -1))
-        q_next_max = jnp.max(masked_q(q_next, env.valid_action_mask(hp.env)), -1)
+        q_next_max = bootstrap_max(q_apply, ts.q_params, traj.final_obs, env.valid_action_mask(hp.env))
         target = q_lambda_targets(traj.reward, traj.terminated, traj.done, q_next_max, hp.gamma, hp.lam)
         batch = {"obs": traj.obs, "action": traj.action, "target": target}
         batch = jax.tree.map(lambda x: x.reshape((batch_n,) + x.shape[2:]), batch)
@@ -395,5 +397,5 @@ def deploy_spec(tree, config: PQNConfig, hparams: HParams) -> dict:
 
 
 __all__ = ["NAME", "DISCRETE", "Config", "PQNConfig", "HParams", "make_hparams", "make_train", "TrainState",
-           "q_lambda_targets", "explore", "masked_q", "epsilon", "q_values", "greedy_policy", "policy", "select_params",
-           "params_to_save", "policy_from_saved", "deploy_spec"]
+           "q_lambda_targets", "bootstrap_max", "explore", "masked_q", "epsilon", "q_values", "greedy_policy", "policy",
+           "select_params", "params_to_save", "policy_from_saved", "deploy_spec"]
