@@ -3,9 +3,9 @@ written out in NumPy, bit for bit, so a training program holds the evaluation's 
 
 Why: the evaluation's keys depend on :data:`elbow_jax.agents.evaluation.EVAL_SEED` and the batch size alone, yet
 drawn with ``jax.random`` inside a jitted training program every derivation is a rolled threefry loop XLA compiles
-(the suite-family batch: a fold-in and a split per family and a split per episode, 11 loops, ~1,300 optimized HLO
-instructions and about 1.2 CPU s of XLA's compile in APG's exo ``run``), and drawn eagerly at trace time they cost
-the same compile again. Here they cost microseconds. Keys are ``(..., 2)`` uint32 arrays (``jax.random.PRNGKey``'s
+(the suite-family batch: a fold-in and a split per family and the episodes' splits, ~1,400 of APG exo's ``run``'s
+18,980 optimized HLO instructions), and drawn with jax eagerly at trace time they cost 1.2-1.5 CPU s of compiling
+those loops anyway. Here they cost microseconds. Keys are ``(..., 2)`` uint32 arrays (``jax.random.PRNGKey``'s
 raw layout); :func:`available` says whether this process's jax draws keys this way (the default threefry2x32
 implementation, raw uint32 keys), else the caller keeps ``jax.random`` (tests/test_eval_compile checks the
 equality in both ``jax_threefry_partitionable`` modes).
