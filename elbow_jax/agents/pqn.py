@@ -196,7 +196,7 @@ def q_lambda_targets(reward, terminated, done, q_next_max, gamma, lam):
 
 
 def bootstrap_max(q_apply, q_params, final_obs, n_valid):
-    """``max_a Q(s', a)`` over the valid levels, the net on one ``(rows, obs)`` matrix (~10x slower on a rank-3 input)."""
+    """``max_a Q(s', a)`` over the valid levels, the net on one ``(rows, obs)`` matrix (rank-3 ran ~10x slower)."""
     q = q_apply(q_params, final_obs.reshape((-1, final_obs.shape[-1]))).reshape(final_obs.shape[:-1] + (-1,))
     return jnp.max(masked_q(q, n_valid), -1)
 
