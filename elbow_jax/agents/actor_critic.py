@@ -1,5 +1,6 @@
 """What the replay actor-critics (:mod:`.td3`, :mod:`.sac`) share: the continuous env, the critics, the
-exploring and storing env step, an episode's random numbers, and the greedy tanh policy.
+exploring and storing env step, an episode's random numbers, the episode loop's frame (per-episode rates, the
+in-scan greedy evaluation, ``run`` and ``train``), and the greedy tanh policy with its saving functions.
 
 Both act in the tanh's [-1, 1] action space and store torques in N·m (:func:`scale_action`,
 :func:`unscale_action`); the critics see actions normalised to [-1, 1]. Parameters are flat float32 vectors,
@@ -162,6 +163,51 @@ def make_store(config, nets: Nets) -> Callable:
     return store
 
 
+# --------------------------------------------------------------------------- the episode loop's frame
+
+def begin_episode(ts, config, hp, episode, rates: dict):
+    """``(ts, k_ep)``: ``ts`` with its key split off and each optimizer state named in ``rates`` (field ->
+    base learning rate) at ``rate · lr_fraction(episode)``; ``k_ep`` is the episode's key."""
+    key, k_ep = jax.random.split(ts.key)
+    frac = lr_fraction(config, hp, episode)
+    return ts.replace(key=key, **{f: with_lr(getattr(ts, f), lr * frac) for f, lr in rates.items()}), k_ep
+
+
+def make_greedy_eval(env, config, mean: Callable) -> Callable:
+    """``evaluate(actor, hp) -> (mste, return)``: :func:`~.evaluation.greedy_batch` of the policy
+    ``tanh(mean(actor, obs))`` scaled onto the torque bounds, ``config.eval_episodes`` episodes."""
+
+    def evaluate_greedy(actor, hp):
+        low, high = env.torque_bounds(hp.env)
+        return evaluation.greedy_batch(env, lambda obs: scale_action(jnp.tanh(mean(actor, obs)), low, high), hp.env,
+                                       config.steps_per_episode, config.eval_episodes)
+
+    return evaluate_greedy
+
+
+def end_episode(ts, scored, episode, config, evaluate: Callable):
+    """``(ts, eval_history)`` after an episode: ``ts.best`` updated by :func:`~.evaluation.maybe_evaluate` of
+    the ``scored`` actor (``evaluate(actor) -> (mste, return)``); ``eval_mste``, ``eval_return`` (NaN when the
+    episode is not evaluated)."""
+    best, eval_mste, eval_return = evaluation.maybe_evaluate(ts.best, scored, episode, config.eval_every,
+                                                             config.n_episodes, evaluate)
+    return ts.replace(best=best), {"eval_mste": eval_mste, "eval_return": eval_return}
+
+
+def make_loop(config, init: Callable, episode: Callable):
+    """``(train, init, run)`` of ``episode(ts, hp, ep) -> (ts, history)``: ``run(state, hp, first_episode,
+    n_episodes)`` scans ``n_episodes`` (static) episodes from ``first_episode``; ``train(key, hp)`` is ``init``
+    then all ``config.n_episodes``."""
+
+    def run(ts, hp, first_episode, n_episodes: int):
+        return jax.lax.scan(lambda t, ep: episode(t, hp, ep), ts, first_episode + jnp.arange(n_episodes))
+
+    def train(key, hp):
+        return run(init(key, hp), hp, 0, config.n_episodes)
+
+    return train, init, run
+
+
 # --------------------------------------------------------------------------- policy, saving
 
 def select_params(ts, which: str = "best"):
@@ -187,3 +233,25 @@ def greedy_policy(actor_params, config, make_actor: Callable) -> evaluate.Policy
         return env.action_to_torque(scale_action(jnp.tanh(mean), low, high), params)
 
     return evaluate.stateless(act)
+
+
+class ActorFunctions(NamedTuple):
+    """A replay actor-critic's module-level policy and saving functions (:func:`actor_functions`)."""
+
+    greedy_policy: Callable      # (actor_params, config) -> Policy: flat vector or flax pytree
+    policy: Callable             # (ts, config, which="best") -> Policy: the "best" evaluated or "final" actor
+    params_to_save: Callable     # (params, config) -> the actor's flax pytree (what a run folder stores)
+    policy_from_saved: Callable  # (tree, config) -> Policy
+
+
+def actor_functions(make_actor: Callable) -> ActorFunctions:
+    """The :class:`ActorFunctions` of a learner whose actor is ``make_actor(config, action_dim)`` and whose greedy
+    action is ``tanh`` of its first ``action_dim`` outputs (:func:`greedy_policy`)."""
+
+    def greedy(actor_params, config) -> evaluate.Policy:
+        return greedy_policy(actor_params, config, make_actor)
+
+    def policy(ts, config, which: str = "best") -> evaluate.Policy:
+        return greedy(select_params(ts, which), config)
+
+    return ActorFunctions(greedy, policy, lambda params, config: actor_tree(params, config, make_actor), greedy)

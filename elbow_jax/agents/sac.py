@@ -41,14 +41,12 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-import elbow_jax.env.evaluate as evaluate
 import elbow_jax.agents.actor_critic as ac
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.replay as replay
 import elbow_jax.agents.spec as spec
-from elbow_jax.agents.actor_critic import (ENV_MAX_ACTIONS, make_env, nanmean, scale_action, select_params,
-                                           unscale_action, with_lr)
+from elbow_jax.agents.actor_critic import ENV_MAX_ACTIONS, make_env, nanmean, select_params, unscale_action, with_lr
 from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.networks import MLP
 from elbow_jax.env import EnvParams, EnvState
@@ -296,55 +294,26 @@ def make_train(config: SACConfig = SACConfig()):
         ts = TrainState(*nets, s.buffer, s.obs, s.env_state, ts.key, ts.best)
         return ts, (jnp.mean(s.reward), s.err2) + losses
 
-    def evaluate_greedy(actor, hp: HParams):
-        low, high = env.torque_bounds(hp.env)
-        return evaluation.greedy_batch(env, lambda obs: scale_action(jnp.tanh(dist(actor, obs)[0]), low, high),
-                                       hp.env, steps, config.eval_episodes)
+    evaluate_greedy = ac.make_greedy_eval(env, config, lambda actor, obs: dist(actor, obs)[0])
 
     def episode(ts: TrainState, hp: HParams, ep):
-        key, k_ep = jax.random.split(ts.key)
-        frac = ac.lr_fraction(config, hp, ep)
-        ts = ts.replace(key=key, actor_opt=with_lr(ts.actor_opt, hp.lr_actor * frac),
-                        critic_opt=with_lr(ts.critic_opt, hp.lr_critic * frac),
-                        alpha_opt=with_lr(ts.alpha_opt, hp.lr_alpha * frac))
+        ts, k_ep = ac.begin_episode(ts, config, hp, ep, {"actor_opt": hp.lr_actor, "critic_opt": hp.lr_critic,
+                                                         "alpha_opt": hp.lr_alpha})
         noise = ac.episode_noise(k_ep, config, act_dim, (2, config.batch_size, act_dim))  # critic and actor
         ts, (reward, err2, c_loss, a_loss, entropy) = jax.lax.scan(
             lambda t, xs: env_step(t, hp, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), noise))
-        best, eval_mste, eval_return = evaluation.maybe_evaluate(
-            ts.best, ts.actor, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
-        ts = ts.replace(best=best)
+        ts, ev = ac.end_episode(ts, ts.actor, ep, config, lambda a: evaluate_greedy(a, hp))
         return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": nanmean(c_loss),
-                    "actor_loss": nanmean(a_loss), "entropy": nanmean(entropy), "alpha": jnp.exp(ts.log_alpha),
-                    "eval_mste": eval_mste, "eval_return": eval_return}
+                    "actor_loss": nanmean(a_loss), "entropy": nanmean(entropy), "alpha": jnp.exp(ts.log_alpha), **ev}
 
-    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
-        return jax.lax.scan(lambda t, ep: episode(t, hp, ep), ts, first_episode + jnp.arange(n_episodes))
-
-    def train(key, hp: HParams):
-        return run(init(key, hp), hp, 0, config.n_episodes)
-
-    return train, init, run
+    return ac.make_loop(config, init, episode)
 
 
 # --------------------------------------------------------------------------- policy, saving, export
 
-def greedy_policy(actor_params, config: SACConfig) -> evaluate.Policy:
-    """The deterministic policy ``tanh(mean)`` of an actor (flat vector or flax pytree) as a torque controller."""
-    return ac.greedy_policy(actor_params, config, make_actor)
-
-
-def policy(ts: TrainState, config: SACConfig, which: str = "best") -> evaluate.Policy:
-    """The deterministic policy of the ``"best"`` evaluated or the ``"final"`` actor of ``ts``."""
-    return greedy_policy(select_params(ts, which), config)
-
-
-def params_to_save(params, config: SACConfig):
-    """The actor's flax pytree (what a run folder stores)."""
-    return ac.actor_tree(params, config, make_actor)
-
-
-def policy_from_saved(tree, config: SACConfig) -> evaluate.Policy:
-    return greedy_policy(tree, config)
+# greedy_policy(actor_params, config): the deterministic policy tanh(mean) of an actor (flat vector or flax pytree)
+# as a torque controller; policy(ts, config, which="best"|"final"), params_to_save, policy_from_saved(tree, config)
+greedy_policy, policy, params_to_save, policy_from_saved = ac.actor_functions(make_actor)
 
 
 def deploy_spec(tree, config: SACConfig, hparams: HParams) -> dict:

@@ -38,7 +38,6 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-import elbow_jax.env.evaluate as evaluate
 import elbow_jax.agents.actor_critic as ac
 import elbow_jax.agents.common as common
 import elbow_jax.agents.evaluation as evaluation
@@ -257,10 +256,6 @@ def make_train(config: TD3Config = TD3Config()):
     # the global step that stores learning_starts (n-step rows are written n - 1 steps late)
     first_learn_step = -(-config.learning_starts // config.n_envs) - 1 + config.n_step - 1
 
-    def mu(actor, obs):
-        """The deterministic action in [-1, 1]."""
-        return jnp.tanh(nets.actor_apply(actor, obs))
-
     def explore(actor, obs, noise):
         """The exploring action in [-1, 1]: ``noise`` added before the tanh or after it (clipped)."""
         y = nets.actor_apply(actor, obs)
@@ -335,56 +330,27 @@ def make_train(config: TD3Config = TD3Config()):
         ts = TrainState(*nets, s.buffer, s.obs, s.env_state, ts.key, ts.best, window)
         return ts, (jnp.mean(s.reward), c_loss, a_loss, s.err2)
 
-    def evaluate_greedy(actor, hp: HParams):
-        low, high = env.torque_bounds(hp.env)
-        return evaluation.greedy_batch(env, lambda obs: scale_action(mu(actor, obs), low, high), hp.env, steps,
-                                       config.eval_episodes)
+    evaluate_greedy = ac.make_greedy_eval(env, config, nets.actor_apply)
 
     def episode(ts: TrainState, hp: HParams, ep):
         sigma = expl_noise(hp, ep)
-        key, k_ep = jax.random.split(ts.key)
-        frac = ac.lr_fraction(config, hp, ep)
-        ts = ts.replace(key=key, actor_opt=with_lr(ts.actor_opt, hp.lr_actor * frac),
-                        critic_opt=with_lr(ts.critic_opt, hp.lr_critic * frac))
+        ts, k_ep = ac.begin_episode(ts, config, hp, ep, {"actor_opt": hp.lr_actor, "critic_opt": hp.lr_critic})
         noise = ac.episode_noise(k_ep, config, nets.act_dim, (config.batch_size, nets.act_dim))
         ts, (reward, c_loss, a_loss, err2) = jax.lax.scan(
             lambda t, xs: env_step(t, hp, sigma, ep * steps + xs[0], xs[1]), ts, (jnp.arange(steps), noise))
         scored = ts.target_actor if config.eval_target else ts.actor
-        best, eval_mste, eval_return = evaluation.maybe_evaluate(
-            ts.best, scored, ep, config.eval_every, config.n_episodes, lambda a: evaluate_greedy(a, hp))
-        ts = ts.replace(best=best)
+        ts, ev = ac.end_episode(ts, scored, ep, config, lambda a: evaluate_greedy(a, hp))
         return ts, {"episode_return": jnp.sum(reward), "mste": jnp.mean(err2), "critic_loss": nanmean(c_loss),
-                    "actor_loss": nanmean(a_loss), "expl_noise": sigma, "eval_mste": eval_mste,
-                    "eval_return": eval_return}
+                    "actor_loss": nanmean(a_loss), "expl_noise": sigma, **ev}
 
-    def run(ts: TrainState, hp: HParams, first_episode, n_episodes: int):
-        return jax.lax.scan(lambda t, ep: episode(t, hp, ep), ts, first_episode + jnp.arange(n_episodes))
-
-    def train(key, hp: HParams):
-        return run(init(key, hp), hp, 0, config.n_episodes)
-
-    return train, init, run
+    return ac.make_loop(config, init, episode)
 
 
 # --------------------------------------------------------------------------- policy, saving, export
 
-def greedy_policy(actor_params, config: TD3Config) -> evaluate.Policy:
-    """The deterministic actor ``μ`` (flat vector or flax pytree) as a torque controller."""
-    return ac.greedy_policy(actor_params, config, make_actor)
-
-
-def policy(ts: TrainState, config: TD3Config, which: str = "best") -> evaluate.Policy:
-    """The deterministic policy of the ``"best"`` evaluated or the ``"final"`` actor of ``ts``."""
-    return greedy_policy(select_params(ts, which), config)
-
-
-def params_to_save(params, config: TD3Config):
-    """The actor's flax pytree (what a run folder stores)."""
-    return ac.actor_tree(params, config, make_actor)
-
-
-def policy_from_saved(tree, config: TD3Config) -> evaluate.Policy:
-    return greedy_policy(tree, config)
+# greedy_policy(actor_params, config): the deterministic actor μ (flat vector or flax pytree) as a torque controller;
+# policy(ts, config, which="best"|"final"), params_to_save(params, config), policy_from_saved(tree, config)
+greedy_policy, policy, params_to_save, policy_from_saved = ac.actor_functions(make_actor)
 
 
 def deploy_spec(tree, config: TD3Config, hparams: HParams) -> dict:
