@@ -170,11 +170,7 @@ def _integrate(f, x, dt, integrator):
     """One step of ``x' = f(x)`` for an array ``x`` (..., 4) or a 4-tuple of components."""
     axpy = lambda a, k, h: jax.tree.map(lambda ai, ki: ai + h * ki, a, k)
     if integrator == "rk4":
-        k1 = f(x)
-        k2 = f(axpy(x, k1, 0.5 * dt))
-        k3 = f(axpy(x, k2, 0.5 * dt))
-        k4 = f(axpy(x, k3, dt))
-        return jax.tree.map(lambda a, b, c, d, e: a + (dt / 6.0) * (b + 2.0 * c + 2.0 * d + e), x, k1, k2, k3, k4)
+        return dynamics.rk4_substeps(f, x, dt, 1)
     if integrator == "euler":
         return axpy(x, f(x), dt)
     if integrator == "semi_implicit_euler":
@@ -212,14 +208,7 @@ def rollout(x0, taus, params: ArmParams = ArmParams(), dt=0.01, integrator: str 
     """
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-
-    def body(x, tau):
-        x_next = step(x, tau, params, dt, integrator)
-        return x_next, x_next
-
-    x0 = jnp.asarray(x0)
-    _, xs = jax.lax.scan(body, x0, jnp.asarray(taus))
-    return jnp.concatenate([x0[None], xs], axis=0)
+    return dynamics.scan_rollout(lambda x, tau: step(x, tau, params, dt, integrator), x0, jnp.asarray(taus))
 
 
 def mechanical_energy(x, params: ArmParams = ArmParams()):

@@ -138,11 +138,7 @@ def step(x, tau, params: ElbowParams = ElbowParams(), dt=0.02, integrator: str =
     order 1) or ``"rk4"`` (classical Runge-Kutta, order 4, the default).
     """
     if integrator == "rk4":
-        k1 = derivative(x, tau, params)
-        k2 = derivative(x + 0.5 * dt * k1, tau, params)
-        k3 = derivative(x + 0.5 * dt * k2, tau, params)
-        k4 = derivative(x + dt * k3, tau, params)
-        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return rk4_substeps(lambda y: derivative(y, tau, params), x, dt, 1)
     if integrator == "euler":
         return x + dt * derivative(x, tau, params)
     if integrator == "semi_implicit_euler":
@@ -152,15 +148,36 @@ def step(x, tau, params: ElbowParams = ElbowParams(), dt=0.02, integrator: str =
     raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
 
 
-def rk4_substeps(f, x, h, n_substeps: int):
-    """``n_substeps`` classical Runge-Kutta steps of ``h`` seconds of ``x' = f(x)`` (unrolled; ``n_substeps`` static)."""
+def rk4_substeps(f, x, h, n_substeps: int, timed: bool = False):
+    """``n_substeps`` classical Runge-Kutta steps of ``h`` seconds of ``x' = f(x)`` (unrolled; ``n_substeps`` static).
+
+    The one RK4 of the package's models. ``x`` is an array or a pytree of arrays (``f`` returns the same structure,
+    e.g. :func:`elbow_jax.arm.model.step_split`'s 4-tuple of components), combined leaf by leaf in the textbook order:
+    stages ``x + (h/2) k1``, ``x + (h/2) k2``, ``x + h k3``, then ``x + (h/6) (k1 + 2 k2 + 2 k3 + k4)``. With ``timed``
+    (static) ``f`` takes ``(x, s)``, ``s`` the stage's time in s from its substep's start (0, h/2, h/2, h), for inputs
+    that vary within a step (:func:`elbow_jax.muscles.elbow.simulate`)."""
+    g = f if timed else (lambda y, _: f(y))
+    axpy = lambda a, k, c: jax.tree.map(lambda ai, ki: ai + c * ki, a, k)  # noqa: E731
     for _ in range(n_substeps):
-        k1 = f(x)
-        k2 = f(x + 0.5 * h * k1)
-        k3 = f(x + 0.5 * h * k2)
-        k4 = f(x + h * k3)
-        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        k1 = g(x, 0.0)
+        k2 = g(axpy(x, k1, 0.5 * h), 0.5 * h)
+        k3 = g(axpy(x, k2, 0.5 * h), 0.5 * h)
+        k4 = g(axpy(x, k3, h), h)
+        x = jax.tree.map(lambda a, b, c, d, e: a + (h / 6.0) * (b + 2.0 * c + 2.0 * d + e), x, k1, k2, k3, k4)
     return x
+
+
+def scan_rollout(step_fn, x0, inputs):
+    """The states of ``x = step_fn(x, input)`` over the leading axis of ``inputs`` (an array or a pytree of arrays),
+    ``x0`` first: shape ``(T + 1, *x0.shape)`` (one ``jax.lax.scan``)."""
+
+    def body(x, inp):
+        x_next = step_fn(x, inp)
+        return x_next, x_next
+
+    x0 = jnp.asarray(x0)
+    _, xs = jax.lax.scan(body, x0, inputs)
+    return jnp.concatenate([x0[None], xs], axis=0)
 
 
 def rollout(x0, taus, params: ElbowParams = ElbowParams(), dt=0.02, integrator: str = "rk4"):
@@ -171,14 +188,7 @@ def rollout(x0, taus, params: ElbowParams = ElbowParams(), dt=0.02, integrator: 
     """
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator must be one of {INTEGRATORS}, got {integrator!r}")
-
-    def body(x, tau):
-        x_next = step(x, tau, params, dt, integrator)
-        return x_next, x_next
-
-    x0 = jnp.asarray(x0)
-    _, xs = jax.lax.scan(body, x0, jnp.asarray(taus))
-    return jnp.concatenate([x0[None], xs], axis=0)
+    return scan_rollout(lambda x, tau: step(x, tau, params, dt, integrator), x0, jnp.asarray(taus))
 
 
 def mechanical_energy(x, params: ElbowParams = ElbowParams()):

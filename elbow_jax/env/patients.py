@@ -139,11 +139,7 @@ def physics_step(x, tau, patient: Patient, dt, integrator: str = "rk4"):
         return dynamics.derivative(x, tau - k * (x[..., 0] - rest), phys)
 
     if integrator == "rk4":
-        k1 = f(x)
-        k2 = f(x + 0.5 * dt * k1)
-        k3 = f(x + 0.5 * dt * k2)
-        k4 = f(x + dt * k3)
-        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        return dynamics.rk4_substeps(f, x, dt, 1)
     if integrator == "euler":
         return x + dt * f(x)
     if integrator == "semi_implicit_euler":

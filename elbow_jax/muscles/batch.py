@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, PartitionSpec
 
+from elbow_jax.dynamics import rk4_substeps
 import elbow_jax.muscles.curves as curves
 import elbow_jax.muscles.elbow as me
 import elbow_jax.muscles.geometry as geo
@@ -158,12 +159,7 @@ def rollout_patients(x0, taus, excitations, params: me.MuscleElbowParams, dt=0.0
     def body(x, inputs):
         tau, u = inputs
         f = lambda y: _derivative(y, tau, u, major, params.geometry, constants)  # noqa: E731
-        for _ in range(n_substeps):
-            k1 = f(x)
-            k2 = f(x + (0.5 * h) * k1)
-            k3 = f(x + (0.5 * h) * k2)
-            k4 = f(x + h * k3)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        x = rk4_substeps(f, x, h, n_substeps)
         return x, (None if final_only else x)
 
     last, xs = jax.lax.scan(body, x0.T, (taus, excitations))

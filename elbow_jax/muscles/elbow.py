@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from elbow_jax.dynamics import ElbowParams
+from elbow_jax.dynamics import ElbowParams, rk4_substeps, scan_rollout
 import elbow_jax.muscles.activation as act
 import elbow_jax.muscles.curves as curves
 import elbow_jax.muscles.geometry as geo
@@ -270,35 +270,17 @@ def derivative(x, tau, excitation, params: MuscleElbowParams):
     return jnp.concatenate([theta_dot[..., None], theta_ddot[..., None], da, *extra], axis=-1)
 
 
-def _rk4(f, x, dt):
-    k1 = f(x, 0.0)
-    k2 = f(x + 0.5 * dt * k1, 0.5 * dt)
-    k3 = f(x + 0.5 * dt * k2, 0.5 * dt)
-    k4 = f(x + dt * k3, dt)
-    return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-
-
 def step(x, tau, excitation, params: MuscleElbowParams, dt=0.002, n_substeps: int = 1):
     """Advance ``x`` by ``dt`` seconds (RK4 in ``n_substeps`` equal parts, a static int),
     holding ``tau`` and ``excitation`` constant (zero-order hold)."""
-    h = dt / n_substeps
-    f = lambda y, _: derivative(y, tau, excitation, params)  # noqa: E731
-    for _ in range(n_substeps):
-        x = _rk4(f, x, h)
-    return x
+    return rk4_substeps(lambda y: derivative(y, tau, excitation, params), x, dt / n_substeps, n_substeps)
 
 
 def rollout(x0, taus, excitations, params: MuscleElbowParams, dt=0.002, n_substeps: int = 1):
     """States after each of ``T`` held inputs (``taus`` (T, ...), ``excitations`` (T, ..., n)),
     ``x0`` first: shape (T + 1, ..., 2 + n)."""
-
-    def body(x, inputs):
-        x = step(x, inputs[0], inputs[1], params, dt, n_substeps)
-        return x, x
-
-    x0 = jnp.asarray(x0)
-    _, xs = jax.lax.scan(body, x0, (jnp.asarray(taus), jnp.asarray(excitations)))
-    return jnp.concatenate([x0[None], xs], axis=0)
+    return scan_rollout(lambda x, inputs: step(x, inputs[0], inputs[1], params, dt, n_substeps), x0,
+                        (jnp.asarray(taus), jnp.asarray(excitations)))
 
 
 def simulate(x0, excitation_fn, params: MuscleElbowParams, dt, n_steps: int, tau_fn=None):
@@ -307,15 +289,12 @@ def simulate(x0, excitation_fn, params: MuscleElbowParams, dt, n_steps: int, tau
     states at t = 0, dt, ..., n_steps dt, shape (n_steps + 1, ..., 2 + n)."""
     tau_fn = tau_fn or (lambda t: 0.0)
 
-    def body(x, k):
+    def one_step(x, k):
         t0 = k * dt
         f = lambda y, s: derivative(y, tau_fn(t0 + s), excitation_fn(t0 + s), params)  # noqa: E731
-        x = _rk4(f, x, dt)
-        return x, x
+        return rk4_substeps(f, x, dt, 1, timed=True)
 
-    x0 = jnp.asarray(x0)
-    _, xs = jax.lax.scan(body, x0, jnp.arange(n_steps))
-    return jnp.concatenate([x0[None], xs], axis=0)
+    return scan_rollout(one_step, x0, jnp.arange(n_steps))
 
 
 def initial_state(theta=0.0, theta_dot=0.0, activation=0.0, n_muscles: int = len(MUSCLE_NAMES), dtype=None,
