@@ -42,6 +42,7 @@ from jax.flatten_util import ravel_pytree
 import elbow_jax.agents.apg as apg
 import elbow_jax.agents.evaluation as evaluation
 import elbow_jax.agents.networks as networks
+from elbow_jax.agents.pick_terms import lower_reference_share
 import elbow_jax.agents.residual_filter as residual_filter
 import elbow_jax.agents.spec as spec
 import elbow_jax.agents.spectral_price as spectral_price
@@ -267,14 +268,6 @@ def reference_terms(config: HybridConfig, flat, hp, share_factor: float = 1.0):
     logs = jax.jit(lambda: evaluation.family_log_medians(env, lambda o: act(flat, o, hp.env), hp.env,
                                                          config.steps_per_episode, n, config.pick_hf_hz))
     return lower_reference_share(logs().astype(jnp.float32), share_factor)
-
-
-def lower_reference_share(ref, share_factor: float):
-    """``ref`` (a :func:`reference_terms` (2, n_families) array) with its share lowered by ``share_factor`` (in
-    (0, 1], else ``ValueError``): ``log(share_factor)`` added to the second row; ``ref`` itself at 1."""
-    if not 0.0 < share_factor <= 1.0:  # also refuses nan
-        raise ValueError(f"the reference's share_factor must be within (0, 1], got {share_factor!r}")
-    return ref if share_factor == 1.0 else ref.at[1].add(jnp.float32(np.log(share_factor)))
 
 
 def make_optimizer(config: HybridConfig, n_params: int):
