@@ -3,18 +3,8 @@
 from __future__ import annotations
 
 import os
-import sys
 
-
-def usable_cores() -> int:
-    if hasattr(os, "sched_getaffinity"):
-        return len(os.sched_getaffinity(0))
-    return os.cpu_count() or 1
-
-
-def _backend_started() -> bool:
-    xb = sys.modules.get("jax._src.xla_bridge")
-    return bool(xb is not None and getattr(xb, "_backends", None))
+from elbow_jax.cli.cpu import _backend_started, usable_cores  # noqa: F401 (usable_cores: also for .processes)
 
 
 def configure_host_devices(n_devices: int | None = None) -> str | None:
