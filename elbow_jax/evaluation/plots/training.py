@@ -27,6 +27,19 @@ def _save(fig, path, dpi: int) -> Path:
     return save_png(fig, path, dpi)
 
 
+def _finish_over_time(fig, ax, path, dpi: int, ylabel: str, title: str, legend_loc: str | None = "lower right") -> Path:
+    """The end of the figures over time: x label ``time (s)``, ``ylabel``, ``title``, a grid, the legend at
+    ``legend_loc`` (``None``: no legend), a tight layout, then the PNG (:func:`_save`)."""
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    if legend_loc is not None:
+        ax.legend(loc=legend_loc)
+    fig.tight_layout()
+    return _save(fig, path, dpi)
+
+
 def _moving_average(x, window: int):
     x = np.asarray(x, dtype=np.float64)
     window = max(1, min(window, len(x)))
@@ -71,13 +84,7 @@ def angle_tracking(traj: dict, path, dpi: int = 100, learner: str = "dqn") -> Pa
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(t, np.asarray(traj["theta_d"]), color="k", ls="--", lw=1.5, label="desired θ_d")
     ax.plot(t, np.asarray(traj["theta"]), color="tab:blue", lw=2, label=f"actual θ (greedy {learner})")
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("joint angle (rad)")
-    ax.set_title("Angle tracking: greedy policy after training")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    return _save(fig, path, dpi)
+    return _finish_over_time(fig, ax, path, dpi, "joint angle (rad)", "Angle tracking: greedy policy after training")
 
 
 def torque_signal(traj: dict, path, torque_max: float | None = None, dpi: int = 100) -> Path:
@@ -89,12 +96,8 @@ def torque_signal(traj: dict, path, torque_max: float | None = None, dpi: int = 
     if torque_max is not None:
         for s in (-1, 1):
             ax.axhline(s * torque_max, color="gray", ls=":", lw=1)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("torque τ (N·m)")
-    ax.set_title("Torque signal: greedy policy after training")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    return _save(fig, path, dpi)
+    return _finish_over_time(fig, ax, path, dpi, "torque τ (N·m)", "Torque signal: greedy policy after training",
+                             legend_loc=None)
 
 
 def tracking_error(traj: dict, path, dpi: int = 100) -> Path:
@@ -105,13 +108,8 @@ def tracking_error(traj: dict, path, dpi: int = 100) -> Path:
     fig, ax = plt.subplots(figsize=(7, 4))
     ax.plot(t, e, color="tab:purple", lw=2, label=f"e = θ − θ_d (MSTE {mste:.4f} rad²)")
     ax.axhline(0.0, color="k", lw=0.8)
-    ax.set_xlabel("time (s)")
-    ax.set_ylabel("tracking error e (rad)")
-    ax.set_title("Tracking error: greedy policy after training")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    return _save(fig, path, dpi)
+    return _finish_over_time(fig, ax, path, dpi, "tracking error e (rad)",
+                             "Tracking error: greedy policy after training")
 
 
 def training_loss(history: dict, path, window: int = 10, dpi: int = 100) -> Path:
