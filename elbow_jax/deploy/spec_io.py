@@ -88,7 +88,11 @@ def _posint(value, name) -> int:
 
 
 def _jsonable(obj):
-    """``obj`` with NumPy scalars and arrays turned into Python numbers and lists."""
+    """``obj`` with NumPy scalars and arrays turned into Python numbers and lists.
+
+    The same logic as :func:`elbow_jax.io.to_jsonable`, kept as a copy on purpose: this module must run with NumPy
+    and the standard library alone (copied onto the control computer, see the module docstring), so it cannot
+    import :mod:`elbow_jax.io`, and ``io`` is the package's bottom layer, so it cannot import ``deploy``."""
     if isinstance(obj, dict):
         return {str(k): _jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
