@@ -53,9 +53,7 @@ def main(argv=None) -> int:
         envs.update({label(key): env for key in runs})
         gains_log.update({label(key): g for key, g in gains_one.items()})
         if params_one:
-            params_log.setdefault("pick_ref", params_one["pick_ref"])  # the tuned PID's: the same for every start
-            params_log.update({label(key) if key not in ("config", "hp", "pick_ref") else key: v
-                               for key, v in params_one.items() if key != "pick_ref"})
+            log_pick_params(params_log, params_one, label)
         print(f"{prefix or 'training '}s per seed:", [round(t, 1) for _, t in runs.values()],
               f"(+{compile_s:.1f} s compile)", flush=True)
     factories, tuned_envs, info = tuned_rows.trained_rows(base, 1, args.tuned_iters, 0, laws=("pid",),
@@ -89,18 +87,29 @@ def start_grid(args) -> list[tuple]:
     return [(b, k) for b in args.start_blend_values for k in args.start_blend_kd_values]
 
 
+def log_pick_params(params_log: dict, params_one: dict, label) -> None:
+    """Add one start pair's rows to ``params_log``: ``params_one`` is :func:`exo.train_learner`'s ``params_log`` for
+    that pair (``pick_ref``, ``config``, ``hp`` and each row's parameters); ``pick_ref`` (the tuned PID's terms, the
+    same for every start) is kept once, and each row as ``label(key): (flat, config, hp)`` with its own pair's
+    ``config`` (the start is the config's) and ``hp``."""
+    params_log.setdefault("pick_ref", params_one["pick_ref"])
+    params_log.update({label(key): (flat, params_one["config"], params_one["hp"]) for key, flat in params_one.items()
+                       if key not in ("config", "hp", "pick_ref")})
+
+
 def pick_batch_lines(args, params_log: dict) -> list[str]:
-    """One line per row: its scored parameters' median RMS after 2 s and power share above ``--pick-hf-hz`` on the
-    pick's batch (:func:`elbow_jax.agents.hybrid.reference_terms`), each over the tuned PID's on it, per family."""
+    """One line per row of ``params_log`` (:func:`log_pick_params`): its scored parameters' median RMS after 2 s and
+    power share above ``--pick-hf-hz`` on the pick's batch (:func:`elbow_jax.agents.hybrid.reference_terms` with the
+    row's own config and hp), each over the tuned PID's on it, per family."""
     from elbow_jax import agents
     from elbow_jax.agents.evaluation import SUITE_AS_TRAINING
 
-    agent, config, hp, ref = (agents.get(args.learners[0]), params_log["config"], params_log["hp"],
-                              np.asarray(params_log["pick_ref"]))
+    agent, ref = agents.get(args.learners[0]), np.asarray(params_log["pick_ref"])
     lines = ["pick batch over the tuned PID (rms x / hf x), families " + " ".join(SUITE_AS_TRAINING)]
-    for key, flat in params_log.items():
-        if key in ("config", "hp", "pick_ref"):
+    for key, row in params_log.items():
+        if key == "pick_ref":
             continue
+        flat, config, hp = row
         ratio = np.exp(np.asarray(agent.reference_terms(config, flat, hp)) - ref)
         label = f"s{key}" if isinstance(key, int) else key
         lines.append(f"{label} pick batch: rms x " + " ".join(f"{v:.3f}" for v in ratio[0]) + " | hf x "
