@@ -36,7 +36,8 @@ from elbow_jax.evaluation import exo_suite, margins, rehab
 
 # %%
 apg = agents.get("apg")
-FLAGS = dict(task="mixed", patients="0.3", obs="rates", integral="0.05:0.1")
+# FAST: notebook 05's ∫e clip and band (static env options), so that the ideal-loop training is its compiled program
+FLAGS = dict(task="mixed", patients="0.3", obs="rates", integral="0.02:0.05" if FAST else "0.05:0.1")
 ITERS = 4 if FAST else 1500
 
 
