@@ -74,11 +74,13 @@ def test_the_arm_on_arrays_and_on_tuples_of_components():
     _equal(jax.jit(lambda x, t: arm.step(x, t, p))(xa, ta),
            jax.jit(lambda x, t: _textbook(lambda y: arm.derivative(y, t, p), x, 0.01, 1))(xa, ta))
     got = jax.jit(lambda x, t: arm.step_split(tuple(x.T), tuple(t.T), p))(xa, ta)
-    want = jax.jit(lambda x, t: _textbook(lambda s: arm.derivative_split(s, tuple(t.T), p), tuple(x.T), 0.01, 1))(xa, ta)
+    want = jax.jit(lambda x, t: _textbook(lambda s: arm.derivative_split(s, tuple(t.T), p), tuple(x.T), 0.01, 1))(
+        xa, ta)
     assert isinstance(got, tuple) and len(got) == 4
     _equal(jnp.stack(got), jnp.stack(want))
     taus = jnp.linspace(-1.0, 1.0, 12)[:, None, None] * jnp.ones((2, 2))
-    _equal(jax.jit(lambda x: arm.rollout(x, taus, p))(xa), jax.jit(lambda x: _scan(lambda y, t: arm.step(y, t, p), x, taus))(xa))
+    _equal(jax.jit(lambda x: arm.rollout(x, taus, p))(xa),
+           jax.jit(lambda x: _scan(lambda y, t: arm.step(y, t, p), x, taus))(xa))
 
 
 def test_the_muscle_elbow_step_and_its_time_varying_simulate():
@@ -101,8 +103,8 @@ def test_the_muscle_elbow_step_and_its_time_varying_simulate():
 
 def test_the_patients_innermost_batch(monkeypatch):
     base = me.arm26()
-    pb = me.prepare(jax.vmap(lambda s, c: me.scale_to_segment(base, base.body, me.ARM26_FOREARM_MASS_KG, c, strength=s))(
-        jnp.asarray([0.6, 1.4]), jnp.asarray([0.15, 0.19])))
+    scale = lambda s, c: me.scale_to_segment(base, base.body, me.ARM26_FOREARM_MASS_KG, c, strength=s)  # noqa: E731
+    pb = me.prepare(jax.vmap(scale)(jnp.asarray([0.6, 1.4]), jnp.asarray([0.15, 0.19])))
     x0, taus = me.initial_state(1.0, 0.2, 0.05), 0.5 * jnp.cos(jnp.arange(5) * 0.7)
     u = 0.1 + 0.05 * jnp.sin(jnp.arange(5)[:, None] * 1.2 + jnp.arange(6.0))
     run = lambda q: mbatch.rollout_patients(x0, taus, u, q, 0.005, 2)  # noqa: E731
