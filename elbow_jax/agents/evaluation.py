@@ -128,12 +128,24 @@ def _family_keys(n: int):
     :data:`EVAL_SEED` and ``n`` only, so a program holds them as constants instead of compiling 11 threefry loops
     (a fold-in and a split per family, the per-episode split) into the in-scan evaluation. ``jax.random`` where
     jax draws keys another way (:func:`elbow_jax.agents.eval_keys.available`)."""
-    if not eval_keys_np.available():
-        key = jax.random.PRNGKey(EVAL_SEED)
+    return _keys(n, True)
+
+
+def _keys(n: int, families: bool):
+    """:func:`_family_keys` (``families``) or :func:`_eval_keys`: NumPy constants (:func:`_np_keys`) where
+    :func:`elbow_jax.agents.eval_keys.available`, else the same derivation with ``jax.random``."""
+    if eval_keys_np.available():
+        return _np_keys(n, families, eval_keys_np.mode())
+    key = jax.random.PRNGKey(EVAL_SEED)
+    if families:
         keys = jnp.stack([jax.random.split(jax.random.fold_in(key, i), n) for i in range(len(SUITE_AS_TRAINING))])
-        split = jax.vmap(jax.vmap(jax.random.split))(keys)
-        return keys, split[:, :, 0], split[:, :, 1]
-    return _np_keys(n, True, eval_keys_np.mode())
+    else:
+        keys = key[None] if n == 1 else jax.random.split(key, n)
+    split_each, batch = jax.random.split, (slice(None),) * (2 if families else 1)  # (n_families, n) or (n,)
+    for _ in batch:
+        split_each = jax.vmap(split_each)
+    split = split_each(keys)
+    return keys, split[batch + (0,)], split[batch + (1,)]
 
 
 @functools.lru_cache(maxsize=None)
@@ -239,12 +251,7 @@ def _eval_keys(n: int):
     """``(keys, reset keys, step keys)`` of :func:`eval_keys` (``(n, 2)`` uint32 each, the last two each key's
     ``jax.random.split`` as :func:`_episode` splits it): NumPy constants where :mod:`~elbow_jax.agents.eval_keys`
     applies (see :func:`_family_keys`), else ``jax.random``."""
-    if not eval_keys_np.available():
-        key = jax.random.PRNGKey(EVAL_SEED)
-        keys = key[None] if n == 1 else jax.random.split(key, n)
-        split = jax.vmap(jax.random.split)(keys)
-        return keys, split[:, 0], split[:, 1]
-    return _np_keys(n, False, eval_keys_np.mode())
+    return _keys(n, False)
 
 
 def greedy_batch(env, act: Callable, env_params, n_steps: int, eval_episodes: int = 0,

@@ -209,12 +209,16 @@ def draw(u, dist: TaskDistribution) -> tuple[Task, jax.Array, jax.Array]:
     u_fam, u_tgt, u_dur, u_hold = u[0], u[1:k + 2], u[k + 2:2 * k + 2], u[2 * k + 2:3 * k + 2]
     u_sin, u_shift, u_start = u[3 * k + 2:3 * k + 6], u[3 * k + 6], u[3 * k + 7:3 * k + 9]
     w = jnp.asarray(dist.weights, u.dtype)
-    total, acc, fam = jnp.sum(w), jnp.zeros((), u.dtype), jnp.zeros((), jnp.int32)
-    for i in range(len(FAMILIES) - 1):
+    total, acc, bounds = jnp.sum(w), jnp.zeros((), u.dtype), []
+    for i in range(len(FAMILIES) - 1):  # the cumulative weights, summed in order (weights only: once, not per env)
         acc = acc + w[i]
-        fam = fam + (u_fam * total >= acc).astype(jnp.int32)
-    # Families whose weight is zero are never drawn, even at a cumulative boundary.
-    fam = jnp.where(w[fam] > 0, fam, jnp.argmax(w))
+        bounds.append(acc)
+    # fam = how many cumulative weights u_fam·total reaches: one compare and one integer sum (XLA copies a cheap
+    # chain into every fusion that reads it; this pick was ~20 ops x ~15 fusions per reset).
+    fam = jnp.sum((u_fam * total >= jnp.stack(bounds)).astype(jnp.int32))
+    # Families whose weight is zero are never drawn, even at a cumulative boundary (w[fam] > 0 as a reduce too).
+    drawable = jnp.any((fam == jnp.arange(len(FAMILIES))) & (w > 0))
+    fam = jnp.where(drawable, fam, jnp.argmax(w))
     is_ = {name: fam == i for i, name in enumerate(FAMILIES)}
 
     targets = _lerp(u_tgt, dist.range_low_rad, dist.range_high_rad)  # (K + 1,)
