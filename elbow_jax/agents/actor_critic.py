@@ -48,8 +48,10 @@ def make_env(config):
 
 
 def make_critic(config) -> MLP:
-    """A Q-network on ``[obs, action in [-1, 1]]``: ``config.hidden``, ``config.activation``, optional LayerNorm."""
-    return MLP(tuple(config.hidden), 1, config.activation, config.critic_layernorm)
+    """A Q-network on ``[obs, action in [-1, 1]]``: ``config.critic_hidden`` where a config has it non-empty, else
+    ``config.hidden``; ``config.activation``, optional LayerNorm."""
+    hidden = getattr(config, "critic_hidden", ()) or config.hidden
+    return MLP(tuple(hidden), 1, config.activation, config.critic_layernorm)
 
 
 def make_optimizer():
@@ -78,20 +80,23 @@ class Nets(NamedTuple):
     actor_apply: Callable
     critic_apply: Callable
     lay: replay.Layout
+    critic_obs_scale: float = 1.0  # the critics see ``obs · critic_obs_scale`` (1: the raw observation)
 
     def q_all(self, critics, obs, u):
         """``(n_critics, batch)`` Q-values of normalised actions ``u`` under the stacked ``critics``."""
-        x = jnp.concatenate([obs, u], -1)
+        x = jnp.concatenate([obs if self.critic_obs_scale == 1.0 else obs * self.critic_obs_scale, u], -1)
         return jax.vmap(lambda c: self.critic_apply(c, x)[..., 0])(critics)
 
 
 def make_nets(config, make_actor: Callable) -> Nets:
-    """The :class:`Nets` of ``config``, the actor from ``make_actor(config, action_dim)``."""
+    """The :class:`Nets` of ``config``, the actor from ``make_actor(config, action_dim)`` (``config.critic_obs_scale``
+    where a config has it)."""
     env = make_env(config)
     obs_dim, act_dim = env.obs_shape[0], env.action_dim
     actor, critic = make_actor(config, act_dim), make_critic(config)
     return Nets(env, obs_dim, act_dim, actor, critic, flat_apply(actor, obs_dim),
-                flat_apply(critic, obs_dim + act_dim), replay.layout(obs_dim, act_dim))
+                flat_apply(critic, obs_dim + act_dim), replay.layout(obs_dim, act_dim),
+                float(getattr(config, "critic_obs_scale", 1.0)))
 
 
 def init_nets(nets: Nets, config, key, n_critics: int, env_params):

@@ -82,6 +82,14 @@ class TD3Config:
       target_from_actor: the critics' target action is the current actor's (as SAC's), not the target actor's.
       pre_tanh_noise: exploration and smoothing noise go before the tanh (SAC's ``tanh(y + σ ε)``), not after it.
       n_step: the critics' targets are n-step returns cut at episode ends (:mod:`.nstep`); 1: the 1-step target.
+      critic_hidden: the critics' hidden widths (the actor keeps ``hidden``); empty: ``hidden``.
+      critic_obs_scale: the critics see the observation times this factor (1: raw; the hold's e ≈ 0.09 rad).
+      huber_delta: the critics' loss is ``2 · huber(q - y, δ)`` (the squared error inside ``|q - y| <= δ``,
+        linear outside); 0: the squared error.
+      target_rule: ``"min"`` (the min over the critics' targets: TD3's clipped double Q) or ``"mean_std"``
+        (an ensemble's ``mean - ensemble_k · std`` over its ``n_critics`` targets, std with ddof 0; the actor then
+        maximises the critics' mean), for ``n_critics`` up to MAX_CRITICS.
+      ensemble_k: the std's weight of ``"mean_std"``.
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -105,14 +113,32 @@ class TD3Config:
     target_from_actor: bool = False
     pre_tanh_noise: bool = False
     n_step: int = 1
+    critic_hidden: tuple[int, ...] = ()
+    critic_obs_scale: float = 1.0
+    huber_delta: float = 0.0
+    target_rule: str = "min"
+    ensemble_k: float = 1.0
 
     def validate(self) -> "TD3Config":
         """Raise ``ValueError`` naming the first invalid field; return self."""
         common.check_config(self, ("n_critics", "policy_delay", "buffer_size", "batch_size", "n_envs",
                                    "n_episodes", "steps_per_episode", "learning_starts", "updates_per_step",
                                    "eval_every", "n_step"), replay=True)
-        if self.n_critics not in (1, 2):
-            raise ValueError(f"{type(self).__name__}.n_critics must be 1 or 2, got {self.n_critics}")
+        name = type(self).__name__
+        if self.target_rule not in ("min", "mean_std"):
+            raise ValueError(f"{name}.target_rule must be 'min' or 'mean_std', got {self.target_rule!r}")
+        most = MAX_CRITICS if self.target_rule == "mean_std" else 2
+        if self.n_critics > most:
+            raise ValueError(f"{name}.n_critics must be 1 to {most} with target_rule {self.target_rule!r}, "
+                             f"got {self.n_critics}")
+        if self.critic_hidden:
+            common.check_hidden(self.critic_hidden, name, "critic_hidden")
+        for field in ("critic_obs_scale", "huber_delta", "ensemble_k"):
+            value = getattr(self, field)
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not (
+                    value > 0 if field == "critic_obs_scale" else value >= 0):
+                raise ValueError(f"{name}.{field} must be a {'positive' if field == 'critic_obs_scale' else 'non-negative'}"
+                                 f" number, got {value!r}")
         return self
 
 
@@ -161,6 +187,7 @@ class HParams:
 
 _AGENT_FIELDS = ("lr_actor", "lr_critic", "gamma", "tau", "expl_noise", "expl_noise_decay", "expl_noise_min",
                  "policy_noise", "noise_clip", "saturation_penalty", "lr_final_frac", "actor_noise")
+MAX_CRITICS = 10  # the most critics of target_rule "mean_std"
 SATURATION_LIMIT = 3.0  # pre-tanh |y| beyond which the leash pulls (tanh(3) = 0.995)
 
 
@@ -223,6 +250,8 @@ def make_target(config: TD3Config):
                   if config.pre_tanh_noise else smoothed_target_action(jnp.tanh(y_next), noise, hp.policy_noise,
                                                                        hp.noise_clip))
         q_next = nets.q_all(target_critics, next_obs, u_next)
+        if config.target_rule == "mean_std":  # one row: the targets' min over it is the ensemble's value
+            q_next = (jnp.mean(q_next, 0) - config.ensemble_k * jnp.std(q_next, 0))[None]
         if config.n_step > 1:
             return nstep.n_step_target(batch, nets.lay, q_next)
         return td_target(reward, terminated, hp.gamma, q_next)
@@ -275,13 +304,19 @@ def make_train(config: TD3Config = TD3Config()):
         low, high = env.torque_bounds(hp.env)
         y = jax.lax.stop_gradient(target(target_actor, target_critics, batch, noise, hp))
         q = q_all(critics, obs, unscale_action(a, low, high))
-        return jnp.sum(jnp.mean((q - y[None]) ** 2, axis=1))
+        err, d = q - y[None], config.huber_delta
+        if d > 0:  # 2 · huber(err, δ), written as a select: no δ-sized terms that cancel in the gradient
+            return jnp.sum(jnp.mean(jnp.where(jnp.abs(err) <= d, err ** 2, 2.0 * d * jnp.abs(err) - d * d), axis=1))
+        return jnp.sum(jnp.mean(err ** 2, axis=1))
 
     def actor_loss(actor, critics, obs, noise, hp: HParams):
         y = nets.actor_apply(actor, obs)
         leash = jnp.mean(jnp.sum(jax.nn.relu(jnp.abs(y) - SATURATION_LIMIT) ** 2, -1))
         u = jnp.tanh(y + hp.actor_noise * noise)
-        q = jnp.min(q_all(critics, obs, u), 0) if config.actor_min_q else q_all(critics[:1], obs, u)[0]
+        if config.target_rule == "mean_std":
+            q = jnp.mean(q_all(critics, obs, u), 0)
+        else:
+            q = jnp.min(q_all(critics, obs, u), 0) if config.actor_min_q else q_all(critics[:1], obs, u)[0]
         return -jnp.mean(q) + hp.saturation_penalty * leash
 
     def gradient_step(nets, batch, noise, count, hp: HParams):
