@@ -2,7 +2,8 @@
 
 For every learner in the registry (DQN at the paper config and in fast mode,
 DDPG/TD3/SAC when present, PPO with its discrete head and its continuous
-head's preset ``ppo.CONTINUOUS_CONFIG``, PQN, APG), ``--seeds`` seeds (default 5), each in a process of its own with
+head (``PPOConfig(discrete=False)``: 8 epochs x 8 minibatches, entropy 3e-3),
+PQN, APG), ``--seeds`` seeds (default 5), each in a process of its own with
 ``configure_cpu(single_run=True)`` as ``train.py``:
 
 - training wall time, compile apart: ``init`` and ``run`` compiled with
@@ -68,9 +69,10 @@ from time_to_quality_report import FIGURE, sweep_render, write_outputs  # noqa: 
 
 
 # label -> (registry name, Config overrides, HParams overrides) or (name, "PRESET_CONFIG", "PRESET_HPARAMS"): the
-# names of two dicts in the learner's module (DQN's fast mode, PPO's continuous preset); quick budgets replace
-# n_episodes. The plain continuous head (PPOConfig(discrete=False)): --set ppo_continuous.n_epochs=4 --set
-# ppo_continuous.n_minibatches=4 --set ppo_continuous.ent_coef=1e-3.
+# names of two dicts in the learner's module (DQN's fast mode); quick budgets replace n_episodes. PPO continuous
+# runs the head's defaults (ppo.HEAD_UPDATES 8 x 8, ppo.CONTINUOUS_ENT_COEF 3e-3; issue 22's preset before); its
+# former 4 x 4 at entropy 1e-3: --set ppo_continuous.n_epochs=4 --set ppo_continuous.n_minibatches=4 --set
+# ppo_continuous.ent_coef=1e-3.
 LEARNERS = {
     "DQN paper config": ("dqn", {}, {}),
     "DQN fast mode (8 envs)": ("dqn", "FAST_CONFIG", "FAST_HPARAMS"),  # elbow_jax.agents.dqn's, read in the worker
@@ -78,7 +80,7 @@ LEARNERS = {
     "TD3": ("td3", {}, {}),
     "SAC": ("sac", {}, {}),
     "PPO discrete": ("ppo", {}, {}),
-    "PPO continuous (8 epochs x 8 minibatches)": ("ppo", "CONTINUOUS_CONFIG", "CONTINUOUS_HPARAMS"),  # ppo's preset
+    "PPO continuous": ("ppo", {"discrete": False}, {}),
     "PQN": ("pqn", {}, {}),
     "APG": ("apg", {}, {}),
 }

@@ -108,7 +108,7 @@ def render(res) -> str:
 def targets(res, summ) -> list[str]:
     out = []
     by = {s["label"]: s for s in summ}
-    for label in ("PPO discrete", "PPO continuous (8 epochs x 8 minibatches)", "PQN"):
+    for label in ("PPO discrete", "PPO continuous", "PQN"):
         s = by.get(label)
         if s is None:
             continue

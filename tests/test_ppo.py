@@ -119,7 +119,7 @@ def test_config_validation_names_the_field():
 def test_the_entropy_weight_defaults_per_head():
     cont = ppo.PPOConfig(discrete=False)
     assert float(ppo.make_hparams(CFG).ent_coef) == ppo.HParams().ent_coef == 0.03
-    assert float(ppo.make_hparams(cont).ent_coef) == ppo.CONTINUOUS_ENT_COEF != 0.03
+    assert float(ppo.make_hparams(cont).ent_coef) == ppo.CONTINUOUS_ENT_COEF == 3e-3
     assert float(ppo.make_hparams(cont, ent_coef=0.02).ent_coef) == 0.02  # a given weight wins
 
 

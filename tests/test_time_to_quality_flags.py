@@ -33,13 +33,13 @@ def test_slugs_are_unique_and_pick_rows(ttq):
     slugs = [ttq.slug(label) for label in ttq.LEARNERS]
     assert len(set(slugs)) == len(slugs) and "ppo_continuous" in slugs and "dqn_fast" in slugs
     rows, over = ttq.select_rows(_args(learners="ppo_continuous,td3"))
-    assert rows == ["TD3", "PPO continuous (8 epochs x 8 minibatches)"] and over == {}
+    assert rows == ["TD3", "PPO continuous"] and over == {}
 
 
 def test_set_types_and_scope(ttq):
     rows, over = ttq.select_rows(_args(only="ppo,td3", sets=["ppo.lr=1e-3", "ppo_continuous.hidden=32/32",
                                                              "td3.critic_layernorm=1", "td3.batch_size=128"]))
     assert over["PPO discrete"] == [{}, {"lr": 1e-3}]
-    assert over["PPO continuous (8 epochs x 8 minibatches)"] == [{"hidden": (32, 32)}, {"lr": 1e-3}]
+    assert over["PPO continuous"] == [{"hidden": (32, 32)}, {"lr": 1e-3}]
     assert over["TD3"] == [{"critic_layernorm": True, "batch_size": 128}, {}]
     assert "DDPG" not in over  # a registry name reaches only its own rows

@@ -40,9 +40,9 @@ rollout_steps`` transitions), GAE(λ) over it, then ``n_epochs`` passes of
   fixed task) runs in the scan and the parameters of the best batch-mean
   return are kept.
 
-Defaults (64 envs x 16 steps, 4 epochs x 4 minibatches, lr 3e-3 annealed to 0
-over 300 iterations = 307k env steps, entropy 0.03 (discrete head), λ 0.95, tanh 64-64, no
-observation normalisation) come from vmapped grids on the paper scenario
+Defaults (64 envs x 16 steps, lr 3e-3 annealed to 0 over 300 iterations = 307k env steps, λ 0.95, tanh 64-64, no
+observation normalisation; per head: 4 epochs x 4 minibatches and entropy 0.03 on the levels, 8 epochs x 8
+minibatches and entropy 3e-3 continuous) come from vmapped grids on the paper scenario
 (2-3 seeds each, ``benchmarks/time_to_quality.py`` for the 5-seed numbers):
 lr 1e-3 learns too slowly, 1e-2 diverges on some seeds; λ 0.8 stays ~10 %
 above the optimum; running-statistics normalisation collapsed every run (the
@@ -89,6 +89,27 @@ def is_discrete(config) -> bool:
     return bool(config.discrete)
 
 
+#: ``(n_epochs, n_minibatches)`` of each head (key: ``discrete``) where the config leaves them 0 (issue 22, item 3).
+#: The levels: 4 x 4 (the grids above). Continuous: 8 x 8 minibatches of 128, 4x the Adam steps on the same 300
+#: rollouts (~2.5x the CPU: 6.5 s against 2.6 s per run at load 15-20), at :data:`CONTINUOUS_ENT_COEF`; issue 22
+#: H5's time-to-quality preset (formerly ``CONTINUOUS_CONFIG``), the default since. Reach and keep 2 % of trajopt, one
+#: process per seed as ``benchmarks/time_to_quality.py`` runs them (load 15-20, preliminary): 4/5 on seeds 0-4
+#: (seed 4 at +3.0 %) and 5/5 on 5-9, no seed spinning; the former 4 x 4 at entropy 1e-3: 2/5 and 0/5 (seeds 6, 8
+#: spin to the end, 21-36 rad²); 8 epochs x 4 minibatches at 3e-3: 2/5 (docs/learners/time_to_quality.md).
+HEAD_UPDATES = {True: (4, 4), False: (8, 8)}
+
+#: The continuous head's entropy weight (issue 22, item 3), :func:`make_hparams`'s default on that head, set with
+#: the 8 x 8 updates of :data:`HEAD_UPDATES` (4/5 and 5/5, above). At 4 x 4 before (``python benchmarks/tune.py
+#: --agent ppo --discrete 0 --n-epochs 4 --n-minibatches 4 --ent-coef 0.01,0.001,0 --init-log-std 0,-1``, 5 seeds,
+#: load ~20, preliminary): 0.01 keeps σ wide, the greedy mean drifts around the hold, 0/5 (median final +22 %);
+#: 1e-3 4/5 in that program (median +1.0 %; the fifth spins at 14-25 rad²), but 1/5 with clip_eps, max_grad_norm
+#: and gae_lambda traced beside it and 2/5 in time_to_quality's one process per seed: a rounding, not a rate; 0: 1/5;
+#: init_log_std -1 worse at every weight. No neighbour did better (H5, load 20-30, 5 seeds each): ent_coef 3e-4 /
+#: 3e-3 1/5, 2/5 at 4 epochs, 1/5, 3/5 at 8 (1e-3: 1/5 at 8); lr 2e-3, 4e-3, 5e-3 at ent 5e-4-2e-3: 0-2/5;
+#: clip_eps 0.1, max_grad_norm 2, gae_lambda 0.9 in every combination: 0-2/5.
+CONTINUOUS_ENT_COEF = 3e-3
+
+
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
     """Static settings: shapes and loop lengths (changing one recompiles).
@@ -96,12 +117,13 @@ class PPOConfig:
     Attributes:
       hidden: hidden layer widths of the actor and the critic MLPs.
       activation: "tanh" or "relu".
-      discrete: masked torque levels (on) or a tanh-squashed Gaussian torque (off; train.py --ppo-continuous).
+      discrete: masked torque levels (on) or a tanh-squashed Gaussian torque (off; train.py --agent ppo --no-discrete).
       max_actions: policy outputs of the discrete head; n_actions may be any value in [2, max_actions].
       n_envs: envs stepped together.
       rollout_steps: env steps per env in one iteration (one history row).
-      n_epochs: passes over each rollout.
-      n_minibatches: minibatches per pass (n_envs * rollout_steps must divide by it).
+      n_epochs: passes over each rollout (0: the head's, 4 on the levels, 8 continuous; see HEAD_UPDATES).
+      n_minibatches: minibatches per pass (n_envs * rollout_steps must divide by it; 0: the head's, 4 on the
+        levels, 8 continuous).
       n_episodes: iterations (history rows), each a rollout then its updates.
       steps_per_episode: env steps per episode (the env horizon).
       normalize_obs: running mean/variance observation normalisation (off: the raw [θ, θ̇, e] are O(1), and
@@ -112,6 +134,12 @@ class PPOConfig:
       eval_episodes: greedy episodes per evaluation, a fixed batch from EVAL_SEED scored by its mean return
         (0: 16 when the env draws tasks or patients, 1 on a fixed task such as the paper's).
       env: "elbow" or "arm".
+
+    ``n_epochs`` and ``n_minibatches`` left at 0 are resolved at construction to the head's
+    :data:`HEAD_UPDATES`, so every reader (``make_train``, ``config.json``, ``repr``) sees the counts that run:
+    ``PPOConfig().n_epochs == 4``, ``PPOConfig(discrete=False).n_epochs == 8``, a given count wins.
+    ``dataclasses.replace(config, discrete=...)`` keeps the resolved counts (pass ``n_epochs=0,
+    n_minibatches=0`` too for the other head's).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -120,8 +148,8 @@ class PPOConfig:
     max_actions: int = 11
     n_envs: int = 64
     rollout_steps: int = 16
-    n_epochs: int = 4
-    n_minibatches: int = 4
+    n_epochs: int = 0
+    n_minibatches: int = 0
     n_episodes: int = 300
     steps_per_episode: int = 300
     normalize_obs: bool = False
@@ -131,6 +159,13 @@ class PPOConfig:
     eval_episodes: int = 0
     env: str = "elbow"
     env_options: tuple = ()  # static (keyword, value) pairs of the elbow env (obs mode, delay)
+
+    def __post_init__(self):
+        epochs, minibatches = HEAD_UPDATES[bool(self.discrete)]
+        if self.n_epochs == 0:
+            object.__setattr__(self, "n_epochs", epochs)
+        if self.n_minibatches == 0:
+            object.__setattr__(self, "n_minibatches", minibatches)
 
     def validate(self) -> "PPOConfig":
         """Raise ``ValueError`` naming the first invalid field; return self."""
@@ -159,8 +194,8 @@ class HParams:
       clip_eps: PPO ratio clip ε.
       vf_coef: weight of the value loss.
       ent_coef: weight of the entropy bonus. :func:`make_hparams` gives the continuous head
-        :data:`CONTINUOUS_ENT_COEF` (1e-3) unless ``ent_coef`` is passed; the field's 0.03 is the discrete head's
-        (issue 22, item 3; provenance in the module docstring).
+        :data:`CONTINUOUS_ENT_COEF` (3e-3) unless ``ent_coef`` is passed; the field's 0.03 is the discrete head's
+        (issue 22, item 3; provenance in the module docstring and at CONTINUOUS_ENT_COEF).
       max_grad_norm: gradient-norm clip, applied to the actor (with log σ) and the critic apart.
       init_log_std: initial log standard deviation of the continuous head (pre-tanh).
     """
@@ -178,33 +213,11 @@ class HParams:
 
 _AGENT_FIELDS = ("lr", "gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef", "max_grad_norm", "init_log_std")
 
-#: The continuous head's entropy weight (issue 22, item 3). At the discrete head's 0.01 the Gaussian's entropy
-#: bonus keeps σ wide and the greedy mean drifts around the hold: 0/5 seeds reached and kept 2 % of trajopt
-#: (median final MSTE +22 %); at 1e-3, 4/5 (median +1.0 %; the fifth seed never left a spin, MSTE 14-25 rad² at
-#: every evaluation); at 0, 1/5 (+10 %); init_log_std -1 did worse at every weight (1/5). Preliminary, loaded
-#: machine (load ~20): ``python benchmarks/tune.py --agent ppo --discrete 0 --ent-coef 0.01,0.001,0
-#: --init-log-std 0,-1`` (5 seeds). That 4/5 is one program's rounding, not a rate: the same setting scored 1/5
-#: when clip_eps, max_grad_norm and gae_lambda were traced beside it (``--clip-eps 0.2,0.1 --max-grad-norm 0.5,2.0
-#: --gae-lambda 0.95,0.9``; misses plateau at +2-6 % from iteration ~150 on, or never leave the spin), and 2/5 in
-#: time_to_quality's one process per seed. No neighbour did better (issue 22, H5, load 20-30, 5 seeds each):
-#: ent_coef 3e-4 / 3e-3: 1/5, 2/5 at 4 epochs, 1/5, 3/5 at 8 (1e-3: 4/5 at 4 epochs, 1/5 at 8); lr 2e-3
-#: 1/5 and 0/5 (ent 1e-3, 2e-3); ent 5e-4 at lr 3e-3: 2/5; lr 4e-3 / 5e-3 at ent 1e-3 and 5e-4: 1, 1, 2, 0 of 5;
-#: clip_eps 0.1, max_grad_norm 2, gae_lambda 0.9 in every combination: 0-2/5.
-CONTINUOUS_ENT_COEF = 1e-3
-
-#: The continuous head's seeds-to-quality preset (issue 22, H5; what benchmarks/time_to_quality.py's row runs, as
-#: DQN's FAST_CONFIG): twice the epochs and minibatches (4x the Adam steps on the same 300 rollouts, ~2.5x the CPU)
-#: at entropy 3e-3. One process per seed, load 15-20, preliminary: 4/5 on seeds 0-4 and 5/5 on 5-9 (the plain
-#: defaults: 2/5 and 0/5, two of those seeds spinning to the end); 8 epochs alone at 3e-3: 2/5; the search in
-#: docs/learners/time_to_quality.md. ``PPOConfig(discrete=False)`` itself is unchanged.
-CONTINUOUS_CONFIG = {"discrete": False, "n_epochs": 8, "n_minibatches": 8}
-CONTINUOUS_HPARAMS = {"ent_coef": 3e-3}
-
-
 def make_hparams(config: PPOConfig = PPOConfig(), **flat: Any) -> HParams:
     """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields).
 
-    The continuous head's ``ent_coef`` defaults to :data:`CONTINUOUS_ENT_COEF`.
+    The continuous head's ``ent_coef`` defaults to :data:`CONTINUOUS_ENT_COEF` (3e-3), the levels' to the field's
+    0.03; a given ``ent_coef`` wins.
     """
     agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
     if not is_discrete(config):
@@ -391,7 +404,7 @@ def deploy_spec(tree, config: PPOConfig, hparams: HParams) -> dict:
 
 
 __all__ = ["NAME", "DISCRETE", "is_discrete", "Config", "PPOConfig", "HParams", "make_hparams", "make_train",
-           "CONTINUOUS_ENT_COEF", "CONTINUOUS_CONFIG", "CONTINUOUS_HPARAMS",
+           "HEAD_UPDATES", "CONTINUOUS_ENT_COEF",
            "TrainState", "Actor", "gae", "clipped_surrogate", "masked_logits", "sample_discrete", "categorical_logp_entropy",
            "gaussian_logp_entropy", "squash", "ObsStats", "update_stats", "policy", "select_params",
            "params_to_save", "policy_from_saved", "deploy_spec"]
