@@ -55,6 +55,7 @@ def test_the_defaults_fingerprint_as_before_and_as_the_preset():
     hc = ppo.make_hparams(c)
     assert float(hc.ent_coef) == ppo.CONTINUOUS_ENT_COEF == 3e-3
     assert _fingerprint(c, hc) == CONTINUOUS_PRESET_FP
+    assert ppo.hparam_defaults(d) == {} and ppo.hparam_defaults(c) == {"ent_coef": 3e-3}
     # an explicit value still wins, and changes the fingerprint
     assert float(ppo.make_hparams(c, ent_coef=1e-3).ent_coef) == 1e-3
     assert _fingerprint(c, ppo.make_hparams(c, ent_coef=1e-3)) != CONTINUOUS_PRESET_FP

@@ -77,7 +77,8 @@ from elbow_jax.agents.evaluation import Best
 from elbow_jax.agents.heads import (categorical_logp_entropy, gaussian_logp_entropy, masked_logits,
                                     sample_discrete, squash)  # only in __all__: ppo's public surface
 from elbow_jax.agents.obs_stats import ObsStats, init_stats, normalize, update_stats
-from elbow_jax.agents.ppo_heads import Actor, greedy_action, make_env, make_heads, make_optimizer, networks, unraveler
+from elbow_jax.agents.ppo_heads import (CONTINUOUS_ENT_COEF, HEAD_UPDATES, Actor, greedy_action, make_env, make_heads,
+                                        make_optimizer, networks, unraveler)
 from elbow_jax.agents.ppo_update import clipped_surrogate, gae, make_update
 from elbow_jax.env import EnvParams, EnvState
 
@@ -87,27 +88,6 @@ NAME, DISCRETE = "ppo", True  # the default head; ``is_discrete(config)`` says p
 def is_discrete(config) -> bool:
     """True for the masked-levels head (``config.discrete``), False for the continuous one."""
     return bool(config.discrete)
-
-
-#: ``(n_epochs, n_minibatches)`` of each head (key: ``discrete``) where the config leaves them 0 (issue 22, item 3).
-#: The levels: 4 x 4 (the grids above). Continuous: 8 x 8 minibatches of 128, 4x the Adam steps on the same 300
-#: rollouts (~2.5x the CPU: 6.5 s against 2.6 s per run at load 15-20), at :data:`CONTINUOUS_ENT_COEF`; issue 22
-#: H5's time-to-quality preset (formerly ``CONTINUOUS_CONFIG``), the default since. Reach and keep 2 % of trajopt, one
-#: process per seed as ``benchmarks/time_to_quality.py`` runs them (load 15-20, preliminary): 4/5 on seeds 0-4
-#: (seed 4 at +3.0 %) and 5/5 on 5-9, no seed spinning; the former 4 x 4 at entropy 1e-3: 2/5 and 0/5 (seeds 6, 8
-#: spin to the end, 21-36 rad²); 8 epochs x 4 minibatches at 3e-3: 2/5 (docs/learners/time_to_quality.md).
-HEAD_UPDATES = {True: (4, 4), False: (8, 8)}
-
-#: The continuous head's entropy weight (issue 22, item 3), :func:`make_hparams`'s default on that head, set with
-#: the 8 x 8 updates of :data:`HEAD_UPDATES` (4/5 and 5/5, above). At 4 x 4 before (``python benchmarks/tune.py
-#: --agent ppo --discrete 0 --n-epochs 4 --n-minibatches 4 --ent-coef 0.01,0.001,0 --init-log-std 0,-1``, 5 seeds,
-#: load ~20, preliminary): 0.01 keeps σ wide, the greedy mean drifts around the hold, 0/5 (median final +22 %);
-#: 1e-3 4/5 in that program (median +1.0 %; the fifth spins at 14-25 rad²), but 1/5 with clip_eps, max_grad_norm
-#: and gae_lambda traced beside it and 2/5 in time_to_quality's one process per seed: a rounding, not a rate; 0: 1/5;
-#: init_log_std -1 worse at every weight. No neighbour did better (H5, load 20-30, 5 seeds each): ent_coef 3e-4 /
-#: 3e-3 1/5, 2/5 at 4 epochs, 1/5, 3/5 at 8 (1e-3: 1/5 at 8); lr 2e-3, 4e-3, 5e-3 at ent 5e-4-2e-3: 0-2/5;
-#: clip_eps 0.1, max_grad_norm 2, gae_lambda 0.9 in every combination: 0-2/5.
-CONTINUOUS_ENT_COEF = 3e-3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -213,6 +193,14 @@ class HParams:
 
 _AGENT_FIELDS = ("lr", "gamma", "gae_lambda", "clip_eps", "vf_coef", "ent_coef", "max_grad_norm", "init_log_std")
 
+
+def hparam_defaults(config: PPOConfig) -> dict:
+    """The :class:`HParams` defaults that depend on ``config`` (the continuous head's ``ent_coef``): what
+    :func:`make_hparams` fills in for a name not given; a front end whose flags carry the field defaults applies
+    them to the flags the user did not give."""
+    return {} if is_discrete(config) else {"ent_coef": CONTINUOUS_ENT_COEF}
+
+
 def make_hparams(config: PPOConfig = PPOConfig(), **flat: Any) -> HParams:
     """Validated :class:`HParams` from flat names (agent fields, ``theta_desired``, :class:`EnvParams` fields).
 
@@ -220,8 +208,8 @@ def make_hparams(config: PPOConfig = PPOConfig(), **flat: Any) -> HParams:
     0.03; a given ``ent_coef`` wins.
     """
     agent, rest = common.split_agent_fields(flat, _AGENT_FIELDS)
-    if not is_discrete(config):
-        agent.setdefault("ent_coef", CONTINUOUS_ENT_COEF)
+    for name, value in hparam_defaults(config).items():
+        agent.setdefault(name, value)
     env = common.env_params(config.env, config.max_actions, config.steps_per_episode, rest)
     hp = HParams(env=env, **agent)
     unit = lambda v: (v >= 0) & (v <= 1)
@@ -404,7 +392,7 @@ def deploy_spec(tree, config: PPOConfig, hparams: HParams) -> dict:
 
 
 __all__ = ["NAME", "DISCRETE", "is_discrete", "Config", "PPOConfig", "HParams", "make_hparams", "make_train",
-           "HEAD_UPDATES", "CONTINUOUS_ENT_COEF",
+           "HEAD_UPDATES", "CONTINUOUS_ENT_COEF", "hparam_defaults",
            "TrainState", "Actor", "gae", "clipped_surrogate", "masked_logits", "sample_discrete", "categorical_logp_entropy",
            "gaussian_logp_entropy", "squash", "ObsStats", "update_stats", "policy", "select_params",
            "params_to_save", "policy_from_saved", "deploy_spec"]

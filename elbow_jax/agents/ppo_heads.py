@@ -27,6 +27,26 @@ from elbow_jax.agents.heads import (categorical_logp_entropy, gaussian_logp_entr
                                     sample_discrete, squash)
 from elbow_jax.agents.networks import MLP
 
+#: ``(n_epochs, n_minibatches)`` of each head (key: ``discrete``) where the config leaves them 0 (issue 22, item 3).
+#: The levels: 4 x 4 (the grids of :mod:`.ppo`'s docstring). Continuous: 8 x 8 minibatches of 128, 4x the Adam
+#: steps on the same 300 rollouts (~2.5x the CPU: 6.5 s against 2.6 s per run at load 15-20), at
+#: :data:`CONTINUOUS_ENT_COEF`; issue 22 H5's time-to-quality preset (formerly ``CONTINUOUS_CONFIG``), the default
+#: since. Reach and keep 2 % of trajopt, one process per seed as ``benchmarks/time_to_quality.py`` runs them (load
+#: 15-20, preliminary): 4/5 on seeds 0-4 (seed 4 at +3.0 %) and 5/5 on 5-9, no seed spinning; the former 4 x 4 at
+#: entropy 1e-3: 2/5 and 0/5 (seeds 6, 8 spin to the end, 21-36 rad²); 8 epochs x 4 minibatches at 3e-3: 2/5
+#: (docs/learners/time_to_quality.md).
+HEAD_UPDATES = {True: (4, 4), False: (8, 8)}
+
+#: The continuous head's entropy weight (issue 22, item 3), :func:`~elbow_jax.agents.ppo.make_hparams`'s default on
+#: that head, set with the 8 x 8 updates of :data:`HEAD_UPDATES` (4/5 and 5/5, above). At 4 x 4 before (``python
+#: benchmarks/tune.py --agent ppo --discrete 0 --n-epochs 4 --n-minibatches 4 --ent-coef 0.01,0.001,0
+#: --init-log-std 0,-1``, 5 seeds, load ~20, preliminary): 0.01 0/5 (σ stays wide, the greedy mean drifts around
+#: the hold); 1e-3 4/5 in that program but 1/5 with clip_eps, max_grad_norm, gae_lambda traced beside it and 2/5
+#: one process per seed (a rounding, not a rate); 0: 1/5; init_log_std -1 worse at every weight; no neighbour
+#: (ent_coef 3e-4-3e-3, lr 2e-3-5e-3, clip_eps 0.1, max_grad_norm 2, gae_lambda 0.9) above 3/5
+#: (docs/learners/time_to_quality.md).
+CONTINUOUS_ENT_COEF = 3e-3
+
 
 class Actor(NamedTuple):
     """What the deterministic policy needs: all flat parameters and the observation statistics."""
