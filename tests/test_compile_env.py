@@ -38,3 +38,37 @@ def test_family_pick_equals_the_chain_it_replaced():
         want = jax.jit(jax.vmap(_family_as_before, in_axes=(0, None)))(u, w)
         np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
         assert np.all(np.asarray(w)[np.asarray(got)] > 0)  # a zero-weight family is never drawn
+
+
+def test_paired_sines_equal_separate_calls():
+    """Task.evaluate, the volitional torque and the sensor noise take their two sines from one stacked call."""
+    import elbow_jax.dynamics as dynamics
+    import elbow_jax.env.realism as realism
+
+    arg = jnp.asarray(np.random.default_rng(0).uniform(-40.0, 40.0, 513), jnp.float32)
+    pair = jax.jit(jax.vmap(lambda a: tasks._sin_pair(a, a + jnp.pi / 2)))(arg)
+    one = jax.jit(jax.vmap(lambda a: (dynamics.sin(a), dynamics.sin(a + jnp.pi / 2))))(arg)
+    jax.tree.map(np.testing.assert_array_equal, pair, one)
+
+    rz = realism.Realism(noise_theta_rad=0.01, noise_theta_dot_rad_s=0.2, volitional_nm=0.7)
+    v = jnp.asarray(np.random.default_rng(1).uniform(0.0, 7.0, (257, 4)), jnp.float32)
+    t = jnp.asarray(np.random.default_rng(2).uniform(0.0, 6.0, 257), jnp.float32)
+    act = realism.ActuatorState(command=jnp.zeros(257), torque=jnp.zeros(257), volitional=v)
+
+    def vol_before(vv, tt):
+        return 0.5 * rz.volitional_nm * (dynamics.sin(vv[0] * tt + vv[1]) + dynamics.sin(vv[2] * tt + vv[3]))
+
+    got = jax.jit(jax.vmap(lambda a, tt: realism.volitional_torque(a, tt, rz)))(act, t)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(jax.jit(jax.vmap(vol_before))(v, t)))
+
+    u = jnp.asarray(np.random.default_rng(3).uniform(0.0, 1.0, (257, 2)), jnp.float32)
+
+    def noisy_before(th, thd, uu):
+        r = jnp.sqrt(-2.0 * jnp.log1p(-uu[0]))
+        a = 2 * jnp.pi * uu[1]
+        z1, z2 = r * dynamics.sin(a + jnp.pi / 2), r * dynamics.sin(a)
+        return th + rz.noise_theta_rad * z1, thd + rz.noise_theta_dot_rad_s * z2
+
+    got = jax.jit(jax.vmap(lambda th, thd, uu: realism.noisy(th, thd, uu, rz)))(t, t, u)
+    jax.tree.map(np.testing.assert_array_equal, got, jax.jit(jax.vmap(noisy_before))(t, t, u))
+

@@ -101,7 +101,8 @@ def volitional_torque(act: ActuatorState, t_s, realism: Realism | None):
     if realism is None:
         return 0.0
     v = act.volitional
-    return 0.5 * realism.volitional_nm * (_sin(v[0] * t_s + v[1]) + _sin(v[2] * t_s + v[3]))
+    s = _sin(jnp.stack([v[0] * t_s + v[1], v[2] * t_s + v[3]]))  # one polynomial for both (elementwise: same bits)
+    return 0.5 * realism.volitional_nm * (s[0] + s[1])
 
 
 def actuate(act: ActuatorState, tau, realism: Realism | None, dt):
@@ -130,5 +131,6 @@ def noisy(theta, theta_dot, u, realism: Realism | None):
         return theta, theta_dot
     r = jnp.sqrt(-2.0 * jnp.log1p(-u[0]))
     arg = 2 * jnp.pi * u[1]
-    z1, z2 = r * _sin(arg + jnp.pi / 2), r * _sin(arg)
+    s = _sin(jnp.stack([arg + jnp.pi / 2, arg]))  # cos and sin from one polynomial (elementwise: same bits)
+    z1, z2 = r * s[0], r * s[1]
     return theta + realism.noise_theta_rad * z1, theta_dot + realism.noise_theta_dot_rad_s * z2

@@ -54,6 +54,13 @@ def _one_hot(name: str) -> tuple:
     return tuple(1.0 if f == name else 0.0 for f in FAMILIES)
 
 
+def _sin_pair(a, b):
+    """``(sin a, sin b)`` (:func:`elbow_jax.dynamics.sin`) from one call on the stacked pair: elementwise, so each
+    equals its own call bit for bit, with one polynomial in the compiled program instead of two."""
+    both = dynamics.sin(jnp.stack(jnp.broadcast_arrays(a, b)))
+    return both[0], both[1]
+
+
 @struct.dataclass
 class Task:
     """One episode's reference (shapes: scalars and ``(K,)`` segment arrays); see the module docstring."""
@@ -90,7 +97,9 @@ class Task:
         vel = 30 * s2 * (1 - 2 * s + s2) * r
         acc = s * (60 - 180 * s + 120 * s2) * (r * r)
         arg = self.sin_omega_rad_s * t + self.sin_phase_rad
-        sin, cos = dynamics.sin(arg), dynamics.sin(arg + jnp.pi / 2)
+        # sin(arg) and sin(arg + π/2) as one elementwise polynomial over the pair: the same bits as two calls,
+        # one copy of the code in the program (the reference is evaluated in every step and every reset)
+        sin, cos = _sin_pair(arg, arg + jnp.pi / 2)
         w = self.sin_omega_rad_s
         theta = self.start + jnp.sum(self.seg_delta_rad * pos) + self.sin_amp_rad * sin
         theta_dot = jnp.sum(self.seg_delta_rad * vel) + self.sin_amp_rad * w * cos
