@@ -91,6 +91,16 @@ def test_train_py_flags_resolve_the_head_updates():
         assert (got.n_epochs, got.n_minibatches) == want, argv
 
 
+def test_train_py_gives_the_continuous_head_its_entropy_and_an_explicit_value_wins():
+    from elbow_jax.cli import train
+
+    parser = train.build_parser()
+    for argv, want in ((["--agent", "ppo", "--no-discrete"], 3e-3), (["--agent", "ppo"], 0.03),
+                       (["--agent", "ppo", "--no-discrete", "--ent-coef", "0.03"], 0.03)):
+        got = train.resolve(parser.parse_args([*argv, "--out", "/nonexistent/ppo-defaults-test"]), parser)["hparams"]
+        assert float(got.ent_coef) == pytest.approx(want), argv
+
+
 @pytest.mark.slow
 def test_a_tiny_discrete_run_is_bit_identical_to_the_explicit_former_defaults():
     """The default config and the former explicit 4 x 4 are one program: same final state and history bits."""

@@ -203,6 +203,19 @@ def _normalize(value):
     return list(value) if isinstance(value, tuple) else value
 
 
+def _config_hparam_defaults(learner, resolved: dict, explicit: dict) -> dict:
+    """The learner's ``hparam_defaults(config)`` (HParams defaults that depend on the config, such as PPO's
+    continuous ``ent_coef``) for the flags not given; ``{}`` if it has none or the flags do not build."""
+    fn = getattr(learner.module, "hparam_defaults", None)
+    if fn is None:
+        return {}
+    try:
+        config = build_objects(resolved)[1]
+    except ValueError:
+        return {}  # resolve() reports it when it builds the objects
+    return {F.dest(k): v for k, v in fn(config).items() if F.dest(k) in resolved and F.dest(k) not in explicit}
+
+
 def build_objects(resolved: dict):
     """``(learner, Config, HParams)`` of resolved flags; ``ValueError`` on an inconsistent combination."""
     import dataclasses
@@ -333,6 +346,7 @@ def resolve(args: argparse.Namespace, parser: argparse.ArgumentParser | None = N
         _check_applicable(agent, explicit, owners, agents.get(agent))
         resolved = {k: _normalize(v) for k, v in library_defaults(agent, explicit.get("env", "elbow")).items()}
         resolved.update(explicit)
+        resolved.update(_config_hparam_defaults(agents.get(agent), resolved, explicit))
         chunk = args.chunk_episodes or DEFAULT_CHUNK_EPISODES
         out = Path(args.out) if args.out is not None else \
             Path("runs") / (args.name or datetime.datetime.now().strftime("%Y%m%d-%H%M%S"))
