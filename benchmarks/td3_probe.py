@@ -9,6 +9,7 @@ For SAC it also prints the actor's std, pre-tanh and in [-1, 1] units, at those 
     python benchmarks/td3_probe.py --agent td3 --seed 0
     python benchmarks/td3_probe.py --agent sac --seed 0
     python benchmarks/td3_probe.py --agent td3 --set activation=tanh --set expl_noise=0.45
+    python benchmarks/td3_probe.py --agent td3 --seed 2 --set target_rule=mean_std --set n_critics=5
 """
 
 from __future__ import annotations
@@ -119,6 +120,8 @@ def main(argv=None):
     print("action offsets", np.round(np.asarray(du), 2))
     for i, row in enumerate(profile):
         print(f"Q{i + 1} at the last state", np.round(row, 3))
+    if len(profile) > 2:  # an ensemble (target_rule "mean_std"): the actor climbs the critics' mean
+        print("mean at the last state", np.round(profile.mean(0), 3), " std", np.round(profile.std(0), 3))
 
 
 if __name__ == "__main__":

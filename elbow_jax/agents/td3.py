@@ -25,7 +25,8 @@ rates, on critics that overestimate by ≈ 2 (``benchmarks/td3_probe.py``; maxim
 near-deterministic buffer). Matching SAC on all but its stochastic actor (``actor_min_q``, ``target_from_actor``,
 ``pre_tanh_noise``, ``actor_noise``; off by default) removes the bias but gives 1/5 in four variants (H22).
 A smaller ``gamma`` (0.9-0.97) and n-step targets (``n_step`` 3, 5; with γ 0.95-0.98, constant rates, wider
-noise): 0-1/5 each ("The discount and n-step returns").
+noise): 0-1/5 each ("The discount and n-step returns"). An ensemble of 5 critics with a mean-minus-std target
+(``target_rule``, off by default with the other critic switches): 1-2/5, medians +4.5-7.8 % ("Critic ensembles").
 """
 
 from __future__ import annotations
@@ -86,10 +87,9 @@ class TD3Config:
       critic_obs_scale: the critics see the observation times this factor (1: raw; the hold's e ≈ 0.09 rad).
       huber_delta: the critics' loss is ``2 · huber(q - y, δ)`` (the squared error inside ``|q - y| <= δ``,
         linear outside); 0: the squared error.
-      target_rule: ``"min"`` (the min over the critics' targets: TD3's clipped double Q) or ``"mean_std"``
-        (an ensemble's ``mean - ensemble_k · std`` over its ``n_critics`` targets, std with ddof 0; the actor then
-        maximises the critics' mean), for ``n_critics`` up to MAX_CRITICS.
-      ensemble_k: the std's weight of ``"mean_std"``.
+      target_rule, ensemble_k: ``"min"`` (the min over the critics' targets: TD3's clipped double Q) or ``"mean_std"``
+        (an ensemble's ``mean - ensemble_k · std`` over its ``n_critics`` <= MAX_CRITICS targets, ddof 0; the actor
+        then maximises the critics' mean).
     """
 
     hidden: tuple[int, ...] = (64, 64)
@@ -134,11 +134,10 @@ class TD3Config:
         if self.critic_hidden:
             common.check_hidden(self.critic_hidden, name, "critic_hidden")
         for field in ("critic_obs_scale", "huber_delta", "ensemble_k"):
-            value = getattr(self, field)
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not (
-                    value > 0 if field == "critic_obs_scale" else value >= 0):
-                raise ValueError(f"{name}.{field} must be a {'positive' if field == 'critic_obs_scale' else 'non-negative'}"
-                                 f" number, got {value!r}")
+            v = getattr(self, field)
+            bad = isinstance(v, bool) or not isinstance(v, (int, float))
+            if bad or v < 0 or (v == 0 and field == "critic_obs_scale"):
+                raise ValueError(f"{name}.{field} must be a number >= 0 (> 0 for critic_obs_scale), got {v!r}")
         return self
 
 
