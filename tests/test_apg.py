@@ -169,8 +169,14 @@ def test_saved_policy_and_deploy_spec_act_like_the_trained_policy(trained):
 # --------------------------------------------------------------------------- through train.py
 
 @pytest.mark.slow
-def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loads(tmp_path, capsys):
-    """In process (tests/_train_cli.py): the three runs share one traced program."""
+def test_train_py_trains_a_population_controller_resumes_to_the_same_run_and_loads(tmp_path, capsys, monkeypatch):
+    """In process (tests/_train_cli.py): the three runs share one traced program. The end-of-run held-out suite (the
+    next test checks it) on 2 patients per family instead of 200, as tests/test_readme.py runs the README's
+    rehabilitation chain: the same env options and sizes, so the suite's classical rows are the same compiled
+    programs (persistent-cache hits for whichever test runs second)."""
+    from elbow_jax.cli import run_report
+
+    monkeypatch.setattr(run_report, "SUITE_PATIENTS", 2)
     tiny = ["--agent", "apg", "--episodes", "6", "--steps", "30", "--hidden", "16", "--n-envs", "4",
             "--unroll-steps", "10", "--chunk-episodes", "2", "--eval-every", "2", "--seed", "3", "--no-compare",
             "--no-plots", "--task", "mixed", "--patients", "0.3", "--obs", "rates", "--integral", "0.02:0.05",
