@@ -105,7 +105,7 @@ plt.show()
 # where it optimises a discounted cost rather than the RMS after 2 s; fewer episodes, it is costly).
 
 # %%
-n = 16 if FAST else 300
+n = 2 if FAST else 300  # FAST: the README chain's suite size (tests/test_readme.py): one compile per classical row
 families = ("reaches", "paper") if FAST else rehab.SUITE_FAMILIES  # FAST: fewer compiles, same story
 builtins = ("pid", "computed_torque") if FAST else rehab.BUILTIN  # FAST: what the verdicts below need
 out = Path(tempfile.mkdtemp(prefix="elbow_rehab_"))
