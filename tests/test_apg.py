@@ -53,11 +53,12 @@ def test_window_gradient_matches_central_differences_through_tasks_patients_and_
     env = apg.make_env(cfg)
     net = apg.make_actor(cfg)
     hp = apg.make_hparams(cfg, alpha=10.0, alpha_abs=1.0, **changes)
-    flat = networks.init_flat(net, jax.random.PRNGKey(1), env.obs_shape[0]).astype(jnp.float64)
+    # the set-up jitted: eagerly its float64 ops compile one by one (~190 tiny programs, a third of the test)
+    flat = jax.jit(lambda k: networks.init_flat(net, k, env.obs_shape[0]).astype(jnp.float64))(jax.random.PRNGKey(1))
     flat = flat * 30.0  # away from zero torque, still inside ±5 N·m for most steps
     apply = networks.flat_apply(net, env.obs_shape[0])
     keys = jax.random.split(jax.random.PRNGKey(2), 6)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(keys, hp.env)
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(keys, hp.env)
     step_keys = jax.random.split(jax.random.PRNGKey(3), (12, 6))
 
     def cost(p):
