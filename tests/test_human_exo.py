@@ -42,9 +42,10 @@ def test_the_cuff_torque_is_the_spring_damper_and_the_rigid_device_moves_with_th
 def test_holding_still_the_cuff_carries_the_gravity_load():
     env = hx.HumanExoEnv(continuous=True)
     params = _fixed(0.0, max_steps_in_episode=100)
-    _, infos = assist.episode(env, assist.pid(assist.PIDGains(60.0, 100.0, 3.0)), params.replace(
-        task=params.task.replace(weights=jnp.asarray([1.0, 0, 0, 0, 0, 0]), paper_target_rad=1.0)),
-        jax.random.PRNGKey(3))
+    hold = params.replace(task=params.task.replace(weights=jnp.asarray([1.0, 0, 0, 0, 0, 0]), paper_target_rad=1.0))
+    pid = assist.pid(assist.PIDGains(60.0, 100.0, 3.0))
+    # jitted (the params closed over: the horizon is static): eagerly its reset's ops compile one by one
+    _, infos = jax.jit(lambda k: assist.episode(env, pid, hold, k))(jax.random.PRNGKey(3))
     _, state = jax.jit(env.reset)(jax.random.split(jax.random.PRNGKey(3))[0], params)  # the episode's own reset key
     body = state.body.body
     gravity_nm = body.mass * body.gravity * body.length * np.sin(1.0)
