@@ -76,15 +76,19 @@ def test_window_gradient_matches_central_differences_through_tasks_patients_and_
 @pytest.mark.slow
 def test_window_cost_is_the_mean_negated_reward_of_the_steps_played():
     env = apg.make_env(CFG)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(0), 3), HP.env)
+    # jitted, each with its arguments closed over: eagerly their ops compile one by one (~90 tiny programs)
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(0), 3), HP.env)
     keys = jax.random.split(jax.random.PRNGKey(1), (7, 3))
-    cost, (_, end, reward, err2) = objective.window_cost(env, lambda o: jnp.full((3, 1), 2.0), obs, state, keys, HP.env)
+    window = lambda *gamma: jax.jit(lambda: objective.window_cost(env, lambda o: jnp.full((3, 1), 2.0), obs, state,
+                                                                  keys, HP.env, *gamma))()
+    cost, (_, end, reward, err2) = window()
     # constant 2 N·m from rest towards π/4: reward by hand from the env's own error
-    traj, _ = evaluate.evaluate(evaluate.stateless(lambda o, s, p: 2.0), HP.env.replace(max_steps_in_episode=7))
+    traj, _ = jax.jit(lambda: evaluate.evaluate(evaluate.stateless(lambda o, s, p: 2.0),
+                                                HP.env.replace(max_steps_in_episode=7)))()
     np.testing.assert_allclose(np.asarray(reward[:, 0]), np.asarray(traj["reward"]), rtol=1e-6)
     np.testing.assert_allclose(float(cost), -float(jnp.mean(reward)), rtol=1e-6)  # γ = 1: the plain mean
     w = 0.9 ** np.arange(7)
-    disc = objective.window_cost(env, lambda o: jnp.full((3, 1), 2.0), obs, state, keys, HP.env, 0.9)[0]
+    disc = window(0.9)[0]
     np.testing.assert_allclose(float(disc), -np.sum(w * np.asarray(reward).mean(1)) / w.sum(), rtol=1e-6)
     np.testing.assert_allclose(np.asarray(err2[:, 1]), np.asarray(traj["error"][1:]) ** 2, rtol=1e-5, atol=1e-9)  # after each step
     np.testing.assert_array_equal(np.asarray(end.time), [7, 7, 7])
