@@ -93,7 +93,7 @@ def parse_args(argv):
     ap.add_argument("--out", default=str(RESULTS_DIR / "rehab.md"))
     args = ap.parse_args(argv)
     from elbow_jax import agents
-    from elbow_jax.env import tasks
+    from elbow_jax.cli import task_flags as tasks
 
     try:
         args.agents = list(agents.names()) if args.agent == "all" else [a.strip() for a in args.agent.split(",")]
@@ -116,7 +116,7 @@ def parse_args(argv):
 
 
 def options(args) -> dict:
-    """The memory and residual flags of ``args`` as :func:`elbow_jax.env.tasks.env_options_from_flags` keywords."""
+    """The memory and residual flags of ``args`` as :func:`elbow_jax.cli.task_flags.env_options_from_flags` keywords."""
     return {"integral": args.integral, "residual": args.residual, "residual_scale": args.residual_scale}
 
 
@@ -126,7 +126,7 @@ def train_one(agent, args, obs: str, task: str, patients: str, seed: int):
 
     import jax
 
-    from elbow_jax.env import tasks
+    from elbow_jax.cli import task_flags as tasks
     from elbow_jax.agents.common import rollout_env
 
     env_kw, changes = tasks.env_options_from_flags(task=task, patients=patients, obs=obs, **options(args))
@@ -158,7 +158,7 @@ def main(argv=None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     from elbow_jax import agents
     from elbow_jax.evaluation import rehab
-    from elbow_jax.env import tasks
+    from elbow_jax.cli import task_flags as tasks
 
     population = tasks.env_options_from_flags(patients=args.patients)[1]["population"]
     t_start = time.perf_counter()
