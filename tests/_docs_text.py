@@ -1,6 +1,7 @@
 """The documentation's quoted text, for the tests that keep it true (tests/test_docs_names.py, test_docs_commands.py).
 
-The pages read: every ``docs/**/*.md``, ``README.md`` and ``benchmarks/README.md``. Each is cut into
+The pages read: every ``docs/**/*.md``, ``README.md`` and ``benchmarks/README.md`` (and, for the commands, the
+shell scripts under ``docs/``). Each is cut into
 :class:`Snippet`\\ s, each with its file and line: the inline code spans of the prose (a span may run over a line
 break inside its paragraph, as Markdown allows), the lines of the fenced code blocks (with their language), and the
 indented (4-space) lines of the prose, which Markdown renders as code when they follow a blank line. A block line
@@ -100,3 +101,14 @@ def snippets(path: Path) -> list[Snippet]:
 def all_snippets() -> list[Snippet]:
     """The snippets of every file of :func:`doc_files`."""
     return [s for path in doc_files() for s in snippets(path)]
+
+
+def shell_files() -> list[Path]:
+    """The documentation's shell scripts (``docs/regenerate.sh``: the commands behind the site's run figures)."""
+    return sorted((ROOT / "docs").rglob("*.sh"))
+
+
+def shell_snippets(path: Path) -> list[Snippet]:
+    """A shell script's logical lines (continuations joined), each a ``"block"`` snippet of language ``bash``."""
+    lines = [(n, t) for n, t in enumerate(path.read_text().splitlines(), 1) if t.strip()]
+    return [Snippet(path, n, "block", t.strip(), "bash") for n, t in _joined(lines)]

@@ -1,7 +1,8 @@
 """Every command line the documentation quotes for the project's front ends parses with that front end's own parser.
 
 Read: the pages of :func:`_docs_text.doc_files` (the site's ``docs/**/*.md``, README.md, benchmarks/README.md): the
-lines of their shell code blocks, their indented code lines and their inline code spans, each with its file and line.
+lines of their shell code blocks, their indented code lines and their inline code spans, each with its file and line;
+and the lines of the shell scripts under ``docs/`` (``docs/regenerate.sh``: ``$PY`` is its python).
 A quoted line is cut into simple commands at ``&&``, ``||``, ``;``, ``|`` and ``&``; redirections (``2>&1``,
 ``> out``), comments, leading ``VAR=value`` assignments and the wrappers ``time``, ``nice``, ``env``, ``taskset -c
 CPUS`` and ``timeout SECONDS`` are dropped. A simple command is a front end's when it is:
@@ -41,7 +42,7 @@ import shlex
 import sys
 from pathlib import Path
 
-from _docs_text import ROOT, all_snippets
+from _docs_text import ROOT, all_snippets, shell_files, shell_snippets
 
 BENCHMARKS = ROOT / "benchmarks"
 sys.path.insert(0, str(BENCHMARKS))  # the benchmarks import their siblings by name (as tests/test_tune.py does)
@@ -141,7 +142,7 @@ def quoted_commands() -> list[tuple[str, str, str, list[str], bool]]:
     """``(where, file, front end, argv, inline)`` for every front-end command the pages quote, in file order (an
     inline span that names a front end without arguments, ``elbow-jax export``, is no command)."""
     out = []
-    for s in all_snippets():
+    for s in all_snippets() + [s for path in shell_files() for s in shell_snippets(path)]:
         if s.kind == "block" and s.lang not in SHELL_LANGS:
             continue
         for argv in simple_commands(s.text):
@@ -346,6 +347,8 @@ def test_the_pages_quote_every_kind_of_front_end():
     fronts = {front for _, _, front, _, _ in quoted_commands()}
     assert {"train", "sweep", "elbow_jax.cli.compare", "elbow_jax.cli.export", "elbow_jax.cli.suite"} <= fronts
     assert any(front.startswith("benchmarks/") for front in fronts)
+    assert any(where.startswith("docs/regenerate.sh:") and front == "train" for where, _, front, _, _ in
+               quoted_commands())
 
 
 def test_the_cutting_and_the_placeholder_rule():
