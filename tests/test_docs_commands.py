@@ -42,6 +42,7 @@ import shlex
 import sys
 from pathlib import Path
 
+import elbow_jax.cli.main as console
 from _docs_text import ROOT, all_snippets, shell_files, shell_snippets
 
 BENCHMARKS = ROOT / "benchmarks"
@@ -51,8 +52,6 @@ PYTHON = re.compile(r"(?:.*/)?python[\d.]*|\$\{?PY(?:THON)?\}?")
 UPPER = re.compile(r"[A-Z][A-Z0-9_]*(?::[A-Z][A-Z0-9_]*)*")
 ALT, SLOT = "\x00", "\x01"  # an alternative (a|b) and a <placeholder>, marked before shlex splits the line
 WRAPPERS = {"time": 0, "nice": 0, "env": 0, "exec": 0, "timeout": 1, "taskset": 0}
-CONSOLE = {"train": "train", "sweep": "sweep", "compare": "elbow_jax.cli.compare", "suite": "elbow_jax.cli.suite",
-           "export": "elbow_jax.cli.export"}
 
 #: (file, flag) -> why a command quoted with a flag that no longer parses is right (a sentence that says so).
 ALLOWED: dict[tuple[str, str], str] = {
@@ -89,7 +88,7 @@ def simple_commands(text: str) -> list[list[str]]:
 def _strip_wrappers(argv: list[str]) -> list[str]:
     while argv and (re.fullmatch(r"\w+=.*", argv[0]) or argv[0] in WRAPPERS):
         head, argv = argv[0], argv[1:]
-        if head == "taskset" and argv[:1] == ["-c"]:
+        if (head, argv[:1]) in (("taskset", ["-c"]), ("nice", ["-n"])):
             argv = argv[2:]
         while head in ("timeout", "nice", "env") and argv and argv[0].startswith("-"):
             argv = argv[1:]
@@ -126,7 +125,9 @@ def front_end(argv: list[str], inline: bool) -> tuple[str, list[str]] | None:
     if argv[0].rsplit("/", 1)[-1] == "elbow-jax":
         if len(argv) < 2 or argv[1].startswith("-") or _is_placeholder(argv[1]):
             return None
-        return CONSOLE.get(argv[1], f"elbow-jax {argv[1]}"), argv[2:]
+        if argv[1] not in console.COMMANDS:
+            return f"elbow-jax {argv[1]}", argv[2:]
+        return argv[1] if argv[1] in ("train", "sweep") else f"elbow_jax.cli.{argv[1]}", argv[2:]
     if inline and argv[0].endswith(".py") and len(argv) > 1:
         script = _script(argv[0])
         return (script, argv[1:]) if script else None
@@ -360,6 +361,8 @@ def test_the_cutting_and_the_placeholder_rule():
     assert front_end(["exo_quick.py", "--seeds", "3"], True) == ("benchmarks/exo_quick.py", ["--seeds", "3"])
     assert front_end(["train.py"], True) is None  # a file named, not a command
     assert front_end(["elbow-jax", "COMMAND", "--help"], False) is None
+    assert front_end(["elbow-jax", "suite", "--run", "r"], False) == ("elbow_jax.cli.suite", ["--run", "r"])
+    assert front_end(["elbow-jax", "fly"], False) == ("elbow-jax fly", [])  # no such command: a failure
     argv = simple_commands("elbow-jax train --agent pid|ct_integral --seeds N <flags> ...")[0]
     assert [_is_placeholder(t) for t in argv[3:]] == [True, False, True, True, True]
 
