@@ -85,13 +85,13 @@ def test_continuous_actions_clip_and_nan_to_zero():
 def test_vmapped_envs_match_a_loop():
     p = P.replace(task=-1, random_subject=True)
     keys = jax.random.split(jax.random.PRNGKey(2), 1024)
-    obs, states = jax.vmap(ENV.reset, (0, None))(keys, p)
+    obs, states = jax.jit(jax.vmap(ENV.reset, (0, None)))(keys, p)  # jitted: eagerly each op compiles apart
     actions = jnp.arange(1024) % 25
     step = jax.jit(jax.vmap(ENV.step, (0, 0, 0, None)))
     out = step(keys, states, actions, p)
-    one = jax.jit(ENV.step)
+    one, reset = jax.jit(ENV.step), jax.jit(ENV.reset)
     for i in (0, 1, 500, 1023):
-        o, s = ENV.reset(keys[i], p)
+        o, s = reset(keys[i], p)
         np.testing.assert_allclose(o, obs[i], rtol=1e-6, atol=1e-7)
         ref = one(keys[i], s, actions[i], p)
         np.testing.assert_allclose(ref[0], out[0][i], rtol=1e-5, atol=1e-6)
