@@ -26,7 +26,8 @@ The module is imported (:mod:`importlib`) and each attribute read with ``getattr
 without a default, which is no class attribute, counts as one of its class. Nothing is compiled.
 
 A path must exist under the repository root or under ``elbow_jax/``; a bare file name (``replay.py``) somewhere in
-the repository; ``path.py:name`` must define ``name`` at its top level. Spans that name a data file (``config.json``,
+the repository; ``path.py:name`` must define ``name`` at its top level, and ``path.py:LINE`` (or ``:LINE-LINE``) must
+have that many lines (a weak check: a line number moves with every edit above it). Spans that name a data file (``config.json``,
 ``params.msgpack``) are not names. Quotes that are right although they do not resolve (a name quoted as gone, a
 variable that only looks like a module's) are in :data:`ALLOWED`, each with its reason; stale quotes in files another
 hand edits are in :data:`PENDING`. Every entry must still match a quote, so a fixed quote leaves its entry to remove.
@@ -48,7 +49,7 @@ PACKAGE = ROOT / "elbow_jax"
 DATA_SUFFIXES = {"json", "csv", "md", "png", "npz", "msgpack", "xml", "txt", "yml", "yaml", "toml", "html", "ipynb",
                  "onnx", "c", "h", "sh", "pdf", "svg", "gif", "log", "osim", "mot", "sto", "pkl", "npy"}
 DOTTED = re.compile(r"[A-Za-z_]\w*(?:\.[A-Za-z_]\w*)+")
-PATH = re.compile(r"[\w./*-]*\.py(?::(\w+))?(?![\w.])")
+PATH = re.compile(r"[\w./*-]*\.py(?::(\d+(?:-\d+)?|\w+))?(?![\w.])")
 PYTHON_BLOCK = re.compile(r"^\s*```python\n(.*?)^\s*```", re.S | re.M)
 
 #: (file, quoted text) -> why the quote is right although it does not resolve.
@@ -177,7 +178,11 @@ def resolve_path(text: str) -> tuple[bool, str]:
         found = sorted(p for p in repository_files() if p.name == path)
     if not found:
         return False, f"no file {path} in the repository or under elbow_jax/"
-    if name:
+    if re.fullmatch(r"\d+(-\d+)?", name):
+        lines = len(found[0].read_text().splitlines())
+        if int(name.split("-")[-1]) > lines:
+            return False, f"{found[0].relative_to(ROOT)} has {lines} lines, not {name.split('-')[-1]}"
+    elif name:
         tree = ast.parse(found[0].read_text()).body
         if name not in {getattr(n, "name", None) for n in tree} | {t for n in tree for t in _targets(n)}:
             return False, f"{found[0].relative_to(ROOT)} defines no {name}"
@@ -290,6 +295,7 @@ def test_the_rules_tell_a_stale_name():
     assert resolve_path("agents/no_such_file.py")[0] is False
     assert resolve_path("agents/hybrid.py")[0] and resolve_path("benchmarks/exo.py")[0]
     assert resolve_path("benchmarks/exo.py:no_such_function")[0] is False
+    assert resolve_path("agents/apg.py:1-2")[0] and resolve_path("agents/apg.py:99999")[0] is False
     assert set(code_quotes("from elbow_jax.env import evaluate\nevaluate.evaluate(p)\nevaluate.nope")) == \
         {"elbow_jax.env.evaluate", "elbow_jax.env.evaluate.evaluate", "elbow_jax.env.evaluate.nope"}
 
