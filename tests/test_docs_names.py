@@ -305,3 +305,16 @@ def test_every_quoted_name_resolves():
     assert not bad, "stale names in the documentation:\n" + "\n".join(bad)
     unused = sorted((set(ALLOWED) | set(PENDING)) - used)
     assert not unused, f"ALLOWED / PENDING entries no quote needs any more (remove them): {unused}"
+
+
+def test_every_python_block_parses():
+    """A Python block that does not parse would hide its names from the check above."""
+    bad = []
+    for path in doc_files():
+        text = path.read_text()
+        for block in PYTHON_BLOCK.finditer(text):
+            try:
+                ast.parse(block.group(1))
+            except SyntaxError as exc:
+                bad.append(f"{path.relative_to(ROOT)}:{text.count(chr(10), 0, block.start()) + 1}: {exc}")
+    assert not bad, "\n".join(bad)
