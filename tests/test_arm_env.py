@@ -108,7 +108,7 @@ def test_tasks_targets_and_minimum_jerk_path():
     keys = jax.random.split(key, 512)
     for task in (0, 1, 2):
         p = P.replace(task=task, random_subject=True)
-        _, states = jax.vmap(ENV.reset, (0, None))(keys, p)
+        _, states = jax.jit(lambda k: jax.vmap(ENV.reset, (0, None))(k, p))(keys)  # jitted: eager ops compile apart
         target = np.stack(states.target, -1)
         if task == 0:
             assert target.min(0) == pytest.approx([0.0, 0.2], abs=0.03)
@@ -121,7 +121,7 @@ def test_tasks_targets_and_minimum_jerk_path():
         assert reach.min() >= 0.5 - 1e-5 and reach.max() <= 0.95 + 1e-5
     # the min-jerk path: starts at the start, ends (and holds) at the target, half way at mid-time
     p = P.replace(task=2)
-    _, state = ENV.reset(key, p)
+    _, state = jax.jit(lambda k: ENV.reset(k, p))(key)
     ref = lambda k: np.asarray(arm_env.reference(state, k, p.physics, p))
     np.testing.assert_allclose(ref(0), state.x[:2], atol=1e-5)
     np.testing.assert_allclose(ref(100), np.stack(state.target), atol=1e-5)
