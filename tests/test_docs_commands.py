@@ -327,7 +327,11 @@ def failures(tmp: Path) -> tuple[list[str], set, int]:
         if error is None and not any(_is_placeholder(t) for t in argv):
             continue
         if error is None or (inline and _fragment(argv, error)):
-            parsers = parsers_of(front, _without_placeholders(argv))
+            try:
+                parsers = parsers_of(front, _without_placeholders(argv))
+            except (SystemExit, Exception) as exc:  # noqa: BLE001 (a module that does not import, a parser that fails)
+                bad.append(f"{shown}: no parser to read its flags from ({type(exc).__name__}: {exc})")
+                continue
             unknown = [f for f in _flags(argv) if not _known(f, parsers)]
             pending = {f for f in unknown if (file, f) in PENDING or (file, f) in ALLOWED}
             used |= {(file, f) for f in pending}
