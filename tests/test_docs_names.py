@@ -57,10 +57,7 @@ ALLOWED: dict[tuple[str, str], str] = {
 }
 
 #: (file, quoted text) -> a stale quote in a file another hand edits (the fix is theirs; see the task's report).
-PENDING: dict[tuple[str, str], str] = {
-    ("benchmarks/README.md", "ppo.CONTINUOUS_CONFIG"): "removed (ppo_heads: the continuous head's defaults now); "
-    "the coordinator's file",
-}
+PENDING: dict[tuple[str, str], str] = {}
 
 
 @functools.cache
