@@ -16,7 +16,7 @@ TINY = dict(hidden=(8,), n_envs=4, unroll_steps=10, n_episodes=4, steps_per_epis
 
 def _batch(config, hp, n=6):
     env = hybrid.make_env(config)
-    obs, state = jax.vmap(env.reset, in_axes=(0, None))(jax.random.split(jax.random.PRNGKey(3), n), hp.env)
+    obs, state = jax.jit(jax.vmap(env.reset, in_axes=(0, None)))(jax.random.split(jax.random.PRNGKey(3), n), hp.env)
     return env, obs + 0.1 * jax.random.normal(jax.random.PRNGKey(4), obs.shape), state
 
 
