@@ -25,8 +25,8 @@ rates, on critics that overestimate by ≈ 2 (``benchmarks/td3_probe.py``; maxim
 near-deterministic buffer). Matching SAC on all but its stochastic actor (``actor_min_q``, ``target_from_actor``,
 ``pre_tanh_noise``, ``actor_noise``; off by default) removes the bias but gives 1/5 in four variants (H22).
 A smaller ``gamma`` (0.9-0.97) and n-step targets (``n_step`` 3, 5; with γ 0.95-0.98, constant rates, wider
-noise): 0-1/5 each ("The discount and n-step returns"). An ensemble of 5 critics with a mean-minus-std target
-(``target_rule``, off by default with the other critic switches): 1-2/5, medians +4.5-7.8 % ("Critic ensembles").
+noise): 0-1/5 each ("The discount and n-step returns"). 5 critics with a mean-minus-std target, or 128-128 critics
+(``target_rule``, ``critic_hidden``; off by default with the other critic switches): 0-2/5 ("Critic ensembles").
 """
 
 from __future__ import annotations
