@@ -254,9 +254,11 @@ def actor_functions(make_actor: Callable) -> ActorFunctions:
     action is ``tanh`` of its first ``action_dim`` outputs (:func:`greedy_policy`)."""
 
     def greedy(actor_params, config) -> evaluate.Policy:
+        """The greedy policy (``tanh`` of the actor's mean) of a flat vector or flax pytree, as a controller."""
         return greedy_policy(actor_params, config, make_actor)
 
     def policy(ts, config, which: str = "best") -> evaluate.Policy:
+        """The greedy policy of the ``"best"`` evaluated or the ``"final"`` actor of the train state ``ts``."""
         return greedy(select_params(ts, which), config)
 
     return ActorFunctions(greedy, policy, lambda params, config: actor_tree(params, config, make_actor), greedy)
