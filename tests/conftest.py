@@ -13,8 +13,8 @@ XLA:CPU elemental emitters (``--xla_cpu_use_fusion_emitters=false``) halved comp
 on CI's machine the gymnax ``step`` of the MinimumJerk env returned a tracking error of -0.93 where its own ``step_env``
 (and the formula) gave 0.144 (tests/test_env.py, 2026-12-21; not reproduced on this AMD EPYC). The same wrong number
 came back without that flag in one of two full-suite runs here at stop 33 (never alone, nor in 60 fresh compiles or
-12,000 runs of that program): an order-dependent fault not yet found, so the flag is not what caused it. The learners' tests
-check ``--resume``'s bit equality on chunks of one compiled ``run`` (what train.py and the sweeps execute), and the
+12,000 runs of that program): an order-dependent fault not yet found, so the flag is not what caused it.
+The learners' tests check ``--resume``'s bit equality on chunks of one compiled ``run`` (what train.py and the sweeps execute), and the
 fused ``train`` (init and run in one program) to float rounding. ``ELBOW_JAX_TEST_XLA_OPT=default`` keeps XLA's defaults. Modules with the most slow tests are scheduled first, so that with ``-n 2`` the longest ones do not start last,
 and each module runs whole on one worker (:func:`_whole_modules_per_worker`).
 """
